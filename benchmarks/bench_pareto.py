@@ -97,11 +97,7 @@ def run_storm(name: str, T: int, objectives: tuple[str, ...], prec: float, timeo
 def countdown_entries(planner: Planner, T: int) -> int:
     """Transitions of the countdown MDP (without building it): every row copies one row of some ``P[a]``."""
     m = planner.model
-    if m.P:
-        per_state = m.nnz / (m.n_states * m.n_actions)
-    else:
-        f = m.meta["factors"]
-        per_state = f.rob[0].nnz / f.n_cells * (f.BK.nnz / f.BK.shape[0]) ** f.n_agents
+    per_state = m.nnz / (m.n_states * m.n_actions)
     om = planner.option_model(T)
     rows = int(om.active.sum()) * (om.n_options + om.n_modes * (T - 1))
     return int(rows * per_state)

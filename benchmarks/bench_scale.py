@@ -94,7 +94,7 @@ def case_dp(name: str, T: int) -> dict[str, Any]:
     t4 = time.perf_counter()
     r = planner.solve(T, weights=WEIGHTS, backend="dp", tol=TOL, warm_start=False)
     solve = time.perf_counter() - t4
-    return {"states": model.n_states, "joint_nnz": model.nnz, "transitions": "joint" if model.P else "factored",
+    return {"states": model.n_states, "joint_nnz": model.nnz, "transitions": type(model.transitions).__name__,
             "build": build, "subpolicies": subs, "option_model": om, "m0": m0, "solve": solve,
             "backend_solve": r.timings.get("solve", math.nan), "mt": om + solve, "e2e": build + subs + om + m0 + solve,
             "value": r.objectives["weighted"], "G": r.objectives["G"], "I": r.objectives["I"],
@@ -115,7 +115,7 @@ def case_sample(name: str, T: int) -> dict[str, Any]:
     S = model.n_states
     n_rows = 128 if S <= 300_000 else 48
     t0 = time.perf_counter()
-    per_row = [sampled_power_nnz(model.meta["factors"].chain(s.action_of_x), S, T, n_rows=n_rows, seed=k).tolist()
+    per_row = [sampled_power_nnz(model.chain(s.action_of_x), S, T, n_rows=n_rows, seed=k).tolist()
                for k, s in enumerate(subs)]
     return {"states": S, "active": int((~model.terminal).sum()), "modes": len(subs), "rows_sampled": n_rows,
             "row_nnz": per_row, "time": time.perf_counter() - t0, "peak_MB": _peak_mb()}

@@ -21,6 +21,8 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
+from solver.transitions import JointTransitions
+
 
 @dataclass
 class NaiveResult:
@@ -36,7 +38,7 @@ class NaiveResult:
 
 def chain_csr(model: Any, action_of_x: np.ndarray) -> sp.csr_matrix:
     """``P_k`` as CSR: row ``x`` is ``P(. | x, pi_k(f_k(x)))`` (needs the joint matrices)."""
-    return model.joint_transitions.chain(np.asarray(action_of_x, dtype=np.int64)).tocsr()
+    return JointTransitions(model.shape, model.joint()).chain(np.asarray(action_of_x, dtype=np.int64)).tocsr()
 
 
 def option_powers(Pk: sp.csr_matrix, T: int) -> tuple[list[sp.csr_matrix], float, float]:

@@ -8,7 +8,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .compiled import CompiledMDP
-from .errors import InvalidModelError
+from .transitions import Disaggregation, aggregation_matrix
 
 
 @dataclass(frozen=True, eq=False)
@@ -44,7 +44,7 @@ class AttentionalMDP:
         return int(np.prod(self.shape, dtype=np.int64))
 
 
-def attentional_mdp(model: CompiledMDP, mode: int, weights: np.ndarray | None = None) -> AttentionalMDP:
+def attentional_mdp(model: CompiledMDP, mode: int, weights: Disaggregation | None = None) -> AttentionalMDP:
     """Build ``M_k`` by aggregation (SPEC §3).
 
     Parameters
@@ -54,62 +54,18 @@ def attentional_mdp(model: CompiledMDP, mode: int, weights: np.ndarray | None = 
     mode
         Index into ``model.modes``, or ``-1`` for the null mode (every variable attended: ``M_k = M``).
     weights
-        Disaggregation weights over flat states (``>= 0``), normalised within each block ``f_k^{-1}(y)``.
-        ``None`` (default) is the uniform disaggregation of SPEC §3.
+        Disaggregation weights, normalised within each block ``f_k^{-1}(y)``: per flat state (``>= 0``), or one
+        distribution per variable (their product).  ``None`` (default) is the uniform disaggregation of SPEC §3.
     """
-    n = model.n_states
     if mode == -1:
-        attended = tuple(range(len(model.variables)))
-        name = "null"
+        attended, name = tuple(range(len(model.variables))), "null"
     else:
-        attended = model.modes[mode].attended
-        name = model.modes[mode].name
-    shape = tuple(model.shape[i] for i in attended)
-    full = np.unravel_index(np.arange(n), model.shape)
-    y_of_x = np.ravel_multi_index([full[i] for i in attended], shape).astype(np.int64)
-    ny = int(np.prod(shape, dtype=np.int64))
-    if weights is None:
-        w = np.ones(n)
-    else:
-        w = np.asarray(weights, dtype=float)
-        if w.shape != (n,) or not np.all(np.isfinite(w)) or (w < 0).any():
-            raise InvalidModelError("/disaggregation", f"weights must be {n} finite numbers >= 0")
-    block = np.bincount(y_of_x, weights=w, minlength=ny)
-    if (block <= 0).any():
-        y = int(np.flatnonzero(block <= 0)[0])
-        raise InvalidModelError("/disaggregation", f"all weights are zero in the block of abstract state {y}")
-    agg = sp.csr_matrix((w / block[y_of_x], (y_of_x, np.arange(n))), shape=(ny, n))
-    if model.factored_only:
-        if weights is not None:
-            raise InvalidModelError("/disaggregation", "explicit weights need the joint transition matrices; "
-                                                       "build the model with transitions='joint'")
-        P = _capture_abstract_P(model, mode, attended)
-    else:
-        proj = sp.csr_matrix((np.ones(n), (np.arange(n), y_of_x)), shape=(n, ny))
-        P = tuple((agg @ (Pa @ proj)).tocsr() for Pa in model.P)
+        attended, name = model.modes[mode].attended, model.modes[mode].name
+    shape, y_of_x, agg = aggregation_matrix(model.shape, attended, weights)
+    P = model.transitions.aggregate(attended, weights)
     r = np.stack([agg @ model.r_task[a] for a in range(model.n_actions)])
     return AttentionalMDP(mode=mode, name=name, attended=attended, shape=shape, y_of_x=y_of_x, agg=agg,
                           P=P, r=r, gamma=model.gamma)
-
-
-def _capture_abstract_P(model: CompiledMDP, mode: int, attended: tuple[int, ...]) -> tuple[sp.csr_matrix, ...]:
-    """``Agg_k P Proj_k`` of a capture world from its kernels, without the joint matrices.
-
-    With the robot attended, unattended agents do not influence the attended variables' next values, so
-    ``P_k`` is the capture dynamics of the attended agents alone — except on rows whose attended agents are all
-    captured: of the ``|U|`` equally weighted unattended combinations exactly one is terminal (a self-loop), so
-    those rows are ``(1 - 1/|U|) move + 1/|U| self-loop``.  Tested equal to the sparse product on joint models.
-    """
-    from .gridworld import capture_P
-
-    kern = model.meta.get("kernels")
-    if kern is None or 0 not in attended:
-        raise InvalidModelError(f"/modes/{mode}", "on a factored-only capture model a mode must attend the robot "
-                                                  "(or build the model with transitions='joint')")
-    n_agents = len(model.variables) - 1
-    j = len(attended) - 1
-    w = 1.0 / float(model.shape[1]) ** (n_agents - j)
-    return tuple(capture_P(kern, j, a, w) for a in range(model.n_actions))
 
 
 @dataclass(frozen=True, eq=False)
@@ -125,13 +81,3 @@ class SubPolicy:
     def action_of_x(self) -> np.ndarray:
         """``pi_k(f_k(x))`` for every flat state."""
         return self.action_of_y[self.abstraction.y_of_x]
-
-    def table(self, model: CompiledMDP) -> list[dict[str, object]]:
-        """The sub-policy on the user's terms: attended values -> action name."""
-        out: list[dict[str, object]] = []
-        att = self.abstraction.attended
-        for y in range(self.abstraction.n_states):
-            idx = np.unravel_index(y, self.abstraction.shape)
-            out.append({"state": {model.variables[i]: model.domains[i][int(v)] for i, v in zip(att, idx)},
-                        "action": model.actions[int(self.action_of_y[y])]})
-        return out

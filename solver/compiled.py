@@ -7,16 +7,14 @@ Index convention: a state is the tuple ``(x_0, ..., x_{n-1})`` of value indices;
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
-from functools import cached_property
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 
 from .errors import InvalidModelError
-
-PROB_TOL = 1e-9
+from .transitions import PROB_TOL, ChainOperator, TransitionOperator
 
 
 @dataclass(frozen=True)
@@ -37,8 +35,9 @@ class CompiledMDP:
         Variable names and, per variable, its value names (domain order = value index).
     actions
         Action names; order matters for tie-breaking (SPEC §7).
-    P
-        One CSR matrix per action, ``P[a][s, s'] = P(s' | s, a)`` over flat state indices.
+    transitions
+        ``P(s' | s, a)`` over flat state indices, as a ``TransitionOperator`` (joint CSR matrices, the capture
+        world's product structure or a two-slice DBN); every step downstream uses only its protocol.
     R
         Expected rewards, shape ``(n_objectives, n_actions, n_states)``: ``R[j, a, s] = r_j(s, a)``.
     objectives
@@ -53,12 +52,14 @@ class CompiledMDP:
         Per-variable sensing cost ``c_i >= 0`` per step, shape ``(n_vars,)``.
     modes
         Non-null attention modes ``1..m``; the null mode (all variables) is implicit.
+    kind
+        Where the model came from: ``"explicit"``, ``"factored"`` or ``"capture"`` (informational).
     """
 
     variables: tuple[str, ...]
     domains: tuple[tuple[str, ...], ...]
     actions: tuple[str, ...]
-    P: tuple[sp.csr_matrix, ...]
+    transitions: TransitionOperator
     R: np.ndarray
     objectives: tuple[str, ...]
     mu0: np.ndarray
@@ -68,7 +69,7 @@ class CompiledMDP:
     modes: tuple[AttentionMode, ...]
     task: int = 0
     name: str = ""
-    meta: Mapping[str, Any] = field(default_factory=dict)
+    kind: str = ""
 
     # ------------------------------------------------------------------ shape
     @property
@@ -85,29 +86,16 @@ class CompiledMDP:
 
     @property
     def nnz(self) -> int:
-        """Stored joint transitions (0 for a factored-only model, whose joint matrices are never built)."""
-        return int(sum(p.nnz for p in self.P))
+        """Non-zero joint transitions (counted, not built, for structured operators)."""
+        return int(self.transitions.nnz)
 
-    @property
-    def factored_only(self) -> bool:
-        """True when ``P`` is empty and the transitions live in ``meta["factors"]`` (product structure)."""
-        return not self.P and self.meta.get("factors") is not None
+    def joint(self) -> tuple[sp.csr_matrix, ...]:
+        """The joint CSR matrices ``P[a]`` (built on first use for structured operators)."""
+        return self.transitions.joint()
 
-    @cached_property
-    def joint_transitions(self) -> Any:
-        from .transitions import JointTransitions
-
-        if not self.P:
-            raise InvalidModelError("/transitions", "this model keeps only factored transitions (no joint "
-                                                    "matrices); build it with transitions='joint'")
-        return JointTransitions(tuple(self.P))
-
-    @property
-    def transitions(self) -> Any:
-        """The transition operator the DP backend uses: the product structure when there is one."""
-        from .transitions import transitions_of
-
-        return transitions_of(self)
+    def chain(self, action_of_state: np.ndarray) -> ChainOperator:
+        """Markov chain ``P_pi[s, s'] = P(s' | s, pi(s))`` of a deterministic policy (never the joint matrix)."""
+        return self.transitions.chain(action_of_state)
 
     @property
     def r_task(self) -> np.ndarray:
@@ -149,12 +137,6 @@ class CompiledMDP:
         """Value indices of every state, shape ``(n_states, n_vars)`` (int32)."""
         return np.stack(np.unravel_index(np.arange(self.n_states), self.shape), axis=1).astype(np.int32)
 
-    def mode_index(self, name: str) -> int:
-        for k, m in enumerate(self.modes):
-            if m.name == name:
-                return k
-        raise InvalidModelError("/modes", f"unknown attention mode {name!r}; known: {[m.name for m in self.modes]}")
-
     # ---------------------------------------------------------------- checks
     def validate(self) -> CompiledMDP:
         """Check the invariants every downstream step relies on; raise ``InvalidModelError`` naming the field."""
@@ -172,25 +154,12 @@ class CompiledMDP:
             raise InvalidModelError("/task", f"task objective index {self.task} out of range")
         if not (0.0 < self.gamma < 1.0) or not np.isfinite(self.gamma):
             raise InvalidModelError("/gamma", f"must be in (0, 1), got {self.gamma}")
-        if self.factored_only:
-            pass  # the capture generator builds its factors row-stochastic by construction (tested)
-        elif len(self.P) != na:
-            raise InvalidModelError("/transitions", f"expected one matrix per action ({na}), got {len(self.P)}")
-        for a, Pa in enumerate(() if self.factored_only else self.P):
-            where = f"/transitions/{self.actions[a]}"
-            if Pa.shape != (n, n):
-                raise InvalidModelError(where, f"shape {Pa.shape}, expected {(n, n)}")
-            if not np.all(np.isfinite(Pa.data)):
-                raise InvalidModelError(where, "probabilities must be finite (NaN/inf found)")
-            if Pa.data.size and Pa.data.min() < 0:
-                s = int(np.searchsorted(Pa.indptr, int(np.argmin(Pa.data)), side="right") - 1)
-                raise InvalidModelError(where, f"negative probability in state {self.state_values(s)}")
-            sums = np.asarray(Pa.sum(axis=1)).ravel()
-            bad = np.flatnonzero(np.abs(sums - 1.0) > PROB_TOL)
-            if bad.size:
-                s = int(bad[0])
-                raise InvalidModelError(
-                    where, f"row of state {self.state_values(s)} sums to {sums[s]:.12g}, not 1 (tolerance {PROB_TOL})")
+        if self.transitions.shape != self.shape or self.transitions.n_actions != na:
+            got = (self.transitions.shape, self.transitions.n_actions)
+            raise InvalidModelError("/transitions", f"operator over (shape, actions) {got}, not {(self.shape, na)}")
+        if self.terminal.shape != (n,) or self.terminal.dtype != bool:
+            raise InvalidModelError("/terminal", "must be a boolean mask over the states")
+        self.transitions.validate(self.state_values, self.actions, self.terminal)
         if self.R.shape != (len(self.objectives), na, n):
             raise InvalidModelError("/objectives", f"reward array shape {self.R.shape}, expected "
                                                     f"{(len(self.objectives), na, n)}")
@@ -199,8 +168,6 @@ class CompiledMDP:
         if self.mu0.shape != (n,) or not np.all(np.isfinite(self.mu0)) or self.mu0.min() < 0 \
                 or abs(self.mu0.sum() - 1.0) > PROB_TOL:
             raise InvalidModelError("/mu0", "must be a probability distribution over the states")
-        if self.terminal.shape != (n,) or self.terminal.dtype != bool:
-            raise InvalidModelError("/terminal", "must be a boolean mask over the states")
         if self.sensing_costs.shape != (len(self.variables),) or not np.all(np.isfinite(self.sensing_costs)) \
                 or (self.sensing_costs < 0).any():
             raise InvalidModelError("/sensing_costs", "one finite cost >= 0 per variable")
@@ -210,12 +177,6 @@ class CompiledMDP:
                 raise InvalidModelError(f"/modes/{k}", "attended variables must be known, distinct, in model order")
         if self.terminal.any():
             t = np.flatnonzero(self.terminal)
-            for a, Pa in enumerate(self.P):  # (factored-only: terminal self-loops are built in)
-                sub = Pa[t]
-                diag = np.asarray(sub[np.arange(t.size), t]).ravel()
-                if np.any(np.abs(diag - 1.0) > PROB_TOL):
-                    raise InvalidModelError("/terminal", f"terminal states must be absorbing under action "
-                                                         f"{self.actions[a]!r}")
             if np.any(self.R[:, :, t] != 0):
                 raise InvalidModelError("/terminal", "every reward must be 0 in terminal states")
         return self
@@ -232,27 +193,14 @@ class CompiledMDP:
         """Cost of sensing every variable for one step."""
         return float(self.sensing_costs.sum())
 
-    @property
-    def stacked_P(self) -> sp.csr_matrix:
-        """All actions' matrices stacked: row ``a * n_states + s`` is ``P(. | s, a)`` (built once)."""
-        return self.joint_transitions.stacked
-
     def summary(self) -> dict[str, Any]:
         return {"name": self.name, "n_states": self.n_states, "n_actions": self.n_actions,
                 "n_transitions": self.nnz, "variables": list(self.variables),
                 "domain_sizes": list(self.shape), "objectives": list(self.objectives),
                 "modes": [{"name": m.name, "attended": [self.variables[i] for i in m.attended]}
                           for m in self.modes],
-                "gamma": self.gamma, "n_terminal": int(self.terminal.sum())}
-
-
-def chain_of_policy(model: CompiledMDP, action_of_state: np.ndarray) -> Any:
-    """Markov chain ``P_pi[s, s'] = P(s' | s, pi(s))`` of a deterministic policy.
-
-    A CSR matrix (row selection from the joint matrices) or, for a model with product structure, an operator
-    supporting ``@`` and ``.T`` that never forms the joint matrix.
-    """
-    return model.transitions.chain(action_of_state)
+                "gamma": self.gamma, "n_terminal": int(self.terminal.sum()), "kind": self.kind,
+                "transitions": type(self.transitions).__name__}
 
 
 def reward_of_policy(model: CompiledMDP, action_of_state: np.ndarray, objective: int | None = None) -> np.ndarray:

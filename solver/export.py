@@ -25,7 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .compiled import CompiledMDP
-from .errors import InvalidModelError, InvalidOptionError
+from .errors import InvalidOptionError
 
 if TYPE_CHECKING:  # only for annotations: keeps the import graph one-way
     from .abstraction import AttentionalMDP
@@ -66,14 +66,6 @@ def actions_mdp(P: Sequence[sp.spmatrix], rewards: Mapping[str, np.ndarray], gam
     return data
 
 
-def _joint_P(model: CompiledMDP) -> tuple[sp.csr_matrix, ...]:
-    """The joint matrices ``P[a]``; a model keeping only factored transitions cannot be written row by row."""
-    if not model.P:
-        raise InvalidModelError("/transitions", "export needs the joint transition matrices; this model "
-                                                "keeps only factored ones (build with transitions='joint')")
-    return tuple(sp.csr_matrix(Pa) for Pa in model.P)
-
-
 def flat_mdp(model: CompiledMDP) -> dict[str, Any]:
     """``M_0``: the compiled MDP itself as MDP data, one reward per model objective.
 
@@ -82,7 +74,7 @@ def flat_mdp(model: CompiledMDP) -> dict[str, Any]:
     """
     rewards = {name: model.R[j] for j, name in enumerate(model.objectives)}
     rewards.setdefault("G", model.R[model.task])
-    return actions_mdp(_joint_P(model), rewards, model.gamma, s0=int(np.argmax(model.mu0)), mu0=model.mu0,
+    return actions_mdp(model.joint(), rewards, model.gamma, s0=int(np.argmax(model.mu0)), mu0=model.mu0,
                        terminal=model.terminal)
 
 
@@ -137,7 +129,7 @@ def countdown_mdp(om: OptionModel) -> dict[str, Any]:
     def sustain_base(k: int, l: int) -> int:
         return nA + (k * (T - 1) + l - 1) * nA
 
-    stacked = sp.vstack(_joint_P(model), format="csr")  # row a * S + x
+    stacked = sp.vstack(model.joint(), format="csr")  # row a * S + x
     costs = np.asarray(model.sensing_costs, dtype=float)
     saving = np.empty(m)
     task_of_mode = np.empty((m, nA))

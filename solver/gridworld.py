@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -18,6 +19,7 @@ import scipy.sparse as sp
 
 from .compiled import AttentionMode, CompiledMDP
 from .errors import InvalidModelError
+from .transitions import DescribeState, Disaggregation, JointTransitions, RowSampler, TransitionOperator
 
 MOVES: dict[str, tuple[int, int]] = {"N": (-1, 0), "E": (0, 1), "S": (1, 0), "W": (0, -1)}
 CAPTURED = "captured"
@@ -109,7 +111,24 @@ def _check(spec: CaptureSpec) -> None:
             if not m or any(not 0 <= i < n_vars for i in m) or len(set(m)) != len(m):
                 raise bad(f"modes/{k}", f"attended variables must be distinct indices in 0..{n_vars - 1}")
 
-def _kernels(spec: CaptureSpec) -> dict[str, Any]:
+@dataclass(frozen=True, eq=False)
+class CaptureKernels:
+    """The small per-cell kernels every capture-world operator is built from.
+
+    ``rob[a, r, r']`` robot outcomes per action; ``K[r', v, v']`` an agent's next value given the robot's new
+    cell (``v = n_cells`` is ``captured``, absorbing); ``capture_prob[r', v]`` the probability that an agent at
+    ``v`` is captured on a step that ends with the robot at ``r'``; ``penalty[r']`` the penalty of a robot cell.
+    """
+
+    free: tuple[Cell, ...]
+    index: dict[Cell, int]
+    rob: np.ndarray
+    K: np.ndarray
+    capture_prob: np.ndarray
+    penalty: np.ndarray
+
+
+def capture_kernels(spec: CaptureSpec) -> CaptureKernels:
     """Small per-cell kernels: robot outcomes per action, agent outcomes given the robot's new cell."""
     walls = set(map(tuple, spec.walls))
     free = [(r, c) for r in range(spec.rows) for c in range(spec.cols) if (r, c) not in walls]
@@ -156,7 +175,7 @@ def _kernels(spec: CaptureSpec) -> dict[str, Any]:
         key = (int(cell[0]), int(cell[1]))
         if key in index:
             penalty[index[key]] = spec.penalty
-    return {"free": free, "index": index, "rob": rob, "K": K, "capture_prob": capture_prob, "penalty": penalty}
+    return CaptureKernels(tuple(free), index, rob, K, capture_prob, penalty)
 
 def _padded(kernel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rows of a (..., n) kernel as padded outcome lists: (next index, probability), width = max row support."""
@@ -166,11 +185,7 @@ def _padded(kernel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     prob = np.take_along_axis(kernel, order, -1)
     return order.astype(np.int64), prob
 
-# ``auto`` keeps the joint CSR matrices while they stay below this many stored entries (~12 bytes each).
-AUTO_JOINT_MAX_ENTRIES = 60_000_000
-
-
-def capture_P(kern: dict[str, Any], n_agents: int, action: int, selfloop_when_all_captured: float = 1.0,
+def capture_P(kern: CaptureKernels, n_agents: int, action: int, selfloop_when_all_captured: float = 1.0,
               chunk_states: int = 1 << 18) -> sp.csr_matrix:
     """Joint CSR transition matrix of one action over ``(robot, agent_1..agent_n)`` built from the kernels.
 
@@ -178,9 +193,9 @@ def capture_P(kern: dict[str, Any], n_agents: int, action: int, selfloop_when_al
     ``w = selfloop_when_all_captured``: ``w = 1`` is the real model's terminal self-loop; ``w = 1 / |U|`` is the
     uniform aggregation over ``|U|`` unattended combinations of which one is terminal (``M_k``, SPEC §3).
     """
-    rn, rp = _padded(kern["rob"])  # [a, r, j]
-    kn, kp = _padded(kern["K"])  # [r', v, m]
-    nf = len(kern["free"])
+    rn, rp = _padded(kern.rob)  # [a, r, j]
+    kn, kp = _padded(kern.K)  # [r', v, m]
+    nf = len(kern.free)
     shape = (nf,) + (nf + 1,) * n_agents
     n = int(np.prod(shape, dtype=np.int64))
     idx_dtype = np.int32 if n < 2**31 - 1 else np.int64
@@ -223,17 +238,17 @@ def capture_P(kern: dict[str, Any], n_agents: int, action: int, selfloop_when_al
     return P
 
 
-def capture_rewards(kern: dict[str, Any], spec: CaptureSpec, chunk_states: int = 1 << 18
+def capture_rewards(kern: CaptureKernels, spec: CaptureSpec, chunk_states: int = 1 << 18
                     ) -> tuple[np.ndarray, np.ndarray]:
     """Expected task reward ``R[a, x]`` (0 on terminal states) and the terminal mask, vectorised."""
-    nf, n_ag = len(kern["free"]), len(spec.agents)
+    nf, n_ag = len(kern.free), len(spec.agents)
     shape = (nf,) + (nf + 1,) * n_ag
     n = int(np.prod(shape, dtype=np.int64))
-    rob = kern["rob"]  # (A, r, r')
-    pen = rob @ kern["penalty"]  # (A, r): expected penalty of the robot's new cell
+    rob = kern.rob  # (A, r, r')
+    pen = rob @ kern.penalty  # (A, r): expected penalty of the robot's new cell
     # capt[a, r, v]: P(agent at v captured on this step | robot at r takes a); 0 for v = captured.
     capt = np.zeros((rob.shape[0], nf, nf + 1))
-    capt[:, :, :nf] = rob @ kern["capture_prob"]
+    capt[:, :, :nf] = rob @ kern.capture_prob
     R = np.zeros((len(MOVES), n))
     terminal = np.zeros(n, dtype=bool)
     for lo in range(0, n, chunk_states):
@@ -257,12 +272,11 @@ def build_capture(spec: CaptureSpec, transitions: str = "auto", chunk_states: in
     spec
         Grid, walls, penalty cells, start cells and dynamics.
     transitions
-        ``"joint"``: build the joint CSR matrices ``P[a]``; ``"factored"``: keep only the product structure
-        (``meta["factors"]``, a ``CaptureFactors``; ``P`` is empty), which the DP backend applies without the
-        joint matrix; ``"auto"`` (default): joint while it has at most ``AUTO_JOINT_MAX_ENTRIES`` entries.
-        The factors are always kept.
+        ``"factored"`` (or ``"auto"``, the default): the product structure (``CaptureFactors``), which applies
+        ``P`` without the joint matrices and builds them only when a step asks for them (the LP, exports);
+        ``"joint"``: the joint CSR matrices (``JointTransitions``), built now.
     chunk_states
-        States expanded per chunk; bounds the temporary memory of the build.
+        States expanded per chunk; bounds the temporary memory of building the joint matrices.
 
     Returns
     -------
@@ -270,27 +284,21 @@ def build_capture(spec: CaptureSpec, transitions: str = "auto", chunk_states: in
         Variables ``robot, agent1..agentN``; actions ``N, E, S, W``; one objective ``task``;
         terminal = every agent captured.
     """
-    from .transitions import CaptureFactors
-
     _check(spec)
     if transitions not in ("auto", "joint", "factored"):
         raise InvalidModelError("/transitions", f"must be 'auto', 'joint' or 'factored', got {transitions!r}")
-    kern = _kernels(spec)
-    free, index = kern["free"], kern["index"]
+    kern = capture_kernels(spec)
+    free, index = kern.free, kern.index
     nf, na, n_ag = len(free), len(free) + 1, len(spec.agents)
     shape = (nf,) + (na,) * n_ag
     n = int(np.prod(shape, dtype=np.int64))
     R, terminal = capture_rewards(kern, spec, chunk_states)
-    width = _padded(kern["rob"])[0].shape[-1] * _padded(kern["K"])[0].shape[-1] ** n_ag
-    joint = transitions == "joint" or (transitions == "auto" and n * width * len(MOVES) <= AUTO_JOINT_MAX_ENTRIES)
-    P = tuple(capture_P(kern, n_ag, a, 1.0, chunk_states) for a in range(len(MOVES))) if joint else ()
-    K = kern["K"]
-    BK = sp.block_diag([sp.csr_matrix(K[r]) for r in range(nf)], format="csr")
-    factors = CaptureFactors(n_cells=nf, n_values=na, n_agents=n_ag,
-                             rob=tuple(sp.csr_matrix(kern["rob"][a]) for a in range(len(MOVES))), BK=BK,
-                             terminal=terminal)
+    factors = CaptureFactors(kern, n_ag, terminal, chunk_states)
+    trans: TransitionOperator = factors
+    if transitions == "joint":
+        trans = JointTransitions(shape, factors.joint())
     mu0 = np.zeros(n)
-    x0 = [index[tuple(spec.robot)]] + [index[tuple(c)] for c in spec.agents]
+    x0 = [index[(spec.robot[0], spec.robot[1])]] + [index[(c[0], c[1])] for c in spec.agents]
     mu0[int(np.ravel_multi_index(x0, shape))] = 1.0
     costs = np.array(spec.sensing_costs if spec.sensing_costs is not None else [5.0] * (1 + n_ag), dtype=float)
     mode_sets = spec.modes if spec.modes is not None else tuple((0, i) for i in range(1, n_ag + 1))
@@ -300,11 +308,209 @@ def build_capture(spec: CaptureSpec, transitions: str = "auto", chunk_states: in
         variables=("robot",) + tuple(f"agent{i + 1}" for i in range(n_ag)),
         domains=(cells,) + (cells + (CAPTURED,),) * n_ag,
         actions=tuple(MOVES),
-        P=P, R=R[None], objectives=("task",), mu0=mu0, terminal=terminal, gamma=float(spec.gamma),
-        sensing_costs=costs, modes=modes, task=0, name=spec.name,
-        meta={"kind": "capture", "spec": spec.to_dict(), "x0": tuple(int(v) for v in x0), "factors": factors,
-              "kernels": kern},
+        transitions=trans, R=R[None], objectives=("task",), mu0=mu0, terminal=terminal, gamma=float(spec.gamma),
+        sensing_costs=costs, modes=modes, task=0, name=spec.name, kind="capture",
     )
+
+
+# ------------------------------------------------------------------------------- product-structure operator
+@dataclass(frozen=True, eq=False)
+class CaptureFactors:
+    """The capture world's transitions as a product structure (a ``TransitionOperator``).
+
+    ``P(x' | x, a) = rob[a][r, r'] * prod_i K[r'][v_i, v_i']`` for non-terminal ``x = (r, v_1..v_n)``;
+    terminal states (every agent captured) are self-loops.  ``BK`` is ``blockdiag_r'(K[r'])`` over pairs
+    ``(r', v)``, so applying ``K[r']`` along one agent axis of ``V[r', ...]`` is one sparse product: a product
+    costs about ``(6 n_agents + 3 |A|) |X|`` flops against ``~3 * 5^n_agents`` stored entries a state for the joint
+    CSR (measured 6x faster per product on 2e5 states).
+    """
+
+    kernels: CaptureKernels
+    n_agents: int
+    terminal: np.ndarray  # (S,) bool
+    chunk_states: int = 1 << 18
+
+    @property
+    def n_cells(self) -> int:
+        return len(self.kernels.free)
+
+    @property
+    def n_values(self) -> int:
+        return self.n_cells + 1  # free cells + captured
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return (self.n_cells,) + (self.n_values,) * self.n_agents
+
+    @property
+    def n_states(self) -> int:
+        return self.n_cells * self.n_values ** self.n_agents
+
+    @property
+    def n_actions(self) -> int:
+        return len(MOVES)
+
+    @property
+    def work_per_sweep(self) -> float:
+        return float((6 * self.n_agents + 3 * self.n_actions) * self.n_states)
+
+    @cached_property
+    def rob(self) -> tuple[sp.csr_matrix, ...]:
+        return tuple(sp.csr_matrix(self.kernels.rob[a]) for a in range(self.n_actions))
+
+    @cached_property
+    def BK(self) -> sp.csr_matrix:
+        return sp.block_diag([sp.csr_matrix(self.kernels.K[r]) for r in range(self.n_cells)], format="csr")
+
+    @cached_property
+    def BKT(self) -> sp.csr_matrix:
+        return self.BK.T.tocsr()
+
+    def _agents(self, V: np.ndarray, BK: sp.csr_matrix) -> np.ndarray:
+        """Apply ``BK`` along every agent axis of ``V`` shaped ``(S, c)``."""
+        nf, nv, n = self.n_cells, self.n_values, self.n_agents
+        c = V.shape[1]
+        X = V.reshape((nf,) + (nv,) * n + (c,))
+        for i in range(1, n + 1):
+            Y = np.moveaxis(X, i, 1)  # (nf, nv_i, other agents..., c)
+            shp = Y.shape
+            Y = BK @ np.ascontiguousarray(Y).reshape(nf * nv, -1)
+            X = np.moveaxis(Y.reshape(shp), 1, i)
+        return np.ascontiguousarray(X).reshape(-1, c)
+
+    def apply_actions(self, V: np.ndarray) -> np.ndarray:
+        cols = V.reshape(self.n_states, -1)
+        W = self._agents(cols, self.BK).reshape(self.n_cells, -1)
+        out = np.stack([(Ra @ W).reshape(self.n_states, -1) for Ra in self.rob])
+        out[:, self.terminal] = cols[self.terminal][None]
+        return out.reshape((self.n_actions,) + V.shape)
+
+    def chain(self, action_of_state: np.ndarray) -> CaptureChain:
+        return CaptureChain(self, np.asarray(action_of_state, dtype=np.int64))
+
+    @cached_property
+    def _samplers(self) -> tuple[list[RowSampler], RowSampler]:
+        return [RowSampler(r) for r in self.rob], RowSampler(self.BK)
+
+    def sample(self, states: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Robot first (its kernel per action), then each agent given the robot's new cell (SPEC §6)."""
+        rob, agent = self._samplers
+        comps = np.unravel_index(states, self.shape)
+        r = comps[0].astype(np.int64)
+        r2 = np.empty_like(r)
+        u = rng.random(states.size)
+        for act, smp in enumerate(rob):
+            sel = actions == act
+            if sel.any():
+                r2[sel] = smp.sample(r[sel], u[sel])
+        new = [r2]
+        nv = self.n_values
+        for i in range(self.n_agents):
+            v = comps[1 + i].astype(np.int64)
+            new.append(agent.sample(r2 * nv + v, rng.random(states.size)) % nv)
+        out = np.ravel_multi_index(tuple(new), self.shape).astype(np.int64)
+        term = self.terminal[states]
+        out[term] = states[term]
+        return out
+
+    def aggregate(self, attended: tuple[int, ...], weights: Disaggregation | None) -> tuple[sp.csr_matrix, ...]:
+        """``Agg_k P Proj_k`` from the kernels when the mode attends the robot (uniform weights).
+
+        Then unattended agents do not influence the attended variables' next values, so ``P_k`` is the capture
+        dynamics of the attended agents alone — except on rows whose attended agents are all captured: of the
+        ``|U|`` equally weighted unattended combinations exactly one is terminal (a self-loop), so those rows are
+        ``(1 - 1/|U|) move + 1/|U| self-loop``.  Other modes and weights take the generic product on the joint
+        matrices.  Tested equal to the sparse product.
+        """
+        if weights is not None or 0 not in attended:
+            return JointTransitions(self.shape, self.joint()).aggregate(attended, weights)
+        j = len(attended) - 1
+        w = 1.0 / float(self.n_values) ** (self.n_agents - j)
+        return tuple(capture_P(self.kernels, j, a, w, self.chunk_states) for a in range(self.n_actions))
+
+    @cached_property
+    def nnz(self) -> int:
+        """Stored joint transitions, counted from the kernels (what ``joint()`` would hold)."""
+        return kernel_transition_count(self.kernels, self.n_agents)
+
+    @cached_property
+    def _joint(self) -> tuple[sp.csr_matrix, ...]:
+        return tuple(capture_P(self.kernels, self.n_agents, a, 1.0, self.chunk_states) for a in range(self.n_actions))
+
+    def joint(self) -> tuple[sp.csr_matrix, ...]:
+        return self._joint
+
+    def validate(self, describe: DescribeState, actions: tuple[str, ...], terminal: np.ndarray) -> None:
+        """Row-stochastic with terminal self-loops by construction (the kernels' rows sum to 1; tested)."""
+
+
+class CaptureChain:
+    """``P_pi`` of a deterministic policy on a capture world: ``P_pi = R_pi @ A``.
+
+    ``A`` moves the agents given the robot's new cell (block-diagonal over ``r'``, applied by ``BK`` along each
+    agent axis); ``R_pi`` (CSR, at most 3 entries a row) moves the robot by the action each state takes, keeping
+    the agents' values.  Terminal rows need no special case: ``R_pi`` has a self-loop there and ``A`` is the
+    identity on states whose agents are all captured (``captured`` is absorbing in ``K``).  Measured on the
+    2e5-state model, this replaced per-action products with masked selection that cost 3x the products.
+    """
+
+    def __init__(self, factors: CaptureFactors, action: np.ndarray, transpose: bool = False,
+                 robot_matrix: sp.csr_matrix | None = None) -> None:
+        self.factors = factors
+        self.action = action
+        self.transpose = transpose
+        self._R = robot_matrix if robot_matrix is not None else self._robot_matrix()
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        n = self.factors.n_states
+        return (n, n)
+
+    @property
+    def T(self) -> CaptureChain:
+        return CaptureChain(self.factors, self.action, not self.transpose, self._R)
+
+    def _robot_matrix(self) -> sp.csr_matrix:
+        f = self.factors
+        S, nf = f.n_states, f.n_cells
+        inner = S // nf
+        x = np.arange(S, dtype=np.int64)
+        r = x // inner
+        width = max(int(np.diff(Ra.indptr).max()) for Ra in f.rob)
+        # padded robot outcomes per (action, cell)
+        nxt = np.zeros((f.n_actions, nf, width), dtype=np.int64)
+        prob = np.zeros((f.n_actions, nf, width))
+        for a, Ra in enumerate(f.rob):
+            counts = np.diff(Ra.indptr)
+            slot = np.arange(Ra.nnz) - np.repeat(Ra.indptr[:-1], counts)
+            rows = np.repeat(np.arange(nf), counts)
+            nxt[a, rows, slot] = Ra.indices
+            prob[a, rows, slot] = Ra.data
+        act = self.action
+        cols = nxt[act, r] * inner + (x % inner)[:, None]
+        vals = prob[act, r]
+        term = f.terminal
+        cols[term] = x[term, None]
+        vals[term] = 0.0
+        vals[term, 0] = 1.0
+        M = sp.csr_matrix((vals.ravel(), cols.ravel(), np.arange(0, S * width + 1, width)), shape=(S, S))
+        M.eliminate_zeros()
+        return M
+
+    @cached_property
+    def _RT(self) -> sp.csr_matrix:
+        return self._R.T.tocsr()
+
+    def __matmul__(self, V: np.ndarray) -> np.ndarray:
+        f = self.factors
+        cols = np.asarray(V, dtype=float).reshape(f.n_states, -1)
+        if cols.shape[1] > 1:  # column by column: measured 3x faster than one block through the axis moves
+            return np.column_stack([self @ cols[:, j] for j in range(cols.shape[1])]).reshape(V.shape)
+        if not self.transpose:
+            out = self._R @ f._agents(cols, f.BK)
+        else:
+            out = f._agents(self._RT @ cols, f.BKT)
+        return out.reshape(V.shape)
 
 
 def capture_spec_from_dict(d: dict[str, Any]) -> CaptureSpec:
@@ -352,6 +558,29 @@ def capture_spec_from_dict(d: dict[str, Any]) -> CaptureSpec:
     spec = CaptureSpec(**kw)
     _check(spec)
     return spec
+
+def capture_transition_count(cs: CaptureSpec) -> int:
+    """Exact number of stored transitions of ``build_capture(cs)``'s joint matrices, without building them."""
+    return kernel_transition_count(capture_kernels(cs), len(cs.agents))
+
+
+def kernel_transition_count(kern: CaptureKernels, n_agents: int) -> int:
+    """Stored joint transitions of a capture world, from its small per-cell kernels only.
+
+    Successors of ``(r, v_1..v_m)`` under action ``a``: for each robot outcome ``r'``, the product over agents
+    of the support of agent ``i``'s kernel given ``r'``; summed over all states this factorises per ``r'``.
+    Terminal states (every agent captured) keep only their self-loop.
+    """
+    rob_support = kern.rob > 0                       # [a, r, r']
+    agent_support = (kern.K > 0).sum(axis=(1, 2))    # [r']: sum over v of |support K[r', v]|
+    per_r2 = [int(x) ** n_agents for x in agent_support]  # Python ints: no overflow
+    total = 0
+    for a in range(len(MOVES)):
+        reached = rob_support[a].sum(axis=0)            # [r']: robot cells r with r' among their outcomes
+        total += sum(int(reached[j]) * per_r2[j] for j in range(len(per_r2)))
+        total -= int((rob_support[a].sum(axis=1) - 1).sum())  # terminal rows: |outcomes| counted, 1 stored
+    return total
+
 
 def capture_state_count(spec: CaptureSpec) -> int:
     nf = spec.rows * spec.cols - len(set(map(tuple, spec.walls)))

@@ -26,7 +26,6 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import scipy.sparse as sp
 
 from .backends.base import Progress, check_progress
 from .backends.dp import evaluate_options, occupancy_options, solve_options
@@ -441,13 +440,8 @@ def constrained(planner: Planner, T: int, maximize: str = "G", bounds: Sequence[
     from .planner import AUTO_LP_MAX_VARIABLES  # active states x options: the planner's own LP threshold
 
     om = planner.option_model(T, progress)
-    joint = all(sp.issparse(P) for P in om.chains) or bool(om.model.P)
     if method == "auto":
-        small = int(om.active.sum()) * om.n_options <= AUTO_LP_MAX_VARIABLES
-        method = "lp" if small and joint else "colgen"
-    if method == "lp" and not joint:
-        raise InvalidOptionError("/method", "the LP needs the joint transition matrices; this model keeps only "
-                                            "factored ones (use method='colgen')")
+        method = "lp" if int(om.active.sum()) * om.n_options <= AUTO_LP_MAX_VARIABLES else "colgen"
     pricer = _Pricer(planner, om, dp_tol=min(1e-9, tol * 1e-3), progress=progress)
     if method == "lp":
         res = _constrained_lp(pricer, maximize, bnds, tol)

@@ -17,7 +17,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .abstraction import SubPolicy
-from .compiled import CompiledMDP, chain_of_policy, reward_of_policy
+from .compiled import CompiledMDP, reward_of_policy
 from .errors import InvalidOptionError
 
 CONVENTIONS = ("decision-full", "paper-formula")
@@ -243,7 +243,7 @@ def option_model(model: CompiledMDP, subpolicies: Sequence[SubPolicy], T: int,
     names = []
     for k, sub in enumerate(subpolicies):
         act = sub.action_of_x
-        Pk = chain_of_policy(model, act)
+        Pk = model.chain(act)
         rk = reward_of_policy(model, act) * nt
         chains.append(Pk)
         mode = sub.abstraction.mode

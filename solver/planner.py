@@ -19,7 +19,7 @@ from .abstraction import SubPolicy, attentional_mdp
 from .backends import BACKENDS, get_backend
 from .backends.base import BackendSolution, Progress, check_progress
 from .backends.dp import evaluate_chain, evaluate_options, greedy, occupancy_options
-from .compiled import CompiledMDP, chain_of_policy
+from .compiled import CompiledMDP
 from .errors import InvalidOptionError
 from .options import CONVENTIONS, OptionModel, option_model
 from .policy import ActionPolicy, OptionPolicy
@@ -162,7 +162,7 @@ class Planner:
             for i, k in enumerate(modes):
                 check_progress(progress, i / len(modes), f"sub-policy of mode {k}")
                 ab = attentional_mdp(self.model, k, self.disaggregation)
-                sol = get_backend("dp").solve_flat(JointTransitions(ab.P), ab.r, ab.gamma, tol=1e-11)
+                sol = get_backend("dp").solve_flat(JointTransitions(ab.shape, ab.P), ab.r, ab.gamma, tol=1e-11)
                 subs.append(SubPolicy(ab, sol.choice, sol.V, sol.bound))
             self._subpolicies = tuple(subs)
             self.timings["subpolicies"] = time.perf_counter() - t0
@@ -186,8 +186,7 @@ class Planner:
         if name not in self._m0:
             m = self.model
             be = get_backend(name)
-            trans = m.joint_transitions if name == "lp" else m.transitions
-            sol = be.solve_flat(trans, m.r_task, m.gamma, tol=tol, terminal=m.terminal)
+            sol = be.solve_flat(m.transitions, m.r_task, m.gamma, tol=tol, terminal=m.terminal)
             if not sol.status.ok:
                 return FlatResult(sol.status, {}, ActionPolicy(m, sol.choice), sol.V, name,
                                   Bound("lp-gap", np.inf, sol.info), sol.iterations, sol.solve_time)
@@ -330,7 +329,7 @@ class Planner:
 
     def _evaluate_flat(self, choice: np.ndarray, V_task: np.ndarray) -> tuple[dict[str, float], np.ndarray, Bound]:
         m = self.model
-        P_pi = chain_of_policy(m, choice)
+        P_pi = m.chain(choice)
         S = m.n_states
         r = m.R[:, choice, np.arange(S)].T  # (S, objectives)
         X0 = np.zeros_like(r)
@@ -353,14 +352,14 @@ class Planner:
         if backend == "auto":
             n = int((~self.model.terminal).sum()) * self.model.n_actions
             # never pick a backend that cannot take the model: the LP needs the joint matrices
-            return "lp" if n <= AUTO_LP_MAX_VARIABLES and self.model.P else "dp"
+            return "lp" if n <= AUTO_LP_MAX_VARIABLES else "dp"
         get_backend(backend)
         return backend
 
     def _pick_option_backend(self, backend: str, om: OptionModel) -> str:
         if backend == "auto":
             n = int(om.active.sum()) * om.n_options
-            return "lp" if n <= AUTO_LP_MAX_VARIABLES and self.model.P else "dp"
+            return "lp" if n <= AUTO_LP_MAX_VARIABLES else "dp"
         get_backend(backend)
         return backend
 

@@ -21,7 +21,6 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import scipy.sparse as sp
 
 from .backends.base import Progress, check_progress
 from .errors import InvalidOptionError
@@ -36,74 +35,6 @@ if TYPE_CHECKING:
 TRUNCATION = 1e-4  # gamma^h max|r| / (1 - gamma) below this
 Z95 = 1.959963984540054
 MAX_EPISODES = 10_000_000
-
-
-class _RowSampler:
-    """Draws one successor per (row, uniform) pair from a row-stochastic CSR matrix, vectorised."""
-
-    def __init__(self, M: sp.csr_matrix) -> None:
-        M = sp.csr_matrix(M)
-        M.sort_indices()
-        self.indptr = M.indptr.astype(np.int64)
-        self.indices = M.indices
-        rows = np.repeat(np.arange(M.shape[0], dtype=np.int64), np.diff(self.indptr))
-        cum = np.cumsum(M.data)
-        start = np.concatenate([[0.0], cum])[self.indptr[:-1]]  # cumulative mass before each row
-        within = cum - np.repeat(start, np.diff(self.indptr))
-        last = self.indptr[1:] - 1
-        nonempty = np.diff(self.indptr) > 0
-        within[last[nonempty]] = np.inf  # the last successor absorbs rounding: u < 1 always lands in the row
-        # key = row + cumulative probability within the row: one global monotone array, one searchsorted
-        self.key = rows + np.minimum(within, 1.0)
-        self.key[last[nonempty]] = rows[last[nonempty]] + 1.0
-
-    def sample(self, rows: np.ndarray, u: np.ndarray) -> np.ndarray:
-        pos = np.searchsorted(self.key, rows + u, side="right")
-        pos = np.clip(pos, self.indptr[rows], self.indptr[rows + 1] - 1)
-        return np.asarray(self.indices[pos], dtype=np.int64)
-
-
-class _JointSampler:
-    """Next states from the joint matrices ``P[a]`` (rows ``a * S + x`` of the stacked matrix)."""
-
-    def __init__(self, om: OptionModel) -> None:
-        self.S = om.model.n_states
-        self.rows = _RowSampler(sp.vstack(om.model.P, format="csr"))
-
-    def step(self, x: np.ndarray, a: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        return self.rows.sample(a * self.S + x, rng.random(x.size))
-
-
-class _CaptureSampler:
-    """Next states of a capture world from its factors: robot kernel per action, then each agent's kernel
-    given the robot's new cell (SPEC §6: all move at once, capture checked against the robot's new cell)."""
-
-    def __init__(self, om: OptionModel, factors: Any) -> None:
-        self.f = factors
-        self.rob = [_RowSampler(r) for r in factors.rob]
-        self.agent = _RowSampler(factors.BK)
-        self.shape = om.model.shape
-
-    def step(self, x: np.ndarray, a: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        f = self.f
-        comps = np.unravel_index(x, self.shape)
-        r = comps[0].astype(np.int64)
-        r2 = np.empty_like(r)
-        u = rng.random(x.size)
-        for act, smp in enumerate(self.rob):
-            sel = a == act
-            if sel.any():
-                r2[sel] = smp.sample(r[sel], u[sel])
-        new = [r2]
-        nv = f.n_values
-        for i in range(f.n_agents):
-            v = comps[1 + i].astype(np.int64)
-            cols = self.agent.sample(r2 * nv + v, rng.random(x.size))
-            new.append(cols % nv)
-        out = np.ravel_multi_index(tuple(new), self.shape).astype(np.int64)
-        term = f.terminal[x]
-        out[term] = x[term]
-        return out
 
 
 @dataclass(frozen=True)
@@ -259,12 +190,7 @@ def simulate(planner: Planner, T: int, weights: Sequence[float] = (0.7, 0.3), ep
     rmax = max(float(np.abs(model.r_task).max(initial=0.0)), model.full_cost)
     trunc = g ** h * rmax / (1.0 - g)
 
-    if model.P:
-        sampler: Any = _JointSampler(om)
-    elif model.meta.get("factors") is not None and hasattr(model.meta["factors"], "BK"):
-        sampler = _CaptureSampler(om, model.meta["factors"])
-    else:
-        raise InvalidOptionError("/model", "simulation needs the joint transition matrices or capture factors")
+    sampler = model.transitions
 
     rng = np.random.default_rng(int(seed))
     E = int(episodes)
@@ -324,7 +250,7 @@ def simulate(planner: Planner, T: int, weights: Sequence[float] = (0.7, 0.3), ep
                                    model.state_values(int(x[0])), model.actions[int(a[0])]))
         nxt = x.copy()
         if alive.any():
-            nxt[alive] = sampler.step(x[alive], a[alive], rng)
+            nxt[alive] = sampler.sample(x[alive], a[alive], rng)
         x = nxt
         step = np.where(alive, step + 1, step)
         disc *= g

@@ -24,16 +24,15 @@ from typing import Any, NoReturn
 import numpy as np
 import scipy.sparse as sp
 
-from .compiled import PROB_TOL, AttentionMode, CompiledMDP
+from .compiled import AttentionMode, CompiledMDP
 from .errors import InvalidModelError, InvalidOptionError, ModelTooLargeError
 from .gridworld import (
-    MOVES,
-    CaptureSpec,
-    _kernels,
     build_capture,
     capture_spec_from_dict,
     capture_state_count,
+    capture_transition_count,
 )
+from .transitions import PROB_TOL, JointTransitions
 
 __all__ = ["KINDS", "Limits", "canonical_spec", "compile_spec", "model_to_spec", "spec_id"]
 
@@ -323,25 +322,6 @@ def _kind(d: Mapping[str, Any]) -> str:
 
 
 # ============================================================================ capture
-def _capture_transition_count(cs: CaptureSpec) -> int:
-    """Exact number of stored transitions of ``build_capture(cs)``, from the small per-cell kernels only.
-
-    Successors of ``(r, v_1..v_m)`` under action ``a``: for each robot outcome ``r'``, the product over agents
-    of the support of agent ``i``'s kernel given ``r'``; summed over all states this factorises per ``r'``.
-    Terminal states (every agent captured) keep only their self-loop.
-    """
-    kern = _kernels(cs)
-    rob_support = kern["rob"] > 0                       # [a, r, r']
-    agent_support = (kern["K"] > 0).sum(axis=(1, 2))    # [r']: sum over v of |support K[r', v]|
-    per_r2 = [int(x) ** len(cs.agents) for x in agent_support]  # Python ints: no overflow
-    total = 0
-    for a in range(len(MOVES)):
-        reached = rob_support[a].sum(axis=0)            # [r']: robot cells r with r' among their outcomes
-        total += sum(int(reached[j]) * per_r2[j] for j in range(len(per_r2)))
-        total -= int((rob_support[a].sum(axis=1) - 1).sum())  # terminal rows: |outcomes| counted, 1 stored
-    return total
-
-
 def _compile_capture(d: Mapping[str, Any], limits: Limits) -> CompiledMDP:
     cs = capture_spec_from_dict(dict(d))
     n_ag = len(cs.agents)
@@ -354,7 +334,7 @@ def _compile_capture(d: Mapping[str, Any], limits: Limits) -> CompiledMDP:
     if n > limits.max_states:
         _too_large("/agents", f"{cs.rows}x{cs.cols} grid with {n_ag} agent(s) has {n} states > limit "
                               f"{limits.max_states}")
-    nnz = _capture_transition_count(cs)
+    nnz = capture_transition_count(cs)
     if nnz > limits.max_transitions:
         _too_large("/agents", f"{n} states need {nnz} transitions > limit {limits.max_transitions}")
     return build_capture(cs).validate()
@@ -404,9 +384,9 @@ def _compile_general(d: Mapping[str, Any], kind: str, limits: Limits) -> Compile
         R[j] = _objective(objectives[o], _at("/objectives", o), space, actions, terminal)
 
     model = CompiledMDP(
-        variables=space.variables, domains=space.domains, actions=actions, P=P, R=R, objectives=obj_names,
-        mu0=mu0, terminal=terminal, gamma=gamma, sensing_costs=costs, modes=modes, task=task, name=name,
-        meta={"kind": kind},
+        variables=space.variables, domains=space.domains, actions=actions,
+        transitions=JointTransitions(space.shape, P), R=R, objectives=obj_names,
+        mu0=mu0, terminal=terminal, gamma=gamma, sensing_costs=costs, modes=modes, task=task, name=name, kind=kind,
     )
     return model.validate()
 
@@ -1074,7 +1054,7 @@ def model_to_spec(model: CompiledMDP) -> dict[str, Any]:
     states: list[list[str]] = [list(row) for row in zip(*names, strict=True)]
     live = np.flatnonzero(~model.terminal).tolist()
     transitions: list[dict[str, Any]] = []
-    for a, Pa in enumerate(model.P):
+    for a, Pa in enumerate(model.joint()):
         Pa = Pa.tocsr().sorted_indices()
         indptr, indices, data = Pa.indptr.tolist(), Pa.indices.tolist(), Pa.data.tolist()
         act = model.actions[a]

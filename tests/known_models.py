@@ -9,6 +9,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from solver.compiled import AttentionMode, CompiledMDP
+from solver.transitions import JointTransitions
 
 
 def tabular(shape: tuple[int, ...], actions: list[str], next_of: dict[tuple[int, str], dict[tuple[int, ...], float]],
@@ -35,7 +36,8 @@ def tabular(shape: tuple[int, ...], actions: list[str], next_of: dict[tuple[int,
         term[int(np.ravel_multi_index(t, shape))] = True
     return CompiledMDP(
         variables=tuple(f"X{i}" for i in range(len(shape))),
-        domains=tuple(tuple(str(v) for v in range(d)) for d in shape), actions=tuple(actions), P=tuple(P), R=R,
+        domains=tuple(tuple(str(v) for v in range(d)) for d in shape), actions=tuple(actions),
+        transitions=JointTransitions(tuple(shape), tuple(P)), R=R,
         objectives=("task",), mu0=mu0, terminal=term, gamma=gamma, sensing_costs=np.array(costs, dtype=float),
         modes=tuple(AttentionMode(nm, att) for nm, att in modes)).validate()
 

@@ -11,7 +11,7 @@ import numpy as np
 from ..errors import CancelledError
 from ..options import OptionModel
 from ..results import Status
-from ..transitions import Transitions
+from ..transitions import TransitionOperator
 
 Progress = Callable[[float, str], "bool | None"]
 
@@ -33,7 +33,7 @@ class Backend(Protocol):
     name: str
     supports_constraints: bool
 
-    def solve_flat(self, trans: Transitions, R: np.ndarray, gamma: float, tol: float = 1e-9,
+    def solve_flat(self, trans: TransitionOperator, R: np.ndarray, gamma: float, tol: float = 1e-9,
                    progress: Progress | None = None, terminal: np.ndarray | None = None) -> BackendSolution:
         """Optimal deterministic policy of a flat MDP with rewards ``R`` (actions x states)."""
         ...

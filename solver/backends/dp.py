@@ -17,7 +17,7 @@ import scipy.sparse.linalg as spla
 
 from ..options import OptionModel
 from ..results import Status
-from ..transitions import Transitions
+from ..transitions import TransitionOperator
 from .base import BackendSolution, Progress, check_progress
 
 TIE_REL = 1e-9  # SPEC §7: ties within 1e-9 * max(1, |best|) go to the first choice
@@ -67,7 +67,7 @@ def evaluate_chain(P_pi: Any, r: np.ndarray, gamma: float, V0: np.ndarray | None
     return out.reshape(r.shape)
 
 
-def solve_flat(trans: Transitions, R: np.ndarray, gamma: float, tol: float = 1e-9,
+def solve_flat(trans: TransitionOperator, R: np.ndarray, gamma: float, tol: float = 1e-9,
                max_iter: int = 1000, progress: Progress | None = None) -> BackendSolution:
     """Howard policy iteration on a flat MDP (``R`` shape ``(A, S)``), exact policy evaluation.
 
@@ -242,7 +242,7 @@ class DPBackend:
     supports_constraints = False
     exact_scale = "any size that fits in memory: cost O(m T nnz(P_k)) per sweep"
 
-    def solve_flat(self, trans: Transitions, R: np.ndarray, gamma: float, tol: float = 1e-9,
+    def solve_flat(self, trans: TransitionOperator, R: np.ndarray, gamma: float, tol: float = 1e-9,
                    progress: Progress | None = None, terminal: np.ndarray | None = None) -> BackendSolution:
         return solve_flat(trans, R, gamma, tol=tol, progress=progress)
 

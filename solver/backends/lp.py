@@ -23,10 +23,10 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from ..errors import InvalidOptionError, SolverError
+from ..errors import SolverError
 from ..options import OptionModel
 from ..results import Status
-from ..transitions import JointTransitions, Transitions
+from ..transitions import JointTransitions, TransitionOperator
 from .base import BackendSolution, Progress, check_progress
 from .dp import greedy
 
@@ -132,10 +132,8 @@ def option_transitions(om: OptionModel) -> tuple[list[sp.csr_matrix], np.ndarray
     D: list[sp.csr_matrix] = []
     chains = list(om.chains)
     if not all(sp.issparse(Pk) for Pk in chains):
-        if not om.model.P:
-            raise InvalidOptionError("/backend", "the LP backend needs joint transition matrices; this model keeps "
-                                                 "only its product structure (use backend 'dp')")
-        chains = [om.model.joint_transitions.chain(sub.action_of_x) for sub in om.subpolicies]
+        joint = JointTransitions(om.model.shape, om.model.joint())
+        chains = [joint.chain(sub.action_of_x) for sub in om.subpolicies]
     for Pk in chains:
         sub = Pk[active][:, active].tocsr()
         power = sub
@@ -153,12 +151,9 @@ class LPBackend:
     supports_constraints = True
     exact_scale = "flat MDPs up to ~1e4 state-actions; M_T up to ~1e3 states x options (interior-point fill-in)"
 
-    def solve_flat(self, trans: Transitions, R: np.ndarray, gamma: float, tol: float = 1e-9,
+    def solve_flat(self, trans: TransitionOperator, R: np.ndarray, gamma: float, tol: float = 1e-9,
                    progress: Progress | None = None, terminal: np.ndarray | None = None) -> BackendSolution:
-        if not isinstance(trans, JointTransitions):
-            raise InvalidOptionError("/backend", "the LP backend needs the joint transition matrices; this model "
-                                                 "keeps only its product structure (use backend 'dp')")
-        P = trans.P
+        P = trans.joint()
         A, S = R.shape
         active = np.flatnonzero(~terminal) if terminal is not None else np.arange(S)
         check_progress(progress, 0.0, "building the occupancy LP")

@@ -18,6 +18,7 @@ import scipy.sparse.linalg as spla
 
 from solver.compiled import AttentionMode, CompiledMDP
 from solver.gridworld import PRESETS, CaptureSpec, build_capture
+from solver.transitions import JointTransitions
 
 STORM_PRECISION = "1/10000000000"  # Storm's min-max precision 1e-10 (README: error <= 4e-10 at this setting)
 
@@ -139,7 +140,7 @@ def random_factored_model(rng: np.random.Generator, *, zero_costs: bool = False,
     return CompiledMDP(
         variables=tuple(f"X{i}" for i in range(n_vars)),
         domains=tuple(tuple(str(v) for v in range(d)) for d in shape),
-        actions=tuple(f"a{j}" for j in range(A)), P=tuple(P), R=R,
+        actions=tuple(f"a{j}" for j in range(A)), transitions=JointTransitions(tuple(shape), tuple(P)), R=R,
         objectives=("task",) + tuple(f"obj{j}" for j in range(1, n_obj)), mu0=mu0, terminal=terminal,
         gamma=float(np.round(rng.uniform(0.5, 0.95), 3)), sensing_costs=costs, modes=tuple(modes),
         name="random").validate()

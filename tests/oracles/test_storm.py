@@ -22,7 +22,6 @@ from hypothesis import strategies as st
 stormpy = pytest.importorskip("stormpy")
 
 from solver.abstraction import attentional_mdp  # noqa: E402
-from solver.errors import InvalidModelError  # noqa: E402
 from solver.export import (  # noqa: E402
     abstract_mdp,
     countdown_mdp,
@@ -178,9 +177,7 @@ def test_factored_only_model_matches_storm() -> None:
     """A capture model kept only as product structure (no joint matrices) vs Storm on the joint export."""
     factored = capture_model("3x3", "lateral", "factored")
     joint = capture_model("3x3", "lateral", "joint")
-    assert not factored.P
-    with pytest.raises(InvalidModelError):
-        flat_mdp(factored)
+    assert type(factored.transitions).__name__ == "CaptureFactors"
     fm = flat_mdp(joint)
     V0 = storm_discounted(fm, "G", joint.gamma)
     for conv in CONVENTIONS:

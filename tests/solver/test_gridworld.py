@@ -16,7 +16,7 @@ def paper():
 
 def row(model, state: dict, action: str) -> dict[tuple[str, ...], float]:
     s = model.state_index(state)
-    Pa = model.P[model.actions.index(action)]
+    Pa = model.joint()[model.actions.index(action)]
     out = {}
     for j, p in zip(Pa[s].indices, Pa[s].data):
         out[tuple(model.state_values(int(j)).values())] = float(p)
@@ -62,7 +62,7 @@ def test_expected_reward_by_hand(paper) -> None:
 
 def test_terminal_absorbing_zero_reward(paper) -> None:
     t = np.flatnonzero(paper.terminal)
-    for Pa in paper.P:
+    for Pa in paper.joint():
         assert np.allclose(Pa[t][:, t].toarray(), np.eye(t.size))
     assert (paper.R[:, :, t] == 0).all()
 
@@ -97,7 +97,7 @@ def test_three_agents_rows_sum_to_one() -> None:
     assert m.n_states == 8 * 9**3 == capture_state_count(CaptureSpec(rows=3, cols=3, walls=((1, 1),),
                                                                     agents=((2, 2), (0, 2), (2, 0))))
     m.validate()
-    assert max(np.diff(m.P[0].indptr)) <= 3 * 5**3
+    assert max(np.diff(m.joint()[0].indptr)) <= 3 * 5**3
 
 
 @pytest.mark.parametrize("spec, field", [

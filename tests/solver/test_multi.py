@@ -28,6 +28,7 @@ from solver.export import countdown_mdp, countdown_policy_rows
 from solver.gridworld import CaptureSpec, build_capture
 from solver.multi import constrained, evaluate_randomized, mix_policies, pareto, weight_grid
 from solver.presets import preset_model
+from solver.transitions import JointTransitions
 
 SMALL = CaptureSpec(rows=3, cols=3, walls=((1, 1),), robot=(0, 0), agents=((2, 2), (0, 2)), penalty_cells=((2, 0),))
 STORM_DIR = Path(__file__).resolve().parents[2].parent / "shared" / "oracles" / "storm"
@@ -298,7 +299,8 @@ def tiny_model(seed: int) -> CompiledMDP:
     mu0 = np.zeros(S)
     mu0[0] = 1.0
     return CompiledMDP(variables=("X0", "X1"), domains=(("0", "1"), ("0", "1")), actions=("a", "b"),
-                       P=tuple(P), R=R, objectives=("task",), mu0=mu0, terminal=terminal,
+                       transitions=JointTransitions((2, 2), tuple(P)), R=R, objectives=("task",), mu0=mu0,
+                       terminal=terminal,
                        gamma=float(rng.uniform(0.6, 0.9)), sensing_costs=np.round(rng.uniform(0.5, 3.0, 2), 3),
                        modes=(AttentionMode("f1", (0,)), AttentionMode("f2", (1,)))).validate()
 

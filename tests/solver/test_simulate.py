@@ -68,7 +68,7 @@ def test_factored_sampler_agrees() -> None:
     # is a second sampler checked on the same seed, so a 99.9% band (3.29 standard errors) keeps the four
     # comparisons together at a small false-alarm rate; a biased sampler is off by far more at 20 000 episodes.
     res = simulate(planner("factored"), 4, episodes=EPISODES, seed=SEED)
-    assert res.info["sampler"] == "_CaptureSampler"
+    assert res.info["sampler"] == "CaptureFactors"
     for k in ("G", "I", "K", "weighted"):
         est = res.estimates[k]
         assert abs(est.mean - res.computed[k]) <= 3.29 * est.std_err, k

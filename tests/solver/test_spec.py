@@ -15,7 +15,7 @@ import pytest
 import solver.spec as spec_mod
 from solver.compiled import CompiledMDP
 from solver.errors import InvalidModelError, InvalidOptionError, ModelTooLargeError
-from solver.gridworld import PRESETS, CaptureSpec, build_capture
+from solver.gridworld import PRESETS, CaptureSpec, build_capture, capture_transition_count
 from solver.spec import Limits, canonical_spec, compile_spec, model_to_spec, spec_id
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
@@ -38,8 +38,8 @@ def factored() -> dict[str, Any]:
 
 def assert_same_model(a: CompiledMDP, b: CompiledMDP) -> None:
     assert a.variables == b.variables and a.domains == b.domains and a.actions == b.actions
-    assert len(a.P) == len(b.P)
-    for Pa, Pb in zip(a.P, b.P, strict=True):
+    assert len(a.joint()) == len(b.joint())
+    for Pa, Pb in zip(a.joint(), b.joint(), strict=True):
         np.testing.assert_array_equal(Pa.toarray(), Pb.toarray())
     np.testing.assert_array_equal(a.R, b.R)
     assert a.objectives == b.objectives and a.task == b.task
@@ -85,8 +85,8 @@ def test_example_matches_hand_computation(name: str) -> None:
     assert m.variables == ("light", "door")
     assert m.domains == (("off", "on"), ("closed", "open"))
     assert m.actions == ("wait", "toggle")
-    np.testing.assert_array_equal(m.P[0].toarray(), P_WAIT)
-    np.testing.assert_array_equal(m.P[1].toarray(), P_TOGGLE)
+    np.testing.assert_array_equal(m.joint()[0].toarray(), P_WAIT)
+    np.testing.assert_array_equal(m.joint()[1].toarray(), P_TOGGLE)
     np.testing.assert_array_equal(m.R, R_EXPECTED)
     assert m.objectives == ("task", "energy") and m.task == 0
     np.testing.assert_array_equal(m.mu0, [1.0, 0.0, 0.0, 0.0])
@@ -94,7 +94,7 @@ def test_example_matches_hand_computation(name: str) -> None:
     np.testing.assert_array_equal(m.sensing_costs, [1.0, 2.0])
     assert [(k.name, k.attended) for k in m.modes] == [("door-only", (1,)), ("light-only", (0,))]
     assert m.gamma == 0.9 and m.name == "light-door"
-    for Pa in m.P:
+    for Pa in m.joint():
         assert Pa.has_sorted_indices
 
 
@@ -124,7 +124,7 @@ def test_int_value_names_are_names_not_indices() -> None:
     }
     m = compile_spec(spec)
     assert m.domains == (("2", "1", "0"),)
-    np.testing.assert_array_equal(m.P[0].toarray(), [[0, 1, 0], [0, 0, 1], [0, 0, 1]])
+    np.testing.assert_array_equal(m.joint()[0].toarray(), [[0, 1, 0], [0, 0, 1], [0, 0, 1]])
     np.testing.assert_array_equal(m.R[0, 0], [0, 1, 0])
     np.testing.assert_array_equal(m.mu0, [1, 0, 0])
 
@@ -145,7 +145,7 @@ def test_cpt_rows_within_tolerance_are_normalised(factored: dict[str, Any]) -> N
     spec["transitions"]["light"]["cpt"]["wait"] = [[1.0 + 9e-10, 0.0], [0.25, 0.75 + 9e-10]]
     spec["transitions"]["door"]["cpt"]["default"][0][1] = [0.5 + 9e-10, 0.5]
     m = compile_spec(spec)  # the joint row would sum to 1 + 1.8e-9 without normalisation
-    sums = np.asarray(m.P[0].sum(axis=1)).ravel()
+    sums = np.asarray(m.joint()[0].sum(axis=1)).ravel()
     assert np.abs(sums - 1.0).max() < 1e-15
 
 
@@ -205,7 +205,7 @@ def test_factored_joint_matches_brute_force(seed: int) -> None:
             for s2, y in enumerate(states):
                 P[s, s2] = math.prod(tables[i][a][tuple(x[p] for p in parents[i]) + (y[i],)]
                                      for i in range(len(dims)))
-        np.testing.assert_allclose(m.P[ai].toarray(), P, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(m.joint()[ai].toarray(), P, rtol=0, atol=1e-14)
     assert m.modes[0].attended == (0, 2)
     # Through the explicit form and JSON text: the same model again.
     again = compile_spec(json.loads(json.dumps(model_to_spec(m))))
@@ -227,7 +227,7 @@ def test_round_trip_paper_4x4() -> None:
     assert spec["kind"] == "explicit"
     back = compile_spec(spec)
     assert back.n_states == 3150
-    for Pa, Pb in zip(model.P, back.P, strict=True):
+    for Pa, Pb in zip(model.joint(), back.joint(), strict=True):
         assert Pa.shape == Pb.shape and (Pa != Pb).nnz == 0
     np.testing.assert_array_equal(back.R, model.R)
     np.testing.assert_array_equal(back.mu0, model.mu0)
@@ -247,7 +247,9 @@ def test_capture_kind_dispatches_to_the_generator() -> None:
                                 CaptureSpec(rows=3, cols=5, walls=((1, 1),), agents=((0, 4), (2, 0)),
                                             slip="diagonal", p_intended=1.0, epsilon=1.0, p_capture=0.5)])
 def test_capture_transition_count_is_exact(cs: CaptureSpec) -> None:
-    assert spec_mod._capture_transition_count(cs) == build_capture(cs).nnz
+    built = sum(Pa.nnz for Pa in build_capture(cs, transitions="joint").joint())
+    assert capture_transition_count(cs) == built
+    assert build_capture(cs).nnz == built  # the product-structure operator counts without building
 
 
 # ================================================================== canonical form and id

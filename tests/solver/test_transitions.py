@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 
 from solver import Planner
 from solver.abstraction import attentional_mdp
-from solver.gridworld import PRESETS, CaptureSpec, build_capture
+from solver.gridworld import PRESETS, CaptureFactors, CaptureSpec, build_capture
 
 SPECS = {
     "paper-4x4": PRESETS["paper-4x4"],
@@ -22,14 +20,14 @@ SPECS = {
 @pytest.mark.parametrize("name", list(SPECS))
 def test_factored_operators_match_joint(name: str) -> None:
     joint = build_capture(SPECS[name], transitions="joint")
-    f = joint.meta["factors"]
+    f = build_capture(SPECS[name], transitions="factored").transitions
     rng = np.random.default_rng(1)
     S = joint.n_states
     V = rng.normal(size=S)
     B = rng.normal(size=(S, 3))
-    np.testing.assert_allclose(f.apply_actions(V), np.stack([P @ V for P in joint.P]), atol=1e-12)
+    np.testing.assert_allclose(f.apply_actions(V), np.stack([P @ V for P in joint.joint()]), atol=1e-12)
     act = rng.integers(0, joint.n_actions, size=S)
-    csr = joint.joint_transitions.chain(act)
+    csr = joint.transitions.chain(act)
     op = f.chain(act)
     np.testing.assert_allclose(op @ V, csr @ V, atol=1e-12)
     np.testing.assert_allclose(op @ B, csr @ B, atol=1e-12)
@@ -41,7 +39,7 @@ def test_factored_operators_match_joint(name: str) -> None:
 def test_abstract_mdp_from_kernels_matches_sparse_product(name: str) -> None:
     joint = build_capture(SPECS[name], transitions="joint")
     fact = build_capture(SPECS[name], transitions="factored")
-    assert fact.factored_only and not fact.P
+    assert isinstance(fact.transitions, CaptureFactors)
     for k in range(len(joint.modes)):
         a, b = attentional_mdp(joint, k), attentional_mdp(fact, k)
         for Pa, Pb in zip(a.P, b.P):
@@ -52,7 +50,6 @@ def test_abstract_mdp_from_kernels_matches_sparse_product(name: str) -> None:
 def test_planner_same_answers_joint_and_factored() -> None:
     spec = SPECS["3agents"]
     joint = build_capture(spec, transitions="joint")
-    joint = dataclasses.replace(joint, meta={k: v for k, v in joint.meta.items() if k != "factors"})
     assert type(joint.transitions).__name__ == "JointTransitions"
     pj = Planner(joint)
     pf = Planner(build_capture(spec, transitions="factored"))
