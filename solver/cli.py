@@ -10,6 +10,9 @@ from collections.abc import Sequence
 from typing import Any
 
 from .errors import PlannerError
+from .planner import Planner
+from .presets import preset_model
+from .spec import compile_spec
 
 
 def parse_T(text: str) -> list[int]:
@@ -38,19 +41,13 @@ def parse_weights(text: str) -> tuple[float, float]:
 
 
 def _load(args: argparse.Namespace) -> Any:
-    from .presets import preset_model
-
     if args.model:
-        from . import load_model
-
         with open(args.model, encoding="utf-8") as fh:
-            return load_model(json.load(fh))
+            return compile_spec(json.load(fh))
     return preset_model(args.preset)
 
 
 def cmd_solve(args: argparse.Namespace) -> int:
-    from .planner import Planner
-
     t0 = time.perf_counter()
     model = _load(args)
     build = time.perf_counter() - t0

@@ -22,30 +22,29 @@ import math
 import time
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
+from .backends import choose_backend, get_backend
 from .backends.base import Progress, check_progress
-from .backends.dp import evaluate_options, occupancy_options, solve_options
-from .compiled import CompiledMDP
+from .backends.dp import occupancy_options, solve_options
+from .backends.lp import option_transitions, solve_occupancy_lp
+from .checks import certify, check_tol
 from .errors import InvalidOptionError, SolverError
+from .evaluation import OBJECTIVES, evaluate_policy, gif_weights
 from .options import OptionModel
-from .policy import OptionPolicy
+from .policy import OptionPolicy, RandomizedOptionPolicy
 from .results import Bound, Status, jsonable
+from .weighted import option_backend, solve_weighted
 
-if TYPE_CHECKING:
-    from .planner import Planner
-
-OBJECTIVES: tuple[str, ...] = ("G", "I", "K")
 SENSE: dict[str, float] = {"G": 1.0, "I": 1.0, "K": -1.0}  # +1 maximised, -1 minimised
 OPS: tuple[str, ...] = ("<=", ">=")
 METHODS: tuple[str, ...] = ("auto", "lp", "colgen")
 PARETO_METHODS: tuple[str, ...] = ("auto", "dichotomic", "ols")
 MAX_COLGEN_ITERATIONS = 500
 PROB_EPS = 1e-10  # occupancy shares below this are LP noise, not randomisation
-BLOCK_EVAL_MAX_STATES = 50_000  # evaluate G, I, F as one (S, 3) block up to here (faster on paper-4x4), by column above
 
 # Wall-clock entries of ``info``: reported under ``timings`` by ``to_dict`` (they differ between runs).
 _TIMING_KEYS = frozenset({"dp_time", "evaluation_time", "time_per_solve", "lp_time"})
@@ -54,88 +53,7 @@ _CLARABEL_MASTER: dict[str, Any] = {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, 
                                     "max_iter": 200}
 
 
-def gif_weights(c: Sequence[float] | np.ndarray) -> tuple[float, float, float]:
-    """Weights over ``(R^G, R^I, R^F)`` of the linear functional ``c . (G, I, K)`` (``K = F - I``)."""
-    cG, cI, cK = (float(x) for x in c)
-    return (cG, cI - cK, cK)
-
-
 # ============================================================================================ policies
-@dataclass(frozen=True, eq=False)
-class RandomizedOptionPolicy:
-    """A randomized stationary policy of ``M_T``: ``probs[x, o]`` = probability of option ``o`` in state ``x``.
-
-    Rows of terminal states are all zero.  Options are ``(mode name, t)``, ``k`` major and ``t`` minor.
-    """
-
-    model: CompiledMDP
-    options: tuple[tuple[str, int], ...]
-    probs: np.ndarray  # (S, n_options)
-
-    def at_index(self, s: int) -> dict[str, Any]:
-        row = self.probs[int(s)]
-        if not row.any():
-            return {"terminal": True} if self.model.terminal[int(s)] else {"unreached": True}
-        idx = np.flatnonzero(row > 0)
-        if idx.size == 1:
-            mode, t = self.options[int(idx[0])]
-            return {"mode": mode, "t": t}
-        return {"randomized": [{"mode": self.options[int(o)][0], "t": self.options[int(o)][1],
-                                "probability": float(row[o])} for o in idx]}
-
-    def lookup(self, state: Any) -> dict[str, Any]:
-        """The option distribution in a state given by variable values."""
-        return self.at_index(self.model.state_index(state))
-
-    def at_initial(self) -> dict[str, Any]:
-        """Option distribution at the most likely initial state."""
-        return self.at_index(int(np.argmax(self.model.mu0)))
-
-    def table(self, limit: int | None = None) -> list[dict[str, Any]]:
-        """Rows ``{"state": {...}, ...}`` for decision states, in flat-state order."""
-        idx = np.flatnonzero(self.probs.any(axis=1))
-        if limit is not None:
-            idx = idx[:limit]
-        return [{"state": self.model.state_values(int(s)), **self.at_index(int(s))} for s in idx]
-
-    @property
-    def randomized_states(self) -> np.ndarray:
-        """Flat states where more than one option has positive probability."""
-        return np.flatnonzero((self.probs > 0).sum(axis=1) > 1)
-
-    def deterministic(self) -> np.ndarray:
-        """The most likely option per state (``-1`` where no option is defined)."""
-        return np.where(self.probs.any(axis=1), self.probs.argmax(axis=1), -1)
-
-
-def evaluate_randomized(om: OptionModel, probs: np.ndarray, tol: float = 1e-11, max_iter: int = 5000
-                        ) -> tuple[np.ndarray, float]:
-    """Per-state ``G, I, K`` of a randomized stationary ``M_T`` policy, and the certified evaluation error.
-
-    Fixed-point iteration ``X <- R_pi + D_pi X`` with ``D_pi X = sum_o pi(o|x) gamma^t P_k^t X`` (every option's
-    continuation at once, ``m * T`` sparse products a sweep); sup-norm contraction with modulus ``gamma``.
-    """
-    S, n_opt = probs.shape
-    if n_opt != om.n_options or S != om.model.n_states:
-        raise InvalidOptionError("/policy", f"expected probabilities of shape {(om.model.n_states, om.n_options)}")
-    pr = np.where(om.active[:, None], probs, 0.0)
-    R = np.stack([(pr * A.reshape(n_opt, S).T).sum(axis=1) for A in (om.RG, om.RI, om.RF)], axis=1)
-    g = om.gamma
-    X = R.copy()
-    bound = math.inf
-    for _ in range(max_iter):
-        C = om.continuations(X).reshape(n_opt, S, 3)
-        Xn = R + np.einsum("so,osc->sc", pr, C)
-        diff = float(np.abs(Xn - X).max()) if X.size else 0.0
-        X = Xn
-        bound = g / (1.0 - g) * diff
-        if bound <= tol * max(1.0, float(np.abs(X).max(initial=0.0))):
-            break
-    out = X.copy()
-    out[:, 2] = X[:, 2] - X[:, 1]
-    return out, bound
-
-
 def mix_policies(om: OptionModel, choices: Sequence[np.ndarray], weights: Sequence[float] | np.ndarray
                  ) -> RandomizedOptionPolicy:
     """The stationary randomized policy equivalent to a mixture of deterministic policies.
@@ -189,8 +107,8 @@ class _Column:
 class _Pricer:
     """Weighted DP solves of ``M_T`` for any linear functional of ``(G, I, K)``, with warm starts and a cache."""
 
-    def __init__(self, planner: Planner, om: OptionModel, dp_tol: float, progress: Progress | None = None) -> None:
-        self.planner, self.om, self.dp_tol, self.progress = planner, om, dp_tol, progress
+    def __init__(self, om: OptionModel, dp_tol: float, progress: Progress | None = None) -> None:
+        self.om, self.dp_tol, self.progress = om, dp_tol, progress
         self.columns: list[_Column] = []
         self.solves = 0
         self.sweeps = 0
@@ -221,35 +139,12 @@ class _Pricer:
             if np.array_equal(col.choice, sol.choice):
                 return i, ub, False
         t0 = time.perf_counter()
-        GIK, ev = self._evaluate(sol.choice, warm[0] if warm else None)
+        # started from a neighbouring policy's values: they differ in few states, so the iteration stops sooner
+        GIK, ev = evaluate_policy(om, sol.choice, None if not warm else self.columns[warm[0]].X.astype(float))
         self.eval_time += time.perf_counter() - t0
         z = om.model.mu0 @ GIK
         self.columns.append(_Column(sol.choice.copy(), np.asarray(z, dtype=float), GIK.astype(np.float32), float(ev)))
         return len(self.columns) - 1, max(ub, float(c @ z)), True
-
-    def _evaluate(self, choice: np.ndarray, near: int | None) -> tuple[np.ndarray, float]:
-        """Per-state ``G, I, K`` of a deterministic policy (as ``Planner.evaluate_choice``: the same fixed point
-        and certified bound), started from the values of a neighbouring policy: they differ in few states, so
-        the iteration starts close and stops sooner."""
-        om = self.om
-        R = om.policy_rewards(choice)
-        X0 = None
-        if near is not None:
-            X0 = self.columns[near].X.astype(float)
-            X0[:, 2] += X0[:, 1]  # back to G, I, F
-        if om.model.n_states <= BLOCK_EVAL_MAX_STATES:
-            X, b, _ = evaluate_options(om, choice, R, X0=X0, tol=1e-11)
-            bound = float(b)
-        else:  # one column at a time: measured 6x faster than the (S, 3) block at 2.2e5 states (factored chains)
-            X = np.empty_like(R)
-            bound = 0.0
-            for j in range(3):
-                X[:, j], b, _ = evaluate_options(om, choice, np.ascontiguousarray(R[:, j]), tol=1e-11,
-                                                 X0=None if X0 is None else np.ascontiguousarray(X0[:, j]))
-                bound = max(bound, float(b))
-        GIK = X.copy()
-        GIK[:, 2] = X[:, 2] - X[:, 1]
-        return GIK, bound
 
     def Z(self, idx: Sequence[int] | None = None) -> np.ndarray:
         cols = self.columns if idx is None else [self.columns[i] for i in idx]
@@ -331,8 +226,8 @@ class ConstrainedResult:
     def option_at_x0(self) -> dict[str, Any] | None:
         return None if self.policy is None else self.policy.at_initial()
 
-    def to_dict(self, policy_limit: int = 0) -> dict[str, Any]:
-        d: dict[str, Any] = {
+    def to_dict(self) -> dict[str, Any]:
+        return jsonable({
             "status": self.status.value, "T": self.T, "maximize": self.maximize,
             "direction": "min" if SENSE[self.maximize] < 0 else "max",
             "bounds": [{"objective": o, "op": op, "value": v} for o, op, v in self.bounds],
@@ -345,16 +240,7 @@ class ConstrainedResult:
             "solve_time": self.solve_time,
             "info": {k: v for k, v in self.info.items() if k not in _TIMING_KEYS},
             "timings": {k: v for k, v in self.info.items() if k in _TIMING_KEYS},
-        }
-        if policy_limit and self.policy is not None:
-            d["policy_table"] = self.policy.table(policy_limit)
-        return jsonable(d)
-
-
-def _check_tol(tol: Any) -> float:
-    if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not math.isfinite(tol) or not 0 < tol < 1:
-        raise InvalidOptionError("/tol", f"must be in (0, 1), got {tol!r}")
-    return float(tol)
+        })
 
 
 def _parse_bounds(bounds: Any) -> tuple[tuple[str, str, float], ...]:
@@ -399,16 +285,14 @@ def _rows(bounds: Sequence[tuple[str, str, float]]) -> tuple[np.ndarray, np.ndar
     return A, b
 
 
-def constrained(planner: Planner, T: int, maximize: str = "G", bounds: Sequence[Any] = (),
-                method: str = "auto", tol: float = 1e-6, progress: Progress | None = None) -> ConstrainedResult:
+def constrained(om: OptionModel, maximize: str = "G", bounds: Sequence[Any] = (), method: str = "auto",
+                tol: float = 1e-6, progress: Progress | None = None) -> ConstrainedResult:
     """Optimise one objective of ``M_T`` subject to bounds on objectives (SPEC §5).
 
     Parameters
     ----------
-    planner
-        The planner of the model (sub-policies and ``M_T`` are taken from its caches).
-    T
-        Sustaining bound.
+    om
+        The option model ``M_T``.
     maximize
         ``"G"`` or ``"I"`` (maximised) or ``"K"`` (the information cost: minimised).
     bounds
@@ -417,7 +301,7 @@ def constrained(planner: Planner, T: int, maximize: str = "G", bounds: Sequence[
     method
         ``"lp"``: occupancy LP of ``M_T`` (cvxpy + Clarabel; forms ``P_k^t``, small models only);
         ``"colgen"``: Dantzig–Wolfe column generation over deterministic policies priced by DP;
-        ``"auto"``: LP when active states x options <= 2000 and the joint matrices exist, else colgen.
+        ``"auto"``: the LP while the backend registry's rule admits its size (``choose_backend``), else colgen.
     tol
         Relative tolerance of the certified gap (and of the feasibility of the bounds).
     progress
@@ -436,19 +320,15 @@ def constrained(planner: Planner, T: int, maximize: str = "G", bounds: Sequence[
     bnds = _parse_bounds(bounds)
     if method not in METHODS:
         raise InvalidOptionError("/method", f"unknown method {method!r}; choose one of {list(METHODS)}")
-    tol = _check_tol(tol)
-    from .planner import AUTO_LP_MAX_VARIABLES  # active states x options: the planner's own LP threshold
-
-    om = planner.option_model(T, progress)
+    tol = check_tol(tol)
     if method == "auto":
-        method = "lp" if int(om.active.sum()) * om.n_options <= AUTO_LP_MAX_VARIABLES else "colgen"
-    pricer = _Pricer(planner, om, dp_tol=min(1e-9, tol * 1e-3), progress=progress)
+        method = choose_backend("auto", int(om.active.sum()) * om.n_options, constraints=True) or "colgen"
+    pricer = _Pricer(om, dp_tol=min(1e-9, tol * 1e-3), progress=progress)
     if method == "lp":
         res = _constrained_lp(pricer, maximize, bnds, tol)
     else:
         res = _constrained_colgen(pricer, maximize, bnds, tol)
-    object.__setattr__(res, "solve_time", time.perf_counter() - t0)
-    return res
+    return replace(res, solve_time=time.perf_counter() - t0)
 
 
 def _extreme_directions(maximize: str, bounds: Sequence[tuple[str, str, float]]) -> list[np.ndarray]:
@@ -640,8 +520,7 @@ def _constrained_colgen(pricer: _Pricer, maximize: str, bounds: Sequence[tuple[s
     z = lam @ Z
     value = float(c @ z)
     gap = max(0.0, best_ub - value)
-    if status is Status.OPTIMAL and gap > tol * max(1.0, abs(value)):
-        status = Status.INACCURATE
+    status = certify(status, gap, tol, max(1.0, abs(value)))
     mixture = tuple(MixtureComponent(float(lam[i]), _as_dict(Z[i]), pricer.policy(int(i))) for i in supp)
     policy = mix_policies(pricer.om, [pricer.columns[int(i)].choice for i in supp], lam[supp])
     info.update(dp_solves=pricer.solves, dp_sweeps=pricer.sweeps, columns=len(pricer.columns),
@@ -655,18 +534,9 @@ def _constrained_colgen(pricer: _Pricer, maximize: str, bounds: Sequence[tuple[s
                              policy, sense * best_ub, bound, {}, method, it, 0.0, info)
 
 
-def _worst(a: Status, b: Status) -> Status:
-    order = [Status.OPTIMAL, Status.INACCURATE, Status.MAX_ITERATIONS]
-    if a in order and b in order:
-        return order[max(order.index(a), order.index(b))]
-    return a
-
-
 def _constrained_lp(pricer: _Pricer, maximize: str, bounds: Sequence[tuple[str, str, float]], tol: float
                     ) -> ConstrainedResult:
     """The occupancy LP of ``M_T`` with the bounds as extra rows; the mixture from colgen seeded by its duals."""
-    from .backends.lp import option_transitions, solve_occupancy_lp
-
     om = pricer.om
     check_progress(pricer.progress, 0.0, "building the occupancy LP")
     D, active = option_transitions(om)  # CSR chains from the joint matrices when the DP uses the factors
@@ -678,7 +548,7 @@ def _constrained_lp(pricer: _Pricer, maximize: str, bounds: Sequence[tuple[str, 
     A, b = _rows(bounds)
     extra = [(sum(A[j, k] * R[name] for k, name in enumerate(OBJECTIVES)), float(b[j])) for j in range(len(bounds))]
     check_progress(pricer.progress, 0.1, "solving the occupancy LP (Clarabel)")
-    sol = solve_occupancy_lp(D, sense * R[maximize], om.model.mu0[active], extra=extra)
+    sol = solve_occupancy_lp(D, sense * R[maximize], om.model.mu0[active], extra=extra, tol=tol)
     if sol.status is Status.INFEASIBLE:
         return _infeasible(pricer, maximize, bounds, "lp", sol.iterations, {"lp_time": sol.solve_time})
     if not sol.status.ok:
@@ -706,7 +576,7 @@ def _constrained_lp(pricer: _Pricer, maximize: str, bounds: Sequence[tuple[str, 
     res = dict(sol.residuals)
     res.update(gap=gap, lp_gap=lp_gap, colgen_gap=cg.bound.value_error)
     worst = max(gap, float(res.get("primal_residual", 0.0)), float(res.get("dual_residual", 0.0)))
-    status = Status.OPTIMAL if worst <= tol * max(1.0, abs(value)) else Status.INACCURATE
+    status = certify(Status.OPTIMAL, worst, tol, max(1.0, abs(value)))
     info = dict(cg.info)
     info.update(lp_time=sol.solve_time, lp_iterations=sol.iterations, lp_variables=int(rho.size),
                 lp_value=sense * float(sol.value), lp_objectives=_as_dict(z),
@@ -780,9 +650,9 @@ class ParetoResult:
         """Vertices as an array ``(n, len(objectives))`` in the objectives' own units."""
         return np.array([v.point for v in self.vertices]).reshape(-1, len(self.objectives))
 
-    def to_dict(self, policy_limit: int = 0) -> dict[str, Any]:
+    def to_dict(self) -> dict[str, Any]:
         n = len(self.vertices)
-        d: dict[str, Any] = {
+        return jsonable({
             "status": self.status.value, "T": self.T, "objectives": list(self.objectives),
             "directions": list(self.directions), "n_vertices": n,
             "vertices": [v.to_dict() for v in self.vertices], "faces": [f.to_dict() for f in self.faces],
@@ -791,11 +661,7 @@ class ParetoResult:
             "n_solves": self.n_solves, "iterations": self.iterations, "solve_time": self.solve_time,
             "info": {k: v for k, v in self.info.items() if k not in _TIMING_KEYS},
             "timings": {"solve_time": self.solve_time, "time_per_vertex": self.solve_time / n if n else None,
-                        **{k: v for k, v in self.info.items() if k in _TIMING_KEYS}}}
-        if policy_limit:
-            for vd, v in zip(d["vertices"], self.vertices):
-                vd["policy_table"] = jsonable(v.policy.table(policy_limit))
-        return jsonable(d)
+                        **{k: v for k, v in self.info.items() if k in _TIMING_KEYS}}})
 
 
 def _parse_objectives(objectives: Any) -> tuple[str, ...]:
@@ -939,16 +805,14 @@ def _full_dimensional(poly: np.ndarray, d: int) -> bool:
     return bool(np.linalg.matrix_rank(diff, tol=1e-9) >= d - 1)
 
 
-def pareto(planner: Planner, T: int, objectives: Sequence[str] = ("G", "I"), tol: float = 1e-6,
+def pareto(om: OptionModel, objectives: Sequence[str] = ("G", "I"), tol: float = 1e-6,
            progress: Progress | None = None, method: str = "auto", max_solves: int = 100_000) -> ParetoResult:
     """Every vertex of the Pareto boundary of the achievable objective set of ``M_T`` (SPEC §5).
 
     Parameters
     ----------
-    planner
-        The planner of the model.
-    T
-        Sustaining bound.
+    om
+        The option model ``M_T``.
     objectives
         Two or three distinct names of ``G``, ``I`` (maximised) and ``K`` (minimised).
     tol
@@ -978,15 +842,14 @@ def pareto(planner: Planner, T: int, objectives: Sequence[str] = ("G", "I"), tol
     """
     t0 = time.perf_counter()
     objs = _parse_objectives(objectives)
-    tol = _check_tol(tol)
+    tol = check_tol(tol)
     if method not in PARETO_METHODS:
         raise InvalidOptionError("/method", f"unknown method {method!r}; choose one of {list(PARETO_METHODS)}")
     if method == "auto":
         method = "dichotomic" if len(objs) == 2 else "ols"
     if method == "dichotomic" and len(objs) != 2:
         raise InvalidOptionError("/method", "dichotomic search is for two objectives; use 'ols'")
-    om = planner.option_model(T, progress)
-    pricer = _Pricer(planner, om, dp_tol=min(1e-10, tol * 1e-3), progress=progress)
+    pricer = _Pricer(om, dp_tol=min(1e-10, tol * 1e-3), progress=progress)
     front = _Front(pricer, objs)
     d = len(objs)
     for j in range(d):  # the simplex vertices: each objective's optimum (bounds the outer approximation)
@@ -1180,8 +1043,7 @@ def _pareto_result(front: _Front, objs: tuple[str, ...], status: Status, tol: fl
     if d == 2:  # the segments between consecutive vertices, at the normal weight of each
         faces = [ParetoFace((float(regs[k][0, 0]), float(regs[k][0, 1])), (k, k + 1)) for k in range(len(keep) - 1)]
     error = max(0.0, error)
-    if status is Status.OPTIMAL and error > tol_abs:
-        status = Status.INACCURATE
+    status = certify(status, error, tol, scale)
     elapsed = time.perf_counter() - t0
     info = {"points_found": len(cols), "dp_time": pricer.dp_time, "evaluation_time": pricer.eval_time,
             "dp_sweeps": pricer.sweeps, "time_per_solve": elapsed / max(1, pricer.solves),
@@ -1221,20 +1083,21 @@ class WeightGridResult:
         return jsonable({"T": self.T, "points": [p.to_dict() for p in self.points], "solve_time": self.solve_time})
 
 
-def weight_grid(planner: Planner, T: int, w_G: Sequence[float] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9),
+def weight_grid(om: OptionModel, w_G: Sequence[float] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9),
                 progress: Progress | None = None, backend: str = "dp", tol: float = 1e-9) -> WeightGridResult:
     """The paper's sweep: one weighted solve ``(w_G, 1 - w_G)`` per value, each summarised.
 
     Parameters
     ----------
-    planner, T
-        The planner and the sustaining bound.
+    om
+        The option model ``M_T``.
     w_G
         Task weights in ``[0, 1]``; ``w_I = 1 - w_G``.
     progress
         ``progress(fraction, message)``.
     backend, tol
-        Passed to ``planner.solve``.
+        Passed to ``solve_weighted``; each solve starts from the previous point's values when the backend takes
+        a starting value (any start converges, and the bound is certified after the solve).
     """
     t0 = time.perf_counter()
     vals = []
@@ -1242,14 +1105,17 @@ def weight_grid(planner: Planner, T: int, w_G: Sequence[float] = (0.1, 0.2, 0.3,
         if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) or not 0 <= w <= 1:
             raise InvalidOptionError(f"/w_G/{i}", f"must be in [0, 1], got {w!r}")
         vals.append(float(w))
+    warm = get_backend(option_backend(om, backend)).capabilities.warm_start
     pts = []
+    V0: np.ndarray | None = None
     for i, w in enumerate(vals):
         check_progress(progress, i / max(1, len(vals)), f"w_G = {w:g}")
-        r = planner.solve(T, weights=(w, 1.0 - w), backend=backend, tol=tol)
+        r = solve_weighted(om, (w, 1.0 - w), backend=backend, tol=tol, V0=V0)
+        if warm and r.status.ok:
+            V0 = r.weighted_values
         pts.append(WeightGridPoint(w, 1.0 - w, r.status, dict(r.objectives), r.option_at_x0, r.policy))
-    return WeightGridResult(int(T), tuple(pts), time.perf_counter() - t0)
+    return WeightGridResult(om.T, tuple(pts), time.perf_counter() - t0)
 
 
-__all__ = ["ConstrainedResult", "MixtureComponent", "ParetoFace", "ParetoResult", "ParetoVertex",
-           "RandomizedOptionPolicy", "WeightGridPoint", "WeightGridResult", "constrained", "evaluate_randomized",
-           "gif_weights", "mix_policies", "pareto", "weight_grid"]
+__all__ = ["ConstrainedResult", "MixtureComponent", "ParetoFace", "ParetoResult", "ParetoVertex", "WeightGridPoint",
+           "WeightGridResult", "constrained", "mix_policies", "pareto", "weight_grid"]

@@ -17,27 +17,51 @@ import numpy as np
 import scipy.sparse as sp
 
 from .abstraction import SubPolicy
+from .checks import check_int
 from .compiled import CompiledMDP, reward_of_policy
 from .errors import InvalidOptionError
 
 CONVENTIONS = ("decision-full", "paper-formula")
-# Modes' chains are independent within a sweep; scipy's sparse products release the GIL, so threads use both
-# cores (measured 1.7x on two 400k-state products).  ATTNPLAN_THREADS=1 turns it off.
-THREADS = max(1, int(os.environ.get("ATTNPLAN_THREADS", os.cpu_count() or 1)))
-_POOL: ThreadPoolExecutor | None = None
 _R = TypeVar("_R")
 _A = TypeVar("_A")
 
 
+class _ModeThreads:
+    """Modes' chains are independent within a sweep; scipy's sparse products release the GIL, so a small thread
+    pool uses every core (measured 1.7x on two 400k-state products).  ``set_threads(1)`` turns it off."""
+
+    def __init__(self) -> None:
+        self.n = max(1, os.cpu_count() or 1)
+        self.pool: ThreadPoolExecutor | None = None
+
+    def set(self, n: int) -> None:
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise InvalidOptionError("/threads", f"must be an integer >= 1, got {n!r}")
+        if n != self.n and self.pool is not None:
+            self.pool.shutdown(wait=True)
+            self.pool = None
+        self.n = n
+
+    def map(self, fn: Callable[[_A], _R], items: Iterable[_A]) -> list[_R]:
+        xs = list(items)
+        if self.n == 1 or len(xs) < 2:
+            return [fn(x) for x in xs]
+        if self.pool is None:
+            self.pool = ThreadPoolExecutor(max_workers=self.n, thread_name_prefix="attnplan-mode")
+        return list(self.pool.map(fn, xs))
+
+
+_THREADS = _ModeThreads()
+
+
+def set_threads(n: int) -> None:
+    """How many threads apply the modes' chains in parallel (default: one per core; 1 turns threading off)."""
+    _THREADS.set(n)
+
+
 def per_mode(fn: Callable[[_A], _R], items: Iterable[_A]) -> list[_R]:
-    """``[fn(x) for x in items]``, on a small thread pool when there is more than one item."""
-    global _POOL
-    xs = list(items)
-    if THREADS == 1 or len(xs) < 2:
-        return [fn(x) for x in xs]
-    if _POOL is None:
-        _POOL = ThreadPoolExecutor(max_workers=THREADS, thread_name_prefix="attnplan-mode")
-    return list(_POOL.map(fn, xs))
+    """``[fn(x) for x in items]``, on the mode thread pool when there is more than one item."""
+    return _THREADS.map(fn, items)
 
 
 @dataclass(frozen=True, eq=False)
@@ -98,6 +122,31 @@ class OptionModel:
             raise InvalidOptionError("/T", f"must be in 1..{self.T}")
         return OptionModel(self.model, self.subpolicies, self.mode_names, T, self.convention, self.chains,
                            self.RG[:, :T], self.RI[:, :T], self.RF[:, :T], self.saving)
+
+    def with_T(self, T: int) -> OptionModel:
+        """``M_T`` for any ``T``: a truncation when ``T <= self.T``, else extended by continuing the recursions
+        ``R_t = r_k + gamma P_k R_{t-1}`` from the last ``t`` (the chains and the shorter options are reused)."""
+        T = check_int(T, "/T")
+        if T <= self.T:
+            return self if T == self.T else self.truncated(T)
+        model, g, c = self.model, self.gamma, self.model.full_cost
+        nt = (~model.terminal).astype(float)
+        m, S, T0 = self.n_modes, model.n_states, self.T
+        RG = np.empty((m, T - T0, S))
+        H = np.empty((m, T - T0, S))  # H[k, t-1, x] = E[sum_{j=1}^{t} gamma^{j-1} 1[x_j not terminal]]
+        for k, sub in enumerate(self.subpolicies):
+            rk = reward_of_policy(model, sub.action_of_x) * nt
+            g_acc = self.RG[k, -1]
+            # R^F = c H; with c = 0 every sensing reward is 0 whatever H is, so H need not be recovered then
+            h_acc = self.RF[k, -1] / c if c > 0 else np.zeros(S)
+            for t in range(T - T0):
+                g_acc = rk + g * (self.chains[k] @ g_acc)
+                h_acc = nt + g * (self.chains[k] @ h_acc)
+                RG[k, t], H[k, t] = g_acc, h_acc
+        RI, RF = _sensing_rewards(model, self.saving, H, nt, self.convention)
+        return OptionModel(model, self.subpolicies, self.mode_names, T, self.convention, self.chains,
+                           np.concatenate([self.RG, RG], axis=1), np.concatenate([self.RI, RI], axis=1),
+                           np.concatenate([self.RF, RF], axis=1), self.saving)
 
     # ------------------------------------------------------------------ operators
     def continuations(self, V: np.ndarray) -> np.ndarray:
@@ -213,6 +262,16 @@ class OptionModel:
         return out
 
 
+def _sensing_rewards(model: CompiledMDP, saving: np.ndarray, H: np.ndarray, nt: np.ndarray, convention: str
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """``R^I`` and ``R^F`` from the discounted count ``H`` of non-terminal steps of each option (SPEC §4)."""
+    if convention == "decision-full":  # the decision step senses everything: no saving at j = 1
+        RI = saving[:, None, None] * (H - nt[None, None, :])
+    else:
+        RI = saving[:, None, None] * H
+    return RI, model.full_cost * H
+
+
 def option_model(model: CompiledMDP, subpolicies: Sequence[SubPolicy], T: int,
                  convention: str = "decision-full") -> OptionModel:
     """Build ``M_T`` from the sub-policies (SPEC §4).
@@ -231,35 +290,18 @@ def option_model(model: CompiledMDP, subpolicies: Sequence[SubPolicy], T: int,
     if convention not in CONVENTIONS:
         raise InvalidOptionError("/convention", f"unknown sensing convention {convention!r}; "
                                                 f"choose one of {list(CONVENTIONS)}")
-    if not isinstance(T, (int, np.integer)) or T < 1:
-        raise InvalidOptionError("/T", f"must be an integer >= 1, got {T!r}")
-    S, g = model.n_states, model.gamma
+    T = check_int(T, "/T")
+    S = model.n_states
+    chains = tuple(model.chain(sub.action_of_x) for sub in subpolicies)
+    saving = np.array([0.0 if sub.abstraction.mode == -1 else model.mode_saving(sub.abstraction.mode)
+                       for sub in subpolicies], dtype=float)
+    names = tuple(sub.abstraction.name for sub in subpolicies)
     nt = (~model.terminal).astype(float)
-    m = len(subpolicies)
-    RG = np.empty((m, T, S))
-    H = np.empty((m, T, S))
-    chains = []
-    saving = np.empty(m)
-    names = []
+    RG = np.empty((len(subpolicies), 1, S))
     for k, sub in enumerate(subpolicies):
-        act = sub.action_of_x
-        Pk = model.chain(act)
-        rk = reward_of_policy(model, act) * nt
-        chains.append(Pk)
-        mode = sub.abstraction.mode
-        saving[k] = 0.0 if mode == -1 else model.mode_saving(mode)
-        names.append(sub.abstraction.name)
-        g_acc, h_acc = rk.copy(), nt.copy()
-        RG[k, 0], H[k, 0] = g_acc, h_acc
-        for t in range(1, T):
-            g_acc = rk + g * (Pk @ g_acc)
-            h_acc = nt + g * (Pk @ h_acc)
-            RG[k, t], H[k, t] = g_acc, h_acc
-    # H[k, t-1, x] = E[sum_{j=1}^{t} gamma^{j-1} 1[x_j not terminal]]
-    if convention == "decision-full":
-        RI = saving[:, None, None] * (H - nt[None, None, :])
-    else:
-        RI = saving[:, None, None] * H
-    RF = model.full_cost * H
-    return OptionModel(model=model, subpolicies=tuple(subpolicies), mode_names=tuple(names), T=int(T),
-                       convention=convention, chains=tuple(chains), RG=RG, RI=RI, RF=RF, saving=saving)
+        RG[k, 0] = reward_of_policy(model, sub.action_of_x) * nt
+    H1 = np.broadcast_to(nt, RG.shape)
+    RI, RF = _sensing_rewards(model, saving, H1, nt, convention)
+    one = OptionModel(model=model, subpolicies=tuple(subpolicies), mode_names=names, T=1, convention=convention,
+                      chains=chains, RG=RG, RI=RI, RF=RF, saving=saving)
+    return one.with_T(T)

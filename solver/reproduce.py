@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
+from .planner import Planner
+from .presets import preset_model, preset_query
 from .results import jsonable
 
 FIGURES = ("task_reward_vs_T", "sensor_reward_vs_T", "pareto_front", "attention_trace")
@@ -105,9 +107,6 @@ def reproduce(preset: str = "paper-4x4", out_dir: str | Path = "out/paper-4x4", 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .planner import Planner
-    from .presets import preset_model, preset_query
-
     t_start = time.perf_counter()
     bar = ProgressBar(enabled=show_progress)
     out = Path(out_dir)
@@ -127,7 +126,7 @@ def reproduce(preset: str = "paper-4x4", out_dir: str | Path = "out/paper-4x4", 
 
     # ---- weighted solves per T (figures 1 and 2) and Monte-Carlo checks
     t0 = time.perf_counter()
-    rows = []
+    rows: list[dict[str, Any]] = []
     sims = {}
     for i, T in enumerate(Ts):
         bar(0.02 + 0.18 * i / len(Ts), f"weighted solve T = {T}")

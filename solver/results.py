@@ -25,17 +25,26 @@ class Status(str, enum.Enum):  # noqa: UP042 (str mix-in: JSON-friendly on Pytho
         return self in (Status.OPTIMAL, Status.INACCURATE)
 
 
+BOUND_KINDS: tuple[str, ...] = ("bellman-residual", "lp-gap", "lagrangian", "none")
+
+
 @dataclass(frozen=True)
 class Bound:
     """What accuracy the backend guarantees.
 
-    ``value_error`` bounds ``|V - V*|`` (sup norm) for DP (from the Bellman residual); for an LP it is the
-    absolute primal/dual gap.  ``residuals`` holds the raw numbers the guarantee was derived from.
+    ``kind`` says what the guarantee is derived from: ``"bellman-residual"`` (``value_error`` bounds ``|V - V*|``
+    in the sup norm, from the Bellman residual of the evaluated policy), ``"lp-gap"`` (the LP's duality gap with its
+    residuals), ``"lagrangian"`` (the certified gap of column generation), ``"none"`` (nothing was certified: a
+    failed solve; ``value_error`` is infinite).  ``residuals`` holds the raw numbers the guarantee came from.
     """
 
-    kind: str  # "bellman-residual" | "lp-gap" | "evaluation"
+    kind: str  # one of BOUND_KINDS
     value_error: float
     residuals: dict[str, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.kind not in BOUND_KINDS:
+            raise ValueError(f"unknown bound kind {self.kind!r}; one of {list(BOUND_KINDS)}")
 
     def to_dict(self) -> dict[str, Any]:
         return {"kind": self.kind, "value_error": _f(self.value_error),

@@ -18,19 +18,21 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from .backends.base import Progress, check_progress
+from .checks import check_int, normalise_weights
 from .errors import InvalidOptionError
-from .multi import ConstrainedResult, RandomizedOptionPolicy, evaluate_randomized
+from .evaluation import evaluate_policy, evaluate_randomized
+from .multi import ConstrainedResult
 from .options import OptionModel
-from .policy import OptionPolicy
+from .policy import OptionPolicy, RandomizedOptionPolicy
 from .results import jsonable
+from .weighted import AttentionResult
 
-if TYPE_CHECKING:
-    from .planner import Planner
+SimulatedPolicy = OptionPolicy | RandomizedOptionPolicy | AttentionResult | ConstrainedResult
 
 TRUNCATION = 1e-4  # gamma^h max|r| / (1 - gamma) below this
 Z95 = 1.959963984540054
@@ -90,7 +92,8 @@ class SimulationResult:
     info: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
-        return jsonable({"T": self.T, "weights": list(self.weights), "episodes": self.episodes, "seed": self.seed,
+        return jsonable({"kind": "estimate", "T": self.T, "weights": list(self.weights), "episodes": self.episodes,
+                         "seed": self.seed,
                          "horizon": self.horizon, "truncation_bound": self.truncation_bound,
                          "estimates": {k: v.to_dict() for k, v in self.estimates.items()},
                          "computed": self.computed, "trace": [s.to_dict() for s in self.trace],
@@ -106,30 +109,27 @@ def horizon_for(om: OptionModel, threshold: float = TRUNCATION) -> int:
     return max(1, int(math.floor(h)) + 1)
 
 
-def _policy_of(planner: Planner, om: OptionModel, T: int, weights: Sequence[float], policy: Any
+def _policy_of(om: OptionModel, policy: SimulatedPolicy
                ) -> tuple[np.ndarray | None, np.ndarray | None, str, dict[str, float]]:
-    """(choice or None, probs or None, kind, computed values) of whatever policy object was given."""
+    """(choice or None, probs or None, kind, exact values at mu0) of whatever policy object was given."""
     labels = tuple(om.option_labels())
-    if policy is None:
-        res = planner.solve(T, weights=weights, backend="dp")
-        policy = res.policy
     if isinstance(policy, ConstrainedResult):
         if policy.policy is None:
             raise InvalidOptionError("/policy", f"the constrained query has no policy (status "
                                                 f"{policy.status.value})")
         policy = policy.policy
-    if hasattr(policy, "policy") and isinstance(policy.policy, OptionPolicy):  # an AttentionResult
+    if isinstance(policy, AttentionResult):
         policy = policy.policy
     if isinstance(policy, OptionPolicy):
         if tuple(policy.options) != labels:
             raise InvalidOptionError("/policy", f"the policy's options {len(policy.options)} do not match M_T's "
-                                                f"({len(labels)}, T = {T})")
+                                                f"({len(labels)}, T = {om.T})")
         choice = np.asarray(policy.choice, dtype=np.int64)
-        GIK, _ = planner.evaluate_choice(om, choice)
+        GIK, _ = evaluate_policy(om, choice)
         return choice, None, "deterministic", {k: float(om.model.mu0 @ GIK[:, j]) for j, k in enumerate("GIK")}
     if isinstance(policy, RandomizedOptionPolicy):
         if tuple(policy.options) != labels:
-            raise InvalidOptionError("/policy", f"the policy's options do not match M_T's (T = {T})")
+            raise InvalidOptionError("/policy", f"the policy's options do not match M_T's (T = {om.T})")
         X, _ = evaluate_randomized(om, policy.probs)
         return None, np.asarray(policy.probs, dtype=float), "randomized", \
             {k: float(om.model.mu0 @ X[:, j]) for j, k in enumerate("GIK")}
@@ -137,25 +137,23 @@ def _policy_of(planner: Planner, om: OptionModel, T: int, weights: Sequence[floa
                                         f"RandomizedOptionPolicy, an AttentionResult or a ConstrainedResult")
 
 
-def simulate(planner: Planner, T: int, weights: Sequence[float] = (0.7, 0.3), episodes: int = 1000, seed: int = 0,
-             policy: Any = None, horizon: int | None = None, progress: Progress | None = None) -> SimulationResult:
+def simulate(om: OptionModel, policy: SimulatedPolicy, weights: Sequence[float] = (0.7, 0.3), episodes: int = 1000,
+             seed: int = 0, horizon: int | None = None, progress: Progress | None = None) -> SimulationResult:
     """Run the hierarchical controller of ``M_T`` for many episodes and estimate ``G, I, K``.
 
     Parameters
     ----------
-    planner
-        The planner of the model.
-    T
-        Sustaining bound of the options.
+    om
+        The option model ``M_T`` the policy belongs to.
+    policy
+        An ``OptionPolicy``, an ``AttentionResult``, a ``RandomizedOptionPolicy`` or a ``ConstrainedResult`` (its
+        stationary randomized policy).
     weights
-        ``(w_G, w_I)``: of the weighted policy solved when ``policy`` is None, and of the reported weighted value.
+        ``(w_G, w_I)`` of the reported weighted value.
     episodes
         Number of episodes (one vectorised batch).
     seed
         Seed of the ``numpy`` random generator (same seed, same answer).
-    policy
-        ``None`` (the weighted optimum), an ``OptionPolicy``, an ``AttentionResult``, a ``RandomizedOptionPolicy``
-        or a ``ConstrainedResult`` (its stationary randomized policy).
     horizon
         Steps per episode; default: the smallest with ``gamma^h max|r| / (1 - gamma) < 1e-4``.
     progress
@@ -167,29 +165,19 @@ def simulate(planner: Planner, T: int, weights: Sequence[float] = (0.7, 0.3), ep
         Means, standard errors and 95% intervals of ``G, I, K, weighted``, the exact values of the policy, the
         truncation bound and the attention trace of the first episode.
     """
-    from .planner import normalise_weights
-
     t0 = time.perf_counter()
     w = normalise_weights(weights)
-    if isinstance(episodes, bool) or not isinstance(episodes, (int, np.integer)) or not 1 <= episodes <= MAX_EPISODES:
-        raise InvalidOptionError("/episodes", f"must be an integer in 1..{MAX_EPISODES}, got {episodes!r}")
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise InvalidOptionError("/seed", f"must be an integer >= 0, got {seed!r}")
-    om = planner.option_model(T, progress)
+    episodes = check_int(episodes, "/episodes", 1, MAX_EPISODES)
+    seed = check_int(seed, "/seed", 0)
+    T = om.T
     model = om.model
-    if horizon is None:
-        h = horizon_for(om)
-    elif isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
-        raise InvalidOptionError("/horizon", f"must be an integer >= 1, got {horizon!r}")
-    else:
-        h = int(horizon)
-    choice, probs, kind, computed = _policy_of(planner, om, T, w, policy)
+    h = horizon_for(om) if horizon is None else check_int(horizon, "/horizon")
+    choice, probs, kind, computed = _policy_of(om, policy)
     computed = dict(computed)
     computed["weighted"] = w[0] * computed["G"] + w[1] * computed["I"]
     g = om.gamma
     rmax = max(float(np.abs(model.r_task).max(initial=0.0)), model.full_cost)
     trunc = g ** h * rmax / (1.0 - g)
-
     sampler = model.transitions
 
     rng = np.random.default_rng(int(seed))

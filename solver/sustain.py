@@ -7,21 +7,19 @@ the same solve is also run cold so the saving is measured rather than claimed.
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from .backends.base import Progress, check_progress
 from .backends.dp import solve_options
-from .errors import InvalidOptionError
+from .checks import check_int, check_tol, normalise_weights
+from .options import OptionModel
 from .results import Status, jsonable
-
-if TYPE_CHECKING:
-    from .planner import Planner
+from .weighted import solve_weighted
 
 
 @dataclass(frozen=True)
@@ -82,14 +80,14 @@ class SustainResult:
                          "monotone": self.monotone, "solve_time": self.solve_time, "info": self.info})
 
 
-def sustaining_bound(planner: Planner, T_max: int = 20, tol: float = 1e-6, weights: Sequence[float] = (0.7, 0.3),
+def sustaining_bound(om: OptionModel, T_max: int = 20, tol: float = 1e-6, weights: Sequence[float] = (0.7, 0.3),
                      progress: Progress | None = None) -> SustainResult:
     """Increase ``T`` from 1, warm-starting from ``Vhat_T``, until ``Vhat_{T+1} - Vhat_T <= tol`` element-wise.
 
     Parameters
     ----------
-    planner
-        The planner of the model.
+    om
+        An option model of the sub-policies (any ``T``: each ``M_T`` of the sweep is its truncation or extension).
     T_max
         Largest ``T`` tried.
     tol
@@ -105,12 +103,8 @@ def sustaining_bound(planner: Planner, T_max: int = 20, tol: float = 1e-6, weigh
         The ``T`` found, the value curve (``G, I, K, weighted`` at ``mu0`` per ``T``) and the sweeps of the warm
         and of the cold solves.
     """
-    from .planner import normalise_weights
-
-    if isinstance(T_max, bool) or not isinstance(T_max, (int, np.integer)) or T_max < 1:
-        raise InvalidOptionError("/T_max", f"must be an integer >= 1, got {T_max!r}")
-    if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not math.isfinite(tol) or tol <= 0:
-        raise InvalidOptionError("/tol", f"must be a finite number > 0, got {tol!r}")
+    T_max = check_int(T_max, "/T_max")
+    tol = check_tol(tol, relative=False)
     w = normalise_weights(weights)
     t_start = time.perf_counter()
     solve_tol = max(1e-12, min(1e-9, tol * 1e-4))  # relative DP accuracy well inside the increment test
@@ -122,13 +116,13 @@ def sustaining_bound(planner: Planner, T_max: int = 20, tol: float = 1e-6, weigh
     agree = 0.0
     for T in range(1, int(T_max) + 1):
         check_progress(progress, (T - 1) / T_max, f"T = {T}")
-        om = planner.option_model(T)
-        # The warm-started sweep runs here (its start is this sweep's own Vhat_{T-1}, whatever else the planner
-        # has solved before), the cold solve through the planner, which also evaluates the reported policy.
+        om = om.with_T(T)
+        # The warm-started sweep starts from this sweep's own Vhat_{T-1}; the cold one is the full weighted solve,
+        # which also evaluates the reported policy exactly.
         t0 = time.perf_counter()
         warm = solve_options(om, w, tol=solve_tol, V0=prev)
         t_warm = time.perf_counter() - t0
-        cold = planner.solve(T, weights=w, backend="dp", tol=solve_tol, warm_start=False)
+        cold = solve_weighted(om, w, backend="dp", tol=solve_tol)
         if not (warm.status.ok and cold.status.ok):
             status = warm.status if not warm.status.ok else cold.status
             break

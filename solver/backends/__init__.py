@@ -1,13 +1,18 @@
-"""Solver backends, registered in preference order (STYLE.md: one dict, like cvxpy's ``defines.py``)."""
+"""Solver backends: one registry in preference order, each with declared capabilities (cvxpy's ``defines.py``).
+
+``choose_backend`` is the one rule for ``backend="auto"``: the first backend, in registry order, whose
+``auto_max_variables`` admits the problem and that has every capability the query needs.
+"""
 
 from __future__ import annotations
 
 from ..errors import InvalidOptionError
-from .base import Backend, BackendSolution
+from .base import Backend, BackendSolution, Capabilities
 from .dp import DPBackend
 from .lp import LPBackend
 
-BACKENDS: dict[str, Backend] = {"dp": DPBackend(), "lp": LPBackend()}
+# Preference order for "auto": the exact LP while it is cheap, dynamic programming for everything else.
+BACKENDS: dict[str, Backend] = {"lp": LPBackend(), "dp": DPBackend()}
 
 
 def get_backend(name: str) -> Backend:
@@ -18,4 +23,25 @@ def get_backend(name: str) -> Backend:
                                              f"{['auto', *BACKENDS]}") from None
 
 
-__all__ = ["BACKENDS", "Backend", "BackendSolution", "get_backend"]
+def choose_backend(requested: str, n_variables: int, constraints: bool = False) -> str | None:
+    """The backend for a problem with ``n_variables`` decision states x choices.
+
+    ``requested`` is ``"auto"`` or a backend name (checked to exist and to support ``constraints`` if asked).
+    ``None`` when ``"auto"`` finds no backend for a constrained problem of this size (the caller then uses
+    column generation, whose pricing is the DP backend).
+    """
+    if requested != "auto":
+        be = get_backend(requested)
+        if constraints and not be.capabilities.constraints:
+            raise InvalidOptionError("/backend", f"backend {requested!r} cannot carry objective bounds")
+        return requested
+    for name, be in BACKENDS.items():
+        caps = be.capabilities
+        if constraints and not caps.constraints:
+            continue
+        if caps.auto_max_variables is None or n_variables <= caps.auto_max_variables:
+            return name
+    return None
+
+
+__all__ = ["BACKENDS", "Backend", "BackendSolution", "Capabilities", "choose_backend", "get_backend"]

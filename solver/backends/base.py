@@ -1,4 +1,4 @@
-"""The small protocol every backend implements, and the raw answer type they share."""
+"""The small protocol every backend implements, its declared capabilities, and the raw answer type they share."""
 
 from __future__ import annotations
 
@@ -16,6 +16,32 @@ from ..transitions import TransitionOperator
 Progress = Callable[[float, str], "bool | None"]
 
 
+@dataclass(frozen=True)
+class Capabilities:
+    """What a backend can do (cvxpy's ``defines.py``): read by the one backend-choice rule and by the checks that
+    reject options a backend cannot honour.
+
+    Attributes
+    ----------
+    constraints
+        Carries objective-bound rows (budget-constrained queries over randomized policies).
+    warm_start
+        Accepts a starting value ``V0``.
+    joint_matrices
+        Needs the joint transition matrices (and, for ``M_T``, the powers ``P_k^t``).
+    auto_max_variables
+        ``backend="auto"`` picks this backend while decision states x choices is at most this (``None``: any size).
+    certificate
+        What its answer's bound is derived from.
+    """
+
+    constraints: bool
+    warm_start: bool
+    joint_matrices: bool
+    auto_max_variables: int | None
+    certificate: str
+
+
 @dataclass(frozen=True, eq=False)
 class BackendSolution:
     """Raw backend answer: value per state, deterministic choice per state, certified sup-norm bound."""
@@ -31,15 +57,15 @@ class BackendSolution:
 
 class Backend(Protocol):
     name: str
-    supports_constraints: bool
+    capabilities: Capabilities
 
-    def solve_flat(self, trans: TransitionOperator, R: np.ndarray, gamma: float, tol: float = 1e-9,
-                   progress: Progress | None = None, terminal: np.ndarray | None = None) -> BackendSolution:
+    def solve_flat(self, trans: TransitionOperator, R: np.ndarray, gamma: float, tol: float,
+                   terminal: np.ndarray | None = None, progress: Progress | None = None) -> BackendSolution:
         """Optimal deterministic policy of a flat MDP with rewards ``R`` (actions x states)."""
         ...
 
-    def solve_options(self, om: OptionModel, weights: Sequence[float], tol: float = 1e-9,
-                      V0: np.ndarray | None = None, progress: Progress | None = None) -> BackendSolution:
+    def solve_options(self, om: OptionModel, weights: Sequence[float], tol: float, V0: np.ndarray | None = None,
+                      progress: Progress | None = None) -> BackendSolution:
         """Optimal deterministic policy of ``M_T`` for a weighted reward."""
         ...
 

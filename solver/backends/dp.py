@@ -15,10 +15,11 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from ..checks import certify, value_scale
 from ..options import OptionModel
 from ..results import Status
 from ..transitions import TransitionOperator
-from .base import BackendSolution, Progress, check_progress
+from .base import BackendSolution, Capabilities, Progress, check_progress
 
 TIE_REL = 1e-9  # SPEC §7: ties within 1e-9 * max(1, |best|) go to the first choice
 DIRECT_MAX_STATES = 60_000  # sparse LU fallback for policy evaluation up to this size
@@ -68,14 +69,18 @@ def evaluate_chain(P_pi: Any, r: np.ndarray, gamma: float, V0: np.ndarray | None
 
 
 def solve_flat(trans: TransitionOperator, R: np.ndarray, gamma: float, tol: float = 1e-9,
-               max_iter: int = 1000, progress: Progress | None = None) -> BackendSolution:
+               terminal: np.ndarray | None = None, max_iter: int = 1000, progress: Progress | None = None
+               ) -> BackendSolution:
     """Howard policy iteration on a flat MDP (``R`` shape ``(A, S)``), exact policy evaluation.
 
     Returns the optimal deterministic policy with SPEC §7 tie-breaking and its value, with the bound
-    ``||T V - V|| / (1 - gamma)``.
+    ``||T V - V|| / (1 - gamma)``.  States in ``terminal`` have value 0 whatever ``R`` says there (SPEC §1) and
+    report action 0.
     """
     t0 = time.perf_counter()
     A, S = R.shape
+    if terminal is not None and terminal.any():
+        R = np.where(terminal[None, :], 0.0, R)  # absorbing and zero-reward: the backups then keep V = 0 there
 
     def q_of(V: np.ndarray) -> np.ndarray:
         return R + gamma * trans.apply_actions(V)
@@ -122,8 +127,9 @@ def solve_flat(trans: TransitionOperator, R: np.ndarray, gamma: float, tol: floa
         best = q_of(V).max(axis=0)
     residual = float(np.abs(best - V).max()) if S else 0.0
     bound = residual / (1.0 - gamma)
-    if status is Status.OPTIMAL and bound > tol * max(1.0, float(np.abs(V).max(initial=0.0))):
-        status = Status.INACCURATE
+    if terminal is not None:
+        choice = np.where(terminal, 0, choice)
+    status = certify(status, bound, tol, value_scale(V))
     return BackendSolution(status, V, choice, bound, it + sweeps, time.perf_counter() - t0,
                            {"bellman_residual": residual, "value_iteration_sweeps": float(sweeps)})
 
@@ -229,8 +235,7 @@ def solve_options(om: OptionModel, weights: Sequence[float], tol: float = 1e-9, 
     best = np.where(active, Q.max(axis=0), 0.0)
     residual = float(np.abs(best - V).max())
     bound = residual / (1.0 - g)
-    if status is Status.OPTIMAL and bound > tol * max(1.0, float(np.abs(V).max())):
-        status = Status.INACCURATE
+    status = certify(status, bound, tol, value_scale(V))
     return BackendSolution(status, V, choice, bound, sweeps, time.perf_counter() - t0,
                       {"bellman_residual": residual, "policy_iterations": float(pi_steps)})
 
@@ -239,13 +244,13 @@ class DPBackend:
     """Sparse dynamic programming (policy iteration on flat MDPs, value + policy iteration on ``M_T``)."""
 
     name = "dp"
-    supports_constraints = False
-    exact_scale = "any size that fits in memory: cost O(m T nnz(P_k)) per sweep"
+    capabilities = Capabilities(constraints=False, warm_start=True, joint_matrices=False, auto_max_variables=None,
+                                certificate="bellman-residual")
 
-    def solve_flat(self, trans: TransitionOperator, R: np.ndarray, gamma: float, tol: float = 1e-9,
-                   progress: Progress | None = None, terminal: np.ndarray | None = None) -> BackendSolution:
-        return solve_flat(trans, R, gamma, tol=tol, progress=progress)
+    def solve_flat(self, trans: TransitionOperator, R: np.ndarray, gamma: float, tol: float,
+                   terminal: np.ndarray | None = None, progress: Progress | None = None) -> BackendSolution:
+        return solve_flat(trans, R, gamma, tol=tol, terminal=terminal, progress=progress)
 
-    def solve_options(self, om: OptionModel, weights: Sequence[float], tol: float = 1e-9,
-                      V0: np.ndarray | None = None, progress: Progress | None = None) -> BackendSolution:
+    def solve_options(self, om: OptionModel, weights: Sequence[float], tol: float, V0: np.ndarray | None = None,
+                      progress: Progress | None = None) -> BackendSolution:
         return solve_options(om, weights, tol=tol, V0=V0, progress=progress)

@@ -23,11 +23,12 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from ..errors import SolverError
+from ..checks import certify, value_scale
+from ..errors import InvalidOptionError, SolverError
 from ..options import OptionModel
 from ..results import Status
 from ..transitions import JointTransitions, TransitionOperator
-from .base import BackendSolution, Progress, check_progress
+from .base import BackendSolution, Capabilities, Progress, check_progress
 from .dp import greedy
 
 # cvxpy status -> Status: the one table (STYLE.md).
@@ -42,9 +43,19 @@ _STATUS = {
 }
 
 CLARABEL_SETTINGS: dict[str, Any] = {
-    "tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "max_iter": 400,
+    "max_iter": 400,
     "direct_solve_method": "faer",  # measured 3x faster than qdldl on paper-4x4's M_0
 }
+
+
+def clarabel_tolerances(tol: float) -> dict[str, float]:
+    """Clarabel's gap and feasibility tolerances for an answer asked at relative accuracy ``tol``.
+
+    A hundredth of ``tol`` (the post-solve check compares the residuals and gap with ``tol`` itself), kept in
+    Clarabel's workable range: below 1e-12 its interior-point iterations stall in floating point.
+    """
+    t = min(1e-8, max(1e-12, tol * 1e-2))
+    return {"tol_gap_abs": t, "tol_gap_rel": t, "tol_feas": t}
 
 
 @dataclass(frozen=True, eq=False)
@@ -62,8 +73,8 @@ class LPSolution:
 
 
 def solve_occupancy_lp(D: Sequence[sp.spmatrix], r: np.ndarray, alpha: np.ndarray,
-                       extra: Sequence[tuple[np.ndarray, float]] = (), settings: dict[str, Any] | None = None
-                       ) -> LPSolution:
+                       extra: Sequence[tuple[np.ndarray, float]] = (), tol: float = 1e-9,
+                       settings: dict[str, Any] | None = None) -> LPSolution:
     """Solve the occupancy LP.
 
     Parameters
@@ -76,6 +87,11 @@ def solve_occupancy_lp(D: Sequence[sp.spmatrix], r: np.ndarray, alpha: np.ndarra
         Initial weights (``mu0`` restricted to active states, or a positive vector for per-state optimality).
     extra
         Rows ``(b, lo)``: ``sum b . rho >= lo`` with ``b`` shaped like ``r``.
+    tol
+        Relative accuracy asked: sets Clarabel's tolerances (``clarabel_tolerances``) and is what the post-solve
+        check of the primal residual, dual residual and duality gap certifies (else ``optimal_inaccurate``).
+    settings
+        Further Clarabel settings (override the defaults).
     """
     import cvxpy as cp
 
@@ -89,6 +105,7 @@ def solve_occupancy_lp(D: Sequence[sp.spmatrix], r: np.ndarray, alpha: np.ndarra
         cons.append(b.ravel() @ rho >= lo)
     prob = cp.Problem(cp.Maximize(r.ravel() @ rho), cons)
     opts = dict(CLARABEL_SETTINGS)
+    opts.update(clarabel_tolerances(tol))
     opts.update(settings or {})
     try:
         prob.solve(solver=cp.CLARABEL, **opts)
@@ -117,9 +134,7 @@ def solve_occupancy_lp(D: Sequence[sp.spmatrix], r: np.ndarray, alpha: np.ndarra
     dual_res = float(max(0.0, red.max())) if n else 0.0
     gap = abs(value - (float(alpha @ y) - lam_lo))
     residuals = {"primal_residual": primal_res, "dual_residual": dual_res, "gap": gap}
-    tol = 1e-6 * max(1.0, abs(value))
-    if status is Status.OPTIMAL and max(primal_res, dual_res, gap) > tol:
-        status = Status.INACCURATE
+    status = certify(status, max(primal_res, dual_res, gap), tol, value_scale(value))
     return LPSolution(status, value, x.reshape(n_c, n), y, duals, residuals, elapsed, iters)
 
 
@@ -148,17 +163,18 @@ class LPBackend:
     """Occupancy-measure LP (cvxpy + Clarabel): the exact reference for small models, and constrained queries."""
 
     name = "lp"
-    supports_constraints = True
-    exact_scale = "flat MDPs up to ~1e4 state-actions; M_T up to ~1e3 states x options (interior-point fill-in)"
+    # "auto" takes the LP only while it is cheap (measured: Clarabel on a 12.6k-variable occupancy LP takes ~10 s).
+    capabilities = Capabilities(constraints=True, warm_start=False, joint_matrices=True, auto_max_variables=2_000,
+                                certificate="lp-gap")
 
-    def solve_flat(self, trans: TransitionOperator, R: np.ndarray, gamma: float, tol: float = 1e-9,
-                   progress: Progress | None = None, terminal: np.ndarray | None = None) -> BackendSolution:
+    def solve_flat(self, trans: TransitionOperator, R: np.ndarray, gamma: float, tol: float,
+                   terminal: np.ndarray | None = None, progress: Progress | None = None) -> BackendSolution:
         P = trans.joint()
         A, S = R.shape
         active = np.flatnonzero(~terminal) if terminal is not None else np.arange(S)
         check_progress(progress, 0.0, "building the occupancy LP")
         D = [gamma * P[a][active][:, active] for a in range(A)]
-        sol = solve_occupancy_lp(D, R[:, active], np.full(active.size, 1.0 / max(1, active.size)))
+        sol = solve_occupancy_lp(D, R[:, active], np.full(active.size, 1.0 / max(1, active.size)), tol=tol)
         V = np.zeros(S)
         choice = np.zeros(S, dtype=np.int64)
         if sol.status.ok:
@@ -168,12 +184,14 @@ class LPBackend:
         return BackendSolution(sol.status, V, choice, sol.residuals.get("gap", np.inf), sol.iterations,
                                sol.solve_time, dict(sol.residuals))
 
-    def solve_options(self, om: OptionModel, weights: Sequence[float], tol: float = 1e-9,
-                      V0: np.ndarray | None = None, progress: Progress | None = None) -> BackendSolution:
+    def solve_options(self, om: OptionModel, weights: Sequence[float], tol: float, V0: np.ndarray | None = None,
+                      progress: Progress | None = None) -> BackendSolution:
+        if V0 is not None:
+            raise InvalidOptionError("/warm_start", "the LP backend takes no starting value (use backend 'dp')")
         check_progress(progress, 0.0, "building the semi-MDP occupancy LP")
         D, active = option_transitions(om)
         Rw = om.weighted_rewards(weights)[:, active]
-        sol = solve_occupancy_lp(D, Rw, np.full(active.size, 1.0 / max(1, active.size)))
+        sol = solve_occupancy_lp(D, Rw, np.full(active.size, 1.0 / max(1, active.size)), tol=tol)
         S = om.model.n_states
         V = np.zeros(S)
         choice = np.full(S, -1, dtype=np.int64)

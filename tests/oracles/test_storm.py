@@ -21,6 +21,7 @@ from hypothesis import strategies as st
 
 stormpy = pytest.importorskip("stormpy")
 
+from solver import AttentionResult, Planner  # noqa: E402
 from solver.abstraction import attentional_mdp  # noqa: E402
 from solver.export import (  # noqa: E402
     abstract_mdp,
@@ -30,7 +31,6 @@ from solver.export import (  # noqa: E402
     to_prism_explicit,
     to_stormpy,
 )
-from solver.planner import AttentionResult, Planner  # noqa: E402
 from tests.oracles.conftest import (  # noqa: E402
     capture_model,
     evaluate_rows,

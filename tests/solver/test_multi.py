@@ -24,9 +24,10 @@ from scipy.optimize import linprog
 
 from solver import InvalidOptionError, Planner, Status
 from solver.compiled import AttentionMode, CompiledMDP
+from solver.evaluation import evaluate_randomized
 from solver.export import countdown_mdp, countdown_policy_rows
 from solver.gridworld import CaptureSpec, build_capture
-from solver.multi import constrained, evaluate_randomized, mix_policies, pareto, weight_grid
+from solver.multi import mix_policies
 from solver.presets import preset_model
 from solver.transitions import JointTransitions
 
@@ -48,7 +49,7 @@ def paper_planner() -> Planner:
 def k_range(T: int) -> tuple[float, float]:
     """(min achievable K, K of the G-optimal policy) on the small model."""
     p = small_planner()
-    return (constrained(p, T, "K", method="colgen").value, constrained(p, T, "G", method="colgen").objectives["K"])
+    return (p.constrained(T, "K", method="colgen").value, p.constrained(T, "G", method="colgen").objectives["K"])
 
 
 def vec(d: dict[str, float]) -> np.ndarray:
@@ -77,7 +78,7 @@ def evaluate_mixture(planner: Planner, T: int, res: Any) -> np.ndarray:
 ])
 def test_bad_bounds_name_the_field(bounds: Any, field: str) -> None:
     with pytest.raises(InvalidOptionError) as exc:
-        constrained(small_planner(), 1, "G", bounds)
+        small_planner().constrained(1, "G", bounds)
     assert exc.value.field == field
 
 
@@ -86,18 +87,18 @@ def test_bad_options_name_the_field() -> None:
     for kw, field in [({"maximize": "Q"}, "/maximize"), ({"method": "simplex"}, "/method"), ({"tol": 0.0}, "/tol"),
                       ({"tol": math.nan}, "/tol")]:
         with pytest.raises(InvalidOptionError) as exc:
-            constrained(p, 1, **{"maximize": "G", **kw})
+            p.constrained(1, **{"maximize": "G", **kw})
         assert exc.value.field == field
     for objs, field in [(("G",), "/objectives"), (("G", "Q"), "/objectives/1"), (("G", "G"), "/objectives"),
                         ("GI", "/objectives")]:
         with pytest.raises(InvalidOptionError) as exc:
-            pareto(p, 1, objectives=objs)
+            p.pareto(1, objectives=objs)
         assert exc.value.field == field
     with pytest.raises(InvalidOptionError) as exc:
-        pareto(p, 1, objectives=("G", "I", "K"), method="dichotomic")
+        p.pareto(1, objectives=("G", "I", "K"), method="dichotomic")
     assert exc.value.field == "/method"
     with pytest.raises(InvalidOptionError) as exc:
-        weight_grid(p, 1, w_G=(0.5, 1.5))
+        p.weight_grid(1, w_G=(0.5, 1.5))
     assert exc.value.field == "/w_G/1"
 
 
@@ -108,8 +109,8 @@ def test_lp_and_colgen_agree(T: int, frac: float) -> None:
     p = small_planner()
     lo, hi = k_range(T)
     B = lo + frac * (hi - lo)
-    lp = constrained(p, T, "G", [("K", "<=", B)], method="lp")
-    cg = constrained(p, T, "G", [("K", "<=", B)], method="colgen")
+    lp = p.constrained(T, "G", [("K", "<=", B)], method="lp")
+    cg = p.constrained(T, "G", [("K", "<=", B)], method="colgen")
     assert lp.status is Status.OPTIMAL and cg.status is Status.OPTIMAL, (lp.bound, cg.bound)
     assert lp.method == "lp" and cg.method == "colgen"
     # the LP's own optimum (its occupancy measure) and column generation's agree; the LP method reports the
@@ -121,9 +122,9 @@ def test_lp_and_colgen_agree(T: int, frac: float) -> None:
         assert r.value <= r.dual_bound + 1e-9 and r.dual_bound - r.value <= 1e-6 * max(1.0, abs(r.value))
         assert r.objectives["K"] <= B + 1e-6
     # I-bounded and K-minimising variants
-    I_lvl = 0.5 * constrained(p, T, "I", method="colgen").value
-    a = constrained(p, T, "K", [("I", ">=", I_lvl), ("G", ">=", cg.value - 0.5)], method="lp")
-    b = constrained(p, T, "K", [("I", ">=", I_lvl), ("G", ">=", cg.value - 0.5)], method="colgen")
+    I_lvl = 0.5 * p.constrained(T, "I", method="colgen").value
+    a = p.constrained(T, "K", [("I", ">=", I_lvl), ("G", ">=", cg.value - 0.5)], method="lp")
+    b = p.constrained(T, "K", [("I", ">=", I_lvl), ("G", ">=", cg.value - 0.5)], method="colgen")
     assert a.status.ok and b.status.ok
     assert abs(a.info["lp_value"] - b.value) <= 1e-6 * max(1.0, abs(b.value))
     assert abs(a.value - b.value) <= 1e-6 * max(1.0, abs(a.value))
@@ -136,7 +137,7 @@ def test_budget_between_vertices_is_active(T: int) -> None:
     om = p.option_model(T)
     lo, hi = k_range(T)
     B = 0.5 * (lo + hi)
-    res = constrained(p, T, "G", [("K", "<=", B)], method="colgen")
+    res = p.constrained(T, "G", [("K", "<=", B)], method="colgen")
     assert res.status is Status.OPTIMAL
     assert 1 <= len(res.mixture) <= 2  # at most #bounds + 1 deterministic policies
     assert sum(c.probability for c in res.mixture) == pytest.approx(1.0, abs=1e-12)
@@ -148,14 +149,15 @@ def test_budget_between_vertices_is_active(T: int) -> None:
     np.testing.assert_allclose(om.model.mu0 @ X, vec(res.objectives), atol=1e-7)
     assert res.value == pytest.approx(res.objectives["G"])
     # and nothing with K <= B does better: the G-optimum alone violates the budget
-    assert constrained(p, T, "G", method="colgen").objectives["K"] > B
+    assert p.constrained(T, "G", method="colgen").objectives["K"] > B
 
 
 def test_lp_stationary_policy_achieves_lp_vector() -> None:
     p = small_planner()
     om = p.option_model(2)
     lo, hi = k_range(2)
-    res = constrained(p, 2, "G", [("K", "<=", 0.5 * (lo + hi))], method="lp")
+    # the LP honours the asked tolerance (Clarabel's gap and feasibility), so ask for the accuracy checked here
+    res = p.constrained(2, "G", [("K", "<=", 0.5 * (lo + hi))], method="lp", tol=1e-9)
     assert res.lp_policy is not None
     X, _ = evaluate_randomized(om, res.lp_policy.probs)
     np.testing.assert_allclose(om.model.mu0 @ X, vec(res.info["lp_objectives"]), atol=1e-6)
@@ -171,12 +173,12 @@ def test_lp_stationary_policy_achieves_lp_vector() -> None:
 def test_infeasible_is_a_status(method: str) -> None:
     p = small_planner()
     lo, _ = k_range(1)
-    res = constrained(p, 1, "G", [("K", "<=", lo - 1.0)], method=method)
+    res = p.constrained(1, "G", [("K", "<=", lo - 1.0)], method=method)
     assert res.status is Status.INFEASIBLE
     assert math.isnan(res.value) and res.policy is None and res.mixture == ()
     assert res.best_achievable["K <="] == pytest.approx(lo, rel=1e-8)
     json.dumps(res.to_dict())  # JSON-safe (NaN -> null)
-    res2 = constrained(p, 1, "G", [("I", ">=", 1e9), ("K", "<=", 1e9)], method=method)
+    res2 = p.constrained(1, "G", [("I", ">=", 1e9), ("K", "<=", 1e9)], method=method)
     assert res2.status is Status.INFEASIBLE and res2.best_achievable["I >="] == pytest.approx(0.0, abs=1e-9)
 
 
@@ -184,8 +186,8 @@ def test_jointly_infeasible_bounds() -> None:
     # Each bound alone is achievable, both together are not: best_achievable reports each one's best.
     p = small_planner()
     lo, hi = k_range(2)
-    gmax = constrained(p, 2, "G", method="colgen").value
-    res = constrained(p, 2, "I", [("K", "<=", lo + 1e-3), ("G", ">=", gmax - 1e-6)], method="colgen")
+    gmax = p.constrained(2, "G", method="colgen").value
+    res = p.constrained(2, "I", [("K", "<=", lo + 1e-3), ("G", ">=", gmax - 1e-6)], method="colgen")
     assert res.status is Status.INFEASIBLE
     assert res.best_achievable["K <="] <= lo + 1e-3 and res.best_achievable["G >="] >= gmax - 1e-6
     assert res.info["violation_lower_bound"] > 0 or res.info["min_violation"] > 0
@@ -193,7 +195,7 @@ def test_jointly_infeasible_bounds() -> None:
 
 def test_no_bounds_is_the_single_objective_optimum() -> None:
     p = small_planner()
-    res = constrained(p, 2, "G", method="colgen")
+    res = p.constrained(2, "G", method="colgen")
     ref = p.solve(2, weights=(1.0, 0.0), backend="dp", tol=1e-10)
     assert res.value == pytest.approx(ref.objectives["G"], rel=1e-9)
     assert len(res.mixture) == 1 and res.mixture[0].probability == 1.0
@@ -236,7 +238,7 @@ def front_checks(planner: Planner, T: int, res: Any) -> None:
 @pytest.mark.parametrize("objectives", [("G", "I"), ("G", "K"), ("I", "K")])
 def test_two_objective_front(objectives: tuple[str, str]) -> None:
     p = small_planner()
-    res = pareto(p, 2, objectives=objectives)
+    res = p.pareto(2, objectives=objectives)
     front_checks(p, 2, res)
     assert res.method == "dichotomic" and len(res.vertices) >= 2
     # weight intervals partition [0, 1] from the first objective's optimum to the second's
@@ -249,25 +251,25 @@ def test_two_objective_front(objectives: tuple[str, str]) -> None:
 
 def test_dichotomic_and_ols_agree() -> None:
     p = small_planner()
-    a = pareto(p, 2, ("G", "K"), method="dichotomic")
-    b = pareto(p, 2, ("G", "K"), method="ols")
+    a = p.pareto(2, ("G", "K"), method="dichotomic")
+    b = p.pareto(2, ("G", "K"), method="ols")
     assert a.points.shape == b.points.shape
     np.testing.assert_allclose(a.points, b.points, atol=1e-9)
 
 
 def test_three_objective_front() -> None:
     p = small_planner()
-    res = pareto(p, 1, ("G", "I", "K"), tol=1e-4)
+    res = p.pareto(1, ("G", "I", "K"), tol=1e-4)
     front_checks(p, 1, res)
-    res2 = pareto(p, 2, ("G", "I", "K"), tol=1e-3)
+    res2 = p.pareto(2, ("G", "I", "K"), tol=1e-3)
     front_checks(p, 2, res2)
     assert res2.method == "ols" and len(res2.vertices) >= 3
 
 
 def test_weight_grid_points_lie_on_the_front() -> None:
     p = small_planner()
-    res = pareto(p, 2, ("G", "I"))
-    grid = weight_grid(p, 2)
+    res = p.pareto(2, ("G", "I"))
+    grid = p.weight_grid(2)
     assert [pt.w_G for pt in grid.points] == pytest.approx([0.1 * i for i in range(1, 10)])
     Z = res.points
     for pt in grid.points:
@@ -358,18 +360,18 @@ def test_random_tiny_models_match_brute_force(seed: int, T: int, frac: float) ->
     lp = linprog(-Z[:, 0], A_ub=Z[:, 2][None], b_ub=[B], A_eq=np.ones((1, len(Z))), b_eq=[1.0], method="highs")
     ref = -lp.fun
     for method in ("lp", "colgen"):
-        res = constrained(planner, T, "G", [("K", "<=", B)], method=method, tol=1e-9)
+        res = planner.constrained(T, "G", [("K", "<=", B)], method=method, tol=1e-9)
         assert res.status.ok, (method, res.bound)
         assert res.value == pytest.approx(ref, abs=1e-6 * max(1.0, abs(ref))), method
         if method == "lp":
             assert res.info["lp_value"] == pytest.approx(ref, abs=1e-6 * max(1.0, abs(ref)))
-    bad = constrained(planner, T, "G", [("K", "<=", Kmin - 0.1)], method="colgen")
+    bad = planner.constrained(T, "G", [("K", "<=", Kmin - 0.1)], method="colgen")
     assert bad.status is Status.INFEASIBLE and bad.best_achievable["K <="] == pytest.approx(Kmin, abs=1e-8)
     # Pareto (G, I) and (G, K): every brute-force hull vertex is a reported vertex and vice versa
     for objs, sign in ((("G", "I"), np.array([1.0, 1.0])), (("G", "K"), np.array([1.0, -1.0]))):
         cols = [["G", "I", "K"].index(o) for o in objs]
         want = hull_front_2d(Z[:, cols] * sign)
-        got = pareto(planner, T, objs, tol=1e-9)
+        got = planner.pareto(T, objs, tol=1e-9)
         have = got.points * sign
         assert have.shape == want.shape, (objs, have, want)
         np.testing.assert_allclose(have, want, atol=1e-7)
@@ -434,7 +436,7 @@ def check_against_storm(planner: Planner, T: int, queries: list[tuple[str, list[
     sm = StormMT(planner, T)
     for maximize, bounds in queries:
         want = sm.constrained(maximize, bounds)
-        got = constrained(planner, T, maximize, bounds, method="colgen", tol=1e-8)
+        got = planner.constrained(T, maximize, bounds, method="colgen", tol=1e-8)
         if want is None:
             assert got.status is Status.INFEASIBLE, (maximize, bounds, got.value)
             continue
@@ -447,7 +449,7 @@ def check_against_storm(planner: Planner, T: int, queries: list[tuple[str, list[
 def test_constrained_matches_storm(T: int) -> None:
     p = small_planner()
     lo, hi = k_range(T)
-    gmax = constrained(p, T, "G", method="colgen").value
+    gmax = p.constrained(T, "G", method="colgen").value
     check_against_storm(p, T, [
         ("G", [("K", "<=", lo + 0.3 * (hi - lo))]),
         ("G", [("K", "<=", lo + 0.8 * (hi - lo))]),
@@ -460,7 +462,7 @@ def test_constrained_matches_storm(T: int) -> None:
 def check_pareto_against_storm(planner: Planner, T: int, objectives: tuple[str, str], prec: float) -> None:
     sm = StormMT(planner, T)
     pts, halfspaces = sm.pareto(objectives, prec)
-    ours = pareto(planner, T, objectives, tol=1e-7)
+    ours = planner.pareto(T, objectives, tol=1e-7)
     sign = np.array([1.0 if o != "K" else -1.0 for o in objectives])
     scale = max(1.0, float(np.abs(ours.points).max()))
     # Storm's points are achieved by schedulers: inside our certified outer approximation
@@ -516,8 +518,8 @@ def test_pareto_matches_storm_slow() -> None:
 def test_paper_constrained_matches_storm() -> None:
     p = paper_planner()
     T = 4
-    lo = constrained(p, T, "K").value
-    hi = constrained(p, T, "G").objectives["K"]
+    lo = p.constrained(T, "K").value
+    hi = p.constrained(T, "G").objectives["K"]
     check_against_storm(p, T, [("G", [("K", "<=", 70.0)]), ("G", [("K", "<=", 0.5 * (lo + hi))]),
                                ("K", [("G", ">=", 65.0)]), ("G", [("K", "<=", lo - 1.0)])])
 
@@ -525,8 +527,8 @@ def test_paper_constrained_matches_storm() -> None:
 @pytest.mark.slow
 def test_paper_lp_and_colgen_agree() -> None:
     p = paper_planner()
-    lp = constrained(p, 2, "G", [("K", "<=", 75.0)], method="lp")
-    cg = constrained(p, 2, "G", [("K", "<=", 75.0)], method="colgen")
+    lp = p.constrained(2, "G", [("K", "<=", 75.0)], method="lp")
+    cg = p.constrained(2, "G", [("K", "<=", 75.0)], method="colgen")
     assert lp.status is Status.OPTIMAL and cg.status is Status.OPTIMAL
     assert abs(lp.info["lp_value"] - cg.value) <= 1e-6 * abs(cg.value)
     assert abs(lp.value - cg.value) <= 1e-6 * abs(lp.value)
@@ -536,10 +538,10 @@ def test_paper_lp_and_colgen_agree() -> None:
 @pytest.mark.slow
 def test_paper_front() -> None:
     p = paper_planner()
-    res = pareto(p, 4, ("G", "I"))
+    res = p.pareto(4, ("G", "I"))
     front_checks(p, 4, res)
     assert len(res.vertices) > 50
-    grid = weight_grid(p, 4)
+    grid = p.weight_grid(4)
     for pt in grid.points:
         w = np.array([pt.w_G, pt.w_I])
         assert w @ [pt.objectives["G"], pt.objectives["I"]] == pytest.approx((res.points @ w).max(),

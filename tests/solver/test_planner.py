@@ -67,10 +67,11 @@ def test_weights_are_normalised_and_checked() -> None:
     p = Planner(k.model)
     a = p.solve(2, weights=(7, 3))
     assert a.weights == pytest.approx((0.7, 0.3))
-    for bad in [(-1, 2), (0, 0), (float("nan"), 1), (1, 2, 3)]:
+    for bad, field in [((-1, 2), "/weights/0"), ((0, 0), "/weights"), ((1, float("nan")), "/weights/1"),
+                       ((1, 2, 3), "/weights")]:
         with pytest.raises(InvalidOptionError) as e:
             p.solve(2, weights=bad)
-        assert e.value.field == "/weights"
+        assert e.value.field == field
     with pytest.raises(InvalidOptionError) as e:
         p.solve(0)
     assert e.value.field == "/T"

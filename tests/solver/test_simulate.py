@@ -10,8 +10,7 @@ import pytest
 
 from solver import InvalidOptionError, Planner, Status
 from solver.gridworld import PRESETS, CaptureSpec, build_capture
-from solver.multi import constrained
-from solver.simulate import horizon_for, simulate
+from solver.simulate import horizon_for
 
 EPISODES = 20_000
 SEED = 0
@@ -31,7 +30,7 @@ def assert_covers(res) -> None:
 def test_weighted_policy_intervals_contain_the_values() -> None:
     p = planner()
     r = p.solve(4, weights=(0.7, 0.3), backend="dp")
-    res = simulate(p, 4, episodes=EPISODES, seed=SEED, policy=r.policy)
+    res = p.simulate(4, episodes=EPISODES, seed=SEED, policy=r.policy)
     assert res.policy_kind == "deterministic" and res.episodes == EPISODES
     for k in ("G", "I", "K"):
         assert res.computed[k] == pytest.approx(r.objectives[k], rel=1e-9)
@@ -44,9 +43,9 @@ def test_weighted_policy_intervals_contain_the_values() -> None:
 
 def test_constrained_randomized_policy_intervals_contain_the_values() -> None:
     p = planner()
-    c = constrained(p, 4, "G", [("K", "<=", 70.0)])
+    c = p.constrained(4, "G", [("K", "<=", 70.0)])
     assert c.status is Status.OPTIMAL and c.policy.randomized_states.size > 0
-    res = simulate(p, 4, episodes=EPISODES, seed=SEED, policy=c)
+    res = p.simulate(4, episodes=EPISODES, seed=SEED, policy=c)
     assert res.policy_kind == "randomized"
     for k in ("G", "I", "K"):
         assert res.computed[k] == pytest.approx(c.objectives[k], abs=1e-7)
@@ -55,9 +54,9 @@ def test_constrained_randomized_policy_intervals_contain_the_values() -> None:
 
 def test_seeded_and_reproducible() -> None:
     p = planner()
-    a = simulate(p, 2, episodes=500, seed=7)
-    b = simulate(p, 2, episodes=500, seed=7)
-    c = simulate(p, 2, episodes=500, seed=8)
+    a = p.simulate(2, episodes=500, seed=7)
+    b = p.simulate(2, episodes=500, seed=7)
+    c = p.simulate(2, episodes=500, seed=8)
     assert a.to_dict()["estimates"] == b.to_dict()["estimates"]
     assert a.estimates["G"].mean != c.estimates["G"].mean
     json.dumps(a.to_dict())
@@ -67,7 +66,7 @@ def test_factored_sampler_agrees() -> None:
     # A capture world kept in factored form samples from its robot and agent kernels instead of CSR rows.  This
     # is a second sampler checked on the same seed, so a 99.9% band (3.29 standard errors) keeps the four
     # comparisons together at a small false-alarm rate; a biased sampler is off by far more at 20 000 episodes.
-    res = simulate(planner("factored"), 4, episodes=EPISODES, seed=SEED)
+    res = planner("factored").simulate(4, episodes=EPISODES, seed=SEED)
     assert res.info["sampler"] == "CaptureFactors"
     for k in ("G", "I", "K", "weighted"):
         est = res.estimates[k]
@@ -76,7 +75,7 @@ def test_factored_sampler_agrees() -> None:
 
 def test_trace_follows_the_controller() -> None:
     p = planner()
-    res = simulate(p, 4, episodes=10, seed=3)
+    res = p.simulate(4, episodes=10, seed=3)
     tr = res.trace
     assert tr and tr[0].time == 0 and tr[0].step == 1 and tr[0].full_sensing
     om = p.option_model(4)
@@ -100,7 +99,7 @@ def test_trace_follows_the_controller() -> None:
 
 
 def test_T1_never_sustains() -> None:
-    res = simulate(planner(), 1, episodes=2000, seed=1)
+    res = planner().simulate(1, episodes=2000, seed=1)
     assert res.estimates["I"].mean == 0.0 and all(s.full_sensing for s in res.trace)
 
 
@@ -109,10 +108,10 @@ def test_validation() -> None:
     for kw, field in [({"episodes": 0}, "/episodes"), ({"seed": -1}, "/seed"), ({"horizon": 0}, "/horizon"),
                       ({"policy": "greedy"}, "/policy")]:
         with pytest.raises(InvalidOptionError) as exc:
-            simulate(p, 2, **kw)
+            p.simulate(2, **kw)
         assert exc.value.field == field
     with pytest.raises(InvalidOptionError) as exc:  # a policy of another T
-        simulate(p, 3, policy=p.solve(2, backend="dp").policy)
+        p.simulate(3, policy=p.solve(2, backend="dp").policy)
     assert exc.value.field == "/policy"
 
 

@@ -12,7 +12,6 @@ import pytest
 from solver import InvalidOptionError, Planner, Status
 from solver.gridworld import CaptureSpec, build_capture
 from solver.presets import preset_model
-from solver.sustain import sustaining_bound
 
 SMALL = CaptureSpec(rows=3, cols=3, walls=((1, 1),), robot=(0, 0), agents=((2, 2), (0, 2)), penalty_cells=((2, 0),))
 
@@ -24,7 +23,7 @@ def small_planner() -> Planner:
 
 def test_value_curve_and_warm_starts() -> None:
     p = small_planner()
-    res = sustaining_bound(p, T_max=6, tol=1e-6)
+    res = p.sustaining_bound(T_max=6, tol=1e-6)
     assert res.status is Status.OPTIMAL and res.monotone
     assert [s.T for s in res.steps] == list(range(1, len(res.steps) + 1))
     assert not res.converged and res.T == 6  # the small model keeps gaining from sustaining longer
@@ -47,7 +46,7 @@ def test_value_curve_and_warm_starts() -> None:
 
 def test_stops_at_the_first_small_increment() -> None:
     p = small_planner()
-    res = sustaining_bound(p, T_max=30, tol=0.2)
+    res = p.sustaining_bound(T_max=30, tol=0.2)
     assert res.converged
     incs = [s.max_increment for s in res.steps[1:]]
     assert incs[-1] <= 0.2 and all(i > 0.2 for i in incs[:-1])
@@ -57,7 +56,7 @@ def test_stops_at_the_first_small_increment() -> None:
 def test_lemma1_zero_costs_stop_at_T1() -> None:
     # With every C_k = 0 nothing is gained by sustaining: Vhat_1 = Vhat_T (SPEC §4, Lemma 1).
     m = build_capture(replace(SMALL, sensing_costs=(0.0, 0.0, 0.0)))
-    res = sustaining_bound(Planner(m), T_max=5, tol=1e-9)
+    res = Planner(m).sustaining_bound(T_max=5, tol=1e-9)
     assert res.converged and res.T == 1
     assert res.steps[1].max_increment == pytest.approx(0.0, abs=1e-8)
 
@@ -65,9 +64,9 @@ def test_lemma1_zero_costs_stop_at_T1() -> None:
 def test_validation() -> None:
     p = small_planner()
     for kw, field in [({"T_max": 0}, "/T_max"), ({"T_max": 2.5}, "/T_max"), ({"tol": -1.0}, "/tol"),
-                      ({"weights": (0.5,)}, "/weights"), ({"weights": (-1.0, 1.0)}, "/weights")]:
+                      ({"weights": (0.5,)}, "/weights"), ({"weights": (-1.0, 1.0)}, "/weights/0")]:
         with pytest.raises(InvalidOptionError) as exc:
-            sustaining_bound(p, **kw)
+            p.sustaining_bound(**kw)
         assert exc.value.field == field
 
 

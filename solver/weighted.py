@@ -1,0 +1,215 @@
+"""Weighted solves: the full-observation baseline ``M_0`` of a model and the weighted optimum of an ``M_T``.
+
+Both return frozen results whose every number was certified after the solve: the returned policy is evaluated
+exactly and its Bellman residual bounds its suboptimality (``||V* - V_pi|| <= residual / (1 - gamma)``), whatever
+backend produced it; ``checks.certify`` turns that bound and the asked tolerance into the status.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from functools import cached_property
+from typing import Any
+
+import numpy as np
+
+from .backends import choose_backend, get_backend
+from .backends.base import BackendSolution, Progress, check_progress
+from .backends.dp import evaluate_chain, evaluate_options
+from .checks import certify, check_tol, normalise_weights, value_scale
+from .compiled import CompiledMDP
+from .errors import InvalidOptionError
+from .evaluation import EVAL_TOL, evaluate_policy, objectives_at_mu0
+from .options import OptionModel
+from .policy import ActionPolicy, OptionPolicy
+from .results import Bound, Status, jsonable
+
+
+def status_message(status: Status, backend: str) -> str:
+    """What to try when a solve did not certify its answer (STYLE.md: say what to try)."""
+    if status is Status.INACCURATE:
+        other = "dp" if backend == "lp" else "lp (small models) or a tighter tol"
+        return f"the post-solve check did not certify the requested accuracy; try backend {other}"
+    if status in (Status.MAX_ITERATIONS, Status.TIME_LIMIT):
+        return "the solver stopped early; raise the iteration/time limit or loosen tol"
+    if status is Status.SOLVER_ERROR:
+        return "the backend failed numerically; try backend 'dp'"
+    return ""
+
+
+# ============================================================================================ M_0
+@dataclass(frozen=True, eq=False)
+class FlatResult:
+    """Optimal task policy of a flat MDP (``M_0``, full observation every step)."""
+
+    status: Status
+    objectives: dict[str, float]  # every model objective evaluated for the policy, at mu0 (and "G", the task)
+    policy: ActionPolicy
+    V: np.ndarray  # task value per state
+    backend: str
+    bound: Bound
+    iterations: int
+    solve_time: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return jsonable({"status": self.status.value, "objectives": self.objectives,
+                         "action_at_x0": self.policy.at_initial(), "backend": self.backend,
+                         "bound": self.bound.to_dict(), "iterations": self.iterations, "solve_time": self.solve_time,
+                         "message": status_message(self.status, self.backend)})
+
+
+def solve_flat_model(model: CompiledMDP, backend: str = "dp", tol: float = 1e-9) -> FlatResult:
+    """``M_0``: the optimal task policy of the model itself, every objective evaluated exactly for it.
+
+    Parameters
+    ----------
+    model
+        The compiled MDP.
+    backend
+        ``"auto"``, ``"dp"`` or ``"lp"`` (``choose_backend``).
+    tol
+        Relative accuracy asked; the status is ``optimal`` only if the certified bound meets it.
+    """
+    tol = check_tol(tol)
+    name = choose_backend(backend, int((~model.terminal).sum()) * model.n_actions)
+    assert name is not None  # unconstrained: the DP admits every size
+    sol = get_backend(name).solve_flat(model.transitions, model.r_task, model.gamma, tol=tol,
+                                       terminal=model.terminal)
+    policy = ActionPolicy(model, sol.choice)
+    if not sol.status.ok:
+        return FlatResult(sol.status, {}, policy, sol.V, name, Bound("none", math.inf, sol.info), sol.iterations,
+                          sol.solve_time)
+    S = model.n_states
+    r = model.R[:, sol.choice, np.arange(S)].T  # (S, objectives)
+    X0 = np.zeros_like(r)
+    X0[:, model.task] = sol.V  # the backend's value is a warm start for the task column
+    X = evaluate_chain(model.chain(sol.choice), r, model.gamma, V0=X0).reshape(S, -1)
+    V = X[:, model.task]
+    Q = model.r_task + model.gamma * model.transitions.apply_actions(V)
+    residual = float(np.abs(np.where(model.terminal, 0.0, Q.max(axis=0)) - V).max())
+    objectives = {name_j: float(model.mu0 @ X[:, j]) for j, name_j in enumerate(model.objectives)}
+    objectives["G"] = objectives[model.objectives[model.task]]
+    bound = Bound("bellman-residual", residual / (1 - model.gamma), {"bellman_residual_of_policy": residual})
+    return FlatResult(certify(sol.status, bound.value_error, tol, value_scale(V)), objectives, policy, V, name, bound,
+                      sol.iterations, sol.solve_time)
+
+
+# ============================================================================================ M_T
+@dataclass(frozen=True, eq=False)
+class AttentionResult:
+    """A weighted solve of ``M_T`` (SPEC §4), every component evaluated exactly for the returned policy."""
+
+    status: Status
+    T: int
+    weights: tuple[float, float]
+    convention: str
+    objectives: dict[str, float]  # G, I, K, weighted — at mu0
+    m0: dict[str, float]  # M_0's task value at mu0 ("G"), when the caller gave it
+    policy: OptionPolicy
+    weighted_values: np.ndarray  # Vhat of the returned policy, per flat state
+    backend: str
+    bound: Bound
+    iterations: int
+    solve_time: float
+    timings: dict[str, float] = field(default_factory=dict)
+    option_model: OptionModel | None = field(default=None, repr=False)
+
+    @cached_property
+    def values(self) -> np.ndarray:
+        """Per-state ``G, I, K, weighted`` of the returned policy (``(S, 4)``; evaluated on first use)."""
+        if self.option_model is None or not self.status.ok:
+            return np.column_stack([np.full((self.weighted_values.size, 3), np.nan), self.weighted_values])
+        GIK, _ = evaluate_policy(self.option_model, self.policy.choice)
+        return np.column_stack([GIK, self.weighted_values])
+
+    @property
+    def option_at_x0(self) -> dict[str, Any]:
+        return self.policy.at_initial()
+
+    def to_dict(self) -> dict[str, Any]:
+        return jsonable({"status": self.status.value, "T": self.T, "weights": list(self.weights),
+                         "convention": self.convention, "objectives": self.objectives, "m0": self.m0,
+                         "option_at_x0": self.option_at_x0, "option_usage": self.policy.usage(),
+                         "backend": self.backend, "message": status_message(self.status, self.backend),
+                         "bound": self.bound.to_dict(), "iterations": self.iterations, "solve_time": self.solve_time,
+                         "timings": self.timings})
+
+
+def option_backend(om: OptionModel, backend: str) -> str:
+    """The backend of a weighted ``M_T`` solve (``"auto"`` by size: decision states x options)."""
+    name = choose_backend(backend, int(om.active.sum()) * om.n_options)
+    assert name is not None  # unconstrained: the DP admits every size
+    return name
+
+
+def solve_weighted(om: OptionModel, weights: Sequence[float] = (0.7, 0.3), backend: str = "auto",
+                   tol: float = 1e-8, V0: np.ndarray | None = None, m0: dict[str, float] | None = None,
+                   progress: Progress | None = None) -> AttentionResult:
+    """Weighted attention-shift solve of ``M_T`` (SPEC §4).
+
+    Parameters
+    ----------
+    om
+        The option model ``M_T``.
+    weights
+        ``(w_G, w_I)``, normalised to sum to 1.
+    backend
+        ``"auto"``, ``"dp"`` or ``"lp"``.
+    tol
+        Relative accuracy asked for the weighted value; the result's ``bound`` says what was certified.
+    V0
+        Start of value iteration (backends with the ``warm_start`` capability only; else an error).
+    m0
+        ``M_0``'s objectives to report beside the answer (the ``Planner`` passes its cached ones).
+    progress
+        ``progress(fraction, message)``; returning ``False`` cancels.
+    """
+    t0 = time.perf_counter()
+    tol = check_tol(tol)
+    w = normalise_weights(weights)
+    name = option_backend(om, backend)
+    be = get_backend(name)
+    if V0 is not None and not be.capabilities.warm_start:
+        raise InvalidOptionError("/warm_start", f"backend {name!r} takes no starting value")
+    sol = be.solve_options(om, w, tol=tol, V0=V0, progress=progress)
+    check_progress(progress, 0.95, "evaluating the policy")
+    res = _report(om, w, sol, name, tol, {} if m0 is None else {"G": float(m0["G"])})
+    return _with_timings(res, {"solve": sol.solve_time, "total": time.perf_counter() - t0})
+
+
+def _with_timings(res: AttentionResult, timings: dict[str, float]) -> AttentionResult:
+    return replace(res, timings={**res.timings, **timings})
+
+
+def _report(om: OptionModel, w: tuple[float, float], sol: BackendSolution, backend: str, tol: float,
+            m0: dict[str, float]) -> AttentionResult:
+    """Evaluate the backend's policy exactly and certify it (the post-solve check of every weighted solve)."""
+    m = om.model
+    policy = OptionPolicy(m, tuple(om.option_labels()), sol.choice)
+    if not sol.status.ok:
+        nan = {"G": math.nan, "I": math.nan, "K": math.nan, "weighted": math.nan}
+        return AttentionResult(sol.status, om.T, w, om.convention, nan, m0, policy, np.zeros(m.n_states), backend,
+                               Bound("none", math.inf, sol.info), sol.iterations, sol.solve_time, option_model=om)
+    # Its weighted value per state (warm-started from the backend's V), and G, I, K at mu0 through its
+    # decision-epoch occupancy (one vector for all three).
+    R_pi = om.policy_rewards(sol.choice)
+    rw = w[0] * R_pi[:, 0] + w[1] * R_pi[:, 1]
+    weighted, ev_bound, _ = evaluate_options(om, sol.choice, rw, X0=sol.V, tol=EVAL_TOL)
+    at, obj_error = objectives_at_mu0(om, sol.choice)
+    # The Bellman residual of the evaluated policy certifies its optimality.
+    Q = om.q_values(weighted, w)
+    best = np.where(om.active, Q.max(axis=0), 0.0)
+    residual = float(np.abs(best - weighted).max())
+    subopt = (residual + ev_bound) / (1.0 - m.gamma)
+    at["weighted"] = float(m.mu0 @ weighted)
+    info = dict(sol.info)
+    info.update({"bellman_residual_of_policy": residual, "evaluation_error": ev_bound, "objective_error": obj_error})
+    status = certify(sol.status, subopt, tol, value_scale(weighted))
+    return AttentionResult(status, om.T, w, om.convention, at, m0, policy, weighted, backend,
+                           Bound("bellman-residual", subopt, info), sol.iterations, sol.solve_time, option_model=om)
+
+
+__all__ = ["AttentionResult", "FlatResult", "option_backend", "solve_flat_model", "solve_weighted", "status_message"]
