@@ -1,0 +1,568 @@
+"""General two-slice dynamic Bayesian networks (DBNs) and their matrix-free transition operator.
+
+A DBN gives, per variable ``X_i``, a conditional probability table (CPT) of its next value given *parents* in
+the current slice (``x``) and in the next slice (``x'``, intra-slice arcs), per action:
+
+    P(x' | x, a) = prod_i P_i(x'_i | x_{cur_parents(i)}, x'_{next_parents(i)}, a)
+
+as long as the next-slice graph (``j -> i`` when ``X_j'`` is a parent of ``X_i'``) is acyclic.
+
+``DBNTransitions`` serves the ``TransitionOperator`` protocol of ``solver.transitions`` from the CPT factors
+alone: ``P_a V``, ``P_pi V``, ``P_pi^T mu`` and the attentional MDPs ``Agg_k P_a Proj_k`` are sums of products
+of the factors with one operand over the states, computed as a sequence of pairwise contractions (each one a
+batched ``numpy.matmul``), never the joint matrix.  The order of the contractions is planned once per operand
+signature and cached: greedily the factor that keeps the next intermediate smallest, ties in reverse
+topological order (forward products) or topological order (transposed products).  The memory is that of the
+largest intermediate (for a DBN whose variables depend on a few neighbours, a small multiple of ``|X|``).
+
+Terminal states (absorbing, zero reward; SPEC §1) are part of the operator: their rows are self-loops.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Hashable, Sequence
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+import scipy.sparse as sp
+
+from .errors import InvalidModelError, ModelTooLargeError
+
+__all__ = ["DBN", "DBNChain", "DBNTransitions", "Disaggregation", "Factor", "topological_order"]
+
+# Per-state weights ``(S,)`` or one distribution per variable (a product of per-variable weights).
+Disaggregation = np.ndarray | tuple[np.ndarray, ...]
+
+# Entries expanded per chunk when the joint matrices are built (bounds the temporary memory).
+_CHUNK_ENTRIES = 1 << 22
+# Largest dense ``(A, |Y_k|, |Y_k|)`` output of a non-parent-closed aggregation (8 bytes each).
+MAX_DENSE_AGGREGATE = 50_000_000
+
+Label = Hashable
+_ACTION: Label = "a"
+_COLUMN: Label = "c"
+
+
+def _cur(i: int) -> Label:
+    return ("x", i)
+
+
+def _next(i: int) -> Label:
+    return ("y", i)
+
+
+# ============================================================================ structure
+@dataclass(frozen=True, eq=False)
+class Factor:
+    """The CPT of one variable.
+
+    Attributes
+    ----------
+    cur_parents, next_parents
+        Parents in the current slice and in the next slice (variable indices, distinct).
+    tables
+        One table per action, axes ``(cur_parents..., next_parents..., own next value)``; every row (last axis)
+        sums to 1.  Actions sharing a table (``default``) may share the array object.
+    """
+
+    cur_parents: tuple[int, ...]
+    next_parents: tuple[int, ...]
+    tables: tuple[np.ndarray, ...]
+
+    @cached_property
+    def action_dependent(self) -> bool:
+        t0 = self.tables[0]
+        return any(t is not t0 and not np.array_equal(t, t0) for t in self.tables[1:])
+
+    @cached_property
+    def stacked(self) -> np.ndarray:
+        """Tables of all actions, shape ``(A, ...)``."""
+        return np.stack(self.tables)
+
+    @staticmethod
+    def from_function(cur_parents: Sequence[int], next_parents: Sequence[int], functions: Sequence[np.ndarray],
+                      size: int) -> Factor:
+        """A deterministic variable: per action an integer table over the parents giving the next value index."""
+        tabs = []
+        cache: dict[int, np.ndarray] = {}
+        for f in functions:
+            if id(f) not in cache:
+                f = np.asarray(f, dtype=np.int64)
+                cache[id(f)] = np.eye(size)[f]
+            tabs.append(cache[id(f)])
+        return Factor(tuple(cur_parents), tuple(next_parents), tuple(tabs))
+
+
+def topological_order(next_parents: Sequence[Sequence[int]], names: Sequence[str]) -> tuple[int, ...]:
+    """Order of the next slice in which every next-slice parent comes before its child (ties: model order).
+
+    Raises ``InvalidModelError`` at ``/transitions/<var>/parents`` naming the variables of one cycle.
+    """
+    n = len(next_parents)
+    indeg = [len(set(p)) for p in next_parents]
+    children: list[list[int]] = [[] for _ in range(n)]
+    for i, ps in enumerate(next_parents):
+        for p in set(ps):
+            children[p].append(i)
+    ready = [i for i in range(n) if indeg[i] == 0]
+    order: list[int] = []
+    while ready:
+        ready.sort()
+        i = ready.pop(0)
+        order.append(i)
+        for c in children[i]:
+            indeg[c] -= 1
+            if indeg[c] == 0:
+                ready.append(c)
+    if len(order) == n:
+        return tuple(order)
+    # Every variable left has a next-slice parent left: walk parents until one repeats, that is a cycle.
+    left = set(range(n)) - set(order)
+    v = min(left)
+    path: list[int] = []
+    while v not in path:
+        path.append(v)
+        v = min(p for p in next_parents[v] if p in left)
+    cycle = path[path.index(v):]
+    shown = " <- ".join(f"{names[c]}'" for c in cycle + [cycle[0]])
+    raise InvalidModelError(f"/transitions/{_esc(names[cycle[0]])}/parents",
+                            f"the next-slice parents form a cycle ({shown}); intra-slice arcs must be acyclic")
+
+
+def _esc(part: str) -> str:
+    return part.replace("~", "~0").replace("/", "~1")
+
+
+@dataclass(frozen=True, eq=False)
+class DBN:
+    """A two-slice DBN: domain sizes, the number of actions and one ``Factor`` per variable (model order)."""
+
+    shape: tuple[int, ...]
+    n_actions: int
+    factors: tuple[Factor, ...]
+    names: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        n = len(self.shape)
+        names = self.names or tuple(f"X{i}" for i in range(n))
+        object.__setattr__(self, "names", names)
+        if len(self.factors) != n:
+            raise InvalidModelError("/transitions", f"one factor per variable ({n}), got {len(self.factors)}")
+        for i, f in enumerate(self.factors):
+            w = f"/transitions/{_esc(names[i])}"
+            for ps in (f.cur_parents, f.next_parents):
+                if len(set(ps)) != len(ps) or any(not 0 <= p < n for p in ps):
+                    raise InvalidModelError(w + "/parents", "parents must be distinct known variables")
+            if len(f.tables) != self.n_actions:
+                raise InvalidModelError(w + "/cpt", f"one table per action ({self.n_actions}), got {len(f.tables)}")
+            want = tuple(self.shape[p] for p in f.cur_parents + f.next_parents) + (self.shape[i],)
+            for t in f.tables:
+                if t.shape != want:
+                    raise InvalidModelError(w + "/cpt", f"table shape {t.shape}, expected {want}")
+        self.order  # noqa: B018  (validates acyclicity up front)
+
+    @property
+    def n_vars(self) -> int:
+        return len(self.shape)
+
+    @property
+    def n_states(self) -> int:
+        return int(np.prod(self.shape, dtype=np.int64))
+
+    @cached_property
+    def order(self) -> tuple[int, ...]:
+        """Topological order of the next slice."""
+        return topological_order([f.next_parents for f in self.factors], self.names)
+
+    def parent_closed(self, attended: Sequence[int]) -> bool:
+        """Whether every parent (either slice) of every attended variable is attended."""
+        att = set(attended)
+        return all(set(self.factors[i].cur_parents) <= att and set(self.factors[i].next_parents) <= att
+                   for i in att)
+
+    def marginal(self, attended: Sequence[int]) -> DBN:
+        """The DBN over the attended variables of a parent-closed set (indices renumbered in model order)."""
+        att = sorted(attended)
+        if not self.parent_closed(att):
+            raise InvalidModelError("/modes", "the marginal DBN needs a parent-closed set of variables")
+        new = {v: j for j, v in enumerate(att)}
+        fs = tuple(Factor(tuple(new[p] for p in self.factors[i].cur_parents),
+                          tuple(new[p] for p in self.factors[i].next_parents), self.factors[i].tables)
+                   for i in att)
+        return DBN(tuple(self.shape[i] for i in att), self.n_actions, fs, tuple(self.names[i] for i in att))
+
+    def max_row_support(self, a: int) -> int:
+        """Upper bound on the successors of one state under action ``a`` (product of the CPT row supports)."""
+        out = 1
+        for f in self.factors:
+            out *= max(1, int((f.tables[a] > 0).sum(axis=-1).max()))
+        return out
+
+
+# ============================================================================ contraction machinery
+def _pair(A: np.ndarray, la: list[Label], B: np.ndarray, lb: list[Label], needed: set[Label]
+          ) -> tuple[np.ndarray, list[Label]]:
+    """Contract two labelled tensors: shared labels not needed later are summed, shared needed ones batched."""
+    sa = [lab for lab in la if lab not in lb and lab not in needed]
+    if sa:
+        A = A.sum(axis=tuple(la.index(lab) for lab in sa))
+        la = [lab for lab in la if lab not in sa]
+    sb = [lab for lab in lb if lab not in la and lab not in needed]
+    if sb:
+        B = B.sum(axis=tuple(lb.index(lab) for lab in sb))
+        lb = [lab for lab in lb if lab not in sb]
+    batch = [lab for lab in la if lab in lb and lab in needed]
+    con = [lab for lab in la if lab in lb and lab not in needed]
+    ka = [lab for lab in la if lab not in lb]
+    kb = [lab for lab in lb if lab not in la]
+    size = {lab: A.shape[i] for i, lab in enumerate(la)}
+    size.update({lab: B.shape[i] for i, lab in enumerate(lb)})
+
+    def prod(labels: list[Label]) -> int:
+        return int(np.prod([size[lab] for lab in labels], dtype=np.int64))
+
+    At = A.transpose([la.index(lab) for lab in batch + ka + con]).reshape(prod(batch), prod(ka), prod(con))
+    Bt = B.transpose([lb.index(lab) for lab in batch + con + kb]).reshape(prod(batch), prod(con), prod(kb))
+    C = np.matmul(At, Bt)
+    lc = batch + ka + kb
+    return C.reshape([size[lab] for lab in lc]), lc
+
+
+@dataclass(frozen=True)
+class _Plan:
+    order: tuple[int, ...]  # operand indices, absorbed one after the other into the accumulator
+    cost: float             # multiply-adds of one execution
+    largest: int            # elements of the largest intermediate
+
+
+def _plan(acc: Sequence[Label], ops: Sequence[Sequence[Label]], out: Sequence[Label], size: dict[Label, int],
+          priority: Sequence[int]) -> _Plan:
+    """Greedy order: absorb the operand that keeps the next intermediate smallest (ties: ``priority`` order)."""
+    cur = set(acc)
+    left = list(priority)
+    order: list[int] = []
+    cost = 0.0
+    largest = int(np.prod([size[lab] for lab in cur], dtype=np.float64))
+
+    def numel(labels: set[Label]) -> float:
+        return float(np.prod([size[lab] for lab in labels], dtype=np.float64))
+
+    while left:
+        best: tuple[float, int, set[Label], float] | None = None
+        for rank, j in enumerate(left):
+            union = cur | set(ops[j])
+            needed = set(out).union(*(set(ops[k]) for k in left if k != j))
+            res = {lab for lab in union if lab in needed}
+            key = numel(res)
+            if best is None or key < best[0]:
+                best = (key, rank, res, numel(union))
+        assert best is not None
+        _, rank, res, flops = best
+        order.append(left.pop(rank))
+        cost += flops
+        largest = max(largest, int(best[0]))
+        cur = res
+    return _Plan(tuple(order), cost, largest)
+
+
+def _execute(acc: np.ndarray, acc_labels: list[Label], ops: Sequence[tuple[np.ndarray, list[Label]]],
+             out: Sequence[Label], plan: _Plan, size: dict[Label, int]) -> np.ndarray:
+    A, la = acc, list(acc_labels)
+    pending = list(plan.order)
+    while pending:
+        j = pending.pop(0)
+        needed = set(out).union(*(set(ops[k][1]) for k in pending))
+        A, la = _pair(A, la, ops[j][0], ops[j][1], needed)
+    extra = [lab for lab in la if lab not in out]
+    if extra:
+        A = A.sum(axis=tuple(la.index(lab) for lab in extra))
+        la = [lab for lab in la if lab not in extra]
+    # Labels of the output no operand carried (e.g. a current variable nothing depends on): broadcast.
+    full = [lab for lab in out if lab in la]
+    A = A.transpose([la.index(lab) for lab in full])
+    if len(full) == len(out):
+        return np.ascontiguousarray(A)
+    A = A.reshape([size[lab] if lab in la else 1 for lab in out])
+    return np.array(np.broadcast_to(A, [size[lab] for lab in out]))
+
+
+# ============================================================================ the operator
+class DBNTransitions:
+    """``TransitionOperator`` of a DBN, matrix-free (see the module docstring).
+
+    Parameters
+    ----------
+    dbn
+        The network.
+    terminal
+        Boolean mask over flat states (``X_0`` most significant); terminal rows are self-loops.
+    """
+
+    def __init__(self, dbn: DBN, terminal: np.ndarray | None = None) -> None:
+        self.dbn = dbn
+        self.shape: tuple[int, ...] = tuple(dbn.shape)
+        self.n_states: int = dbn.n_states
+        self.n_actions: int = dbn.n_actions
+        term = np.zeros(self.n_states, dtype=bool) if terminal is None else np.asarray(terminal, dtype=bool)
+        if term.shape != (self.n_states,):
+            raise InvalidModelError("/terminal", f"a mask over the {self.n_states} states")
+        self.terminal = term
+        self._has_terminal = bool(term.any())
+        self._plans: dict[Hashable, _Plan] = {}
+        n = dbn.n_vars
+        self._size: dict[Label, int] = {_ACTION: dbn.n_actions}
+        for i, d in enumerate(dbn.shape):
+            self._size[_cur(i)] = d
+            self._size[_next(i)] = d
+        # Operands: one per factor, with the action axis only when its tables differ between actions.
+        self._ops: list[tuple[np.ndarray, list[Label]]] = []
+        for i, f in enumerate(dbn.factors):
+            labels = [_cur(p) for p in f.cur_parents] + [_next(p) for p in f.next_parents] + [_next(i)]
+            if f.action_dependent:
+                self._ops.append((f.stacked, [_ACTION] + labels))
+            else:
+                self._ops.append((f.tables[0], labels))
+        self._rev = tuple(reversed(dbn.order))
+        self._fwd = dbn.order
+        self._cur_labels = [_cur(i) for i in range(n)]
+        self._next_labels = [_next(i) for i in range(n)]
+
+    # ------------------------------------------------------------------ planning
+    def _contract(self, key: Hashable, acc: np.ndarray, acc_labels: list[Label], out: list[Label],
+                  priority: Sequence[int], ops: Sequence[tuple[np.ndarray, list[Label]]] | None = None
+                  ) -> np.ndarray:
+        ops = self._ops if ops is None else ops
+        size = dict(self._size)
+        size[_COLUMN] = acc.shape[-1] if _COLUMN in acc_labels else 1
+        plan = self._plans.get(key)
+        if plan is None:
+            plan = _plan(acc_labels, [o[1] for o in ops], out, size, priority)
+            self._plans[key] = plan
+        return _execute(acc, acc_labels, ops, out, plan, size)
+
+    @cached_property
+    def work_per_sweep(self) -> float:
+        """Estimated flops of ``apply_actions`` on one vector (2 per multiply-add of the planned contractions)."""
+        out = [_ACTION] + self._cur_labels
+        plan = _plan(self._next_labels, [o[1] for o in self._ops], out, self._size, self._rev)
+        return 2.0 * plan.cost
+
+    @cached_property
+    def largest_intermediate(self) -> int:
+        """Elements of the largest intermediate of ``apply_actions`` on one vector."""
+        out = [_ACTION] + self._cur_labels
+        return _plan(self._next_labels, [o[1] for o in self._ops], out, self._size, self._rev).largest
+
+    # ------------------------------------------------------------------ products
+    def _block(self, V: np.ndarray) -> tuple[np.ndarray, list[Label], bool]:
+        V = np.asarray(V, dtype=np.float64)
+        if V.shape[0] != self.n_states or V.ndim not in (1, 2):
+            raise ValueError(f"expected shape ({self.n_states},) or ({self.n_states}, c), got {V.shape}")
+        block = V.ndim == 2
+        X = V.reshape(self.shape + ((V.shape[1],) if block else ()))
+        return X, [_COLUMN] if block else [], block
+
+    def apply_actions(self, V: np.ndarray) -> np.ndarray:
+        """``P_a @ V`` for every action, shape ``(A,) + V.shape``."""
+        X, col, block = self._block(V)
+        out = self._contract(("fwd", block), X, self._next_labels + col, [_ACTION] + self._cur_labels + col,
+                             self._rev)
+        out = out.reshape((self.n_actions,) + np.shape(V))
+        if self._has_terminal:
+            out[:, self.terminal] = np.asarray(V, dtype=np.float64)[self.terminal][None]
+        return out
+
+    def apply_policy_transpose(self, action_of_state: np.ndarray, mu: np.ndarray) -> np.ndarray:
+        """``P_pi^T mu`` (``mu`` shaped ``(S,)`` or ``(S, c)``)."""
+        mu = np.asarray(mu, dtype=np.float64)
+        X, col, block = self._block(mu)
+        live = mu if not self._has_terminal else np.where(
+            (self.terminal[:, None] if block else self.terminal), 0.0, mu)
+        onehot = np.zeros((self.n_actions, self.n_states) + mu.shape[1:])
+        onehot[np.asarray(action_of_state, dtype=np.int64), np.arange(self.n_states)] = live
+        acc = onehot.reshape((self.n_actions,) + X.shape)
+        out = self._contract(("bwd", block), acc, [_ACTION] + self._cur_labels + col, self._next_labels + col,
+                             self._fwd).reshape(mu.shape)
+        if self._has_terminal:
+            out[self.terminal] += mu[self.terminal]
+        return out
+
+    def chain(self, action_of_state: np.ndarray) -> DBNChain:
+        """``P_pi`` of a deterministic policy (one action index per flat state)."""
+        act = np.asarray(action_of_state, dtype=np.int64)
+        if act.shape != (self.n_states,) or (act.size and (act.min() < 0 or act.max() >= self.n_actions)):
+            raise ValueError("one action index per state")
+        return DBNChain(self, act, False)
+
+    # ------------------------------------------------------------------ sampling
+    def sample(self, states: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """One next flat state per ``(state, action)`` pair, by ancestral sampling in topological order."""
+        s = np.asarray(states, dtype=np.int64)
+        a = np.asarray(actions, dtype=np.int64)
+        digits = np.unravel_index(s, self.shape)
+        nxt: dict[int, np.ndarray] = {}
+        for i in self.dbn.order:
+            f = self.dbn.factors[i]
+            idx = (a,) + tuple(digits[p] for p in f.cur_parents) + tuple(nxt[p] for p in f.next_parents)
+            probs = f.stacked[idx]  # (m, d_i)
+            cdf = np.cumsum(probs, axis=1)
+            u = rng.random(s.size) * cdf[:, -1]
+            nxt[i] = np.minimum((u[:, None] >= cdf).sum(axis=1), self.shape[i] - 1)
+        out = np.ravel_multi_index([nxt[i] for i in range(self.dbn.n_vars)], self.shape).astype(np.int64)
+        if self._has_terminal:
+            t = self.terminal[s]
+            out[t] = s[t]
+        return out
+
+    # ------------------------------------------------------------------ joint matrices
+    def joint_entries_bound(self) -> int:
+        """Upper bound on the stored entries of ``joint()`` (all actions)."""
+        return int(sum(self.n_states * self.dbn.max_row_support(a) for a in range(self.n_actions)))
+
+    def joint(self, max_entries: int | None = None) -> tuple[sp.csr_matrix, ...]:
+        """The joint CSR matrices, expanded chunk by chunk in topological order (no loop over states).
+
+        Raises ``ModelTooLargeError`` at ``/transitions`` when more than ``max_entries`` entries are needed.
+        """
+        return tuple(_joint(self.dbn, self.terminal, a, max_entries) for a in range(self.n_actions))
+
+    # ------------------------------------------------------------------ attention
+    def aggregate(self, attended: tuple[int, ...], weights: Disaggregation | None = None
+                  ) -> tuple[sp.csr_matrix, ...]:
+        """``P_k[a] = Agg_k P_a Proj_k`` over ``Y_k`` (attended domains in model order), one CSR per action.
+
+        Parent-closed modes: the marginal DBN over the attended variables (CPTs only), mixed with a self-loop by
+        the disaggregated weight of terminal states in each block.  Other modes: the unattended current
+        variables are contracted out with the disaggregation weights.  ``weights``: ``None`` (uniform, SPEC §3),
+        per-state weights ``(S,)``, or a tuple of one distribution per variable (a product disaggregation).
+        """
+        att = tuple(int(i) for i in attended)
+        if not att or list(att) != sorted(set(att)) or not 0 <= att[0] <= att[-1] < self.dbn.n_vars:
+            raise InvalidModelError("/modes", "attended variables must be distinct known indices in model order")
+        ysh = tuple(self.shape[i] for i in att)
+        ny = int(np.prod(ysh, dtype=np.int64))
+        D = self._disaggregation(att, weights)  # D(x | f(x)), shape (S,)
+        full = np.unravel_index(np.arange(self.n_states), self.shape)
+        y_of_x = np.ravel_multi_index([full[i] for i in att], ysh)
+        tau = np.bincount(y_of_x, weights=D * self.terminal, minlength=ny) if self._has_terminal else np.zeros(ny)
+        keep = sp.diags(1.0 - tau)
+        if self.dbn.parent_closed(att):
+            # Non-terminal rows of a block all move by the marginal DBN; its terminal share stays put.
+            M = tuple(keep @ Ma for Ma in DBNTransitions(self.dbn.marginal(att)).joint())
+        else:
+            if self.n_actions * ny * ny > MAX_DENSE_AGGREGATE:
+                raise ModelTooLargeError("/modes", f"the attended variables {list(att)} are not parent-closed and "
+                                                   f"|Y_k| = {ny} is too large for the dense contraction")
+            W = np.where(self.terminal, 0.0, D).reshape(self.shape)
+            out = [_ACTION] + [_cur(i) for i in att] + [_next(i) for i in att]
+            dense = self._contract(("agg", att), W, list(self._cur_labels), out, self._fwd).reshape(
+                self.n_actions, ny, ny)
+            M = tuple(sp.csr_matrix(dense[a]) for a in range(self.n_actions))  # W excludes terminal states
+        loop = sp.diags(tau)
+        res = []
+        for Ma in M:
+            Pk = (Ma + loop).tocsr()
+            Pk.eliminate_zeros()
+            Pk.sort_indices()
+            res.append(Pk)
+        return tuple(res)
+
+    def _disaggregation(self, att: tuple[int, ...], weights: Disaggregation | None) -> np.ndarray:
+        """``D(x | f_k(x))`` for every flat state (normalised within each block ``f_k^{-1}(y)``)."""
+        n = self.n_states
+        if weights is None:
+            return np.full(n, 1.0 / (n // int(np.prod([self.shape[i] for i in att], dtype=np.int64))))
+        full = np.unravel_index(np.arange(n), self.shape)
+        if isinstance(weights, tuple):
+            if len(weights) != self.dbn.n_vars:
+                raise InvalidModelError("/disaggregation", f"one distribution per variable ({self.dbn.n_vars})")
+            w = np.ones(n)
+            for i, wi in enumerate(weights):
+                wi = np.asarray(wi, dtype=float)
+                if wi.shape != (self.shape[i],) or not np.all(np.isfinite(wi)) or (wi < 0).any():
+                    raise InvalidModelError(f"/disaggregation/{i}", f"{self.shape[i]} finite weights >= 0")
+                if i in att:
+                    continue  # constant within a block
+                if wi.sum() <= 0:
+                    raise InvalidModelError(f"/disaggregation/{i}", "the weights of an unattended variable are all 0")
+                w = w * (wi / wi.sum())[full[i]]
+            return w
+        w = np.asarray(weights, dtype=float)
+        if w.shape != (n,) or not np.all(np.isfinite(w)) or (w < 0).any():
+            raise InvalidModelError("/disaggregation", f"weights must be {n} finite numbers >= 0")
+        ysh = tuple(self.shape[i] for i in att)
+        y_of_x = np.ravel_multi_index([full[i] for i in att], ysh)
+        block = np.bincount(y_of_x, weights=w, minlength=int(np.prod(ysh, dtype=np.int64)))
+        if (block <= 0).any():
+            y = int(np.flatnonzero(block <= 0)[0])
+            raise InvalidModelError("/disaggregation", f"all weights are zero in the block of abstract state {y}")
+        return w / block[y_of_x]
+
+
+class DBNChain:
+    """``P_pi`` of a deterministic policy on a DBN (``@`` and ``.T``), never formed."""
+
+    def __init__(self, op: DBNTransitions, action_of_state: np.ndarray, transpose: bool) -> None:
+        self.op = op
+        self.action_of_state = action_of_state
+        self.transpose = transpose
+        self.shape: tuple[int, int] = (op.n_states, op.n_states)
+
+    @property
+    def T(self) -> DBNChain:
+        return DBNChain(self.op, self.action_of_state, not self.transpose)
+
+    def __matmul__(self, V: np.ndarray) -> np.ndarray:
+        if self.transpose:
+            return self.op.apply_policy_transpose(self.action_of_state, V)
+        AV = self.op.apply_actions(V)
+        idx = np.arange(self.op.n_states)
+        return AV[self.action_of_state, idx]
+
+
+def _joint(dbn: DBN, terminal: np.ndarray, a: int, max_entries: int | None) -> sp.csr_matrix:
+    """Joint CSR matrix of action ``a``: each chunk's rows expanded variable by variable in topological order."""
+    n = dbn.n_states
+    shape = dbn.shape
+    strides = [int(np.prod(shape[i + 1:], dtype=np.int64)) for i in range(dbn.n_vars)]
+    width = dbn.max_row_support(a)
+    chunk = max(1, min(n, _CHUNK_ENTRIES // width))
+    rows_p: list[np.ndarray] = []
+    cols_p: list[np.ndarray] = []
+    vals_p: list[np.ndarray] = []
+    total = 0
+    for lo in range(0, n, chunk):
+        hi = min(n, lo + chunk)
+        states = np.arange(lo, hi, dtype=np.int64)
+        states = states[~terminal[lo:hi]]
+        digits = np.unravel_index(states, shape)
+        row = np.arange(states.size)
+        col = np.zeros(states.size, dtype=np.int64)
+        prob = np.ones(states.size)
+        nxt: dict[int, np.ndarray] = {}
+        for i in dbn.order:
+            f = dbn.factors[i]
+            idx = tuple(digits[p][row] for p in f.cur_parents) + tuple(nxt[p] for p in f.next_parents)
+            probs = f.tables[a][idx] if idx else np.broadcast_to(f.tables[a], (row.size, shape[i]))
+            r, v = np.nonzero(probs)
+            prob = prob[r] * probs[r, v]
+            col = col[r] + v * strides[i]
+            row = row[r]
+            nxt = {p: arr[r] for p, arr in nxt.items()}
+            nxt[i] = v
+        keep = prob > 0  # a product of tiny probabilities can underflow
+        rows_p.append(states[row[keep]])
+        cols_p.append(col[keep])
+        vals_p.append(prob[keep])
+        total += int(keep.sum())
+        if max_entries is not None and total > max_entries:
+            raise ModelTooLargeError("/transitions", f"the DBN gives more than {max_entries} transitions "
+                                                     f"({total} after {hi} of {n} states)")
+    t = np.flatnonzero(terminal)
+    rows = np.concatenate(rows_p + [t])
+    cols = np.concatenate(cols_p + [t])
+    vals = np.concatenate(vals_p + [np.ones(t.size)])
+    P = sp.csr_matrix((vals, (rows, cols)), shape=(n, n))
+    P.sort_indices()
+    return P

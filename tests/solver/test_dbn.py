@@ -1,0 +1,250 @@
+"""The matrix-free DBN operator against a brute-force joint written independently here (loops over states)."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from solver.dbn import DBN, DBNTransitions, Factor, topological_order
+from solver.errors import InvalidModelError, ModelTooLargeError
+
+
+# ---------------------------------------------------------------------------- random DBNs
+def random_dbn(seed: int, max_vars: int = 4, max_dom: int = 3, n_actions: int = 2
+               ) -> tuple[DBN, np.ndarray]:
+    """A random DBN with intra-slice arcs (acyclic by a random permutation), sparse CPT rows, terminal states."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, max_vars + 1))
+    shape = tuple(int(d) for d in rng.integers(1, max_dom + 1, size=n))
+    perm = rng.permutation(n)  # next-slice arcs only from earlier to later in this permutation
+    rank = {int(v): r for r, v in enumerate(perm)}
+    factors = []
+    for i in range(n):
+        cur = tuple(int(p) for p in rng.permutation(n)[: rng.integers(0, min(n, 3) + 1)])
+        earlier = [j for j in range(n) if rank[j] < rank[i]]
+        k = int(rng.integers(0, min(len(earlier), 2) + 1))
+        nxt = tuple(int(p) for p in rng.permutation(earlier)[:k]) if earlier else ()
+        tshape = tuple(shape[p] for p in cur + nxt) + (shape[i],)
+        shared = rng.random() < 0.4
+        tabs = []
+        for a in range(n_actions):
+            if shared and a > 0:
+                tabs.append(tabs[0])
+                continue
+            t = rng.random(tshape) * (rng.random(tshape) < 0.6)
+            t[..., int(rng.integers(shape[i]))] += 0.1  # no empty row
+            tabs.append(t / t.sum(axis=-1, keepdims=True))
+        factors.append(Factor(cur, nxt, tuple(tabs)))
+    S = int(np.prod(shape))
+    terminal = rng.random(S) < 0.2
+    return DBN(shape, n_actions, tuple(factors)), terminal
+
+
+def brute_joint(dbn: DBN, terminal: np.ndarray) -> np.ndarray:
+    """Dense ``P[a, x, x']`` by looping over every (x, a, x') and multiplying the CPT entries."""
+    states = list(itertools.product(*[range(d) for d in dbn.shape]))
+    S = len(states)
+    P = np.zeros((dbn.n_actions, S, S))
+    for a in range(dbn.n_actions):
+        for s, x in enumerate(states):
+            if terminal[s]:
+                P[a, s, s] = 1.0
+                continue
+            for s2, x2 in enumerate(states):
+                p = 1.0
+                for i, f in enumerate(dbn.factors):
+                    idx = tuple(x[q] for q in f.cur_parents) + tuple(x2[q] for q in f.next_parents) + (x2[i],)
+                    p *= f.tables[a][idx]
+                P[a, s, s2] = p
+    return P
+
+
+def brute_aggregate(P: np.ndarray, shape: tuple[int, ...], att: tuple[int, ...], D: np.ndarray) -> np.ndarray:
+    """``Agg_k P_a Proj_k`` with ``Agg[y, x] = D[x]`` on the block of ``y``."""
+    states = list(itertools.product(*[range(d) for d in shape]))
+    ysh = tuple(shape[i] for i in att)
+    ny = int(np.prod(ysh))
+    y = [int(np.ravel_multi_index([x[i] for i in att], ysh)) for x in states]
+    agg = np.zeros((ny, len(states)))
+    proj = np.zeros((len(states), ny))
+    for s in range(len(states)):
+        agg[y[s], s] = D[s]
+        proj[s, y[s]] = 1.0
+    agg /= agg.sum(axis=1, keepdims=True)
+    return np.stack([agg @ P[a] @ proj for a in range(P.shape[0])])
+
+
+seeds = st.integers(0, 2**31 - 1)
+relaxed = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+@relaxed
+@given(seeds)
+def test_operator_equals_brute_force_joint(seed: int) -> None:
+    dbn, term = random_dbn(seed)
+    op = DBNTransitions(dbn, term)
+    P = brute_joint(dbn, term)
+    S = dbn.n_states
+    rng = np.random.default_rng(seed + 1)
+    V = rng.normal(size=S)
+    B = rng.normal(size=(S, 3))
+    np.testing.assert_allclose(op.apply_actions(V), P @ V, atol=1e-12)
+    np.testing.assert_allclose(op.apply_actions(B), np.einsum("axy,yc->axc", P, B), atol=1e-12)
+    pi = rng.integers(0, dbn.n_actions, size=S)
+    Ppi = P[pi, np.arange(S)]
+    chain = op.chain(pi)
+    assert chain.shape == (S, S)
+    np.testing.assert_allclose(chain @ V, Ppi @ V, atol=1e-12)
+    np.testing.assert_allclose(chain.T @ V, Ppi.T @ V, atol=1e-12)
+    np.testing.assert_allclose(chain.T @ B, Ppi.T @ B, atol=1e-12)
+    np.testing.assert_allclose(chain.T.T @ B, Ppi @ B, atol=1e-12)
+    J = op.joint()
+    for a in range(dbn.n_actions):
+        assert sp.isspmatrix_csr(J[a]) or isinstance(J[a], sp.csr_matrix)
+        np.testing.assert_allclose(J[a].toarray(), P[a], atol=1e-12)
+    assert op.joint_entries_bound() >= sum(Ja.nnz for Ja in J)
+    assert op.work_per_sweep > 0
+
+
+@relaxed
+@given(seeds, st.integers(0, 2))
+def test_aggregate_equals_agg_P_proj(seed: int, which: int) -> None:
+    dbn, term = random_dbn(seed)
+    op = DBNTransitions(dbn, term)
+    P = brute_joint(dbn, term)
+    rng = np.random.default_rng(seed + 2)
+    n = dbn.n_vars
+    att = tuple(sorted(int(i) for i in rng.permutation(n)[: rng.integers(1, n + 1)]))
+    S = dbn.n_states
+    states = list(itertools.product(*[range(d) for d in dbn.shape]))
+    if which == 0:
+        weights = None
+        D = np.ones(S)
+    elif which == 1:
+        weights = rng.random(S) + 0.05
+        D = weights
+    else:
+        per = tuple(rng.random(d) + 0.05 for d in dbn.shape)
+        weights = per
+        D = np.array([np.prod([per[i][x[i]] for i in range(n)]) for x in states])
+    got = op.aggregate(att, weights)
+    want = brute_aggregate(P, dbn.shape, att, D)
+    for a in range(dbn.n_actions):
+        np.testing.assert_allclose(got[a].toarray(), want[a], atol=1e-12)
+
+
+def test_parent_closed_and_dense_paths_agree() -> None:
+    """A parent-closed mode goes through the marginal DBN; the dense contraction gives the same matrices."""
+    for seed in range(30):
+        dbn, term = random_dbn(seed, max_vars=4)
+        op = DBNTransitions(dbn, term)
+        closed = [tuple(c) for r in range(1, dbn.n_vars + 1) for c in itertools.combinations(range(dbn.n_vars), r)
+                  if dbn.parent_closed(c)]
+        P = brute_joint(dbn, term)
+        for att in closed:
+            got = op.aggregate(att)
+            want = brute_aggregate(P, dbn.shape, att, np.ones(dbn.n_states))
+            for a in range(dbn.n_actions):
+                np.testing.assert_allclose(got[a].toarray(), want[a], atol=1e-12)
+
+
+def test_sampling_frequencies() -> None:
+    dbn, term = random_dbn(7, max_vars=3, max_dom=3)
+    op = DBNTransitions(dbn, term)
+    P = brute_joint(dbn, term)
+    rng = np.random.default_rng(0)
+    S = dbn.n_states
+    N = 20_000
+    for s in range(S):
+        for a in range(dbn.n_actions):
+            nxt = op.sample(np.full(N, s), np.full(N, a), rng)
+            freq = np.bincount(nxt, minlength=S) / N
+            # 5 standard deviations of a binomial frequency (plus a floor for p near 0 or 1)
+            sd = np.sqrt(P[a, s] * (1 - P[a, s]) / N)
+            assert np.all(np.abs(freq - P[a, s]) <= 5 * sd + 1e-3), (s, a, freq, P[a, s])
+            assert np.all(freq[P[a, s] == 0] == 0)
+
+
+def test_mixed_batch_sampling() -> None:
+    dbn, term = random_dbn(11, max_vars=3, max_dom=3)
+    op = DBNTransitions(dbn, term)
+    rng = np.random.default_rng(1)
+    S = dbn.n_states
+    s = rng.integers(0, S, size=5000)
+    a = rng.integers(0, dbn.n_actions, size=5000)
+    nxt = op.sample(s, a, rng)
+    P = brute_joint(dbn, term)
+    assert np.all(P[a, s, nxt] > 0)
+    assert np.all(nxt[term[s]] == s[term[s]])
+
+
+# ---------------------------------------------------------------------------- structure errors
+def test_cycle_names_the_variables() -> None:
+    names = ("a", "b", "c", "d")
+    with pytest.raises(InvalidModelError) as e:
+        topological_order([(), (2,), (3,), (1,)], names)
+    assert e.value.field == "/transitions/b/parents"
+    assert "b' <- c' <- d' <- b'" in e.value.reason
+    with pytest.raises(InvalidModelError, match="a' <- a'"):
+        topological_order([(0,)], ("a",))
+    assert topological_order([(1,), (), (0, 1)], ("a", "b", "c")) == (1, 0, 2)
+
+
+def test_cycle_in_dbn() -> None:
+    t = np.full((2, 2), 0.5)
+    with pytest.raises(InvalidModelError, match="cycle"):
+        DBN((2, 2), 1, (Factor((), (1,), (t,)), Factor((), (0,), (t,))))
+
+
+def test_function_factor_is_one_hot() -> None:
+    f = Factor.from_function((0,), (), [np.array([1, 0])], 2)
+    np.testing.assert_array_equal(f.tables[0], [[0, 1], [1, 0]])
+
+
+def test_joint_limit() -> None:
+    t = np.full((2, 2), 0.5)
+    op = DBNTransitions(DBN((2, 2), 1, (Factor((0,), (), (t,)), Factor((), (0,), (t,)))))
+    assert len(op.joint(max_entries=16)) == 1
+    with pytest.raises(ModelTooLargeError) as e:
+        op.joint(max_entries=15)
+    assert e.value.field == "/transitions"
+
+
+def test_bad_disaggregation() -> None:
+    dbn, term = random_dbn(5, max_vars=3)
+    op = DBNTransitions(dbn, term)
+    with pytest.raises(InvalidModelError) as e:
+        op.aggregate((0,), np.ones(dbn.n_states + 1))
+    assert e.value.field == "/disaggregation"
+    bad = tuple(np.zeros(d) for d in dbn.shape)
+    if dbn.n_vars > 1:
+        with pytest.raises(InvalidModelError) as e:
+            op.aggregate((0,), bad)
+        assert e.value.field.startswith("/disaggregation/")
+
+
+def test_hand_computed_intra_slice() -> None:
+    """Two binary variables; b' copies a' with probability 0.9 (an intra-slice arc); a' flips with 0.3."""
+    a_t = np.array([[0.7, 0.3], [0.3, 0.7]])
+    b_t = np.array([[0.9, 0.1], [0.1, 0.9]])  # rows: a'
+    dbn = DBN((2, 2), 1, (Factor((0,), (), (a_t,)), Factor((), (0,), (b_t,))), ("a", "b"))
+    op = DBNTransitions(dbn)
+    # From (0, *): a'=0 w.p. 0.7 -> b'=0 w.p. 0.9: P((0,0)) = 0.63, (0,1) = 0.07, (1,0) = 0.03, (1,1) = 0.27
+    row = [0.63, 0.07, 0.03, 0.27]
+    J = op.joint()[0].toarray()
+    np.testing.assert_allclose(J[0], row, atol=1e-15)
+    np.testing.assert_allclose(J[1], row, atol=1e-15)
+    np.testing.assert_allclose(J[2], [0.27, 0.03, 0.07, 0.63], atol=1e-15)
+    V = np.array([1.0, 2.0, 3.0, 4.0])
+    np.testing.assert_allclose(op.apply_actions(V)[0, 0], 0.63 + 0.14 + 0.09 + 1.08, atol=1e-15)
+    # Mode {b} is not parent-closed (b' depends on a'): uniform over a gives
+    # P(b'=0 | b) = 0.5 * (0.7*0.9 + 0.3*0.1) + 0.5 * (0.3*0.9 + 0.7*0.1) = 0.5
+    Pb = op.aggregate((1,))[0].toarray()
+    np.testing.assert_allclose(Pb, [[0.5, 0.5], [0.5, 0.5]], atol=1e-15)
+    Pa = op.aggregate((0,))[0].toarray()  # {a} is parent-closed: its own CPT
+    np.testing.assert_allclose(Pa, a_t, atol=1e-15)
