@@ -425,7 +425,13 @@ class DBNTransitions:
 
         Raises ``ModelTooLargeError`` at ``/transitions`` when more than ``max_entries`` entries are needed.
         """
-        return tuple(_joint(self.dbn, self.terminal, a, max_entries) for a in range(self.n_actions))
+        out: list[sp.csr_matrix] = []
+        used = 0
+        for a in range(self.n_actions):
+            left = None if max_entries is None else max_entries - used
+            out.append(_joint(self.dbn, self.terminal, a, left, used))
+            used += out[-1].nnz
+        return tuple(out)
 
     # ------------------------------------------------------------------ attention
     def aggregate(self, attended: tuple[int, ...], weights: Disaggregation | None = None
@@ -521,7 +527,7 @@ class DBNChain:
         return AV[self.action_of_state, idx]
 
 
-def _joint(dbn: DBN, terminal: np.ndarray, a: int, max_entries: int | None) -> sp.csr_matrix:
+def _joint(dbn: DBN, terminal: np.ndarray, a: int, max_entries: int | None, before: int = 0) -> sp.csr_matrix:
     """Joint CSR matrix of action ``a``: each chunk's rows expanded variable by variable in topological order."""
     n = dbn.n_states
     shape = dbn.shape
@@ -556,9 +562,10 @@ def _joint(dbn: DBN, terminal: np.ndarray, a: int, max_entries: int | None) -> s
         cols_p.append(col[keep])
         vals_p.append(prob[keep])
         total += int(keep.sum())
-        if max_entries is not None and total > max_entries:
-            raise ModelTooLargeError("/transitions", f"the DBN gives more than {max_entries} transitions "
-                                                     f"({total} after {hi} of {n} states)")
+        if max_entries is not None and total + int(terminal.sum()) > max_entries:
+            raise ModelTooLargeError("/transitions", f"the DBN gives more than {before + max_entries} "
+                                                     f"transitions ({before + total} after {hi} of {n} states "
+                                                     f"of action {a})")
     t = np.flatnonzero(terminal)
     rows = np.concatenate(rows_p + [t])
     cols = np.concatenate(cols_p + [t])

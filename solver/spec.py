@@ -25,6 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .compiled import AttentionMode, CompiledMDP
+from .dbn import DBN, DBNTransitions, Factor
 from .errors import InvalidModelError, InvalidOptionError, ModelTooLargeError
 from .gridworld import (
     build_capture,
@@ -42,10 +43,6 @@ KINDS: tuple[str, ...] = ("explicit", "factored", "capture")
 _REQUIRED_TOP = ("kind", "gamma", "variables", "actions", "transitions", "objectives", "sensing_costs")
 _OPTIONAL_TOP = ("name", "description", "task", "terminal", "mu0", "x0", "modes")
 
-# States expanded per chunk when building a factored model (bounds temporary memory; no loop over states).
-_CHUNK_STATES = 1 << 16
-# Transition entries expanded per chunk of the factored build.
-_CHUNK_ENTRIES = 1 << 22
 
 
 @dataclass(frozen=True)
@@ -689,181 +686,112 @@ def _cpt_rows(arr: np.ndarray, where: str) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------- factored transitions (DBN)
-@dataclass(frozen=True)
-class _Support:
-    """Non-zero outcomes of each CPT row: ``count[r]`` of them, ``nxt[r, :count[r]]`` ascending, ``prob``."""
-
-    count: np.ndarray
-    nxt: np.ndarray
-    prob: np.ndarray
-
-
-def _support(tab: np.ndarray) -> _Support:
-    nz = tab > 0
-    width = max(1, int(nz.sum(axis=1).max()))
-    order = np.argsort(~nz, axis=1, kind="stable")[:, :width]
-    return _Support(count=nz.sum(axis=1).astype(np.int64), nxt=np.ascontiguousarray(order, dtype=np.int64),
-                    prob=np.ascontiguousarray(np.take_along_axis(tab, order, axis=1)))
-
-
-@dataclass(frozen=True)
-class _Cpt:
-    parents: tuple[int, ...]
-    parent_strides: tuple[int, ...]  # flat CPT row = sum_j x_{parents[j]} * parent_strides[j]
-    support: tuple[_Support, ...]    # per action
-
-
-def _parse_cpts(v: Any, space: _Space, actions: tuple[str, ...]) -> list[_Cpt]:
+def _parse_dbn(v: Any, space: _Space, actions: tuple[str, ...]) -> DBN:
+    """The DBN of a factored spec: one entry per variable, next-slice graph acyclic (a cycle names its variables)."""
     w0 = "/transitions"
     tr = _obj(v, w0, "an object {variable: {\"parents\": [...], \"cpt\": {...}}} for a factored model")
     for k in tr:
         space.var(k, _at(w0, k))
-    out: list[_Cpt] = []
+    factors: list[Factor] = []
     for i, var in enumerate(space.variables):
         if var not in tr:
             _fail(w0, f"no entry for variable {var!r}; a factored model gives one CPT per variable")
-        out.append(_parse_cpt(i, tr[var], _at(w0, var), space, actions))
-    return out
+        factors.append(_parse_factor(i, tr[var], _at(w0, var), space, actions))
+    return DBN(space.shape, len(actions), tuple(factors), space.variables)
 
 
-def _parse_cpt(i: int, v: Any, w: str, space: _Space, actions: tuple[str, ...]) -> _Cpt:
-    """The CPT of variable ``i``: ``{"parents": [...], "cpt": {action or "default": table}}``."""
+def _parent(p: Any, where: str, space: _Space) -> tuple[int, bool]:
+    """``(variable, next slice?)`` of one entry of ``parents``: ``"door"`` (current) or ``"door'"`` (next)."""
+    if isinstance(p, str) and p in space.var_index:  # an exact name wins (a name may itself end in ')
+        return space.var_index[p], False
+    if isinstance(p, str) and p.endswith("'") and p[:-1] in space.var_index:
+        return space.var_index[p[:-1]], True
+    _fail(where, f"unknown parent {p!r}; a parent is a variable of the current state ({list(space.variables)}) "
+                 f"or of the next state, written with a trailing ' (e.g. \"{space.variables[0]}'\")")
+
+
+def _parse_factor(i: int, v: Any, w: str, space: _Space, actions: tuple[str, ...]) -> Factor:
+    """``{"parents": [...], "cpt": {action or "default": table}}`` or the same with ``"function"``."""
     var = space.variables[i]
-    e = _obj(v, w, "an object {\"parents\": [...], \"cpt\": {...}}")
-    _fields(e, w, ("parents", "cpt"))
-    parents: list[int] = []
+    e = _obj(v, w, "an object {\"parents\": [...], \"cpt\": {...}} or {\"parents\": [...], \"function\": {...}}")
+    kinds = [k for k in ("cpt", "function") if k in e]
+    if len(kinds) != 1:
+        _fields(e, w, ("parents",), ("cpt", "function"))
+        _fail(w, "give exactly one of \"cpt\" (probability tables) or \"function\" (next value tables)"
+              if kinds else "missing required field \"cpt\" (or \"function\" for a deterministic variable)")
+    kind = kinds[0]
+    _fields(e, w, ("parents", kind))
+    parents: list[tuple[int, bool]] = []
     for j, p in enumerate(_list(e["parents"], _at(w, "parents"))):
-        pi = space.var(p, _at(w, "parents", j))
-        if pi in parents:
+        pp = _parent(p, _at(w, "parents", j), space)
+        if pp in parents:
             _fail(_at(w, "parents", j), f"parent {p!r} is listed twice")
-        parents.append(pi)
-    pdims = tuple(space.shape[p] for p in parents)
-    shape = pdims + (space.shape[i],)
-    axes = ", ".join([space.variables[p] for p in parents] + [f"next {var}"])
-    cpt = _obj(e["cpt"], _at(w, "cpt"), "an object {action or \"default\": table}")
-    for k in cpt:
+        if pp == (i, True):
+            _fail(_at(w, "parents", j), f"{var}' cannot be a parent of itself (a cycle of the next slice)")
+        parents.append(pp)
+    pdims = tuple(space.shape[p] for p, _ in parents)
+    names = [space.variables[p] + ("'" if nx else "") for p, nx in parents]
+    tabs = _obj(e[kind], _at(w, kind), "an object {action or \"default\": table}")
+    for k in tabs:
         if k != "default" and k not in actions:
-            _fail(_at(w, "cpt", k), f"unknown action {k!r}; known: {list(actions)} (or \"default\")")
-    parsed: dict[str, _Support] = {}
-    for key in cpt:  # each table once, the default too (validated even if every action has its own)
-        wk = _at(w, "cpt", key)
-        arr = _cpt_rows(_table(cpt[key], wk, shape, axes), wk)
-        parsed[key] = _support(arr.reshape(-1, shape[-1]))
-    sup: list[_Support] = []
+            _fail(_at(w, kind, k), f"unknown action {k!r}; known: {list(actions)} (or \"default\")")
+    parsed: dict[str, np.ndarray] = {}
+    for key in tabs:  # each table once, the default too (validated even if every action has its own)
+        wk = _at(w, kind, key)
+        if kind == "cpt":
+            arr = _cpt_rows(_table(tabs[key], wk, pdims + (space.shape[i],), ", ".join(names + [f"next {var}"])), wk)
+        else:
+            arr = np.eye(space.shape[i])[_function_table(tabs[key], wk, pdims, i, names, space)]
+        parsed[key] = arr
+    per_action: list[np.ndarray] = []
     for a in actions:
         if a in parsed:
-            sup.append(parsed[a])
+            per_action.append(parsed[a])
         elif "default" in parsed:
-            sup.append(parsed["default"])
+            per_action.append(parsed["default"])
         else:
-            _fail(_at(w, "cpt"), f"no table for action {a!r} and no \"default\" table")
-    pstrides = tuple(int(np.prod(pdims[j + 1:], dtype=np.int64)) for j in range(len(pdims)))
-    return _Cpt(parents=tuple(parents), parent_strides=pstrides, support=tuple(sup))
+            _fail(_at(w, kind), f"no table for action {a!r} and no \"default\" table")
+    # Canonical axis order of ``Factor``: current parents, then next-slice parents, then the own next value.
+    cur = [j for j, (_, nx) in enumerate(parents) if not nx]
+    nxt = [j for j, (_, nx) in enumerate(parents) if nx]
+    perm = cur + nxt + [len(parents)]
+    moved: dict[int, np.ndarray] = {}
+    out = tuple(moved.setdefault(id(t), np.ascontiguousarray(t.transpose(perm))) for t in per_action)
+    return Factor(tuple(parents[j][0] for j in cur), tuple(parents[j][0] for j in nxt), out)
 
 
-def _cpt_rows_of(cpts: list[_Cpt], comp: tuple[np.ndarray, ...], c: int) -> list[np.ndarray]:
-    """Per variable, the CPT row (flat parent assignment) of each state of a chunk."""
-    out = []
-    for cp in cpts:
-        r = np.zeros(c, dtype=np.int64)
-        for p, st in zip(cp.parents, cp.parent_strides, strict=True):
-            r += comp[p].astype(np.int64) * st
-        out.append(r)
+def _function_table(v: Any, where: str, pdims: tuple[int, ...], i: int, names: list[str], space: _Space
+                    ) -> np.ndarray:
+    """Value indices of a deterministic variable: a nested array of value names, one axis per parent."""
+    axes = ", ".join(names) or "no parents: a single value"
+    out = np.empty(pdims, dtype=np.int64)
+
+    def walk(x: Any, pos: tuple[int, ...]) -> None:
+        if isinstance(x, np.ndarray) and x.ndim == 0:
+            x = x.item()
+        depth = len(pos)
+        if depth == len(pdims):
+            if _is_seq(x) or isinstance(x, Mapping):
+                _fail(where, f"shape mismatch: expected shape {pdims} ({axes}) of value names, but "
+                             f"{''.join(f'[{p}]' for p in pos) or 'the table'} is {_describe(x)}")
+            out[pos] = space.value(i, x, _at(where, *pos))
+            return
+        if not _is_seq(x) or len(x) != pdims[depth]:
+            _fail(where, f"shape mismatch: expected shape {pdims} ({axes}) of value names, but "
+                         f"{''.join(f'[{p}]' for p in pos) or 'the table'} is {_describe(x)}"
+                         + (f" of length {len(x)}" if _is_seq(x) else ""))
+        for k, y in enumerate(x):
+            walk(y, pos + (k,))
+
+    walk(v, ())
     return out
 
 
 def _factored_P(v: Any, space: _Space, actions: tuple[str, ...], terminal: np.ndarray,
                 limits: Limits) -> tuple[sp.csr_matrix, ...]:
-    """Joint ``P(x'|x,a) = prod_i P_i(x'_i | parents_i(x), a)``, built chunk by chunk (no loop over states).
-
-    A first pass counts the stored entries exactly (for the limit and the chunk size); the second expands
-    each chunk's rows variable by variable (``np.repeat`` over each CPT row's non-zero outcomes), which yields
-    every row's columns already in ascending order, and writes the CSR arrays directly.
-    """
-    cpts = _parse_cpts(v, space, actions)
-    n, na, nv = space.n, len(actions), len(space.shape)
-
-    nnz = [0] * na
-    max_row = 1
-    for lo in range(0, n, _CHUNK_STATES):
-        hi = min(n, lo + _CHUNK_STATES)
-        comp = np.unravel_index(np.arange(lo, hi), space.shape)
-        crow = _cpt_rows_of(cpts, comp, hi - lo)
-        term = terminal[lo:hi]
-        for a in range(na):
-            cnt = np.ones(hi - lo, dtype=np.int64)
-            for i in range(nv):
-                cnt *= cpts[i].support[a].count[crow[i]]
-            cnt[term] = 1
-            nnz[a] += int(cnt.sum())
-            max_row = max(max_row, int(cnt.max()))
-        if sum(nnz) > limits.max_transitions:
-            _too_large("/transitions", f"the DBN gives more than {limits.max_transitions} transitions "
-                                       f"({sum(nnz)} after {hi} of {n} states)")
-
-    chunk = max(1, min(_CHUNK_STATES, _CHUNK_ENTRIES // max_row))
-    deterministic = [[i for i in range(nv) if cpts[i].support[a].nxt.shape[1] == 1] for a in range(na)]
-    stochastic = [[i for i in range(nv) if cpts[i].support[a].nxt.shape[1] > 1] for a in range(na)]
-    idx_dtype = np.int32 if max(n, max(nnz)) < 2**31 - 1 else np.int64
-    counts = [np.zeros(n, dtype=np.int64) for _ in range(na)]
-    col_parts: list[list[np.ndarray]] = [[] for _ in range(na)]
-    val_parts: list[list[np.ndarray]] = [[] for _ in range(na)]
-    for lo in range(0, n, chunk):
-        hi = min(n, lo + chunk)
-        c = hi - lo
-        comp = np.unravel_index(np.arange(lo, hi), space.shape)
-        crow = _cpt_rows_of(cpts, comp, c)
-        term = terminal[lo:hi]
-        live = np.flatnonzero(~term)
-        before = np.cumsum(term) - term  # terminal rows strictly before each row of the chunk
-        for a in range(na):
-            # Variables with one outcome per CPT row add the same column offset to every entry of a row (which
-            # keeps the row's columns sorted): apply them per state, expand only the stochastic ones.
-            col = np.zeros(live.size, dtype=np.int64)
-            prob = np.ones(live.size)
-            for i in deterministic[a]:
-                sup = cpts[i].support[a]
-                r = crow[i][live]
-                col += sup.nxt[r, 0] * space.strides[i]
-                prob *= sup.prob[r, 0]
-            row = live
-            for i in stochastic[a]:
-                sup = cpts[i].support[a]
-                r = crow[i][row]
-                k = sup.count[r]
-                rep = np.repeat(np.arange(row.size), k)
-                off = np.arange(rep.size) - np.repeat(np.cumsum(k) - k, k)
-                flat = r[rep] * sup.nxt.shape[1] + off  # into the row-major (rows, width) outcome arrays
-                col = col[rep] + sup.nxt.ravel()[flat] * space.strides[i]
-                prob = prob[rep] * sup.prob.ravel()[flat]
-                row = row[rep]
-            keep = prob > 0  # a product of tiny probabilities can underflow
-            if not keep.all():
-                row, col, prob = row[keep], col[keep], prob[keep]
-            cnt = np.bincount(row, minlength=c)
-            if live.size == c:  # no terminal state in this chunk: the entries are the CSR arrays already
-                out_col, out_val = col.astype(idx_dtype), prob
-            else:
-                cnt[term] = 1
-                start = np.cumsum(cnt) - cnt
-                out_col = np.empty(int(cnt.sum()), dtype=idx_dtype)
-                out_val = np.empty(out_col.size)
-                pos = np.arange(row.size) + before[row]
-                out_col[pos] = col
-                out_val[pos] = prob
-                out_col[start[term]] = lo + np.flatnonzero(term)  # terminal: the self-loop only
-                out_val[start[term]] = 1.0
-            counts[a][lo:hi] = cnt
-            col_parts[a].append(out_col)
-            val_parts[a].append(out_val)
-    out: list[sp.csr_matrix] = []
-    for a in range(na):
-        indptr = np.zeros(n + 1, dtype=idx_dtype)
-        np.cumsum(counts[a], out=indptr[1:])
-        Pa = sp.csr_matrix((np.concatenate(val_parts[a]), np.concatenate(col_parts[a]), indptr), shape=(n, n))
-        Pa.sort_indices()
-        out.append(Pa)
-    return tuple(out)
+    """Joint matrices of the DBN (``solver.dbn``), checked against ``Limits.max_transitions`` while built."""
+    dbn = _parse_dbn(v, space, actions)
+    return DBNTransitions(dbn, terminal).joint(max_entries=limits.max_transitions)
 
 
 # ---------------------------------------------------------------------------- objectives

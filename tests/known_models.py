@@ -102,3 +102,35 @@ def flip_chain() -> Known:
         rew[(s, "go")] = 1.0 if x0 == 0 else 0.0
     m = tabular(shape, ["go"], nxt, rew, (0, 0), 0.5, [1.0, 2.0], [("f1", (0,)), ("f2", (1,))])
     return Known(m, {"G": 4.0 / 3.0, "I": {1: 0.0, 2: 4.0 / 3.0, 3: 12.0 / 7.0}, "F": 6.0})
+
+
+def bell_light_spec() -> tuple[dict[str, Any], dict[str, Any]]:
+    """A factored spec with an intra-slice arc and a deterministic variable (function table).
+
+    ``light`` in {off, on}: ``wait`` keeps it, ``toggle`` flips it (function tables).  ``bell`` in {silent, ring}
+    depends on the *next* light (parent ``"light'"``): it rings with 0.8 when ``light'`` is on, 0.1 when off.
+    Reward 1 while the bell rings (any action); gamma = 0.5.
+
+    Either light value is reachable from either one, so with ``W(l') = E[V(l', bell')]`` the optimum picks
+    ``max_l' W``: ``W* = 0.8 + 0.5 W*`` gives ``W* = 1.6`` (aim for light on), hence ``V(l, silent) = 0.5 W* = 0.8``
+    and ``V(l, ring) = 1.8``; policy: ``toggle`` when the light is off, ``wait`` when it is on.
+    Mode {bell} is not parent-closed; uniform over the light, ``P(bell' = ring) = (0.1 + 0.8) / 2 = 0.45`` for
+    either action.  Mode {light} is parent-closed: its CPT is the light's own.
+    """
+    spec = {
+        "kind": "factored", "name": "bell-light", "gamma": 0.5,
+        "variables": [{"name": "light", "values": ["off", "on"]}, {"name": "bell", "values": ["silent", "ring"]}],
+        "actions": ["wait", "toggle"],
+        "transitions": {
+            "light": {"parents": ["light"], "function": {"wait": ["off", "on"], "toggle": ["on", "off"]}},
+            "bell": {"parents": ["light'"], "cpt": {"default": [[0.9, 0.1], [0.2, 0.8]]}},
+        },
+        "objectives": {"task": {"terms": [{"vars": ["bell"], "table": [0, 1]}]}},
+        "x0": {"light": "off", "bell": "silent"},
+        "sensing_costs": {"light": 1, "bell": 1},
+        "modes": [{"name": "bell-only", "attended": ["bell"]}, {"name": "light-only", "attended": ["light"]}],
+    }
+    answers = {"V": [0.8, 1.8, 0.8, 1.8], "policy": [1, 1, 0, 0],
+               "P_bell": [[0.55, 0.45], [0.55, 0.45]], "P_light": {"wait": [[1, 0], [0, 1]],
+                                                                  "toggle": [[0, 1], [1, 0]]}}
+    return spec, answers

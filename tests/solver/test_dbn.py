@@ -248,3 +248,25 @@ def test_hand_computed_intra_slice() -> None:
     np.testing.assert_allclose(Pb, [[0.5, 0.5], [0.5, 0.5]], atol=1e-15)
     Pa = op.aggregate((0,))[0].toarray()  # {a} is parent-closed: its own CPT
     np.testing.assert_allclose(Pa, a_t, atol=1e-15)
+
+
+# ---------------------------------------------------------------------------- the spec format and the pipeline
+def test_bell_light_known_answers() -> None:
+    """Hand-computed model with an intra-slice arc and a function table (tests/known_models.py)."""
+    from solver.abstraction import attentional_mdp
+    from solver.planner import Planner
+    from solver.spec import compile_spec
+    from tests.known_models import bell_light_spec
+
+    spec, ans = bell_light_spec()
+    model = compile_spec(spec)
+    m0 = Planner(model).m0()
+    np.testing.assert_allclose(m0.V, ans["V"], atol=1e-9)
+    np.testing.assert_array_equal(m0.policy.action, ans["policy"])
+    assert abs(m0.objectives["task"] - 0.8) <= 1e-9
+    bell = attentional_mdp(model, 0)
+    for Pa in bell.P:
+        np.testing.assert_allclose(Pa.toarray(), ans["P_bell"], atol=1e-12)
+    light = attentional_mdp(model, 1)
+    for a, name in enumerate(model.actions):
+        np.testing.assert_allclose(light.P[a].toarray(), ans["P_light"][name], atol=1e-12)

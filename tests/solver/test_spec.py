@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+import solver.dbn as dbn_mod
 import solver.spec as spec_mod
 from solver.compiled import CompiledMDP
 from solver.errors import InvalidModelError, InvalidOptionError, ModelTooLargeError
@@ -215,8 +216,7 @@ def test_factored_joint_matches_brute_force(seed: int) -> None:
 def test_factored_build_is_independent_of_chunking(monkeypatch: pytest.MonkeyPatch) -> None:
     spec, _, _ = random_dbn(3)
     whole = compile_spec(spec)
-    monkeypatch.setattr(spec_mod, "_CHUNK_STATES", 5)
-    monkeypatch.setattr(spec_mod, "_CHUNK_ENTRIES", 7)
+    monkeypatch.setattr(dbn_mod, "_CHUNK_ENTRIES", 7)
     assert_same_model(whole, compile_spec(spec))
 
 
@@ -629,3 +629,110 @@ def test_junk_anywhere_raises_invalid_model_error_only(seed: int, explicit: dict
                 f(spec)
             except InvalidModelError as e:
                 assert e.field == "" or e.field.startswith("/")
+
+
+# ================================================================== factored: intra-slice arcs and function tables
+def intra_slice_spec(seed: int) -> tuple[dict[str, Any], list[list[tuple[int, bool]]], list[dict[str, np.ndarray]]]:
+    """A random factored spec whose parents mix both slices, in random order (written ``"X1'"`` for the next)."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(2, 4))
+    dims = [int(d) for d in rng.integers(2, 4, size=n)]
+    names = [f"X{i}" for i in range(n)]
+    trans: dict[str, Any] = {}
+    parents: list[list[tuple[int, bool]]] = []
+    tables: list[dict[str, np.ndarray]] = []
+    for i in range(n):  # next-slice parents only from lower indices: acyclic
+        ps = [(j, False) for j in range(n) if rng.random() < 0.5] + [(j, True) for j in range(i) if rng.random() < 0.6]
+        ps = [ps[k] for k in rng.permutation(len(ps))]
+        parents.append(ps)
+        shape = tuple(dims[p] for p, _ in ps) + (dims[i],)
+        tabs = {}
+        for a in ("u", "v"):
+            t = rng.random(shape) * (rng.random(shape) < 0.7)
+            t[..., 0] += 0.05
+            tabs[a] = t / t.sum(axis=-1, keepdims=True)
+        tables.append(tabs)
+        trans[names[i]] = {"parents": [names[p] + ("'" if nx else "") for p, nx in ps],
+                           "cpt": {a: tabs[a].tolist() for a in tabs}}
+    spec = {"kind": "factored", "gamma": 0.9,
+            "variables": [{"name": names[i], "values": [str(v) for v in range(dims[i])]} for i in range(n)],
+            "actions": ["u", "v"], "transitions": trans,
+            "objectives": {"task": {"terms": [{"vars": [names[0]], "table": list(range(dims[0]))}]}},
+            "x0": ["0"] * n, "sensing_costs": [1] * n}
+    return spec, parents, tables
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_intra_slice_joint_matches_brute_force(seed: int) -> None:
+    spec, parents, tables = intra_slice_spec(seed)
+    m = compile_spec(spec)
+    dims = m.shape
+    states = list(itertools.product(*[range(d) for d in dims]))
+    for a, name in enumerate(("u", "v")):
+        P = np.zeros((len(states), len(states)))
+        for s, x in enumerate(states):
+            for s2, y in enumerate(states):
+                P[s, s2] = math.prod(tables[i][name][tuple(y[p] if nx else x[p] for p, nx in parents[i]) + (y[i],)]
+                                     for i in range(len(dims)))
+        np.testing.assert_allclose(m.P[a].toarray(), P, atol=1e-12)
+
+
+def test_function_table_equals_one_hot_cpt(factored: dict[str, Any]) -> None:
+    spec = copy.deepcopy(factored)
+    spec["transitions"]["light"] = {"parents": ["light"], "function": {"wait": ["off", "on"],
+                                                                        "toggle": ["on", "off"]}}
+    cpt = copy.deepcopy(factored)
+    cpt["transitions"]["light"]["cpt"] = {"wait": [[1, 0], [0, 1]], "toggle": [[0, 1], [1, 0]]}
+    assert_same_model(compile_spec(spec), compile_spec(cpt))
+    # no parents: a single value name
+    spec["transitions"]["light"] = {"parents": [], "function": {"default": "on"}}
+    cpt["transitions"]["light"] = {"parents": [], "cpt": {"default": [0, 1]}}
+    assert_same_model(compile_spec(spec), compile_spec(cpt))
+
+
+def test_next_slice_parent_axis_order(factored: dict[str, Any]) -> None:
+    """A next-slice parent written before a current one: table axes follow the order written."""
+    spec = copy.deepcopy(factored)
+    spec["transitions"]["door"] = {"parents": ["light'", "door"], "cpt": {"default": [[[1, 0], [0.5, 0.5]],
+                                                                                    [[0.2, 0.8], [0, 1]]]}}
+    m = compile_spec(spec)
+    # from (off, closed) under wait: light' = off (1.0), so door' ~ [1, 0]; under toggle light' = on w.p. 0.75
+    np.testing.assert_allclose(m.P[0].toarray()[0], [1, 0, 0, 0], atol=1e-15)
+    np.testing.assert_allclose(m.P[1].toarray()[0], [0.25, 0, 0.75 * 0.2, 0.75 * 0.8], atol=1e-15)
+
+
+@pytest.mark.parametrize("edit, field, words", [
+    ({"light": {"parents": ["door'"], "cpt": {"default": [[1, 0], [0, 1]]}},
+      "door": {"parents": ["light'"], "cpt": {"default": [[1, 0], [0, 1]]}}},
+     "/transitions/light/parents", "light' <- door' <- light'"),
+    ({"light": {"parents": ["light'"], "cpt": {"default": [[1, 0], [0, 1]]}}},
+     "/transitions/light/parents/0", "parent of itself"),
+    ({"light": {"parents": ["lamp'"], "cpt": {"default": [[1, 0], [0, 1]]}}},
+     "/transitions/light/parents/0", "unknown parent"),
+    ({"light": {"parents": ["door'", "door'"], "cpt": {"default": [[[1, 0], [0, 1]]] * 2}}},
+     "/transitions/light/parents/1", "twice"),
+    ({"light": {"parents": ["light"], "cpt": {"default": [[1, 0], [0, 1]]}, "function": {"default": ["on", "off"]}}},
+     "/transitions/light", "exactly one"),
+    ({"light": {"parents": ["light"]}}, "/transitions/light", "missing required field"),
+    ({"light": {"parents": ["light"], "function": {"default": ["on", "dim"]}}},
+     "/transitions/light/function/default/1", "unknown value 'dim'"),
+    ({"light": {"parents": ["light"], "function": {"default": ["on"]}}},
+     "/transitions/light/function/default", "shape mismatch"),
+    ({"light": {"parents": ["light"], "function": {"default": [["on"], ["off"]]}}},
+     "/transitions/light/function/default", "shape mismatch"),
+    ({"light": {"parents": ["light"], "function": {"jump": ["on", "off"], "default": ["on", "off"]}}},
+     "/transitions/light/function/jump", "unknown action"),
+    ({"light": {"parents": ["light"], "function": {"wait": ["on", "off"]}}},
+     "/transitions/light/function", "no table for action 'toggle'"),
+    ({"light": {"parents": ["light"], "function": ["on", "off"]}},
+     "/transitions/light/function", "an object"),
+    ({"light": {"parents": ["light"], "function": {"default": [True, "off"]}}},
+     "/transitions/light/function/default/0", "a value is a string or an integer"),
+])
+def test_intra_slice_errors(factored: dict[str, Any], edit: dict[str, Any], field: str, words: str) -> None:
+    spec = copy.deepcopy(factored)
+    spec["transitions"].update(edit)
+    with pytest.raises(InvalidModelError) as e:
+        compile_spec(spec)
+    assert e.value.field == field, e.value
+    assert words in e.value.reason, e.value
