@@ -4,8 +4,8 @@ First step of the pipeline (SPEC §1–2): **spec (user names) → compiled spar
 ``model_to_spec`` is its inverse (an explicit spec that compiles back to the same model), so every answer can
 be reported on the user's own variables and values.  The format is documented in ``docs/model-format.md``:
 
-- ``"kind"``: ``"explicit"`` (transition rows listed state by state), ``"factored"`` (a DBN: one conditional
-  probability table per variable, the variables independent given the current state and action) or
+- ``"kind"``: ``"explicit"`` (transition rows listed state by state), ``"factored"`` (a two-slice DBN: one conditional
+  probability or function table per variable, parents in the current and the next slice, ``solver.dbn``) or
   ``"capture"`` (the gridworld of SPEC §6, see ``solver.gridworld.capture_spec_from_dict``).
 - Every error is an ``InvalidModelError`` whose ``field`` is a JSON pointer (RFC 6901) into the spec; size
   limits (``Limits``) are checked before anything big is built and raise ``ModelTooLargeError``.
