@@ -51,6 +51,54 @@ class CaptureSpec:
         d["kind"] = "capture"
         return d
 
+    def to_factored(self) -> dict[str, Any]:
+        """The same world as an ordinary factored spec (``docs/model-format.md``): a DBN with intra-slice arcs.
+
+        ``robot`` moves by its per-action kernel; ``agent_i`` depends on its own cell and on ``robot'`` (the
+        robot's *new* cell: an agent is captured when it ends near the robot after both moved, SPEC §6).  The
+        task reward is the same expectation as ``capture_rewards``: one term per agent over ``(robot, agent_i)``
+        and one penalty term over every variable (zero where every agent is captured, i.e. on terminal states).
+        ``compile_spec(spec.to_factored())`` and ``build_capture(spec)`` give the same model (tested).
+        """
+        _check(self)
+        kern = _kernels(self)
+        free, index = kern["free"], kern["index"]
+        nf, n_ag = len(free), len(self.agents)
+        cells = [cell_name(c) for c in free]
+        agents = [f"agent{i + 1}" for i in range(n_ag)]
+        K = kern["K"]  # [r', v, v'']
+        agent_cpt = np.ascontiguousarray(K.transpose(1, 0, 2))  # axes: agent_i, robot', next agent_i
+        rob = kern["rob"]
+        pen = rob @ kern["penalty"]  # [a, r]
+        capt = np.zeros((len(MOVES), nf, nf + 1))
+        capt[:, :, :nf] = rob @ kern["capture_prob"]
+        live = np.ones((nf + 1,) * n_ag)
+        live[(nf,) * n_ag] = 0.0  # every agent captured: terminal, no reward
+        terms: list[dict[str, Any]] = []
+        for a, act in enumerate(MOVES):
+            for ag in agents:
+                terms.append({"vars": ["robot", ag], "action": act, "table": self.capture_reward * capt[a]})
+            if np.any(pen[a] != 0):
+                terms.append({"vars": ["robot"] + agents, "action": act,
+                              "table": pen[a].reshape((nf,) + (1,) * n_ag) * live[None]})
+        costs = list(self.sensing_costs) if self.sensing_costs is not None else [5.0] * (1 + n_ag)
+        mode_sets = self.modes if self.modes is not None else tuple((0, i) for i in range(1, n_ag + 1))
+        names = ["robot"] + agents
+        return {
+            "kind": "factored", "name": self.name, "gamma": float(self.gamma),
+            "variables": [{"name": "robot", "values": cells}]
+            + [{"name": ag, "values": cells + [CAPTURED]} for ag in agents],
+            "actions": list(MOVES),
+            "transitions": {"robot": {"parents": ["robot"], "cpt": {act: rob[a] for a, act in enumerate(MOVES)}},
+                            **{ag: {"parents": [ag, "robot'"], "cpt": {"default": agent_cpt}} for ag in agents}},
+            "terminal": {"any_of": [{ag: CAPTURED for ag in agents}]},
+            "objectives": {"task": {"terms": terms}},
+            "x0": [cells[index[tuple(self.robot)]]] + [cells[index[tuple(c)]] for c in self.agents],
+            "sensing_costs": [float(c) for c in costs],
+            "modes": [{"name": f"f{k + 1}", "attended": [names[i] for i in sorted(m)]}
+                      for k, m in enumerate(mode_sets)],
+        }
+
 PRESETS: dict[str, CaptureSpec] = {
     # From the authors' public experiment code (SPEC §6).
     "paper-4x4": CaptureSpec(rows=4, cols=4, walls=((1, 1), (1, 3)), penalty_cells=((2, 3),), robot=(1, 0),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+from typing import Any
 
 import numpy as np
 import pytest
@@ -270,3 +271,60 @@ def test_bell_light_known_answers() -> None:
     light = attentional_mdp(model, 1)
     for a, name in enumerate(model.actions):
         np.testing.assert_allclose(light.P[a].toarray(), ans["P_light"][name], atol=1e-12)
+
+
+# ---------------------------------------------------------------------------- the capture world as a plain DBN
+CAPTURE_CASES = {
+    "paper-4x4": "paper-4x4",
+    "3x3-three-agents": dict(rows=3, cols=3, walls=((1, 1),), robot=(0, 0), agents=((0, 2), (2, 0), (2, 2)),
+                             modes=((0, 1), (0, 2, 3), (1, 2))),
+}
+
+
+def _capture_spec(case: str) -> Any:
+    from solver.gridworld import PRESETS, CaptureSpec
+
+    c = CAPTURE_CASES[case]
+    return PRESETS[c] if isinstance(c, str) else CaptureSpec(**c)
+
+
+@pytest.mark.parametrize("case", list(CAPTURE_CASES))
+def test_capture_to_factored_transitions(case: str) -> None:
+    from solver.gridworld import build_capture
+    from solver.spec import compile_spec
+
+    cs = _capture_spec(case)
+    fact = compile_spec(cs.to_factored())
+    gen = build_capture(cs, transitions="joint")
+    assert fact.variables == gen.variables and fact.domains == gen.domains and fact.actions == gen.actions
+    for Pf, Pg in zip(fact.P, gen.P, strict=True):
+        assert abs(Pf - Pg).max() <= 1e-12
+    np.testing.assert_allclose(fact.R, gen.R, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(fact.terminal, gen.terminal)
+    np.testing.assert_array_equal(fact.mu0, gen.mu0)
+    np.testing.assert_array_equal(fact.sensing_costs, gen.sensing_costs)
+    assert fact.modes == gen.modes and fact.gamma == gen.gamma
+
+
+@pytest.mark.parametrize("case", list(CAPTURE_CASES))
+def test_capture_to_factored_planner_numbers(case: str) -> None:
+    from solver.gridworld import build_capture
+    from solver.planner import Planner
+    from solver.spec import compile_spec
+
+    cs = _capture_spec(case)
+    pf = Planner(compile_spec(cs.to_factored()))
+    pg = Planner(build_capture(cs, transitions="joint"))
+    assert abs(pf.m0().objectives["G"] - pg.m0().objectives["G"]) <= 1e-9
+    for T in (1, 2, 3, 4):
+        rf, rg = pf.solve(T, (0.7, 0.3)), pg.solve(T, (0.7, 0.3))
+        for key in ("G", "I", "K", "weighted"):
+            assert abs(rf.objectives[key] - rg.objectives[key]) <= 1e-9 * max(1.0, abs(rg.objectives[key])), key
+        np.testing.assert_array_equal(rf.policy.choice, rg.policy.choice)
+    # the parent-closed modes {robot, agent_i} give the generator's attentional MDPs
+    from solver.abstraction import attentional_mdp
+
+    mf, mg = pf.model, pg.model
+    for k in range(len(mf.modes)):
+        for Pa, Pb in zip(attentional_mdp(mf, k).P, attentional_mdp(mg, k).P, strict=True):
+            assert abs(Pa - Pb).max() <= 1e-12
