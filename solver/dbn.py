@@ -201,17 +201,51 @@ class DBN:
 
 
 # ============================================================================ contraction machinery
-def _pair(A: np.ndarray, la: list[Label], B: np.ndarray, lb: list[Label], needed: set[Label]
-          ) -> tuple[np.ndarray, list[Label]]:
-    """Contract two labelled tensors: shared labels not needed later are summed, shared needed ones batched."""
+# A factor this sparse (and this large) is applied as a block-diagonal sparse matrix instead of a dense matmul:
+# the capture world's robot kernel has 3 non-zeros in rows of 111 (measured 10x faster on 11x11).
+SPARSE_DENSITY = 0.35
+SPARSE_MIN_ENTRIES = 512
+
+
+class _Operand:
+    """A labelled factor; its sparse block-diagonal forms are cached per (batch, contracted, kept) layout."""
+
+    def __init__(self, table: np.ndarray, labels: Sequence[Label]) -> None:
+        self.table = table
+        self.labels = list(labels)
+        self.density = float(np.count_nonzero(table)) / max(1, table.size)
+        self.sparse = table.size >= SPARSE_MIN_ENTRIES and self.density <= SPARSE_DENSITY
+        self._blocks: dict[tuple[tuple[Label, ...], ...], sp.csr_matrix] = {}
+
+    def block(self, batch: list[Label], con: list[Label], kb: list[Label]) -> sp.csr_matrix:
+        """``M[(b, k), (b, c)] = table[b, c, k]``: shape ``(|batch| |kb|, |batch| |con|)``."""
+        key = (tuple(batch), tuple(con), tuple(kb))
+        M = self._blocks.get(key)
+        if M is None:
+            lb = self.labels
+            T = self.table.transpose([lb.index(lab) for lab in batch + kb + con])
+            nb = int(np.prod(T.shape[:len(batch)], dtype=np.int64))
+            nk = int(np.prod(T.shape[len(batch):len(batch) + len(kb)], dtype=np.int64))
+            nc = int(np.prod(T.shape[len(batch) + len(kb):], dtype=np.int64))
+            T = T.reshape(nb, nk, nc)
+            b, k, c = np.nonzero(T)
+            M = sp.csr_matrix((T[b, k, c], (b * nk + k, b * nc + c)), shape=(nb * nk, nb * nc))
+            self._blocks[key] = M
+        return M
+
+
+def _pair(A: np.ndarray, la: list[Label], op: _Operand, needed: set[Label]) -> tuple[np.ndarray, list[Label]]:
+    """Contract the accumulator with one factor: shared labels not needed later are summed, needed ones batched."""
+    B, lb = op.table, op.labels
     sa = [lab for lab in la if lab not in lb and lab not in needed]
     if sa:
         A = A.sum(axis=tuple(la.index(lab) for lab in sa))
         la = [lab for lab in la if lab not in sa]
     sb = [lab for lab in lb if lab not in la and lab not in needed]
-    if sb:
-        B = B.sum(axis=tuple(lb.index(lab) for lab in sb))
-        lb = [lab for lab in lb if lab not in sb]
+    if sb:  # a factor label nothing needs (rare): sum it out, dense from here on
+        op = _Operand(B.sum(axis=tuple(lb.index(lab) for lab in sb)), [lab for lab in lb if lab not in sb])
+        op.sparse = False
+        B, lb = op.table, op.labels
     batch = [lab for lab in la if lab in lb and lab in needed]
     con = [lab for lab in la if lab in lb and lab not in needed]
     ka = [lab for lab in la if lab not in lb]
@@ -222,21 +256,26 @@ def _pair(A: np.ndarray, la: list[Label], B: np.ndarray, lb: list[Label], needed
     def prod(labels: list[Label]) -> int:
         return int(np.prod([size[lab] for lab in labels], dtype=np.int64))
 
-    At = A.transpose([la.index(lab) for lab in batch + ka + con]).reshape(prod(batch), prod(ka), prod(con))
-    Bt = B.transpose([lb.index(lab) for lab in batch + con + kb]).reshape(prod(batch), prod(con), prod(kb))
-    C = np.matmul(At, Bt)
-    lc = batch + ka + kb
-    return C.reshape([size[lab] for lab in lc]), lc
+    if op.sparse:
+        A2 = np.ascontiguousarray(A.transpose([la.index(lab) for lab in batch + con + ka]))
+        C = op.block(batch, con, kb) @ A2.reshape(prod(batch) * prod(con), prod(ka))
+        lc = batch + kb + ka
+    else:
+        At = A.transpose([la.index(lab) for lab in batch + ka + con]).reshape(prod(batch), prod(ka), prod(con))
+        Bt = B.transpose([lb.index(lab) for lab in batch + con + kb]).reshape(prod(batch), prod(con), prod(kb))
+        C = np.matmul(At, Bt)
+        lc = batch + ka + kb
+    return np.asarray(C).reshape([size[lab] for lab in lc]), lc
 
 
 @dataclass(frozen=True)
 class _Plan:
     order: tuple[int, ...]  # operand indices, absorbed one after the other into the accumulator
-    cost: float             # multiply-adds of one execution
+    cost: float             # multiply-adds of one execution (sparse factors: their non-zeros only)
     largest: int            # elements of the largest intermediate
 
 
-def _plan(acc: Sequence[Label], ops: Sequence[Sequence[Label]], out: Sequence[Label], size: dict[Label, int],
+def _plan(acc: Sequence[Label], ops: Sequence[_Operand], out: Sequence[Label], size: dict[Label, int],
           priority: Sequence[int]) -> _Plan:
     """Greedy order: absorb the operand that keeps the next intermediate smallest (ties: ``priority`` order)."""
     cur = set(acc)
@@ -251,12 +290,12 @@ def _plan(acc: Sequence[Label], ops: Sequence[Sequence[Label]], out: Sequence[La
     while left:
         best: tuple[float, int, set[Label], float] | None = None
         for rank, j in enumerate(left):
-            union = cur | set(ops[j])
-            needed = set(out).union(*(set(ops[k]) for k in left if k != j))
+            union = cur | set(ops[j].labels)
+            needed = set(out).union(*(set(ops[k].labels) for k in left if k != j))
             res = {lab for lab in union if lab in needed}
             key = numel(res)
             if best is None or key < best[0]:
-                best = (key, rank, res, numel(union))
+                best = (key, rank, res, numel(union) * (ops[j].density if ops[j].sparse else 1.0))
         assert best is not None
         _, rank, res, flops = best
         order.append(left.pop(rank))
@@ -266,14 +305,14 @@ def _plan(acc: Sequence[Label], ops: Sequence[Sequence[Label]], out: Sequence[La
     return _Plan(tuple(order), cost, largest)
 
 
-def _execute(acc: np.ndarray, acc_labels: list[Label], ops: Sequence[tuple[np.ndarray, list[Label]]],
-             out: Sequence[Label], plan: _Plan, size: dict[Label, int]) -> np.ndarray:
+def _execute(acc: np.ndarray, acc_labels: list[Label], ops: Sequence[_Operand], out: Sequence[Label],
+             plan: _Plan, size: dict[Label, int]) -> np.ndarray:
     A, la = acc, list(acc_labels)
     pending = list(plan.order)
     while pending:
         j = pending.pop(0)
-        needed = set(out).union(*(set(ops[k][1]) for k in pending))
-        A, la = _pair(A, la, ops[j][0], ops[j][1], needed)
+        needed = set(out).union(*(set(ops[k].labels) for k in pending))
+        A, la = _pair(A, la, ops[j], needed)
     extra = [lab for lab in la if lab not in out]
     if extra:
         A = A.sum(axis=tuple(la.index(lab) for lab in extra))
@@ -316,13 +355,13 @@ class DBNTransitions:
             self._size[_cur(i)] = d
             self._size[_next(i)] = d
         # Operands: one per factor, with the action axis only when its tables differ between actions.
-        self._ops: list[tuple[np.ndarray, list[Label]]] = []
+        self._ops: list[_Operand] = []
         for i, f in enumerate(dbn.factors):
             labels = [_cur(p) for p in f.cur_parents] + [_next(p) for p in f.next_parents] + [_next(i)]
             if f.action_dependent:
-                self._ops.append((f.stacked, [_ACTION] + labels))
+                self._ops.append(_Operand(f.stacked, [_ACTION] + labels))
             else:
-                self._ops.append((f.tables[0], labels))
+                self._ops.append(_Operand(f.tables[0], labels))
         self._rev = tuple(reversed(dbn.order))
         self._fwd = dbn.order
         self._cur_labels = [_cur(i) for i in range(n)]
@@ -330,14 +369,13 @@ class DBNTransitions:
 
     # ------------------------------------------------------------------ planning
     def _contract(self, key: Hashable, acc: np.ndarray, acc_labels: list[Label], out: list[Label],
-                  priority: Sequence[int], ops: Sequence[tuple[np.ndarray, list[Label]]] | None = None
-                  ) -> np.ndarray:
+                  priority: Sequence[int], ops: Sequence[_Operand] | None = None) -> np.ndarray:
         ops = self._ops if ops is None else ops
         size = dict(self._size)
         size[_COLUMN] = acc.shape[-1] if _COLUMN in acc_labels else 1
         plan = self._plans.get(key)
         if plan is None:
-            plan = _plan(acc_labels, [o[1] for o in ops], out, size, priority)
+            plan = _plan(acc_labels, ops, out, size, priority)
             self._plans[key] = plan
         return _execute(acc, acc_labels, ops, out, plan, size)
 
@@ -345,14 +383,14 @@ class DBNTransitions:
     def work_per_sweep(self) -> float:
         """Estimated flops of ``apply_actions`` on one vector (2 per multiply-add of the planned contractions)."""
         out = [_ACTION] + self._cur_labels
-        plan = _plan(self._next_labels, [o[1] for o in self._ops], out, self._size, self._rev)
+        plan = _plan(self._next_labels, self._ops, out, self._size, self._rev)
         return 2.0 * plan.cost
 
     @cached_property
     def largest_intermediate(self) -> int:
         """Elements of the largest intermediate of ``apply_actions`` on one vector."""
         out = [_ACTION] + self._cur_labels
-        return _plan(self._next_labels, [o[1] for o in self._ops], out, self._size, self._rev).largest
+        return _plan(self._next_labels, self._ops, out, self._size, self._rev).largest
 
     # ------------------------------------------------------------------ products
     def _block(self, V: np.ndarray) -> tuple[np.ndarray, list[Label], bool]:
@@ -506,25 +544,131 @@ class DBNTransitions:
         return w / block[y_of_x]
 
 
-class DBNChain:
-    """``P_pi`` of a deterministic policy on a DBN (``@`` and ``.T``), never formed."""
+class _PolicyFactors:
+    """A deterministic policy folded into the factors: ``G_i = F_i[pi(x_D), ...]`` for the variables ``D`` pi reads.
 
-    def __init__(self, op: DBNTransitions, action_of_state: np.ndarray, transpose: bool) -> None:
+    A sub-policy ``pi_k`` reads only the attended variables, so each action-dependent factor gains at most those
+    labels and the products need no action axis: ``P_pi`` is itself a DBN.  Built only when its planned cost is
+    below that of computing every action and selecting (``DBNChain`` decides), and when the folded factors stay
+    smaller than the state space.
+    """
+
+    def __init__(self, op: DBNTransitions, action_of_state: np.ndarray) -> None:
+        shape = op.shape
+        P = action_of_state.reshape(shape)
+        self.reads = tuple(j for j in range(len(shape))
+                           if shape[j] > 1 and not np.array_equal(P, np.broadcast_to(P.take([0], axis=j), shape)))
+        self.policy = P[tuple(slice(None) if j in self.reads else 0 for j in range(len(shape)))]
+        self.labels: list[list[Label]] = []
+        self.sizes: list[int] = []
+        for i, f in enumerate(op.dbn.factors):
+            if not f.action_dependent:
+                self.labels.append(op._ops[i].labels)
+                self.sizes.append(0)
+                continue
+            L = sorted(set(self.reads) | set(f.cur_parents))
+            self.labels.append([_cur(j) for j in L] + [_next(p) for p in f.next_parents] + [_next(i)])
+            self.sizes.append(int(np.prod([shape[j] for j in L], dtype=np.int64)) * int(f.tables[0].size)
+                              // max(1, int(np.prod([shape[p] for p in f.cur_parents], dtype=np.int64))))
+        self.fits = sum(self.sizes) <= 2 * op.n_states + 1_000_000
+        self._ops: list[_Operand] | None = None
+        self._op = op
+
+    def ops(self) -> list[_Operand]:
+        if self._ops is None:
+            op, shape = self._op, self._op.shape
+            out: list[_Operand] = []
+            for i, f in enumerate(op.dbn.factors):
+                if not f.action_dependent:
+                    out.append(op._ops[i])
+                    continue
+                L = sorted(set(self.reads) | set(f.cur_parents))
+                grid = dict(zip(L, np.ix_(*[np.arange(shape[j]) for j in L]), strict=True))
+                act = self.policy[tuple(grid[j] for j in self.reads)]
+                G = f.stacked[(act,) + tuple(grid[p] for p in f.cur_parents)]
+                out.append(_Operand(np.ascontiguousarray(np.broadcast_to(
+                    G, tuple(shape[j] for j in L) + G.shape[len(L) if L else 0:])), self.labels[i]))
+            self._ops = out
+        return self._ops
+
+    def estimate(self) -> list[_Operand]:
+        """Label-only stand-ins with the original factors' densities, for planning before anything is built."""
+        est = []
+        for i, labels in enumerate(self.labels):
+            o = object.__new__(_Operand)
+            o.labels, o.density, o.sparse = labels, self._op._ops[i].density, self._op._ops[i].sparse
+            est.append(o)
+        return est
+
+
+class DBNChain:
+    """``P_pi`` of a deterministic policy on a DBN (``@`` and ``.T``), never formed.
+
+    Two ways, chosen per direction by the planned cost: every action's product then the policy's selection
+    (forward) or a one-hot action axis on the measure (transpose); or the policy folded into the factors
+    (``_PolicyFactors``), which a sub-policy reading a few variables makes much cheaper.
+    """
+
+    def __init__(self, op: DBNTransitions, action_of_state: np.ndarray, transpose: bool,
+                 folded: _PolicyFactors | None = None) -> None:
         self.op = op
         self.action_of_state = action_of_state
         self.transpose = transpose
         self.shape: tuple[int, int] = (op.n_states, op.n_states)
+        self._folded = folded
 
     @property
     def T(self) -> DBNChain:
-        return DBNChain(self.op, self.action_of_state, not self.transpose)
+        return DBNChain(self.op, self.action_of_state, not self.transpose, self._folded)
+
+    @property
+    def folded(self) -> _PolicyFactors:
+        if self._folded is None:
+            self._folded = _PolicyFactors(self.op, self.action_of_state)
+        return self._folded
+
+    def _use_folded(self, block: bool) -> bool:
+        key = ("use-folded", self.transpose, block)
+        f = self.folded
+        if key not in f.__dict__:
+            op = self.op
+            if not f.fits:
+                f.__dict__[key] = False
+            else:
+                size = dict(op._size)
+                size[_COLUMN] = 1
+                col = [_COLUMN] if block else []
+                if self.transpose:
+                    plain = _plan([_ACTION] + op._cur_labels + col, op._ops, op._next_labels + col, size, op._fwd)
+                    fold = _plan(op._cur_labels + col, f.estimate(), op._next_labels + col, size, op._fwd)
+                else:
+                    plain = _plan(op._next_labels + col, op._ops, [_ACTION] + op._cur_labels + col, size, op._rev)
+                    fold = _plan(op._next_labels + col, f.estimate(), op._cur_labels + col, size, op._rev)
+                f.__dict__[key] = fold.cost < plain.cost
+        return bool(f.__dict__[key])
 
     def __matmul__(self, V: np.ndarray) -> np.ndarray:
+        op = self.op
+        V = np.asarray(V, dtype=np.float64)
+        X, col, block = op._block(V)
+        if not self._use_folded(block):
+            if self.transpose:
+                return op.apply_policy_transpose(self.action_of_state, V)
+            return op.apply_actions(V)[self.action_of_state, np.arange(op.n_states)]
+        f = self.folded
+        term = op.terminal[:, None] if block else op.terminal
         if self.transpose:
-            return self.op.apply_policy_transpose(self.action_of_state, V)
-        AV = self.op.apply_actions(V)
-        idx = np.arange(self.op.n_states)
-        return AV[self.action_of_state, idx]
+            acc = np.where(term, 0.0, V).reshape(X.shape) if op._has_terminal else X
+            out = op._contract(("fold-bwd", f.reads, block), acc, op._cur_labels + col, op._next_labels + col,
+                               op._fwd, f.ops()).reshape(V.shape)
+            if op._has_terminal:
+                out[op.terminal] += V[op.terminal]
+            return out
+        out = op._contract(("fold-fwd", f.reads, block), X, op._next_labels + col, op._cur_labels + col,
+                           op._rev, f.ops()).reshape(V.shape)
+        if op._has_terminal:
+            out[op.terminal] = V[op.terminal]
+        return out
 
 
 def _joint(dbn: DBN, terminal: np.ndarray, a: int, max_entries: int | None, before: int = 0) -> sp.csr_matrix:

@@ -81,12 +81,26 @@ def brute_aggregate(P: np.ndarray, shape: tuple[int, ...], att: tuple[int, ...],
 
 
 seeds = st.integers(0, 2**31 - 1)
-relaxed = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+relaxed = settings(max_examples=40, deadline=None,  # the fixture only patches module constants
+                   suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+
+
+@pytest.fixture(params=["dense", "sparse"])
+def factor_form(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """Run a test with dense factors only, and with every factor applied as a sparse block matrix."""
+    import solver.dbn as dbn_mod
+
+    if request.param == "sparse":
+        monkeypatch.setattr(dbn_mod, "SPARSE_MIN_ENTRIES", 0)
+        monkeypatch.setattr(dbn_mod, "SPARSE_DENSITY", 1.0)
+    else:
+        monkeypatch.setattr(dbn_mod, "SPARSE_DENSITY", -1.0)
+    return str(request.param)
 
 
 @relaxed
-@given(seeds)
-def test_operator_equals_brute_force_joint(seed: int) -> None:
+@given(seed=seeds)
+def test_operator_equals_brute_force_joint(factor_form: str, seed: int) -> None:
     dbn, term = random_dbn(seed)
     op = DBNTransitions(dbn, term)
     P = brute_joint(dbn, term)
@@ -113,8 +127,8 @@ def test_operator_equals_brute_force_joint(seed: int) -> None:
 
 
 @relaxed
-@given(seeds, st.integers(0, 2))
-def test_aggregate_equals_agg_P_proj(seed: int, which: int) -> None:
+@given(seed=seeds, which=st.integers(0, 2))
+def test_aggregate_equals_agg_P_proj(factor_form: str, seed: int, which: int) -> None:
     dbn, term = random_dbn(seed)
     op = DBNTransitions(dbn, term)
     P = brute_joint(dbn, term)
@@ -137,6 +151,36 @@ def test_aggregate_equals_agg_P_proj(seed: int, which: int) -> None:
     want = brute_aggregate(P, dbn.shape, att, D)
     for a in range(dbn.n_actions):
         np.testing.assert_allclose(got[a].toarray(), want[a], atol=1e-12)
+
+
+@relaxed
+@given(seed=seeds)
+def test_chain_of_a_policy_reading_few_variables(factor_form: str, seed: int) -> None:
+    """Sub-policies read only their attended variables; both chain forms (folded, select) equal the brute force."""
+    from solver.dbn import DBNChain
+
+    dbn, term = random_dbn(seed)
+    op = DBNTransitions(dbn, term)
+    P = brute_joint(dbn, term)
+    rng = np.random.default_rng(seed + 3)
+    S, n = dbn.n_states, dbn.n_vars
+    reads = sorted(int(i) for i in rng.permutation(n)[: rng.integers(0, n + 1)])
+    sub_shape = [dbn.shape[i] if i in reads else 1 for i in range(n)]
+    pi = np.broadcast_to(rng.integers(0, dbn.n_actions, size=sub_shape), dbn.shape).ravel().copy()
+    Ppi = P[pi, np.arange(S)]
+    V = rng.normal(size=S)
+    B = rng.normal(size=(S, 2))
+    chain = op.chain(pi)
+    assert set(chain.folded.reads) <= set(reads)
+    for forced in (True, False):
+        c = DBNChain(op, pi, False)
+        for t in (False, True):
+            for blk in (False, True):
+                c.folded.__dict__[("use-folded", t, blk)] = forced
+        np.testing.assert_allclose(c @ V, Ppi @ V, atol=1e-12)
+        np.testing.assert_allclose(c @ B, Ppi @ B, atol=1e-12)
+        np.testing.assert_allclose(c.T @ V, Ppi.T @ V, atol=1e-12)
+        np.testing.assert_allclose(c.T @ B, Ppi.T @ B, atol=1e-12)
 
 
 def test_parent_closed_and_dense_paths_agree() -> None:
