@@ -573,6 +573,7 @@ class _PolicyFactors:
         self.fits = sum(self.sizes) <= 2 * op.n_states + 1_000_000
         self._ops: list[_Operand] | None = None
         self._op = op
+        self.use: dict[tuple[bool, bool], bool] = {}  # (transpose, block) -> fold? (DBNChain decides once)
 
     def ops(self) -> list[_Operand]:
         if self._ops is None:
@@ -628,12 +629,12 @@ class DBNChain:
         return self._folded
 
     def _use_folded(self, block: bool) -> bool:
-        key = ("use-folded", self.transpose, block)
+        key = (self.transpose, block)
         f = self.folded
-        if key not in f.__dict__:
+        if key not in f.use:
             op = self.op
             if not f.fits:
-                f.__dict__[key] = False
+                f.use[key] = False
             else:
                 size = dict(op._size)
                 size[_COLUMN] = 1
@@ -644,8 +645,8 @@ class DBNChain:
                 else:
                     plain = _plan(op._next_labels + col, op._ops, [_ACTION] + op._cur_labels + col, size, op._rev)
                     fold = _plan(op._next_labels + col, f.estimate(), op._cur_labels + col, size, op._rev)
-                f.__dict__[key] = fold.cost < plain.cost
-        return bool(f.__dict__[key])
+                f.use[key] = fold.cost < plain.cost
+        return f.use[key]
 
     def __matmul__(self, V: np.ndarray) -> np.ndarray:
         op = self.op

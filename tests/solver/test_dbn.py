@@ -176,7 +176,7 @@ def test_chain_of_a_policy_reading_few_variables(factor_form: str, seed: int) ->
         c = DBNChain(op, pi, False)
         for t in (False, True):
             for blk in (False, True):
-                c.folded.__dict__[("use-folded", t, blk)] = forced
+                c.folded.use[(t, blk)] = forced
         np.testing.assert_allclose(c @ V, Ppi @ V, atol=1e-12)
         np.testing.assert_allclose(c @ B, Ppi @ B, atol=1e-12)
         np.testing.assert_allclose(c.T @ V, Ppi.T @ V, atol=1e-12)
