@@ -28,14 +28,17 @@ import numpy as np
 import scipy.sparse as sp
 
 from .errors import InvalidModelError, ModelTooLargeError
+from .transitions import PROB_TOL, DescribeState, Disaggregation, JointTransitions, TransitionOperator
 
-__all__ = ["DBN", "DBNChain", "DBNTransitions", "Disaggregation", "Factor", "topological_order"]
-
-# Per-state weights ``(S,)`` or one distribution per variable (a product of per-variable weights).
-Disaggregation = np.ndarray | tuple[np.ndarray, ...]
+__all__ = ["DBN", "DBNChain", "DBNTransitions", "Factor", "dbn_transitions", "topological_order"]
 
 # Entries expanded per chunk when the joint matrices are built (bounds the temporary memory).
 _CHUNK_ENTRIES = 1 << 22
+# ``joint()`` refuses to build more entries than this (~16 bytes each with the CSR copies) unless told otherwise.
+JOINT_MAX_ENTRIES = 100_000_000
+# Fixed cost of one planned contraction step (Python and numpy call overhead), in flops: measured ~10 us a step,
+# so tiny models keep their joint matrices (``dbn_transitions``).
+STEP_OVERHEAD_FLOPS = 2e4
 # Largest dense ``(A, |Y_k|, |Y_k|)`` output of a non-parent-closed aggregation (8 bytes each).
 MAX_DENSE_AGGREGATE = 50_000_000
 
@@ -336,10 +339,15 @@ class DBNTransitions:
         The network.
     terminal
         Boolean mask over flat states (``X_0`` most significant); terminal rows are self-loops.
+    max_joint_entries
+        ``joint()`` raises ``ModelTooLargeError`` rather than build more entries (the compiler passes
+        ``Limits.max_transitions``).
     """
 
-    def __init__(self, dbn: DBN, terminal: np.ndarray | None = None) -> None:
+    def __init__(self, dbn: DBN, terminal: np.ndarray | None = None,
+                 max_joint_entries: int = JOINT_MAX_ENTRIES) -> None:
         self.dbn = dbn
+        self.max_joint_entries = int(max_joint_entries)
         self.shape: tuple[int, ...] = tuple(dbn.shape)
         self.n_states: int = dbn.n_states
         self.n_actions: int = dbn.n_actions
@@ -348,6 +356,7 @@ class DBNTransitions:
             raise InvalidModelError("/terminal", f"a mask over the {self.n_states} states")
         self.terminal = term
         self._has_terminal = bool(term.any())
+        self._joint: tuple[sp.csr_matrix, ...] | None = None
         self._plans: dict[Hashable, _Plan] = {}
         n = dbn.n_vars
         self._size: dict[Label, int] = {_ACTION: dbn.n_actions}
@@ -458,18 +467,50 @@ class DBNTransitions:
         """Upper bound on the stored entries of ``joint()`` (all actions)."""
         return int(sum(self.n_states * self.dbn.max_row_support(a) for a in range(self.n_actions)))
 
-    def joint(self, max_entries: int | None = None) -> tuple[sp.csr_matrix, ...]:
-        """The joint CSR matrices, expanded chunk by chunk in topological order (no loop over states).
+    @cached_property
+    def nnz(self) -> int:
+        """Exact number of joint entries, counted without building them: the same contraction over the factors'
+        support indicators (``1[P_i > 0]``) applied to a vector of ones counts each state's successors."""
+        support = DBN(self.shape, self.n_actions, tuple(
+            Factor(f.cur_parents, f.next_parents, tuple((t > 0).astype(np.float64) for t in f.tables))
+            for f in self.dbn.factors), self.dbn.names)
+        counts = DBNTransitions(support, self.terminal).apply_actions(np.ones(self.n_states))
+        return int(round(float(counts.sum())))
 
-        Raises ``ModelTooLargeError`` at ``/transitions`` when more than ``max_entries`` entries are needed.
+    def joint(self, max_entries: int | None = None) -> tuple[sp.csr_matrix, ...]:
+        """The joint CSR matrices, expanded chunk by chunk in topological order (no loop over states; kept).
+
+        Raises ``ModelTooLargeError`` at ``/transitions`` when more than ``max_entries`` (default
+        ``max_joint_entries``) entries would be needed.
         """
+        if self._joint is not None:
+            return self._joint
+        limit = self.max_joint_entries if max_entries is None else max_entries
         out: list[sp.csr_matrix] = []
         used = 0
         for a in range(self.n_actions):
-            left = None if max_entries is None else max_entries - used
-            out.append(_joint(self.dbn, self.terminal, a, left, used))
+            out.append(_joint(self.dbn, self.terminal, a, limit - used, used))
             used += out[-1].nnz
-        return tuple(out)
+        self._joint = tuple(out)
+        return self._joint
+
+    def validate(self, describe: DescribeState, actions: tuple[str, ...], terminal: np.ndarray) -> None:
+        """Every CPT row finite, non-negative, summing to 1 within ``PROB_TOL``; the terminal mask is the model's."""
+        for i, f in enumerate(self.dbn.factors):
+            for a, t in enumerate(f.tables):
+                where = f"/transitions/{_esc(self.dbn.names[i])}/cpt/{_esc(actions[a])}"
+                if not np.all(np.isfinite(t)) or (t < 0).any():
+                    raise InvalidModelError(where, "probabilities must be finite and >= 0")
+                sums = t.sum(axis=-1)
+                if np.any(np.abs(sums - 1.0) > PROB_TOL):
+                    raise InvalidModelError(where, f"a row sums to {sums.flat[np.argmax(np.abs(sums - 1))]:.12g}, "
+                                                   f"not 1 (tolerance {PROB_TOL})")
+        if terminal.shape != self.terminal.shape or np.any(terminal != self.terminal):
+            raise InvalidModelError("/terminal", "the operator's terminal states are not the model's")
+
+    def parent_closed(self, attended: Sequence[int]) -> bool:
+        """Whether mode ``attended`` is parent-closed (``M_k`` is then the marginal DBN of its variables)."""
+        return self.dbn.parent_closed(attended)
 
     # ------------------------------------------------------------------ attention
     def aggregate(self, attended: tuple[int, ...], weights: Disaggregation | None = None
@@ -718,3 +759,18 @@ def _joint(dbn: DBN, terminal: np.ndarray, a: int, max_entries: int | None, befo
     P = sp.csr_matrix((vals, (rows, cols)), shape=(n, n))
     P.sort_indices()
     return P
+
+
+def dbn_transitions(dbn: DBN, terminal: np.ndarray, max_entries: int) -> TransitionOperator:
+    """The operator a compiled DBN model keeps: the one rule choosing joint matrices or the matrix-free operator.
+
+    The joint CSR matrices are kept when a product with them is estimated cheaper than the planned contractions
+    (``2 nnz`` flops against ``work_per_sweep`` plus a fixed cost per contraction step) and they fit within
+    ``max_entries``; otherwise the ``DBNTransitions`` operator, which never builds them.
+    """
+    op = DBNTransitions(dbn, terminal, max_joint_entries=max_entries)
+    bound = op.joint_entries_bound()
+    steps = 2 * dbn.n_vars  # planned contractions of ``apply_actions`` plus the chain and transposed products
+    if bound <= max_entries and 2.0 * bound <= op.work_per_sweep + STEP_OVERHEAD_FLOPS * steps:
+        return JointTransitions(dbn.shape, op.joint(max_entries=max_entries))
+    return op

@@ -374,7 +374,7 @@ def to_stormpy(mdp_or_model: Any, gamma: float | None = None) -> Any:
     row_state = np.asarray(mdp["row_state"], dtype=np.int64)
     group_starts = np.searchsorted(row_state, np.arange(n)).tolist()
     coo = P.tocoo()
-    builder = ds.SparseMatrixBuilder[float](rows=P.shape[0], columns=n, entries=P.nnz, force_dimensions=False,
+    builder = ds.SparseMatrixBuilder[float](rows=P.shape[0], columns=n, entries=P.nnz, force_dimensions=True,
                                              has_custom_row_grouping=True, row_groups=n)
     builder.add_next_values(coo.row.tolist(), coo.col.tolist(), coo.data.tolist(), group_starts)
     matrix = builder.build()

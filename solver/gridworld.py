@@ -61,17 +61,17 @@ class CaptureSpec:
         ``compile_spec(spec.to_factored())`` and ``build_capture(spec)`` give the same model (tested).
         """
         _check(self)
-        kern = _kernels(self)
-        free, index = kern["free"], kern["index"]
+        kern = capture_kernels(self)
+        free, index = kern.free, kern.index
         nf, n_ag = len(free), len(self.agents)
         cells = [cell_name(c) for c in free]
         agents = [f"agent{i + 1}" for i in range(n_ag)]
-        K = kern["K"]  # [r', v, v'']
+        K = kern.K  # [r', v, v'']
         agent_cpt = np.ascontiguousarray(K.transpose(1, 0, 2))  # axes: agent_i, robot', next agent_i
-        rob = kern["rob"]
-        pen = rob @ kern["penalty"]  # [a, r]
+        rob = kern.rob
+        pen = rob @ kern.penalty  # [a, r]
         capt = np.zeros((len(MOVES), nf, nf + 1))
-        capt[:, :, :nf] = rob @ kern["capture_prob"]
+        capt[:, :, :nf] = rob @ kern.capture_prob
         live = np.ones((nf + 1,) * n_ag)
         live[(nf,) * n_ag] = 0.0  # every agent captured: terminal, no reward
         terms: list[dict[str, Any]] = []
@@ -93,7 +93,7 @@ class CaptureSpec:
                             **{ag: {"parents": [ag, "robot'"], "cpt": {"default": agent_cpt}} for ag in agents}},
             "terminal": {"any_of": [{ag: CAPTURED for ag in agents}]},
             "objectives": {"task": {"terms": terms}},
-            "x0": [cells[index[tuple(self.robot)]]] + [cells[index[tuple(c)]] for c in self.agents],
+            "x0": [cells[index[(int(c[0]), int(c[1]))]] for c in (self.robot, *self.agents)],
             "sensing_costs": [float(c) for c in costs],
             "modes": [{"name": f"f{k + 1}", "attended": [names[i] for i in sorted(m)]}
                       for k, m in enumerate(mode_sets)],

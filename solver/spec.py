@@ -25,7 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .compiled import AttentionMode, CompiledMDP
-from .dbn import DBN, DBNTransitions, Factor
+from .dbn import DBN, DBNTransitions, Factor, dbn_transitions
 from .errors import InvalidModelError, InvalidOptionError, ModelTooLargeError
 from .gridworld import (
     build_capture,
@@ -33,7 +33,7 @@ from .gridworld import (
     capture_state_count,
     capture_transition_count,
 )
-from .transitions import PROB_TOL, JointTransitions
+from .transitions import PROB_TOL, JointTransitions, TransitionOperator
 
 __all__ = ["KINDS", "Limits", "canonical_spec", "compile_spec", "model_to_spec", "spec_id"]
 
@@ -54,13 +54,19 @@ class Limits:
     max_states
         Largest product of the domain sizes.
     max_transitions
-        Largest total number of stored transition probabilities, summed over actions.
+        Largest total number of stored transition probabilities, summed over actions (a factored model that
+        keeps its matrix-free operator stores none; building its joint matrices later, e.g. for the LP or an
+        export, is held to the same limit).
+    max_work_per_sweep
+        Largest estimated flops of one Bellman sweep ``P_a V`` over every action (``TransitionOperator``'s
+        ``work_per_sweep``), checked for factored models before anything state-sized is allocated.
     max_variables, max_actions, max_objectives, max_modes
         Largest number of variables, actions, objectives and (non-null) attention modes.
     """
 
     max_states: int = 2_000_000
     max_transitions: int = 50_000_000
+    max_work_per_sweep: int = 4_000_000_000
     max_variables: int = 32
     max_actions: int = 64
     max_objectives: int = 8
@@ -373,16 +379,17 @@ def _compile_general(d: Mapping[str, Any], kind: str, limits: Limits) -> Compile
     mu0 = _initial(d, space)
 
     if kind == "explicit":
-        P = _explicit_P(d["transitions"], space, actions, terminal, limits)
+        trans: TransitionOperator = JointTransitions(space.shape, _explicit_P(d["transitions"], space, actions,
+                                                                              terminal, limits))
     else:
-        P = _factored_P(d["transitions"], space, actions, terminal, limits)
+        trans = _factored_transitions(d["transitions"], space, actions, terminal, limits)
     R = np.zeros((len(obj_names), na, n))
     for j, o in enumerate(obj_names):
         R[j] = _objective(objectives[o], _at("/objectives", o), space, actions, terminal)
 
     model = CompiledMDP(
         variables=space.variables, domains=space.domains, actions=actions,
-        transitions=JointTransitions(space.shape, P), R=R, objectives=obj_names,
+        transitions=trans, R=R, objectives=obj_names,
         mu0=mu0, terminal=terminal, gamma=gamma, sensing_costs=costs, modes=modes, task=task, name=name, kind=kind,
     )
     return model.validate()
@@ -787,11 +794,15 @@ def _function_table(v: Any, where: str, pdims: tuple[int, ...], i: int, names: l
     return out
 
 
-def _factored_P(v: Any, space: _Space, actions: tuple[str, ...], terminal: np.ndarray,
-                limits: Limits) -> tuple[sp.csr_matrix, ...]:
-    """Joint matrices of the DBN (``solver.dbn``), checked against ``Limits.max_transitions`` while built."""
+def _factored_transitions(v: Any, space: _Space, actions: tuple[str, ...], terminal: np.ndarray,
+                          limits: Limits) -> TransitionOperator:
+    """The DBN's operator (``solver.dbn.dbn_transitions`` chooses joint matrices or matrix-free products)."""
     dbn = _parse_dbn(v, space, actions)
-    return DBNTransitions(dbn, terminal).joint(max_entries=limits.max_transitions)
+    work = DBNTransitions(dbn, terminal).work_per_sweep
+    if work > limits.max_work_per_sweep:
+        _too_large("/transitions", f"the DBN needs about {work:.3g} flops a sweep over all actions > limit "
+                                   f"{limits.max_work_per_sweep}")
+    return dbn_transitions(dbn, terminal, limits.max_transitions)
 
 
 # ---------------------------------------------------------------------------- objectives

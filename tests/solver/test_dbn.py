@@ -123,6 +123,7 @@ def test_operator_equals_brute_force_joint(factor_form: str, seed: int) -> None:
         assert sp.isspmatrix_csr(J[a]) or isinstance(J[a], sp.csr_matrix)
         np.testing.assert_allclose(J[a].toarray(), P[a], atol=1e-12)
     assert op.joint_entries_bound() >= sum(Ja.nnz for Ja in J)
+    assert DBNTransitions(dbn, term).nnz == sum(Ja.nnz for Ja in J)  # counted without building
     assert op.work_per_sweep > 0
 
 
@@ -253,10 +254,11 @@ def test_function_factor_is_one_hot() -> None:
 
 def test_joint_limit() -> None:
     t = np.full((2, 2), 0.5)
-    op = DBNTransitions(DBN((2, 2), 1, (Factor((0,), (), (t,)), Factor((), (0,), (t,)))))
-    assert len(op.joint(max_entries=16)) == 1
+    dbn = DBN((2, 2), 1, (Factor((0,), (), (t,)), Factor((), (0,), (t,))))
+    assert len(DBNTransitions(dbn).joint(max_entries=16)) == 1
+    assert DBNTransitions(dbn).nnz == 16
     with pytest.raises(ModelTooLargeError) as e:
-        op.joint(max_entries=15)
+        DBNTransitions(dbn, max_joint_entries=15).joint()
     assert e.value.field == "/transitions"
 
 
@@ -341,7 +343,7 @@ def test_capture_to_factored_transitions(case: str) -> None:
     fact = compile_spec(cs.to_factored())
     gen = build_capture(cs, transitions="joint")
     assert fact.variables == gen.variables and fact.domains == gen.domains and fact.actions == gen.actions
-    for Pf, Pg in zip(fact.P, gen.P, strict=True):
+    for Pf, Pg in zip(fact.joint(), gen.joint(), strict=True):
         assert abs(Pf - Pg).max() <= 1e-12
     np.testing.assert_allclose(fact.R, gen.R, rtol=0, atol=1e-12)
     np.testing.assert_array_equal(fact.terminal, gen.terminal)
@@ -372,3 +374,96 @@ def test_capture_to_factored_planner_numbers(case: str) -> None:
     for k in range(len(mf.modes)):
         for Pa, Pb in zip(attentional_mdp(mf, k).P, attentional_mdp(mg, k).P, strict=True):
             assert abs(Pa - Pb).max() <= 1e-12
+
+
+def test_summary_reports_parent_closed_modes() -> None:
+    from solver.gridworld import PRESETS
+    from solver.spec import Limits, compile_spec
+    from tests.known_models import bell_light_spec
+
+    spec, _ = bell_light_spec()
+    m = compile_spec(spec, limits=Limits(max_transitions=8))  # joint needs 16: the DBN operator is kept
+    assert type(m.transitions) is DBNTransitions
+    s = m.summary()
+    assert [(x["name"], x["parent_closed"]) for x in s["modes"]] == [("bell-only", False), ("light-only", True)]
+    assert s["n_transitions"] == 16 and s["work_per_sweep"] > 0
+    cap = compile_spec(PRESETS["paper-4x4"].to_factored()).summary()
+    assert [x["parent_closed"] for x in cap["modes"]] == [True, True]  # {robot, agent_i}: robot' is attended
+    assert compile_spec(PRESETS["paper-4x4"].to_dict()).summary()["modes"][0]["parent_closed"] is None
+
+
+# ---------------------------------------------------------------------------- the whole pipeline on DBN operators
+def dbn_models(seed: int) -> tuple[Any, Any]:
+    """The same random MDP twice: on the matrix-free DBN operator, and on the brute-force joint of this file."""
+    from solver.compiled import AttentionMode, CompiledMDP
+    from solver.transitions import JointTransitions
+
+    dbn, term = random_dbn(seed, max_vars=3, max_dom=3)
+    rng = np.random.default_rng(seed + 5)
+    S, n, A = dbn.n_states, dbn.n_vars, dbn.n_actions
+    if term.all() or S < 2:
+        term = np.zeros(S, dtype=bool)
+    R = rng.normal(0.0, 5.0, size=(2, A, S)) * (rng.random((2, A, S)) < 0.8)
+    R[:, :, term] = 0.0
+    mu0 = np.zeros(S)
+    mu0[int(np.flatnonzero(~term)[0])] = 1.0
+    modes = tuple(AttentionMode(f"m{k}", tuple(sorted(int(i) for i in rng.permutation(n)[: rng.integers(1, n + 1)])))
+                  for k in range(2))
+    P = brute_joint(dbn, term)
+    common = dict(variables=tuple(f"X{i}" for i in range(n)),
+                  domains=tuple(tuple(str(v) for v in range(d)) for d in dbn.shape),
+                  actions=tuple(f"a{a}" for a in range(A)), R=R, objectives=("task", "other"), mu0=mu0,
+                  terminal=term, gamma=0.9, sensing_costs=rng.uniform(0.5, 3.0, n), modes=modes)
+    op = CompiledMDP(transitions=DBNTransitions(dbn, term), **common).validate()  # type: ignore[arg-type]
+    joint = CompiledMDP(transitions=JointTransitions(dbn.shape, tuple(sp.csr_matrix(P[a]) for a in range(A))),
+                        **common).validate()  # type: ignore[arg-type]
+    return op, joint
+
+
+@pytest.mark.parametrize("seed", [1, 2, 4, 6, 9, 12])
+def test_pipeline_on_dbn_operator_matches_storm(seed: int) -> None:
+    """M_0, M_k, weighted M_T (values, G/I/K) of a DBN-operator model against Storm on the brute-force joint."""
+    pytest.importorskip("stormpy")
+    from solver.abstraction import attentional_mdp
+    from solver.export import abstract_mdp, countdown_mdp, countdown_policy_rows, flat_mdp
+    from solver.planner import Planner
+    from tests.oracles.conftest import evaluate_rows, storm_discounted
+
+    op, joint = dbn_models(seed)
+    tol = 1e-6
+    p, pj = Planner(op), Planner(joint)
+    V0 = storm_discounted(flat_mdp(joint), "task", joint.gamma)
+    m0 = p.m0()
+    assert m0.status.ok
+    np.testing.assert_allclose(m0.V, V0, atol=tol * max(1.0, np.abs(V0).max()))
+    for k, sub in enumerate(p.subpolicies()):
+        Vk = storm_discounted(abstract_mdp(attentional_mdp(joint, k)), "G", joint.gamma)
+        np.testing.assert_allclose(sub.value_of_y, Vk, atol=tol * max(1.0, np.abs(Vk).max()))
+    for T in (1, 2, 3):
+        cd = countdown_mdp(pj.option_model(T))
+        cd["rewards"]["w"] = 0.7 * cd["rewards"]["G"] + 0.3 * cd["rewards"]["I"]
+        V = storm_discounted(cd, "w", joint.gamma)
+        res = p.solve(T, (0.7, 0.3), backend="dp")
+        assert res.status.ok
+        want = np.where(joint.terminal, 0.0, V[cd["decision_state"]])
+        np.testing.assert_allclose(res.values[:, 3], want, atol=tol * max(1.0, np.abs(V).max()))
+        X, _ = evaluate_rows(cd, countdown_policy_rows(cd, res.policy.choice), ["G", "I", "F"], joint.gamma)
+        s0 = cd["s0"]
+        got = [res.objectives[key] for key in "GIK"]
+        np.testing.assert_allclose(got, [X[s0, 0], X[s0, 1], X[s0, 2] - X[s0, 1]],
+                                   atol=tol * max(1.0, np.abs(X).max()))
+
+
+@pytest.mark.parametrize("seed", [1, 2, 4])
+def test_constrained_on_dbn_operator(seed: int) -> None:
+    """A budget query answers the same on the DBN operator as on the brute-force joint (LP on both)."""
+    from solver.planner import Planner
+
+    op, joint = dbn_models(seed)
+    T = 2
+    pj = Planner(joint)
+    budget = 0.5 * (pj.solve(T, (1.0, 0.0)).objectives["K"] + pj.solve(T, (0.0, 1.0)).objectives["K"])
+    a = Planner(op).constrained(T, "G", [("K", "<=", budget)])
+    b = pj.constrained(T, "G", [("K", "<=", budget)])
+    assert a.status.ok and b.status.ok, (a.status, b.status)
+    assert abs(a.value - b.value) <= 1e-6 * max(1.0, abs(b.value))

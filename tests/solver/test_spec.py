@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 
 import solver.dbn as dbn_mod
-import solver.spec as spec_mod
 from solver.compiled import CompiledMDP
 from solver.errors import InvalidModelError, InvalidOptionError, ModelTooLargeError
 from solver.gridworld import PRESETS, CaptureSpec, build_capture, capture_transition_count
@@ -542,7 +541,7 @@ LIMIT_CASES: list[tuple[str, str, Limits, str]] = [
     ("actions", "E", Limits(max_actions=1), "/actions"),
     ("rows", "F", Limits(max_transitions=7), "/actions"),  # 4 states x 2 actions need >= 8 entries
     ("explicit-transitions", "E", Limits(max_transitions=12), "/transitions"),  # 15 listed
-    ("factored-transitions", "F", Limits(max_transitions=12), "/transitions"),  # 8 + 9 stored
+    ("factored-work", "F", Limits(max_work_per_sweep=10), "/transitions"),  # a few hundred flops a sweep
     ("objectives", "E", Limits(max_objectives=1), "/objectives"),
     ("modes", "F", Limits(max_modes=1), "/modes"),
     ("capture-states", "C", Limits(max_states=3000), "/agents"),
@@ -561,6 +560,16 @@ def test_limits(base: str, limits: Limits, field: str,
         compile_spec(spec, limits=limits)
     assert e.value.field == field, e.value
     compile_spec(spec)  # within the default limits
+
+
+def test_factored_joint_limit_applies_when_the_joint_is_built(factored: dict[str, Any]) -> None:
+    """Above ``max_transitions`` a factored model keeps its matrix-free operator; its joint is held to the limit."""
+    m = compile_spec(factored, limits=Limits(max_transitions=12))  # the joint has 8 + 9 entries
+    assert type(m.transitions).__name__ == "DBNTransitions" and m.nnz == 17
+    with pytest.raises(ModelTooLargeError) as e:
+        m.joint()
+    assert e.value.field == "/transitions"
+    assert sum(Pa.nnz for Pa in compile_spec(factored, limits=Limits(max_transitions=17)).joint()) == 17
 
 
 def test_limits_exact_boundary(factored: dict[str, Any]) -> None:
@@ -590,9 +599,14 @@ def test_doc_examples_compile_and_match_the_files() -> None:
     fenced = [b.split("```")[0] for b in doc.split("```json\n")[1:]]
     blocks = [json.loads(b) for b in fenced if b.startswith("{\n")]
     models = [b for b in blocks if "kind" in b]
-    assert len(models) == 2
-    assert models[0] == load("light-door-factored.json") and models[1] == load("light-door-explicit.json")
-    assert_same_model(compile_spec(models[0]), compile_spec(models[1]))
+    assert len(models) == 3
+    bell, fact, expl = models
+    assert fact == load("light-door-factored.json") and expl == load("light-door-explicit.json")
+    assert_same_model(compile_spec(fact), compile_spec(expl))
+    from tests.known_models import bell_light_spec
+
+    file = load("bell-light-factored.json")
+    assert {k: v for k, v in file.items() if k != "description"} == bell == bell_light_spec()[0]
 
 
 JUNK: list[Any] = [None, "x", "", [], {}, 1e308, -1, 0, 2, True, float("nan"), [[1]], {"a": 1}, [None],
@@ -674,7 +688,9 @@ def test_intra_slice_joint_matches_brute_force(seed: int) -> None:
             for s2, y in enumerate(states):
                 P[s, s2] = math.prod(tables[i][name][tuple(y[p] if nx else x[p] for p, nx in parents[i]) + (y[i],)]
                                      for i in range(len(dims)))
-        np.testing.assert_allclose(m.P[a].toarray(), P, atol=1e-12)
+        np.testing.assert_allclose(m.joint()[a].toarray(), P, atol=1e-12)
+        V = np.arange(m.n_states, dtype=float)
+        np.testing.assert_allclose(m.transitions.apply_actions(V)[a], P @ V, atol=1e-12)
 
 
 def test_function_table_equals_one_hot_cpt(factored: dict[str, Any]) -> None:
@@ -697,8 +713,8 @@ def test_next_slice_parent_axis_order(factored: dict[str, Any]) -> None:
                                                                                     [[0.2, 0.8], [0, 1]]]}}
     m = compile_spec(spec)
     # from (off, closed) under wait: light' = off (1.0), so door' ~ [1, 0]; under toggle light' = on w.p. 0.75
-    np.testing.assert_allclose(m.P[0].toarray()[0], [1, 0, 0, 0], atol=1e-15)
-    np.testing.assert_allclose(m.P[1].toarray()[0], [0.25, 0, 0.75 * 0.2, 0.75 * 0.8], atol=1e-15)
+    np.testing.assert_allclose(m.joint()[0].toarray()[0], [1, 0, 0, 0], atol=1e-15)
+    np.testing.assert_allclose(m.joint()[1].toarray()[0], [0.25, 0, 0.75 * 0.2, 0.75 * 0.8], atol=1e-15)
 
 
 @pytest.mark.parametrize("edit, field, words", [
