@@ -22,6 +22,8 @@ JOBS_ACTIVE = Gauge("attnplan_jobs_active", "Jobs queued or running in this proc
 CACHE = Counter("attnplan_planner_cache_total", "Cache lookups: planners in solver processes (hit/miss), "
                 "answers to repeated queries in the server (response-hit)", ["result"])
 WORKER_RESTARTS = Counter("attnplan_solver_restarts_total", "Solver processes replaced", ["reason"])
+DROPPED_KEYS = Counter("attnplan_response_dropped_keys_total", "Keys of a solver result that its response model "
+                       "does not declare (dropped; extend the model)", ["kind"])
 JOBS = Counter("attnplan_jobs_total", "Jobs finished", ["kind", "status"])
 
 

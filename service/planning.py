@@ -18,16 +18,50 @@ from pydantic import BaseModel
 from . import metrics
 from .pool import PoolClosed, QueueFull, SolverPool, WorkCancelled, WorkerCrashed, WorkTimeout
 from .problems import TYPE_BASE, FieldError, ProblemError
-from .schemas import TINY_CAPTURE, ModelSource
+from .schemas import (
+    TINY_CAPTURE,
+    ConstrainedResponse,
+    ModelSource,
+    ParetoResponse,
+    SimulateResponse,
+    SolveResponse,
+    SustainingBoundResponse,
+)
 from .settings import Settings
 from .store import Store
-from .worker import capabilities
 
 log = logging.getLogger("attnplan.service")
 
 SOURCE_FIELDS = {"model", "model_id", "preset"}
 # Every solver query is deterministic (simulation is seeded), so identical queries can share one answer.
 CACHEABLE_OPS = {"solve", "constrained", "pareto", "sustaining_bound", "simulate"}
+
+
+RESPONSE_MODELS: dict[str, type[BaseModel]] = {
+    "solve": SolveResponse, "constrained": ConstrainedResponse, "pareto": ParetoResponse,
+    "sustaining_bound": SustainingBoundResponse, "simulate": SimulateResponse}
+
+
+def _dropped(raw: Any, kept: Any, path: str = "") -> list[str]:
+    """Pointers of the keys of ``raw`` that are not in ``kept`` (what the response model does not declare)."""
+    if isinstance(raw, dict) and isinstance(kept, dict):
+        out = [f"{path}/{k}" for k in raw if k not in kept]
+        return out + [p for k in raw if k in kept for p in _dropped(raw[k], kept[k], f"{path}/{k}")]
+    if isinstance(raw, list) and isinstance(kept, list):
+        return [p for i, (a, b) in enumerate(zip(raw, kept)) for p in _dropped(a, b, f"{path}/{i}")]
+    return []
+
+
+def conform(model: type[BaseModel], body: dict[str, Any], op: str) -> dict[str, Any]:
+    """``body`` validated against its closed response model.  A key the solver added that the model does not
+    declare is dropped here (never a 500 for the client), logged and counted: the service tests fail on it, so
+    the response model is extended where the solver grew (the one place where solver output meets the schema)."""
+    kept = model.model_validate(body, extra="ignore").model_dump(mode="json", exclude_unset=True)
+    dropped = _dropped(body, kept)
+    if dropped:
+        log.warning("%s: solver keys not in %s dropped: %s", op, model.__name__, dropped)
+        metrics.DROPPED_KEYS.labels(kind=op).inc(len(dropped))
+    return kept
 
 
 class _NoSharedAnswer(Exception):
@@ -45,7 +79,6 @@ class PlanningService:
             "limits": {"max_states": settings.max_states, "max_transitions": settings.max_transitions,
                        "max_objectives": settings.max_objectives},
             "warm_presets": list(settings.warm_presets), "preload": ["cvxpy", "clarabel"]})
-        self.capabilities = capabilities()
         self.ready = False
         self._tasks: set[asyncio.Task[Any]] = set()
         self._responses: OrderedDict[str, dict[str, Any]] = OrderedDict()
@@ -143,9 +176,6 @@ class PlanningService:
         """Run ``op`` for a request: at once (200), or as a job (202) when asked or when the work is large."""
         params = req.model_dump(exclude=SOURCE_FIELDS)
         self._check_limits(params)
-        if not self.capabilities.get(op, False):
-            raise ProblemError(501, "not-implemented", "Not implemented",
-                               f"this solver build has no {op} yet")
         task: dict[str, Any] = {"op": op, "source": self.source_of(req), "params": params}
         if mode == "async":
             return self.submit_job(op, task, req.model_dump(mode="json"))
@@ -321,20 +351,15 @@ class PlanningService:
     # ------------------------------------------------------------------------------ conversions
     @staticmethod
     def body_of(op: str, answer: dict[str, Any]) -> dict[str, Any]:
-        """The response body of a successful task: the solver's result plus the policy view and timings."""
+        """The response body of a successful task: the solver's result plus the service's model id and timings."""
         result = dict(answer.get("result") or {})
         meta = answer.get("meta", {})
-        timings = {k: v for k, v in (result.get("timings") or {}).items() if isinstance(v, (int, float))}
+        timings = dict(result.get("timings") or {})
         timings.update({k: float(meta[k]) for k in ("model_s", "queue_s", "run_s", "total_s") if k in meta})
-        result.pop("policy", None)
         body = {**result, "model_id": meta.get("model_id", ""), "cache_hit": bool(meta.get("cache_hit", False)),
                 "timings": timings}
-        if "policy" in answer:
-            body["policy"] = answer["policy"]
-        if "m0" in answer:
-            body["m0"] = answer["m0"]
-        body.setdefault("status", "optimal")
-        return body
+        model = RESPONSE_MODELS.get(op)
+        return body if model is None else conform(model, body, op)
 
     @staticmethod
     def problem_of(error: dict[str, Any]) -> ProblemError:
@@ -353,7 +378,5 @@ class PlanningService:
                                 f"{pointer or '/'}: {reason}", [FieldError(pointer=pointer, detail=reason)])
         if kind == "cancelled":
             return ProblemError(409, "cancelled", "Cancelled", str(error.get("reason", "")))
-        if kind == "not_available":
-            return ProblemError(501, "not-implemented", "Not implemented", str(error.get("reason", "")))
         log.error("solver task failed: %s", error)
         return ProblemError(500, "solver-error", "Solver failed", str(error.get("reason", "")))

@@ -22,6 +22,8 @@ log = logging.getLogger("attnplan.service")
 class FieldError(BaseModel):
     """One offending field of a request."""
 
+    model_config = ConfigDict(extra="forbid")
+
     pointer: str = Field(description="JSON pointer (RFC 6901) into the request body, or a query/path parameter.")
     detail: str
 

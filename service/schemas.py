@@ -24,8 +24,7 @@ class _Request(BaseModel):
 
 
 class _Response(BaseModel):
-    # Responses pass through what the solver reports beyond the documented fields (e.g. option usage).
-    model_config = ConfigDict(extra="allow", protected_namespaces=())
+    model_config = ConfigDict(extra="forbid", protected_namespaces=())
 
 
 # ------------------------------------------------------------------------------------------- models
@@ -134,80 +133,396 @@ class ModelCreateRequest(_Request):
 
 
 # ---------------------------------------------------------------------------------------- responses
-class PolicyLookup(_Response):
+# Every planning response is typed to the leaf and closed (``extra="forbid"``: additionalProperties false), so a
+# client generated from openapi/openapi.json reads every field through typed attributes.  The only open maps are
+# those keyed by the user's own names (a state: variable -> value).
+SolverStatus = Literal["optimal", "optimal_inaccurate", "infeasible", "unbounded", "max_iterations", "time_limit",
+                       "solver_error"]
+BoundKind = Literal["bellman-residual", "lp-gap", "lagrangian", "none"]
+OptFloat = float | None  # the solver reports NaN / inf (not JSON) as null
+
+
+class _Closed(BaseModel):
+    model_config = ConfigDict(extra="forbid", protected_namespaces=())
+
+
+class ChosenOption(_Closed):
+    """The option (mode, t): follow the mode's sub-policy for t steps, then observe everything."""
+
+    mode: str
+    t: int
+
+
+class TerminalOption(_Closed):
+    """A terminal state: nothing to choose."""
+
+    terminal: Literal[True]
+
+
+class UnreachedOption(_Closed):
+    """A state the randomized policy never reaches (its occupancy is zero)."""
+
+    unreached: Literal[True]
+
+
+class WeightedOption(_Closed):
+    mode: str
+    t: int
+    probability: float
+
+
+class RandomizedOption(_Closed):
+    """Several options with their probabilities (a randomized policy)."""
+
+    randomized: list[WeightedOption]
+
+
+Option = ChosenOption | RandomizedOption | TerminalOption | UnreachedOption
+
+
+class PolicyLookup(_Closed):
     state: StateValues
-    option: dict[str, Any] = Field(description="{'mode', 't'} or {'terminal': true}.")
+    option: Option
 
 
-class PolicyView(_Response):
+class PolicyTableRow(_Closed):
+    """One decision state and its option, flattened as the solver's ``policy.table()`` rows."""
+
+    state: StateValues
+    mode: str | None = None
+    t: int | None = None
+    terminal: bool | None = None
+    unreached: bool | None = None
+    randomized: list[WeightedOption] | None = None
+
+
+class PolicyView(_Closed):
     """The policy on the user's variable values."""
 
-    option_at_x0: dict[str, Any] | None = Field(default=None, description="Option chosen at the initial state.")
+    option_at_x0: Option | None = Field(default=None, description="Option chosen at the initial state.")
     lookups: list[PolicyLookup] = Field(default_factory=list)
-    table: list[dict[str, Any]] | None = Field(default=None, description="Rows {'state': {...}, 'mode', 't'}.")
+    table: list[PolicyTableRow] | None = Field(default=None, description="Decision states in flat-state order.")
     table_truncated: bool = False
 
 
-class _Answer(_Response):
+class Objectives(_Closed):
+    """G (task reward), I (sensor-deactivating reward), K (information cost paid) at the initial distribution."""
+
+    G: OptFloat
+    I: OptFloat  # noqa: E741 - the paper's name
+    K: OptFloat
+
+
+class WeightedObjectives(Objectives):
+    weighted: OptFloat = Field(description="w_G G + w_I I (normalised weights).")
+
+
+class BaselineValue(_Closed):
+    """Task value of the full-observation baseline M_0."""
+
+    G: OptFloat
+
+
+class Residuals(_Closed):
+    """The raw numbers a bound was derived from (which ones depends on the backend and the query)."""
+
+    bellman_residual: OptFloat = None
+    value_iteration_sweeps: OptFloat = None
+    policy_iterations: OptFloat = None
+    bellman_residual_of_policy: OptFloat = None
+    evaluation_error: OptFloat = None
+    objective_error: OptFloat = None
+    primal_residual: OptFloat = None
+    dual_residual: OptFloat = None
+    gap: OptFloat = None
+    lp_gap: OptFloat = None
+    colgen_gap: OptFloat = None
+
+
+class Bound(_Closed):
+    """What accuracy is certified: ``value_error`` bounds the distance to the optimum (null: none certified)."""
+
+    kind: BoundKind
+    value_error: OptFloat
+    residuals: Residuals
+
+
+class Timings(_Closed):
+    """Seconds per stage: the solver's (when it ran) and the service's (model, queue, run, total)."""
+
+    model_s: OptFloat = Field(default=None, description="Building or fetching the model's planner.")
+    queue_s: OptFloat = Field(default=None, description="Waiting for a solver process.")
+    run_s: OptFloat = Field(default=None, description="In the solver process.")
+    total_s: OptFloat = Field(default=None, description="The whole request, as seen by the server.")
+    subpolicies: OptFloat = None
+    option_model: OptFloat = None
+    solve: OptFloat = None
+    total: OptFloat = None
+    solve_time: OptFloat = None
+    time_per_vertex: OptFloat = None
+    time_per_solve: OptFloat = None
+    dp_time: OptFloat = None
+    evaluation_time: OptFloat = None
+    lp_time: OptFloat = None
+
+
+class _Answer(_Closed):
     model_id: str = Field(description="Id of the model (hash of its canonical spec).")
-    status: str = Field(description="Solver status: optimal, optimal_inaccurate, infeasible, ...")
-    timings: dict[str, float | None] = Field(default_factory=dict, description="Seconds, per stage.")
+    timings: Timings = Field(default_factory=Timings)
     cache_hit: bool = Field(False, description="Served from a cache: the model's planner was already built, or this "
                             "identical query was answered before (then the timings are those of the first answer).")
 
 
-class SolveResponse(_Answer):
+class _Solved(_Answer):
+    status: SolverStatus = Field(description="What the solver certified (optimal: within the asked tolerance).")
+
+
+class OptionUsage(_Closed):
+    mode: str
+    t: int
+    decision_states: int = Field(description="How many decision states choose this option.")
+
+
+class SolveResponse(_Solved):
     """Objectives, policy, backend, accuracy bound and timings of a weighted solve."""
 
     model_config = ConfigDict(json_schema_extra={"examples": [{
         "model_id": "76f867df0716735b001d085811b8869d7242975d46dd471538037b135b48781d", "status": "optimal",
         "T": 4, "weights": [0.7, 0.3], "convention": "decision-full",
         "objectives": {"G": 64.78007, "I": 17.86216, "K": 67.61392, "weighted": 50.70470}, "m0": {"G": 66.48247},
+        "option_at_x0": {"mode": "f2", "t": 4}, "option_usage": [{"mode": "f2", "t": 4, "decision_states": 2944}],
         "policy": {"option_at_x0": {"mode": "f2", "t": 4},
                    "lookups": [{"state": PAPER_X0, "option": {"mode": "f2", "t": 4}}],
                    "table": None, "table_truncated": False},
-        "backend": "dp", "bound": {"kind": "bellman-residual", "value_error": 8.3e-10, "residuals": {}},
-        "iterations": 2, "cache_hit": True,
+        "backend": "dp", "message": "",
+        "bound": {"kind": "bellman-residual", "value_error": 8.3e-10, "residuals": {"bellman_residual": 1e-12}},
+        "iterations": 2, "solve_time": 0.009, "cache_hit": True,
         "timings": {"solve": 0.009, "queue_s": 0.0001, "run_s": 0.075, "total_s": 0.076}}]})
 
     T: int
     weights: list[float]
-    objectives: dict[str, float | None] = Field(description="G, I, K and weighted, at the initial distribution.")
-    m0: dict[str, float | None] | None = Field(default=None, description="Full-observation baseline M_0.")
+    convention: str
+    objectives: WeightedObjectives
+    m0: BaselineValue = Field(description="Full-observation baseline M_0.")
+    option_at_x0: Option
+    option_usage: list[OptionUsage]
     policy: PolicyView
     backend: str
-    bound: dict[str, Any] = Field(description="What accuracy the backend guarantees.")
-    iterations: int | None = None
+    message: str = Field(description="What to try when the status is not optimal ('' otherwise).")
+    bound: Bound
+    iterations: int
+    solve_time: float
 
 
-class ConstrainedResponse(_Answer):
-    """Optimal value, achieved objectives and the randomized policy of a constrained query."""
-
-    T: int | None = None
-    objectives: dict[str, float | None] | None = None
-    policy: PolicyView = Field(default_factory=lambda: PolicyView())
-    backend: str | None = None
-    bound: dict[str, Any] | None = None
+class BoundSlack(_Closed):
+    objective: ObjectiveName
+    op: Literal["<=", ">="]
+    value: float
+    slack: OptFloat = Field(description="How far inside the bound the answer lies (>= 0 when it holds).")
 
 
-class ParetoResponse(_Answer):
-    """Vertices of the Pareto boundary, each with its policy and weight interval."""
+class BestAchievable(_Closed):
+    """For an infeasible query: the best value any policy achieves for one bounded objective."""
 
-    T: int | None = None
-    vertices: list[dict[str, Any]] = Field(
-        default_factory=list, description="Each with objectives, weight interval and 'policy' (a PolicyView).")
+    objective: ObjectiveName
+    op: Literal["<=", ">="]
+    value: OptFloat = Field(description="min over policies for '<=', max for '>='.")
 
 
-class SustainingBoundResponse(_Answer):
+class ConstrainedDiagnostics(_Closed):
+    """Counters of the method (column generation, occupancy LP)."""
+
+    dp_solves: int | None = None
+    dp_sweeps: int | None = None
+    columns: int | None = None
+    dp_inaccurate_solves: int | None = None
+    phase1_iterations: int | None = None
+    min_violation: OptFloat = None
+    violation_lower_bound: OptFloat = None
+    bound_slack: list[BoundSlack] | None = None
+    lp_iterations: int | None = None
+    lp_variables: int | None = None
+    lp_value: OptFloat = None
+    lp_objectives: Objectives | None = None
+    mixture_vs_lp: OptFloat = None
+
+
+class MixtureItem(_Closed):
+    """One deterministic policy of the mixture, drawn with ``probability`` once at t = 0."""
+
+    probability: float
+    objectives: Objectives
+    option_at_x0: Option
+    policy: PolicyView
+
+
+class ConstrainedResponse(_Solved):
+    """Optimal value, achieved objectives, the mixture and the randomized policy of a constrained query."""
+
+    T: int
+    maximize: ObjectiveName
+    direction: Literal["max", "min"]
+    bounds: list[BoundConstraint]
+    value: OptFloat = Field(description="Optimum of `maximize` (null when infeasible).")
+    objectives: Objectives
+    mixture: list[MixtureItem]
+    option_at_x0: Option | None
+    randomized_states: int
+    dual_bound: OptFloat = Field(description="Certified bound on the optimum (upper for G/I, lower for K).")
+    bound: Bound
+    best_achievable: list[BestAchievable] | None
+    method: str
+    iterations: int
+    solve_time: float
+    info: ConstrainedDiagnostics
+    policy: PolicyView = Field(description="The equivalent stationary randomized policy.")
+
+
+class ParetoVertex(_Closed):
+    objectives: Objectives
+    point: list[float] = Field(description="The chosen objectives, in their own units.")
+    weight_interval: list[float] | None = Field(description="Two objectives: [lo, hi] of the first one's weight.")
+    weight_region: list[list[float]] = Field(description="Vertices of the set of weights selecting this vertex.")
+    option_at_x0: Option
+    policy: PolicyView
+
+
+class ParetoFace(_Closed):
+    """Vertices tied at one weight: every mixture of them lies on the front."""
+
+    weight: list[float]
+    vertices: list[int]
+
+
+class OuterHalfspace(_Closed):
+    """``weight . z <= offset`` for every achievable z (in the objectives' directions)."""
+
+    weight: list[float]
+    offset: float
+
+
+class ParetoDiagnostics(_Closed):
+    points_found: int | None = None
+    dp_sweeps: int | None = None
+    scale: OptFloat = None
+    tol_abs: OptFloat = None
+    dp_inaccurate_solves: int | None = None
+
+
+class ParetoResponse(_Solved):
+    """Vertices of the Pareto boundary (each with its policy and weight interval), faces, outer approximation."""
+
+    T: int
+    objectives: list[ObjectiveName]
+    directions: list[Literal["max", "min"]]
+    n_vertices: int
+    vertices: list[ParetoVertex]
+    faces: list[ParetoFace]
+    outer: list[OuterHalfspace]
+    error: OptFloat = Field(description="Certified largest weighted distance between this front and the true one.")
+    relative_error: OptFloat
+    tol: float
+    method: str
+    n_solves: int
+    iterations: int
+    solve_time: float
+    info: ParetoDiagnostics
+
+
+class SustainStepTimings(_Closed):
+    warm: float
+    cold: float
+
+
+class SustainStep(_Closed):
+    T: int
+    status: SolverStatus
+    objectives: WeightedObjectives
+    max_increment: OptFloat
+    min_increment: OptFloat
+    sweeps_warm: int
+    sweeps_cold: int
+    timings: SustainStepTimings
+    option_at_x0: Option
+
+
+class SustainDiagnostics(_Closed):
+    dp_tol: OptFloat = None
+    warm_vs_cold_max_diff: OptFloat = None
+
+
+class SustainingBoundResponse(_Solved):
     """The T found and the value curve."""
 
-    T: int | None = None
+    T: int
+    converged: bool
+    T_max: int
+    tol: float
+    weights: list[float]
+    values: list[SustainStep]
+    sweeps_warm: int
+    sweeps_cold: int
+    sweeps_saved: int
+    monotone: bool
+    solve_time: float
+    info: SustainDiagnostics
+
+
+class Estimate(_Closed):
+    mean: OptFloat
+    std_err: OptFloat
+    ci95: list[OptFloat] = Field(description="[lo, hi] of the 95% confidence interval.")
+
+
+class Estimates(_Closed):
+    G: Estimate
+    I: Estimate  # noqa: E741
+    K: Estimate
+    weighted: Estimate
+
+
+class ComputedValues(_Closed):
+    """The simulated policy's exactly evaluated values, when known (for comparison with the estimates)."""
+
+    G: OptFloat = None
+    I: OptFloat = None  # noqa: E741
+    K: OptFloat = None
+    weighted: OptFloat = None
+
+
+class TraceStep(_Closed):
+    time: int
+    mode: str
+    t: int = Field(description="Length of the running option.")
+    step: int = Field(description="1: the option's decision step; 2..t: sustaining steps.")
+    full_sensing: bool
+    state: StateValues
+    action: str
+
+
+class SimulationDiagnostics(_Closed):
+    steps_simulated: int | None = None
+    sampler: str | None = None
 
 
 class SimulateResponse(_Answer):
-    """Monte-Carlo estimates with 95% confidence intervals."""
+    """Monte-Carlo estimates with 95% confidence intervals: an estimate, not a certified solve (no status)."""
 
-    episodes: int | None = None
+    kind: Literal["estimate"] = Field(default="estimate", description="Always 'estimate'.")
+    T: int
+    weights: list[float]
+    episodes: int
+    seed: int
+    horizon: int
+    truncation_bound: float
+    estimates: Estimates
+    computed: ComputedValues
+    trace: list[TraceStep]
+    trace_terminal: bool
+    policy_kind: str
+    convention: str
+    solve_time: float
+    info: SimulationDiagnostics
 
 
 class ModelInfo(_Response):
@@ -262,4 +577,3 @@ class Readiness(_Response):
     status: str
     solver_processes: int
     ready_processes: int
-    capabilities: dict[str, bool]

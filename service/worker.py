@@ -8,7 +8,6 @@ A task is a dict ``{"op": ..., "source": {...}, "params": {...}}``; the answer i
 from __future__ import annotations
 
 import importlib
-import inspect
 import logging
 import os
 import signal
@@ -62,25 +61,10 @@ def _load_model(spec: dict[str, Any], limits: dict[str, int]) -> Any:
     return _solver().load_model(spec, limits=_limits(limits))
 
 
-def _supports(fn: Callable[..., Any], name: str) -> bool:
-    try:
-        return name in inspect.signature(fn).parameters
-    except (TypeError, ValueError):
-        return False
-
-
-def _call(fn: Callable[..., Any], /, **kw: Any) -> Any:
-    """Call ``fn`` with the keyword arguments it accepts (``progress`` is dropped if it has none)."""
-    if "progress" in kw and not _supports(fn, "progress"):
-        kw.pop("progress")
-    return fn(**kw)
-
-
 def _dict(res: Any) -> dict[str, Any]:
     from solver.results import jsonable
 
-    out = res.to_dict() if hasattr(res, "to_dict") else res
-    return jsonable(out)
+    return dict(jsonable(res.to_dict()))
 
 
 # ------------------------------------------------------------------------------------ the cache
@@ -125,8 +109,7 @@ class PlannerCache:
 
 
 def summary_of(planner: Any) -> dict[str, Any]:
-    model = planner.model
-    return model.summary() if hasattr(model, "summary") else {"n_states": int(model.n_states)}
+    return dict(planner.model.summary())
 
 
 def estimate_work(summary: dict[str, Any], op: str, params: dict[str, Any]) -> float:
@@ -140,14 +123,12 @@ def estimate_work(summary: dict[str, Any], op: str, params: dict[str, Any]) -> f
 
 
 # ------------------------------------------------------------------------------------- the ops
-def _policy_view(res: Any, params: dict[str, Any]) -> dict[str, Any]:
+def _policy_view(policy: Any, params: dict[str, Any]) -> dict[str, Any]:
     """Option at x0, lookups of the listed states, and an optional table, on the user's values."""
-    policy = getattr(res, "policy", None)
     out: dict[str, Any] = {"option_at_x0": None, "lookups": [], "table": None, "table_truncated": False}
     if policy is None:
         return out
-    if hasattr(policy, "at_initial"):
-        out["option_at_x0"] = _jsonable(policy.at_initial())
+    out["option_at_x0"] = _jsonable(policy.at_initial())
     lookups = []
     for i, state in enumerate(params.get("lookups") or []):
         try:
@@ -158,7 +139,7 @@ def _policy_view(res: Any, params: dict[str, Any]) -> dict[str, Any]:
             raise _Where(f"/lookups/{i}" + field, exc) from exc
     out["lookups"] = lookups
     limit = params.get("table_limit")
-    if limit and hasattr(policy, "table"):
+    if limit:
         rows = policy.table(limit=limit + 1)
         out["table_truncated"] = len(rows) > limit
         out["table"] = _jsonable(rows[:limit])
@@ -171,9 +152,15 @@ def _jsonable(x: Any) -> Any:
     return jsonable(x)
 
 
-def _weights(params: dict[str, Any]) -> tuple[float, float] | None:
-    w = params.get("weights")
-    return None if w is None else (float(w[0]), float(w[1]))
+def _weights(params: dict[str, Any]) -> tuple[float, float]:
+    w = params["weights"]
+    return float(w[0]), float(w[1])
+
+
+def _split_option(label: str) -> tuple[str, int]:
+    """``"f1:3"`` (the solver's option-usage key) -> ``("f1", 3)``; mode names may contain ':'."""
+    mode, t = label.rsplit(":", 1)
+    return mode, int(t)
 
 
 def op_describe(planner: Any, params: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
@@ -188,43 +175,53 @@ def _canonical(spec: Any) -> Any:
 
 
 def op_solve(planner: Any, params: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
-    res = _call(planner.solve, T=params["T"], weights=_weights(params), backend=params["backend"],
-                tol=params["tol"], progress=progress)
-    out = {"result": _dict(res), "policy": _policy_view(res, params)}
-    if params.get("baseline"):
-        out["m0"] = _dict(planner.m0())
-    return out
+    res = planner.solve(T=params["T"], weights=_weights(params), backend=params["backend"], tol=params["tol"],
+                        progress=progress)
+    out = _dict(res)
+    # Maps keyed by solver labels become lists of typed items (a generated client reads them as attributes).
+    out["option_usage"] = [{"mode": m, "t": t, "decision_states": n}
+                           for m, t, n in ((*_split_option(k), v) for k, v in out["option_usage"].items())]
+    out["policy"] = _policy_view(res.policy, params)
+    return {"result": out}
 
 
 def op_constrained(planner: Any, params: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
-    fn = _require(planner, "constrained")
-    res = _call(fn, T=params["T"], maximize=params["maximize"],
-                bounds=[(b["objective"], b["op"], b["value"]) for b in params["bounds"]],
-                method=params["method"], tol=params["tol"], progress=progress)
-    return {"result": _dict(res), "policy": _policy_view(res, params)}
+    res = planner.constrained(T=params["T"], maximize=params["maximize"],
+                              bounds=[(b["objective"], b["op"], b["value"]) for b in params["bounds"]],
+                              method=params["method"], tol=params["tol"], progress=progress)
+    out = _dict(res)
+    for item, component in zip(out["mixture"], res.mixture):
+        item["policy"] = _policy_view(component.policy, params)  # each deterministic policy, on the user's values
+    best = out.get("best_achievable")
+    if best is not None:  # {"K <=": v} -> [{"objective": "K", "op": "<=", "value": v}]
+        out["best_achievable"] = [{"objective": k.split(" ", 1)[0], "op": k.split(" ", 1)[1], "value": v}
+                                  for k, v in best.items()]
+    slack = out["info"].get("bound_slack")
+    if slack is not None:  # keyed by the solver as f"{objective} {op} {value!r}", in the order of the bounds
+        out["info"]["bound_slack"] = [{**b, "slack": slack.get(f"{b['objective']} {b['op']} {b['value']!r}")}
+                                      for b in out["bounds"]]
+    out["policy"] = _policy_view(res.policy, params)
+    return {"result": out}
 
 
 def op_pareto(planner: Any, params: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
-    fn = _require(planner, "pareto")
-    res = _call(fn, T=params["T"], objectives=tuple(params["objectives"]), tol=params["tol"],
-                progress=progress)
+    res = planner.pareto(T=params["T"], objectives=tuple(params["objectives"]), tol=params["tol"], progress=progress)
     out = _dict(res)
-    for vd, v in zip(out.get("vertices", []), getattr(res, "vertices", ())):
-        vd["policy"] = _policy_view(v, params)  # each vertex's deterministic policy, on the user's values
+    for vd, v in zip(out["vertices"], res.vertices):
+        vd["policy"] = _policy_view(v.policy, params)  # each vertex's deterministic policy, on the user's values
     return {"result": out}
 
 
 def op_sustaining_bound(planner: Any, params: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
-    fn = _require(planner, "sustaining_bound")
-    res = _call(fn, T_max=params["T_max"], tol=params["tol"], weights=_weights(params), progress=progress)
+    res = planner.sustaining_bound(T_max=params["T_max"], tol=params["tol"], weights=_weights(params),
+                                   progress=progress)
     return {"result": _dict(res)}
 
 
 def op_simulate(planner: Any, params: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
-    fn = _require(planner, "simulate")
-    res = _call(fn, T=params["T"], weights=_weights(params), episodes=params["episodes"], seed=params["seed"],
-                progress=progress)
-    return {"result": _dict(res)}
+    res = planner.simulate(T=params["T"], weights=_weights(params), episodes=params["episodes"], seed=params["seed"],
+                           progress=progress)
+    return {"result": {"kind": "estimate", **_dict(res)}}
 
 
 def op_sleep(params: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
@@ -237,43 +234,13 @@ def op_sleep(params: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
         if progress(elapsed / seconds, "sleeping") is False and not params.get("ignore_cancel"):
             raise CancelledError("cancelled by the caller")
         time.sleep(0.05)
-    return {"result": {"status": "optimal", "slept": seconds}}
-
-
-class NotAvailable(Exception):
-    """The solver function behind a route has not landed yet."""
-
-
-def _require(planner: Any, name: str) -> Callable[..., Any]:
-    fn = getattr(planner, name, None)
-    if fn is None:
-        raise NotAvailable(f"this solver has no Planner.{name} yet")
-    return fn
+    return {"result": {"slept": seconds}}
 
 
 OPS: dict[str, Callable[[Any, dict[str, Any], ProgressFn], dict[str, Any]]] = {
     "describe": op_describe, "solve": op_solve, "constrained": op_constrained, "pareto": op_pareto,
     "sustaining_bound": op_sustaining_bound, "simulate": op_simulate,
 }
-
-
-# The solver module behind each op (the Planner methods are thin delegations to these).
-OP_MODULES = {"constrained": "solver.multi", "pareto": "solver.multi", "sustaining_bound": "solver.sustain",
-              "simulate": "solver.simulate"}
-
-
-def capabilities() -> dict[str, bool]:
-    """Which ops this solver build supports (a route whose function is missing answers 501)."""
-    import importlib.util
-
-    try:
-        planner_cls = _solver().Planner
-    except (ImportError, AttributeError):
-        return {op: False for op in OPS}
-    out = {"describe": True, "solve": True}
-    for op, module in OP_MODULES.items():
-        out[op] = hasattr(planner_cls, op) and importlib.util.find_spec(module) is not None
-    return out
 
 
 # --------------------------------------------------------------------------------- task runner
@@ -285,9 +252,6 @@ def _error(exc: BaseException, where: str) -> dict[str, Any]:
                 "where": where, "field": exc.field, "reason": exc.reason}
     if isinstance(exc, CancelledError):
         return {"kind": "cancelled", "reason": str(exc)}
-    if isinstance(exc, NotAvailable) or (isinstance(exc, ModuleNotFoundError)
-                                         and str(exc.name or "").startswith("solver.")):
-        return {"kind": "not_available", "reason": str(exc)}
     if isinstance(exc, PlannerError):
         return {"kind": "solver", "reason": f"{type(exc).__name__}: {exc}"}
     return {"kind": "internal", "reason": f"{type(exc).__name__}: {exc}",
@@ -378,7 +342,7 @@ def worker_main(conn: Any, config: dict[str, Any]) -> None:
     for name in config.get("warm_presets", []):
         try:  # build the planner and its option model for the preset's own query
             _, planner, _ = cache.get({"preset": name, "where": "/preset"})
-            query: dict[str, Any] = getattr(_solver(), "preset_query", lambda _n: {})(name)
+            query: dict[str, Any] = _solver().preset_query(name)
             Ts = query.get("T", [1])
             planner.solve(T=max(Ts) if isinstance(Ts, list) else int(Ts),
                           weights=tuple(query.get("weights", (0.7, 0.3))))

@@ -24,8 +24,7 @@ async def readyz(planning: Planning) -> Readiness:
     ready = sum(s.ready for s in planning.pool.slots)
     if not planning.ready or ready == 0:
         raise ProblemError(503, "not-ready", "Not ready", "solver processes are starting")
-    return Readiness(status="ready", solver_processes=len(planning.pool.slots), ready_processes=ready,
-                     capabilities=planning.capabilities)
+    return Readiness(status="ready", solver_processes=len(planning.pool.slots), ready_processes=ready)
 
 
 @router.get("/metrics", status_code=200, dependencies=[Depends(require_token)],

@@ -30,35 +30,40 @@ ModeQuery = Query("sync", description="'async' always answers 202 with a job; 's
 RESPONSES: dict[int | str, dict[str, Any]] = {
     202: {"model": JobStatus, "description": "Accepted as a job; poll the Location",
           "headers": {"Location": {"description": "/v1/jobs/{id}", "schema": {"type": "string"}}}},
-    **problem_responses(400, 401, 409, 413, 422, 429, 500, 501, 503, 504),
+    **problem_responses(400, 401, 409, 413, 422, 429, 500, 503, 504),
 }
 
 
-@router.post("/solve", response_model=SolveResponse, status_code=200, responses=RESPONSES)
+@router.post("/solve", response_model=SolveResponse, status_code=200, responses=RESPONSES,
+             response_model_exclude_unset=True)
 async def solve(body: SolveRequest, planning: Planning, mode: RunMode = ModeQuery) -> Any:
     """Weighted attention-shift solve: objectives, policy, backend, accuracy bound and timings."""
     return await planning.query("solve", body, mode, SolveResponse)
 
 
-@router.post("/constrained", response_model=ConstrainedResponse, status_code=200, responses=RESPONSES)
+@router.post("/constrained", response_model=ConstrainedResponse, status_code=200, responses=RESPONSES,
+             response_model_exclude_unset=True)
 async def constrained(body: ConstrainedRequest, planning: Planning, mode: RunMode = ModeQuery) -> Any:
     """Maximise one objective subject to bounds (e.g. a sensing budget K <= b)."""
     return await planning.query("constrained", body, mode, ConstrainedResponse)
 
 
-@router.post("/pareto", response_model=ParetoResponse, status_code=200, responses=RESPONSES)
+@router.post("/pareto", response_model=ParetoResponse, status_code=200, responses=RESPONSES,
+             response_model_exclude_unset=True)
 async def pareto(body: ParetoRequest, planning: Planning, mode: RunMode = ModeQuery) -> Any:
     """Every vertex of the Pareto boundary, each with its policy and weight interval."""
     return await planning.query("pareto", body, mode, ParetoResponse)
 
 
-@router.post("/sustaining-bound", response_model=SustainingBoundResponse, status_code=200, responses=RESPONSES)
+@router.post("/sustaining-bound", response_model=SustainingBoundResponse, status_code=200, responses=RESPONSES,
+             response_model_exclude_unset=True)
 async def sustaining_bound(body: SustainingBoundRequest, planning: Planning, mode: RunMode = ModeQuery) -> Any:
     """Increase T until the value stops improving (or T_max): the T found and the value curve."""
     return await planning.query("sustaining_bound", body, mode, SustainingBoundResponse)
 
 
-@router.post("/simulate", response_model=SimulateResponse, status_code=200, responses=RESPONSES)
+@router.post("/simulate", response_model=SimulateResponse, status_code=200, responses=RESPONSES,
+             response_model_exclude_unset=True)
 async def simulate(body: SimulateRequest, planning: Planning, mode: RunMode = ModeQuery) -> Any:
     """Monte-Carlo estimates of the weighted policy's objectives, with 95% confidence intervals."""
     return await planning.query("simulate", body, mode, SimulateResponse)

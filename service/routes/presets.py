@@ -22,10 +22,9 @@ def _preset(name: str) -> Preset:
 
 
 def _query(name: str) -> dict[str, object]:
-    import solver
+    from solver import preset_query
 
-    fn = getattr(solver, "preset_query", None)
-    return dict(fn(name)) if fn is not None else {}
+    return dict(preset_query(name))
 
 
 @router.get("", response_model=PresetList, status_code=200, responses=problem_responses(401))

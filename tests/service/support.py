@@ -109,10 +109,6 @@ def sleep_job(client: TestClient | httpx.Client, seconds: float, ignore_cancel: 
     return str(r.headers["location"])
 
 
-def capability(client: TestClient, op: str) -> bool:
-    return bool(client.get("/readyz").json()["capabilities"].get(op))
-
-
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -130,21 +126,27 @@ def start_uvicorn(port: int, data_dir: Path, **env: str) -> subprocess.Popen[byt
 
 # Keys that legitimately differ between two runs of the same query (wall time, warm starts).
 VOLATILE = {"timings", "solve_time", "iterations", "bound", "residuals", "elapsed", "seconds"}
+# Keys the service adds to the solver's answer: the model id, the cache flag, its timings, policy views on user values.
+SERVICE_KEYS = {"model_id", "cache_hit", "timings", "policy"}
 
 
-def assert_same(http: Any, lib: Any, path: str = "", rel: float = 1e-7, abs_: float = 1e-8) -> None:
-    """``http`` holds every key of ``lib`` with equal values (floats to ``rel``), volatile keys aside."""
+def assert_same(http: Any, lib: Any, path: str = "", rel: float = 1e-7, abs_: float = 1e-8,
+                extra: frozenset[str] | set[str] = frozenset(SERVICE_KEYS)) -> None:
+    """``http`` holds exactly the keys of ``lib`` (plus the service's own ``extra`` keys) with equal values
+    (floats to ``rel``); volatile keys are present but not compared."""
     if isinstance(lib, dict):
         assert isinstance(http, dict), f"{path}: {type(http).__name__} vs dict"
+        unexpected = sorted(set(http) - set(lib) - set(extra))
+        assert not unexpected, f"{path}: keys {unexpected} in the HTTP answer but not in the library's"
         for k, v in lib.items():
+            assert k in http, f"{path}/{k} missing from the HTTP answer"
             if k in VOLATILE or "time" in k:
                 continue
-            assert k in http, f"{path}/{k} missing from the HTTP answer"
-            assert_same(http[k], v, f"{path}/{k}", rel, abs_)
+            assert_same(http[k], v, f"{path}/{k}", rel, abs_, extra)
     elif isinstance(lib, list):
         assert isinstance(http, list) and len(http) == len(lib), f"{path}: lists differ in length"
         for i, (a, b) in enumerate(zip(http, lib)):
-            assert_same(a, b, f"{path}/{i}", rel, abs_)
+            assert_same(a, b, f"{path}/{i}", rel, abs_, extra)
     elif isinstance(lib, float) and not isinstance(lib, bool):
         if math.isnan(lib):
             assert http is None or (isinstance(http, float) and math.isnan(http)), f"{path}: {http} vs nan"
@@ -153,3 +155,13 @@ def assert_same(http: Any, lib: Any, path: str = "", rel: float = 1e-7, abs_: fl
             assert math.isclose(http, lib, rel_tol=rel, abs_tol=abs_), f"{path}: {http!r} vs {lib!r}"
     else:
         assert http == lib, f"{path}: {http!r} vs {lib!r}"
+
+
+def usage_items(policy: Any) -> list[dict[str, Any]]:
+    """The option usage of a deterministic policy as the service lists it, counted here from ``choice``."""
+    counts: dict[int, int] = {}
+    for c in policy.choice:
+        if c >= 0:
+            counts[int(c)] = counts.get(int(c), 0) + 1
+    return [{"mode": policy.options[c][0], "t": policy.options[c][1], "decision_states": n}
+            for c, n in sorted(counts.items())]

@@ -14,8 +14,8 @@ def test_readyz(client) -> None:
     r = client.get("/readyz")
     assert r.status_code == 200
     body = r.json()
-    assert body["status"] == "ready" and body["ready_processes"] >= 1
-    assert body["capabilities"]["solve"] is True
+    assert body == {"status": "ready", "solver_processes": 2, "ready_processes": body["ready_processes"]}
+    assert body["ready_processes"] >= 1
 
 
 def test_metrics_count_requests_solves_and_cache(client) -> None:
@@ -32,13 +32,3 @@ def test_metrics_count_requests_solves_and_cache(client) -> None:
     assert "attnplan_job_queue_depth" in text
     assert 'attnplan_planner_cache_total{result="hit"}' in text
 
-
-def test_missing_solver_functions_answer_501(client) -> None:
-    from .support import assert_problem
-
-    routes = {"constrained": "/v1/constrained", "pareto": "/v1/pareto",
-              "sustaining_bound": "/v1/sustaining-bound", "simulate": "/v1/simulate"}
-    caps = client.get("/readyz").json()["capabilities"]
-    for op, path in routes.items():
-        if not caps[op]:
-            assert_problem(client.post(path, json={"model": TINY}), 501)

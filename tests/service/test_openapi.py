@@ -58,8 +58,7 @@ def live(tmp_path_factory: pytest.TempPathFactory):
     try:
         with httpx.Client(base_url=base, timeout=60) as c:
             wait_ready(c)
-            caps = c.get("/readyz").json()["capabilities"]
-        yield base, caps
+        yield base
     finally:
         proc.terminate()
         try:
@@ -68,19 +67,11 @@ def live(tmp_path_factory: pytest.TempPathFactory):
             proc.kill()
 
 
-ROUTE_OPS = {"/v1/constrained": "constrained", "/v1/pareto": "pareto", "/v1/sustaining-bound": "sustaining_bound",
-             "/v1/simulate": "simulate"}
-
-
 @schema.parametrize()
 @settings(max_examples=8, deadline=None, phases=[Phase.explicit, Phase.generate],
           suppress_health_check=list(HealthCheck), derandomize=True)
 def test_fuzz_no_5xx_and_schema_conformance(case, live) -> None:
-    base, caps = live
-    op = ROUTE_OPS.get(case.path)
-    if op is not None and not caps.get(op):
-        pytest.skip(f"solver has no {op} yet (the route answers 501)")
-    case.call_and_validate(base_url=base, timeout=90, checks=[
+    case.call_and_validate(base_url=live, timeout=90, checks=[
         not_a_server_error, status_code_conformance, content_type_conformance, response_headers_conformance,
         response_schema_conformance])
 

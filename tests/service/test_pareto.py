@@ -2,20 +2,12 @@
 
 from __future__ import annotations
 
-import pytest
-
 from solver import Planner, load_model
 
-from .support import TINY, assert_problem, assert_same, capability
+from .support import TINY, assert_problem, assert_same
 
 
-@pytest.fixture
-def needs_solver(client) -> None:
-    if not capability(client, "pareto"):
-        pytest.skip("solver has no Planner.pareto yet (solver/multi.py)")
-
-
-def test_front_equals_library(client, needs_solver) -> None:
+def test_front_equals_library(client) -> None:
     r = client.post("/v1/pareto", json={"model": TINY, "T": 2, "objectives": ["G", "I"]})
     assert r.status_code == 200, r.text
     lib = Planner(load_model(TINY)).pareto(2, objectives=("G", "I")).to_dict()
@@ -28,7 +20,7 @@ def test_objectives_validated(client) -> None:
                    "/objectives/1")
 
 
-def test_vertex_policies_on_user_values(client, needs_solver) -> None:
+def test_vertex_policies_on_user_values(client) -> None:
     state = {"robot": "(0,0)", "agent1": "(2,2)"}
     r = client.post("/v1/pareto", json={"model": TINY, "T": 2, "lookups": [state], "table_limit": 2})
     assert r.status_code == 200, r.text

@@ -6,7 +6,16 @@ import pytest
 
 from solver import Planner, load_model, preset_spec
 
-from .support import PAPER_X0, TINY, TINY_EXPLICIT, assert_problem, service_client, wait_job
+from .support import (
+    PAPER_X0,
+    TINY,
+    TINY_EXPLICIT,
+    assert_problem,
+    assert_same,
+    service_client,
+    usage_items,
+    wait_job,
+)
 
 
 def library(spec: dict, T: int, weights: tuple[float, float]) -> tuple[Planner, object]:
@@ -37,6 +46,10 @@ def test_paper_preset_equals_library(client) -> None:
     assert body["T"] == 4 and body["weights"] == [0.7, 0.3]
     assert body["cache_hit"] is True  # warmed at start-up
     assert {"queue_s", "run_s", "total_s"} <= set(body["timings"])
+    assert set(lib["timings"]) <= set(body["timings"])  # every solver stage is kept
+    # the whole answer: the library's keys and values, option usage as typed items
+    assert body["option_usage"] == usage_items(res.policy)
+    assert_same(body, {**lib, "option_usage": usage_items(res.policy)})
 
 
 @pytest.mark.parametrize("spec", [TINY, TINY_EXPLICIT], ids=["capture", "explicit"])

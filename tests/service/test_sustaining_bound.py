@@ -2,20 +2,12 @@
 
 from __future__ import annotations
 
-import pytest
-
 from solver import Planner, load_model
 
-from .support import TINY, assert_problem, assert_same, capability
+from .support import TINY, assert_problem, assert_same
 
 
-@pytest.fixture
-def needs_solver(client) -> None:
-    if not capability(client, "sustaining_bound"):
-        pytest.skip("solver has no Planner.sustaining_bound yet (solver/sustain.py)")
-
-
-def test_equals_library(client, needs_solver) -> None:
+def test_equals_library(client) -> None:
     r = client.post("/v1/sustaining-bound", json={"model": TINY, "T_max": 6, "tol": 1e-6, "weights": [0.7, 0.3]})
     assert r.status_code == 200, r.text
     lib = Planner(load_model(TINY)).sustaining_bound(T_max=6, tol=1e-6, weights=(0.7, 0.3)).to_dict()

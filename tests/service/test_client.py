@@ -1,0 +1,233 @@
+"""A Python client generated from the committed openapi/openapi.json (openapi-python-client) reads every field of
+every planning answer through typed attributes, against a live server on 127.0.0.1.
+
+The generated models of closed schemas have no ``additional_properties``; the only open maps are those keyed by
+the user's own names (a state: variable -> value), which the client reads by key.
+"""
+
+from __future__ import annotations
+
+import importlib
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import attrs
+import httpx
+import pytest
+
+from .support import PAPER_X0, ROOT, TINY, free_port, start_uvicorn, wait_ready
+
+SPEC_FILE = ROOT / "openapi" / "openapi.json"
+PACKAGE = "attnplan_generated_client"
+# Generated classes that are maps on purpose: a state keyed by the model's variable names.
+USER_KEYED = {"PolicyLookupState", "PolicyTableRowState", "TraceStepState"}
+
+
+@pytest.fixture(scope="module")
+def generated(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ModuleType]:
+    """The client package, generated into a temporary directory and imported from there."""
+    out = tmp_path_factory.mktemp("client")
+    config = out / "config.yaml"
+    config.write_text("post_hooks: []\n")  # no formatter run: the generated code is used, not committed
+    exe = Path(sys.executable).with_name("openapi-python-client")
+    r = subprocess.run([str(exe), "generate", "--path", str(SPEC_FILE), "--output-path", str(out / PACKAGE),
+                        "--meta", "none", "--config", str(config), "--fail-on-warning"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    sys.path.insert(0, str(out))
+    try:
+        yield importlib.import_module(PACKAGE)
+    finally:
+        sys.path.remove(str(out))
+        for name in [m for m in sys.modules if m == PACKAGE or m.startswith(PACKAGE + ".")]:
+            del sys.modules[name]
+
+
+@pytest.fixture(scope="module")
+def base_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    port = free_port()
+    proc = start_uvicorn(port, tmp_path_factory.mktemp("client-server"), ATTNPLAN_SOLVER_WORKERS="2")
+    base = f"http://127.0.0.1:{port}"
+    try:
+        with httpx.Client(base_url=base, timeout=60) as c:
+            wait_ready(c)
+        yield base
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+def api(generated: ModuleType, name: str) -> Any:
+    return importlib.import_module(f"{PACKAGE}.api.planning.{name}")
+
+
+def model(generated: ModuleType, name: str) -> Any:
+    return getattr(importlib.import_module(f"{PACKAGE}.models"), name)
+
+
+def call(generated: ModuleType, base_url: str, op: str, request: str, body: dict[str, Any]) -> tuple[Any, Any]:
+    """(parsed typed answer, raw JSON) of one planning call."""
+    client = generated.Client(base_url=base_url, timeout=httpx.Timeout(300.0))
+    resp = api(generated, op).sync_detailed(client=client, body=model(generated, request).from_dict(body))
+    assert resp.status_code == 200, resp.content
+    import json
+
+    return resp.parsed, json.loads(resp.content)
+
+
+def assert_closed(obj: Any, path: str = "") -> None:
+    """Every generated object in the answer is a closed class (no ``additional_properties``), maps keyed by
+    the user's names aside; and no field is left unparsed."""
+    if isinstance(obj, list):
+        for i, x in enumerate(obj):
+            assert_closed(x, f"{path}/{i}")
+        return
+    if not attrs.has(type(obj)):
+        return
+    name = type(obj).__name__
+    if name in USER_KEYED:
+        return
+    assert not hasattr(obj, "additional_properties"), f"{path}: {name} has additional_properties"
+    for f in attrs.fields(type(obj)):
+        assert_closed(getattr(obj, f.name), f"{path}/{f.name}")
+
+
+def test_solve_is_typed(generated, base_url) -> None:
+    parsed, raw = call(generated, base_url, "solve", "SolveRequest",
+                       {"preset": "paper-4x4", "T": 4, "weights": [0.7, 0.3], "lookups": [PAPER_X0],
+                        "table_limit": 2})
+    assert type(parsed).__name__ == "SolveResponse"
+    assert_closed(parsed)
+    assert parsed.status.value == raw["status"] == "optimal"
+    assert (parsed.objectives.g, parsed.objectives.i, parsed.objectives.k, parsed.objectives.weighted) == tuple(
+        raw["objectives"][k] for k in ("G", "I", "K", "weighted"))
+    assert parsed.m0.g == raw["m0"]["G"]
+    assert (parsed.option_at_x0.mode, parsed.option_at_x0.t) == (raw["option_at_x0"]["mode"],
+                                                                 raw["option_at_x0"]["t"])
+    assert [(u.mode, u.t, u.decision_states) for u in parsed.option_usage] == [
+        (u["mode"], u["t"], u["decision_states"]) for u in raw["option_usage"]]
+    view = parsed.policy
+    assert view.option_at_x0.mode == raw["policy"]["option_at_x0"]["mode"]
+    assert view.lookups[0].state["robot"] == PAPER_X0["robot"]
+    assert (view.lookups[0].option.mode, view.lookups[0].option.t) == (
+        raw["policy"]["lookups"][0]["option"]["mode"], raw["policy"]["lookups"][0]["option"]["t"])
+    assert [(row.mode, row.t) for row in view.table] == [(row["mode"], row["t"]) for row in raw["policy"]["table"]]
+    assert view.table_truncated is True
+    assert parsed.bound.kind.value == raw["bound"]["kind"]
+    assert parsed.bound.value_error == raw["bound"]["value_error"]
+    for key, value in raw["bound"]["residuals"].items():
+        assert getattr(parsed.bound.residuals, key) == value
+    for key, value in raw["timings"].items():
+        assert getattr(parsed.timings, key) == value
+    assert (parsed.backend, parsed.iterations, parsed.t, parsed.weights, parsed.convention, parsed.message) == (
+        raw["backend"], raw["iterations"], raw["T"], raw["weights"], raw["convention"], raw["message"])
+
+
+def test_constrained_is_typed(generated, base_url) -> None:
+    parsed, raw = call(generated, base_url, "constrained", "ConstrainedRequest",
+                       {"preset": "paper-4x4", "T": 2, "maximize": "G",
+                        "bounds": [{"objective": "K", "op": "<=", "value": 75.0}], "lookups": [PAPER_X0],
+                        "table_limit": 1})
+    assert type(parsed).__name__ == "ConstrainedResponse"
+    assert_closed(parsed)
+    assert parsed.status.value == "optimal"
+    assert parsed.value == raw["value"] and parsed.dual_bound == raw["dual_bound"]
+    assert parsed.objectives.g == raw["objectives"]["G"] and parsed.objectives.k == raw["objectives"]["K"]
+    assert len(parsed.mixture) == len(raw["mixture"]) >= 1
+    for item, r in zip(parsed.mixture, raw["mixture"]):
+        assert item.probability == r["probability"]
+        assert item.objectives.k == r["objectives"]["K"]
+        assert item.option_at_x0.mode == r["option_at_x0"]["mode"]
+        assert item.policy.lookups[0].option.t == r["policy"]["lookups"][0]["option"]["t"]
+    assert parsed.method == raw["method"] and parsed.direction.value == "max" and parsed.maximize.value == "G"
+    assert [(b.objective.value, b.op.value, b.value) for b in parsed.bounds] == [("K", "<=", 75.0)]
+    assert parsed.best_achievable == []
+    assert parsed.bound.kind.value == raw["bound"]["kind"] and parsed.bound.value_error == raw["bound"]["value_error"]
+    info = parsed.info
+    for key, value in raw["info"].items():
+        if key == "bound_slack":
+            assert [(s.objective.value, s.op.value, s.value, s.slack) for s in info.bound_slack] == [
+                (s["objective"], s["op"], s["value"], s["slack"]) for s in value]
+        elif key == "lp_objectives":
+            assert info.lp_objectives.g == value["G"]
+        else:
+            assert getattr(info, key) == value, key
+    assert parsed.policy.table[0].state["robot"] == raw["policy"]["table"][0]["state"]["robot"]
+    assert parsed.randomized_states == raw["randomized_states"]
+
+
+def test_infeasible_budget_is_typed(generated, base_url) -> None:
+    parsed, raw = call(generated, base_url, "constrained", "ConstrainedRequest",
+                       {"preset": "paper-4x4", "T": 2, "maximize": "G",
+                        "bounds": [{"objective": "K", "op": "<=", "value": 60.0}]})
+    assert_closed(parsed)
+    assert parsed.status.value == "infeasible" and parsed.value is None and parsed.mixture == []
+    (best,) = parsed.best_achievable
+    assert (best.objective.value, best.op.value, best.value) == ("K", "<=", raw["best_achievable"][0]["value"])
+    assert best.value > 60.0
+
+
+def test_pareto_is_typed(generated, base_url) -> None:
+    parsed, raw = call(generated, base_url, "pareto", "ParetoRequest",
+                       {"preset": "paper-4x4", "T": 2, "objectives": ["G", "I"], "tol": 1e-3,
+                        "lookups": [PAPER_X0]})
+    assert type(parsed).__name__ == "ParetoResponse"
+    assert_closed(parsed)
+    assert parsed.n_vertices == len(parsed.vertices) == len(raw["vertices"]) >= 2
+    for v, r in zip(parsed.vertices, raw["vertices"]):
+        assert v.point == r["point"] and v.weight_interval == r["weight_interval"]
+        assert v.weight_region == r["weight_region"]
+        assert (v.objectives.g, v.objectives.i, v.objectives.k) == tuple(r["objectives"][k] for k in "GIK")
+        assert v.option_at_x0.mode == r["option_at_x0"]["mode"]
+        assert v.policy.lookups[0].option.mode == r["policy"]["lookups"][0]["option"]["mode"]
+    assert [(f.weight, f.vertices) for f in parsed.faces] == [(f["weight"], f["vertices"]) for f in raw["faces"]]
+    assert len(parsed.faces) == len(parsed.vertices) - 1
+    assert [(h.weight, h.offset) for h in parsed.outer] == [(h["weight"], h["offset"]) for h in raw["outer"]]
+    assert parsed.error == raw["error"] and parsed.relative_error == raw["relative_error"]
+    assert [o.value for o in parsed.objectives] == ["G", "I"]
+    assert [d.value for d in parsed.directions] == ["max", "max"]
+    for key, value in raw["info"].items():
+        assert getattr(parsed.info, key) == value, key
+
+
+def test_sustaining_bound_is_typed(generated, base_url) -> None:
+    parsed, raw = call(generated, base_url, "sustaining_bound", "SustainingBoundRequest",
+                       {"model": TINY, "T_max": 4})
+    assert type(parsed).__name__ == "SustainingBoundResponse"
+    assert_closed(parsed)
+    assert (parsed.t, parsed.converged, parsed.t_max, parsed.monotone) == (raw["T"], raw["converged"], 4,
+                                                                          raw["monotone"])
+    assert len(parsed.values) == len(raw["values"]) >= 1
+    for step, r in zip(parsed.values, raw["values"]):
+        assert (step.t, step.status.value, step.objectives.weighted, step.max_increment) == (
+            r["T"], r["status"], r["objectives"]["weighted"], r["max_increment"])
+        assert step.timings.warm == r["timings"]["warm"] and step.option_at_x0.mode == r["option_at_x0"]["mode"]
+    assert parsed.info.dp_tol == raw["info"]["dp_tol"]
+
+
+def test_simulation_is_an_estimate(generated, base_url) -> None:
+    parsed, raw = call(generated, base_url, "simulate", "SimulateRequest",
+                       {"model": TINY, "T": 2, "episodes": 100, "seed": 3})
+    assert type(parsed).__name__ == "SimulateResponse"
+    assert_closed(parsed)
+    assert parsed.kind == "estimate" and not hasattr(parsed, "status")
+    for name in ("g", "i", "k", "weighted"):
+        est = getattr(parsed.estimates, name)
+        key = name.upper() if name != "weighted" else name
+        assert (est.mean, est.std_err, est.ci95) == (raw["estimates"][key]["mean"], raw["estimates"][key]["std_err"],
+                                                     raw["estimates"][key]["ci95"])
+        assert getattr(parsed.computed, name) == raw["computed"][key]
+    assert len(parsed.trace) == len(raw["trace"]) >= 1
+    first = parsed.trace[0]
+    assert (first.time, first.mode, first.t, first.step, first.full_sensing, first.action) == tuple(
+        raw["trace"][0][k] for k in ("time", "mode", "t", "step", "full_sensing", "action"))
+    assert first.state["robot"] == raw["trace"][0]["state"]["robot"]
+    assert (parsed.episodes, parsed.seed, parsed.horizon) == (100, 3, raw["horizon"])
+    assert parsed.info.steps_simulated == raw["info"]["steps_simulated"]
