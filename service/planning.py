@@ -78,7 +78,8 @@ class PlanningService:
             "cache_size": settings.planner_cache_size,
             "limits": {"max_states": settings.max_states, "max_transitions": settings.max_transitions,
                        "max_objectives": settings.max_objectives},
-            "warm_presets": list(settings.warm_presets), "preload": ["cvxpy", "clarabel"]})
+            "warm_presets": list(settings.warm_presets), "preload": ["cvxpy", "clarabel"],
+            "threads": settings.threads})
         self.ready = False
         self._tasks: set[asyncio.Task[Any]] = set()
         self._responses: OrderedDict[str, dict[str, Any]] = OrderedDict()

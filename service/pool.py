@@ -78,6 +78,7 @@ class _Slot:
         self.proc: Any = None
         self.conn: Any = None
         self.ready = False
+        self.threads: int | None = None  # solver threads the process reported when ready
         self.busy = False
         self.thread = threading.Thread(target=self._loop, name=f"solver-slot-{index}", daemon=True)
 
@@ -96,6 +97,7 @@ class _Slot:
                 if self.conn.poll(0.1):
                     msg = self.conn.recv()
                     if msg[0] == "ready":
+                        self.threads = int(msg[1]["threads"])
                         self.ready = True
                         return True
             except (EOFError, OSError):

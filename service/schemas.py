@@ -577,3 +577,4 @@ class Readiness(_Response):
     status: str
     solver_processes: int
     ready_processes: int
+    solver_threads: list[int] = Field(description="Threads each ready solver process uses (ATTNPLAN_THREADS).")

@@ -2,21 +2,30 @@
 
 from __future__ import annotations
 
+import os
 from functools import lru_cache
 from pathlib import Path
+from typing import Any
 
-from pydantic import Field, SecretStr
+from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+ENV_PREFIX = "ATTNPLAN_"
 
 
 class Settings(BaseSettings):
     """Every knob of the planning service, with its default.
 
     Each field is read from the environment variable ``ATTNPLAN_<FIELD>`` (case-insensitive), e.g.
-    ``ATTNPLAN_MAX_STATES=100000``.
+    ``ATTNPLAN_MAX_STATES=100000``.  An ``ATTNPLAN_*`` variable that names no field is an error (pydantic-settings
+    itself ignores unknown prefixed variables even with ``extra="forbid"``, so the check below does it).
     """
 
-    model_config = SettingsConfigDict(env_prefix="ATTNPLAN_", extra="ignore", frozen=True)
+    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, extra="forbid", frozen=True)
+
+    # --- where the server listens (``attnplan serve`` / ``scripts/run``)
+    host: str = Field(default="127.0.0.1", description="Address `attnplan serve` binds.")
+    port: int = Field(default=8000, ge=0, le=65535, description="Port `attnplan serve` binds.")
 
     # --- auth
     api_token: SecretStr | None = Field(
@@ -34,6 +43,9 @@ class Settings(BaseSettings):
     max_episodes: int = Field(default=100_000, ge=1, description="Most Monte-Carlo episodes of one /v1/simulate.")
 
     # --- execution
+    threads: int | None = Field(
+        default=None, ge=1, description="Threads of each solver process for the per-mode products (unset: the "
+        "number of CPUs). Passed to the solver processes as their environment variable ATTNPLAN_THREADS.")
     solver_workers: int = Field(default=2, ge=1, description="Solver processes per server process.")
     solve_timeout_s: float = Field(default=60.0, gt=0, description="Time limit of a synchronous solve (else 504).")
     job_timeout_s: float = Field(default=600.0, gt=0, description="Time limit of a job (else the job fails).")
@@ -58,6 +70,17 @@ class Settings(BaseSettings):
 
     # --- start-up
     warm_presets: list[str] = Field(default=["paper-4x4"], description="Presets whose planner is built at start-up.")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_unknown_variables(cls, data: Any) -> Any:
+        known = {name.upper() for name in cls.model_fields}
+        unknown = sorted(k for k in os.environ if k.upper().startswith(ENV_PREFIX)
+                         and k.upper()[len(ENV_PREFIX):] not in known)
+        if unknown:
+            raise ValueError(f"unknown environment variable(s) {', '.join(unknown)}: no such setting "
+                             f"(see service/README.md); known: {', '.join(ENV_PREFIX + k for k in sorted(known))}")
+        return data
 
     @property
     def db_path(self) -> Path:

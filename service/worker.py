@@ -327,10 +327,12 @@ def worker_main(conn: Any, config: dict[str, Any]) -> None:
     """Entry point of a solver process: warm the presets, then answer tasks until the pipe closes.
 
     Messages in: ``("task", id, task)``, ``("cancel", id)`` (read by the progress callback while a task runs),
-    ``None`` (stop).  Messages out: ``("ready", None)``, ``("progress", (id, fraction, message))``,
+    ``None`` (stop).  Messages out: ``("ready", {"threads": n})``, ``("progress", (id, fraction, message))``,
     ``("done", (id, answer))``.
     """
     logging.basicConfig(level=logging.WARNING)
+    if config.get("threads") is not None:  # before the solver is imported: solver/options.py reads it then
+        os.environ["ATTNPLAN_THREADS"] = str(config["threads"])
     _die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the server, which stops us in order
     cache = PlannerCache(config["cache_size"], config["limits"])
@@ -348,7 +350,9 @@ def worker_main(conn: Any, config: dict[str, Any]) -> None:
                           weights=tuple(query.get("weights", (0.7, 0.3))))
         except Exception:  # noqa: BLE001 - a preset that fails to build is reported by /readyz, not fatal
             log.exception("could not warm preset %s", name)
-    conn.send(("ready", None))
+    from solver.options import THREADS  # what the solver actually uses (read from our environment)
+
+    conn.send(("ready", {"threads": THREADS}))
     while True:
         try:
             msg = conn.recv()

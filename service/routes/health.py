@@ -24,7 +24,8 @@ async def readyz(planning: Planning) -> Readiness:
     ready = sum(s.ready for s in planning.pool.slots)
     if not planning.ready or ready == 0:
         raise ProblemError(503, "not-ready", "Not ready", "solver processes are starting")
-    return Readiness(status="ready", solver_processes=len(planning.pool.slots), ready_processes=ready)
+    return Readiness(status="ready", solver_processes=len(planning.pool.slots), ready_processes=ready,
+                     solver_threads=[s.threads for s in planning.pool.slots if s.ready and s.threads is not None])
 
 
 @router.get("/metrics", status_code=200, dependencies=[Depends(require_token)],

@@ -14,8 +14,8 @@ def test_readyz(client) -> None:
     r = client.get("/readyz")
     assert r.status_code == 200
     body = r.json()
-    assert body == {"status": "ready", "solver_processes": 2, "ready_processes": body["ready_processes"]}
-    assert body["ready_processes"] >= 1
+    assert set(body) == {"status", "solver_processes", "ready_processes", "solver_threads"}
+    assert body["status"] == "ready" and body["solver_processes"] == 2 and body["ready_processes"] >= 1
 
 
 def test_metrics_count_requests_solves_and_cache(client) -> None:
