@@ -137,6 +137,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         from .routes import testing
 
         app.include_router(testing.router, dependencies=protected)
+    routers = [health.router, presets.router, models.router, planning.router, jobs.router]
+    app.state.route_methods = [(r.path_regex, r.methods) for router in routers for r in router.routes
+                               if isinstance(r, APIRoute)]
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(Metrics)
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]

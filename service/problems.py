@@ -55,22 +55,30 @@ class ProblemError(Exception):
 def problem_response(request: Request, status: int, kind: str, title: str, detail: str = "",
                      errors: Sequence[FieldError] | None = None,
                      headers: dict[str, str] | None = None) -> JSONResponse:
-    body = Problem(type=TYPE_BASE + kind, title=title, status=status, detail=detail,
-                   instance=request.url.path, errors=list(errors) if errors else None)
+    body = Problem(type=TYPE_BASE + kind, title=title, status=status, detail=_safe(detail),
+                   instance=request.url.path,
+                   errors=[FieldError(pointer=_safe(e.pointer), detail=_safe(e.detail)) for e in errors]
+                   if errors else None)
     return JSONResponse(body.model_dump(exclude_none=True), status_code=status, media_type=PROBLEM_JSON,
                         headers=headers)
 
 
 def pointer_of(loc: Sequence[Any]) -> str:
-    """RFC 6901 pointer of a pydantic error location (``("body", "model", "gamma")`` -> ``/model/gamma``)."""
+    """RFC 6901 pointer of a pydantic error location (``("body", "model", "gamma")`` -> ``/model/gamma``); a
+    query, path or header parameter is named ``query:<name>`` (``path:``, ``header:``), as documented."""
     parts = list(loc)
+    if parts and parts[0] in ("query", "path", "header"):
+        return f"{parts[0]}:{parts[1]}" if len(parts) > 1 else str(parts[0])
     if parts and parts[0] == "body":
         parts = parts[1:]
-    elif parts and parts[0] in ("query", "path", "header"):
-        parts = [f"{parts[0]}:{parts[1]}" if len(parts) > 1 else parts[0], *parts[2:]]
-    # pydantic adds the discriminator / union member names to the location; they are not in the document.
     escaped = [str(p).replace("~", "~0").replace("/", "~1") for p in parts]
     return "/" + "/".join(escaped) if escaped else ""
+
+
+def _line_column(body: bytes, pos: int) -> tuple[int, int]:
+    """1-based line and column of character ``pos`` of the (UTF-8) body."""
+    text = body.decode("utf-8", errors="replace")[:pos]
+    return text.count("\n") + 1, pos - (text.rfind("\n") + 1) + 1
 
 
 def model_error(exc: InvalidModelError, where: str) -> ProblemError:
@@ -96,6 +104,23 @@ def _validation_errors(exc: RequestValidationError) -> list[FieldError]:
     return out
 
 
+def allowed_methods(request: Request) -> list[str]:
+    """Every method some route of the app answers on this path (``app.state.route_methods``: (regex, methods)
+    pairs collected by ``create_app``)."""
+    methods: set[str] = set()
+    for regex, route_methods in getattr(request.app.state, "route_methods", ()):
+        if regex.match(request.url.path):
+            methods |= set(route_methods)
+    if "GET" in methods:
+        methods.add("HEAD")
+    return sorted(methods)
+
+
+def _safe(text: str) -> str:
+    """Text that can be encoded as UTF-8: lone surrogates (from the client's own input) shown escaped."""
+    return text.encode("utf-8", "backslashreplace").decode("utf-8")
+
+
 def install(app: FastAPI) -> None:
     """Register the handlers that turn every error into a problem document (never a bare 500 for bad input)."""
 
@@ -105,6 +130,18 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+        bad_json = [e for e in exc.errors() if e.get("type") == "json_invalid"]
+        if not bad_json and not await request.body() and request.method in ("POST", "PUT", "PATCH"):
+            bad_json = [{"loc": ("body", 0), "ctx": {"error": "the body is empty"}}]
+        if bad_json:  # not JSON at all: 400, with where the parser stopped
+            e = bad_json[0]
+            loc = list(e.get("loc", ()))
+            pos = int(loc[1]) if len(loc) > 1 and isinstance(loc[1], int) else 0
+            line, col = _line_column(await request.body(), pos)
+            reason = e.get("ctx", {}).get("error", e.get("msg", "invalid JSON"))
+            return problem_response(request, 400, "bad-request", "Unparsable request body",
+                                    f"invalid JSON at line {line}, column {col} (character {pos}): {reason}",
+                                    [FieldError(pointer="", detail=f"line {line}, column {col}: {reason}")])
         errors = _validation_errors(exc)
         detail = "; ".join(f"{e.pointer or '/'}: {e.detail}" for e in errors[:5])
         return problem_response(request, 422, "validation-error", "Request validation failed", detail, errors)
@@ -129,8 +166,11 @@ def install(app: FastAPI) -> None:
                   413: "Content too large"}
         kinds = {400: "bad-request", 404: "not-found", 405: "method-not-allowed", 401: "unauthorized"}
         kind = kinds.get(exc.status_code, "http-error")
+        headers = dict(getattr(exc, "headers", None) or {})
+        if exc.status_code == 405:  # Starlette lists the methods of the first matching route only
+            headers["Allow"] = ", ".join(allowed_methods(request))
         return problem_response(request, exc.status_code, kind, titles.get(exc.status_code, "HTTP error"),
-                                str(exc.detail), headers=getattr(exc, "headers", None))
+                                str(exc.detail), headers=headers or None)
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, GetJsonSchemaHandler, model_validator
+from pydantic.json_schema import JsonSchemaValue, SkipJsonSchema
+from pydantic_core import CoreSchema
 
-from .problems import Problem
+from .problems import FieldError, Problem, ProblemError
 
 TINY_CAPTURE: dict[str, Any] = {"kind": "capture", "rows": 3, "cols": 3, "walls": [[1, 1]], "robot": [0, 0],
                                 "agents": [[2, 2]]}
@@ -20,7 +22,41 @@ RunMode = Literal["sync", "async"]
 
 
 class _Request(BaseModel):
-    model_config = ConfigDict(extra="forbid", protected_namespaces=())
+    # strict: no coercion of booleans or strings into numbers ("T": true and "T": "4" are 422s)
+    model_config = ConfigDict(extra="forbid", strict=True, protected_namespaces=())
+
+
+def _text_problems(value: Any, pointer: str) -> list[FieldError]:
+    """Strings (keys included) that are not valid Unicode text: a lone UTF-16 surrogate (JSON "\\ud800") has no
+    UTF-8 form, so it could be neither stored nor answered."""
+    out: list[FieldError] = []
+    if isinstance(value, str):
+        try:
+            value.encode("utf-8")
+        except UnicodeEncodeError as exc:
+            out.append(FieldError(pointer=pointer or "/", detail=f"not valid Unicode text ({exc.reason} at "
+                                                                  f"character {exc.start})"))
+    elif isinstance(value, dict):
+        for k, v in value.items():
+            key = str(k).replace("~", "~0").replace("/", "~1")
+            out += _text_problems(k, f"{pointer}/{key}") or _text_problems(v, f"{pointer}/{key}")
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            out += _text_problems(v, f"{pointer}/{i}")
+    return out
+
+
+class _Body(_Request):
+    """A whole request body: its text is checked before any field (a 422 naming the pointer, never a 500)."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _valid_text(cls, data: Any) -> Any:
+        errors = _text_problems(data, "")
+        if errors:
+            raise ProblemError(422, "invalid-text", "Invalid text in the request",
+                               "; ".join(f"{e.pointer}: {e.detail}" for e in errors[:5]), errors[:20])
+        return data
 
 
 class _Response(BaseModel):
@@ -28,26 +64,42 @@ class _Response(BaseModel):
 
 
 # ------------------------------------------------------------------------------------------- models
-class ModelSource(_Request):
+SOURCES = ("model", "model_id", "preset")
+
+
+class ModelSource(_Body):
     """Exactly one of ``model`` (inline spec), ``model_id`` (stored with POST /v1/models) or ``preset``."""
 
-    model: dict[str, Any] | None = Field(
+    # None is the "not given" default only: an explicit null is refused (the schema says object / string).
+    model: dict[str, Any] | SkipJsonSchema[None] = Field(
         default=None, description="A model spec: {'kind': 'capture' | 'explicit' | 'factored', ...}.",
         examples=[TINY_CAPTURE])
-    model_id: str | None = Field(default=None, min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.:-]+$",
-                                 description="Id returned by POST /v1/models.")
-    preset: str | None = Field(default=None, min_length=1, max_length=64, description="Name of a built-in model.",
-                               examples=["paper-4x4"])
+    model_id: Annotated[str, Field(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.:-]+$")] \
+        | SkipJsonSchema[None] = Field(default=None, description="Id returned by POST /v1/models.")
+    preset: Annotated[str, Field(min_length=1, max_length=64)] | SkipJsonSchema[None] = Field(
+        default=None, description="Name of a built-in model.", examples=["paper-4x4"])
 
     @model_validator(mode="after")
     def _exactly_one(self) -> ModelSource:
-        given = [k for k in ("model", "model_id", "preset") if getattr(self, k) is not None]
+        nulls = [k for k in SOURCES if k in self.model_fields_set and getattr(self, k) is None]
+        if nulls:
+            raise ValueError(f"{nulls[0]} must not be null (leave it out)")
+        given = [k for k in SOURCES if getattr(self, k) is not None]
         if len(given) != 1:
             raise ValueError(f"give exactly one of model, model_id, preset (got {given or 'none'})")
         return self
 
+    @classmethod
+    def __get_pydantic_json_schema__(cls, core_schema: CoreSchema, handler: GetJsonSchemaHandler) -> JsonSchemaValue:
+        schema = handler(core_schema)
+        schema = handler.resolve_ref_schema(schema)
+        # Exactly one source, in the document too.  Wrapped in allOf: the same rule for a validator, while a
+        # client generator (openapi-python-client) still makes a typed class of the properties.
+        schema["allOf"] = [{"oneOf": [{"required": [k]} for k in SOURCES]}]
+        return schema
 
-class PolicyQuery(BaseModel):
+
+class PolicyQuery(_Request):
     """How much of the policy to return, on the user's variable values."""
 
     lookups: list[StateValues] = Field(
@@ -123,11 +175,10 @@ class SimulateRequest(ModelSource):
     seed: int = Field(default=0, ge=0, le=2**32 - 1)
 
 
-class ModelCreateRequest(_Request):
+class ModelCreateRequest(_Body):
     """A model spec to validate and store."""
 
-    model_config = ConfigDict(extra="forbid", protected_namespaces=(),
-                              json_schema_extra={"examples": [{"model": TINY_CAPTURE}]})
+    model_config = ConfigDict(json_schema_extra={"examples": [{"model": TINY_CAPTURE}]})
 
     model: dict[str, Any] = Field(description="A model spec: {'kind': 'capture' | 'explicit' | 'factored', ...}.")
 

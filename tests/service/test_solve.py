@@ -134,7 +134,7 @@ def test_async_mode_gives_a_job(client) -> None:
     assert job["result"]["objectives"]["G"] == pytest.approx(res.objectives["G"], rel=1e-8)
     assert job["result"]["policy"]["lookups"][0]["option"] == res.policy.lookup({"robot": "(0,0)",
                                                                                  "agent1": "(2,2)"})
-    assert_problem(client.post("/v1/solve?mode=later", json={"model": TINY}), 422, "/query:mode")
+    assert_problem(client.post("/v1/solve?mode=later", json={"model": TINY}), 422, "query:mode")
 
 
 def test_large_work_becomes_a_job(tmp_path) -> None:
