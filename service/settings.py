@@ -45,7 +45,7 @@ class Settings(BaseSettings):
     # --- execution
     threads: int | None = Field(
         default=None, ge=1, description="Threads of each solver process for the per-mode products (unset: the "
-        "number of CPUs). Passed to the solver processes as their environment variable ATTNPLAN_THREADS.")
+        "number of CPUs). Each solver process sets it with solver.set_threads at start-up.")
     solver_workers: int = Field(default=2, ge=1, description="Solver processes per server process.")
     solve_timeout_s: float = Field(default=60.0, gt=0, description="Time limit of a synchronous solve (else 504).")
     job_timeout_s: float = Field(default=600.0, gt=0, description="Time limit of a job (else the job fails).")

@@ -331,8 +331,8 @@ def worker_main(conn: Any, config: dict[str, Any]) -> None:
     ``("done", (id, answer))``.
     """
     logging.basicConfig(level=logging.WARNING)
-    if config.get("threads") is not None:  # before the solver is imported: solver/options.py reads it then
-        os.environ["ATTNPLAN_THREADS"] = str(config["threads"])
+    if config.get("threads") is not None:
+        _solver().set_threads(int(config["threads"]))
     _die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the server, which stops us in order
     cache = PlannerCache(config["cache_size"], config["limits"])
@@ -350,9 +350,7 @@ def worker_main(conn: Any, config: dict[str, Any]) -> None:
                           weights=tuple(query.get("weights", (0.7, 0.3))))
         except Exception:  # noqa: BLE001 - a preset that fails to build is reported by /readyz, not fatal
             log.exception("could not warm preset %s", name)
-    from solver.options import THREADS  # what the solver actually uses (read from our environment)
-
-    conn.send(("ready", {"threads": THREADS}))
+    conn.send(("ready", {"threads": _solver().mode_threads()}))
     while True:
         try:
             msg = conn.recv()

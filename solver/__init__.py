@@ -15,7 +15,7 @@ from typing import Any
 from .compiled import AttentionMode, CompiledMDP
 from .errors import CancelledError, InvalidModelError, InvalidOptionError, PlannerError, SolverError
 from .gridworld import CaptureSpec, build_capture
-from .options import set_threads
+from .options import mode_threads, set_threads
 from .planner import Planner
 from .presets import preset_model, preset_names, preset_query, preset_spec
 from .results import Bound, Status
@@ -32,5 +32,5 @@ def load_model(spec: dict[str, Any], limits: Any = None) -> CompiledMDP:
 __all__ = [
     "AttentionMode", "AttentionResult", "Bound", "CancelledError", "CaptureSpec", "CompiledMDP", "FlatResult",
     "InvalidModelError", "InvalidOptionError", "Planner", "PlannerError", "SolverError", "Status",
-    "build_capture", "load_model", "preset_model", "preset_names", "preset_query", "preset_spec", "set_threads",
+    "build_capture", "load_model", "preset_model", "preset_names", "preset_query", "preset_spec", "mode_threads", "set_threads",
 ]

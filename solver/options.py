@@ -59,6 +59,11 @@ def set_threads(n: int) -> None:
     _THREADS.set(n)
 
 
+def mode_threads() -> int:
+    """How many threads apply the modes' chains (``set_threads``)."""
+    return _THREADS.n
+
+
 def per_mode(fn: Callable[[_A], _R], items: Iterable[_A]) -> list[_R]:
     """``[fn(x) for x in items]``, on the mode thread pool when there is more than one item."""
     return _THREADS.map(fn, items)

@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import time
-
 import pytest
 
-from .support import SLOW, SLOW_T, TINY, assert_problem, service_client, sleep_job, wait_job
+from .support import SLOW, SLOW_T, TINY, assert_problem, service_client, sleep_job, wait_job, wait_ready
 
 
 @pytest.fixture(scope="module")
@@ -76,12 +74,8 @@ def test_queue_full_and_timeout(tmp_path) -> None:
         # a synchronous task over its time limit: 504, and the solver process is replaced
         body = assert_problem(c.post("/v1/_test/sleep?seconds=30"), 504)
         assert "replaced" in body["detail"]
-        deadline = time.monotonic() + 60
-        while True:  # the replacement comes up
-            r = c.post("/v1/solve", json={"model": TINY, "T": 1})
-            if r.status_code != 429 or time.monotonic() > deadline:
-                break
-            time.sleep(0.1)
+        wait_ready(c, timeout=60)  # the replacement process comes up (its start-up is not the solve's time limit)
+        r = c.post("/v1/solve", json={"model": TINY, "T": 1})
         assert r.status_code == 200, r.text
         assert 'attnplan_solver_restarts_total{reason="timeout"}' in c.get("/metrics").text
 
