@@ -32,5 +32,6 @@ def load_model(spec: dict[str, Any], limits: Any = None) -> CompiledMDP:
 __all__ = [
     "AttentionMode", "AttentionResult", "Bound", "CancelledError", "CaptureSpec", "CompiledMDP", "FlatResult",
     "InvalidModelError", "InvalidOptionError", "Planner", "PlannerError", "SolverError", "Status",
-    "build_capture", "load_model", "preset_model", "preset_names", "preset_query", "preset_spec", "mode_threads", "set_threads",
+    "build_capture", "load_model", "mode_threads", "preset_model", "preset_names", "preset_query", "preset_spec",
+    "set_threads",
 ]

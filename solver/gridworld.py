@@ -9,7 +9,6 @@ distinct by construction, so no duplicate merging or sorting of a COO list is ne
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from functools import cached_property
 from typing import Any
@@ -21,6 +20,7 @@ from .compiled import AttentionMode, CompiledMDP
 from .errors import InvalidModelError
 from .transitions import DescribeState, Disaggregation, JointTransitions, RowSampler, TransitionOperator
 
+DEFAULT_SENSING_COST = 5.0  # per variable and step, when a capture spec names none (SPEC §6)
 MOVES: dict[str, tuple[int, int]] = {"N": (-1, 0), "E": (0, 1), "S": (1, 0), "W": (0, -1)}
 CAPTURED = "captured"
 Cell = tuple[int, int]
@@ -51,6 +51,17 @@ class CaptureSpec:
         d["kind"] = "capture"
         return d
 
+    # The defaults of the two optional fields, resolved in this one place.
+    def costs(self) -> tuple[float, ...]:
+        """Sensing cost per variable (robot, agents...): ``sensing_costs``, else 5 each."""
+        return tuple(float(c) for c in self.sensing_costs) if self.sensing_costs is not None \
+            else (DEFAULT_SENSING_COST,) * (1 + len(self.agents))
+
+    def mode_sets(self) -> tuple[tuple[int, ...], ...]:
+        """Attended variable indices per mode, sorted: ``modes``, else ``{robot, agent_i}`` for every agent."""
+        sets = self.modes if self.modes is not None else tuple((0, i) for i in range(1, len(self.agents) + 1))
+        return tuple(tuple(sorted(m)) for m in sets)
+
     def to_factored(self) -> dict[str, Any]:
         """The same world as an ordinary factored spec (``docs/model-format.md``): a DBN with intra-slice arcs.
 
@@ -60,7 +71,7 @@ class CaptureSpec:
         and one penalty term over every variable (zero where every agent is captured, i.e. on terminal states).
         ``compile_spec(spec.to_factored())`` and ``build_capture(spec)`` give the same model (tested).
         """
-        _check(self)
+        check_capture(self)
         kern = capture_kernels(self)
         free, index = kern.free, kern.index
         nf, n_ag = len(free), len(self.agents)
@@ -81,8 +92,6 @@ class CaptureSpec:
             if np.any(pen[a] != 0):
                 terms.append({"vars": ["robot"] + agents, "action": act,
                               "table": pen[a].reshape((nf,) + (1,) * n_ag) * live[None]})
-        costs = list(self.sensing_costs) if self.sensing_costs is not None else [5.0] * (1 + n_ag)
-        mode_sets = self.modes if self.modes is not None else tuple((0, i) for i in range(1, n_ag + 1))
         names = ["robot"] + agents
         return {
             "kind": "factored", "name": self.name, "gamma": float(self.gamma),
@@ -94,9 +103,8 @@ class CaptureSpec:
             "terminal": {"any_of": [{ag: CAPTURED for ag in agents}]},
             "objectives": {"task": {"terms": terms}},
             "x0": [cells[index[(int(c[0]), int(c[1]))]] for c in (self.robot, *self.agents)],
-            "sensing_costs": [float(c) for c in costs],
-            "modes": [{"name": f"f{k + 1}", "attended": [names[i] for i in sorted(m)]}
-                      for k, m in enumerate(mode_sets)],
+            "sensing_costs": list(self.costs()),
+            "modes": [{"name": f"f{k + 1}", "attended": [names[i] for i in m]} for k, m in enumerate(self.mode_sets())],
         }
 
 PRESETS: dict[str, CaptureSpec] = {
@@ -114,7 +122,8 @@ PRESET_QUERIES: dict[str, dict[str, Any]] = {
 def cell_name(cell: Cell) -> str:
     return f"({cell[0]},{cell[1]})"
 
-def _check(spec: CaptureSpec) -> None:
+def check_capture(spec: CaptureSpec) -> None:
+    """Semantic checks of a capture spec (cells on the grid and free, probabilities, indices), naming the field."""
     def bad(f: str, why: str) -> InvalidModelError:
         return InvalidModelError(f"/{f}", why)
 
@@ -332,7 +341,7 @@ def build_capture(spec: CaptureSpec, transitions: str = "auto", chunk_states: in
         Variables ``robot, agent1..agentN``; actions ``N, E, S, W``; one objective ``task``;
         terminal = every agent captured.
     """
-    _check(spec)
+    check_capture(spec)
     if transitions not in ("auto", "joint", "factored"):
         raise InvalidModelError("/transitions", f"must be 'auto', 'joint' or 'factored', got {transitions!r}")
     kern = capture_kernels(spec)
@@ -348,9 +357,8 @@ def build_capture(spec: CaptureSpec, transitions: str = "auto", chunk_states: in
     mu0 = np.zeros(n)
     x0 = [index[(spec.robot[0], spec.robot[1])]] + [index[(c[0], c[1])] for c in spec.agents]
     mu0[int(np.ravel_multi_index(x0, shape))] = 1.0
-    costs = np.array(spec.sensing_costs if spec.sensing_costs is not None else [5.0] * (1 + n_ag), dtype=float)
-    mode_sets = spec.modes if spec.modes is not None else tuple((0, i) for i in range(1, n_ag + 1))
-    modes = tuple(AttentionMode(name=f"f{k + 1}", attended=tuple(sorted(m))) for k, m in enumerate(mode_sets))
+    costs = np.array(spec.costs(), dtype=float)
+    modes = tuple(AttentionMode(name=f"f{k + 1}", attended=m) for k, m in enumerate(spec.mode_sets()))
     cells = tuple(cell_name(c) for c in free)
     return CompiledMDP(
         variables=("robot",) + tuple(f"agent{i + 1}" for i in range(n_ag)),
@@ -561,52 +569,6 @@ class CaptureChain:
         return out.reshape(V.shape)
 
 
-def capture_spec_from_dict(d: dict[str, Any]) -> CaptureSpec:
-    """Parse the JSON form of a capture spec (``{"kind": "capture", ...}``), naming unknown or bad fields."""
-    allowed = set(CaptureSpec.__dataclass_fields__) | {"kind"}
-    unknown = sorted(set(d) - allowed)
-    if unknown:
-        raise InvalidModelError(f"/{unknown[0]}", f"unknown field of a capture model; known: {sorted(allowed)}")
-
-    def cells(key: str, v: Any) -> tuple[Cell, ...]:
-        if not isinstance(v, Sequence) or isinstance(v, str):
-            raise InvalidModelError(f"/{key}", "must be a list of [row, col] cells")
-        return tuple(cell(f"{key}/{i}", c) for i, c in enumerate(v))
-
-    def cell(key: str, v: Any) -> Cell:
-        if (not isinstance(v, Sequence) or isinstance(v, str) or len(v) != 2
-                or not all(isinstance(x, int) and not isinstance(x, bool) for x in v)):
-            raise InvalidModelError(f"/{key}", f"a cell is [row, col] with integer entries, got {v!r}")
-        return (int(v[0]), int(v[1]))
-
-    kw: dict[str, Any] = {}
-    for k, v in d.items():
-        if k == "kind":
-            continue
-        if k in ("walls", "penalty_cells", "agents"):
-            kw[k] = cells(k, v)
-        elif k == "robot":
-            kw[k] = cell(k, v)
-        elif k in ("rows", "cols"):
-            if not isinstance(v, int) or isinstance(v, bool):
-                raise InvalidModelError(f"/{k}", "must be an integer")
-            kw[k] = v
-        elif k in ("slip", "name"):
-            if not isinstance(v, str):
-                raise InvalidModelError(f"/{k}", "must be a string")
-            kw[k] = v
-        elif k == "sensing_costs":
-            kw[k] = None if v is None else tuple(_num(f"{k}/{i}", x) for i, x in enumerate(_list(k, v)))
-        elif k == "modes":
-            kw[k] = None if v is None else tuple(
-                tuple(_int(f"{k}/{i}/{j}", x) for j, x in enumerate(_list(f"{k}/{i}", m)))
-                for i, m in enumerate(_list(k, v)))
-        else:
-            kw[k] = _num(k, v)
-    spec = CaptureSpec(**kw)
-    _check(spec)
-    return spec
-
 def capture_transition_count(cs: CaptureSpec) -> int:
     """Exact number of stored transitions of ``build_capture(cs)``'s joint matrices, without building them."""
     return kernel_transition_count(capture_kernels(cs), len(cs.agents))
@@ -633,19 +595,3 @@ def kernel_transition_count(kern: CaptureKernels, n_agents: int) -> int:
 def capture_state_count(spec: CaptureSpec) -> int:
     nf = spec.rows * spec.cols - len(set(map(tuple, spec.walls)))
     return nf * (nf + 1) ** len(spec.agents)
-
-def _list(key: str, v: Any) -> list[Any]:
-    if not isinstance(v, (list, tuple)):
-        raise InvalidModelError(f"/{key}", "must be a list")
-    return list(v)
-
-def _num(key: str, v: Any) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
-        raise InvalidModelError(f"/{key}", f"must be a finite number, got {v!r}")
-    return float(v)
-
-def _int(key: str, v: Any) -> int:
-    if isinstance(v, bool) or not isinstance(v, int):
-        raise InvalidModelError(f"/{key}", f"must be an integer, got {v!r}")
-    return v
-

@@ -6,7 +6,7 @@ be reported on the user's own variables and values.  The format is documented in
 
 - ``"kind"``: ``"explicit"`` (transition rows listed state by state), ``"factored"`` (a two-slice DBN: one conditional
   probability or function table per variable, parents in the current and the next slice, ``solver.dbn``) or
-  ``"capture"`` (the gridworld of SPEC §6, see ``solver.gridworld.capture_spec_from_dict``).
+  ``"capture"`` (the gridworld of SPEC §6, see ``capture_spec_from_dict``).
 - Every error is an ``InvalidModelError`` whose ``field`` is a JSON pointer (RFC 6901) into the spec; size
   limits (``Limits``) are checked before anything big is built and raise ``ModelTooLargeError``.
 """
@@ -28,14 +28,15 @@ from .compiled import AttentionMode, CompiledMDP
 from .dbn import DBN, DBNTransitions, Factor, dbn_transitions
 from .errors import InvalidModelError, InvalidOptionError, ModelTooLargeError
 from .gridworld import (
+    CaptureSpec,
     build_capture,
-    capture_spec_from_dict,
     capture_state_count,
     capture_transition_count,
+    check_capture,
 )
 from .transitions import PROB_TOL, JointTransitions, TransitionOperator
 
-__all__ = ["KINDS", "Limits", "canonical_spec", "compile_spec", "model_to_spec", "spec_id"]
+__all__ = ["KINDS", "Limits", "canonical_spec", "capture_spec_from_dict", "compile_spec", "model_to_spec", "spec_id"]
 
 KINDS: tuple[str, ...] = ("explicit", "factored", "capture")
 
@@ -153,6 +154,16 @@ def _str(v: Any, where: str) -> str:
     if not v:
         _fail(where, "must not be empty")
     return v
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
+def _integer(v: Any, where: str) -> int:
+    if not _is_int(v):
+        _fail(where, f"must be an integer, got {_describe(v)}")
+    return int(v)
 
 
 def _num(v: Any, where: str) -> float:
@@ -325,6 +336,48 @@ def _kind(d: Mapping[str, Any]) -> str:
 
 
 # ============================================================================ capture
+def capture_spec_from_dict(d: Mapping[str, Any]) -> CaptureSpec:
+    """Parse the JSON form of a capture spec (``{"kind": "capture", ...}``), naming unknown or bad fields.
+
+    The field helpers are this module's (one family for every kind); the generator checks the semantics
+    (cells on the grid, probabilities, mode indices) when the ``CaptureSpec`` is built.
+    """
+    allowed = sorted(set(CaptureSpec.__dataclass_fields__) | {"kind"})
+    _fields(d, "", (), allowed)
+
+    def cell(v: Any, where: str) -> tuple[int, int]:
+        if not _is_seq(v) or len(v) != 2 or not all(_is_int(x) for x in v):
+            _fail(where, f"a cell is [row, col] with integer entries, got {_describe(v)}")
+        return (int(v[0]), int(v[1]))
+
+    kw: dict[str, Any] = {}
+    for k, v in d.items():
+        w = _at("", k)
+        if k == "kind":
+            continue
+        if k in ("walls", "penalty_cells", "agents"):
+            kw[k] = tuple(cell(c, _at(w, i)) for i, c in enumerate(_list(v, w)))
+        elif k == "robot":
+            kw[k] = cell(v, w)
+        elif k in ("rows", "cols"):
+            kw[k] = _integer(v, w)
+        elif k in ("slip", "name"):
+            if not isinstance(v, str):
+                _fail(w, f"must be a string, got {_describe(v)}")
+            kw[k] = v
+        elif k == "sensing_costs":
+            kw[k] = None if v is None else tuple(_num(x, _at(w, i)) for i, x in enumerate(_list(v, w)))
+        elif k == "modes":
+            kw[k] = None if v is None else tuple(
+                tuple(_integer(x, _at(w, i, j)) for j, x in enumerate(_list(m, _at(w, i))))
+                for i, m in enumerate(_list(v, w)))
+        else:
+            kw[k] = _num(v, w)
+    spec = CaptureSpec(**kw)
+    check_capture(spec)
+    return spec
+
+
 def _compile_capture(d: Mapping[str, Any], limits: Limits) -> CompiledMDP:
     cs = capture_spec_from_dict(dict(d))
     n_ag = len(cs.agents)
@@ -935,10 +988,8 @@ def canonical_spec(spec: Mapping[str, Any]) -> dict[str, Any]:
     if kind == "capture":
         cs = capture_spec_from_dict(dict(d))
         out = cs.to_dict()
-        n_vars = 1 + len(cs.agents)
-        out["sensing_costs"] = list(cs.sensing_costs) if cs.sensing_costs is not None else [5.0] * n_vars
-        modes = cs.modes if cs.modes is not None else tuple((0, i) for i in range(1, n_vars))
-        out["modes"] = [sorted(m) for m in modes]
+        out["sensing_costs"] = list(cs.costs())
+        out["modes"] = [list(m) for m in cs.mode_sets()]
         out["walls"] = sorted(set(cs.walls))
         out["penalty_cells"] = sorted(set(cs.penalty_cells))
         return _jsonable(out, "")

@@ -496,7 +496,7 @@ ERROR_CASES: list[tuple[str, str, dict[str, Any], str]] = [
     ("missing-cost", "F", {"/sensing_costs": {"light": 1}}, "/sensing_costs"),
     ("short-costs", "E", {"/sensing_costs": [1]}, "/sensing_costs"),
     ("costs-number", "E", {"/sensing_costs": 1}, "/sensing_costs"),
-    # -- capture kind (errors from solver.gridworld.capture_spec_from_dict)
+    # -- capture kind (errors from solver.spec.capture_spec_from_dict)
     ("capture-rows-string", "C", {"/rows": "4"}, "/rows"),
     ("capture-gamma", "C", {"/gamma": 1.0}, "/gamma"),
     ("capture-unknown-field", "C", {"/variables": []}, "/variables"),
