@@ -91,6 +91,7 @@ class PlanningService:
         self.pool.start()
         self._spawn(self._heartbeat())
         self._spawn(self._become_ready())
+        self._spawn(self._dispatch())
 
     async def stop(self) -> None:
         for t in list(self._tasks):
@@ -229,9 +230,9 @@ class PlanningService:
             return None
         return json.dumps([op, name, task["params"]], sort_keys=True, default=str)
 
-    async def sleep(self, seconds: float, ignore_cancel: bool, mode: str) -> Any:
+    async def sleep(self, seconds: float, ignore_cancel: bool, mode: str, crash_marker: str | None = None) -> Any:
         """Test hook: a solver-independent task of known length (sync, or as a job)."""
-        params: dict[str, Any] = {"seconds": seconds, "ignore_cancel": ignore_cancel}
+        params: dict[str, Any] = {"seconds": seconds, "ignore_cancel": ignore_cancel, "crash_marker": crash_marker}
         task: dict[str, Any] = {"op": "sleep", "source": None, "params": params}
         if mode == "async":
             return self.submit_job("sleep", task, params)
@@ -246,7 +247,7 @@ class PlanningService:
     async def _run_now(self, task: dict[str, Any], timeout: float) -> dict[str, Any]:
         t0 = time.perf_counter()
         try:
-            answer = await self.pool.run(task, timeout)
+            answer = await self._run_retrying(task, timeout)
         except QueueFull as exc:
             raise self._busy(exc) from exc
         except WorkTimeout as exc:
@@ -254,8 +255,9 @@ class PlanningService:
             raise ProblemError(504, "timeout", "Solve timed out",
                                f"{exc}; the solver process was replaced. Ask with ?mode=async for a job") from exc
         except WorkerCrashed as exc:
-            metrics.SOLVES.labels(kind=task["op"], backend="", outcome="crash").inc()
-            raise ProblemError(500, "solver-crashed", "Solver process died", str(exc)) from exc
+            raise ProblemError(503, "solver-crashed", "Solver process died",
+                               f"{exc} ({self.settings.sync_retries + 1} attempts); the process was replaced, retry",
+                               headers={"Retry-After": str(self.settings.retry_after_s)}) from exc
         except PoolClosed as exc:
             raise ProblemError(503, "shutting-down", "Shutting down", str(exc)) from exc
         except WorkCancelled as exc:
@@ -265,6 +267,20 @@ class PlanningService:
         if not answer["ok"] and answer["error"]["kind"] != "deferred":
             raise self.problem_of(answer["error"])
         return answer
+
+    async def _run_retrying(self, task: dict[str, Any], timeout: float) -> dict[str, Any]:
+        """``pool.run``, again (``sync_retries`` times) when the solver process died under the task: solves are
+        deterministic, so a transparent retry gives the answer the first attempt would have given."""
+        for attempt in range(self.settings.sync_retries + 1):
+            try:
+                return await self.pool.run(task, timeout)
+            except WorkerCrashed:
+                metrics.SOLVES.labels(kind=task["op"], backend="", outcome="crash").inc()
+                if attempt == self.settings.sync_retries:
+                    raise
+                log.warning("solver process died under a %s request; retrying (attempt %d)", task["op"],
+                            attempt + 2)
+        raise AssertionError("unreachable")
 
     def _busy(self, exc: Exception) -> ProblemError:
         return ProblemError(429, "queue-full", "Too many requests", f"the solver queue is full ({exc})",
@@ -284,21 +300,21 @@ class PlanningService:
             metrics.SOLVE_TIME.labels(kind=op).observe(float(meta["run_s"]))
 
     # --------------------------------------------------------------------------------- the jobs
-    def submit_job(self, op: str, task: dict[str, Any], request: dict[str, Any]) -> JSONResponse:
-        """Queue a job (429 if the queue is full) and answer 202 with its Location."""
-        if self.pool.depth() >= self.settings.queue_size + max(0, len(self.pool.slots) - self.pool.running()):
+    def _room(self) -> int:
+        """Work items the pool takes now without refusing (idle processes plus free queue places)."""
+        idle = max(0, len(self.pool.slots) - self.pool.running())
+        return self.settings.queue_size + idle - self.pool.depth()
+
+    def submit_job(self, op: str, task: dict[str, Any], request: dict[str, Any], tenant: str = "") -> JSONResponse:
+        """Store a job and hand it to a solver process (429 if the queue is full); answer 202 with its Location."""
+        if self._room() <= 0:
             raise self._busy(QueueFull("no room for a job"))
-        jid = self.store.create_job(op, request)
+        jid = self.store.create_job(op, request, task, tenant, self.settings.job_max_attempts)
         try:
-            item = self.pool.submit(task, self.settings.job_timeout_s,
-                                    on_start=lambda: self.store.mark_running(jid),
-                                    on_progress=lambda f, m: self.store.set_progress(jid, f, m),
-                                    should_cancel=lambda: self.store.cancel_requested(jid))
+            self._run_job(jid, op, task)
         except QueueFull as exc:  # lost a race for the last place: the client never hears of this job
             self.store.delete_job(jid)
             raise self._busy(exc) from exc
-        metrics.JOBS_ACTIVE.inc()
-        self._spawn(self._finish_job(jid, op, item.future))
         job = self.store.get_job(jid)
         assert job is not None  # just created
         from .schemas import JobStatus
@@ -306,31 +322,69 @@ class PlanningService:
         body = JobStatus.model_validate(self.job_view(job)).model_dump(mode="json")
         return JSONResponse(body, status_code=202, headers={"Location": f"/v1/jobs/{jid}"})
 
+    def _run_job(self, jid: str, op: str, task: dict[str, Any]) -> None:
+        item = self.pool.submit(task, self.settings.job_timeout_s,
+                                on_start=lambda: self.store.mark_running(jid),
+                                on_progress=lambda f, m: self.store.set_progress(jid, f, m),
+                                should_cancel=lambda: self.store.cancel_requested(jid))
+        metrics.JOBS_ACTIVE.inc()
+        self._spawn(self._finish_job(jid, op, item.future))
+
+    async def _dispatch(self) -> None:
+        """Claim free queued jobs from the store (re-queued after a crash, released by a stopped or dead
+        instance, or left when this process restarted) while the pool has room."""
+        while True:
+            await asyncio.sleep(self.settings.dispatch_s)
+            if not self.ready:
+                continue
+            try:
+                jobs = await asyncio.to_thread(self.store.claim_queued, min(8, self._room()))
+            except Exception:  # noqa: BLE001 - retried next time
+                log.exception("claiming queued jobs failed")
+                continue
+            for job in jobs:
+                if not job.get("task"):  # a job of the first schema: no task to run it from
+                    await asyncio.to_thread(self.store.finish, job["id"], "failed", None, None, "not-resumable")
+                    continue
+                try:
+                    self._run_job(job["id"], job["kind"], job["task"])
+                except (QueueFull, PoolClosed):
+                    await asyncio.to_thread(self.store.release_job, job["id"])
+
     async def _finish_job(self, jid: str, op: str, future: asyncio.Future[dict[str, Any]]) -> None:
+        """Record a job's outcome: succeeded, rejected (the client's input), failed{reason}, cancelled, timed_out;
+        a crashed solver process re-queues the job while it has attempts left."""
         try:
             answer = await asyncio.shield(future)
             self._count(op, answer)
             if answer.get("ok"):
                 await asyncio.to_thread(self.store.finish, jid, "succeeded", self.body_of(op, answer))
-                metrics.JOBS.labels(kind=op, status="succeeded").inc()
+                status = "succeeded"
             else:
                 p = self.problem_of(answer["error"])
-                status = "cancelled" if answer["error"]["kind"] == "cancelled" else "failed"
-                await asyncio.to_thread(self.store.finish, jid, status, None, self.problem_dict(p, jid),
-                                        "cancelled" if status == "cancelled" else answer["error"]["kind"])
-                metrics.JOBS.labels(kind=op, status=status).inc()
+                kind = answer["error"]["kind"]
+                status, reason = {"cancelled": ("cancelled", "cancelled"), "invalid": ("rejected", "invalid"),
+                                  "too_large": ("rejected", "too-large")}.get(kind, ("failed", "solver-error"))
+                await asyncio.to_thread(self.store.finish, jid, status, None, self.problem_dict(p, jid), reason)
+            metrics.JOBS.labels(kind=op, status=status).inc()
         except WorkCancelled:
             await asyncio.to_thread(self.store.finish, jid, "cancelled", None, None, "cancelled")
             metrics.JOBS.labels(kind=op, status="cancelled").inc()
         except WorkTimeout as exc:
             p = ProblemError(504, "timeout", "Job timed out", f"{exc}; the solver process was replaced")
-            await asyncio.to_thread(self.store.finish, jid, "failed", None, self.problem_dict(p, jid), "timeout")
-            metrics.JOBS.labels(kind=op, status="failed").inc()
-        except (WorkerCrashed, PoolClosed) as exc:
-            reason = "interrupted" if isinstance(exc, PoolClosed) else "crashed"
-            p = ProblemError(500, reason, "Job did not finish", str(exc))
-            await asyncio.to_thread(self.store.finish, jid, "failed", None, self.problem_dict(p, jid), reason)
-        except asyncio.CancelledError:  # server shutdown: the store marks it interrupted
+            await asyncio.to_thread(self.store.finish, jid, "timed_out", None, self.problem_dict(p, jid), "timeout")
+            metrics.JOBS.labels(kind=op, status="timed_out").inc()
+        except WorkerCrashed as exc:
+            if await asyncio.to_thread(self.store.requeue, jid, "crashed"):
+                metrics.JOBS.labels(kind=op, status="retried").inc()
+            else:
+                p = ProblemError(503, "crashed", "Job did not finish",
+                                 f"{exc}; its attempts ({self.settings.job_max_attempts}) ran out")
+                await asyncio.to_thread(self.store.finish, jid, "failed", None, self.problem_dict(p, jid), "crashed")
+                metrics.JOBS.labels(kind=op, status="failed").inc()
+        except PoolClosed:
+            pass  # shutting down: the store releases the job for the next start (unregister)
+        except asyncio.CancelledError:  # server shutdown: likewise
             raise
         finally:
             metrics.JOBS_ACTIVE.dec()
@@ -345,8 +399,8 @@ class PlanningService:
 
     @staticmethod
     def job_view(job: dict[str, Any]) -> dict[str, Any]:
-        keys = ("id", "kind", "status", "progress", "message", "reason", "cancel_requested", "created",
-                "started", "finished", "result", "error")
+        keys = ("id", "kind", "status", "progress", "message", "reason", "cancel_requested", "attempts",
+                "max_attempts", "created", "started", "finished", "result", "error")
         return {**{k: job[k] for k in keys}, "location": f"/v1/jobs/{job['id']}"}
 
     # ------------------------------------------------------------------------------ conversions

@@ -598,7 +598,7 @@ class PresetList(_Response):
     presets: list[Preset]
 
 
-JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
+JobState = Literal["queued", "running", "succeeded", "failed", "cancelled", "timed_out", "rejected"]
 
 
 class JobStatus(_Response):
@@ -609,9 +609,11 @@ class JobStatus(_Response):
     status: JobState
     progress: float = Field(ge=0, le=1)
     message: str = ""
-    reason: str | None = Field(default=None,
-                               description="Why it failed or stopped: interrupted, timeout, cancelled, ...")
+    reason: str | None = Field(default=None, description="Why it ended so: crashed, interrupted, solver-error "
+                               "(failed), invalid, too-large (rejected), timeout (timed_out), cancelled.")
     cancel_requested: bool = False
+    attempts: int = Field(ge=0, description="Times a solver process started it (a crash re-queues it).")
+    max_attempts: int = Field(ge=1, description="Attempts allowed before it fails.")
     created: float = Field(description="Unix time.")
     started: float | None = None
     finished: float | None = None

@@ -57,6 +57,12 @@ class Settings(BaseSettings):
     response_cache_size: int = Field(default=256, ge=0, description="Answers to identical queries on a preset or "
                                      "stored model kept (LRU) in each server process; 0 turns the cache off.")
 
+    job_max_attempts: int = Field(default=3, ge=1, description="Attempts of a job whose solver process crashed or "
+                                  "whose server died (solves are deterministic), then it fails with the last reason.")
+    dispatch_s: float = Field(default=0.5, gt=0, description="How often a server claims queued jobs from the store.")
+    sync_retries: int = Field(default=1, ge=0, description="Transparent retries of a synchronous request whose solver "
+                              "process crashed (then 503 with Retry-After).")
+
     # --- storage
     data_dir: Path = Field(default=Path("var"), description="Directory of the SQLite store (jobs, models).")
     job_retention_s: float = Field(default=7 * 24 * 3600.0, gt=0,

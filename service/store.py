@@ -1,13 +1,20 @@
-"""Embedded SQLite store (WAL mode) of jobs and stored models; it survives a restart.
+"""Embedded SQLite store (WAL mode) of jobs, stored models and idempotency keys; it survives a restart.
 
 Several server processes (uvicorn workers) may share one file.  Each process registers itself as an *instance*
-and beats a heartbeat; a job whose owning instance is dead (its pid is gone on this host, its pid was taken by a
-newer instance, or its heartbeat is stale) is marked ``failed`` with reason ``interrupted`` — so a job is never lost
-and never left running forever.
+and beats a heartbeat.  Jobs are durable: a job is a row with its solver task; the instance that *owns* it runs
+it.  When an instance dies (its pid is gone on this host, its pid was taken by a newer instance, or its heartbeat
+is stale) its queued jobs are released (owner NULL) and its running jobs are re-queued with their attempt counted;
+a job that has used its attempts ends ``failed`` with the last reason.  Any live instance claims released jobs
+(``claim_queued``, one atomic ``BEGIN IMMEDIATE`` transaction), so queued work survives a crash and runs after a
+restart, and a job runs at most once at a time: a result is recorded only by the job's current owner while it is
+``running``, and a ``succeeded`` result is never overwritten.
+
+Schema changes are versioned migrations (``PRAGMA user_version``), applied in order at start-up.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import socket
@@ -20,19 +27,21 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-SCHEMA = """
+MIGRATIONS: list[str] = [
+    # 1: the first schema
+    """
 CREATE TABLE IF NOT EXISTS jobs (
     id TEXT PRIMARY KEY,
     kind TEXT NOT NULL,
-    status TEXT NOT NULL,              -- queued | running | succeeded | failed | cancelled
+    status TEXT NOT NULL,
     progress REAL NOT NULL DEFAULT 0,
     message TEXT NOT NULL DEFAULT '',
     request TEXT NOT NULL,             -- JSON of the request
     result TEXT,                       -- JSON of the response body, once succeeded
     error TEXT,                        -- JSON problem document, once failed
-    reason TEXT,                       -- short failure reason: interrupted | timeout | cancelled | error
+    reason TEXT,                       -- short reason of a terminal state
     cancel_requested INTEGER NOT NULL DEFAULT 0,
-    owner TEXT NOT NULL,               -- instance id of the server process running it
+    owner TEXT NOT NULL,
     created REAL NOT NULL,
     started REAL,
     finished REAL
@@ -50,10 +59,58 @@ CREATE TABLE IF NOT EXISTS models (
     summary TEXT NOT NULL,
     created REAL NOT NULL
 );
-"""
+""",
+    # 2: durable jobs (the solver task, attempts, a nullable owner), tenants, idempotency keys
+    """
+CREATE TABLE jobs_v2 (
+    id TEXT PRIMARY KEY,
+    kind TEXT NOT NULL,
+    status TEXT NOT NULL,              -- queued | running | succeeded | failed | cancelled | timed_out | rejected
+    progress REAL NOT NULL DEFAULT 0,
+    message TEXT NOT NULL DEFAULT '',
+    request TEXT NOT NULL,
+    task TEXT,                         -- JSON of the solver task (to run it again after a crash)
+    result TEXT,
+    error TEXT,
+    reason TEXT,
+    cancel_requested INTEGER NOT NULL DEFAULT 0,
+    owner TEXT,                        -- instance running or about to run it; NULL: free to be claimed
+    tenant TEXT NOT NULL DEFAULT '',
+    attempts INTEGER NOT NULL DEFAULT 0,
+    max_attempts INTEGER NOT NULL DEFAULT 3,
+    created REAL NOT NULL,
+    started REAL,
+    finished REAL
+);
+INSERT INTO jobs_v2(id, kind, status, progress, message, request, result, error, reason, cancel_requested, owner,
+                    created, started, finished)
+    SELECT id, kind, status, progress, message, request, result, error, reason, cancel_requested, owner, created,
+           started, finished FROM jobs;
+DROP TABLE jobs;
+ALTER TABLE jobs_v2 RENAME TO jobs;
+CREATE INDEX jobs_status ON jobs(status, owner);
+CREATE TABLE idempotency (
+    tenant TEXT NOT NULL,
+    key TEXT NOT NULL,
+    route TEXT NOT NULL,
+    body_hash TEXT NOT NULL,
+    job_id TEXT,                       -- the job it created (async), or
+    status_code INTEGER,               -- the answer it got (sync)
+    response TEXT,
+    created REAL NOT NULL,
+    PRIMARY KEY (tenant, key)
+);
+""",
+]
 
 ACTIVE = ("queued", "running")
-FINISHED = ("succeeded", "failed", "cancelled")
+FINISHED = ("succeeded", "failed", "cancelled", "timed_out", "rejected")
+
+
+def body_hash(route: str, body: Any) -> str:
+    """Hash of a request (route and canonical JSON body), for idempotency keys."""
+    text = json.dumps([route, body], sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def _pid_alive(pid: int) -> bool:
@@ -76,7 +133,7 @@ class Store:
         self.instance = uuid.uuid4().hex
         self.host = socket.gethostname()
         self._local = threading.local()
-        self._conn().executescript(SCHEMA)
+        self.migrate()
 
     # ---------------------------------------------------------------- plumbing
     def _conn(self) -> sqlite3.Connection:
@@ -101,12 +158,25 @@ class Store:
             raise
         c.execute("COMMIT")
 
+    def migrate(self) -> int:
+        """Apply the migrations this file has not seen yet; return the schema version."""
+        with self._tx() as c:
+            version = int(c.execute("PRAGMA user_version").fetchone()[0])
+            for i, script in enumerate(MIGRATIONS[version:], start=version + 1):
+                for statement in [x for x in script.split(";\n") if x.strip()]:
+                    c.execute(statement)
+                c.execute(f"PRAGMA user_version = {i}")
+        return len(MIGRATIONS)
+
+    def schema_version(self) -> int:
+        return int(self._conn().execute("PRAGMA user_version").fetchone()[0])
+
     def journal_mode(self) -> str:
         return str(self._conn().execute("PRAGMA journal_mode").fetchone()[0])
 
     # -------------------------------------------------------------- instances
     def register(self) -> None:
-        """Say this process is alive, then fail the jobs of every dead instance."""
+        """Say this process is alive, then release the jobs of every dead instance."""
         with self._tx() as c:
             c.execute("INSERT OR REPLACE INTO instances(id, host, pid, heartbeat) VALUES (?, ?, ?, ?)",
                       (self.instance, self.host, os.getpid(), time.time()))
@@ -117,13 +187,13 @@ class Store:
             c.execute("UPDATE instances SET heartbeat = ? WHERE id = ?", (time.time(), self.instance))
 
     def unregister(self) -> None:
-        """Clean shutdown: fail what this process still owns, then forget the instance."""
-        self._fail_owned_by([self.instance])
+        """Clean shutdown: release what this process still owns (it runs after the next start), forget us."""
+        self._release(self.instance, "interrupted")
         with self._tx() as c:
             c.execute("DELETE FROM instances WHERE id = ?", (self.instance,))
 
     def reap(self) -> int:
-        """Mark the queued/running jobs of dead instances failed (interrupted); return how many."""
+        """Release the queued and re-queue the running jobs of dead instances; return how many jobs moved."""
         now = time.time()
         stale = max(5.0, 5 * self.heartbeat_s)
         rows = self._conn().execute("SELECT id, host, pid, heartbeat FROM instances").fetchall()
@@ -135,40 +205,78 @@ class Store:
             if (same_host and (r["pid"] == os.getpid() or not _pid_alive(r["pid"]))) or now - r["heartbeat"] > stale:
                 dead.append(r["id"])
         owners = {r["owner"] for r in self._conn().execute(
-            "SELECT DISTINCT owner FROM jobs WHERE status IN ('queued', 'running')").fetchall()}
+            "SELECT DISTINCT owner FROM jobs WHERE status IN ('queued', 'running') AND owner IS NOT NULL").fetchall()}
         known = {r["id"] for r in rows}
         dead += [o for o in owners if o not in known and o != self.instance]
-        n = self._fail_owned_by(dead)
+        n = sum(self._release(d, "interrupted") for d in dead)
         if dead:
             with self._tx() as c:
                 c.executemany("DELETE FROM instances WHERE id = ?", [(d,) for d in dead])
         return n
 
-    def _fail_owned_by(self, owners: list[str]) -> int:
-        if not owners:
-            return 0
-        problem = json.dumps({"type": "https://attnplan.dev/problems/interrupted", "title": "Job interrupted",
-                              "status": 500, "detail": "the server stopped while the job was queued or running"})
-        q = ",".join("?" * len(owners))
+    def _release(self, owner: str, reason: str) -> int:
+        """The jobs of ``owner``: queued ones become free, running ones are re-queued (their attempt counted when
+        it started) or, with no attempt left, ``failed`` with ``reason``."""
+        problem = json.dumps({"type": f"https://attnplan.dev/problems/{reason}", "title": "Job did not finish",
+                              "status": 503, "detail": f"the job's attempts ran out; the last one ended: {reason}"})
         with self._tx() as c:
-            cur = c.execute(
-                f"UPDATE jobs SET status='failed', reason='interrupted', error=?, finished=?, "
-                f"message='interrupted' WHERE status IN ('queued','running') AND owner IN ({q})",
-                (problem, time.time(), *owners))
-            return cur.rowcount
+            n = c.execute("UPDATE jobs SET status='failed', reason=?, error=?, finished=?, message=? "
+                          "WHERE owner=? AND status='running' AND attempts >= max_attempts",
+                          (reason, problem, time.time(), reason, owner)).rowcount
+            n += c.execute("UPDATE jobs SET status='queued', owner=NULL, progress=0, message=? "
+                           "WHERE owner=? AND status IN ('queued', 'running')",
+                           (f"re-queued: {reason}", owner)).rowcount
+            return n
+
+    def requeue(self, jid: str, reason: str) -> bool:
+        """After a crash of its solver process: run the job again (any instance) if it has attempts left;
+        else mark it ``failed`` with ``reason``.  True if it was re-queued."""
+        with self._tx() as c:
+            r = c.execute("SELECT attempts, max_attempts FROM jobs WHERE id=? AND owner=? AND status='running'",
+                          (jid, self.instance)).fetchone()
+            if r is None:
+                return False
+            if r["attempts"] < r["max_attempts"]:
+                c.execute("UPDATE jobs SET status='queued', owner=NULL, progress=0, message=? WHERE id=?",
+                          (f"re-queued: {reason}", jid))
+                return True
+        return False
+
+    def release_job(self, jid: str) -> None:
+        """Give back a claimed job that this instance could not start (free for any instance)."""
+        with self._tx() as c:
+            c.execute("UPDATE jobs SET owner=NULL WHERE id=? AND owner=? AND status='queued'", (jid, self.instance))
+
+    def claim_queued(self, limit: int) -> list[dict[str, Any]]:
+        """Take up to ``limit`` free queued jobs (oldest first) for this instance; atomic across processes."""
+        if limit <= 0:
+            return []
+        with self._tx() as c:
+            ids = [r["id"] for r in c.execute(
+                "SELECT id FROM jobs WHERE status='queued' AND owner IS NULL AND cancel_requested=0 "
+                "ORDER BY created LIMIT ?", (limit,)).fetchall()]
+            for jid in ids:
+                c.execute("UPDATE jobs SET owner=? WHERE id=? AND owner IS NULL", (self.instance, jid))
+        return [j for j in (self.get_job(jid) for jid in ids) if j is not None]
 
     def purge(self, older_than_s: float) -> int:
         with self._tx() as c:
-            cur = c.execute("DELETE FROM jobs WHERE status IN ('succeeded','failed','cancelled') AND finished < ?",
-                            (time.time() - older_than_s,))
+            q = ",".join("?" * len(FINISHED))
+            cur = c.execute(f"DELETE FROM jobs WHERE status IN ({q}) AND finished < ?",
+                            (*FINISHED, time.time() - older_than_s))
+            c.execute("DELETE FROM idempotency WHERE created < ?", (time.time() - older_than_s,))
             return cur.rowcount
 
     # ------------------------------------------------------------------- jobs
-    def create_job(self, kind: str, request: dict[str, Any]) -> str:
+    def create_job(self, kind: str, request: dict[str, Any], task: dict[str, Any] | None = None,
+                   tenant: str = "", max_attempts: int = 3) -> str:
+        """A queued job owned by this instance (which submits it to its solver processes at once)."""
         jid = uuid.uuid4().hex
         with self._tx() as c:
-            c.execute("INSERT INTO jobs(id, kind, status, request, owner, created) VALUES (?, ?, 'queued', ?, ?, ?)",
-                      (jid, kind, json.dumps(request), self.instance, time.time()))
+            c.execute("INSERT INTO jobs(id, kind, status, request, task, owner, tenant, max_attempts, created) "
+                      "VALUES (?, ?, 'queued', ?, ?, ?, ?, ?, ?)",
+                      (jid, kind, json.dumps(request), json.dumps(task) if task is not None else None, self.instance,
+                       tenant, max_attempts, time.time()))
         return jid
 
     def delete_job(self, jid: str) -> None:
@@ -180,16 +288,17 @@ class Store:
         if r is None:
             return None
         d = dict(r)
-        for k in ("request", "result", "error"):
+        for k in ("request", "task", "result", "error"):
             d[k] = json.loads(d[k]) if d[k] is not None else None
         d["cancel_requested"] = bool(d["cancel_requested"])
         return d
 
     def mark_running(self, jid: str) -> bool:
-        """queued -> running; False if the job was cancelled (or reaped) meanwhile."""
+        """queued -> running (one more attempt); False if the job was cancelled or released meanwhile."""
         with self._tx() as c:
-            cur = c.execute("UPDATE jobs SET status='running', started=? WHERE id=? AND status='queued' "
-                            "AND cancel_requested=0", (time.time(), jid))
+            cur = c.execute("UPDATE jobs SET status='running', started=?, attempts=attempts+1 WHERE id=? "
+                            "AND status='queued' AND owner=? AND cancel_requested=0", (time.time(), jid,
+                                                                                       self.instance))
             return cur.rowcount == 1
 
     def set_progress(self, jid: str, fraction: float, message: str) -> None:
@@ -200,11 +309,14 @@ class Store:
     def finish(self, jid: str, status: str, result: dict[str, Any] | None = None,
                error: dict[str, Any] | None = None, reason: str | None = None) -> None:
         with self._tx() as c:
+            # Only the current owner records an outcome, and only once: a re-queued job's late result from an
+            # instance that lost it is dropped (the job runs again; solves are deterministic).
             c.execute("UPDATE jobs SET status=?, result=?, error=?, reason=?, finished=?, "
                       "progress=CASE WHEN ?='succeeded' THEN 1.0 ELSE progress END "
-                      "WHERE id=? AND status IN ('queued','running')",
+                      "WHERE id=? AND status IN ('queued','running') AND owner=?",
                       (status, json.dumps(result) if result is not None else None,
-                       json.dumps(error) if error is not None else None, reason, time.time(), status, jid))
+                       json.dumps(error) if error is not None else None, reason, time.time(), status, jid,
+                       self.instance))
 
     def request_cancel(self, jid: str) -> str | None:
         """Ask a job to stop. A queued job is cancelled at once; a running one when its owner notices.
@@ -226,6 +338,25 @@ class Store:
     def cancel_requested(self, jid: str) -> bool:
         r = self._conn().execute("SELECT cancel_requested, status FROM jobs WHERE id=?", (jid,)).fetchone()
         return r is None or bool(r["cancel_requested"]) or r["status"] not in ACTIVE
+
+    # -------------------------------------------------------------- idempotency
+    def get_idempotent(self, tenant: str, key: str) -> dict[str, Any] | None:
+        r = self._conn().execute("SELECT * FROM idempotency WHERE tenant=? AND key=?", (tenant, key)).fetchone()
+        if r is None:
+            return None
+        d = dict(r)
+        d["response"] = json.loads(d["response"]) if d["response"] is not None else None
+        return d
+
+    def put_idempotent(self, tenant: str, key: str, route: str, digest: str, job_id: str | None = None,
+                       status_code: int | None = None, response: Any = None) -> bool:
+        """Record what a key produced; False if the key was recorded meanwhile (the first one wins)."""
+        with self._tx() as c:
+            cur = c.execute("INSERT OR IGNORE INTO idempotency(tenant, key, route, body_hash, job_id, status_code, "
+                            "response, created) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                            (tenant, key, route, digest, job_id, status_code,
+                             json.dumps(response) if response is not None else None, time.time()))
+            return cur.rowcount == 1
 
     def count_active(self) -> int:
         return int(self._conn().execute(

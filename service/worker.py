@@ -225,10 +225,16 @@ def op_simulate(planner: Any, params: dict[str, Any], progress: ProgressFn) -> d
 
 
 def op_sleep(params: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
-    """Test hook (``ATTNPLAN_TEST_HOOKS``): sleep, reporting progress every 50 ms; ``ignore_cancel`` never stops."""
+    """Test hook (``ATTNPLAN_TEST_HOOKS``): sleep, reporting progress every 50 ms; ``ignore_cancel`` never stops;
+    ``crash_marker``: the process dies at once (``"always"``, or the first time, when the marker file is absent)."""
     from solver.errors import CancelledError
 
     seconds = float(params.get("seconds", 1.0))
+    crash = params.get("crash_marker")
+    if crash == "always" or (crash and not os.path.exists(crash)):  # die like a segfault (kill -9 of a solver)
+        if crash != "always":
+            open(crash, "w").close()  # the next attempt finds the marker and sleeps
+        os._exit(137)
     t0 = time.monotonic()
     while (elapsed := time.monotonic() - t0) < seconds:
         if progress(elapsed / seconds, "sleeping") is False and not params.get("ignore_cancel"):

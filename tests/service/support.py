@@ -77,7 +77,8 @@ def service_client(tmp: Path, **overrides: Any) -> Iterator[TestClient]:
 
 
 def wait_job(client: TestClient | httpx.Client, location: str, timeout: float = 60.0,
-             until: tuple[str, ...] = ("succeeded", "failed", "cancelled")) -> dict[str, Any]:
+             until: tuple[str, ...] = ("succeeded", "failed", "cancelled", "timed_out", "rejected")
+             ) -> dict[str, Any]:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         job = client.get(location).json()

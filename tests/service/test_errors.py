@@ -89,5 +89,5 @@ def test_job_time_limit_fails_the_job(tmp_path) -> None:
     with service_client(tmp_path, solver_workers=1, job_timeout_s=1.0) as c:
         r = c.post("/v1/_test/sleep?mode=async&seconds=30")
         job = wait_job(c, r.headers["location"], timeout=30)
-        assert job["status"] == "failed" and job["reason"] == "timeout"
+        assert job["status"] == "timed_out" and job["reason"] == "timeout"
         assert job["error"]["status"] == 504

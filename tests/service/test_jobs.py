@@ -24,11 +24,11 @@ def test_job_result_and_finished_job_cannot_be_cancelled(client) -> None:
     assert_problem(client.delete(r.headers["location"]), 409)
 
 
-def test_failed_job_carries_the_problem(client) -> None:
+def test_rejected_job_carries_the_problem(client) -> None:
     r = client.post("/v1/solve?mode=async", json={"model": {**TINY, "gamma": 7}, "T": 1})
     assert r.status_code == 202
     job = wait_job(client, r.headers["location"])
-    assert job["status"] == "failed"
+    assert job["status"] == "rejected" and job["reason"] == "invalid" and job["attempts"] == 1
     assert job["error"]["status"] == 422
     assert job["error"]["errors"][0]["pointer"] == "/model/gamma"
 

@@ -1,5 +1,5 @@
-"""The job store survives a restart: a job running when the server is killed (-9) is reported failed
-(interrupted) after the restart, never lost and never left running."""
+"""Durable jobs: after kill -9 of the server, its queued and running jobs run after the restart (the running one
+as its second attempt), a finished result is kept; never lost, never left running."""
 
 from __future__ import annotations
 
@@ -31,9 +31,9 @@ def test_kill_and_restart(tmp_path) -> None:
             stored = c.post("/v1/models", json={"model": TINY}).json()["id"]
             done = c.post("/v1/solve?mode=async", json={"model": TINY, "T": 1})
             assert wait_job(c, done.headers["location"])["status"] == "succeeded"
-            running = sleep_job(c, 120)
+            running = sleep_job(c, 4)
             queued = c.post("/v1/solve?mode=async", json={"model": TINY, "T": 2})
-            assert c.get(queued.headers["location"]).json()["status"] == "queued"
+            assert c.get(queued.headers["location"]).json()["status"] == "queued"  # one solver process, busy
         os.kill(proc.pid, signal.SIGKILL)  # the server only: its solver processes must notice and exit
         proc.wait(10)
         time.sleep(0.2)
@@ -49,11 +49,11 @@ def test_kill_and_restart(tmp_path) -> None:
                         pass
                     assert time.monotonic() < deadline, "restarted server did not come up"
                     time.sleep(0.1)
-                for loc in (running, queued.headers["location"]):
-                    job = wait_job(c, loc, timeout=20)
-                    assert job["status"] == "failed", job
-                    assert job["reason"] == "interrupted", job
-                    assert job["error"]["title"] == "Job interrupted"
+                job = wait_job(c, running, timeout=60)
+                assert (job["status"], job["attempts"]) == ("succeeded", 2), job
+                job = wait_job(c, queued.headers["location"], timeout=60)
+                assert (job["status"], job["attempts"]) == ("succeeded", 1), job
+                assert job["result"]["objectives"]["G"] > 0
                 job = c.get(done.headers["location"]).json()
                 assert job["status"] == "succeeded" and job["result"]["status"] == "optimal"
                 assert c.get(f"/v1/models/{stored}").status_code == 200
