@@ -5,7 +5,8 @@
 #   BASE_IMAGE        base image (default: python:3.12-slim)
 #   CONTAINER_BUILD_FLAGS  extra build flags (e.g. host network and CA bundle)
 #   PORT              host port (default: a free one)
-# Exits non-zero on any failure; routes whose solver function does not exist yet are skipped with a message.
+# The container listens on 0.0.0.0 inside, so it must have a token (protected by default): the test passes one and
+# checks that a request without it is a 401.  Exits non-zero on any failure.
 set -euo pipefail
 
 ENGINE=${CONTAINER_ENGINE:-docker}
@@ -14,6 +15,7 @@ IMAGE=${IMAGE:-localhost/attnplan:container-test}
 NAME=attnplan-ct-$$
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
 PORT=${PORT:-$(python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')}
+TOKEN=${ATTNPLAN_TEST_TOKEN_VALUE:-$(python3 -c 'import secrets; print(secrets.token_urlsafe(24))')}
 log() { echo "container_test: $*" >&2; }
 
 # shellcheck disable=SC2206  # word splitting of the engine line and the flags is intended
@@ -35,7 +37,7 @@ trap cleanup EXIT
 
 log "running $NAME on 127.0.0.1:$PORT"
 "${engine[@]}" run -d --name "$NAME" -p "127.0.0.1:$PORT:8000" \
-  -e WEB_CONCURRENCY=2 -e ATTNPLAN_SOLVER_WORKERS=1 "$IMAGE" >/dev/null
+  -e WEB_CONCURRENCY=2 -e ATTNPLAN_SOLVER_WORKERS=1 -e "ATTNPLAN_API_TOKEN=$TOKEN" "$IMAGE" >/dev/null
 
 # The uid the service runs as: from inside (exec), or, where the engine cannot exec (this sandbox refuses the
 # rlimits an exec asks for), from the host's view of the container's main process.
@@ -56,7 +58,7 @@ if [ "$uid" = "0" ]; then
 fi
 log "ok: runs as uid $uid ($how)"
 
-python3 - "$PORT" <<'PY'
+python3 - "$PORT" "$TOKEN" <<'PY'
 """The HTTP half of the test (standard library only, so it runs with any python3)."""
 import json
 import sys
@@ -65,13 +67,14 @@ import urllib.error
 import urllib.request
 
 BASE = f"http://127.0.0.1:{sys.argv[1]}"
+AUTH = {"Authorization": f"Bearer {sys.argv[2]}"}
 SLOW = {"kind": "capture", "rows": 7, "cols": 7, "agents": [[6, 6], [0, 6]]}
 
 
-def call(method, path, body=None, timeout=120):
+def call(method, path, body=None, timeout=120, auth=True):
     data = json.dumps(body).encode() if body is not None else None
-    req = urllib.request.Request(BASE + path, data=data, method=method,
-                                 headers={"Content-Type": "application/json"} if data else {})
+    headers = {**(AUTH if auth else {}), **({"Content-Type": "application/json"} if data else {})}
+    req = urllib.request.Request(BASE + path, data=data, method=method, headers=headers)
     try:
         with urllib.request.urlopen(req, timeout=timeout) as r:
             return r.status, {k.lower(): v for k, v in r.headers.items()}, json.loads(r.read() or b"null")
@@ -87,7 +90,7 @@ def check(cond, what):
     print(f"container_test: ok: {what}", file=sys.stderr)
 
 
-def wait_job(path, until=("succeeded", "failed", "cancelled"), timeout=120):
+def wait_job(path, until=("succeeded", "failed", "cancelled", "timed_out", "rejected"), timeout=120):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         status, _, job = call("GET", path)
@@ -100,7 +103,7 @@ def wait_job(path, until=("succeeded", "failed", "cancelled"), timeout=120):
 deadline = time.monotonic() + 300
 while True:
     try:
-        status, _, body = call("GET", "/readyz", timeout=5)
+        status, _, body = call("GET", "/readyz", timeout=5, auth=False)
         if status == 200:
             break
     except (urllib.error.URLError, ConnectionError, OSError):
@@ -109,25 +112,21 @@ while True:
         check(False, "the service became ready within 300 s")
     time.sleep(1)
 check(True, "the service is ready (/readyz)")
-caps = body["capabilities"]
-check(call("GET", "/healthz")[0] == 200, "GET /healthz")
+check(call("GET", "/healthz", auth=False)[0] == 200, "GET /healthz (no token needed)")
+status, _, prob = call("POST", "/v1/solve", {"preset": "paper-4x4", "T": 1}, auth=False)
+check(status == 401, "a planning request without the token is a 401")
+check(call("GET", "/openapi.json", auth=False)[0] == 401, "the OpenAPI document follows the token")
 
 status, _, solve = call("POST", "/v1/solve", {"preset": "paper-4x4", "T": 4, "weights": [0.7, 0.3]})
 check(status == 200 and solve["status"] == "optimal" and "mode" in solve["policy"]["option_at_x0"],
       f"weighted solve of paper-4x4 (G={solve.get('objectives', {}).get('G')})")
 
-if caps.get("constrained"):
-    status, _, res = call("POST", "/v1/constrained", {"preset": "paper-4x4", "T": 2, "maximize": "G",
-                                                      "bounds": [{"objective": "K", "op": "<=", "value": 75}]})
-    check(status == 200 and "status" in res, f"budget (constrained) query: {res.get('status')}")
-else:
-    print("container_test: SKIP budget: the solver has no Planner.constrained yet", file=sys.stderr)
+status, _, res = call("POST", "/v1/constrained", {"preset": "paper-4x4", "T": 2, "maximize": "G",
+                                                  "bounds": [{"objective": "K", "op": "<=", "value": 75}]})
+check(status == 200 and res["status"] == "optimal" and res["mixture"], f"budget query: value {res.get('value')}")
 
-if caps.get("pareto"):
-    status, _, res = call("POST", "/v1/pareto", {"preset": "paper-4x4", "T": 2, "objectives": ["G", "I"]})
-    check(status == 200 and "status" in res, "Pareto query")
-else:
-    print("container_test: SKIP Pareto: the solver has no Planner.pareto yet", file=sys.stderr)
+status, _, res = call("POST", "/v1/pareto", {"preset": "paper-4x4", "T": 2, "objectives": ["G", "I"]})
+check(status == 200 and res["n_vertices"] >= 1, f"Pareto query: {res.get('n_vertices')} vertices")
 
 status, headers, job = call("POST", "/v1/solve?mode=async", {"preset": "paper-4x4", "T": 3})
 check(status == 202 and headers.get("location", "").startswith("/v1/jobs/"), "async solve answers 202 + Location")

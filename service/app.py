@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import ipaddress
 import json
+import os
+import sys
 import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -104,12 +107,45 @@ class Metrics:
             metrics.LATENCY.labels(method=scope["method"], route=path).observe(time.perf_counter() - t0)
 
 
+def is_loopback(host: str) -> bool:
+    if host in ("localhost", ""):
+        return host == "localhost"
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+def bind_host(settings: Settings, argv: list[str] | None = None) -> str:
+    """The address this server listens on: uvicorn's ``--host`` when started by the uvicorn command line (as the
+    container is), else ``ATTNPLAN_HOST`` (``attnplan serve`` / ``scripts/run``)."""
+    argv = sys.argv if argv is None else argv
+    if argv and "uvicorn" in os.path.basename(os.path.dirname(argv[0])) + os.path.basename(argv[0]):
+        host = os.environ.get("UVICORN_HOST", "127.0.0.1")
+        for i, a in enumerate(argv):
+            if a == "--host" and i + 1 < len(argv):
+                host = argv[i + 1]
+            elif a.startswith("--host="):
+                host = a.split("=", 1)[1]
+        return host
+    return settings.host
+
+
+def check_protected(settings: Settings, host: str) -> None:
+    """Protected by default (like Redis's protected mode): no anonymous server on a non-loopback address."""
+    if not is_loopback(host) and not settings.tokens() and not settings.allow_anonymous:
+        raise RuntimeError(f"refusing to serve on {host} without a token: set ATTNPLAN_API_TOKEN (or "
+                           "ATTNPLAN_API_TOKENS), or ATTNPLAN_ALLOW_ANONYMOUS=true to serve anonymously")
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the app; the planning service (solver processes, store) starts with the app's lifespan."""
     settings = settings or get_settings()
+    protected_docs = bool(settings.tokens()) and not settings.public_docs
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        check_protected(settings, bind_host(settings))
         service = PlanningService(settings)
         app.state.planning = service
         await service.start()
@@ -127,9 +163,25 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
         generate_unique_id_function=operation_id,
         separate_input_output_schemas=False,
+        docs_url=None if protected_docs else "/docs",
+        redoc_url=None if protected_docs else "/redoc",
+        openapi_url=None if protected_docs else "/openapi.json",
     )
+    app.state.settings = settings
     problems.install(app)
     protected: list[Any] = [Depends(require_token)]
+    if protected_docs:  # the documents follow the token (ATTNPLAN_PUBLIC_DOCS=true opens them)
+        from fastapi.openapi.docs import get_swagger_ui_html
+        from fastapi.responses import HTMLResponse, JSONResponse
+
+        @app.get("/openapi.json", include_in_schema=False, dependencies=protected)
+        async def openapi_document() -> JSONResponse:
+            return JSONResponse(app.openapi())
+
+        @app.get("/docs", include_in_schema=False, dependencies=protected)
+        async def docs() -> HTMLResponse:
+            return get_swagger_ui_html(openapi_url="/openapi.json", title=app.title)
+
     app.include_router(health.router)
     for r in (presets.router, models.router, planning.router, jobs.router):
         app.include_router(r, dependencies=protected)

@@ -1,17 +1,19 @@
-"""Dependencies shared by the routes: the planning service and bearer-token auth."""
+"""Dependencies shared by the routes: the planning service, bearer-token auth (naming the tenant) and the caller."""
 
 from __future__ import annotations
 
 import hmac
 from typing import Annotated
 
-from fastapi import Depends, Request
+from fastapi import Depends, Header, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from .planning import PlanningService
+from . import metrics
+from .planning import Caller, PlanningService
 from .problems import ProblemError
 
-bearer = HTTPBearer(auto_error=False, description="Needed only when the server sets ATTNPLAN_API_TOKEN.")
+bearer = HTTPBearer(auto_error=False, description="Needed when the server sets ATTNPLAN_API_TOKEN(S); the token "
+                                                  "names the tenant.")
 
 
 def get_planning(request: Request) -> PlanningService:
@@ -19,16 +21,43 @@ def get_planning(request: Request) -> PlanningService:
     return request.app.state.planning
 
 
-def require_token(request: Request,
-                  credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> None:
-    """401 unless the request carries the configured bearer token (compared in constant time)."""
-    token = get_planning(request).settings.api_token
-    if token is None:
-        return
+def tenant_of(request: Request, credentials: HTTPAuthorizationCredentials | None) -> str:
+    """The tenant whose token the request carries ('' when no token is configured); 401 otherwise.  Every
+    configured token is compared in constant time."""
+    tokens = request.app.state.settings.tokens()
+    if not tokens:
+        return ""
     given = credentials.credentials.encode() if credentials is not None else b""
-    if not hmac.compare_digest(given, token.get_secret_value().encode()):
+    found = ""
+    for tenant, token in tokens.items():
+        if hmac.compare_digest(given, token.encode()):
+            found = tenant
+    if not found:
         raise ProblemError(401, "unauthorized", "Unauthorized", "a valid 'Authorization: Bearer <token>' is needed",
                            headers={"WWW-Authenticate": 'Bearer realm="attnplan"'})
+    return found
+
+
+def require_token(request: Request,
+                  credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> None:
+    """401 unless the request carries a configured bearer token; remembers the tenant for the route."""
+    request.state.tenant = tenant_of(request, credentials)
+    if request.state.tenant:
+        metrics.TENANT_REQUESTS.labels(tenant=request.state.tenant).inc()
+
+
+def get_caller(request: Request, idempotency_key: Annotated[str | None, Header(
+        alias="Idempotency-Key", min_length=1, max_length=128, pattern=r"^[\x21-\x7e]+$",
+        description="Submit at most once: the same key and body return the same job or answer; the same key "
+                    "with another body is a 422.")] = None) -> Caller:
+    """The tenant (set by ``require_token``) and the request's idempotency key."""
+    return Caller(tenant=getattr(request.state, "tenant", ""), idempotency_key=idempotency_key)
+
+
+def get_tenant(request: Request) -> str:
+    return str(getattr(request.state, "tenant", ""))
 
 
 Planning = Annotated[PlanningService, Depends(get_planning)]
+CallerDep = Annotated[Caller, Depends(get_caller)]
+Tenant = Annotated[str, Depends(get_tenant)]

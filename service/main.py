@@ -17,6 +17,14 @@ def serve(host: str = "127.0.0.1", port: int = 8000, workers: int | None = None,
     """
     import uvicorn
 
+    from .app import check_protected
+    from .settings import get_settings
+
+    try:
+        check_protected(get_settings(), host)
+    except RuntimeError as exc:
+        raise SystemExit(f"attnplan serve: {exc}") from None
+    os.environ["ATTNPLAN_HOST"] = host  # the server processes' own check sees the address they serve
     n = workers if workers is not None else int(os.environ.get("WEB_CONCURRENCY", "1"))
     uvicorn.run("service.main:app", host=host, port=port, workers=n, log_level=log_level,
                 timeout_graceful_shutdown=10)

@@ -8,8 +8,11 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import math
 import time
 from collections import OrderedDict
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
 from typing import Any
 
 from fastapi.responses import JSONResponse
@@ -28,7 +31,7 @@ from .schemas import (
     SustainingBoundResponse,
 )
 from .settings import Settings
-from .store import Store
+from .store import Store, body_hash
 
 log = logging.getLogger("attnplan.service")
 
@@ -64,6 +67,14 @@ def conform(model: type[BaseModel], body: dict[str, Any], op: str) -> dict[str, 
     return kept
 
 
+@dataclass(frozen=True)
+class Caller:
+    """Who asks: the tenant named by the bearer token ('' when anonymous) and the request's Idempotency-Key."""
+
+    tenant: str = ""
+    idempotency_key: str | None = None
+
+
 class _NoSharedAnswer(Exception):
     """The request that others waited on ended without a response body to share."""
 
@@ -84,6 +95,8 @@ class PlanningService:
         self._tasks: set[asyncio.Task[Any]] = set()
         self._responses: OrderedDict[str, dict[str, Any]] = OrderedDict()
         self._inflight: dict[str, asyncio.Future[dict[str, Any]]] = {}
+        self._buckets: dict[str, tuple[float, float]] = {}  # tenant -> (tokens, last refill)
+        self._solving: dict[str, int] = {}  # tenant -> synchronous solves in flight in this process
 
     # ---------------------------------------------------------------------------------- life cycle
     async def start(self) -> None:
@@ -173,14 +186,104 @@ class PlanningService:
             raise ProblemError(422, "limit-exceeded", "Query exceeds a configured limit",
                                "; ".join(f"{e.pointer}: {e.detail}" for e in errors), errors)
 
+    # ------------------------------------------------------------------------- tenants and keys
+    def admit(self, caller: Caller) -> None:
+        """Per-tenant limits: request rate (token bucket) and concurrent solves (synchronous ones in flight here
+        plus the tenant's queued or running jobs in the store); beyond either, 429 with Retry-After."""
+        s = self.settings
+        if s.tenant_rate_per_s is not None:
+            burst = float(s.tenant_burst or max(1.0, s.tenant_rate_per_s))
+            now = time.monotonic()
+            tokens, last = self._buckets.get(caller.tenant, (burst, now))
+            tokens = min(burst, tokens + (now - last) * s.tenant_rate_per_s)
+            if tokens < 1.0:
+                self._buckets[caller.tenant] = (tokens, now)
+                wait = math.ceil((1.0 - tokens) / s.tenant_rate_per_s)
+                metrics.TENANT_REJECTED.labels(tenant=caller.tenant, limit="rate").inc()
+                raise ProblemError(429, "rate-limited", "Too many requests",
+                                   f"tenant {caller.tenant or 'anonymous'!r} exceeds {s.tenant_rate_per_s:g} "
+                                   "requests/s", headers={"Retry-After": str(max(1, wait))})
+            self._buckets[caller.tenant] = (tokens - 1.0, now)
+
+    def _check_concurrency(self, tenant: str) -> None:
+        limit = self.settings.tenant_max_solves
+        if limit is None:
+            return
+        active = self._solving.get(tenant, 0) + self.store.count_active(tenant)
+        if active >= limit:
+            metrics.TENANT_REJECTED.labels(tenant=tenant, limit="solves").inc()
+            raise ProblemError(429, "too-many-solves", "Too many concurrent solves",
+                               f"tenant {tenant or 'anonymous'!r} has {active} solves in flight (limit {limit})",
+                               headers={"Retry-After": str(self.settings.retry_after_s)})
+
+    async def idempotent(self, caller: Caller, route: str, body: Any,
+                         run: Callable[[], Awaitable[Any]]) -> Any:
+        """``run()`` once per ``Idempotency-Key``: the same key and body give the same job (202) or answer (200);
+        the same key with another body is a 422.  Errors are not recorded (a retry may succeed)."""
+        if caller.idempotency_key is None:
+            return await run()
+        key = caller.idempotency_key
+        digest = body_hash(route, body)
+        seen = await asyncio.to_thread(self.store.get_idempotent, caller.tenant, key)
+        if seen is None:
+            out = await run()
+            seen = await asyncio.to_thread(self._record, caller.tenant, key, route, digest, out)
+            if seen is None:
+                return out
+        if seen["body_hash"] != digest or seen["route"] != route:
+            raise ProblemError(422, "idempotency-key-reused", "Idempotency-Key reused",
+                               f"the key was used with another request (on {seen['route']})",
+                               [FieldError(pointer="header:Idempotency-Key", detail="used with another body")])
+        metrics.CACHE.labels(result="idempotent-replay").inc()
+        if seen["job_id"] is not None:
+            job = self.store.get_job(seen["job_id"])
+            if job is not None:
+                from .schemas import JobStatus
+
+                view = JobStatus.model_validate(self.job_view(job)).model_dump(mode="json")
+                return JSONResponse(view, status_code=202, headers={"Location": view["location"]})
+        headers = {"Idempotent-Replayed": "true"}
+        if isinstance(seen["response"], dict) and isinstance(seen["response"].get("location"), str):
+            headers["Location"] = seen["response"]["location"]
+        return JSONResponse(seen["response"], status_code=int(seen["status_code"] or 200), headers=headers)
+
+    def _record(self, tenant: str, key: str, route: str, digest: str, out: Any) -> dict[str, Any] | None:
+        """Store what the key produced; None if stored, else the record that won a race for the key."""
+        if isinstance(out, JSONResponse):
+            job = json.loads(bytes(out.body)) if out.status_code == 202 else None
+            done = self.store.put_idempotent(tenant, key, route, digest, job_id=job["id"] if job else None,
+                                             status_code=out.status_code, response=None if job else
+                                             json.loads(bytes(out.body)))
+        else:
+            done = self.store.put_idempotent(tenant, key, route, digest, status_code=200,
+                                             response=out.model_dump(mode="json", exclude_unset=True))
+        return None if done else self.store.get_idempotent(tenant, key)
+
     # --------------------------------------------------------------------------------- the calls
-    async def query(self, op: str, req: ModelSource, mode: str, response_model: type[BaseModel]) -> Any:
-        """Run ``op`` for a request: at once (200), or as a job (202) when asked or when the work is large."""
+    async def query(self, op: str, req: ModelSource, mode: str, response_model: type[BaseModel],
+                    caller: Caller | None = None) -> Any:
+        """Run ``op`` for a request: at once (200), or as a job (202) when asked or when the work is large;
+        once per idempotency key, within the caller's tenant limits."""
+        caller = caller or Caller()
+        self.admit(caller)
+
+        async def run() -> Any:
+            self._check_concurrency(caller.tenant)
+            self._solving[caller.tenant] = self._solving.get(caller.tenant, 0) + 1
+            try:
+                return await self._query(op, req, mode, response_model, caller.tenant)
+            finally:
+                self._solving[caller.tenant] -= 1
+
+        return await self.idempotent(caller, f"/v1/{op}", req.model_dump(mode="json", exclude_unset=True), run)
+
+    async def _query(self, op: str, req: ModelSource, mode: str, response_model: type[BaseModel],
+                     tenant: str) -> Any:
         params = req.model_dump(exclude=SOURCE_FIELDS)
         self._check_limits(params)
         task: dict[str, Any] = {"op": op, "source": self.source_of(req), "params": params}
         if mode == "async":
-            return self.submit_job(op, task, req.model_dump(mode="json"))
+            return self.submit_job(op, task, req.model_dump(mode="json"), tenant)
         key = self._cache_key(op, task)
         if key is not None:
             if key in self._responses:
@@ -205,7 +308,7 @@ class PlanningService:
             answer = await self._run_now(task, self.settings.solve_timeout_s)
             if not answer["ok"] and answer["error"]["kind"] == "deferred":
                 task.pop("async_threshold")
-                return self.submit_job(op, task, req.model_dump(mode="json"))
+                return self.submit_job(op, task, req.model_dump(mode="json"), tenant)
             body = self.body_of(op, answer)
             if key is not None:
                 self._responses[key] = body
@@ -230,12 +333,13 @@ class PlanningService:
             return None
         return json.dumps([op, name, task["params"]], sort_keys=True, default=str)
 
-    async def sleep(self, seconds: float, ignore_cancel: bool, mode: str, crash_marker: str | None = None) -> Any:
+    async def sleep(self, seconds: float, ignore_cancel: bool, mode: str, crash_marker: str | None = None,
+                    tenant: str = "") -> Any:
         """Test hook: a solver-independent task of known length (sync, or as a job)."""
         params: dict[str, Any] = {"seconds": seconds, "ignore_cancel": ignore_cancel, "crash_marker": crash_marker}
         task: dict[str, Any] = {"op": "sleep", "source": None, "params": params}
         if mode == "async":
-            return self.submit_job("sleep", task, params)
+            return self.submit_job("sleep", task, params, tenant)
         return self.body_of("sleep", await self._run_now(task, self.settings.solve_timeout_s))
 
     async def describe(self, spec: dict[str, Any]) -> tuple[str, dict[str, Any], dict[str, Any]]:

@@ -27,10 +27,22 @@ class Settings(BaseSettings):
     host: str = Field(default="127.0.0.1", description="Address `attnplan serve` binds.")
     port: int = Field(default=8000, ge=0, le=65535, description="Port `attnplan serve` binds.")
 
-    # --- auth
+    # --- auth and tenants
     api_token: SecretStr | None = Field(
-        default=None,
-        description="If set, every route except /healthz and /readyz needs 'Authorization: Bearer <token>'.")
+        default=None, description="A bearer token of the tenant 'default'. With any token set, every route except "
+        "/healthz and /readyz needs 'Authorization: Bearer <token>'.")
+    api_tokens: dict[str, SecretStr] = Field(
+        default_factory=dict, description="Tenants and their bearer tokens, as JSON: {\"alice\": \"<token>\", ...}. "
+        "A tenant sees only its own jobs; metrics and limits are per tenant.")
+    allow_anonymous: bool = Field(default=False, description="Serve without a token on a non-loopback address "
+                                  "(otherwise the server refuses to start there).")
+    public_docs: bool = Field(default=False, description="/docs and /openapi.json stay open when tokens are set.")
+    tenant_rate_per_s: float | None = Field(default=None, gt=0, description="Requests per second a tenant may "
+                                            "send to the planning routes (token bucket; unset: no limit).")
+    tenant_burst: int | None = Field(default=None, ge=1, description="Burst of the per-tenant rate limit "
+                                     "(unset: max(1, rate)).")
+    tenant_max_solves: int | None = Field(default=None, ge=1, description="Concurrent solves (synchronous ones in "
+                                          "flight plus queued or running jobs) per tenant (unset: no limit).")
 
     # --- request and model limits
     max_body_bytes: int = Field(default=2_000_000, ge=1, description="Largest request body accepted (else 413).")
@@ -49,7 +61,7 @@ class Settings(BaseSettings):
     solver_workers: int = Field(default=2, ge=1, description="Solver processes per server process.")
     solve_timeout_s: float = Field(default=60.0, gt=0, description="Time limit of a synchronous solve (else 504).")
     job_timeout_s: float = Field(default=600.0, gt=0, description="Time limit of a job (else the job fails).")
-    queue_size: int = Field(default=16, ge=0, description="Work items waiting for a solver process (beyond: 429).")
+    queue_size: int = Field(default=64, ge=0, description="Work items waiting for a solver process (beyond: 429).")
     retry_after_s: int = Field(default=2, ge=1, description="Retry-After of a 429 answer, in seconds.")
     async_threshold: float = Field(
         default=2e7, gt=0, description="Estimated work (states x T x modes) above which a solve becomes a job (202).")
@@ -87,6 +99,13 @@ class Settings(BaseSettings):
             raise ValueError(f"unknown environment variable(s) {', '.join(unknown)}: no such setting "
                              f"(see service/README.md); known: {', '.join(ENV_PREFIX + k for k in sorted(known))}")
         return data
+
+    def tokens(self) -> dict[str, str]:
+        """Tenant -> token: ``api_tokens`` plus ``api_token`` as tenant 'default'."""
+        out = {name: t.get_secret_value() for name, t in self.api_tokens.items()}
+        if self.api_token is not None:
+            out.setdefault("default", self.api_token.get_secret_value())
+        return out
 
     @property
     def db_path(self) -> Path:

@@ -358,9 +358,12 @@ class Store:
                              json.dumps(response) if response is not None else None, time.time()))
             return cur.rowcount == 1
 
-    def count_active(self) -> int:
+    def count_active(self, tenant: str | None = None) -> int:
+        if tenant is None:
+            return int(self._conn().execute(
+                "SELECT COUNT(*) FROM jobs WHERE status IN ('queued','running')").fetchone()[0])
         return int(self._conn().execute(
-            "SELECT COUNT(*) FROM jobs WHERE status IN ('queued','running')").fetchone()[0])
+            "SELECT COUNT(*) FROM jobs WHERE status IN ('queued','running') AND tenant=?", (tenant,)).fetchone()[0])
 
     # ----------------------------------------------------------------- models
     def put_model(self, mid: str, spec: dict[str, Any], summary: dict[str, Any]) -> bool:

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Path, Response
+from typing import Any
 
-from ..deps import Planning
+from fastapi import APIRouter, Path
+from fastapi.responses import JSONResponse
+
+from ..deps import CallerDep, Planning
 from ..problems import ProblemError, problem_responses
 from ..schemas import ModelCreateRequest, ModelInfo
 
@@ -14,14 +17,19 @@ router = APIRouter(prefix="/v1/models", tags=["models"])
 @router.post("", response_model=ModelInfo, status_code=201,
              responses={200: {"model": ModelInfo, "description": "The same model was already stored"},
                         **problem_responses(400, 401, 413, 422, 429, 500, 503, 504)})
-async def create_model(body: ModelCreateRequest, planning: Planning, response: Response) -> ModelInfo:
+async def create_model(body: ModelCreateRequest, planning: Planning, caller: CallerDep) -> Any:
     """Validate a model spec and store it; its id is the hash of its canonical form (idempotent)."""
-    mid, summary, canonical = await planning.describe(body.model)
-    created = planning.store.put_model(mid, canonical, summary)
-    response.status_code = 201 if created else 200
-    response.headers["Location"] = f"/v1/models/{mid}"
-    stored = planning.store.get_model(mid) or {"spec": canonical, "summary": summary}
-    return ModelInfo(id=mid, summary=stored["summary"], spec=stored["spec"], location=f"/v1/models/{mid}")
+
+    async def run() -> JSONResponse:
+        mid, summary, canonical = await planning.describe(body.model)
+        created = planning.store.put_model(mid, canonical, summary)
+        stored = planning.store.get_model(mid) or {"spec": canonical, "summary": summary}
+        info = ModelInfo(id=mid, summary=stored["summary"], spec=stored["spec"], location=f"/v1/models/{mid}")
+        return JSONResponse(info.model_dump(mode="json"), status_code=201 if created else 200,
+                            headers={"Location": info.location})
+
+    planning.admit(caller)
+    return await planning.idempotent(caller, "/v1/models", body.model_dump(mode="json"), run)
 
 
 @router.get("/{model_id}", response_model=ModelInfo, status_code=200, responses=problem_responses(401, 404))

@@ -6,7 +6,7 @@ from typing import Any
 
 from fastapi import APIRouter, Query
 
-from ..deps import Planning
+from ..deps import CallerDep, Planning
 from ..problems import problem_responses
 from ..schemas import (
     ConstrainedRequest,
@@ -36,34 +36,39 @@ RESPONSES: dict[int | str, dict[str, Any]] = {
 
 @router.post("/solve", response_model=SolveResponse, status_code=200, responses=RESPONSES,
              response_model_exclude_unset=True)
-async def solve(body: SolveRequest, planning: Planning, mode: RunMode = ModeQuery) -> Any:
+async def solve(body: SolveRequest, planning: Planning, caller: CallerDep,
+        mode: RunMode = ModeQuery) -> Any:
     """Weighted attention-shift solve: objectives, policy, backend, accuracy bound and timings."""
-    return await planning.query("solve", body, mode, SolveResponse)
+    return await planning.query("solve", body, mode, SolveResponse, caller)
 
 
 @router.post("/constrained", response_model=ConstrainedResponse, status_code=200, responses=RESPONSES,
              response_model_exclude_unset=True)
-async def constrained(body: ConstrainedRequest, planning: Planning, mode: RunMode = ModeQuery) -> Any:
+async def constrained(body: ConstrainedRequest, planning: Planning, caller: CallerDep,
+        mode: RunMode = ModeQuery) -> Any:
     """Maximise one objective subject to bounds (e.g. a sensing budget K <= b)."""
-    return await planning.query("constrained", body, mode, ConstrainedResponse)
+    return await planning.query("constrained", body, mode, ConstrainedResponse, caller)
 
 
 @router.post("/pareto", response_model=ParetoResponse, status_code=200, responses=RESPONSES,
              response_model_exclude_unset=True)
-async def pareto(body: ParetoRequest, planning: Planning, mode: RunMode = ModeQuery) -> Any:
+async def pareto(body: ParetoRequest, planning: Planning, caller: CallerDep,
+        mode: RunMode = ModeQuery) -> Any:
     """Every vertex of the Pareto boundary, each with its policy and weight interval."""
-    return await planning.query("pareto", body, mode, ParetoResponse)
+    return await planning.query("pareto", body, mode, ParetoResponse, caller)
 
 
 @router.post("/sustaining-bound", response_model=SustainingBoundResponse, status_code=200, responses=RESPONSES,
              response_model_exclude_unset=True)
-async def sustaining_bound(body: SustainingBoundRequest, planning: Planning, mode: RunMode = ModeQuery) -> Any:
+async def sustaining_bound(body: SustainingBoundRequest, planning: Planning, caller: CallerDep,
+        mode: RunMode = ModeQuery) -> Any:
     """Increase T until the value stops improving (or T_max): the T found and the value curve."""
-    return await planning.query("sustaining_bound", body, mode, SustainingBoundResponse)
+    return await planning.query("sustaining_bound", body, mode, SustainingBoundResponse, caller)
 
 
 @router.post("/simulate", response_model=SimulateResponse, status_code=200, responses=RESPONSES,
              response_model_exclude_unset=True)
-async def simulate(body: SimulateRequest, planning: Planning, mode: RunMode = ModeQuery) -> Any:
+async def simulate(body: SimulateRequest, planning: Planning, caller: CallerDep,
+        mode: RunMode = ModeQuery) -> Any:
     """Monte-Carlo estimates of the weighted policy's objectives, with 95% confidence intervals."""
-    return await planning.query("simulate", body, mode, SimulateResponse)
+    return await planning.query("simulate", body, mode, SimulateResponse, caller)

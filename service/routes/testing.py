@@ -6,14 +6,14 @@ from typing import Any
 
 from fastapi import APIRouter, Query
 
-from ..deps import Planning
+from ..deps import Planning, Tenant
 from ..schemas import RunMode
 
 router = APIRouter(prefix="/v1/_test", include_in_schema=False)
 
 
 @router.post("/sleep", status_code=200)
-async def test_sleep(planning: Planning, seconds: float = Query(1.0, ge=0, le=600), ignore_cancel: bool = False,
-                     mode: RunMode = "sync", crash_marker: str | None = None) -> Any:
+async def test_sleep(planning: Planning, tenant: Tenant, seconds: float = Query(1.0, ge=0, le=600),
+                     ignore_cancel: bool = False, mode: RunMode = "sync", crash_marker: str | None = None) -> Any:
     """A task that sleeps in a solver process (for time-limit, queue, cancel, crash and restart tests)."""
-    return await planning.sleep(seconds, ignore_cancel, mode, crash_marker)
+    return await planning.sleep(seconds, ignore_cancel, mode, crash_marker, tenant)

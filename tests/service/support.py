@@ -77,11 +77,11 @@ def service_client(tmp: Path, **overrides: Any) -> Iterator[TestClient]:
 
 
 def wait_job(client: TestClient | httpx.Client, location: str, timeout: float = 60.0,
-             until: tuple[str, ...] = ("succeeded", "failed", "cancelled", "timed_out", "rejected")
-             ) -> dict[str, Any]:
+             until: tuple[str, ...] = ("succeeded", "failed", "cancelled", "timed_out", "rejected"),
+             headers: dict[str, str] | None = None) -> dict[str, Any]:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        job = client.get(location).json()
+        job = client.get(location, headers=headers).json()
         if job["status"] in until:
             return job
         time.sleep(0.05)

@@ -1,5 +1,6 @@
-"""openapi/openapi.json matches the app, and a bounded schemathesis run against a live server finds no 5xx
-and no response that breaks the schema."""
+"""openapi/openapi.json matches the app, and a bounded schemathesis run (every check, with the bearer token
+configured) against a live server finds nothing: no 5xx, no response or header that breaks the document, no
+accepted invalid input, no ignored auth."""
 
 from __future__ import annotations
 
@@ -11,17 +12,13 @@ import httpx
 import pytest
 import schemathesis
 from hypothesis import HealthCheck, Phase, settings
-from schemathesis.checks import (
-    content_type_conformance,
-    not_a_server_error,
-    response_headers_conformance,
-    status_code_conformance,
-)
-from schemathesis.specs.openapi.checks import response_schema_conformance
+from schemathesis.config import SchemathesisConfig
 
 from .support import ROOT, free_port, start_uvicorn, wait_ready
 
 SPEC_FILE = ROOT / "openapi" / "openapi.json"
+TOKEN = "fuzz-token"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 
 def test_committed_openapi_matches_the_app() -> None:
@@ -43,7 +40,11 @@ def test_operation_ids_are_stable_names() -> None:
                     assert list(resp["content"]) == ["application/problem+json"], (op["operationId"], code)
 
 
-schema = schemathesis.openapi.from_dict(json.loads(SPEC_FILE.read_text()))
+# Every check runs.  One is told one more thing: a model spec is an object in the document (its kind-specific
+# content is validated by the solver, with a JSON pointer), so a schema-valid request may still be a 422.
+CONFIG = SchemathesisConfig.from_dict({"checks": {"positive_data_acceptance": {
+    "expected-statuses": ["2xx", "401", "403", "404", "409", "422", "429"]}}})
+schema = schemathesis.openapi.from_dict(json.loads(SPEC_FILE.read_text()), config=CONFIG)
 
 
 @pytest.fixture(scope="module")
@@ -53,10 +54,11 @@ def live(tmp_path_factory: pytest.TempPathFactory):
     # Small limits keep every example cheap: paper-4x4 (3,150 states) is over the state limit here, so the
     # fuzzer's preset examples are 422s and its solves run on the tiny example models only.
     proc = start_uvicorn(port, tmp_path_factory.mktemp("fuzz"), ATTNPLAN_MAX_T="3", ATTNPLAN_MAX_STATES="1000",
+                         ATTNPLAN_API_TOKEN=TOKEN,
                          ATTNPLAN_SOLVER_WORKERS="2", ATTNPLAN_MAX_EPISODES="500", ATTNPLAN_SOLVE_TIMEOUT_S="60")
     base = f"http://127.0.0.1:{port}"
     try:
-        with httpx.Client(base_url=base, timeout=60) as c:
+        with httpx.Client(base_url=base, timeout=60, headers=AUTH) as c:
             wait_ready(c)
         yield base
     finally:
@@ -71,7 +73,5 @@ def live(tmp_path_factory: pytest.TempPathFactory):
 @settings(max_examples=8, deadline=None, phases=[Phase.explicit, Phase.generate],
           suppress_health_check=list(HealthCheck), derandomize=True)
 def test_fuzz_no_5xx_and_schema_conformance(case, live) -> None:
-    case.call_and_validate(base_url=live, timeout=90, checks=[
-        not_a_server_error, status_code_conformance, content_type_conformance, response_headers_conformance,
-        response_schema_conformance])
+    case.call_and_validate(base_url=live, timeout=90, headers=AUTH)  # every check schemathesis has
 
