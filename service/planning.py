@@ -31,7 +31,8 @@ from .schemas import (
     SustainingBoundResponse,
 )
 from .settings import Settings
-from .store import Store, body_hash
+from .store import body_hash
+from .store_pg import open_store
 
 log = logging.getLogger("attnplan.service")
 
@@ -84,7 +85,8 @@ class PlanningService:
 
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
-        self.store = Store(settings.db_path, heartbeat_s=settings.heartbeat_s)
+        url = settings.database_url.get_secret_value() if settings.database_url is not None else None
+        self.store = open_store(url, settings.db_path, settings.heartbeat_s)
         self.pool = SolverPool(settings.solver_workers, settings.queue_size, {
             "cache_size": settings.planner_cache_size,
             "limits": {"max_states": settings.max_states, "max_transitions": settings.max_transitions,
@@ -333,10 +335,10 @@ class PlanningService:
             return None
         return json.dumps([op, name, task["params"]], sort_keys=True, default=str)
 
-    async def sleep(self, seconds: float, ignore_cancel: bool, mode: str, crash_marker: str | None = None,
-                    tenant: str = "") -> Any:
+    async def sleep(self, seconds: float, ignore_cancel: bool, mode: str, tenant: str = "",
+                    extra: dict[str, Any] | None = None) -> Any:
         """Test hook: a solver-independent task of known length (sync, or as a job)."""
-        params: dict[str, Any] = {"seconds": seconds, "ignore_cancel": ignore_cancel, "crash_marker": crash_marker}
+        params: dict[str, Any] = {"seconds": seconds, "ignore_cancel": ignore_cancel, **(extra or {})}
         task: dict[str, Any] = {"op": "sleep", "source": None, "params": params}
         if mode == "async":
             return self.submit_job("sleep", task, params, tenant)

@@ -77,6 +77,9 @@ class Settings(BaseSettings):
 
     # --- storage
     data_dir: Path = Field(default=Path("var"), description="Directory of the SQLite store (jobs, models).")
+    database_url: SecretStr | None = Field(
+        default=None, description="postgresql://user:password@host:port/db selects the PostgreSQL store, shared "
+        "by several server replicas (unset: the embedded SQLite store in data_dir).")
     job_retention_s: float = Field(default=7 * 24 * 3600.0, gt=0,
                                    description="Finished jobs older than this are deleted.")
     heartbeat_s: float = Field(default=2.0, gt=0,

@@ -124,7 +124,13 @@ def _pid_alive(pid: int) -> bool:
 
 
 class Store:
-    """Thread-safe access to the SQLite file (one connection per thread, WAL journal)."""
+    """Thread-safe access to the SQLite file (one connection per thread, WAL journal).
+
+    ``PostgresStore`` (service/store_pg.py) runs the same statements on PostgreSQL: it overrides the connection,
+    the transaction, the migrations and ``skip_locked`` only.
+    """
+
+    skip_locked = ""  # SQLite: BEGIN IMMEDIATE already serialises writers
 
     def __init__(self, path: Path, heartbeat_s: float = 2.0) -> None:
         self.path = Path(path)
@@ -178,7 +184,8 @@ class Store:
     def register(self) -> None:
         """Say this process is alive, then release the jobs of every dead instance."""
         with self._tx() as c:
-            c.execute("INSERT OR REPLACE INTO instances(id, host, pid, heartbeat) VALUES (?, ?, ?, ?)",
+            c.execute("INSERT INTO instances(id, host, pid, heartbeat) VALUES (?, ?, ?, ?) ON CONFLICT (id) DO "
+                      "UPDATE SET host = excluded.host, pid = excluded.pid, heartbeat = excluded.heartbeat",
                       (self.instance, self.host, os.getpid(), time.time()))
         self.reap()
 
@@ -237,9 +244,9 @@ class Store:
             if r is None:
                 return False
             if r["attempts"] < r["max_attempts"]:
-                c.execute("UPDATE jobs SET status='queued', owner=NULL, progress=0, message=? WHERE id=?",
-                          (f"re-queued: {reason}", jid))
-                return True
+                cur = c.execute("UPDATE jobs SET status='queued', owner=NULL, progress=0, message=? WHERE id=? "
+                                "AND owner=? AND status='running'", (f"re-queued: {reason}", jid, self.instance))
+                return bool(cur.rowcount == 1)
         return False
 
     def release_job(self, jid: str) -> None:
@@ -254,7 +261,7 @@ class Store:
         with self._tx() as c:
             ids = [r["id"] for r in c.execute(
                 "SELECT id FROM jobs WHERE status='queued' AND owner IS NULL AND cancel_requested=0 "
-                "ORDER BY created LIMIT ?", (limit,)).fetchall()]
+                f"ORDER BY created LIMIT ?{self.skip_locked}", (limit,)).fetchall()]
             for jid in ids:
                 c.execute("UPDATE jobs SET owner=? WHERE id=? AND owner IS NULL", (self.instance, jid))
         return [j for j in (self.get_job(jid) for jid in ids) if j is not None]
@@ -352,8 +359,8 @@ class Store:
                        status_code: int | None = None, response: Any = None) -> bool:
         """Record what a key produced; False if the key was recorded meanwhile (the first one wins)."""
         with self._tx() as c:
-            cur = c.execute("INSERT OR IGNORE INTO idempotency(tenant, key, route, body_hash, job_id, status_code, "
-                            "response, created) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+            cur = c.execute("INSERT INTO idempotency(tenant, key, route, body_hash, job_id, status_code, "
+                            "response, created) VALUES (?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT DO NOTHING",
                             (tenant, key, route, digest, job_id, status_code,
                              json.dumps(response) if response is not None else None, time.time()))
             return cur.rowcount == 1
@@ -361,15 +368,17 @@ class Store:
     def count_active(self, tenant: str | None = None) -> int:
         if tenant is None:
             return int(self._conn().execute(
-                "SELECT COUNT(*) FROM jobs WHERE status IN ('queued','running')").fetchone()[0])
+                "SELECT COUNT(*) AS n FROM jobs WHERE status IN ('queued','running')").fetchone()["n"])
         return int(self._conn().execute(
-            "SELECT COUNT(*) FROM jobs WHERE status IN ('queued','running') AND tenant=?", (tenant,)).fetchone()[0])
+            "SELECT COUNT(*) AS n FROM jobs WHERE status IN ('queued','running') AND tenant=?",
+            (tenant,)).fetchone()["n"])
 
     # ----------------------------------------------------------------- models
     def put_model(self, mid: str, spec: dict[str, Any], summary: dict[str, Any]) -> bool:
         """Store a model; True if it was new."""
         with self._tx() as c:
-            cur = c.execute("INSERT OR IGNORE INTO models(id, spec, summary, created) VALUES (?, ?, ?, ?)",
+            cur = c.execute("INSERT INTO models(id, spec, summary, created) VALUES (?, ?, ?, ?) "
+                            "ON CONFLICT DO NOTHING",
                             (mid, json.dumps(spec), json.dumps(summary), time.time()))
             return cur.rowcount == 1
 

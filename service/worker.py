@@ -226,7 +226,8 @@ def op_simulate(planner: Any, params: dict[str, Any], progress: ProgressFn) -> d
 
 def op_sleep(params: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
     """Test hook (``ATTNPLAN_TEST_HOOKS``): sleep, reporting progress every 50 ms; ``ignore_cancel`` never stops;
-    ``crash_marker``: the process dies at once (``"always"``, or the first time, when the marker file is absent)."""
+    ``crash_marker``: the process dies at once (``"always"``, or the first time, when the marker file is absent);
+    ``journal``: append ``tag`` to that file on completion (benchmarks/fault_service.py counts executions)."""
     from solver.errors import CancelledError
 
     seconds = float(params.get("seconds", 1.0))
@@ -240,6 +241,9 @@ def op_sleep(params: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
         if progress(elapsed / seconds, "sleeping") is False and not params.get("ignore_cancel"):
             raise CancelledError("cancelled by the caller")
         time.sleep(0.05)
+    if params.get("journal"):  # the fault script counts completed executions per tag
+        with open(params["journal"], "a") as f:
+            f.write(f"{params.get('tag', '')}\n")
     return {"result": {"slept": seconds}}
 
 

@@ -1,0 +1,198 @@
+"""Fault script for the service (bounded, loopback only): kill -9 of the server and of solver processes with jobs
+in flight, then hostile inputs.  Writes a markdown report (default benchmarks/out/fault.md).
+
+    .venv/bin/python benchmarks/fault_service.py [--cycles 6] [--jobs 6] [--out benchmarks/out/fault.md]
+
+Each job is the test hook's sleep task (ATTNPLAN_TEST_HOOKS=1) tagged with a unique tag; the solver process
+appends the tag to a journal file when the task completes, so a tag written twice is a duplicate execution (a
+task that ran to completion more than once).  Even cycles kill -9 the server (its solver processes die with it)
+and start a new one on the same store; odd cycles kill -9 one busy solver process.  A job is *lost* if it does not
+end ``succeeded``.  Only the SQLite store exists so far (the PostgreSQL store of issue #10 item 3 is not built).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+
+ROOT = Path(__file__).resolve().parents[1]
+TOKEN = "fault-token"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def start(port: int, data: Path) -> subprocess.Popen[bytes]:
+    env = {**{k: v for k, v in os.environ.items() if not k.startswith("ATTNPLAN_")},
+           "ATTNPLAN_DATA_DIR": str(data), "ATTNPLAN_SOLVER_WORKERS": "2", "ATTNPLAN_WARM_PRESETS": "[]",
+           "ATTNPLAN_HEARTBEAT_S": "0.5", "ATTNPLAN_TEST_HOOKS": "1", "ATTNPLAN_JOB_MAX_ATTEMPTS": "10",
+           "ATTNPLAN_API_TOKEN": TOKEN, "ATTNPLAN_DISPATCH_S": "0.2"}
+    return subprocess.Popen([sys.executable, "-m", "uvicorn", "service.main:app", "--host", "127.0.0.1", "--port",
+                             str(port), "--log-level", "error"], cwd=ROOT, env=env, start_new_session=True)
+
+
+def wait_ready(c: httpx.Client, timeout: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            if c.get("/readyz").status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        time.sleep(0.2)
+    raise SystemExit("the server did not become ready")
+
+
+def kill_group(proc: subprocess.Popen[bytes]) -> None:
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    proc.wait(10)
+
+
+def solver_pids(server_pid: int) -> list[int]:
+    out = subprocess.run(["pgrep", "-P", str(server_pid)], capture_output=True, text=True).stdout.split()
+    return [int(p) for p in out]
+
+
+def hostile(c: httpx.Client) -> list[tuple[str, list[int]]]:
+    """Hostile-input classes and the status codes they got."""
+    tiny = {"kind": "capture", "rows": 3, "cols": 3, "walls": [[1, 1]], "robot": [0, 0], "agents": [[2, 2]]}
+    raw = {"content-type": "application/json", **AUTH}
+    classes: dict[str, list[httpx.Response]] = collections.defaultdict(list)
+    for body in (b"{", b"", b"\xff\xfe\x00", b"[1,2", b"null", b"\"str\"", b"{\"T\": 1,}"):
+        classes["unparsable or non-object body"].append(c.post("/v1/solve", content=body, headers=raw))
+    for name in ("\\ud800", "a\\udfffb", "\\u0000", "\\ud83d"):
+        for route in ("/v1/models", "/v1/solve"):
+            body = ('{"model": {"kind": "capture", "name": "%s"}}' % name).encode()  # noqa: UP031
+            classes["lone surrogates and NUL in strings"].append(c.post(route, content=body, headers=raw))
+    for field, value in (("T", True), ("T", "4"), ("T", 4.5), ("weights", [True, 1]), ("tol", "x")):
+        classes["type confusion (bool / string into numbers)"].append(
+            c.post("/v1/solve", json={"model": tiny, field: value}, headers=AUTH))
+    for body in ({}, {"model": tiny, "preset": "paper-4x4"}, {"model": None}, {"preset": None, "model_id": "x"}):
+        classes["zero or several model sources"].append(c.post("/v1/solve", json=body, headers=AUTH))
+    for spec in ({**tiny, "rows": -1}, {**tiny, "gamma": 1.5}, {"kind": "explicit"}, {"kind": "nope"},
+                 {**tiny, "agents": [[9, 9]]}, {**tiny, "rows": 10**6, "cols": 10**6}):
+        classes["invalid or huge models"].append(c.post("/v1/solve", json={"model": spec}, headers=AUTH))
+    for q in ("T=1", "mode=later", "mode=", "mode=async&mode=sync"):
+        classes["bad query parameters"].append(c.post(f"/v1/solve?{q}", json={"model": tiny}, headers=AUTH))
+    classes["oversized body"].append(c.post("/v1/solve", content=b"{" + b" " * 3_000_000 + b"}", headers=raw))
+    for method, path in (("OPTIONS", "/v1/jobs/abc"), ("PUT", "/v1/solve"), ("GET", "/v1/solve"),
+                         ("DELETE", "/v1/models/x"), ("GET", "/v1/jobs/../../etc/passwd"), ("GET", "/v1/jobs/ZZ")):
+        classes["wrong methods and paths"].append(c.request(method, path, headers=AUTH))
+    with httpx.Client(base_url=str(c.base_url), timeout=60) as bare:  # no default token
+        for h in ({}, {"Authorization": "Bearer wrong"}, {"Authorization": "Basic eDp5"}, {"Authorization": "Bearer"}):
+            classes["missing or wrong token"].append(bare.post("/v1/solve", json={"model": tiny}, headers=h))
+        classes["missing or wrong token"].append(bare.get("/openapi.json"))
+    key = {"Idempotency-Key": "hostile-key", **AUTH}
+    classes["idempotency key reused with another body"] += [
+        c.post("/v1/solve?mode=async", json={"model": tiny, "T": 1}, headers=key),
+        c.post("/v1/solve?mode=async", json={"model": tiny, "T": 2}, headers=key)]
+    return [(name, [r.status_code for r in rs]) for name, rs in classes.items()]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--cycles", type=int, default=6)
+    ap.add_argument("--jobs", type=int, default=6, help="jobs submitted per cycle")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "out" / "fault.md")
+    args = ap.parse_args(argv)
+    rng = random.Random(args.seed)
+    work = Path(tempfile.mkdtemp(prefix="attnplan-fault-"))
+    journal = work / "journal.txt"
+    port = free_port()
+    base = f"http://127.0.0.1:{port}"
+    jobs: dict[str, str] = {}  # tag -> location
+    kills = {"server": 0, "solver process": 0}
+    t0 = time.monotonic()
+    proc = start(port, work / "data")
+    try:
+        with httpx.Client(base_url=base, timeout=60, headers=AUTH) as c:
+            wait_ready(c)
+            for cycle in range(args.cycles):
+                for i in range(args.jobs):
+                    tag = f"c{cycle}j{i}"
+                    seconds = round(rng.uniform(0.3, 1.5), 2)
+                    r = c.post(f"/v1/_test/sleep?mode=async&seconds={seconds}&journal={journal}&tag={tag}",
+                               headers={"Idempotency-Key": tag})
+                    if r.status_code != 202:
+                        raise SystemExit(f"submit {tag}: {r.status_code} {r.text}")
+                    jobs[tag] = r.headers["location"]
+                time.sleep(rng.uniform(0.5, 1.5))
+                if cycle % 2 == 0:
+                    os.kill(proc.pid, signal.SIGKILL)  # the server; its solver processes die with it
+                    proc.wait(10)
+                    kills["server"] += 1
+                    proc = start(port, work / "data")
+                    wait_ready(c)
+                else:
+                    pids = solver_pids(proc.pid)
+                    if pids:
+                        os.kill(rng.choice(pids), signal.SIGKILL)
+                        kills["solver process"] += 1
+            deadline = time.monotonic() + 300
+            final: dict[str, dict[str, object]] = {}
+            while time.monotonic() < deadline and len(final) < len(jobs):
+                for tag, loc in jobs.items():
+                    if tag not in final:
+                        j = c.get(loc).json()
+                        if j.get("status") not in ("queued", "running"):
+                            final[tag] = j
+                time.sleep(0.3)
+            hostile_rows = hostile(c)
+    finally:
+        kill_group(proc)
+    elapsed = time.monotonic() - t0
+    done = collections.Counter(line.strip() for line in journal.read_text().splitlines()) if journal.exists() \
+        else collections.Counter()
+    statuses = collections.Counter(str(j.get("status")) for j in final.values())
+    succeeded = statuses.get("succeeded", 0)
+    lost = len(jobs) - succeeded
+    duplicated = sum(1 for n in done.values() if n > 1)
+    attempts = collections.Counter(int(j.get("attempts", 0)) for j in final.values())  # type: ignore[call-overload]
+    server_errors = sum(1 for _, codes in hostile_rows for s in codes if s >= 500)
+    lines = [
+        "# Service fault run (SQLite store)", "",
+        f"Command: `.venv/bin/python benchmarks/fault_service.py --cycles {args.cycles} --jobs {args.jobs} "
+        f"--seed {args.seed}` ({elapsed:.0f} s, one server process with two solver processes, loopback only).", "",
+        "| store | kill -9 cycles (server / solver process) | jobs submitted | succeeded | lost | "
+        "duplicate executions | not finished in 300 s | attempts used (jobs) |",
+        "|---|---|---|---|---|---|---|---|",
+        f"| SQLite | {kills['server']} / {kills['solver process']} | {len(jobs)} | {succeeded} | {lost} | "
+        f"{duplicated} | {len(jobs) - len(final)} | "
+        f"{', '.join(f'{k}: {v}' for k, v in sorted(attempts.items()))} |",
+        "| PostgreSQL, two replicas | not run: the PostgreSQL store (issue #10 item 3) is not built yet | | | | | | |",
+        "",
+        f"Final states: {dict(statuses)}. A duplicate execution is a task that ran to completion twice (its "
+        "solver process finished but the server died before recording the result, so it ran again).", "",
+        f"## Hostile inputs: {sum(len(c) for _, c in hostile_rows)} requests in {len(hostile_rows)} classes, "
+        f"{server_errors} x 5xx", "",
+        "| class | status codes |", "|---|---|",
+        *[f"| {name} | {', '.join(str(s) for s in codes)} |" for name, codes in hostile_rows], ""]
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text("\n".join(lines))
+    print("\n".join(lines))
+    print(json.dumps({"lost": lost, "duplicated": duplicated, "server_errors": server_errors}))
+    return 0 if lost == 0 and duplicated == 0 and server_errors == 0 else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
