@@ -204,9 +204,10 @@ class DBN:
 
 
 # ============================================================================ contraction machinery
-# A factor this sparse (and this large) is applied as a block-diagonal sparse matrix instead of a dense matmul:
+# A factor this sparse (and this large) is applied as a block-diagonal sparse matrix instead of a dense matmul
+# (scipy's sparse products run about 4x fewer flops a second than BLAS here, so only very sparse factors gain):
 # the capture world's robot kernel has 3 non-zeros in rows of 111 (measured 10x faster on 11x11).
-SPARSE_DENSITY = 0.35
+SPARSE_DENSITY = 0.1
 SPARSE_MIN_ENTRIES = 512
 
 
