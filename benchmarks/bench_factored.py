@@ -83,24 +83,27 @@ def _peak_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def _solve_sequence(model: Any, Ts: list[int]) -> dict[str, Any]:
+def _solve_sequence(model: Any, Ts: list[int], partial: Path | None, t_start: float) -> dict[str, Any]:
     from solver.planner import Planner
 
     t0 = time.perf_counter()
     p = Planner(model)
-    out: dict[str, Any] = {"values": {}, "objectives": {}, "status": {}, "bound": {}}
+    out: dict[str, Any] = {"values": {}, "objectives": {}, "status": {}, "bound": {}, "elapsed_after_T": {}}
     for T in Ts:
         r = p.solve(T, WEIGHTS, tol=TOL)
         out["values"][T] = float(r.objectives["weighted"])
         out["objectives"][T] = {k: float(r.objectives[k]) for k in ("G", "I", "K")}
         out["status"][T] = r.status.value
         out["bound"][T] = float(r.bound.value_error) if hasattr(r.bound, "value_error") else None
+        out["elapsed_after_T"][T] = time.perf_counter() - t_start
+        if partial is not None:  # what a timed-out case still reports
+            partial.write_text(json.dumps(dict(out, peak_mb=_peak_mb())))
     out["solve_s"] = time.perf_counter() - t0
     out["timings"] = {k: float(v) for k, v in p.timings.items()}
     return out
 
 
-def case(name: str) -> dict[str, Any]:
+def case(name: str, partial: Path | None = None) -> dict[str, Any]:
     from dataclasses import replace
 
     from solver.gridworld import build_capture
@@ -124,23 +127,27 @@ def case(name: str) -> dict[str, Any]:
     else:
         raise SystemExit(f"unknown case {name!r}")
     build = time.perf_counter() - t0
-    res = _solve_sequence(model, Ts)
+    res = _solve_sequence(model, Ts, partial, t0)
     res.update(case=name, states=model.n_states, transitions=type(model.transitions).__name__,
                work_per_sweep=float(model.transitions.work_per_sweep), build_s=build,
                total_s=time.perf_counter() - t0, peak_mb=_peak_mb(), T=Ts)
     return res
 
 
-CASES = ["dbn5-joint", "dbn5-operator", "dbn6-operator", "capture-specific", "capture-to-factored"]
+CASES = ["capture-specific", "capture-to-factored", "dbn5-joint", "dbn5-operator", "dbn6-operator"]
 
 
 def run_child(name: str, timeout: float) -> dict[str, Any]:
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--case", name]
+    partial = HERE / "out" / f"factored-{name}.partial.json"
+    partial.parent.mkdir(exist_ok=True)
+    partial.unlink(missing_ok=True)
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--case", name, "--partial", str(partial)]
     t0 = time.perf_counter()
     try:
         p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=ROOT)
     except subprocess.TimeoutExpired:
-        return {"case": name, "error": f"timed out after {timeout:.0f} s"}
+        done = json.loads(partial.read_text()) if partial.exists() else {}
+        return {"case": name, "error": f"timed out after {timeout:.0f} s", "partial": done}
     if p.returncode != 0:
         return {"case": name, "error": (p.stderr or p.stdout).strip().splitlines()[-1][:300],
                 "wall_s": time.perf_counter() - t0}
@@ -185,7 +192,9 @@ def write(results: dict[str, dict[str, Any]], elapsed: float, path: Path) -> Non
         if r is None:
             continue
         if "error" in r:
-            L.append(f"| {name} | | | | | | | | {r['error']} | failed |")
+            got = r.get("partial", {}).get("elapsed_after_T", {})
+            done = ", ".join(f"T={T} done after {t:.0f} s" for T, t in got.items()) or "no T finished"
+            L.append(f"| {name} | | | | | | | | {r['error']} ({done}) | not finished |")
             continue
         vals = ", ".join(f"T={T}: {v:.9f}" for T, v in r["values"].items())
         st = ", ".join(sorted(set(r["status"].values())))
@@ -212,7 +221,10 @@ def write(results: dict[str, dict[str, Any]], elapsed: float, path: Path) -> Non
                  f"{ok(s6['total_s'] < 120)}), peak {s6['peak_mb']:.0f} MB (target < 4096 MB: "
                  f"{ok(s6['peak_mb'] < 4096)}).")
     else:
-        L.append(f"- 1e6-state DBN: {s6.get('error')}.")
+        got = s6.get("partial", {}).get("elapsed_after_T", {})
+        L.append(f"- 1e6-state DBN, T=1..4 weighted solve: **missed**: {s6.get('error')}"
+                 + (" (" + ", ".join(f"T={T} finished after {t:.0f} s" for T, t in got.items()) + ")"
+                    if got else "") + ".")
     cs, cf = results.get("capture-specific", {}), results.get("capture-to-factored", {})
     if "total_s" in cs and "total_s" in cf:
         ratio = cf["total_s"] / cs["total_s"]
@@ -230,11 +242,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--case", choices=CASES, help="run one case in this process and print its JSON")
     ap.add_argument("--only", nargs="*", choices=CASES, help="cases to run (default: all)")
-    ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per case")
+    ap.add_argument("--timeout", type=float, default=1200.0, help="seconds per case")
     ap.add_argument("--out", type=Path, default=HERE / "results-factored.md")
+    ap.add_argument("--partial", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.case:
-        print(json.dumps(case(args.case)))
+        print(json.dumps(case(args.case, args.partial)))
         return
     t0 = time.perf_counter()
     results: dict[str, dict[str, Any]] = {}

@@ -753,12 +753,23 @@ def _joint(dbn: DBN, terminal: np.ndarray, a: int, max_entries: int | None, befo
             raise ModelTooLargeError("/transitions", f"the DBN gives more than {before + max_entries} "
                                                      f"transitions ({before + total} after {hi} of {n} states "
                                                      f"of action {a})")
+    # Rows come out in ascending order (chunks in order, each expansion keeps its rows' order); terminal rows get
+    # their self-loop.  Written as CSR directly: no COO duplicate merging.
     t = np.flatnonzero(terminal)
     rows = np.concatenate(rows_p + [t])
     cols = np.concatenate(cols_p + [t])
     vals = np.concatenate(vals_p + [np.ones(t.size)])
-    P = sp.csr_matrix((vals, (rows, cols)), shape=(n, n))
-    P.sort_indices()
+    if t.size:
+        order = np.argsort(rows, kind="stable")
+        rows, cols, vals = rows[order], cols[order], vals[order]
+    idx = np.int32 if max(n, cols.size) < 2**31 - 1 else np.int64
+    indptr = np.zeros(n + 1, dtype=idx)
+    np.cumsum(np.bincount(rows, minlength=n), out=indptr[1:])
+    P = sp.csr_matrix((vals, cols.astype(idx), indptr), shape=(n, n))
+    if list(dbn.order) != sorted(dbn.order):  # expansion order is not model order: columns need sorting
+        P.sort_indices()
+    else:
+        P.has_sorted_indices = True
     return P
 
 

@@ -122,6 +122,10 @@ def test_operator_equals_brute_force_joint(factor_form: str, seed: int) -> None:
     for a in range(dbn.n_actions):
         assert sp.isspmatrix_csr(J[a]) or isinstance(J[a], sp.csr_matrix)
         np.testing.assert_allclose(J[a].toarray(), P[a], atol=1e-12)
+        resorted = sp.csr_matrix((J[a].data, J[a].indices, J[a].indptr), shape=J[a].shape)
+        resorted.has_sorted_indices = False
+        resorted.sort_indices()
+        np.testing.assert_array_equal(resorted.indices, J[a].indices)  # flagged sorted, and truly sorted
     assert op.joint_entries_bound() >= sum(Ja.nnz for Ja in J)
     assert DBNTransitions(dbn, term).nnz == sum(Ja.nnz for Ja in J)  # counted without building
     assert op.work_per_sweep > 0
