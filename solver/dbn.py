@@ -615,7 +615,7 @@ class _PolicyFactors:
         self.fits = sum(self.sizes) <= 2 * op.n_states + 1_000_000
         self._ops: list[_Operand] | None = None
         self._op = op
-        self.use: dict[tuple[bool, bool], bool] = {}  # (transpose, block) -> fold? (DBNChain decides once)
+        self.use: dict[tuple[bool, bool], str] = {}  # (transpose, block) -> chain method (DBNChain decides once)
 
     def ops(self) -> list[_Operand]:
         if self._ops is None:
@@ -644,25 +644,115 @@ class _PolicyFactors:
         return est
 
 
+class _PolicyGather:
+    """A DBN with exactly one action-dependent factor ``F_r``: ``P_pi = M_pi C``.
+
+    ``C`` contracts every other factor with ``V`` and keeps the next-slice labels ``F_r`` reads (``W`` over the
+    current variables the others carry and those next labels); ``M_pi`` is a sparse ``(S, |W|)`` matrix whose row
+    ``x`` holds ``F_r[pi(x), x, .]`` — the policy picked per state, at the cost of one row support of ``F_r`` a
+    state (the capture world's ``R_pi``, written for any DBN).  ``P_pi^T = C^T M_pi^T``.
+    """
+
+    MAX_ENTRIES = 50_000_000
+
+    def __init__(self, op: DBNTransitions, r: int) -> None:
+        self.op, self.r = op, r
+        f = op.dbn.factors[r]
+        self.others = [o for j, o in enumerate(op._ops) if j != r]
+        pos = {j: k for k, j in enumerate(j for j in range(len(op._ops)) if j != r)}
+        self.rev = [pos[j] for j in op._rev if j != r]  # priorities as indices into ``others``
+        self.fwd = [pos[j] for j in op._fwd if j != r]
+        carried = {lab for o in self.others for lab in o.labels}
+        self.w_labels = ([lab for lab in op._cur_labels if lab in carried]
+                         + [_next(p) for p in f.next_parents] + [_next(r)])
+        T = f.stacked.reshape(op.n_actions, int(np.prod([op.shape[p] for p in f.cur_parents], dtype=np.int64)), -1)
+        nz = T > 0
+        self.width = max(1, int(nz.sum(axis=-1).max()))
+        self.entries = op.n_states * self.width
+        order = np.argsort(~nz, axis=-1, kind="stable")[..., : self.width]
+        self._nxt = order
+        self._prob = np.take_along_axis(T, order, axis=-1)
+        self._M: dict[bool, sp.csr_matrix] = {}
+
+    def cost(self, transpose: bool, block: bool) -> float:
+        op = self.op
+        size = dict(op._size)
+        size[_COLUMN] = 1
+        col = [_COLUMN] if block else []
+        if transpose:
+            plan = _plan(self.w_labels + col, self.others, op._next_labels + col, size, self.fwd)
+        else:
+            plan = _plan(op._next_labels + col, self.others, self.w_labels + col, size, self.rev)
+        return plan.cost + float(self.entries)
+
+    def matrix(self, action_of_state: np.ndarray, transpose: bool) -> sp.csr_matrix:
+        if transpose not in self._M:
+            if False not in self._M:
+                op, f = self.op, self.op.dbn.factors[self.r]
+                S = op.n_states
+                digits = np.unravel_index(np.arange(S, dtype=np.int64), op.shape)
+                row = np.ravel_multi_index([digits[p] for p in f.cur_parents], [op.shape[p] for p in f.cur_parents]) \
+                    if f.cur_parents else np.zeros(S, dtype=np.int64)
+                nxt = self._nxt[action_of_state, row]  # (S, width): flat (next parents..., own) outcome
+                prob = self._prob[action_of_state, row]
+                ndims = [op.shape[p] for p in f.next_parents] + [op.shape[self.r]]
+                coords = np.unravel_index(nxt, ndims)
+                by_label = {_next(p): coords[k] for k, p in enumerate(f.next_parents)}
+                by_label[_next(self.r)] = coords[-1]
+                wdims = [op._size[lab] for lab in self.w_labels]
+                parts = [by_label[lab] if lab in by_label else digits[lab[1]][:, None] for lab in self.w_labels]  # type: ignore[index]
+                cols = np.ravel_multi_index(np.broadcast_arrays(*parts), wdims)
+                if op._has_terminal:
+                    prob = np.where(op.terminal[:, None], 0.0, prob)
+                M = sp.csr_matrix((prob.ravel(), cols.ravel(), np.arange(0, S * self.width + 1, self.width)),
+                                  shape=(S, int(np.prod(wdims, dtype=np.int64))))
+                M.eliminate_zeros()
+                self._M[False] = M
+            if transpose:
+                self._M[True] = self._M[False].T.tocsr()
+        return self._M[transpose]
+
+    def apply(self, action_of_state: np.ndarray, V: np.ndarray, transpose: bool) -> np.ndarray:
+        op = self.op
+        X, col, block = op._block(V)
+        c = V.shape[1] if block else 1
+        if not transpose:
+            W = op._contract(("gather-fwd", self.r, block), X, op._next_labels + col, self.w_labels + col,
+                             self.rev, self.others)
+            out = (self.matrix(action_of_state, False) @ W.reshape(-1, c)).reshape(V.shape)
+            if op._has_terminal:
+                out[op.terminal] = V[op.terminal]
+            return out
+        Z = self.matrix(action_of_state, True) @ V.reshape(op.n_states, c)  # terminal rows of M are empty
+        wshape = [op._size[lab] for lab in self.w_labels] + ([c] if block else [])
+        out = op._contract(("gather-bwd", self.r, block), Z.reshape(wshape), self.w_labels + col,
+                           op._next_labels + col, self.fwd, self.others).reshape(V.shape)
+        if op._has_terminal:
+            out[op.terminal] += V[op.terminal]
+        return out
+
+
 class DBNChain:
     """``P_pi`` of a deterministic policy on a DBN (``@`` and ``.T``), never formed.
 
-    Two ways, chosen per direction by the planned cost: every action's product then the policy's selection
-    (forward) or a one-hot action axis on the measure (transpose); or the policy folded into the factors
-    (``_PolicyFactors``), which a sub-policy reading a few variables makes much cheaper.
+    Three ways, chosen per direction by the planned cost: every action's product then the policy's selection
+    (forward) or a one-hot action axis on the measure (transpose); the policy folded into the factors
+    (``_PolicyFactors``), which a sub-policy reading a few variables makes much cheaper; or, when a single
+    factor depends on the action, that factor applied last as a policy-selected sparse matrix (``_PolicyGather``).
     """
 
     def __init__(self, op: DBNTransitions, action_of_state: np.ndarray, transpose: bool,
-                 folded: _PolicyFactors | None = None) -> None:
+                 folded: _PolicyFactors | None = None, gather: _PolicyGather | None = None) -> None:
         self.op = op
         self.action_of_state = action_of_state
         self.transpose = transpose
         self.shape: tuple[int, int] = (op.n_states, op.n_states)
         self._folded = folded
+        self._gather = gather
 
     @property
     def T(self) -> DBNChain:
-        return DBNChain(self.op, self.action_of_state, not self.transpose, self._folded)
+        return DBNChain(self.op, self.action_of_state, not self.transpose, self.folded, self._gather)
 
     @property
     def folded(self) -> _PolicyFactors:
@@ -670,34 +760,56 @@ class DBNChain:
             self._folded = _PolicyFactors(self.op, self.action_of_state)
         return self._folded
 
-    def _use_folded(self, block: bool) -> bool:
+    @property
+    def gather(self) -> _PolicyGather | None:
+        if self._gather is None:
+            dep = [i for i, f in enumerate(self.op.dbn.factors) if f.action_dependent]
+            if len(dep) == 1:
+                g = _PolicyGather(self.op, dep[0])
+                if g.entries <= _PolicyGather.MAX_ENTRIES:
+                    self._gather = g
+        return self._gather
+
+    def method(self, block: bool) -> str:
+        """``"select"``, ``"fold"`` or ``"gather"`` for this direction (decided once, by planned cost)."""
         key = (self.transpose, block)
         f = self.folded
         if key not in f.use:
             op = self.op
-            if not f.fits:
-                f.use[key] = False
+            size = dict(op._size)
+            size[_COLUMN] = 1
+            col = [_COLUMN] if block else []
+            if self.transpose:
+                costs = {"select": _plan([_ACTION] + op._cur_labels + col, op._ops, op._next_labels + col, size,
+                                         op._fwd).cost}
+                if f.fits:
+                    costs["fold"] = _plan(op._cur_labels + col, f.estimate(), op._next_labels + col, size,
+                                          op._fwd).cost
             else:
-                size = dict(op._size)
-                size[_COLUMN] = 1
-                col = [_COLUMN] if block else []
-                if self.transpose:
-                    plain = _plan([_ACTION] + op._cur_labels + col, op._ops, op._next_labels + col, size, op._fwd)
-                    fold = _plan(op._cur_labels + col, f.estimate(), op._next_labels + col, size, op._fwd)
-                else:
-                    plain = _plan(op._next_labels + col, op._ops, [_ACTION] + op._cur_labels + col, size, op._rev)
-                    fold = _plan(op._next_labels + col, f.estimate(), op._cur_labels + col, size, op._rev)
-                f.use[key] = fold.cost < plain.cost
+                costs = {"select": _plan(op._next_labels + col, op._ops, [_ACTION] + op._cur_labels + col, size,
+                                         op._rev).cost}
+                if f.fits:
+                    costs["fold"] = _plan(op._next_labels + col, f.estimate(), op._cur_labels + col, size,
+                                          op._rev).cost
+            g = self.gather
+            if g is not None:
+                costs["gather"] = g.cost(self.transpose, block)
+            f.use[key] = min(costs, key=lambda k: costs[k])
         return f.use[key]
 
     def __matmul__(self, V: np.ndarray) -> np.ndarray:
         op = self.op
         V = np.asarray(V, dtype=np.float64)
         X, col, block = op._block(V)
-        if not self._use_folded(block):
+        how = self.method(block)
+        if how == "select":
             if self.transpose:
                 return op.apply_policy_transpose(self.action_of_state, V)
             return op.apply_actions(V)[self.action_of_state, np.arange(op.n_states)]
+        if how == "gather":
+            g = self.gather
+            assert g is not None
+            return g.apply(self.action_of_state, V, self.transpose)
         f = self.folded
         term = op.terminal[:, None] if block else op.terminal
         if self.transpose:
@@ -762,10 +874,10 @@ def _joint(dbn: DBN, terminal: np.ndarray, a: int, max_entries: int | None, befo
     if t.size:
         order = np.argsort(rows, kind="stable")
         rows, cols, vals = rows[order], cols[order], vals[order]
-    idx = np.int32 if max(n, cols.size) < 2**31 - 1 else np.int64
-    indptr = np.zeros(n + 1, dtype=idx)
+    itype = np.int32 if max(n, cols.size) < 2**31 - 1 else np.int64
+    indptr = np.zeros(n + 1, dtype=itype)
     np.cumsum(np.bincount(rows, minlength=n), out=indptr[1:])
-    P = sp.csr_matrix((vals, cols.astype(idx), indptr), shape=(n, n))
+    P = sp.csr_matrix((vals, cols.astype(itype), indptr), shape=(n, n))
     if list(dbn.order) != sorted(dbn.order):  # expansion order is not model order: columns need sorting
         P.sort_indices()
     else:

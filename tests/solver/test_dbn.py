@@ -177,7 +177,8 @@ def test_chain_of_a_policy_reading_few_variables(factor_form: str, seed: int) ->
     B = rng.normal(size=(S, 2))
     chain = op.chain(pi)
     assert set(chain.folded.reads) <= set(reads)
-    for forced in (True, False):
+    methods = ["fold", "select"] + (["gather"] if op.chain(pi).gather is not None else [])
+    for forced in methods:
         c = DBNChain(op, pi, False)
         for t in (False, True):
             for blk in (False, True):
@@ -471,3 +472,33 @@ def test_constrained_on_dbn_operator(seed: int) -> None:
     b = pj.constrained(T, "G", [("K", "<=", budget)])
     assert a.status.ok and b.status.ok, (a.status, b.status)
     assert abs(a.value - b.value) <= 1e-6 * max(1.0, abs(b.value))
+
+
+@relaxed
+@given(seed=seeds)
+def test_chain_with_one_action_dependent_factor(factor_form: str, seed: int) -> None:
+    """One factor depends on the action (as in the capture world): the gathered chain equals the brute force."""
+    from solver.dbn import DBNChain
+
+    dbn0, term = random_dbn(seed, max_vars=4)
+    rng = np.random.default_rng(seed + 7)
+    r = int(rng.integers(dbn0.n_vars))
+    factors = tuple(f if i == r else Factor(f.cur_parents, f.next_parents, (f.tables[0],) * dbn0.n_actions)
+                    for i, f in enumerate(dbn0.factors))
+    dbn = DBN(dbn0.shape, dbn0.n_actions, factors)
+    op = DBNTransitions(dbn, term)
+    P = brute_joint(dbn, term)
+    S = dbn.n_states
+    pi = rng.integers(0, dbn.n_actions, size=S)  # reads every variable
+    Ppi = P[pi, np.arange(S)]
+    V, B = rng.normal(size=S), rng.normal(size=(S, 3))
+    c = DBNChain(op, pi, False)
+    if dbn.factors[r].action_dependent:
+        assert c.gather is not None
+        for t in (False, True):
+            for blk in (False, True):
+                c.folded.use[(t, blk)] = "gather"
+    np.testing.assert_allclose(c @ V, Ppi @ V, atol=1e-12)
+    np.testing.assert_allclose(c @ B, Ppi @ B, atol=1e-12)
+    np.testing.assert_allclose(c.T @ V, Ppi.T @ V, atol=1e-12)
+    np.testing.assert_allclose(c.T @ B, Ppi.T @ B, atol=1e-12)
