@@ -9,11 +9,16 @@ as long as the next-slice graph (``j -> i`` when ``X_j'`` is a parent of ``X_i'`
 
 ``DBNTransitions`` serves the ``TransitionOperator`` protocol of ``solver.transitions`` from the CPT factors
 alone: ``P_a V``, ``P_pi V``, ``P_pi^T mu`` and the attentional MDPs ``Agg_k P_a Proj_k`` are sums of products
-of the factors with one operand over the states, computed as a sequence of pairwise contractions (each one a
-batched ``numpy.matmul``), never the joint matrix.  The order of the contractions is planned once per operand
-signature and cached: greedily the factor that keeps the next intermediate smallest, ties in reverse
-topological order (forward products) or topological order (transposed products).  The memory is that of the
-largest intermediate (for a DBN whose variables depend on a few neighbours, a small multiple of ``|X|``).
+of the factors with one operand over the states, computed as a sequence of pairwise contractions (a batched
+``numpy.matmul``, or a block-diagonal sparse product for a very sparse factor), never the joint matrix.  The
+order of the contractions is planned once per operand signature and cached: greedily the factor that keeps the
+next intermediate smallest, ties in reverse topological order (forward products) or topological order
+(transposed products).  The memory is that of the largest intermediate (for a DBN whose variables depend on a
+few neighbours, a small multiple of ``|X|``).  A policy's chain ``P_pi`` picks, per direction and by planned
+cost, between every action's product then selection, the policy folded into the factors (sub-policies read
+few variables), and -- when one factor alone depends on the action -- that factor applied last as a
+policy-selected sparse matrix.  ``dbn_transitions`` is the one rule that keeps the joint CSR matrices instead
+when they are cheaper.
 
 Terminal states (absorbing, zero reward; SPEC §1) are part of the operator: their rows are self-loops.
 """
