@@ -1,0 +1,338 @@
+"""The runtime controller of an ``M_T`` policy: what a robot calls every step (SPEC §4).
+
+The semantics are those of ``solver.simulate``: at a decision epoch the controller sees the full state and picks
+an option ``(k, t)`` (deterministically, or by one uniform draw from a randomized stationary policy); for the
+next ``t`` steps it answers ``pi_k(f_k(x))`` from the attended variables alone; after the ``t``-th step the next
+observation is full again.  Driving a ``Controller`` with the simulator's random draws therefore reproduces
+``simulate``'s trace exactly (tested).
+
+The controller is a pure function of ``(ControllerState, observation) -> (ControlStep, ControllerState)``: the
+option state is a small value the caller may keep (``Episode`` does), store, or carry as a signed token, so any
+replica holding the same policy answers the same.  Draws the caller does not supply come from a generator seeded
+by ``(seed, episode, time)``: reproducible, and no generator state to carry.
+
+Budget (constrained) answers can be run two ways (``randomization``): ``"stationary"`` samples the randomized
+stationary policy at every decision (as the simulator does), ``"mixture"`` draws one deterministic policy of the
+mixture at the start of the episode ("flip a coin at t = 0") and follows it; both achieve the answer's objective
+vector in expectation (``solver.multi.mix_policies``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from .checks import check_int
+from .errors import InvalidModelError, InvalidOptionError
+from .multi import ConstrainedResult
+from .options import OptionModel
+from .policy import OptionPolicy, RandomizedOptionPolicy
+from .weighted import AttentionResult
+
+ControlledPolicy = OptionPolicy | RandomizedOptionPolicy | AttentionResult | ConstrainedResult
+RANDOMIZATIONS = ("stationary", "mixture")
+
+
+@dataclass(frozen=True)
+class ControllerState:
+    """The option state between two steps (everything the controller remembers; JSON-friendly integers).
+
+    ``option`` is the running option's index (``k`` major, ``t`` minor; ``-1`` before the first decision),
+    ``step`` how many of its steps were taken, ``component`` the mixture policy drawn for the episode (``-1``
+    when the policy is not run as a mixture), ``done`` whether a terminal state was observed.
+    """
+
+    episode: int = 0
+    time: int = 0
+    option: int = -1
+    step: int = 0
+    component: int = -1
+    done: bool = False
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any], field: str = "/state") -> ControllerState:
+        names = {f for f in cls.__dataclass_fields__}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise InvalidOptionError(f"{field}/{unknown[0]}", "unknown field of the controller state")
+        vals: dict[str, Any] = {}
+        for k in names & set(d):
+            v = d[k]
+            if k == "done":
+                if not isinstance(v, bool):
+                    raise InvalidOptionError(f"{field}/done", f"must be a boolean, got {v!r}")
+            else:
+                v = check_int(v, f"{field}/{k}", -1)
+            vals[k] = v
+        return cls(**vals)
+
+
+@dataclass(frozen=True)
+class ControlStep:
+    """The controller's answer for one step.
+
+    Attributes
+    ----------
+    time
+        Step number in the episode (0 = first step).
+    terminal
+        The observed state is terminal: nothing to do (``action`` is None, nothing to sense).
+    decision
+        This step started a new option (the full state was observed).
+    mode, t, step
+        The running option ``(mode, t)`` and which of its steps this is (1 = the decision step).
+    steps_left
+        Steps of the option after this one (0: the next observation is a full one, a new decision).
+    action
+        The action to take now.
+    sense_next
+        The variables to sense for the next step: all of them when ``steps_left == 0``, else the mode's.
+    attended
+        The variables of the running mode.
+    component
+        The mixture policy drawn for this episode (``"mixture"`` randomization), else None.
+    draw
+        The uniform draw used for this step's decision (a randomized decision or the mixture draw), else None.
+    """
+
+    time: int
+    terminal: bool
+    decision: bool
+    mode: str | None
+    t: int | None
+    step: int | None
+    steps_left: int | None
+    action: str | None
+    sense_next: tuple[str, ...]
+    attended: tuple[str, ...]
+    component: int | None
+    draw: float | None
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["sense_next"], d["attended"] = list(self.sense_next), list(self.attended)
+        return d
+
+
+def _check_draw(u: Any, field: str) -> float:
+    if isinstance(u, bool) or not isinstance(u, (int, float, np.floating)) or not math.isfinite(u) \
+            or not 0.0 <= u < 1.0:
+        raise InvalidOptionError(field, f"must be a number in [0, 1), got {u!r}")
+    return float(u)
+
+
+class Controller:
+    """Runs one policy of ``M_T`` step by step on the observations a robot makes.
+
+    Parameters
+    ----------
+    om
+        The option model ``M_T`` the policy belongs to.
+    policy
+        An ``OptionPolicy``, ``RandomizedOptionPolicy``, ``AttentionResult`` or ``ConstrainedResult``.
+    randomization
+        For a ``ConstrainedResult``: ``"stationary"`` (default; sample its stationary randomized policy at every
+        decision) or ``"mixture"`` (draw one deterministic policy of its mixture per episode).  Other policies
+        accept only ``"stationary"``.
+    seed
+        Seed of the draws the caller does not supply (generator seeded by ``(seed, episode, time)``).
+    """
+
+    def __init__(self, om: OptionModel, policy: ControlledPolicy, randomization: str = "stationary",
+                 seed: int = 0) -> None:
+        if randomization not in RANDOMIZATIONS:
+            raise InvalidOptionError("/randomization", f"unknown randomization {randomization!r}; choose one of "
+                                                       f"{list(RANDOMIZATIONS)}")
+        self.om = om
+        self.model = om.model
+        self.seed = check_int(seed, "/seed", 0)
+        self.randomization = randomization
+        self.components: tuple[OptionPolicy, ...] = ()
+        self.component_probs = np.zeros(0)
+        labels = tuple(om.option_labels())
+        if isinstance(policy, ConstrainedResult):
+            if policy.policy is None:
+                raise InvalidOptionError("/policy", f"the constrained query has no policy (status "
+                                                    f"{policy.status.value})")
+            if randomization == "mixture":
+                self.components = tuple(c.policy for c in policy.mixture)
+                self.component_probs = np.array([c.probability for c in policy.mixture], dtype=float)
+                policy = self.components[0]
+            else:
+                policy = policy.policy  # type: ignore[assignment]  # not None: checked above
+        elif randomization == "mixture":
+            raise InvalidOptionError("/randomization", "\"mixture\" needs a budget (constrained) answer")
+        if isinstance(policy, AttentionResult):
+            policy = policy.policy
+        if not isinstance(policy, (OptionPolicy, RandomizedOptionPolicy)):
+            raise InvalidOptionError("/policy", f"cannot control with a {type(policy).__name__}")
+        if tuple(policy.options) != labels:
+            raise InvalidOptionError("/policy", f"the policy's options do not match M_T's (T = {om.T})")
+        for c in self.components:
+            if tuple(c.options) != labels:
+                raise InvalidOptionError("/policy", f"a mixture policy's options do not match M_T's (T = {om.T})")
+        self.policy = policy
+        self.kind = "mixture" if self.components else \
+            ("randomized" if isinstance(policy, RandomizedOptionPolicy) else "deterministic")
+        # The per-mode view: attended variables and pi_k over Y_k (the attended variables' values only).
+        self._attended = [tuple(sub.abstraction.attended) for sub in om.subpolicies]
+        self._yshape = [tuple(sub.abstraction.shape) for sub in om.subpolicies]
+        self._acts = [np.asarray(sub.action_of_y, dtype=np.int64) for sub in om.subpolicies]
+        self._var_index = {v: i for i, v in enumerate(self.model.variables)}
+        self._values = [{name: j for j, name in enumerate(dom)} for dom in self.model.domains]
+
+    # ------------------------------------------------------------------ episodes
+    def start(self, episode: int = 0, u: float | None = None) -> ControllerState:
+        """The state at the start of an episode; a mixture controller draws its policy here (``u`` or seeded)."""
+        episode = check_int(episode, "/episode", 0)
+        if not self.components:
+            if u is not None:
+                raise InvalidOptionError("/u", "this controller draws nothing at the start of an episode")
+            return ControllerState(episode=episode)
+        draw = self._draw(episode, -1) if u is None else _check_draw(u, "/u")
+        cum = np.cumsum(self.component_probs)
+        j = int(min(np.searchsorted(cum, draw * cum[-1], side="right"), len(self.components) - 1))
+        return ControllerState(episode=episode, component=j)
+
+    def episode(self, episode: int = 0, u: float | None = None) -> Episode:
+        """A stateful wrapper around ``start``/``step`` for in-process use."""
+        return Episode(self, self.start(episode, u))
+
+    def _draw(self, episode: int, time: int) -> float:
+        # time -1 is the mixture draw of the episode, >= 0 a decision's draw
+        return float(np.random.default_rng([self.seed, episode, time + 1]).random())
+
+    def needs_draw(self, state: ControllerState) -> bool:
+        """Whether the next step, if it is a decision, samples the randomized policy."""
+        return self.kind == "randomized" and self.decision_due(state)
+
+    def decision_due(self, state: ControllerState) -> bool:
+        """Whether the next observation must be a full one (a new option starts)."""
+        return state.option < 0 or state.step >= self.om.option(state.option)[1]
+
+    def expected_variables(self, state: ControllerState) -> tuple[str, ...]:
+        """The variables the next observation must contain (exactly these)."""
+        if self.decision_due(state):
+            return tuple(self.model.variables)
+        k = self.om.option(state.option)[0]
+        return tuple(self.model.variables[i] for i in self._attended[k])
+
+    def _parse(self, observation: Mapping[str, Any], expected: tuple[str, ...], field: str) -> dict[int, int]:
+        if not isinstance(observation, Mapping):
+            raise InvalidModelError(field, "must be an object {variable: value}")
+        for name in observation:
+            if name not in self._var_index:
+                raise InvalidModelError(f"{field}/{name}", f"unknown variable {name!r}")
+            if name not in expected:
+                raise InvalidModelError(f"{field}/{name}", f"variable {name!r} is not sensed now (sense only "
+                                                           f"{list(expected)})")
+        missing = [v for v in expected if v not in observation]
+        if missing:
+            raise InvalidModelError(field, f"missing variable(s) {missing} (sense {list(expected)} now)")
+        out = {}
+        for name in expected:
+            i = self._var_index[name]
+            val = observation[name]
+            j = self._values[i].get(val) if isinstance(val, str) else None
+            if j is None:
+                raise InvalidModelError(f"{field}/{name}", f"unknown value {val!r} of variable {name!r}")
+            out[i] = j
+        return out
+
+    def step(self, state: ControllerState, observation: Mapping[str, Any], u: float | None = None,
+             field: str = "/observation") -> tuple[ControlStep, ControllerState]:
+        """One step: the action for what was observed, and the next option state.
+
+        Parameters
+        ----------
+        state
+            The option state returned by the previous step (or ``start``).
+        observation
+            ``{variable: value name}``: every variable at a decision epoch, exactly the running mode's attended
+            variables while an option runs (``expected_variables(state)``).  Anything else is an
+            ``InvalidModelError`` naming the field.
+        u
+            The uniform draw in ``[0, 1)`` for a randomized decision (default: the seeded generator); only
+            accepted when a draw is made (``needs_draw(state)``).
+        """
+        om, model = self.om, self.model
+        if state.done:
+            raise InvalidOptionError("/state", "the episode has ended (a terminal state was observed)")
+        if state.option >= om.n_options:
+            raise InvalidOptionError("/state/option", f"no option {state.option} in M_T (T = {om.T})")
+        if self.components and not 0 <= state.component < len(self.components):
+            raise InvalidOptionError("/state/component", "no mixture policy drawn: start the episode first")
+        if u is not None and not self.needs_draw(state):
+            raise InvalidOptionError("/u", "no draw is made at this step")
+        decision = self.decision_due(state)
+        values = self._parse(observation, self.expected_variables(state), field)
+        comp = state.component if self.components else None
+        draw: float | None = None
+        if decision:
+            x = int(np.ravel_multi_index([values[i] for i in range(len(model.variables))], model.shape))
+            if model.terminal[x]:
+                nxt = ControllerState(state.episode, state.time, -1, 0, state.component, True)
+                return ControlStep(state.time, True, True, None, None, None, None, None, (), (), comp, None), nxt
+            policy = self.components[state.component] if self.components else self.policy
+            if isinstance(policy, RandomizedOptionPolicy):
+                draw = self._draw(state.episode, state.time) if u is None else _check_draw(u, "/u")
+                cum = np.cumsum(policy.probs[x])  # the simulator's rule, row by row
+                o = int(min((cum <= draw * cum[-1]).sum(), om.n_options - 1))
+                if cum[-1] <= 0:
+                    o = -1
+            else:
+                o = int(policy.choice[x])
+            if o < 0:
+                raise InvalidOptionError("/policy", "the policy has no option in this decision state")
+            steps = 0
+        else:
+            o, steps = state.option, state.step
+        k, t = om.option(o)
+        att = self._attended[k]
+        y = int(np.ravel_multi_index([values[i] for i in att], self._yshape[k]))
+        a = int(self._acts[k][y])
+        steps += 1
+        attended = tuple(model.variables[i] for i in att)
+        sense = tuple(model.variables) if steps >= t else attended
+        out = ControlStep(state.time, False, decision, om.mode_names[k], t, steps, t - steps, model.actions[a], sense,
+                          attended, comp, draw)
+        return out, ControllerState(state.episode, state.time + 1, o, steps, state.component, False)
+
+    def describe(self) -> dict[str, Any]:
+        """What the controller runs (JSON-friendly)."""
+        d: dict[str, Any] = {"T": self.om.T, "kind": self.kind, "randomization": self.randomization,
+                             "seed": self.seed, "variables": list(self.model.variables),
+                             "modes": [{"name": self.om.mode_names[k],
+                                        "attended": [self.model.variables[i] for i in att]}
+                                       for k, att in enumerate(self._attended)]}
+        if self.components:
+            d["mixture"] = [{"probability": float(p), "option_at_x0": c.at_initial()}
+                            for p, c in zip(self.component_probs, self.components)]
+        return d
+
+
+class Episode:
+    """A controller with its option state kept in memory: ``step(observation)`` is all a robot calls."""
+
+    def __init__(self, controller: Controller, state: ControllerState) -> None:
+        self.controller = controller
+        self.state = state
+
+    def step(self, observation: Mapping[str, Any], u: float | None = None) -> ControlStep:
+        out, self.state = self.controller.step(self.state, observation, u)
+        return out
+
+    @property
+    def sense_now(self) -> tuple[str, ...]:
+        """The variables to observe for the next call."""
+        return self.controller.expected_variables(self.state)
+
+
+__all__ = ["ControlStep", "Controller", "ControllerState", "Episode", "RANDOMIZATIONS"]

@@ -1,0 +1,43 @@
+"""Drive a controller through the real MDP with the simulator's own random draws (shared by the controller tests).
+
+``simulate(om, policy, episodes=1, seed=s)`` draws, from one ``numpy`` generator seeded with ``s``: the initial
+state (``rng.choice(S, size=1, p=mu0)``), then per step a uniform for a randomized decision (``rng.random(1)``)
+and the successor (``sampler.sample(x, a, rng)``).  This driver makes the same draws in the same order, lets the
+controller (in process, or over HTTP) decide, observes only what the controller asks to sense, and records the
+trace in the simulator's ``TraceStep`` form, so the two traces can be compared for equality.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from solver.options import OptionModel
+from solver.simulate import TraceStep, horizon_for
+
+# step(observation, u) -> the controller's answer as a dict (ControlStep.to_dict() or the HTTP body)
+StepFn = Callable[[dict[str, str], float | None], dict[str, Any]]
+
+
+def drive(om: OptionModel, step: StepFn, seed: int, randomized: bool) -> tuple[list[TraceStep], bool]:
+    model = om.model
+    rng = np.random.default_rng(seed)
+    x = rng.choice(model.n_states, size=1, p=model.mu0).astype(np.int64)
+    sense = list(model.variables)  # the first observation is a full one
+    trace: list[TraceStep] = []
+    for tau in range(horizon_for(om)):
+        if model.terminal[x[0]]:
+            break
+        state = model.state_values(int(x[0]))
+        full = len(sense) == len(model.variables)
+        u = float(rng.random(1)[0]) if randomized and full else None
+        ans = step({v: state[v] for v in sense}, u)
+        assert not ans["terminal"]
+        assert ans["time"] == tau and ans["decision"] == full
+        trace.append(TraceStep(tau, ans["mode"], ans["t"], ans["step"], ans["decision"], state, ans["action"]))
+        a = np.array([model.actions.index(ans["action"])], dtype=np.int64)
+        x = model.transitions.sample(x, a, rng)
+        sense = list(ans["sense_next"])
+    return trace, bool(model.terminal[x[0]])
