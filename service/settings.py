@@ -32,6 +32,11 @@ class Settings(BaseSettings):
         default=None,
         description="If set, every route except /healthz and /readyz needs 'Authorization: Bearer <token>'.")
 
+    controller_token_key: SecretStr | None = Field(
+        default=None,
+        description="HMAC-SHA256 key signing the option-state tokens of stateless controller steps. Set the same "
+        "key on every replica; unset: a random key per server process (its tokens are valid on that process only).")
+
     # --- request and model limits
     max_body_bytes: int = Field(default=2_000_000, ge=1, description="Largest request body accepted (else 413).")
     max_states: int = Field(default=200_000, ge=1, description="Largest model, in states (else 422 at /model).")
