@@ -33,11 +33,12 @@ from .gridworld import (
     capture_state_count,
     capture_transition_count,
 )
+from .importers import IMPORT_KINDS, import_source, remap_error
 from .transitions import PROB_TOL, JointTransitions, TransitionOperator
 
 __all__ = ["KINDS", "Limits", "canonical_spec", "compile_spec", "model_to_spec", "spec_id"]
 
-KINDS: tuple[str, ...] = ("explicit", "factored", "capture")
+KINDS: tuple[str, ...] = ("explicit", "factored", "capture", *IMPORT_KINDS)
 
 # Top-level fields of the explicit and factored kinds; ``None`` marks optional ones.
 _REQUIRED_TOP = ("kind", "gamma", "variables", "actions", "transitions", "objectives", "sensing_costs")
@@ -312,6 +313,12 @@ def compile_spec(spec: Mapping[str, Any], limits: Limits | None = None) -> Compi
     kind = _kind(d)
     if kind == "capture":
         return _compile_capture(d, limits)
+    if kind in IMPORT_KINDS:  # RDDL / PRISM sources become an ordinary spec, compiled by the one pipeline
+        gen = import_source(d)
+        try:
+            return _compile_general(gen, gen["kind"], limits)
+        except InvalidModelError as exc:
+            raise remap_error(exc, kind) from exc
     return _compile_general(d, kind, limits)
 
 
@@ -942,6 +949,8 @@ def canonical_spec(spec: Mapping[str, Any]) -> dict[str, Any]:
         out["walls"] = sorted(set(cs.walls))
         out["penalty_cells"] = sorted(set(cs.penalty_cells))
         return _jsonable(out, "")
+    if kind in IMPORT_KINDS:  # a source: its own fields are its identity (its defaults are the importer's)
+        return _jsonable(d, "")
     out = _jsonable(d, "")
     out.setdefault("name", "")
     out.setdefault("modes", [])
