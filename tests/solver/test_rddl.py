@@ -19,7 +19,6 @@ pytest.importorskip("pyRDDLGym")
 rddlrepository = pytest.importorskip("rddlrepository")
 
 from solver.errors import InvalidModelError  # noqa: E402
-from solver.importers.rddl import rddl_to_spec  # noqa: E402
 from solver.spec import compile_spec, spec_id  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
