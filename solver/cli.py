@@ -1,4 +1,4 @@
-"""Command line: ``attnplan solve | serve | reproduce``."""
+"""Command line: ``attnplan solve | serve | reproduce | import``."""
 
 from __future__ import annotations
 
@@ -98,6 +98,38 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_import(args: argparse.Namespace) -> int:
+    """``attnplan import rddl|prism``: write the ordinary attnplan spec of an RDDL or PRISM model as JSON."""
+    from .importers import import_source
+    from .spec import canonical_spec
+
+    with open(args.file, encoding="utf-8") as fh:
+        text = fh.read()
+    src: dict[str, Any] = {"kind": args.language}
+    if args.language == "rddl":
+        src["domain"] = text
+        if args.instance:
+            with open(args.instance, encoding="utf-8") as fh:
+                src["instance"] = fh.read()
+    else:
+        src["program"] = text
+        src["constants"] = dict(json.loads(args.constants)) if args.constants else {}
+    if args.gamma is not None:
+        src["gamma"] = args.gamma
+    if args.sidecar:
+        with open(args.sidecar, encoding="utf-8") as fh:
+            src.update(json.load(fh))
+    spec = canonical_spec(import_source(src))
+    compile_spec(spec)  # the written spec is checked before it is written
+    out = json.dumps(spec, indent=1)
+    if args.out:
+        with open(args.out, "w", encoding="utf-8") as fh:
+            fh.write(out + "\n")
+    else:
+        print(out)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="attnplan", description="Attention-based probabilistic planning.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -121,6 +153,15 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("preset", nargs="?", default="paper-4x4")
     r.add_argument("--out", default="out/paper-4x4")
     r.set_defaults(func=cmd_reproduce)
+    im = sub.add_parser("import", help="an RDDL or PRISM model as an attnplan spec (JSON)")
+    im.add_argument("language", choices=["rddl", "prism"])
+    im.add_argument("file", help="RDDL domain (may hold the instance too) or PRISM program")
+    im.add_argument("--instance", help="RDDL instance file")
+    im.add_argument("--constants", help='PRISM constants as JSON, e.g. \'{"p": 0.8}\'')
+    im.add_argument("--gamma", type=float, help="discount (required for PRISM, and for RDDL discount 1)")
+    im.add_argument("--sidecar", help="JSON object of further source fields (sensing_costs, modes, int_ranges)")
+    im.add_argument("--out", help="write here instead of stdout")
+    im.set_defaults(func=cmd_import)
     return p
 
 
