@@ -5,16 +5,17 @@ in flight, then hostile inputs.  Writes a markdown report (default benchmarks/ou
 
 Each job is the test hook's sleep task (ATTNPLAN_TEST_HOOKS=1) tagged with a unique tag; the solver process
 appends the tag to a journal file when the task completes, so a tag written twice is a duplicate execution (a
-task that ran to completion more than once).  Even cycles kill -9 the server (its solver processes die with it)
-and start a new one on the same store; odd cycles kill -9 one busy solver process.  A job is *lost* if it does not
-end ``succeeded``.  Only the SQLite store exists so far (the PostgreSQL store of issue #10 item 3 is not built).
+task that ran to completion more than once).  Even cycles kill -9 a server (its solver processes die with it)
+and start a new one on the same store; odd cycles kill -9 one solver process.  A job is *lost* if it does not
+end ``succeeded``.  ``--store sqlite``: one server on the SQLite file; ``--store postgres``: two replicas on one
+PostgreSQL database (a throw-away server started as the tests do, tests/service/pg.py), jobs submitted to both,
+servers killed in turn.  ``--store both`` (default) runs the two and writes one report.
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
-import json
 import os
 import random
 import signal
@@ -38,8 +39,9 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def start(port: int, data: Path) -> subprocess.Popen[bytes]:
+def start(port: int, data: Path, database_url: str | None = None) -> subprocess.Popen[bytes]:
     env = {**{k: v for k, v in os.environ.items() if not k.startswith("ATTNPLAN_")},
+           **({"ATTNPLAN_DATABASE_URL": database_url} if database_url else {}),
            "ATTNPLAN_DATA_DIR": str(data), "ATTNPLAN_SOLVER_WORKERS": "2", "ATTNPLAN_WARM_PRESETS": "[]",
            "ATTNPLAN_HEARTBEAT_S": "0.5", "ATTNPLAN_TEST_HOOKS": "1", "ATTNPLAN_JOB_MAX_ATTEMPTS": "10",
            "ATTNPLAN_API_TOKEN": TOKEN, "ATTNPLAN_DISPATCH_S": "0.2"}
@@ -108,81 +110,113 @@ def hostile(c: httpx.Client) -> list[tuple[str, list[int]]]:
     return [(name, [r.status_code for r in rs]) for name, rs in classes.items()]
 
 
+def run(store: str, cycles: int, n_jobs: int, rng: random.Random, database_url: str | None
+        ) -> tuple[dict[str, object], list[tuple[str, list[int]]]]:
+    """One fault run; (figures, hostile-input rows)."""
+    work = Path(tempfile.mkdtemp(prefix=f"attnplan-fault-{store}-"))
+    journal = work / "journal.txt"
+    n_servers = 2 if database_url else 1
+    ports = [free_port() for _ in range(n_servers)]
+    procs = [start(p, work / f"data{i}", database_url) for i, p in enumerate(ports)]
+    clients = [httpx.Client(base_url=f"http://127.0.0.1:{p}", timeout=60, headers=AUTH) for p in ports]
+    jobs: dict[str, str] = {}  # tag -> location
+    kills = {"server": 0, "solver process": 0}
+    t0 = time.monotonic()
+    try:
+        for c in clients:
+            wait_ready(c)
+        for cycle in range(cycles):
+            for i in range(n_jobs):
+                tag = f"c{cycle}j{i}"
+                seconds = round(rng.uniform(0.3, 1.5), 2)
+                c = clients[i % n_servers]
+                r = c.post(f"/v1/_test/sleep?mode=async&seconds={seconds}&journal={journal}&tag={tag}",
+                           headers={"Idempotency-Key": tag})
+                if r.status_code != 202:
+                    raise SystemExit(f"submit {tag}: {r.status_code} {r.text}")
+                jobs[tag] = r.headers["location"]
+            time.sleep(rng.uniform(0.5, 1.5))
+            k = (cycle // 2) % n_servers
+            if cycle % 2 == 0:
+                os.kill(procs[k].pid, signal.SIGKILL)  # a server; its solver processes die with it
+                procs[k].wait(10)
+                kills["server"] += 1
+                procs[k] = start(ports[k], work / f"data{k}", database_url)
+                wait_ready(clients[k])
+            else:
+                pids = solver_pids(procs[k].pid)
+                if pids:
+                    os.kill(rng.choice(pids), signal.SIGKILL)
+                    kills["solver process"] += 1
+        deadline = time.monotonic() + 300
+        final: dict[str, dict[str, object]] = {}
+        while time.monotonic() < deadline and len(final) < len(jobs):
+            for tag, loc in jobs.items():
+                if tag not in final:
+                    j = clients[0].get(loc).json()
+                    if j.get("status") not in ("queued", "running"):
+                        final[tag] = j
+            time.sleep(0.3)
+        hostile_rows = hostile(clients[-1])
+    finally:
+        for c in clients:
+            c.close()
+        for p in procs:
+            kill_group(p)
+    done = collections.Counter(line.strip() for line in journal.read_text().splitlines()) if journal.exists() \
+        else collections.Counter()
+    statuses = collections.Counter(str(j.get("status")) for j in final.values())
+    attempts = collections.Counter(int(j.get("attempts", 0)) for j in final.values())  # type: ignore[call-overload]
+    figures: dict[str, object] = {
+        "store": "SQLite, one server" if not database_url else "PostgreSQL, two replicas",
+        "kills": f"{kills['server']} / {kills['solver process']}", "submitted": len(jobs),
+        "succeeded": statuses.get("succeeded", 0), "lost": len(jobs) - statuses.get("succeeded", 0),
+        "duplicated": sum(1 for n in done.values() if n > 1), "unfinished": len(jobs) - len(final),
+        "attempts": ", ".join(f"{k}: {v}" for k, v in sorted(attempts.items())),
+        "seconds": round(time.monotonic() - t0)}
+    return figures, hostile_rows
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cycles", type=int, default=6)
     ap.add_argument("--jobs", type=int, default=6, help="jobs submitted per cycle")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--store", choices=["sqlite", "postgres", "both"], default="both")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "out" / "fault.md")
     args = ap.parse_args(argv)
     rng = random.Random(args.seed)
-    work = Path(tempfile.mkdtemp(prefix="attnplan-fault-"))
-    journal = work / "journal.txt"
-    port = free_port()
-    base = f"http://127.0.0.1:{port}"
-    jobs: dict[str, str] = {}  # tag -> location
-    kills = {"server": 0, "solver process": 0}
-    t0 = time.monotonic()
-    proc = start(port, work / "data")
-    try:
-        with httpx.Client(base_url=base, timeout=60, headers=AUTH) as c:
-            wait_ready(c)
-            for cycle in range(args.cycles):
-                for i in range(args.jobs):
-                    tag = f"c{cycle}j{i}"
-                    seconds = round(rng.uniform(0.3, 1.5), 2)
-                    r = c.post(f"/v1/_test/sleep?mode=async&seconds={seconds}&journal={journal}&tag={tag}",
-                               headers={"Idempotency-Key": tag})
-                    if r.status_code != 202:
-                        raise SystemExit(f"submit {tag}: {r.status_code} {r.text}")
-                    jobs[tag] = r.headers["location"]
-                time.sleep(rng.uniform(0.5, 1.5))
-                if cycle % 2 == 0:
-                    os.kill(proc.pid, signal.SIGKILL)  # the server; its solver processes die with it
-                    proc.wait(10)
-                    kills["server"] += 1
-                    proc = start(port, work / "data")
-                    wait_ready(c)
-                else:
-                    pids = solver_pids(proc.pid)
-                    if pids:
-                        os.kill(rng.choice(pids), signal.SIGKILL)
-                        kills["solver process"] += 1
-            deadline = time.monotonic() + 300
-            final: dict[str, dict[str, object]] = {}
-            while time.monotonic() < deadline and len(final) < len(jobs):
-                for tag, loc in jobs.items():
-                    if tag not in final:
-                        j = c.get(loc).json()
-                        if j.get("status") not in ("queued", "running"):
-                            final[tag] = j
-                time.sleep(0.3)
-            hostile_rows = hostile(c)
-    finally:
-        kill_group(proc)
-    elapsed = time.monotonic() - t0
-    done = collections.Counter(line.strip() for line in journal.read_text().splitlines()) if journal.exists() \
-        else collections.Counter()
-    statuses = collections.Counter(str(j.get("status")) for j in final.values())
-    succeeded = statuses.get("succeeded", 0)
-    lost = len(jobs) - succeeded
-    duplicated = sum(1 for n in done.values() if n > 1)
-    attempts = collections.Counter(int(j.get("attempts", 0)) for j in final.values())  # type: ignore[call-overload]
+    rows: list[dict[str, object]] = []
+    hostile_rows: list[tuple[str, list[int]]] = []
+    skipped = ""
+    if args.store in ("sqlite", "both"):
+        fig, hostile_rows = run("sqlite", args.cycles, args.jobs, rng, None)
+        rows.append(fig)
+    if args.store in ("postgres", "both"):
+        sys.path.insert(0, str(ROOT))
+        from tests.service import pg
+
+        reason = pg.why_not()
+        if reason is not None:
+            skipped = f"PostgreSQL not run: {reason}"
+        else:
+            with pg.postgres_server() as url:
+                fig, more = run("postgres", args.cycles, args.jobs, rng, pg.fresh_database(url, "fault"))
+            rows.append(fig)
+            hostile_rows = hostile_rows or more
     server_errors = sum(1 for _, codes in hostile_rows for s in codes if s >= 500)
     lines = [
-        "# Service fault run (SQLite store)", "",
+        "# Service fault run", "",
         f"Command: `.venv/bin/python benchmarks/fault_service.py --cycles {args.cycles} --jobs {args.jobs} "
-        f"--seed {args.seed}` ({elapsed:.0f} s, one server process with two solver processes, loopback only).", "",
-        "| store | kill -9 cycles (server / solver process) | jobs submitted | succeeded | lost | "
-        "duplicate executions | not finished in 300 s | attempts used (jobs) |",
-        "|---|---|---|---|---|---|---|---|",
-        f"| SQLite | {kills['server']} / {kills['solver process']} | {len(jobs)} | {succeeded} | {lost} | "
-        f"{duplicated} | {len(jobs) - len(final)} | "
-        f"{', '.join(f'{k}: {v}' for k, v in sorted(attempts.items()))} |",
-        "| PostgreSQL, two replicas | not run: the PostgreSQL store (issue #10 item 3) is not built yet | | | | | | |",
-        "",
-        f"Final states: {dict(statuses)}. A duplicate execution is a task that ran to completion twice (its "
-        "solver process finished but the server died before recording the result, so it ran again).", "",
+        f"--seed {args.seed} --store {args.store}` (two solver processes per server, loopback only).", "",
+        "| store | kill -9 (server / solver process) | jobs submitted | succeeded | lost | duplicate executions | "
+        "not finished in 300 s | attempts used: jobs | run s |",
+        "|---|---|---|---|---|---|---|---|---|",
+        *[f"| {f['store']} | {f['kills']} | {f['submitted']} | {f['succeeded']} | {f['lost']} | {f['duplicated']} | "
+          f"{f['unfinished']} | {f['attempts']} | {f['seconds']} |" for f in rows],
+        *([skipped, ""] if skipped else [""]),
+        "A duplicate execution is a task that ran to completion twice (its solver process finished, but its server "
+        "died before recording the result, so it ran again).", "",
         f"## Hostile inputs: {sum(len(c) for _, c in hostile_rows)} requests in {len(hostile_rows)} classes, "
         f"{server_errors} x 5xx", "",
         "| class | status codes |", "|---|---|",
@@ -190,8 +224,8 @@ def main(argv: list[str] | None = None) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("\n".join(lines))
     print("\n".join(lines))
-    print(json.dumps({"lost": lost, "duplicated": duplicated, "server_errors": server_errors}))
-    return 0 if lost == 0 and duplicated == 0 and server_errors == 0 else 1
+    bad = sum(int(f["lost"]) + int(f["duplicated"]) for f in rows) + server_errors  # type: ignore[call-overload]
+    return 0 if bad == 0 else 1
 
 
 if __name__ == "__main__":

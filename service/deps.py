@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hmac
+from collections.abc import Callable
 from typing import Annotated
 
 from fastapi import Depends, Header, Request
@@ -10,7 +11,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from . import metrics
 from .planning import Caller, PlanningService
-from .problems import ProblemError
+from .problems import FieldError, ProblemError
 
 bearer = HTTPBearer(auto_error=False, description="Needed when the server sets ATTNPLAN_API_TOKEN(S); the token "
                                                   "names the tenant.")
@@ -52,6 +53,19 @@ def get_caller(request: Request, idempotency_key: Annotated[str | None, Header(
                     "with another body is a 422.")] = None) -> Caller:
     """The tenant (set by ``require_token``) and the request's idempotency key."""
     return Caller(tenant=getattr(request.state, "tenant", ""), idempotency_key=idempotency_key)
+
+
+def known_query(*names: str) -> Callable[[Request], None]:
+    """A dependency: 422 naming ``query:<name>`` for a query parameter the route does not take (never ignored)."""
+
+    def check(request: Request) -> None:
+        unknown = sorted(set(request.query_params) - set(names))
+        if unknown:
+            raise ProblemError(422, "validation-error", "Request validation failed",
+                               f"unknown query parameter(s) {unknown}; known: {list(names)}",
+                               [FieldError(pointer=f"query:{n}", detail="unknown query parameter") for n in unknown])
+
+    return check
 
 
 def get_tenant(request: Request) -> str:

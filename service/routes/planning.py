@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Depends, Query
 
-from ..deps import CallerDep, Planning
+from ..deps import CallerDep, Planning, known_query
 from ..problems import problem_responses
 from ..schemas import (
     ConstrainedRequest,
@@ -23,7 +23,7 @@ from ..schemas import (
     SustainingBoundResponse,
 )
 
-router = APIRouter(prefix="/v1", tags=["planning"])
+router = APIRouter(prefix="/v1", tags=["planning"], dependencies=[Depends(known_query("mode"))])
 
 ModeQuery = Query("sync", description="'async' always answers 202 with a job; 'sync' does too when the "
                                        "estimated work exceeds the server's threshold.")

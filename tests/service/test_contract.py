@@ -85,3 +85,8 @@ def test_query_pointer_is_documented_form(client) -> None:
 @pytest.mark.parametrize("source", ["model", "model_id", "preset"])
 def test_null_source_alone_is_422(client, source) -> None:
     assert_problem(client.post("/v1/solve", json={source: None, "T": 1}), 422)
+
+
+def test_unknown_query_parameter_is_422(client) -> None:
+    body = assert_problem(client.post("/v1/solve?T=1&colour=red", json={"model": TINY}), 422, "query:T")
+    assert "query:colour" in {e["pointer"] for e in body["errors"]}

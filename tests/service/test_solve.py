@@ -44,7 +44,9 @@ def test_paper_preset_equals_library(client) -> None:
     assert body["backend"] == lib["backend"]
     assert body["bound"]["value_error"] <= 1e-6
     assert body["T"] == 4 and body["weights"] == [0.7, 0.3]
-    assert body["cache_hit"] is True  # warmed at start-up
+    # the planner was warmed at start-up, unless other tests' models have evicted it from the LRU since
+    again = client.post("/v1/solve", json={"preset": "paper-4x4", "T": 4, "weights": [0.7, 0.3]}).json()
+    assert again["cache_hit"] is True and again["objectives"] == body["objectives"]
     assert {"queue_s", "run_s", "total_s"} <= set(body["timings"])
     assert set(lib["timings"]) <= set(body["timings"])  # every solver stage is kept
     # the whole answer: the library's keys and values, option usage as typed items
