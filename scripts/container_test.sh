@@ -15,7 +15,7 @@ IMAGE=${IMAGE:-localhost/attnplan:container-test}
 NAME=attnplan-ct-$$
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
 PORT=${PORT:-$(python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')}
-TOKEN=${ATTNPLAN_TEST_TOKEN_VALUE:-$(python3 -c 'import secrets; print(secrets.token_urlsafe(24))')}
+TOKEN=${CONTAINER_TEST_TOKEN:-$(python3 -c 'import secrets; print(secrets.token_urlsafe(24))')}
 log() { echo "container_test: $*" >&2; }
 
 # shellcheck disable=SC2206  # word splitting of the engine line and the flags is intended
