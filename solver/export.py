@@ -1,6 +1,6 @@
 """Interop export: models as plain MDP data, as Storm/PRISM explicit files, and as ``stormpy`` models.
 
-MDP data (the plain-numpy format of ``shared/oracles/storm/mdp_build.py``; a ``dict``)::
+MDP data (a plain numpy/scipy format, rows = choices grouped by state; a ``dict``)::
 
     n          number of states
     row_state  (n_rows,) state owning each row (choice); rows are grouped by state, ascending
