@@ -9,15 +9,16 @@ FROM ${BASE_IMAGE} AS build
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PYTHONDONTWRITEBYTECODE=1
 RUN python3 -m venv /opt/venv
 ENV PATH=/opt/venv/bin:$PATH
-RUN pip install --upgrade pip setuptools wheel
 WORKDIR /src
-# The dependencies first, from pyproject.toml alone, so that a change of the code does not reinstall them.
-COPY pyproject.toml /src/
-RUN python3 -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" \
-        > /tmp/requirements.txt \
-    && pip install -r /tmp/requirements.txt
+# The dependencies first, from the lock alone (exact versions and hashes: scripts/lock writes them from
+# pyproject.toml), so that a change of the code does not reinstall them.  No matplotlib: it is the "plot" extra.
+COPY requirements/ /src/requirements/
+RUN pip install --require-hashes -r requirements/build.txt \
+    && pip install --require-hashes -r requirements/runtime.txt
 COPY . /src
-RUN pip install --no-deps . && rm -rf /src/build
+# The package itself without dependencies (they are all installed above) and with the locked build tools.
+RUN pip install --no-deps --no-build-isolation . && rm -rf /src/build \
+    && ! python3 -c "import matplotlib" 2>/dev/null
 
 # ---------------------------------------------------------------- runtime: the venv only, non-root
 FROM ${BASE_IMAGE} AS runtime

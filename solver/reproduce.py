@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
+from .errors import PlannerError
 from .planner import Planner
 from .presets import preset_model, preset_query
 from .results import jsonable
@@ -102,10 +103,7 @@ def reproduce(preset: str = "paper-4x4", out_dir: str | Path = "out/paper-4x4", 
     ReproduceResult
         The files written and the numbers in them.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     t_start = time.perf_counter()
     bar = ProgressBar(enabled=show_progress)
@@ -246,6 +244,19 @@ def reproduce(preset: str = "paper-4x4", out_dir: str | Path = "out/paper-4x4", 
     bar(1.0, f"done: {len(files)} files in {out}")
     bar.close()
     return ReproduceResult(preset, str(out), tuple(files), numbers, time.perf_counter() - t_start, timings)
+
+
+def _pyplot() -> Any:
+    """``matplotlib.pyplot`` on the Agg backend; matplotlib is the optional ``plot`` extra (not in the service)."""
+    try:
+        import matplotlib
+    except ImportError as exc:
+        raise PlannerError("attnplan reproduce draws its figures with matplotlib, which is not installed; "
+                           "install the plot extra: pip install 'attnplan[plot]'") from exc
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
 
 
 def _option_text(o: dict[str, Any] | None) -> str:

@@ -24,7 +24,7 @@ def _engine() -> str | None:
 def test_container_deployment() -> None:
     engine = _engine()
     if engine is None:
-        pytest.skip("no container engine: set CONTAINER_ENGINE (see shared/container/README.md) or run docker")
+        pytest.skip("no container engine: set CONTAINER_ENGINE (.ci/run sets it up on CI) or run docker")
     r = subprocess.run(["bash", str(ROOT / "scripts" / "container_test.sh")], cwd=ROOT,
                        env={**os.environ, "CONTAINER_ENGINE": engine}, capture_output=True, text=True,
                        timeout=1800)

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from solver import PlannerError
 from solver.reproduce import FIGURES, ProgressBar, reproduce
 
 
@@ -40,3 +41,16 @@ def test_reproduce_paper(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> 
     I = [float(r["I"]) for r in per_T]
     assert G[-1] < G[0] <= res.numbers["M0_G"] + 1e-9 and I[0] == 0.0 and I[-1] > I[0]
     assert "100%" in capsys.readouterr().err  # the progress bar ran on stderr
+
+
+def test_missing_matplotlib_names_the_plot_extra(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """matplotlib is the optional ``plot`` extra: without it ``reproduce`` says what to install, before any work."""
+    import sys
+
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # makes ``import matplotlib`` raise ImportError
+    with pytest.raises(PlannerError, match=r"pip install 'attnplan\[plot\]'"):
+        reproduce("paper-4x4", tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+    from solver.cli import main
+
+    assert main(["reproduce", "paper-4x4", "--out", str(tmp_path / "cli")]) == 2
