@@ -25,7 +25,6 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-STORM_DIR = ROOT.parent / "shared" / "oracles" / "storm"
 
 from solver import CaptureSpec, Planner, build_capture  # noqa: E402
 from solver.presets import preset_model  # noqa: E402
@@ -45,31 +44,20 @@ def model_of(name: str, transitions: str = "auto") -> Any:
 def _storm_child(name: str, T: int, objectives: tuple[str, ...], prec: float, out: Any) -> None:
     """Child process: countdown MDP -> stormpy -> Pareto query; sends (points, halfspaces, timings) back."""
     try:
-        sys.path.insert(0, str(STORM_DIR))
-        import stormpy
-        from mdp_build import build_storm_mdp
-        from storm_oracle import _env
-
         from solver.export import countdown_mdp
+        from tests.oracles import storm
 
         t0 = time.perf_counter()
         planner = Planner(model_of(name, transitions="joint"))
         cd = countdown_mdp(planner.option_model(T))
         r = cd["rewards"]
-        g = cd["gamma"]
-        shift = max(0.0, -float(r["G"].min()))
         data = {"n": cd["n"], "row_state": cd["row_state"], "P": cd["P"], "s0": cd["s0"],
-                "rewards": {"G": r["G"] + shift, "I": r["I"], "K": r["F"] - r["I"]}}
-        M = build_storm_mdp(data, gamma=g)
+                "rewards": {"G": r["G"], "I": r["I"], "K": r["F"] - r["I"]}}
+        sm = storm.MultiObjective(data, cd["gamma"], {"G": "max", "I": "max", "K": "min"})
         t_build = time.perf_counter() - t0
-        f = "multi(" + ", ".join(f'R{{"{o}"}}{"min" if o == "K" else "max"}=? [ C ]' for o in objectives) + ")"
         t0 = time.perf_counter()
-        res = stormpy.model_checking(M, stormpy.parse_properties(f)[0], environment=_env(1e-8, prec))
+        pts, hs = sm.pareto(objectives, prec, minmax=1e-8)
         t_query = time.perf_counter() - t0
-        off = np.array([shift / (1 - g) if o == "G" else 0.0 for o in objectives])
-        pts = np.array(res.get_under_approximation().vertices) - off
-        hs = [(np.array(h.normal_vector), h.offset - float(np.array(h.normal_vector) @ off))
-              for h in res.get_over_approximation().halfspaces]
         out.put({"ok": True, "points": pts, "halfspaces": hs, "build": t_build, "query": t_query,
                  "states": int(cd["n"]) + 1, "transitions": int(cd["P"].nnz)})
     except Exception as exc:  # noqa: BLE001 - reported in the table

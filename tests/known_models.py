@@ -2,14 +2,46 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from functools import cache
 from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 
-from solver.compiled import AttentionMode, CompiledMDP
+from solver import CaptureSpec, CompiledMDP, build_capture, load_model, preset_model, preset_spec
+from solver.compiled import AttentionMode
 from solver.transitions import JointTransitions
+
+# The small capture world of the tests: 3x3 grid, wall in the centre, robot top-left, two agents, one penalty
+# cell; 8 free cells, so 8 x 9 x 9 = 648 states (SPEC §6 dynamics; modes {robot, agent i}, cost 5 each).
+CAPTURE_3X3 = CaptureSpec(rows=3, cols=3, walls=((1, 1),), robot=(0, 0), agents=((2, 2), (0, 2)),
+                          penalty_cells=((2, 0),), name="capture-3x3")
+
+
+@cache
+def capture_model(name: str = "3x3", slip: str = "lateral", transitions: str = "auto",
+                  sensing_costs: tuple[float, ...] | None = None) -> CompiledMDP:
+    """``"3x3"`` (``CAPTURE_3X3``) or ``"paper-4x4"``, optionally with another slip mode or sensing costs.
+
+    ``transitions`` is passed to ``build_capture`` (``"factored"``: no joint matrices, so nothing to export).
+    Cached: build each variant once per test session (the models are frozen).
+    """
+    if name == "paper-4x4":
+        if transitions != "auto":
+            raise ValueError("paper-4x4 variants are compiled from the preset's spec (transitions 'auto')")
+        if slip == "lateral" and sensing_costs is None:
+            return preset_model("paper-4x4")
+        spec_dict = {**preset_spec("paper-4x4"), "slip": slip}
+        if sensing_costs is not None:
+            spec_dict["sensing_costs"] = list(sensing_costs)
+        return load_model(spec_dict)
+    if name != "3x3":
+        raise KeyError(name)
+    spec = replace(CAPTURE_3X3, slip=slip)
+    if sensing_costs is not None:
+        spec = replace(spec, sensing_costs=sensing_costs)
+    return build_capture(spec, transitions=transitions)
 
 
 def tabular(shape: tuple[int, ...], actions: list[str], next_of: dict[tuple[int, str], dict[tuple[int, ...], float]],
@@ -134,3 +166,31 @@ def bell_light_spec() -> tuple[dict[str, Any], dict[str, Any]]:
                "P_bell": [[0.55, 0.45], [0.55, 0.45]], "P_light": {"wait": [[1, 0], [0, 1]],
                                                                   "toggle": [[0, 1], [1, 0]]}}
     return spec, answers
+
+
+def find_target_one_mode(start: tuple[int, int] = (0, 0)) -> Known:
+    """``find_target`` with only the mode f1 = {X0} declared (the target unseen, C_1 = 1), starting at ``start``.
+
+    pi_1 = L under the uniform disaggregation (tie -> first action), right for target 0 and wrong for target 1.
+    With the null mode offered (every variable attended, saving 0) its sub-policy moves onto the target.
+    At T = 4, weights (0.7, 0.3):
+
+    - target 0: (f1, 4) as in ``find_target``: G = 10, I = 10 - 1/(1 - 0.9^4), K = 1/(1 - 0.9^4).
+    - target 1, null mode offered: (null, 1) (every t ties: no saving, t = 1 first): G = 10, I = 0,
+      K = c_all / (1 - 0.9) = 10, weighted 7.  Repeating (f1, 4) instead gives G = 0 and
+      I = 0.9 (1 - 0.9^3) / 0.1 / (1 - 0.9^4) = 7.0922..., weighted 2.13 < 7.
+    - target 1, no null mode: only f1's options; (f1, 4) saves the most: G = 0, I = 7.0922..., K = 10 - I.
+    """
+    base = find_target().model
+    shape = (2, 2)
+    nxt: dict[tuple[int, str], dict[tuple[int, ...], float]] = {}
+    rew: dict[tuple[int, str], float] = {}
+    for s in range(4):
+        x0, x1 = np.unravel_index(s, shape)
+        for a, cell in (("L", 0), ("R", 1)):
+            nxt[(s, a)] = {(cell, int(x1)): 1.0}
+            rew[(s, a)] = 1.0 if cell == x1 else 0.0
+    m = tabular(shape, list(base.actions), nxt, rew, start, 0.9, [0.0, 1.0], [("f1", (0,))])
+    I_f1 = 0.9 * (1 - 0.9**3) / 0.1 / (1 - 0.9**4)
+    return Known(m, {"I_f1_target1": I_f1, "I_target0": 10.0 - 1.0 / (1.0 - 0.9**4),
+                     "K_target0": 1.0 / (1.0 - 0.9**4)})

@@ -1,9 +1,9 @@
-"""Storm (through stormpy) as an independent oracle for ``M_0``, ``M_k`` and ``M_T``, and SPEC §4 facts.
+"""Storm (through stormpy) as an independent oracle for ``M_0``, ``M_k`` and ``M_T``, and the export formats.
 
 Known answers come from Storm on models written by ``solver.export`` -- ``M_T`` as the countdown MDP, built
-from the compiled model and the sub-policies' actions only -- never from the code under test.  The
-random-model properties (LP = DP, Lemma 1, monotone in ``T``, ``T = 1`` below ``M_0``, no saving at
-``T = 1``) live here too because they share the random generator with the Storm checks.
+from the compiled model and the sub-policies' actions only -- never from the code under test.  Tests that call
+Storm skip only when ``stormpy`` cannot be imported (``tests/oracles/storm.py``); the random-model properties
+that need no Storm (LP = DP, Lemma 1, monotone in ``T``) are in ``tests/solver/test_properties.py``.
 """
 
 from __future__ import annotations
@@ -19,11 +19,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-stormpy = pytest.importorskip("stormpy")
-
-from solver import AttentionResult, Planner  # noqa: E402
-from solver.abstraction import attentional_mdp  # noqa: E402
-from solver.export import (  # noqa: E402
+from solver import AttentionResult, Planner
+from solver.abstraction import attentional_mdp
+from solver.export import (
     abstract_mdp,
     countdown_mdp,
     countdown_policy_rows,
@@ -31,20 +29,16 @@ from solver.export import (  # noqa: E402
     to_prism_explicit,
     to_stormpy,
 )
-from tests.oracles.conftest import (  # noqa: E402
-    capture_model,
-    evaluate_rows,
-    q_values,
-    random_factored_model,
-    storm_check,
-    storm_discounted,
-)
+from tests.known_models import capture_model
+from tests.oracles import storm
+from tests.oracles.reference import evaluate_rows, q_values
+from tests.random_models import random_factored_model
+
+storm_discounted = storm.discounted
 
 WEIGHTS = (0.7, 0.3)
 REL = 1e-6  # SPEC §7
 CONVENTIONS = ("decision-full", "paper-formula")
-PROPERTY = settings(max_examples=25, deadline=None, derandomize=True,
-                    suppress_health_check=[HealthCheck.too_slow])
 SEEDS = st.integers(min_value=0, max_value=2**32 - 1)
 
 
@@ -204,59 +198,6 @@ def test_factored_only_model_matches_storm() -> None:
 
 
 # -------------------------------------------------------------------------------- random models
-@PROPERTY
-@given(seed=SEEDS)
-def test_lp_equals_dp_on_random_models(seed: int) -> None:
-    model = random_factored_model(np.random.default_rng(seed))
-    p = Planner(model)
-    dp0, lp0 = p.m0(backend="dp"), p.m0(backend="lp")
-    assert dp0.status.ok and lp0.status.ok, (dp0.status, lp0.status)
-    assert_close(lp0.objectives["G"], dp0.objectives["G"], "M_0 LP vs DP at x0")
-    assert_close(lp0.V, dp0.V, "M_0 LP vs DP per state")
-    for T in (1, 2, 3):
-        dp, lp = p.solve(T, WEIGHTS, backend="dp"), p.solve(T, WEIGHTS, backend="lp")
-        assert dp.status.ok and lp.status.ok, (T, dp.status, lp.status, lp.bound)
-        assert_close(lp.objectives["weighted"], dp.objectives["weighted"], f"M_{T} LP vs DP at x0")
-        assert_close(lp.values[:, 3], dp.values[:, 3], f"M_{T} LP vs DP per state")
-
-
-@PROPERTY
-@given(seed=SEEDS)
-def test_lemma1_zero_costs_random(seed: int) -> None:
-    """With every C_k = 0, committing to a mode for t steps gains nothing: Vhat_1 = Vhat_T."""
-    model = random_factored_model(np.random.default_rng(seed), zero_costs=True)
-    for conv in CONVENTIONS:
-        p = Planner(model, convention=conv)
-        V1 = p.solve(1, WEIGHTS, backend="dp").values[:, 3]
-        for T in (2, 3, 4):
-            assert_close(p.solve(T, WEIGHTS, backend="dp").values[:, 3], V1, f"Lemma 1 at T={T} ({conv})")
-
-
-@PROPERTY
-@given(seed=SEEDS)
-def test_value_monotone_in_T_and_T1_below_m0(seed: int) -> None:
-    model = random_factored_model(np.random.default_rng(seed))
-    for conv in CONVENTIONS:
-        p = Planner(model, convention=conv)
-        m0 = p.m0()
-        prev = None
-        for T in (1, 2, 3, 4):
-            res = p.solve(T, WEIGHTS, backend="dp")
-            assert res.status.ok, res.status
-            V = res.values[:, 3]
-            tol = REL * max(1.0, float(np.abs(V).max()))
-            if prev is not None:
-                assert (V >= prev - tol).all(), f"Vhat_{T} < Vhat_{T - 1} by {(prev - V).max():.3e} ({conv})"
-            prev = V
-            if T == 1:
-                tol0 = REL * max(1.0, float(np.abs(m0.V).max()))
-                assert (res.values[:, 0] <= m0.V + tol0).all(), \
-                    f"T=1 task value above M_0's by {(res.values[:, 0] - m0.V).max():.3e} ({conv})"
-                assert res.objectives["G"] <= m0.objectives["G"] + tol0
-                if conv == "decision-full":
-                    assert np.abs(res.values[:, 1]).max() <= 1e-12 and abs(res.objectives["I"]) <= 1e-12
-
-
 @settings(max_examples=8, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=SEEDS)
 def test_storm_agrees_with_dp_on_random_models(seed: int) -> None:
@@ -282,9 +223,10 @@ def test_storm_agrees_with_dp_on_random_models(seed: int) -> None:
 
 # ------------------------------------------------------------------------------ explicit files
 def _explicit_values(paths: dict[str, Any], objective: str, formula: str) -> np.ndarray:
+    stormpy = storm.require_stormpy()
     M = stormpy.build_model_from_explicit(paths["tra"], paths["lab"],
                                           transition_rewards=paths["transrew"][objective])
-    return storm_check(M, formula)
+    return storm.values(M, formula)
 
 
 def test_explicit_round_trip_flat(tmp_path: Path) -> None:
@@ -297,7 +239,7 @@ def test_explicit_round_trip_flat(tmp_path: Path) -> None:
         V_file = _explicit_values(paths, obj, f"Rmax=? [ Cdiscount={g!r} ]") - paths["shift"][obj] / (1 - g)
         V_mem = storm_discounted(fm, obj, g)
         assert_close(V_file, V_mem, f"M_0 {obj}: explicit files vs in-memory model", rel=1e-8)
-    M = stormpy.build_model_from_explicit(paths["tra"], paths["lab"])
+    M = storm.require_stormpy().build_model_from_explicit(paths["tra"], paths["lab"])
     assert list(M.initial_states) == [fm["s0"]]
     assert sorted(M.labeling.get_states("terminal")) == np.flatnonzero(model.terminal).tolist()
 
@@ -315,7 +257,7 @@ def test_explicit_round_trip_countdown_with_sink(tmp_path: Path) -> None:
         if sink:
             c = paths["shift"]["w"]
             shifted = dict(cd, rewards={"w": cd["rewards"]["w"] + c})
-            V_mem = storm_check(to_stormpy(shifted, gamma=g), 'R{"w"}max=? [ C ]')[: cd["n"]] - c / (1 - g)
+            V_mem = storm.values(to_stormpy(shifted, gamma=g), 'R{"w"}max=? [ C ]')[: cd["n"]] - c / (1 - g)
             assert_close(V_mem, cd["storm_w"], "countdown w: in-memory sink model vs Cdiscount", rel=1e-8)
 
 
@@ -365,3 +307,15 @@ def test_explicit_file_contents(tmp_path: Path) -> None:
 def test_export_does_not_import_stormpy() -> None:
     code = "import sys, solver.export; assert 'stormpy' not in sys.modules, 'stormpy imported at import time'"
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_to_stormpy_matches_the_reference_builder() -> None:
+    """``solver.export.to_stormpy`` (with and without the sink trick) builds the model the tests' own builder does."""
+    cd = countdown("3x3", "paper-formula", 2)
+    g = cd["gamma"]
+    data = {k: cd[k] for k in ("n", "row_state", "P", "s0")}
+    data["rewards"] = {"G": cd["rewards"]["G"] - min(0.0, float(cd["rewards"]["G"].min()))}
+    for gamma, formula in ((None, f'R{{"G"}}max=? [ Cdiscount={g!r} ]'), (g, 'R{"G"}max=? [ C ]')):
+        ours = storm.values(to_stormpy(data, gamma=gamma), formula)[: cd["n"]]
+        ref = storm.values(storm.build(data, gamma=gamma), formula)[: cd["n"]]
+        assert_close(ours, ref, f"to_stormpy vs the reference builder (gamma={gamma})", rel=1e-9)

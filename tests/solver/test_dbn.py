@@ -432,7 +432,8 @@ def test_pipeline_on_dbn_operator_matches_storm(seed: int) -> None:
     from solver.abstraction import attentional_mdp
     from solver.export import abstract_mdp, countdown_mdp, countdown_policy_rows, flat_mdp
     from solver.planner import Planner
-    from tests.oracles.conftest import evaluate_rows, storm_discounted
+    from tests.oracles.reference import evaluate_rows
+    from tests.oracles.storm import discounted as storm_discounted
 
     op, joint = dbn_models(seed)
     tol = 1e-6

@@ -1,8 +1,9 @@
 """Constrained optima, exact Pareto fronts and the weight grid (SPEC §5).
 
-Independent references: Storm on ``M_T`` written as an ordinary MDP (the countdown MDP of ``solver.export``,
-built from the compiled model and the sub-policies' actions only) with the sink trick, and a brute force over
-every deterministic policy of tiny random models, evaluated on that countdown MDP.
+Independent references: the occupancy LP of ``M_T`` written out in ``tests/oracles/reference.py`` from the
+compiled model alone (its own sub-policies, option rewards by forward matrix powers, HiGHS through
+``scipy.optimize.linprog``); Storm's multi-objective engine on ``M_T`` written as the countdown MDP
+(``tests/oracles/storm.py``, sink trick); and a brute force over every deterministic policy of tiny random models.
 """
 
 from __future__ import annotations
@@ -10,9 +11,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
-import sys
 from functools import cache
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -22,22 +21,19 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.optimize import linprog
 
-from solver import InvalidOptionError, Planner, Status
+from solver import InvalidOptionError, Planner, SolverError, Status, preset_model
 from solver.compiled import AttentionMode, CompiledMDP
-from solver.evaluation import evaluate_randomized
-from solver.export import countdown_mdp, countdown_policy_rows
-from solver.gridworld import CaptureSpec, build_capture
-from solver.multi import mix_policies
-from solver.presets import preset_model
+from solver.export import countdown_mdp
 from solver.transitions import JointTransitions
+from tests.known_models import capture_model
+from tests.oracles import reference, storm
 
-SMALL = CaptureSpec(rows=3, cols=3, walls=((1, 1),), robot=(0, 0), agents=((2, 2), (0, 2)), penalty_cells=((2, 0),))
-STORM_DIR = Path(__file__).resolve().parents[2].parent / "shared" / "oracles" / "storm"
+REL = 1e-6  # SPEC §7
 
 
 @cache
 def small_planner() -> Planner:
-    return Planner(build_capture(SMALL))
+    return Planner(capture_model("3x3"))
 
 
 @cache
@@ -45,25 +41,47 @@ def paper_planner() -> Planner:
     return Planner(preset_model("paper-4x4"))
 
 
+def reference_semi_mdp(model: CompiledMDP, T: int, convention: str = "decision-full") -> reference.SemiMDP:
+    """``M_T`` of a model written out by the reference, with its own sub-policies (SPEC §3-4)."""
+    modes = [(m.name, m.attended, reference.sub_policy_actions(model, m.attended)) for m in model.modes]
+    return reference.semi_mdp(model, modes, T, convention)
+
+
+@cache
+def small_ref(T: int) -> reference.SemiMDP:
+    return reference_semi_mdp(capture_model("3x3"), T)
+
+
+@cache
+def ref_lp(T: int, objective: str, bounds: tuple[tuple[str, str, float], ...] = ()) -> reference.LPAnswer:
+    return reference.occupancy_lp(small_ref(T), objective, bounds)
+
+
 @cache
 def k_range(T: int) -> tuple[float, float]:
-    """(min achievable K, K of the G-optimal policy) on the small model."""
-    p = small_planner()
-    return (p.constrained(T, "K", method="colgen").value, p.constrained(T, "G", method="colgen").objectives["K"])
+    """(min achievable K, least K of a G-optimal policy) on the small model, from the reference LP."""
+    lo = ref_lp(T, "K").value
+    gmax = ref_lp(T, "G").value
+    hi = ref_lp(T, "K", (("G", ">=", gmax - 1e-7 * abs(gmax)),)).value
+    return lo, hi
 
 
 def vec(d: dict[str, float]) -> np.ndarray:
     return np.array([d["G"], d["I"], d["K"]])
 
 
-def evaluate_mixture(planner: Planner, T: int, res: Any) -> np.ndarray:
-    """``G, I, K`` of a mixture, each component's policy evaluated afresh."""
-    om = planner.option_model(T)
-    out = np.zeros(3)
-    for comp in res.mixture:
-        GIK, _ = planner.evaluate_choice(om, comp.policy.choice)
-        out += comp.probability * (om.model.mu0 @ GIK)
-    return out
+def ref_value_of_mixture(sm: reference.SemiMDP, res: Any) -> np.ndarray:
+    """``G, I, K`` at ``mu0`` of a result's mixture, each deterministic component evaluated by the reference."""
+    return sum(c.probability * (sm.mu0 @ reference.evaluate_option_policy(sm, c.policy.choice))
+               for c in res.mixture)
+
+
+def ref_value_of_randomized(sm: reference.SemiMDP, policy: Any) -> np.ndarray:
+    return sm.mu0 @ reference.evaluate_randomized_policy(sm, policy.probs)
+
+
+def assert_rel(got: float, want: float, what: str, rel: float = REL) -> None:
+    assert abs(got - want) <= rel * max(1.0, abs(want)), f"{what}: got {got!r}, want {want!r}"
 
 
 # ------------------------------------------------------------------------------------------- validation
@@ -103,91 +121,96 @@ def test_bad_options_name_the_field() -> None:
 
 
 # ------------------------------------------------------------------------------------------- constrained
+@pytest.mark.parametrize("method", ["lp", "colgen"])
 @pytest.mark.parametrize("T", [1, 2])
 @pytest.mark.parametrize("frac", [0.25, 0.6])
-def test_lp_and_colgen_agree(T: int, frac: float) -> None:
+def test_budget_matches_the_reference_occupancy_lp(method: str, T: int, frac: float) -> None:
+    """max G s.t. K <= B against the occupancy LP the test writes itself (HiGHS on the explicit semi-MDP)."""
     p = small_planner()
+    sm = small_ref(T)
     lo, hi = k_range(T)
     B = lo + frac * (hi - lo)
-    lp = p.constrained(T, "G", [("K", "<=", B)], method="lp")
-    cg = p.constrained(T, "G", [("K", "<=", B)], method="colgen")
-    assert lp.status is Status.OPTIMAL and cg.status is Status.OPTIMAL, (lp.bound, cg.bound)
-    assert lp.method == "lp" and cg.method == "colgen"
-    # the LP's own optimum (its occupancy measure) and column generation's agree; the LP method reports the
-    # mixture it certifies, so its value agrees as well
-    assert abs(lp.info["lp_value"] - cg.value) <= 1e-6 * max(1.0, abs(cg.value))
-    assert abs(lp.value - cg.value) <= 1e-6 * max(1.0, abs(lp.value))
-    # both certify their answer: value <= dual bound, gap within the tolerance
-    for r in (lp, cg):
-        assert r.value <= r.dual_bound + 1e-9 and r.dual_bound - r.value <= 1e-6 * max(1.0, abs(r.value))
-        assert r.objectives["K"] <= B + 1e-6
-    # I-bounded and K-minimising variants
-    I_lvl = 0.5 * p.constrained(T, "I", method="colgen").value
-    a = p.constrained(T, "K", [("I", ">=", I_lvl), ("G", ">=", cg.value - 0.5)], method="lp")
-    b = p.constrained(T, "K", [("I", ">=", I_lvl), ("G", ">=", cg.value - 0.5)], method="colgen")
-    assert a.status.ok and b.status.ok
-    assert abs(a.info["lp_value"] - b.value) <= 1e-6 * max(1.0, abs(b.value))
-    assert abs(a.value - b.value) <= 1e-6 * max(1.0, abs(a.value))
-    assert len(b.mixture) <= 3
+    want = ref_lp(T, "G", (("K", "<=", B),))
+    res = p.constrained(T, "G", [("K", "<=", B)], method=method)
+    assert res.status is Status.OPTIMAL, (res.status, res.bound)
+    assert res.method == method
+    assert_rel(res.value, want.value, f"optimal G ({method}, T={T})")
+    # the dual bound is a valid upper bound, certified within the tolerance
+    assert res.dual_bound >= want.value - REL * abs(want.value)
+    assert res.dual_bound - res.value <= REL * max(1.0, abs(res.value))
+    # what is reported is achieved: the mixture and the stationary policy, evaluated by the reference
+    z = vec(res.objectives)
+    np.testing.assert_allclose(ref_value_of_mixture(sm, res), z, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(ref_value_of_randomized(sm, res.policy), z, rtol=0, atol=1e-7)
+    assert res.objectives["K"] <= B + 1e-7 and res.value == pytest.approx(res.objectives["G"], abs=1e-12)
+    assert 1 <= len(res.mixture) <= 2 and sum(c.probability for c in res.mixture) == pytest.approx(1.0, abs=1e-12)
+    if method == "lp":  # the LP's own optimum and, asked at 1e-9 (the LP honours tol), its stationary policy
+        assert_rel(res.info["lp_value"], want.value, "the LP's own value")
+        tight = p.constrained(T, "G", [("K", "<=", B)], method="lp", tol=1e-9)
+        assert tight.lp_policy is not None
+        np.testing.assert_allclose(ref_value_of_randomized(sm, tight.lp_policy), vec(tight.info["lp_objectives"]),
+                                   rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("method", ["lp", "colgen"])
+@pytest.mark.parametrize("T", [1, 2])
+def test_min_cost_with_two_bounds_matches_the_reference(method: str, T: int) -> None:
+    """min K s.t. I >= level and G >= level: two active rows, a mixture of at most three policies."""
+    p = small_planner()
+    sm = small_ref(T)
+    I_lvl = 0.5 * ref_lp(T, "I").value
+    G_lvl = ref_lp(T, "G").value - 0.5
+    bounds = (("I", ">=", I_lvl), ("G", ">=", G_lvl))
+    want = ref_lp(T, "K", bounds)
+    res = p.constrained(T, "K", list(bounds), method=method)
+    assert res.status is Status.OPTIMAL, (res.status, res.bound)
+    assert_rel(res.value, want.value, f"min K ({method}, T={T})")
+    assert res.dual_bound <= want.value + REL * abs(want.value)  # a lower bound for a minimisation
+    assert len(res.mixture) <= 3
+    z = ref_value_of_mixture(sm, res)
+    np.testing.assert_allclose(z, vec(res.objectives), rtol=0, atol=1e-7)
+    assert z[1] >= I_lvl - 1e-7 and z[0] >= G_lvl - 1e-7
 
 
 @pytest.mark.parametrize("T", [1, 2])
 def test_budget_between_vertices_is_active(T: int) -> None:
     p = small_planner()
-    om = p.option_model(T)
+    sm = small_ref(T)
     lo, hi = k_range(T)
     B = 0.5 * (lo + hi)
     res = p.constrained(T, "G", [("K", "<=", B)], method="colgen")
     assert res.status is Status.OPTIMAL
     assert 1 <= len(res.mixture) <= 2  # at most #bounds + 1 deterministic policies
-    assert sum(c.probability for c in res.mixture) == pytest.approx(1.0, abs=1e-12)
-    mixed = evaluate_mixture(p, T, res)
+    mixed = ref_value_of_mixture(sm, res)
     assert mixed[2] == pytest.approx(B, abs=1e-7)  # the budget is active: K equals it
-    np.testing.assert_allclose(mixed, vec(res.objectives), atol=1e-7)
-    # the stationary randomized policy (from the mixed occupancy) achieves the same vector
-    X, bound = evaluate_randomized(om, res.policy.probs)
-    np.testing.assert_allclose(om.model.mu0 @ X, vec(res.objectives), atol=1e-7)
-    assert res.value == pytest.approx(res.objectives["G"])
-    # and nothing with K <= B does better: the G-optimum alone violates the budget
-    assert p.constrained(T, "G", method="colgen").objectives["K"] > B
-
-
-def test_lp_stationary_policy_achieves_lp_vector() -> None:
-    p = small_planner()
-    om = p.option_model(2)
-    lo, hi = k_range(2)
-    # the LP honours the asked tolerance (Clarabel's gap and feasibility), so ask for the accuracy checked here
-    res = p.constrained(2, "G", [("K", "<=", 0.5 * (lo + hi))], method="lp", tol=1e-9)
-    assert res.lp_policy is not None
-    X, _ = evaluate_randomized(om, res.lp_policy.probs)
-    np.testing.assert_allclose(om.model.mu0 @ X, vec(res.info["lp_objectives"]), atol=1e-6)
-    # the reported answer is the mixture's: policy, mixture and objectives agree
-    X, _ = evaluate_randomized(om, res.policy.probs)
-    np.testing.assert_allclose(om.model.mu0 @ X, vec(res.objectives), atol=1e-7)
-    np.testing.assert_allclose(evaluate_mixture(p, 2, res), vec(res.objectives), atol=1e-7)
-    # G and K agree with the LP's own answer (I is free at this optimum: it may differ)
-    assert res.objectives["G"] == pytest.approx(res.info["lp_objectives"]["G"], abs=1e-6)
+    # and nothing with K <= B does better: the best G alone violates the budget
+    assert ref_lp(T, "G").z["K"] > B
 
 
 @pytest.mark.parametrize("method", ["lp", "colgen"])
 def test_infeasible_is_a_status(method: str) -> None:
     p = small_planner()
     lo, _ = k_range(1)
+    assert ref_lp(1, "G", (("K", "<=", lo - 1.0),)).status == "infeasible"
     res = p.constrained(1, "G", [("K", "<=", lo - 1.0)], method=method)
     assert res.status is Status.INFEASIBLE
     assert math.isnan(res.value) and res.policy is None and res.mixture == ()
     assert res.best_achievable["K <="] == pytest.approx(lo, rel=1e-8)
     json.dumps(res.to_dict())  # JSON-safe (NaN -> null)
     res2 = p.constrained(1, "G", [("I", ">=", 1e9), ("K", "<=", 1e9)], method=method)
-    assert res2.status is Status.INFEASIBLE and res2.best_achievable["I >="] == pytest.approx(0.0, abs=1e-9)
+    assert res2.status is Status.INFEASIBLE
+    assert res2.best_achievable["I >="] == pytest.approx(ref_lp(1, "I").value, abs=1e-9)
 
 
 def test_jointly_infeasible_bounds() -> None:
-    # Each bound alone is achievable, both together are not: best_achievable reports each one's best.
+    # Each bound alone is achievable, both together are not (the reference LP agrees): best_achievable reports
+    # each one's best.
     p = small_planner()
-    lo, hi = k_range(2)
-    gmax = p.constrained(2, "G", method="colgen").value
-    res = p.constrained(2, "I", [("K", "<=", lo + 1e-3), ("G", ">=", gmax - 1e-6)], method="colgen")
+    lo, _ = k_range(2)
+    gmax = ref_lp(2, "G").value
+    bounds = (("K", "<=", lo + 1e-3), ("G", ">=", gmax - 1e-6))
+    assert ref_lp(2, "I", bounds).status == "infeasible"
+    res = p.constrained(2, "I", list(bounds), method="colgen")
     assert res.status is Status.INFEASIBLE
     assert res.best_achievable["K <="] <= lo + 1e-3 and res.best_achievable["G >="] >= gmax - 1e-6
     assert res.info["violation_lower_bound"] > 0 or res.info["min_violation"] > 0
@@ -196,8 +219,7 @@ def test_jointly_infeasible_bounds() -> None:
 def test_no_bounds_is_the_single_objective_optimum() -> None:
     p = small_planner()
     res = p.constrained(2, "G", method="colgen")
-    ref = p.solve(2, weights=(1.0, 0.0), backend="dp", tol=1e-10)
-    assert res.value == pytest.approx(ref.objectives["G"], rel=1e-9)
+    assert_rel(res.value, ref_lp(2, "G").value, "max G without bounds", rel=1e-9)
     assert len(res.mixture) == 1 and res.mixture[0].probability == 1.0
     d = res.to_dict()
     json.dumps(d)
@@ -205,10 +227,71 @@ def test_no_bounds_is_the_single_objective_optimum() -> None:
     assert res.policy is not None and res.policy.at_initial() == res.mixture[0].option_at_x0
 
 
+# ------------------------------------------------------------------------------ inaccurate exits
+@pytest.fixture()
+def clarabel_settings(monkeypatch: pytest.MonkeyPatch) -> Any:
+    """Call the result with Clarabel settings to force on every cvxpy solve (e.g. ``{"max_iter": 2}``)."""
+    import cvxpy as cp
+
+    forced: dict[str, Any] = {}
+    solve = cp.Problem.solve
+
+    def patched(self: Any, *args: Any, **kwargs: Any) -> Any:
+        kwargs.update(forced)
+        return solve(self, *args, **kwargs)
+
+    monkeypatch.setattr(cp.Problem, "solve", patched)
+    return forced.update
+
+
+def test_loose_lp_is_not_reported_optimal(clarabel_settings: Any) -> None:
+    """Clarabel stopped at 1e-2 gap/feasibility: the post-solve check sees the residuals and downgrades."""
+    clarabel_settings({"tol_gap_abs": 1e-2, "tol_gap_rel": 1e-2, "tol_feas": 1e-2, "tol_ktratio": 1e-2})
+    p = Planner(capture_model("3x3"))
+    res = p.solve(1, backend="lp")
+    assert res.status is Status.INACCURATE, res.bound
+    assert max(res.bound.residuals["gap"], res.bound.residuals["primal_residual"]) > 1e-6 * abs(
+        res.objectives["weighted"])
+    assert p.m0(backend="lp").status is Status.INACCURATE
+    lo, hi = k_range(1)
+    con = p.constrained(1, "G", [("K", "<=", 0.5 * (lo + hi))], method="lp")
+    assert con.status is Status.INACCURATE, con.bound
+    assert con.bound.residuals["primal_residual"] > 1e-6 * abs(con.value)
+
+
+def test_iteration_capped_lp_gives_no_answer(clarabel_settings: Any) -> None:
+    clarabel_settings({"max_iter": 2})
+    p = Planner(capture_model("3x3"))
+    res = p.solve(1, backend="lp")
+    assert not res.status.ok and res.status is not Status.OPTIMAL
+    assert math.isnan(res.objectives["weighted"]) and not math.isfinite(res.bound.value_error)
+    assert not p.m0(backend="lp").status.ok
+    lo, hi = k_range(1)
+    try:
+        con = p.constrained(1, "G", [("K", "<=", 0.5 * (lo + hi))], method="lp")
+    except SolverError:  # a backend failure may be an exception (STYLE.md), but never a silent answer
+        pass
+    else:
+        assert not con.status.ok, con.status
+
+
+@pytest.mark.parametrize("T", [1, 2])
+def test_colgen_at_an_unreachable_tolerance_is_not_optimal(T: int) -> None:
+    """tol=1e-15 is below what DP pricing can certify: the answer is returned but marked inaccurate."""
+    p = small_planner()
+    lo, hi = k_range(T)
+    B = 0.5 * (lo + hi)
+    res = p.constrained(T, "G", [("K", "<=", B)], method="colgen", tol=1e-15)
+    assert res.status is Status.INACCURATE, (res.status, res.bound)
+    assert_rel(res.value, ref_lp(T, "G", (("K", "<=", B),)).value, "the inaccurate answer is still close")
+    assert res.bound.value_error > 1e-15 * abs(res.value) or res.info["dp_inaccurate_solves"] > 0
+
+
 # ------------------------------------------------------------------------------------------- Pareto
-def front_checks(planner: Planner, T: int, res: Any) -> None:
-    """Non-dominated vertices, achievable segments, policies reproducing their vertices, certified error."""
-    om = planner.option_model(T)
+def front_checks(sm: reference.SemiMDP | None, res: Any) -> None:
+    """Non-dominated vertices reproduced by their policies, faces, and the certified error against the
+    reference LP: no policy improves on the front by more than ``res.error`` in any face's weight direction
+    (the reference parts are skipped when ``sm`` is None)."""
     sign = np.array([1.0 if o != "K" else -1.0 for o in res.objectives])
     Z = res.points * sign  # maximisation orientation
     n = Z.shape[0]
@@ -216,20 +299,21 @@ def front_checks(planner: Planner, T: int, res: Any) -> None:
         for j in range(n):
             if i != j:
                 assert not (Z[j] >= Z[i] - 1e-12).all(), f"vertex {i} dominated by {j}"
-    for v in res.vertices:  # each vertex's policy evaluated afresh gives the vertex
-        GIK, _ = planner.evaluate_choice(om, v.policy.choice)
-        np.testing.assert_allclose(om.model.mu0 @ GIK, vec(v.objectives), atol=1e-8)
-    for face in res.faces:  # every face is achieved by mixing its vertices (checked through the occupancy)
-        idx = list(face.vertices)
-        lam = np.full(len(idx), 1.0 / len(idx))
-        pol = mix_policies(om, [res.vertices[i].policy.choice for i in idx], lam)
-        X, _ = evaluate_randomized(om, pol.probs)
-        want = sum(l_i * vec(res.vertices[i].objectives) for l_i, i in zip(lam, idx))
-        np.testing.assert_allclose(om.model.mu0 @ X, want, atol=1e-7)
+    for v in res.vertices if sm is not None else ():  # each vertex's policy, evaluated by the reference
+        np.testing.assert_allclose(sm.mu0 @ reference.evaluate_option_policy(sm, v.policy.choice),
+                                   vec(v.objectives), rtol=0, atol=1e-8)
+    scale = max(1.0, float(np.abs(Z).max()))
+    # reference LPs in at most three face directions (the first, a middle and the last): each LP costs seconds
+    probe = {0, len(res.faces) // 2, len(res.faces) - 1} if sm is not None and res.faces else set()
+    for i, face in enumerate(res.faces):  # the vertices of a face tie in its weight direction, no policy beats it
         w = np.array(face.weight)
-        vals = Z[idx] @ w
-        assert vals.max() - vals.min() <= 1e-7 * max(1.0, np.abs(Z).max())
-    assert res.error <= res.tol * max(1.0, float(np.abs(Z).max())) + 1e-12
+        vals = Z[list(face.vertices)] @ w
+        assert vals.max() - vals.min() <= 1e-7 * scale
+        if sm is None or i not in probe:
+            continue
+        best = reference.occupancy_lp(sm, {o: float(wi * si) for o, wi, si in zip(res.objectives, w, sign)})
+        assert best.value <= vals.max() + res.error + 1e-7 * scale, (face.weight, best.value, vals.max())
+    assert res.error <= res.tol * scale + 1e-12
     assert res.status is Status.OPTIMAL
     for w, off in res.outer:  # the outer approximation contains every vertex
         assert (Z @ np.array(w) <= off + 1e-9).all()
@@ -239,13 +323,17 @@ def front_checks(planner: Planner, T: int, res: Any) -> None:
 def test_two_objective_front(objectives: tuple[str, str]) -> None:
     p = small_planner()
     res = p.pareto(2, objectives=objectives)
-    front_checks(p, 2, res)
+    front_checks(small_ref(2), res)
     assert res.method == "dichotomic" and len(res.vertices) >= 2
     # weight intervals partition [0, 1] from the first objective's optimum to the second's
     iv = [v.weight_interval for v in res.vertices]
     assert iv[0][1] == pytest.approx(1.0) and iv[-1][0] == pytest.approx(0.0)
     for (lo1, _), (_, hi2) in zip(iv, iv[1:]):
         assert lo1 == pytest.approx(hi2, abs=1e-12)
+    # the extreme vertices are the single-objective optima of the reference LP
+    first, last = res.vertices[0].objectives, res.vertices[-1].objectives
+    assert_rel(first[objectives[0]], ref_lp(2, objectives[0]).value, f"{objectives[0]} end of the front")
+    assert_rel(last[objectives[1]], ref_lp(2, objectives[1]).value, f"{objectives[1]} end of the front")
     json.dumps(res.to_dict())
 
 
@@ -260,9 +348,9 @@ def test_dichotomic_and_ols_agree() -> None:
 def test_three_objective_front() -> None:
     p = small_planner()
     res = p.pareto(1, ("G", "I", "K"), tol=1e-4)
-    front_checks(p, 1, res)
+    front_checks(small_ref(1), res)
     res2 = p.pareto(2, ("G", "I", "K"), tol=1e-3)
-    front_checks(p, 2, res2)
+    front_checks(small_ref(2), res2)
     assert res2.method == "ols" and len(res2.vertices) >= 3
 
 
@@ -307,21 +395,15 @@ def tiny_model(seed: int) -> CompiledMDP:
                        modes=(AttentionMode("f1", (0,)), AttentionMode("f2", (1,)))).validate()
 
 
-def brute_force_vectors(planner: Planner, T: int) -> np.ndarray:
-    """``(G, I, K)`` of every deterministic policy, by exact linear solves on the countdown MDP."""
-    om = planner.option_model(T)
-    cd = countdown_mdp(om)
-    g = cd["gamma"]
-    R = np.stack([cd["rewards"]["G"], cd["rewards"]["I"], cd["rewards"]["F"] - cd["rewards"]["I"]], axis=1)
-    active = np.flatnonzero(om.active)
+def brute_force_vectors(model: CompiledMDP, T: int) -> np.ndarray:
+    """``(G, I, K)`` at ``mu0`` of every deterministic policy of the reference ``M_T``, by exact linear solves."""
+    sm = reference_semi_mdp(model, T)
+    active = np.flatnonzero(sm.active)
     out = []
-    for opts in itertools.product(range(om.n_options), repeat=active.size):
-        choice = np.full(om.model.n_states, -1)
+    for opts in itertools.product(range(len(sm.D)), repeat=active.size):
+        choice = np.full(model.n_states, -1)
         choice[active] = opts
-        rows = countdown_policy_rows(cd, choice)
-        Ppi = cd["P"][rows].toarray()
-        V = np.linalg.solve(np.eye(cd["n"]) - g * Ppi, R[rows])
-        out.append(cd["mu0"] @ V)
+        out.append(sm.mu0 @ reference.evaluate_option_policy(sm, choice))
     return np.array(out)
 
 
@@ -352,8 +434,9 @@ PROPERTY = settings(max_examples=12, deadline=None, derandomize=True,
 @PROPERTY
 @given(seed=st.integers(0, 2**31 - 1), T=st.integers(1, 2), frac=st.floats(0.05, 0.95))
 def test_random_tiny_models_match_brute_force(seed: int, T: int, frac: float) -> None:
-    planner = Planner(tiny_model(seed))
-    Z = brute_force_vectors(planner, T)
+    model = tiny_model(seed)
+    planner = Planner(model)
+    Z = brute_force_vectors(model, T)
     # constrained: max G s.t. K <= B over the convex hull of the deterministic policies (an LP over lambda)
     Kmin, Kg = Z[:, 2].min(), Z[np.argmax(Z[:, 0]), 2]
     B = Kmin + frac * (Kg - Kmin)
@@ -378,65 +461,23 @@ def test_random_tiny_models_match_brute_force(seed: int, T: int, frac: float) ->
 
 
 # ------------------------------------------------------------------------------------------- Storm
-def storm() -> Any:
-    if not STORM_DIR.is_dir():
-        pytest.skip(f"Storm oracle helpers not found at {STORM_DIR}")
-    pytest.importorskip("stormpy")
-    if str(STORM_DIR) not in sys.path:
-        sys.path.insert(0, str(STORM_DIR))
-    import mdp_build
-    import storm_oracle
-
-    return mdp_build, storm_oracle
-
-
-class StormMT:
-    """``M_T`` as Storm's sink-trick MDP: rewards ``G`` (shifted to be >= 0), ``I`` and ``K = F - I``."""
-
-    def __init__(self, planner: Planner, T: int) -> None:
-        import stormpy
-
-        mdp_build, oracle = storm()
-        self.stormpy, self.env = stormpy, oracle._env
-        cd = countdown_mdp(planner.option_model(T))
-        r = cd["rewards"]
-        self.gamma = cd["gamma"]
-        self.shift = max(0.0, -float(r["G"].min()))
-        self.offset = self.shift / (1.0 - self.gamma)  # every value of the shifted G moves by this
-        self.s0 = cd["s0"]
-        data = {"n": cd["n"], "row_state": cd["row_state"], "P": cd["P"], "s0": cd["s0"],
-                "rewards": {"G": r["G"] + self.shift, "I": r["I"], "K": r["F"] - r["I"]}}
-        self.model = mdp_build.build_storm_mdp(data, gamma=self.gamma)
-
-    def _shift(self, obj: str, v: float) -> float:
-        return v + self.offset if obj == "G" else v
-
-    def constrained(self, maximize: str, bounds: list[tuple[str, str, float]], prec: float = 1e-8) -> float | None:
-        d = "min" if maximize == "K" else "max"
-        cons = ", ".join(f'R{{"{o}"}}{op}{float(self._shift(o, v))!r} [ C ]' for o, op, v in bounds)
-        f = f'multi(R{{"{maximize}"}}{d}=? [ C ]{", " + cons if cons else ""})'
-        res = self.stormpy.model_checking(self.model, self.stormpy.parse_properties(f)[0],
-                                          environment=self.env(1e-12, prec))
-        if not res.is_quantitative():
-            return None
-        return res.get_value(self.s0) - (self.offset if maximize == "G" else 0.0)
-
-    def pareto(self, objectives: tuple[str, ...], prec: float) -> tuple[np.ndarray, list[tuple[np.ndarray, float]]]:
-        f = "multi(" + ", ".join(f'R{{"{o}"}}{"min" if o == "K" else "max"}=? [ C ]' for o in objectives) + ")"
-        res = self.stormpy.model_checking(self.model, self.stormpy.parse_properties(f)[0],
-                                          environment=self.env(1e-10, prec))
-        shift = np.array([self.offset if o == "G" else 0.0 for o in objectives])
-        pts = np.array(res.get_under_approximation().vertices) - shift
-        halfspaces = [(np.array(h.normal_vector), h.offset - float(np.array(h.normal_vector) @ shift))
-                      for h in res.get_over_approximation().halfspaces]
-        return pts, halfspaces  # points in the objectives' own units; n . z <= offset over the achievable set
+def storm_mt(planner: Planner, T: int) -> storm.MultiObjective:
+    """``M_T`` as the countdown MDP (built from the compiled model and the sub-policies' actions only) in Storm's
+    multi-objective engine: ``G``, ``I`` maximised, ``K = F - I`` minimised."""
+    storm.require_stormpy()
+    cd = countdown_mdp(planner.option_model(T))
+    r = cd["rewards"]
+    data = {"n": cd["n"], "row_state": cd["row_state"], "P": cd["P"], "s0": cd["s0"],
+            "rewards": {"G": r["G"], "I": r["I"], "K": r["F"] - r["I"]}}
+    return storm.MultiObjective(data, cd["gamma"], {"G": "max", "I": "max", "K": "min"})
 
 
-def check_against_storm(planner: Planner, T: int, queries: list[tuple[str, list[tuple[str, str, float]]]]) -> None:
-    sm = StormMT(planner, T)
+def check_against_storm(planner: Planner, T: int, queries: list[tuple[str, list[tuple[str, str, float]]]],
+                        method: str = "colgen") -> None:
+    sm = storm_mt(planner, T)
     for maximize, bounds in queries:
-        want = sm.constrained(maximize, bounds)
-        got = planner.constrained(T, maximize, bounds, method="colgen", tol=1e-8)
+        want = sm.constrained(maximize, bounds, precision=1e-8)
+        got = planner.constrained(T, maximize, bounds, method=method, tol=1e-8)
         if want is None:
             assert got.status is Status.INFEASIBLE, (maximize, bounds, got.value)
             continue
@@ -449,7 +490,7 @@ def check_against_storm(planner: Planner, T: int, queries: list[tuple[str, list[
 def test_constrained_matches_storm(T: int) -> None:
     p = small_planner()
     lo, hi = k_range(T)
-    gmax = p.constrained(T, "G", method="colgen").value
+    gmax = ref_lp(T, "G").value
     check_against_storm(p, T, [
         ("G", [("K", "<=", lo + 0.3 * (hi - lo))]),
         ("G", [("K", "<=", lo + 0.8 * (hi - lo))]),
@@ -460,7 +501,7 @@ def test_constrained_matches_storm(T: int) -> None:
 
 
 def check_pareto_against_storm(planner: Planner, T: int, objectives: tuple[str, str], prec: float) -> None:
-    sm = StormMT(planner, T)
+    sm = storm_mt(planner, T)
     pts, halfspaces = sm.pareto(objectives, prec)
     ours = planner.pareto(T, objectives, tol=1e-7)
     sign = np.array([1.0 if o != "K" else -1.0 for o in objectives])
@@ -472,7 +513,7 @@ def check_pareto_against_storm(planner: Planner, T: int, objectives: tuple[str, 
     for n, off in halfspaces:
         assert (ours.points @ n <= off + 1e-7 * scale).all()
     # and our front reaches every halfspace of Storm's over-approximation, to Storm's precision: no part missing
-    eps = prec * max(scale, float(np.abs(pts).max()) + sm.offset) + ours.error
+    eps = prec * max(scale, float(np.abs(pts).max()) + max(sm.offset.values())) + ours.error
     for n, off in halfspaces:
         assert (ours.points @ n).max() >= off - eps, (n, off)
     # Storm's under-approximation is never better than our front (also implied by the outer check above)
@@ -525,21 +566,16 @@ def test_paper_constrained_matches_storm() -> None:
 
 
 @pytest.mark.slow
-def test_paper_lp_and_colgen_agree() -> None:
-    p = paper_planner()
-    lp = p.constrained(2, "G", [("K", "<=", 75.0)], method="lp")
-    cg = p.constrained(2, "G", [("K", "<=", 75.0)], method="colgen")
-    assert lp.status is Status.OPTIMAL and cg.status is Status.OPTIMAL
-    assert abs(lp.info["lp_value"] - cg.value) <= 1e-6 * abs(cg.value)
-    assert abs(lp.value - cg.value) <= 1e-6 * abs(lp.value)
-    np.testing.assert_allclose(evaluate_mixture(p, 2, cg)[2], 75.0, atol=1e-7)
+@pytest.mark.parametrize("method", ["lp", "colgen"])
+def test_paper_budget_matches_storm(method: str) -> None:
+    check_against_storm(paper_planner(), 2, [("G", [("K", "<=", 75.0)])], method=method)
 
 
 @pytest.mark.slow
 def test_paper_front() -> None:
     p = paper_planner()
     res = p.pareto(4, ("G", "I"))
-    front_checks(p, 4, res)
+    front_checks(None, res)  # paper-4x4's M_T is too large for the dense reference: shape checks only
     assert len(res.vertices) > 50
     grid = p.weight_grid(4)
     for pt in grid.points:

@@ -7,9 +7,9 @@ import pytest
 
 from solver import InvalidOptionError, Planner, Status
 from solver.backends import BACKENDS
-from solver.gridworld import PRESETS, CaptureSpec, build_capture
+from solver.gridworld import PRESETS, build_capture
 from tests.helpers import assert_solved
-from tests.known_models import find_target, flip_chain, two_state
+from tests.known_models import capture_model, find_target, flip_chain, two_state
 
 BACKEND_NAMES = list(BACKENDS)
 
@@ -83,13 +83,9 @@ def test_weights_are_normalised_and_checked() -> None:
     assert e.value.field == "/convention"
 
 
-SMALL = CaptureSpec(rows=3, cols=3, walls=((1, 1),), robot=(0, 0), agents=((2, 2), (0, 2)),
-                    penalty_cells=((2, 0),), name="capture-3x3")
-
-
 @pytest.fixture(scope="module")
 def small_planner() -> Planner:
-    return Planner(build_capture(SMALL))
+    return Planner(capture_model("3x3"))
 
 
 @pytest.fixture(scope="module")
@@ -143,15 +139,14 @@ def test_paper_shapes(paper_planner: Planner) -> None:
 
 
 def test_lemma1_zero_costs() -> None:
-    spec = CaptureSpec(**{**SMALL.__dict__, "sensing_costs": (0.0, 0.0, 0.0)})
-    p = Planner(build_capture(spec))
+    p = Planner(capture_model("3x3", sensing_costs=(0.0, 0.0, 0.0)))
     v1 = p.solve(1).values[:, 3]
     for T in (2, 4):
         np.testing.assert_allclose(p.solve(T).values[:, 3], v1, rtol=1e-8, atol=1e-8)
 
 
 def test_warm_start_gives_the_same_answer() -> None:
-    model = build_capture(SMALL)
+    model = capture_model("3x3")
     cold = Planner(model).solve(3, warm_start=False)
     p = Planner(model)
     p.solve(2)

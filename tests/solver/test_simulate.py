@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from solver import InvalidOptionError, Planner, Status
-from solver.gridworld import PRESETS, CaptureSpec, build_capture
+from solver.gridworld import PRESETS, build_capture
 from solver.simulate import horizon_for
+from tests.known_models import capture_model
 
 EPISODES = 20_000
 SEED = 0
@@ -116,7 +117,6 @@ def test_validation() -> None:
 
 
 def test_small_model_explicit_horizon() -> None:
-    m = build_capture(CaptureSpec(rows=3, cols=3, walls=((1, 1),), robot=(0, 0), agents=((2, 2), (0, 2)),
-                                  penalty_cells=((2, 0),)))
+    m = capture_model("3x3")
     res = Planner(m).simulate(2, episodes=300, seed=0, horizon=5)
     assert res.horizon == 5 and res.truncation_bound > 1e-4 and len(res.trace) <= 5

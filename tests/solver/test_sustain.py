@@ -3,22 +3,19 @@
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 from functools import cache
 
 import numpy as np
 import pytest
 
 from solver import InvalidOptionError, Planner, Status
-from solver.gridworld import CaptureSpec, build_capture
 from solver.presets import preset_model
-
-SMALL = CaptureSpec(rows=3, cols=3, walls=((1, 1),), robot=(0, 0), agents=((2, 2), (0, 2)), penalty_cells=((2, 0),))
+from tests.known_models import capture_model
 
 
 @cache
 def small_planner() -> Planner:
-    return Planner(build_capture(SMALL))
+    return Planner(capture_model("3x3"))
 
 
 def test_value_curve_and_warm_starts() -> None:
@@ -29,7 +26,7 @@ def test_value_curve_and_warm_starts() -> None:
     assert not res.converged and res.T == 6  # the small model keeps gaining from sustaining longer
     # each T's value equals a fresh weighted solve, and Vhat_T is non-decreasing in T
     for s in res.steps:
-        ref = Planner(build_capture(SMALL)).solve(s.T, weights=(0.7, 0.3), backend="dp", tol=1e-10)
+        ref = Planner(capture_model("3x3")).solve(s.T, weights=(0.7, 0.3), backend="dp", tol=1e-10)
         for k in ("G", "I", "K", "weighted"):
             assert s.objectives[k] == pytest.approx(ref.objectives[k], rel=1e-7, abs=1e-7), (s.T, k)
     w = [s.objectives["weighted"] for s in res.steps]
@@ -55,7 +52,7 @@ def test_stops_at_the_first_small_increment() -> None:
 
 def test_lemma1_zero_costs_stop_at_T1() -> None:
     # With every C_k = 0 nothing is gained by sustaining: Vhat_1 = Vhat_T (SPEC §4, Lemma 1).
-    m = build_capture(replace(SMALL, sensing_costs=(0.0, 0.0, 0.0)))
+    m = capture_model("3x3", sensing_costs=(0.0, 0.0, 0.0))
     res = Planner(m).sustaining_bound(T_max=5, tol=1e-9)
     assert res.converged and res.T == 1
     assert res.steps[1].max_increment == pytest.approx(0.0, abs=1e-8)

@@ -1,0 +1,143 @@
+"""The command line (``attnplan solve``): in process through ``solver.cli.main`` and once as a subprocess.
+
+Numbers on the example models are checked against the reference written from docs/SPEC.md
+(``tests/oracles/reference.py``: exact policy iteration for ``M_0``, the occupancy LP of ``M_T`` by HiGHS); on
+``paper-4x4`` the output is checked against the library call it stands for.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from solver import Planner, load_model, preset_model
+from solver.cli import main
+from tests.oracles import reference
+
+ROOT = Path(__file__).resolve().parents[2]
+EXAMPLES = sorted((ROOT / "examples").glob("*.json"))
+
+
+def run_json(capsys: pytest.CaptureFixture[str], *argv: str) -> dict[str, Any]:
+    assert main(["solve", *argv, "--json"]) == 0
+    out = capsys.readouterr().out
+    return json.loads(out)  # type: ignore[no-any-return]
+
+
+def test_examples_exist() -> None:
+    assert {p.name for p in EXAMPLES} >= {"light-door-explicit.json", "light-door-factored.json"}
+
+
+@pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.name)
+def test_solve_example_matches_the_reference(path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    doc = run_json(capsys, "--model", str(path), "--T", "1..3", "--weights", "0.6,0.4")
+    model = load_model(json.loads(path.read_text()))
+    # M_0: exact policy iteration on the model's own matrices
+    V, _ = reference.policy_iteration([Pa.toarray() for Pa in model.P], model.R[model.task], model.gamma)
+    assert doc["m0"]["status"] == "optimal"
+    assert doc["m0"]["objectives"]["G"] == pytest.approx(float(model.mu0 @ V), rel=1e-8, abs=1e-8)
+    assert doc["model"]["n_states"] == model.n_states
+    assert [r["T"] for r in doc["results"]] == [1, 2, 3]
+    modes = [(m.name, m.attended, reference.sub_policy_actions(model, m.attended)) for m in model.modes]
+    for r in doc["results"]:
+        assert r["status"] == "optimal" and r["weights"] == pytest.approx([0.6, 0.4])
+        assert r["convention"] == "decision-full" and r["backend"] == "dp"
+        sm = reference.semi_mdp(model, modes, r["T"])
+        best = reference.occupancy_lp(sm, {"G": 0.6, "I": 0.4})
+        o = r["objectives"]
+        assert o["weighted"] == pytest.approx(best.value, rel=1e-7, abs=1e-8), r["T"]
+        assert o["weighted"] == pytest.approx(0.6 * o["G"] + 0.4 * o["I"], rel=1e-9, abs=1e-9)
+        assert r["bound"]["value_error"] <= 1e-6
+
+
+def test_the_two_example_files_give_the_same_answers(capsys: pytest.CaptureFixture[str]) -> None:
+    """docs/model-format.md: the explicit example is the factored one written state by state."""
+    docs = [run_json(capsys, "--model", str(ROOT / "examples" / name), "--T", "2", "--convention", "paper-formula")
+            for name in ("light-door-explicit.json", "light-door-factored.json")]
+    a, b = (d["results"][0]["objectives"] for d in docs)
+    for k in ("G", "I", "K", "weighted"):
+        assert a[k] == pytest.approx(b[k], rel=1e-12, abs=1e-12), k
+
+
+def test_solve_paper_preset_json_is_the_library_answer(capsys: pytest.CaptureFixture[str]) -> None:
+    doc = run_json(capsys, "--preset", "paper-4x4", "--T", "1,4")
+    planner = Planner(preset_model("paper-4x4"))
+    assert doc["model"]["n_states"] == 3150
+    assert doc["m0"]["objectives"]["G"] == pytest.approx(planner.m0().objectives["G"], rel=1e-12)
+    for r, T in zip(doc["results"], (1, 4)):
+        lib = planner.solve(T, weights=(0.7, 0.3), backend="dp", tol=1e-8)
+        assert r["T"] == T and r["status"] == "optimal"
+        for k in ("G", "I", "K", "weighted"):
+            assert r["objectives"][k] == pytest.approx(lib.objectives[k], rel=1e-10), (T, k)
+        assert r["option_at_x0"] == lib.option_at_x0
+    assert doc["results"][0]["objectives"]["I"] == pytest.approx(0.0, abs=1e-12)  # SPEC §4: no saving at T = 1
+
+
+def test_solve_table_output(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["solve", "--preset", "paper-4x4", "--T", "2", "--include-null"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("model paper-4x4: 3150 states, 4 actions")
+    assert out[1] == "weights (w_G, w_I) = (0.7, 0.3), convention decision-full"
+    assert out[2].startswith("M_0 (full observation) task value G = ")
+    header = out[3].split()
+    assert header[:6] == ["T", "G", "I", "K", "weighted", "G/M_0"] and header[-1] == "status"
+    row = out[5].split()
+    assert row[0] == "2" and row[-1] == "optimal" and len(out) == 7 and out[6].startswith("build ")
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["solve", "--T", "0"], "--T: values must be integers >= 1"),
+    (["solve", "--T", "x"], "--T: expected N, A..B or a comma list"),
+    (["solve", "--weights", "0.7"], "--weights: expected two numbers"),
+    (["solve", "--backend", "simplex"], "invalid choice: 'simplex'"),
+    (["solve", "--convention", "sometimes"], "invalid choice: 'sometimes'"),
+    (["solve", "--preset", "paper-4x4", "--model", "m.json"], "not allowed with argument"),
+    (["frobnicate"], "invalid choice: 'frobnicate'"),
+])
+def test_bad_arguments_exit_non_zero_with_a_message(argv: list[str], message: str,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["solve", "--preset", "paper-5x5"], "/preset: unknown preset 'paper-5x5'"),
+    (["solve", "--preset", "paper-4x4", "--T", "1", "--weights", "0,0"], "/weights"),
+    (["solve", "--preset", "paper-4x4", "--T", "1", "--tol", "2"], "/tol"),
+])
+def test_planner_errors_exit_2_with_the_field(argv: list[str], message: str,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("attnplan: error: ") and message in err
+
+
+def test_invalid_model_file_names_the_field(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    spec = json.loads((ROOT / "examples" / "light-door-explicit.json").read_text())
+    spec["gamma"] = 1.5
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(spec))
+    assert main(["solve", "--model", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("attnplan: error: /gamma")
+
+
+def test_subprocess_solve_and_failure() -> None:
+    """The installed entry point's module, as a separate process: JSON on stdout, errors on stderr, exit codes."""
+    cmd = [sys.executable, "-m", "solver.cli", "solve", "--model", str(ROOT / "examples" / "light-door-factored.json"),
+           "--T", "2", "--json"]
+    ok = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert ok.returncode == 0, ok.stderr
+    doc = json.loads(ok.stdout)
+    assert doc["results"][0]["status"] == "optimal" and np.isfinite(doc["results"][0]["objectives"]["weighted"])
+    bad = subprocess.run([sys.executable, "-m", "solver.cli", "solve", "--T", "0..2"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=600)
+    assert bad.returncode == 2 and "--T: values must be integers >= 1" in bad.stderr and not bad.stdout
