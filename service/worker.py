@@ -18,6 +18,8 @@ from collections import OrderedDict
 from collections.abc import Callable
 from typing import Any
 
+from . import controller_ops
+
 log = logging.getLogger("attnplan.worker")
 
 ProgressFn = Callable[[float, str], "bool | None"]
@@ -250,6 +252,7 @@ def op_sleep(params: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
 OPS: dict[str, Callable[[Any, dict[str, Any], ProgressFn], dict[str, Any]]] = {
     "describe": op_describe, "solve": op_solve, "constrained": op_constrained, "pareto": op_pareto,
     "sustaining_bound": op_sustaining_bound, "simulate": op_simulate,
+    **controller_ops.OPS,  # the runtime controller's calls (service/controller_ops.py)
 }
 
 

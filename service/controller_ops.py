@@ -1,0 +1,83 @@
+"""The controller task of the solver processes: build (once) the ``solver.controller.Controller`` of a stored
+definition and run one of its calls.  No numerics here: the policy comes from the planner, the step from the
+library controller; this module only maps the task's parameters onto them.
+
+Task parameters (flat, so that an error's pointer lands on the request field it names): the definition ``T``,
+``weights`` or ``budget``, ``randomization``, ``seed``; the call ``action`` (``"create"``, ``"start"``,
+``"step"``) with ``episode``, ``state``, ``observation``, ``u``.
+"""
+
+from __future__ import annotations
+
+import json
+import weakref
+from collections import OrderedDict
+from collections.abc import Callable
+from typing import Any
+
+ProgressFn = Callable[[float, str], Any]
+PER_PLANNER = 16  # controllers kept per planner (a controller holds references into cached results only)
+
+_CONTROLLERS: weakref.WeakKeyDictionary[Any, OrderedDict[str, Any]] = weakref.WeakKeyDictionary()
+DEFINITION_KEYS = ("T", "weights", "budget", "randomization", "seed")
+
+
+def _build(planner: Any, params: dict[str, Any], progress: ProgressFn) -> Any:
+    from solver.controller import Controller
+    from solver.errors import InvalidOptionError
+
+    T = params["T"]
+    budget = params.get("budget")
+    if budget is None:
+        w = params["weights"]
+        policy: Any = planner.solve(T=T, weights=(float(w[0]), float(w[1])), backend="dp", progress=progress)
+        if not policy.status.ok:
+            raise InvalidOptionError("/weights", f"the weighted solve ended {policy.status.value}")
+    else:
+        policy = planner.constrained(T=T, maximize=budget["maximize"],
+                                     bounds=[(b["objective"], b["op"], b["value"]) for b in budget["bounds"]],
+                                     method=budget["method"], tol=budget["tol"], progress=progress)
+        if policy.policy is None:
+            raise InvalidOptionError("/budget", f"the budget query has no policy: status {policy.status.value}"
+                                                f" (best achievable {policy.best_achievable})")
+    ctl = Controller(planner.option_model(T), policy, randomization=params["randomization"], seed=params["seed"])
+    return ctl, {k: float(policy.objectives[k]) for k in ("G", "I", "K")}
+
+
+def controller_of(planner: Any, params: dict[str, Any], progress: ProgressFn) -> tuple[Any, dict[str, float]]:
+    """The controller of a definition and its policy's exact ``G, I, K`` (built once per planner and definition)."""
+    key = json.dumps({k: params.get(k) for k in DEFINITION_KEYS}, sort_keys=True)
+    cache = _CONTROLLERS.setdefault(planner, OrderedDict())
+    if key in cache:
+        cache.move_to_end(key)
+        return cache[key]
+    built = _build(planner, params, progress)
+    cache[key] = built
+    while len(cache) > PER_PLANNER:
+        cache.popitem(last=False)
+    return built
+
+
+def op_controller(planner: Any, params: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
+    from solver.controller import ControllerState
+    from solver.results import jsonable
+
+    ctl, objectives = controller_of(planner, params, progress)
+    action = params["action"]
+    if action == "create":
+        st = ctl.start(0)
+        return {"result": jsonable({"controller": {**ctl.describe(), "objectives": objectives}, "state": st.to_dict(),
+                                    "sense_now": list(ctl.expected_variables(st)),
+                                    "needs_draw": ctl.needs_draw(st)})}
+    if action == "start":
+        st = ctl.start(params["episode"], params.get("u"))
+        return {"result": jsonable({"state": st.to_dict(), "sense_now": list(ctl.expected_variables(st)),
+                                    "needs_draw": ctl.needs_draw(st)})}
+    state = ControllerState.from_dict(params["state"])
+    out, nxt = ctl.step(state, params["observation"], params.get("u"))
+    return {"result": jsonable({"step": out.to_dict(), "state": nxt.to_dict(),
+                                "sense_now": [] if nxt.done else list(ctl.expected_variables(nxt)),
+                                "needs_draw": bool(not nxt.done and ctl.needs_draw(nxt))})}
+
+
+OPS: dict[str, Callable[[Any, dict[str, Any], ProgressFn], dict[str, Any]]] = {"controller": op_controller}

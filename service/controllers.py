@@ -1,0 +1,331 @@
+"""The runtime controller over HTTP: request/response models, the controllers table, signed option-state tokens.
+
+A controller is a stored *definition* (model source, ``T``, a weighted or budget query, randomization, seed) plus
+an option state (``solver.controller.ControllerState``).  Every call runs in a solver process
+(``service.controller_ops``), which builds the library ``Controller`` once per definition.  Two ways to keep the
+option state between steps:
+
+- **stateful**: the store holds it; each step reads it and writes the next one (a concurrent step on the same
+  controller is a 409: the update is conditional on the version read);
+- **stateless**: the client sends back the ``token`` of the previous answer (the state, signed with HMAC-SHA256
+  under ``ATTNPLAN_CONTROLLER_TOKEN_KEY``); the store's state is then neither read nor written, so any replica
+  sharing the key and the store answers.  Every answer carries the token of its next state.
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import hmac
+import json
+import secrets
+import time
+import uuid
+import weakref
+from typing import Annotated, Any, Literal
+
+from pydantic import Field
+from pydantic.json_schema import SkipJsonSchema
+
+from .planning import PlanningService
+from .problems import FieldError, ProblemError
+from .schemas import BoundConstraint, ModelSource, ObjectiveName, Objectives, Weight, _Closed, _Request
+from .store import Store
+
+TOKEN_CONTEXT = b"attnplan-controller-token-v1."
+_PROCESS_KEY = secrets.token_bytes(32)  # used when ATTNPLAN_CONTROLLER_TOKEN_KEY is unset
+
+TABLE = """
+CREATE TABLE IF NOT EXISTS controllers (
+    id TEXT PRIMARY KEY,
+    source TEXT NOT NULL,              -- JSON of the solver task's model source
+    definition TEXT NOT NULL,          -- JSON: T, weights | budget, randomization, seed
+    info TEXT NOT NULL,                -- JSON of the controller's description (answered by GET)
+    model_id TEXT NOT NULL,
+    state TEXT NOT NULL,               -- JSON of the option state of the stateful episode
+    version INTEGER NOT NULL,          -- bumped by every stateful write (conditional update)
+    created REAL NOT NULL,
+    updated REAL NOT NULL
+);
+"""
+
+
+# ------------------------------------------------------------------------------------------ the boundary
+class BudgetQuery(_Request):
+    """A budget (constrained) query whose randomized policy the controller runs (SPEC §5)."""
+
+    maximize: ObjectiveName = "G"
+    bounds: list[BoundConstraint] = Field(min_length=1, max_length=16)
+    method: str = Field(default="auto", min_length=1, max_length=32)
+    tol: float = Field(default=1e-6, gt=0, lt=1)
+
+
+class ControllerCreateRequest(ModelSource):
+    """A controller of the weighted optimum (``weights``) or of a budget answer (``budget``) of ``M_T``."""
+
+    T: int = Field(default=4, ge=1, le=1000)
+    weights: Annotated[list[Weight], Field(min_length=2, max_length=2)] | SkipJsonSchema[None] = Field(
+        default=None, description="(w_G, w_I); default (0.7, 0.3) when no budget.")
+    budget: BudgetQuery | SkipJsonSchema[None] = Field(default=None, description="Run a budget answer instead.")
+    randomization: Literal["stationary", "mixture"] = Field(
+        default="stationary", description="Budget answers: sample the stationary randomized policy at every "
+        "decision, or draw one deterministic policy of the mixture per episode.")
+    seed: int = Field(default=0, ge=0, le=2**63 - 1, description="Seed of the draws the client does not supply.")
+
+
+class ControllerStepRequest(_Request):
+    """What the robot observed: every variable at a decision, only the attended ones while an option runs."""
+
+    observation: dict[str, str] = Field(description="Variable -> value name (exactly the variables of sense_now).")
+    u: Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)] | SkipJsonSchema[None] = Field(
+        default=None, description="Your own uniform draw for a randomized decision (only when needs_draw).")
+    token: Annotated[str, Field(min_length=3, max_length=4096)] | SkipJsonSchema[None] = Field(
+        default=None, description="Stateless step: the token of the previous answer (the store is not used).")
+
+
+class ControllerResetRequest(_Request):
+    """Start an episode."""
+
+    episode: Annotated[int, Field(ge=0, le=2**62)] | SkipJsonSchema[None] = Field(
+        default=None, description="Episode number (default: the stored episode + 1).")
+    u: Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)] | SkipJsonSchema[None] = Field(
+        default=None, description="Your own uniform draw of the mixture policy (mixture controllers only).")
+    stateless: bool = Field(default=False, description="Answer the new state's token without storing it.")
+
+
+class ControllerState(_Closed):
+    """The option state (``solver.controller.ControllerState``)."""
+
+    episode: int
+    time: int
+    option: int = Field(description="Running option index (mode major, t minor); -1 before the first decision.")
+    step: int
+    component: int = Field(description="Mixture policy drawn for the episode (-1: not a mixture controller).")
+    done: bool
+
+
+class ControllerMode(_Closed):
+    name: str
+    attended: list[str]
+
+
+class ControllerOption(_Closed):
+    mode: str
+    t: int
+
+
+class ControllerMixtureItem(_Closed):
+    probability: float
+    option_at_x0: ControllerOption | None = None
+
+
+class _Next(_Closed):
+    state: ControllerState
+    token: str = Field(description="Signed option state: send it back for a stateless step.")
+    sense_now: list[str] = Field(description="The variables the next step's observation must contain.")
+    needs_draw: bool = Field(description="The next step is a randomized decision (it accepts 'u').")
+
+
+class ControllerResponse(_Next):
+    """A stored controller."""
+
+    id: str
+    model_id: str
+    T: int
+    kind: Literal["deterministic", "randomized", "mixture"]
+    randomization: Literal["stationary", "mixture"]
+    seed: int
+    variables: list[str]
+    modes: list[ControllerMode]
+    mixture: list[ControllerMixtureItem] | None = None
+    objectives: Objectives = Field(description="Exact G, I, K at mu0 of the policy it runs.")
+    created: float
+
+
+class ControlStepResponse(_Next):
+    """The action for this step and what to sense next (``solver.controller.ControlStep``)."""
+
+    time: int
+    terminal: bool
+    decision: bool = Field(description="A new option started at this step (the full state was observed).")
+    mode: str | None
+    t: int | None
+    step: int | None = Field(description="Which step of the option this is (1 = its decision step).")
+    steps_left: int | None
+    action: str | None
+    sense_next: list[str]
+    attended: list[str]
+    component: int | None
+    draw: float | None
+
+
+class EpisodeResponse(_Next):
+    """The state of a new episode."""
+
+
+# ------------------------------------------------------------------------------------------ the tokens
+def _b64(b: bytes) -> str:
+    return base64.urlsafe_b64encode(b).rstrip(b"=").decode()
+
+
+def _unb64(s: str) -> bytes:
+    return base64.urlsafe_b64decode(s + "=" * (-len(s) % 4))
+
+
+def token_key(planning: PlanningService) -> bytes:
+    key = planning.settings.controller_token_key
+    return _PROCESS_KEY if key is None else key.get_secret_value().encode()
+
+
+def sign(key: bytes, cid: str, state: dict[str, Any]) -> str:
+    """``base64url(payload).base64url(HMAC-SHA256(key, context || payload))``; the payload names the controller."""
+    payload = _b64(json.dumps({"c": cid, "s": state}, sort_keys=True, separators=(",", ":")).encode())
+    mac = hmac.new(key, TOKEN_CONTEXT + payload.encode(), hashlib.sha256).digest()
+    return f"{payload}.{_b64(mac)}"
+
+
+def _bad_token(detail: str) -> ProblemError:
+    return ProblemError(422, "invalid-token", "Invalid controller token", detail,
+                        [FieldError(pointer="/token", detail=detail)])
+
+
+def verify(key: bytes, cid: str, token: str) -> dict[str, Any]:
+    """The state a token carries, or a 422 at ``/token`` (bad form, bad signature, another controller)."""
+    payload, _, mac = token.partition(".")
+    try:
+        given = _unb64(mac)
+    except ValueError:
+        raise _bad_token("not a controller token") from None
+    want = hmac.new(key, TOKEN_CONTEXT + payload.encode(), hashlib.sha256).digest()
+    if not mac or not hmac.compare_digest(given, want):
+        raise _bad_token("the signature does not match (a token of another server key, or altered)")
+    body = json.loads(_unb64(payload))
+    if body.get("c") != cid:
+        raise _bad_token("the token belongs to another controller")
+    return dict(body["s"])
+
+
+# ------------------------------------------------------------------------------------------ the table
+class ControllerTable:
+    """The ``controllers`` table, in the service's store file (its own schema, created on first use)."""
+
+    def __init__(self, store: Store) -> None:
+        self.store = store
+        store._conn().executescript(TABLE)
+
+    def put(self, cid: str, source: dict[str, Any], definition: dict[str, Any], info: dict[str, Any],
+            model_id: str, state: dict[str, Any]) -> float:
+        now = time.time()
+        with self.store._tx() as c:
+            c.execute("INSERT INTO controllers(id, source, definition, info, model_id, state, version, created, "
+                      "updated) VALUES (?, ?, ?, ?, ?, ?, 0, ?, ?)",
+                      (cid, json.dumps(source), json.dumps(definition), json.dumps(info), model_id,
+                       json.dumps(state), now, now))
+        return now
+
+    def get(self, cid: str) -> dict[str, Any] | None:
+        r = self.store._conn().execute("SELECT * FROM controllers WHERE id=?", (cid,)).fetchone()
+        if r is None:
+            return None
+        return {"id": r["id"], "source": json.loads(r["source"]), "definition": json.loads(r["definition"]),
+                "info": json.loads(r["info"]), "model_id": r["model_id"], "state": json.loads(r["state"]),
+                "version": int(r["version"]), "created": float(r["created"])}
+
+    def update_state(self, cid: str, version: int, state: dict[str, Any]) -> bool:
+        """Write the next state if nobody wrote since ``version`` was read; False on a conflict."""
+        with self.store._tx() as c:
+            cur = c.execute("UPDATE controllers SET state=?, version=version+1, updated=? WHERE id=? AND version=?",
+                            (json.dumps(state), time.time(), cid, version))
+            return cur.rowcount == 1
+
+
+_TABLES: weakref.WeakKeyDictionary[Store, ControllerTable] = weakref.WeakKeyDictionary()
+
+
+def table_of(planning: PlanningService) -> ControllerTable:
+    table = _TABLES.get(planning.store)
+    if table is None:
+        table = _TABLES[planning.store] = ControllerTable(planning.store)
+    return table
+
+
+# ------------------------------------------------------------------------------------------ the calls
+async def _run(planning: PlanningService, source: dict[str, Any], definition: dict[str, Any],
+               call: dict[str, Any]) -> dict[str, Any]:
+    task = {"op": "controller", "source": source,
+            "params": {**definition, "action": "step", "episode": None, "state": None, "observation": None,
+                       "u": None, **call}}
+    answer = await planning._run_now(task, planning.settings.solve_timeout_s)
+    return dict(answer["result"], model_id=answer.get("meta", {}).get("model_id", ""))
+
+
+def _not_found(cid: str) -> ProblemError:
+    return ProblemError(404, "unknown-controller", "Unknown controller", f"no controller {cid!r}")
+
+
+def _next(planning: PlanningService, cid: str, result: dict[str, Any]) -> dict[str, Any]:
+    return {"state": result["state"], "token": sign(token_key(planning), cid, result["state"]),
+            "sense_now": result["sense_now"], "needs_draw": result["needs_draw"]}
+
+
+def _view(planning: PlanningService, row: dict[str, Any]) -> dict[str, Any]:
+    info = row["info"]
+    d = row["definition"]
+    nxt = _next(planning, row["id"], {"state": row["state"], "sense_now": info.pop("sense_now"),
+                                      "needs_draw": info.pop("needs_draw")})
+    return {"id": row["id"], "model_id": row["model_id"], "T": d["T"], "kind": info["kind"],
+            "randomization": d["randomization"], "seed": d["seed"], "variables": info["variables"],
+            "modes": info["modes"], "mixture": info.get("mixture"), "objectives": info["objectives"],
+            "created": row["created"], **nxt}
+
+
+async def create(planning: PlanningService, req: ControllerCreateRequest) -> dict[str, Any]:
+    """Validate the definition by building its controller in a solver process, then store it."""
+    if req.budget is not None and req.weights is not None:
+        raise ProblemError(422, "invalid-query", "Weights and a budget", "a controller runs one query",
+                           [FieldError(pointer="/weights", detail="give weights or a budget, not both")])
+    definition = {"T": req.T, "weights": None if req.budget is not None else (req.weights or [0.7, 0.3]),
+                  "budget": None if req.budget is None else req.budget.model_dump(mode="json"),
+                  "randomization": req.randomization, "seed": req.seed}
+    planning._check_limits({"T": req.T})
+    source = planning.source_of(req)
+    res = await _run(planning, source, definition, {"action": "create"})
+    info = {**res["controller"], "sense_now": res["sense_now"], "needs_draw": res["needs_draw"]}
+    cid = uuid.uuid4().hex
+    created = table_of(planning).put(cid, source, definition, info, res["model_id"], res["state"])
+    row = table_of(planning).get(cid)
+    assert row is not None and row["created"] == created
+    return _view(planning, row)
+
+
+def get(planning: PlanningService, cid: str) -> dict[str, Any]:
+    row = table_of(planning).get(cid)
+    if row is None:
+        raise _not_found(cid)
+    return _view(planning, row)
+
+
+async def step(planning: PlanningService, cid: str, req: ControllerStepRequest) -> dict[str, Any]:
+    """One step, on the token's state (stateless) or the stored one (stateful, conditional write)."""
+    row = table_of(planning).get(cid)
+    if row is None:
+        raise _not_found(cid)
+    state = verify(token_key(planning), cid, req.token) if req.token is not None else row["state"]
+    res = await _run(planning, row["source"], row["definition"],
+                     {"action": "step", "state": state, "observation": req.observation, "u": req.u})
+    if req.token is None and not table_of(planning).update_state(cid, row["version"], res["state"]):
+        raise ProblemError(409, "conflict", "Concurrent step", "another step of this controller was answered "
+                           "first; observe again and retry (or use stateless tokens)")
+    return {**res["step"], **_next(planning, cid, res)}
+
+
+async def reset(planning: PlanningService, cid: str, req: ControllerResetRequest) -> dict[str, Any]:
+    """A new episode (the mixture policy is drawn here); stored unless ``stateless``."""
+    row = table_of(planning).get(cid)
+    if row is None:
+        raise _not_found(cid)
+    episode = row["state"]["episode"] + 1 if req.episode is None else req.episode
+    res = await _run(planning, row["source"], row["definition"], {"action": "start", "episode": episode, "u": req.u})
+    if not req.stateless and not table_of(planning).update_state(cid, row["version"], res["state"]):
+        raise ProblemError(409, "conflict", "Concurrent reset", "another call changed this controller first")
+    return _next(planning, cid, res)

@@ -1,0 +1,156 @@
+"""/v1/controllers: the runtime controller over HTTP gives exactly the library simulator's trace (same seed)."""
+
+from __future__ import annotations
+
+from functools import cache
+from typing import Any
+
+import pytest
+
+from service.controllers import sign, verify
+from service.problems import ProblemError
+from solver import Planner
+from solver.gridworld import PRESETS, build_capture
+from solver.simulate import simulate
+from tests.controller_driver import drive
+
+from .support import PAPER_X0, assert_problem
+
+BUDGET = {"maximize": "G", "bounds": [{"objective": "K", "op": "<=", "value": 80.0}]}
+
+
+@cache
+def planner() -> Planner:  # the library, independent of the service's solver processes
+    return Planner(build_capture(PRESETS["paper-4x4"]))
+
+
+def _create(client, **body: Any) -> dict[str, Any]:
+    r = client.post("/v1/controllers", json={"preset": "paper-4x4", **body})
+    assert r.status_code == 201, r.text
+    return r.json()
+
+
+def _stateful(client, cid: str):
+    def step(obs: dict[str, str], u: float | None) -> dict[str, Any]:
+        r = client.post(f"/v1/controllers/{cid}/step", json={"observation": obs, **({} if u is None else {"u": u})})
+        assert r.status_code == 200, r.text
+        return r.json()
+    return step
+
+
+def _stateless(client, cid: str, token: str):
+    holder = {"token": token}
+
+    def step(obs: dict[str, str], u: float | None) -> dict[str, Any]:
+        body = {"observation": obs, "token": holder["token"], **({} if u is None else {"u": u})}
+        r = client.post(f"/v1/controllers/{cid}/step", json=body)
+        assert r.status_code == 200, r.text
+        holder["token"] = r.json()["token"]
+        return r.json()
+    return step
+
+
+@pytest.mark.parametrize("T", [1, 4])
+def test_weighted_controller_reproduces_the_simulator_trace(client, T: int) -> None:
+    seed = 3
+    c = _create(client, T=T, weights=[0.7, 0.3])
+    assert c["kind"] == "deterministic" and c["T"] == T and c["sense_now"] == ["robot", "agent1", "agent2"]
+    om = planner().option_model(T)
+    res = planner().solve(T, weights=(0.7, 0.3), backend="dp")
+    for k in ("G", "I", "K"):
+        assert c["objectives"][k] == pytest.approx(res.objectives[k], rel=1e-9)
+    ref = simulate(om, res, episodes=1, seed=seed)
+    trace, terminal = drive(om, _stateful(client, c["id"]), seed, randomized=False)
+    assert tuple(trace) == ref.trace and terminal == ref.trace_terminal
+    assert (T == 1) == all(s.full_sensing for s in trace)
+    # the store kept the state of the stateful episode
+    g = client.get(f"/v1/controllers/{c['id']}").json()
+    assert g["state"]["time"] == len(trace) and g["id"] == c["id"]
+
+
+def test_randomized_budget_controller_stateless_reproduces_the_simulator_trace(client) -> None:
+    c = _create(client, T=4, budget=BUDGET)
+    assert c["kind"] == "randomized" and c["needs_draw"]
+    om = planner().option_model(4)
+    lib = planner().constrained(4, "G", [("K", "<=", 80.0)])
+    assert lib.policy.randomized_states.size > 0
+    for k in ("G", "I", "K"):
+        assert c["objectives"][k] == pytest.approx(lib.objectives[k], abs=1e-6)
+    before = client.get(f"/v1/controllers/{c['id']}").json()["state"]
+    for seed in (0, 5):
+        ref = simulate(om, lib, episodes=1, seed=seed)
+        trace, terminal = drive(om, _stateless(client, c["id"], c["token"]), seed, randomized=True)
+        assert tuple(trace) == ref.trace and terminal == ref.trace_terminal
+    # stateless steps neither read nor wrote the stored state
+    assert client.get(f"/v1/controllers/{c['id']}").json()["state"] == before
+
+
+def test_mixture_controller_draws_a_policy_per_episode(client) -> None:
+    c = _create(client, T=4, budget=BUDGET, randomization="mixture", seed=9)
+    assert c["kind"] == "mixture" and len(c["mixture"]) == 2 and not c["needs_draw"]
+    lib = planner().constrained(4, "G", [("K", "<=", 80.0)])
+    for item, comp in zip(c["mixture"], lib.mixture):
+        assert item["probability"] == pytest.approx(comp.probability, abs=1e-6)
+    # a client-supplied draw picks the component; then the steps are that deterministic policy's simulation
+    p0 = c["mixture"][0]["probability"]
+    for j, u in ((0, p0 / 2), (1, p0 + (1 - p0) / 2)):
+        r = client.post(f"/v1/controllers/{c['id']}/episodes", json={"episode": 1, "u": u, "stateless": True})
+        assert r.status_code == 200, r.text
+        assert r.json()["state"]["component"] == j
+        om = planner().option_model(4)
+        ref = simulate(om, lib.mixture[j].policy, episodes=1, seed=4)
+        trace, _ = drive(om, _stateless(client, c["id"], r.json()["token"]), 4, randomized=False)
+        assert tuple(trace) == ref.trace
+    # seeded draws are reproducible: the same episode number gives the same component
+    a = client.post(f"/v1/controllers/{c['id']}/episodes", json={"episode": 7, "stateless": True}).json()
+    b = client.post(f"/v1/controllers/{c['id']}/episodes", json={"episode": 7, "stateless": True}).json()
+    assert a["state"] == b["state"] and a["state"]["component"] in (0, 1)
+
+
+def test_bad_observations_name_the_field(client) -> None:
+    c = _create(client, T=4, weights=[0.7, 0.3])
+    url = f"/v1/controllers/{c['id']}/step"
+    assert_problem(client.post(url, json={"observation": {**PAPER_X0, "robot": "(9,9)"}}), 422, "/observation/robot")
+    assert_problem(client.post(url, json={"observation": {"robot": "(1,0)"}}), 422, "/observation")
+    assert_problem(client.post(url, json={"observation": {**PAPER_X0, "dog": "x"}}), 422, "/observation/dog")
+    assert_problem(client.post(url, json={"observation": PAPER_X0, "u": 0.5}), 422, "/u")  # nothing is drawn
+    assert_problem(client.post(url, json={"observation": {**PAPER_X0, "robot": 3}}), 422, "/observation/robot")
+    r = client.post(url, json={"observation": PAPER_X0})
+    assert r.status_code == 200, r.text
+    s = r.json()
+    assert s["decision"] and s["steps_left"] == s["t"] - 1 and s["t"] > 1
+    assert s["sense_now"] == s["attended"] == s["sense_next"] and len(s["attended"]) == 2
+    unattended = next(v for v in PAPER_X0 if v not in s["attended"])
+    # while the option runs, a variable of another mode is not to be sensed
+    assert_problem(client.post(url, json={"observation": PAPER_X0}), 422, f"/observation/{unattended}")
+
+
+def test_tokens_are_checked(client) -> None:
+    c = _create(client, T=2, weights=[0.5, 0.5])
+    d = _create(client, T=2, weights=[0.5, 0.5])
+    url = f"/v1/controllers/{c['id']}/step"
+    assert_problem(client.post(url, json={"observation": PAPER_X0, "token": d["token"]}), 422, "/token")
+    payload, _, mac = c["token"].partition(".")
+    forged = sign(b"another key", c["id"], {**c["state"], "option": 1, "step": 0})
+    assert_problem(client.post(url, json={"observation": PAPER_X0, "token": forged}), 422, "/token")
+    assert_problem(client.post(url, json={"observation": PAPER_X0, "token": payload + ".AAAA"}), 422, "/token")
+    assert_problem(client.post(url, json={"observation": PAPER_X0, "token": "x.y.z"}), 422, "/token")
+    ok = client.post(url, json={"observation": PAPER_X0, "token": c["token"]})
+    assert ok.status_code == 200, ok.text
+    with pytest.raises(ProblemError) as e:
+        verify(b"k", "other", sign(b"k", c["id"], c["state"]))
+    assert e.value.status == 422 and e.value.errors[0].pointer == "/token"
+
+
+def test_bad_definitions(client) -> None:
+    assert_problem(client.post("/v1/controllers", json={"preset": "paper-4x4", "weights": [0.5, 0.5],
+                                                        "budget": BUDGET}), 422, "/weights")
+    r = client.post("/v1/controllers", json={"preset": "paper-4x4", "T": 4, "budget": {
+        "maximize": "G", "bounds": [{"objective": "K", "op": "<=", "value": 1.0}]}})
+    assert_problem(r, 422, "/budget")
+    assert_problem(client.post("/v1/controllers", json={"preset": "paper-4x4", "randomization": "mixture"}),
+                   422, "/randomization")
+    assert_problem(client.post("/v1/controllers", json={"preset": "nope"}), 422, "/preset")
+    assert_problem(client.post("/v1/controllers", json={"preset": "paper-4x4", "T": 0}), 422, "/T")
+    assert_problem(client.get("/v1/controllers/unknown"), 404)
+    assert_problem(client.post("/v1/controllers/unknown/step", json={"observation": PAPER_X0}), 404)
