@@ -1,4 +1,12 @@
-"""Command line: ``attnplan solve | serve | reproduce | import``."""
+"""Command line: ``attnplan solve | constrained | pareto | simulate | sustain | export | validate | serve |
+reproduce | import``.
+
+Every query subcommand builds one request body (the JSON the REST service takes, ``service/schemas.py``): run here
+it becomes the library call, with ``--url`` it is POSTed to a running service (a ``202`` job is polled to its end).
+Either way the answer is one JSON document (the library's ``to_dict()`` or the service's response body), printed
+as a table or, with ``--json``, as it is.  On a terminal, long work shows a progress bar on stderr (rich); when
+stderr is not a terminal nothing but the answer is printed.
+"""
 
 from __future__ import annotations
 
@@ -9,7 +17,7 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-from .errors import PlannerError
+from .errors import InvalidModelError, PlannerError
 from .planner import Planner
 from .presets import preset_model
 from .spec import compile_spec
@@ -130,6 +138,437 @@ def cmd_import(args: argparse.Namespace) -> int:
     return 0
 
 
+# ================================================================ queries: the library, or a service (--url)
+class CliError(PlannerError):
+    """A failure to report on stderr (exit status 2): a service's problem document, an unreachable URL."""
+
+    def __init__(self, message: str, problem: dict[str, Any] | None = None) -> None:
+        super().__init__(message)
+        self.problem = problem
+
+
+class ProgressBar:
+    """A rich progress bar on stderr, fed by the solver's ``progress(fraction, message)`` callbacks.
+
+    ``mode``: ``"auto"`` shows it only when stderr is a terminal, ``"always"``/``"never"`` force it.
+    """
+
+    def __init__(self, mode: str, label: str) -> None:
+        self.label = label
+        self._bar: Any = None
+        if mode == "always" or (mode == "auto" and sys.stderr.isatty()):
+            from rich.console import Console
+            from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+            self._bar = Progress(TextColumn("{task.description:<40}"), BarColumn(),
+                                 TextColumn("{task.percentage:>3.0f}%"), TimeElapsedColumn(),
+                                 console=Console(file=sys.stderr, force_terminal=mode == "always"))
+
+    def __enter__(self) -> ProgressBar:
+        if self._bar is not None:
+            self._bar.start()
+            self._task = self._bar.add_task(self.label, total=1.0)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._bar is not None:
+            self._bar.stop()
+
+    def __call__(self, fraction: float, message: str = "") -> None:
+        if self._bar is not None:
+            self._bar.update(self._task, completed=min(1.0, max(0.0, float(fraction))),
+                             description=f"{self.label}: {message}"[:40] if message else self.label)
+
+    @property
+    def callback(self) -> Any:
+        return self if self._bar is not None else None
+
+
+def _http(url: str, method: str, path: str, body: Any = None, token: str | None = None) -> tuple[int, Any, str]:
+    """(status, JSON body, Location) of one request; a problem document becomes a ``CliError``."""
+    import urllib.error
+    import urllib.request
+
+    headers = {"accept": "application/json"}
+    data = None
+    if body is not None:
+        data = json.dumps(body).encode()
+        headers["content-type"] = "application/json"
+    if token:
+        headers["authorization"] = f"Bearer {token}"
+    req = urllib.request.Request(url.rstrip("/") + path, data=data, method=method, headers=headers)
+    try:
+        with urllib.request.urlopen(req, timeout=600) as r:  # noqa: S310 - the user's own service URL
+            return int(r.status), json.loads(r.read() or b"null"), str(r.headers.get("Location") or "")
+    except urllib.error.HTTPError as exc:
+        raw = exc.read()
+        try:
+            problem = json.loads(raw)
+        except ValueError:
+            raise CliError(f"{exc.code} {exc.reason} from {url}{path}") from None
+        raise CliError(_problem_text(problem), problem if isinstance(problem, dict) else None) from None
+    except urllib.error.URLError as exc:
+        raise CliError(f"cannot reach {url}: {exc.reason}") from None
+
+
+def _problem_text(problem: Any) -> str:
+    if not isinstance(problem, dict):
+        return str(problem)
+    errs = problem.get("errors") or []
+    where = "; ".join(f"{e.get('pointer') or '/'}: {e.get('detail')}" for e in errs) or problem.get("detail", "")
+    return f"{problem.get('status')} {problem.get('title')}: {where}"
+
+
+def _service_query(args: argparse.Namespace, route: str, body: dict[str, Any], bar: ProgressBar) -> dict[str, Any]:
+    """POST the query; a ``202`` job is polled (its progress fed to the bar) until it ends."""
+    status, answer, location = _http(args.url, "POST", f"/v1/{route}", body, args.token)
+    if status != 202:
+        return dict(answer)
+    while True:
+        job = answer
+        bar(float(job.get("progress") or 0.0), str(job.get("message") or job.get("status")))
+        if job.get("status") == "succeeded":
+            return dict(job["result"])
+        if job.get("status") in ("failed", "cancelled"):
+            raise CliError(f"job {job.get('id')} {job['status']}: {_problem_text(job.get('error'))}")
+        time.sleep(0.3)
+        _, answer, _ = _http(args.url, "GET", location or f"/v1/jobs/{job['id']}", None, args.token)
+
+
+def _source(args: argparse.Namespace) -> dict[str, Any]:
+    """The request's model source (exactly one of preset, model, model_id)."""
+    if args.model_id:
+        if not args.url:
+            raise InvalidModelError("/model_id", "--model-id names a model stored in a service: give --url too")
+        return {"model_id": args.model_id}
+    if args.model:
+        return {"model": _read_json(args.model)}
+    return {"preset": args.preset}
+
+
+def _read_json(path: str) -> Any:
+    try:
+        with open(path, encoding="utf-8") as fh:
+            return json.load(fh)
+    except json.JSONDecodeError as exc:
+        raise InvalidModelError("", f"{path}: not JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
+    except OSError as exc:
+        raise CliError(f"{path}: {exc.strerror}") from None
+
+
+def _local_model(source: dict[str, Any]) -> Any:
+    return compile_spec(source["model"]) if "model" in source else preset_model(source["preset"])
+
+
+def parse_bound(text: str) -> dict[str, Any]:
+    """``"K<=68"`` -> ``{"objective": "K", "op": "<=", "value": 68.0}``."""
+    for op in ("<=", ">="):
+        if op in text:
+            obj, _, val = text.partition(op)
+            try:
+                return {"objective": obj.strip(), "op": op, "value": float(val)}
+            except ValueError:
+                break
+    raise argparse.ArgumentTypeError(f"--bound: expected OBJECTIVE<=VALUE or OBJECTIVE>=VALUE, got {text!r}")
+
+
+def _objectives_list(text: str) -> list[str]:
+    return [x.strip() for x in text.split(",") if x.strip()]
+
+
+# One row per query: (service route, request body from the arguments, the library call on a planner).
+def _body_constrained(a: argparse.Namespace) -> dict[str, Any]:
+    return {"T": a.T, "maximize": a.maximize, "bounds": a.bound, "method": a.method, "tol": a.tol}
+
+
+def _body_pareto(a: argparse.Namespace) -> dict[str, Any]:
+    return {"T": a.T, "objectives": a.objectives, "tol": a.tol}
+
+
+def _body_simulate(a: argparse.Namespace) -> dict[str, Any]:
+    return {"T": a.T, "weights": list(a.weights), "episodes": a.episodes, "seed": a.seed}
+
+
+def _body_sustain(a: argparse.Namespace) -> dict[str, Any]:
+    return {"T_max": a.T_max, "tol": a.tol, "weights": list(a.weights)}
+
+
+QUERIES: dict[str, tuple[str, Any, Any]] = {
+    "constrained": ("constrained", _body_constrained, lambda p, b, cb: p.constrained(
+        b["T"], maximize=b["maximize"], bounds=[(x["objective"], x["op"], x["value"]) for x in b["bounds"]],
+        method=b["method"], tol=b["tol"], progress=cb)),
+    "pareto": ("pareto", _body_pareto, lambda p, b, cb: p.pareto(
+        b["T"], objectives=tuple(b["objectives"]), tol=b["tol"], progress=cb)),
+    "simulate": ("simulate", _body_simulate, lambda p, b, cb: p.simulate(
+        b["T"], weights=tuple(b["weights"]), episodes=b["episodes"], seed=b["seed"], progress=cb)),
+    "sustain": ("sustaining-bound", _body_sustain, lambda p, b, cb: p.sustaining_bound(
+        T_max=b["T_max"], tol=b["tol"], weights=tuple(b["weights"]), progress=cb)),
+}
+
+
+def cmd_query(args: argparse.Namespace) -> int:
+    route, body_of, call = QUERIES[args.command]
+    body = {**_source(args), **body_of(args)}
+    with ProgressBar(args.progress, args.command) as bar:
+        if args.url:
+            answer = _service_query(args, route, body, bar)
+        else:
+            planner = Planner(_local_model(body))
+            answer = call(planner, body, bar.callback).to_dict()
+    if args.json:
+        json.dump(answer, sys.stdout, indent=2)
+        print()
+    else:
+        PRINTERS[args.command](answer)
+    return 0
+
+
+def _opt(o: Any) -> str:
+    if not isinstance(o, dict):
+        return "-"
+    if o.get("terminal"):
+        return "terminal"
+    if "randomized" in o:
+        return " | ".join(f"({r['mode']}, {r['t']}) {r['probability']:.4f}" for r in o["randomized"])
+    return f"({o.get('mode')}, {o.get('t')})"
+
+
+def _gik(o: dict[str, Any]) -> str:
+    return "  ".join(f"{k} {o[k]:12.6f}" if isinstance(o.get(k), (int, float)) else f"{k} {'-':>12}"
+                     for k in ("G", "I", "K"))
+
+
+def print_constrained(d: dict[str, Any]) -> None:
+    bounds = ", ".join(f"{b['objective']} {b['op']} {b['value']:g}" for b in d["bounds"])
+    print(f"T = {d['T']}: {d['direction']} {d['maximize']} subject to {bounds or 'nothing'}")
+    print(f"status {d['status']}, value {d['value']}, dual bound {d['dual_bound']}, method {d['method']}, "
+          f"{d['iterations']} iterations")
+    if d["status"] == "infeasible":
+        best = d.get("best_achievable") or {}
+        items = best.items() if isinstance(best, dict) else ((f"{b['objective']} {b['op']}", b["value"])
+                                                              for b in best)
+        print("best achievable: " + ", ".join(f"{k} {v:.6f}" for k, v in items))
+        return
+    print(f"objectives      {_gik(d['objectives'])}")
+    print(f"mixture of {len(d['mixture'])} deterministic policies (flip a coin at t = 0):")
+    for i, m in enumerate(d["mixture"]):
+        x0 = m.get("option_at_x0") or (m.get("policy") or {}).get("option_at_x0")
+        print(f"  {i}: p = {m['probability']:.6f}  {_gik(m['objectives'])}  option at x0 {_opt(x0)}")
+    print(f"randomized decision states: {d.get('randomized_states', '-')}")
+
+
+def print_pareto(d: dict[str, Any]) -> None:
+    objs = d["objectives"]
+    print(f"T = {d['T']}: Pareto front of {tuple(objs)} ({', '.join(d['directions'])}), status {d['status']}, "
+          f"{len(d['vertices'])} vertices, certified error {d['error']:.2e} (relative {d['relative_error']:.1e}), "
+          f"{d['n_solves']} solves")
+    hdr = f"{'#':>4}  {'G':>12}  {'I':>12}  {'K':>12}  {'weight interval':<22} option at x0"
+    print(hdr)
+    print("-" * len(hdr))
+    for i, v in enumerate(d["vertices"]):
+        o = v["objectives"]
+        wi = v.get("weight_interval")
+        w = f"[{wi[0]:.4f}, {wi[1]:.4f}]" if wi else "-"
+        x0 = v.get("option_at_x0") or (v.get("policy") or {}).get("option_at_x0")
+        print(f"{i:>4}  {o['G']:>12.6f}  {o['I']:>12.6f}  {o['K']:>12.6f}  {w:<22} {_opt(x0)}")
+
+
+def print_simulate(d: dict[str, Any]) -> None:
+    print(f"T = {d['T']}: {d['episodes']} episodes (seed {d['seed']}), horizon {d['horizon']} "
+          f"(truncation bound {d['truncation_bound']:.1e}), {d['policy_kind']} policy")
+    print(f"{'':>9} {'mean':>12} {'std err':>10} {'95% interval':>27} {'exact':>12}")
+    for k in ("G", "I", "K", "weighted"):
+        e = d["estimates"][k]
+        lo, hi = e["ci95"]
+        exact = d["computed"].get(k)
+        print(f"{k:>9} {e['mean']:>12.4f} {e['std_err']:>10.4f} [{lo:>12.4f}, {hi:>12.4f}] "
+              f"{'-' if exact is None else format(exact, '12.4f'):>12}")
+    trace = d.get("trace") or []
+    print(f"attention trace of the first episode ({len(trace)} steps, "
+          f"{'ends terminal' if d.get('trace_terminal') else 'horizon reached'}):")
+    for s in trace[:30]:
+        sensed = "all" if s["full_sensing"] else s["mode"]
+        state = ", ".join(f"{k}={v}" for k, v in s["state"].items())
+        print(f"  {s['time']:>3} ({s['mode']}, {s['t']}) step {s['step']} sense {sensed:<5} {s['action']:<3} {state}")
+    if len(trace) > 30:
+        print(f"  ... {len(trace) - 30} more steps (--json for all)")
+
+
+def print_sustain(d: dict[str, Any]) -> None:
+    print(f"sustaining bound T = {d['T']} ({'converged' if d['converged'] else 'stopped at T_max'}, tol "
+          f"{d['tol']:g}, T_max {d['T_max']}), weights {tuple(d['weights'])}, sweeps warm {d['sweeps_warm']} "
+          f"vs cold {d['sweeps_cold']}")
+    print(f"{'T':>3}  {'G':>12}  {'I':>12}  {'K':>12}  {'max increment':>14}  option at x0")
+    for v in d["values"]:
+        inc = v.get("max_increment")
+        print(f"{v['T']:>3}  {v['objectives']['G']:>12.6f}  {v['objectives']['I']:>12.6f}  "
+              f"{v['objectives']['K']:>12.6f}  {'-' if inc is None else format(inc, '14.3e'):>14}  "
+              f"{_opt(v.get('option_at_x0'))}")
+
+
+PRINTERS: dict[str, Any] = {"constrained": print_constrained, "pareto": print_pareto, "simulate": print_simulate,
+                            "sustain": print_sustain}
+
+
+# ================================================================ export and validate
+def cmd_export(args: argparse.Namespace) -> int:
+    """``M_0``, ``M_T`` (its countdown MDP) or ``M_k`` as Storm/PRISM explicit files (``solver.export``)."""
+    from .abstraction import attentional_mdp
+    from .export import to_prism_explicit
+
+    source = _source(args)
+    if args.url:  # the service's own model: its spec, then the same export here
+        path = f"/v1/models/{source['model_id']}" if "model_id" in source else \
+            f"/v1/presets/{source['preset']}" if "preset" in source else None
+        if path is None:
+            raise InvalidModelError("/model", "with --url, name the service's model by --preset or --model-id")
+        _, doc, _ = _http(args.url, "GET", path, None, args.token)
+        source = {"model": doc["spec"]}
+    model = _local_model(source)
+    name = args.name or (model.name or "model").replace("/", "_")
+    with ProgressBar(args.progress, "export") as bar:
+        if args.what == "m0":
+            obj: Any = model
+        elif args.what == "mt":
+            obj = Planner(model).option_model(args.T, bar.callback)
+        else:
+            names = [m.name for m in model.modes]
+            if args.mode not in names:
+                raise InvalidModelError("/mode", f"--mode: unknown mode {args.mode!r}; one of {names}")
+            obj = attentional_mdp(model, names.index(args.mode))
+        out = to_prism_explicit(obj, args.out, name, gamma=model.gamma if args.sink else None, dialect=args.dialect)
+    out = {"what": args.what, "directory": str(args.out), "name": name, "dialect": args.dialect,
+           **_plain(dict(out))}
+    if args.json:
+        json.dump(out, sys.stdout, indent=2)
+        print()
+    else:
+        for k, v in out.items():
+            print(f"{k}: {v}")
+    return 0
+
+
+def _plain(x: Any) -> Any:
+    """Paths as strings, containers recursively (what ``to_prism_explicit`` answers, printable as JSON)."""
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    return x if isinstance(x, (int, float, str, bool)) or x is None else str(x)
+
+
+def _validate_local(path: str) -> dict[str, Any]:
+    try:
+        spec = _read_json(path)
+        model = compile_spec(spec)
+    except InvalidModelError as exc:
+        return {"file": path, "ok": False, "errors": [{"pointer": exc.field or "/", "detail": exc.reason}]}
+    s = model.summary()
+    return {"file": path, "ok": True, "errors": [], "summary": {k: s[k] for k in ("n_states", "n_actions",
+                                                                                   "variables", "modes")}}
+
+
+def _validate_url(args: argparse.Namespace, path: str) -> dict[str, Any]:
+    """POST /v1/models: the service validates (and stores) the model; its 422 lists the errors' pointers."""
+    try:
+        spec = _read_json(path)
+    except InvalidModelError as exc:
+        return {"file": path, "ok": False, "errors": [{"pointer": "/", "detail": exc.reason}]}
+    try:
+        _, doc, _ = _http(args.url, "POST", "/v1/models", {"model": spec}, args.token)
+    except CliError as exc:
+        if exc.problem is None or exc.problem.get("status") != 422:
+            raise
+        # the request wraps the spec in {"model": ...}: pointers into it start with /model
+        errors = [{"pointer": str(e.get("pointer", ""))[len("/model"):] if str(e.get("pointer", "")).startswith(
+            "/model") else str(e.get("pointer", "")), "detail": e.get("detail", "")}
+                  for e in exc.problem.get("errors") or []]
+        return {"file": path, "ok": False, "errors": errors or [{"pointer": "/", "detail": str(exc)}]}
+    s = doc.get("summary", {})
+    return {"file": path, "ok": True, "errors": [], "id": doc.get("id"),
+            "summary": {k: s.get(k) for k in ("n_states", "n_actions", "variables", "modes")}}
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    """Each file: valid (with its size), or its error at a JSON pointer (the compiler stops at a file's first)."""
+    results = []
+    for path in args.files:
+        results.append(_validate_url(args, path) if args.url else _validate_local(path))
+    if args.json:
+        json.dump(results, sys.stdout, indent=2)
+        print()
+    else:
+        for r in results:
+            if r["ok"]:
+                s = r["summary"]
+                print(f"{r['file']}: ok ({s['n_states']} states, {s['n_actions']} actions, variables "
+                      f"{s['variables']}, modes {[m['name'] for m in s['modes']]})" +
+                      (f", stored as {r['id']}" if r.get("id") else ""))
+            for e in r["errors"]:
+                print(f"{r['file']}: {e['pointer'] or '/'}: {e['detail']}")
+    return 0 if all(r["ok"] for r in results) else 1
+
+
+def _add_source(p: argparse.ArgumentParser) -> None:
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--preset", default="paper-4x4", help="built-in model (default paper-4x4)")
+    src.add_argument("--model", help="model spec JSON file (docs/model-format.md)")
+    src.add_argument("--model-id", help="a model stored in the service (POST /v1/models); needs --url")
+    _add_service(p)
+
+
+def _add_service(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--url", help="ask a running service instead, e.g. http://127.0.0.1:8000")
+    p.add_argument("--token", help="bearer token for --url (when the service sets ATTNPLAN_API_TOKEN)")
+    p.add_argument("--json", action="store_true", help="print the answer as JSON")
+    p.add_argument("--progress", choices=["auto", "always", "never"], default="auto",
+                   help="progress bar on stderr (auto: only on a terminal)")
+
+
+def _add_queries(sub: Any) -> None:
+    c = sub.add_parser("constrained", help="budget query: maximise one objective subject to bounds")
+    _add_source(c)
+    c.add_argument("--T", type=int, default=4)
+    c.add_argument("--maximize", default="G", choices=["G", "I", "K"], help="objective to optimise (K: minimised)")
+    c.add_argument("--bound", type=parse_bound, action="append", default=[], help="e.g. 'K<=68' (repeatable)")
+    c.add_argument("--method", default="auto", choices=["auto", "lp", "colgen"])
+    c.add_argument("--tol", type=float, default=1e-6)
+    c.set_defaults(func=cmd_query)
+    pa = sub.add_parser("pareto", help="every vertex of the exact Pareto front")
+    _add_source(pa)
+    pa.add_argument("--T", type=int, default=4)
+    pa.add_argument("--objectives", type=_objectives_list, default=["G", "I"], help="two or three of G,I,K")
+    pa.add_argument("--tol", type=float, default=1e-6)
+    pa.set_defaults(func=cmd_query)
+    si = sub.add_parser("simulate", help="Monte-Carlo run of the weighted policy, with its attention trace")
+    _add_source(si)
+    si.add_argument("--T", type=int, default=4)
+    si.add_argument("--weights", type=parse_weights, default=(0.7, 0.3))
+    si.add_argument("--episodes", type=int, default=1000)
+    si.add_argument("--seed", type=int, default=0)
+    si.set_defaults(func=cmd_query)
+    su = sub.add_parser("sustain", help="sustaining bound: increase T until the value stops improving")
+    _add_source(su)
+    su.add_argument("--T-max", dest="T_max", type=int, default=20)
+    su.add_argument("--tol", type=float, default=1e-6)
+    su.add_argument("--weights", type=parse_weights, default=(0.7, 0.3))
+    su.set_defaults(func=cmd_query)
+    ex = sub.add_parser("export", help="M_0, M_T or M_k as Storm/PRISM explicit files")
+    _add_source(ex)
+    ex.add_argument("--what", choices=["m0", "mt", "mk"], default="m0")
+    ex.add_argument("--T", type=int, default=4, help="for --what mt")
+    ex.add_argument("--mode", help="for --what mk: the attention mode's name")
+    ex.add_argument("--out", required=True, help="directory of the files")
+    ex.add_argument("--name", help="file stem (default: the model's name)")
+    ex.add_argument("--dialect", choices=["storm", "prism"], default="storm")
+    ex.add_argument("--sink", action="store_true", help="apply the discount-sink transform (for [ C ] queries)")
+    ex.set_defaults(func=cmd_export)
+    va = sub.add_parser("validate", help="check model files: each error with its JSON pointer")
+    va.add_argument("files", nargs="+", help="model spec JSON files")
+    _add_service(va)
+    va.set_defaults(func=cmd_validate)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="attnplan", description="Attention-based probabilistic planning.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -162,6 +601,7 @@ def build_parser() -> argparse.ArgumentParser:
     im.add_argument("--sidecar", help="JSON object of further source fields (sensing_costs, modes, int_ranges)")
     im.add_argument("--out", help="write here instead of stdout")
     im.set_defaults(func=cmd_import)
+    _add_queries(sub)
     return p
 
 
