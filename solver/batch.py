@@ -1,0 +1,471 @@
+"""Queries that are parallel at the level of whole solves, run on an ``Executor`` (solver/executor.py).
+
+- ``run_batch(items, executor)``: a list of (model, query) items; per item a status and a result.  Items of the
+  same model (same ``spec_id``) go to one warm planner (``Executor.submit_keyed``: an actor per model id on Ray),
+  which is dropped when its last item is done; different models run in parallel.
+- ``weight_grid(om, w_G, executor)``: the paper's weight sweep, one task per weight, the option model shared once.
+- ``sweep_T(om, T_max, executor)``: the weighted value for every ``T = 1..T_max`` (one task per ``T``) and the
+  sustaining bound read off the curve.
+- ``price_weights(executor, om_handle, C, dp_tol, V0s)``: weighted DP solves of ``M_T`` for many linear
+  functionals of ``(G, I, K)`` at once, each evaluated exactly: the step a Pareto search repeats for every open
+  interval or corner weight (``solver.multi``'s ``_Pricer.solve`` does the same for one weight).
+
+Every function here gives the same answer on every executor (the same deterministic function runs on the same
+input); only where it runs differs.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from functools import partial
+from typing import Any
+
+import numpy as np
+
+from .backends.base import Progress
+from .backends.dp import solve_options
+from .checks import check_int, check_tol, normalise_weights
+from .errors import CancelledError, InvalidModelError, InvalidOptionError, PlannerError
+from .evaluation import evaluate_policy, gif_weights
+from .executor import Executor, LocalExecutor, Task, TaskFailed
+from .multi import WeightGridPoint, WeightGridResult
+from .options import OptionModel
+from .planner import Planner
+from .policy import OptionPolicy
+from .presets import preset_spec
+from .results import Status, jsonable
+from .spec import Limits, compile_spec, spec_id
+from .weighted import solve_weighted
+
+# The query kinds of a batch item: the Planner method each one calls (its keyword parameters are the item's).
+QUERIES: dict[str, str] = {"solve": "solve", "constrained": "constrained", "pareto": "pareto",
+                           "sustaining_bound": "sustaining_bound", "simulate": "simulate",
+                           "weight_grid": "weight_grid"}
+SOURCE_KEYS = ("model", "preset")
+ITEM_STATUSES = ("succeeded", "failed", "cancelled")
+POLL_S = 0.2
+
+Runner = Callable[[Planner, str, dict[str, Any]], dict[str, Any]]
+
+
+# ============================================================================================ items
+@dataclass(frozen=True)
+class BatchItem:
+    """One (model, query) pair of a batch: ``spec`` is the model's full spec (a preset is resolved to its spec),
+    ``query`` a key of ``QUERIES``, ``params`` its keyword parameters (e.g. ``{"T": 4, "weights": [0.7, 0.3]}``)."""
+
+    query: str
+    spec: Mapping[str, Any]
+    params: Mapping[str, Any] = field(default_factory=dict)
+    id: str | None = None
+
+
+def query_parameters(query: str) -> list[str]:
+    """Keyword parameters accepted by a query kind (the Planner method's, without ``progress``/``policy``)."""
+    method = getattr(Planner, QUERIES[query])
+    return [p for p in inspect.signature(method).parameters if p not in ("self", "progress", "policy")]
+
+
+def parse_item(raw: Any, where: str = "") -> BatchItem:
+    """A ``BatchItem`` from its JSON form ``{"query": "solve", "preset": "paper-4x4" | "model": {...}, "T": 4,
+    ..., "id": "optional label"}``; errors name the field as a pointer under ``where``."""
+    if not isinstance(raw, dict):
+        raise InvalidModelError(where or "/", "a batch item is a JSON object")
+    query = raw.get("query")
+    if query not in QUERIES:
+        raise InvalidOptionError(f"{where}/query", f"unknown query {query!r}; choose one of {list(QUERIES)}")
+    sources = [k for k in SOURCE_KEYS if k in raw]
+    if len(sources) != 1:
+        raise InvalidModelError(where or "/", f"give exactly one of {list(SOURCE_KEYS)} (got {sources})")
+    if "preset" in raw:
+        if not isinstance(raw["preset"], str):
+            raise InvalidModelError(f"{where}/preset", "a preset name is a string")
+        try:
+            spec = preset_spec(raw["preset"])
+        except InvalidModelError as exc:
+            raise InvalidModelError(f"{where}/preset", exc.reason) from None
+    else:
+        spec = raw["model"]
+        if not isinstance(spec, dict):
+            raise InvalidModelError(f"{where}/model", "a model spec is a JSON object")
+    item_id = raw.get("id")
+    if item_id is not None and not isinstance(item_id, str):
+        raise InvalidModelError(f"{where}/id", "an item id is a string")
+    allowed = query_parameters(query)
+    params = {k: v for k, v in raw.items() if k not in ("query", "id", *SOURCE_KEYS)}
+    for k in params:
+        if k not in allowed:
+            raise InvalidOptionError(f"{where}/{k}", f"unknown parameter of {query!r}; known: {allowed}")
+    return BatchItem(query, spec, params, item_id)
+
+
+# ========================================================================================== outcomes
+@dataclass(frozen=True)
+class ItemOutcome:
+    """What became of one item: ``status`` one of ``ITEM_STATUSES``; ``result`` (the query's ``to_dict()``) when
+    it succeeded, else ``error`` ``{"kind", "pointer", "reason"}``."""
+
+    index: int
+    id: str | None
+    status: str
+    model_id: str | None
+    result: dict[str, Any] | None = None
+    error: dict[str, Any] | None = None
+    run_s: float = 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return jsonable({"index": self.index, "id": self.id, "status": self.status, "model_id": self.model_id,
+                         "result": self.result, "error": self.error, "run_s": self.run_s})
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """Answer of a batch: one outcome per item, in the items' order."""
+
+    items: tuple[ItemOutcome, ...]
+    executor: str
+    solve_time: float
+
+    @property
+    def counts(self) -> dict[str, int]:
+        return {s: sum(1 for o in self.items if o.status == s) for s in ITEM_STATUSES}
+
+    def to_dict(self) -> dict[str, Any]:
+        return jsonable({"items": [o.to_dict() for o in self.items], "counts": self.counts,
+                         "executor": self.executor, "solve_time": self.solve_time})
+
+
+def error_of(exc: BaseException, where: str = "") -> dict[str, Any]:
+    """An exception as an item error: the client's mistakes with the pointer of the field, the rest by kind."""
+    if isinstance(exc, InvalidModelError):
+        field_ = exc.field if exc.field not in ("", "/") else ""
+        return {"kind": "invalid", "pointer": where + field_, "reason": exc.reason}
+    if isinstance(exc, TaskFailed):
+        return {"kind": "cancelled" if exc.cancelled else "lost", "pointer": "", "reason": exc.reason}
+    if isinstance(exc, CancelledError):
+        return {"kind": "cancelled", "pointer": "", "reason": str(exc)}
+    kind = "solver" if isinstance(exc, PlannerError) else "internal"
+    return {"kind": kind, "pointer": "", "reason": f"{type(exc).__name__}: {exc}"}
+
+
+# ====================================================================================== the workers
+@dataclass
+class PlannerState:
+    """The warm state of one model id: its planner, or why the model could not be built."""
+
+    planner: Planner | None
+    error: dict[str, Any] | None
+
+
+def build_planner(spec: Mapping[str, Any], limits: Limits | None = None, convention: str = "decision-full"
+                  ) -> PlannerState:
+    """Compile a spec and wrap it in a ``Planner`` (never raises: a bad model is reported by every item)."""
+    try:
+        return PlannerState(Planner(compile_spec(spec, limits=limits), convention=convention), None)
+    except Exception as exc:  # noqa: BLE001 - reported per item
+        return PlannerState(None, error_of(exc, "/model"))
+
+
+def run_query(planner: Planner, query: str, params: dict[str, Any]) -> dict[str, Any]:
+    """The default runner: the Planner method of the query kind, its result as JSON (``to_dict``)."""
+    method = getattr(planner, QUERIES[query])
+    try:
+        res = method(**params)
+    except TypeError as exc:  # a missing required parameter (unknown ones were refused by parse_item)
+        missing = [p for p, v in inspect.signature(method).parameters.items()
+                   if v.default is inspect.Parameter.empty and p not in params]
+        if missing:
+            raise InvalidOptionError(f"/{missing[0]}", f"required by {query!r}") from exc
+        raise
+    return dict(jsonable(res.to_dict()))
+
+
+def _run_item(state: PlannerState, runner: Runner, query: str, params: dict[str, Any]) -> dict[str, Any]:
+    """Body of one batch task, on the worker holding the model's planner; errors come back as data."""
+    t0 = time.perf_counter()
+    if state.planner is None:
+        return {"ok": False, "error": state.error, "run_s": 0.0}
+    try:
+        return {"ok": True, "result": runner(state.planner, query, dict(params)), "run_s": time.perf_counter() - t0}
+    except Exception as exc:  # noqa: BLE001 - one item's failure is that item's status
+        return {"ok": False, "error": error_of(exc), "run_s": time.perf_counter() - t0}
+
+
+# ========================================================================================== the batch
+def run_batch(items: Sequence[BatchItem | dict[str, Any]], executor: Executor | None = None,
+              runner: Runner = run_query, limits: Limits | None = None, progress: Progress | None = None,
+              convention: str = "decision-full") -> BatchResult:
+    """Run every (model, query) item; each ends ``succeeded``, ``failed`` (with its error) or ``cancelled``.
+
+    Parameters
+    ----------
+    items
+        ``BatchItem`` objects or their JSON form (``parse_item``); an invalid item fails alone, with the
+        pointer ``/<index>/<field>``.
+    executor
+        Where the items run (default: a ``LocalExecutor``, one item after another in this process).
+    runner
+        ``runner(planner, query, params) -> dict``: what an item computes (default ``run_query``: the query's
+        ``to_dict()``; the service passes its own, which shapes answers as its routes do).  Must be picklable
+        for a remote executor.
+    limits
+        Size limits checked before each model is built.
+    progress
+        ``progress(fraction, message)`` after every finished item; returning ``False`` cancels the items left
+        (they end ``cancelled``).
+    convention
+        Sensing convention of every planner.
+    """
+    t0 = time.perf_counter()
+    own = executor is None
+    ex: Executor = LocalExecutor() if executor is None else executor
+    n = len(items)
+    outcomes: list[ItemOutcome | None] = [None] * n
+    tasks: dict[Task, tuple[int, BatchItem, str]] = {}
+    left: dict[str, int] = {}
+    try:
+        for i, raw in enumerate(items):
+            try:
+                item = raw if isinstance(raw, BatchItem) else parse_item(raw, f"/{i}")
+            except InvalidModelError as exc:  # its pointer already starts with /i
+                outcomes[i] = ItemOutcome(i, raw.get("id") if isinstance(raw, dict) else None, "failed", None,
+                                          error=error_of(exc))
+                continue
+            try:
+                mid = spec_id(item.spec)
+            except InvalidModelError as exc:
+                source = "/preset" if isinstance(raw, dict) and "preset" in raw else "/model"
+                outcomes[i] = ItemOutcome(i, item.id, "failed", None, error=error_of(exc, f"/{i}{source}"))
+                continue
+            init = partial(build_planner, item.spec, limits, convention)
+            task = ex.submit_keyed(mid, init, _run_item, runner, item.query, dict(item.params))
+            tasks[task] = (i, item, mid)
+            left[mid] = left.get(mid, 0) + 1
+        pending = list(tasks)
+        cancelled = False
+        while pending:
+            done, pending = ex.wait(pending, timeout=POLL_S)
+            for task in done:
+                i, item, mid = tasks[task]
+                outcomes[i] = _outcome(task, i, item, mid)
+                left[mid] -= 1
+                if left[mid] == 0:
+                    ex.release(mid)
+            if done and progress is not None:
+                finished = sum(o is not None for o in outcomes)
+                if progress(finished / max(1, n), f"batch: {finished} of {n} items done") is False:
+                    cancelled = True
+            if cancelled:
+                for task in pending:
+                    ex.cancel(task)
+                for task in pending:
+                    i, item, mid = tasks[task]
+                    outcomes[i] = ItemOutcome(i, item.id, "cancelled", mid,
+                                              error={"kind": "cancelled", "pointer": "", "reason": "batch cancelled"})
+                for mid in {tasks[t][2] for t in pending}:
+                    ex.release(mid)
+                pending = []
+    finally:
+        if own:
+            ex.close()
+    assert all(o is not None for o in outcomes)
+    return BatchResult(tuple(o for o in outcomes if o is not None), ex.name, time.perf_counter() - t0)
+
+
+def _outcome(task: Task, i: int, item: BatchItem, mid: str) -> ItemOutcome:
+    try:
+        answer = task.result()
+    except Exception as exc:  # noqa: BLE001 - the executor lost the task (or it was cancelled)
+        err = error_of(exc)
+        return ItemOutcome(i, item.id, "cancelled" if err["kind"] == "cancelled" else "failed", mid, error=err)
+    if answer["ok"]:
+        return ItemOutcome(i, item.id, "succeeded", mid, result=answer["result"], run_s=float(answer["run_s"]))
+    err = dict(answer["error"])
+    if err.get("kind") == "invalid":
+        err["pointer"] = f"/{i}" + str(err.get("pointer", ""))
+    status = "cancelled" if err.get("kind") == "cancelled" else "failed"
+    return ItemOutcome(i, item.id, status, mid, error=err, run_s=float(answer["run_s"]))
+
+
+# ===================================================================================== sweeps on M_T
+@dataclass(frozen=True)
+class WeightedPoint:
+    """A weighted solve of ``M_T`` as a task returns it: no policy object (it would carry the model back), the
+    choice vector instead."""
+
+    T: int
+    weights: tuple[float, float]
+    status: Status
+    objectives: dict[str, float]
+    option_at_x0: dict[str, Any]
+    choice: np.ndarray
+    values: np.ndarray  # Vhat of the returned policy per flat state
+    value_error: float
+    iterations: int
+
+
+def _weighted_point(om: OptionModel, T: int, backend: str, tol: float, w: tuple[float, float]) -> WeightedPoint:
+    """One cold weighted solve of ``M_T`` (a task: the shared option model arrives resolved)."""
+    r = solve_weighted(om.with_T(T), w, backend=backend, tol=tol)
+    return WeightedPoint(r.T, r.weights, r.status, dict(r.objectives), r.option_at_x0, r.policy.choice,
+                         r.weighted_values, float(r.bound.value_error), int(r.iterations))
+
+
+def weight_grid(om: OptionModel, w_G: Sequence[float] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9),
+                executor: Executor | None = None, backend: str = "dp", tol: float = 1e-9) -> WeightGridResult:
+    """The paper's weight sweep (``solver.multi.weight_grid``) with one task per weight.
+
+    Each point is a cold solve (no warm start from the previous point, which would serialise the sweep), so
+    its numbers agree with ``multi.weight_grid`` within the certified bounds, and with every executor exactly.
+    """
+    t0 = time.perf_counter()
+    vals = []
+    for i, w in enumerate(w_G):
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) or not 0 <= w <= 1:
+            raise InvalidOptionError(f"/w_G/{i}", f"must be in [0, 1], got {w!r}")
+        vals.append(float(w))
+    tol = check_tol(tol)
+    ex = LocalExecutor() if executor is None else executor
+    try:
+        shared = ex.share(om)
+        pts = ex.map(_grid_task,
+                     [(om.T, backend, tol, (w, 1.0 - w)) for w in vals], shared)
+    finally:
+        if executor is None:
+            ex.close()
+    labels = tuple(om.option_labels())
+    points = tuple(WeightGridPoint(w, 1.0 - w, p.status, p.objectives, p.option_at_x0,
+                                   OptionPolicy(om.model, labels, p.choice)) for w, p in zip(vals, pts))
+    return WeightGridResult(om.T, points, time.perf_counter() - t0)
+
+
+def _grid_task(om: OptionModel, args: tuple[int, str, float, tuple[float, float]]) -> WeightedPoint:
+    T, backend, tol, w = args
+    return _weighted_point(om, T, backend, tol, w)
+
+
+@dataclass(frozen=True)
+class TSweepResult:
+    """The weighted value of ``M_T`` for every ``T`` of a sweep, and the sustaining bound read off it.
+
+    ``T`` is the smallest ``T`` with ``Vhat_{T+1} - Vhat_T <= tol`` at every state (``converged``), else the
+    last ``T`` of the sweep.  Each point is a cold solve, one task per ``T``.
+    """
+
+    T: int
+    converged: bool
+    tol: float
+    weights: tuple[float, float]
+    points: tuple[WeightedPoint, ...]
+    max_increments: tuple[float, ...]  # max_x Vhat_{T+1}(x) - Vhat_T(x), for T = 1 .. len(points) - 1
+    solve_time: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return jsonable({"T": self.T, "converged": self.converged, "tol": self.tol, "weights": list(self.weights),
+                         "values": [{"T": p.T, "status": p.status.value, "objectives": p.objectives,
+                                     "option_at_x0": p.option_at_x0, "value_error": p.value_error}
+                                    for p in self.points],
+                         "max_increments": list(self.max_increments), "solve_time": self.solve_time})
+
+
+def sweep_T(om: OptionModel, T_max: int = 20, executor: Executor | None = None,
+            weights: Sequence[float] = (0.7, 0.3), tol: float = 1e-6, dp_tol: float = 1e-10) -> TSweepResult:
+    """Weighted solves of ``M_1 .. M_{T_max}`` in parallel (the option model is extended to ``T_max`` once and
+    shared; each task truncates it), then the sustaining bound of ``solver.sustain`` read off the curve.
+
+    Parameters
+    ----------
+    om
+        An option model of the sub-policies (any ``T``).
+    T_max
+        Largest ``T`` solved.
+    executor
+        Where the solves run (default: this process).
+    weights
+        ``(w_G, w_I)``.
+    tol
+        Absolute tolerance on the element-wise increment of ``Vhat``.
+    dp_tol
+        Relative accuracy of each weighted solve.
+    """
+    t0 = time.perf_counter()
+    T_max = check_int(T_max, "/T_max")
+    tol = check_tol(tol, relative=False)
+    w = normalise_weights(weights)
+    full = om.with_T(T_max)
+    ex = LocalExecutor() if executor is None else executor
+    try:
+        pts = ex.map(_sweep_task,
+                     [(T, dp_tol, w) for T in range(1, T_max + 1)], ex.share(full))
+    finally:
+        if executor is None:
+            ex.close()
+    incs = tuple(float((b.values - a.values).max()) for a, b in zip(pts, pts[1:]))
+    found = next((T for T, inc in enumerate(incs, start=1) if inc <= tol), None)
+    return TSweepResult(found if found is not None else T_max, found is not None, tol, w, tuple(pts), incs,
+                        time.perf_counter() - t0)
+
+
+def _sweep_task(om: OptionModel, args: tuple[int, float, tuple[float, float]]) -> WeightedPoint:
+    T, dp_tol, w = args
+    return _weighted_point(om, T, "dp", dp_tol, w)
+
+
+# ======================================================================================= Pareto hook
+@dataclass(frozen=True)
+class PricedColumn:
+    """One weighted DP solve of ``M_T`` for ``c . (G, I, K)``, with its policy evaluated exactly: what
+    ``solver.multi._Pricer.solve`` computes for one weight (``ub`` certified: ``max c . z <= ub``)."""
+
+    status: Status
+    choice: np.ndarray
+    ub: float
+    iterations: int
+    z: np.ndarray  # (3,) G, I, K at mu0
+    GIK: np.ndarray  # (S, 3) float32 per-state G, I, K (warm starts)
+    eval_bound: float
+
+
+def price(om: OptionModel, dp_tol: float, job: tuple[np.ndarray, np.ndarray | None, np.ndarray | None]
+          ) -> PricedColumn:
+    """Maximise ``c . z`` over deterministic policies of ``M_T`` (``job = (c, V0, X0)``: the weight, a lower
+    start of value iteration, per-state ``G, I, K`` of a neighbouring policy to start the evaluation)."""
+    c, V0, X0 = job
+    sol = solve_options(om, gif_weights(c), tol=dp_tol, V0=V0)
+    ub = float(om.model.mu0 @ sol.V) + float(sol.bound)
+    if not sol.status.ok:
+        return PricedColumn(sol.status, sol.choice, ub, int(sol.iterations), np.full(3, np.nan),
+                            np.zeros((0, 3), np.float32), math.inf)
+    GIK, ev = evaluate_policy(om, sol.choice, X0)
+    z = np.asarray(om.model.mu0 @ GIK, dtype=float)
+    return PricedColumn(sol.status, sol.choice, max(ub, float(c @ z)), int(sol.iterations), z,
+                        GIK.astype(np.float32), float(ev))
+
+
+def price_weights(executor: Executor, om_handle: Any, C: Sequence[np.ndarray], dp_tol: float,
+                  starts: Sequence[tuple[np.ndarray | None, np.ndarray | None]] | None = None
+                  ) -> list[PricedColumn]:
+    """Price every weight of ``C`` at once (one task each): the parallel expansion of a Pareto search's open
+    intervals (dichotomic) or corner weights (OLS).
+
+    ``om_handle`` is ``executor.share(om)``, made once per search; ``starts[i] = (V0, X0)`` are the warm starts of
+    weight ``i`` (``None`` for cold).  Answers come back in the order of ``C``.
+    """
+    jobs = [(np.asarray(c, dtype=float), *(starts[i] if starts is not None else (None, None)))
+            for i, c in enumerate(C)]
+    return executor.map(_price_task, [(dp_tol, j) for j in jobs], om_handle)
+
+
+def _price_task(om: OptionModel, args: tuple[float, tuple[np.ndarray, np.ndarray | None, np.ndarray | None]]
+                ) -> PricedColumn:
+    dp_tol, job = args
+    return price(om, dp_tol, job)
+
+
+__all__ = ["QUERIES", "BatchItem", "BatchResult", "ItemOutcome", "PricedColumn", "TSweepResult", "WeightedPoint",
+           "build_planner", "parse_item", "price", "price_weights", "run_batch", "run_query", "sweep_T",
+           "weight_grid"]

@@ -1,0 +1,225 @@
+"""The executor protocol on the local executor, and the queries written on it (solver/batch.py).
+
+References: the same queries through the Planner directly (itself checked against Storm and brute force in
+test_planner/test_multi), and ``solver.multi.weight_grid`` / ``solver.sustain.sustaining_bound``.  The Ray
+executor runs the same checks on a real cluster in test_ray_cluster.py.
+"""
+
+from __future__ import annotations
+
+import copy
+import threading
+import time
+from functools import cache
+from typing import Any
+
+import numpy as np
+import pytest
+
+from solver import InvalidOptionError, Planner, build_capture
+from solver.batch import parse_item, price_weights, run_batch, sweep_T, weight_grid
+from solver.executor import Executor, LocalExecutor, TaskFailed, make_executor
+from solver.gridworld import CaptureSpec
+from solver.multi import weight_grid as serial_weight_grid
+from solver.sustain import sustaining_bound
+from tests.ray_support import strip_timings
+
+TINY = {"kind": "capture", "rows": 3, "cols": 3, "walls": [[1, 1]], "robot": [0, 0], "agents": [[2, 2]]}
+SMALL = CaptureSpec(rows=3, cols=3, walls=((1, 1),), robot=(0, 0), agents=((2, 2), (0, 2)))
+
+
+def tiny(cost: float) -> dict[str, Any]:
+    spec = copy.deepcopy(TINY)
+    spec["sensing_costs"] = [cost, cost]
+    return spec
+
+
+@cache
+def small_om() -> Any:
+    return Planner(build_capture(SMALL)).option_model(3)
+
+
+def _square(x: int) -> int:
+    return x * x
+
+
+def _add(a: int, b: int) -> int:
+    return a + b
+
+
+def _fail(x: int) -> int:
+    raise ValueError(f"bad {x}")
+
+
+# ========================================================================================= protocol
+def test_local_executor_is_an_executor_and_maps_in_order() -> None:
+    with LocalExecutor(workers=2) as ex:
+        assert isinstance(ex, Executor)
+        assert ex.parallelism == 2
+        assert ex.map(_square, range(10)) == [x * x for x in range(10)]
+        shared = ex.share(100)
+        assert ex.map(_add, [1, 2, 3], shared) == [101, 102, 103]
+        t = ex.submit(_add, 2, 3)
+        assert t.result() == 5 and t.done()
+        with pytest.raises(ValueError, match="bad 7"):
+            ex.submit(_fail, 7).result()
+
+
+def test_keyed_state_built_once_calls_in_submission_order_and_released() -> None:
+    built: list[str] = []
+    order: list[int] = []
+    lock = threading.Lock()
+
+    def init(key: str) -> dict[str, Any]:
+        with lock:
+            built.append(key)
+        return {"key": key, "calls": 0}
+
+    def call(state: dict[str, Any], i: int) -> tuple[str, int]:
+        time.sleep(0.001 * (5 - i % 5))  # later calls are quicker: only the executor's ordering keeps them in line
+        state["calls"] += 1
+        with lock:
+            order.append(i)
+        return state["key"], state["calls"]
+
+    with LocalExecutor(workers=3) as ex:
+        tasks = [ex.submit_keyed("a", lambda: init("a"), call, i) for i in range(10)]
+        other = ex.submit_keyed("b", lambda: init("b"), call, 99)
+        assert [t.result() for t in tasks] == [("a", i + 1) for i in range(10)]
+        assert other.result() == ("b", 1)
+        assert sorted(built) == ["a", "b"]
+        assert [i for i in order if i != 99] == list(range(10))
+        ex.release("a")
+        assert ex.submit_keyed("a", lambda: init("a"), call, 0).result() == ("a", 1)  # a fresh state
+        assert built.count("a") == 2
+
+
+def test_cancel_a_waiting_task() -> None:
+    gate = threading.Event()
+    with LocalExecutor(workers=1) as ex:
+        first = ex.submit(gate.wait, 30)
+        second = ex.submit(_square, 3)
+        ex.cancel(second)
+        gate.set()
+        assert first.result() is True
+        with pytest.raises(TaskFailed) as info:
+            second.result()
+        assert info.value.cancelled
+
+
+def test_executor_options_are_checked() -> None:
+    with pytest.raises(InvalidOptionError) as info:
+        make_executor("spark")
+    assert info.value.field == "/executor"
+    with pytest.raises(InvalidOptionError) as info:
+        LocalExecutor(workers=0)
+    assert info.value.field == "/workers"
+
+
+# ============================================================================================= batch
+def test_batch_answers_are_the_planners() -> None:
+    items = [{"query": "solve", "model": tiny(1.0), "T": 2, "weights": [0.7, 0.3], "id": "a"},
+             {"query": "solve", "model": tiny(4.0), "T": 3, "weights": [0.5, 0.5]},
+             {"query": "constrained", "model": tiny(1.0), "T": 2, "maximize": "G", "bounds": [["K", "<=", 8.0]]},
+             {"query": "weight_grid", "model": tiny(4.0), "T": 2, "w_G": [0.2, 0.8]}]
+    res = run_batch(items)
+    assert res.counts == {"succeeded": 4, "failed": 0, "cancelled": 0}
+    assert res.items[0].id == "a" and res.executor == "local"
+    assert res.items[0].model_id == res.items[2].model_id != res.items[1].model_id
+    from solver.spec import compile_spec
+
+    p1, p4 = Planner(compile_spec(tiny(1.0))), Planner(compile_spec(tiny(4.0)))
+    expect = [p1.solve(2, (0.7, 0.3)), p4.solve(3, (0.5, 0.5)), p1.constrained(2, "G", [("K", "<=", 8.0)]),
+              p4.weight_grid(2, (0.2, 0.8))]
+    from solver.results import jsonable
+
+    for got, want in zip(res.items, expect):  # same queries in the same order on a fresh planner: same numbers
+        assert strip_timings(got.result) == strip_timings(jsonable(want.to_dict()))
+
+
+def test_batch_same_on_one_and_on_several_local_workers() -> None:
+    items = [{"query": "solve", "model": tiny(c), "T": t, "weights": [0.6, 0.4]} for c in (1.0, 2.0, 5.0)
+             for t in (1, 3)]
+    one = run_batch(items, LocalExecutor(workers=1))
+    with LocalExecutor(workers=3) as ex:
+        three = run_batch(items, ex)
+    assert strip_timings(one.to_dict()["items"]) == strip_timings(three.to_dict()["items"])
+
+
+def test_invalid_items_fail_alone_with_their_pointer() -> None:
+    items = [{"query": "solve", "model": tiny(1.0), "T": 1},
+             {"query": "integrate", "model": tiny(1.0)},
+             {"query": "solve", "model": tiny(1.0), "T": 1, "colour": "red"},
+             {"query": "solve", "model": tiny(1.0), "preset": "paper-4x4", "T": 1},
+             {"query": "solve", "preset": "paper-9x9", "T": 1},
+             {"query": "solve", "model": {"kind": "capture", "rows": 0}, "T": 1},
+             {"query": "solve", "model": tiny(1.0), "T": 0},
+             {"query": "solve", "model": tiny(1.0)},
+             "not an object"]
+    res = run_batch(items)
+    assert [o.status for o in res.items] == ["succeeded"] + ["failed"] * 8
+    pointers = [o.error["pointer"] for o in res.items[1:] if o.error]
+    assert pointers == ["/1/query", "/2/colour", "/3", "/4/preset", "/5/model/rows", "/6/T", "/7/T", "/8"]
+    assert all(o.error["kind"] == "invalid" for o in res.items[1:] if o.error)
+
+
+def test_parse_item_names_the_field() -> None:
+    with pytest.raises(InvalidOptionError) as info:
+        parse_item({"query": "solve", "preset": "paper-4x4", "T": 1, "tol": 1e-6, "bogus": 1}, "/items/3")
+    assert info.value.field == "/items/3/bogus"
+
+
+def test_progress_false_cancels_what_is_left() -> None:
+    seen: list[float] = []
+
+    def stop_after_first(fraction: float, message: str) -> bool:
+        seen.append(fraction)
+        return False
+
+    items = [{"query": "solve", "model": tiny(c), "T": 3} for c in (1.0, 2.0, 3.0, 4.0)]
+    res = run_batch(items, LocalExecutor(workers=1), progress=stop_after_first)
+    statuses = [o.status for o in res.items]
+    assert statuses[0] == "succeeded" and "cancelled" in statuses
+    assert set(statuses) <= {"succeeded", "cancelled"}
+    assert seen[0] == pytest.approx(0.25)
+
+
+# ==================================================================================== sweeps on M_T
+def test_weight_grid_on_an_executor_agrees_with_the_serial_grid() -> None:
+    om = small_om()
+    with LocalExecutor(workers=2) as ex:
+        par = weight_grid(om, (0.1, 0.5, 0.9), ex)
+    ser = serial_weight_grid(om, (0.1, 0.5, 0.9))
+    assert [p.w_G for p in par.points] == [0.1, 0.5, 0.9]
+    for a, b in zip(par.points, ser.points):
+        assert a.status.ok and b.status.ok
+        for k in ("G", "I", "K", "weighted"):
+            assert a.objectives[k] == pytest.approx(b.objectives[k], rel=1e-7, abs=1e-7)
+        assert a.policy.at_initial() == b.policy.at_initial()
+
+
+def test_sweep_over_T_finds_the_sustaining_bound_of_the_warm_started_sweep() -> None:
+    om = small_om()
+    with LocalExecutor(workers=2) as ex:
+        sw = sweep_T(om, 8, ex, weights=(0.7, 0.3), tol=1e-3)
+    ref = sustaining_bound(om, T_max=8, tol=1e-3, weights=(0.7, 0.3))
+    assert sw.converged == ref.converged and sw.T == ref.T
+    for p, s in zip(sw.points, ref.steps):
+        assert p.T == s.T
+        assert p.objectives["weighted"] == pytest.approx(s.objectives["weighted"], rel=1e-8)
+    assert all(b >= -1e-6 for b in sw.max_increments)  # Vhat_T is non-decreasing in T
+
+
+def test_price_weights_agrees_with_the_weighted_solve() -> None:
+    om = small_om()
+    C = [np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]), np.array([0.7, 0.3, 0.0])]
+    with LocalExecutor(workers=2) as ex:
+        cols = price_weights(ex, ex.share(om), C, 1e-10)
+    from solver.weighted import solve_weighted
+
+    for c, col in zip(C, cols):
+        ref = solve_weighted(om, (c[0], c[1]), backend="dp", tol=1e-10)
+        assert col.status.ok
+        assert float(c @ col.z) == pytest.approx(ref.objectives["weighted"] * (c[0] + c[1]), rel=1e-8)
+        assert col.ub >= float(c @ col.z) - 1e-9
+        assert col.GIK.shape == (om.model.n_states, 3)

@@ -1,0 +1,185 @@
+"""The Ray executor on a real two-node cluster (one CPU each) that the test starts itself.
+
+The cluster, the driver and everything else run inside a network namespace with only ``lo`` (``tests.ray_support``),
+so no traffic can reach any other address; Ray's token authentication stays on.  The scenario below runs there
+(this file re-executes itself with ``scenario``) and prints its findings as JSON; the test asserts on them:
+
+- a batch of (model, query) items, a weight grid, a sweep over ``T`` and a Pareto-style map (``price_weights``)
+  give the same answers on the cluster as on the local executor, to the last bit (timings aside);
+- a driver with a wrong token is refused;
+- a worker node killed mid-batch (``kill -9`` of its whole process tree) loses no item: Ray restarts its actors on
+  the surviving node and retries their calls, and every item ends ``succeeded`` with the local answer.
+
+Skipped, with the reason printed, only where Ray is not installed or the namespace cannot be made.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from tests.ray_support import LocalCluster, netns_missing, ray_missing, run_inside, strip_timings
+
+SCENARIO_TIMEOUT_S = 900.0  # the whole scenario, cluster start to stop (about 2 minutes on an idle machine)
+TINY = {"kind": "capture", "rows": 3, "cols": 3, "walls": [[1, 1]], "robot": [0, 0], "agents": [[2, 2]]}
+
+
+def tiny(cost: float) -> dict[str, Any]:
+    spec = copy.deepcopy(TINY)
+    spec["sensing_costs"] = [cost, cost]
+    spec["name"] = f"tiny-c{cost:g}"
+    return spec
+
+
+def batch_items() -> list[dict[str, Any]]:
+    items: list[dict[str, Any]] = []
+    for cost in (1.0, 3.0, 6.0):
+        items.append({"query": "solve", "model": tiny(cost), "T": 3, "weights": [0.6, 0.4], "id": f"solve-{cost:g}"})
+        items.append({"query": "constrained", "model": tiny(cost), "T": 3, "maximize": "G",
+                      "bounds": [["K", "<=", 8.0]], "id": f"budget-{cost:g}"})
+    items.append({"query": "sustaining_bound", "model": tiny(2.0), "T_max": 6})
+    items.append({"query": "pareto", "preset": "paper-4x4", "T": 2, "tol": 1e-3})
+    items.append({"query": "solve", "model": {"kind": "capture", "rows": 0}, "T": 1})  # invalid: fails alone
+    return items
+
+
+def slow_runner(planner: Any, query: str, params: dict[str, Any]) -> dict[str, Any]:
+    """``run_query`` plus the node it ran on, made to last long enough for a node to die under it."""
+    import ray
+
+    from solver.batch import run_query
+
+    out = run_query(planner, query, params)
+    time.sleep(1.5)
+    return {"answer": out, "node": ray.get_runtime_context().get_node_id()}
+
+
+# ================================================================================ inside the namespace
+def scenario(tmp: Path) -> dict[str, Any]:
+    from solver import Planner, build_capture
+    from solver.batch import price_weights, run_batch, sweep_T, weight_grid
+    from solver.executor import LocalExecutor, RayExecutor
+    from solver.gridworld import CaptureSpec
+
+    out: dict[str, Any] = {}
+    t0 = time.monotonic()
+    cluster = LocalCluster(tmp)
+    try:
+        cluster.start_head()
+        worker = cluster.add_node()
+        import ray
+
+        ray.init(address=cluster.address, namespace="attnplan", log_to_driver=False)
+        out["cluster_up_s"] = cluster.wait_nodes(2) + 0.0
+        out["cluster_up_total_s"] = time.monotonic() - t0
+        out["cpus"] = ray.cluster_resources().get("CPU")
+        bad = subprocess.run([sys.executable, "-c", f"import ray; ray.init(address={cluster.address!r})"],
+                             env={**{k: v for k, v in cluster.env.items() if k != "RAY_AUTH_TOKEN_PATH"},
+                                  "RAY_AUTH_TOKEN": "0" * 64},
+                             capture_output=True, text=True, timeout=120)
+        out["wrong_token_refused"] = bad.returncode != 0
+        out["wrong_token_message"] = (bad.stderr.strip().splitlines() or [""])[-1][:300]
+
+        ex = RayExecutor(cluster.address)
+        local = LocalExecutor()
+        items = batch_items()
+        rb = run_batch(items, ex)
+        lb = run_batch(items, local)
+        out["batch_counts"] = rb.counts
+        out["batch_equal"] = strip_timings(rb.to_dict()["items"]) == strip_timings(lb.to_dict()["items"])
+        out["batch_statuses"] = [o.status for o in rb.items]
+        out["batch_invalid_pointer"] = rb.items[-1].error["pointer"] if rb.items[-1].error else None
+
+        om = Planner(build_capture(CaptureSpec(rows=3, cols=3, walls=((1, 1),), robot=(0, 0),
+                                               agents=((2, 2), (0, 2))))).option_model(3)
+        import numpy as np
+
+        C = [np.array([w, 1.0 - w, 0.0]) for w in np.linspace(0.0, 1.0, 7)] + [np.array([0.5, 0.0, -0.5])]
+        pr = price_weights(ex, ex.share(om), C, 1e-10)
+        pl = price_weights(local, om, C, 1e-10)
+        out["price_equal"] = all(np.array_equal(a.choice, b.choice) and np.array_equal(a.z, b.z) and a.ub == b.ub
+                                 and np.array_equal(a.GIK, b.GIK) for a, b in zip(pr, pl))
+        out["price_n"] = len(pr)
+        gr, gl = weight_grid(om, (0.1, 0.5, 0.9), ex), weight_grid(om, (0.1, 0.5, 0.9), local)
+        out["grid_equal"] = strip_timings(gr.to_dict()) == strip_timings(gl.to_dict())
+        sr, sl = sweep_T(om, 5, ex), sweep_T(om, 5, local)
+        out["sweep_equal"] = strip_timings(sr.to_dict()) == strip_timings(sl.to_dict())
+
+        # A worker node dies mid-batch: every item must still complete, with the local answer.
+        loss_items = [{"query": "solve", "model": tiny(c), "T": 2, "weights": [0.7, 0.3]}
+                      for c in (0.5, 1.5, 2.5, 3.5, 4.5, 5.5)]
+        worker_id = next(n["NodeID"] for n in ray.nodes()
+                         if n["Alive"] and "node:__internal_head__" not in n["Resources"])
+        killed: dict[str, Any] = {}
+
+        def kill_after_first(fraction: float, message: str) -> bool:
+            if not killed:
+                killed["at"] = fraction
+                killed["pending_items"] = round((1 - fraction) * len(loss_items))
+                LocalCluster.kill_node(worker)
+                killed["alive_after"] = cluster.alive_nodes()
+            return True
+
+        t_loss = time.monotonic()
+        rl = run_batch(loss_items, ex, runner=slow_runner, progress=kill_after_first)
+        out["loss_s"] = time.monotonic() - t_loss
+        ll = run_batch(loss_items, local)
+        out["loss_counts"] = rl.counts
+        out["loss_killed"] = killed
+        out["loss_equal"] = [strip_timings(o.result["answer"]) for o in rl.items if o.result] == \
+            [strip_timings(o.result) for o in ll.items]
+        out["loss_nodes"] = [o.result["node"] == worker_id for o in rl.items if o.result]
+        time.sleep(1.0)
+        out["alive_at_end"] = cluster.alive_nodes()
+        ex.close()
+        local.close()
+        ray.shutdown()
+    finally:
+        cluster.stop()
+    out["total_s"] = time.monotonic() - t0
+    return out
+
+
+# ==================================================================================== the test
+@pytest.mark.slow
+def test_two_node_cluster_batch_pareto_map_and_node_loss() -> None:
+    reason = ray_missing() or netns_missing()
+    if reason:
+        print(f"SKIPPED: {reason}")
+        pytest.skip(reason)
+    with tempfile.TemporaryDirectory(prefix="attnplan-ray-") as tmp:
+        p = run_inside(["-m", "tests.solver.test_ray_cluster", "scenario", tmp], timeout=SCENARIO_TIMEOUT_S)
+    assert p.returncode == 0, f"scenario failed:\n{p.stdout[-3000:]}\n{p.stderr[-6000:]}"
+    found = json.loads(p.stdout.strip().splitlines()[-1])
+    print(json.dumps(found, indent=1))
+    assert found["cpus"] == 2.0
+    assert found["wrong_token_refused"], found["wrong_token_message"]
+    n = len(batch_items())
+    assert found["batch_counts"] == {"succeeded": n - 1, "failed": 1, "cancelled": 0}
+    assert found["batch_invalid_pointer"] == f"/{n - 1}/model/rows"
+    assert found["batch_equal"]
+    assert found["price_equal"] and found["price_n"] == 8
+    assert found["grid_equal"] and found["sweep_equal"]
+    killed = found["loss_killed"]
+    assert killed and killed["pending_items"] >= 1  # the node died with items left to run
+    assert found["loss_counts"] == {"succeeded": 6, "failed": 0, "cancelled": 0}
+    assert found["loss_equal"]
+    assert found["alive_at_end"] == 1
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 3 and sys.argv[1] == "scenario":
+        if os.environ.get("PYTHONPATH") is None:
+            sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+        print(json.dumps(scenario(Path(sys.argv[2]))))
+    else:
+        sys.exit("usage: python -m tests.solver.test_ray_cluster scenario TMPDIR")
