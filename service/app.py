@@ -18,7 +18,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from . import metrics, problems
 from .deps import require_token
 from .planning import PlanningService
-from .routes import health, jobs, models, planning, presets
+from .routes import batch, health, jobs, models, planning, presets
 from .settings import Settings, get_settings
 
 VERSION = "1.0.0"
@@ -183,13 +183,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             return get_swagger_ui_html(openapi_url="/openapi.json", title=app.title)
 
     app.include_router(health.router)
-    for r in (presets.router, models.router, planning.router, jobs.router):
+    for r in (presets.router, models.router, planning.router, batch.router, jobs.router):
         app.include_router(r, dependencies=protected)
     if settings.test_hooks:
         from .routes import testing
 
         app.include_router(testing.router, dependencies=protected)
-    routers = [health.router, presets.router, models.router, planning.router, jobs.router]
+    routers = [health.router, presets.router, models.router, planning.router, batch.router, jobs.router]
     app.state.route_methods = [(r.path_regex, r.methods) for router in routers for r in router.routes
                                if isinstance(r, APIRoute)]
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)

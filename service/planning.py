@@ -92,7 +92,7 @@ class PlanningService:
             "limits": {"max_states": settings.max_states, "max_transitions": settings.max_transitions,
                        "max_objectives": settings.max_objectives},
             "warm_presets": list(settings.warm_presets), "preload": ["cvxpy", "clarabel"],
-            "threads": settings.threads})
+            "threads": settings.threads, "executor": settings.executor, "ray_address": settings.ray_address})
         self.ready = False
         self._tasks: set[asyncio.Task[Any]] = set()
         self._responses: OrderedDict[str, dict[str, Any]] = OrderedDict()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -63,6 +63,11 @@ class Settings(BaseSettings):
     threads: int | None = Field(
         default=None, ge=1, description="Threads of each solver process for the per-mode products (unset: the "
         "number of CPUs). Each solver process sets it with solver.set_threads at start-up.")
+    executor: Literal["local", "ray"] = Field(
+        default="local", description="Where batch jobs run: 'local' (in the solver process) or 'ray' (the Ray "
+        "cluster at ray_address; needs attnplan[ray]).")
+    ray_address: str | None = Field(default=None, description="Ray cluster address host:port for executor=ray "
+                                    "(unset: RAY_ADDRESS, else a private single-machine cluster).")
     solver_workers: int = Field(default=2, ge=1, description="Solver processes per server process.")
     solve_timeout_s: float = Field(default=60.0, gt=0, description="Time limit of a synchronous solve (else 504).")
     job_timeout_s: float = Field(default=600.0, gt=0, description="Time limit of a job (else the job fails).")

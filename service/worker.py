@@ -278,6 +278,10 @@ def run_task(cache: PlannerCache, task: dict[str, Any], progress: ProgressFn) ->
     try:
         if op == "sleep":
             return {"ok": True, **op_sleep(params, progress), "meta": {}}
+        if op == "batch":  # many models: the items' planners live on the executor (service/executor.py)
+            from .executor import op_batch
+
+            return {"ok": True, **op_batch(params, progress, cache.limits), "meta": {}}
         mid, planner, hit = cache.get(task["source"])
         loaded = True
         t_model = time.perf_counter() - t0
@@ -346,6 +350,9 @@ def worker_main(conn: Any, config: dict[str, Any]) -> None:
     _die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the server, which stops us in order
     cache = PlannerCache(config["cache_size"], config["limits"])
+    from .executor import configure
+
+    configure(config.get("executor", "local"), config.get("ray_address"))
     for module in config.get("preload", ()):  # the LP backend's imports take seconds: pay them before the first query
         try:
             importlib.import_module(module)

@@ -215,8 +215,8 @@ def run_batch(items: Sequence[BatchItem | dict[str, Any]], executor: Executor | 
     limits
         Size limits checked before each model is built.
     progress
-        ``progress(fraction, message)`` after every finished item; returning ``False`` cancels the items left
-        (they end ``cancelled``).
+        ``progress(fraction of items done, message)``, called every ``POLL_S`` while items run; returning
+        ``False`` cancels the items left (they end ``cancelled``).
     convention
         Sensing convention of every planner.
     """
@@ -255,7 +255,7 @@ def run_batch(items: Sequence[BatchItem | dict[str, Any]], executor: Executor | 
                 left[mid] -= 1
                 if left[mid] == 0:
                     ex.release(mid)
-            if done and progress is not None:
+            if progress is not None:  # every poll, so that a cancel request is seen while items run
                 finished = sum(o is not None for o in outcomes)
                 if progress(finished / max(1, n), f"batch: {finished} of {n} items done") is False:
                     cancelled = True

@@ -1,4 +1,4 @@
-"""Command line: ``attnplan solve | serve | reproduce | import``."""
+"""Command line: ``attnplan solve | serve | reproduce | import | batch``."""
 
 from __future__ import annotations
 
@@ -130,6 +130,34 @@ def cmd_import(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_batch(args: argparse.Namespace) -> int:
+    """One JSON object per line in (``solver.batch.parse_item``), one outcome per line out, in the same order."""
+    from .batch import run_batch
+    from .executor import make_executor
+
+    items = []
+    with open(args.file, encoding="utf-8") as fh:
+        for number, line in enumerate(fh, start=1):
+            if line.strip():
+                try:
+                    items.append(json.loads(line))
+                except json.JSONDecodeError as exc:
+                    print(f"attnplan: error: {args.file}:{number}:{exc.colno}: {exc.msg}", file=sys.stderr)
+                    return 2
+    executor = make_executor(args.executor, address=args.address, workers=args.workers)
+    try:
+        res = run_batch(items, executor)
+    finally:
+        executor.close()
+    out = open(args.out, "w", encoding="utf-8") if args.out else sys.stdout  # noqa: SIM115
+    for outcome in res.items:
+        out.write(json.dumps(outcome.to_dict()) + "\n")
+    if args.out:
+        out.close()
+    print(f"{len(res.items)} items on {res.executor}: {res.counts} in {res.solve_time:.2f} s", file=sys.stderr)
+    return 0 if res.counts["succeeded"] == len(res.items) else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="attnplan", description="Attention-based probabilistic planning.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -162,6 +190,13 @@ def build_parser() -> argparse.ArgumentParser:
     im.add_argument("--sidecar", help="JSON object of further source fields (sensing_costs, modes, int_ranges)")
     im.add_argument("--out", help="write here instead of stdout")
     im.set_defaults(func=cmd_import)
+    b = sub.add_parser("batch", help="run a JSONL file of (model, query) items (docs/scale-out.md)")
+    b.add_argument("file", help='one item per line: {"query": "solve", "preset": "paper-4x4", "T": 4, ...}')
+    b.add_argument("--executor", default="local", choices=["local", "ray"])
+    b.add_argument("--address", help="Ray cluster address host:port (default: RAY_ADDRESS)")
+    b.add_argument("--workers", type=int, default=1, help="local executor threads (default 1)")
+    b.add_argument("--out", help="write the outcomes (JSONL) here instead of stdout")
+    b.set_defaults(func=cmd_batch)
     return p
 
 

@@ -32,7 +32,7 @@ def test_operation_ids_are_stable_names() -> None:
     ids = {op["operationId"] for path in doc["paths"].values() for op in path.values()}
     assert {"solve", "constrained", "pareto", "sustaining_bound", "simulate", "create_model", "get_model",
             "list_presets", "get_preset", "get_job", "cancel_job", "healthz", "readyz",
-            "metrics_endpoint"} == ids
+            "metrics_endpoint", "batch"} == ids
     for path in doc["paths"].values():
         for op in path.values():
             for code, resp in op["responses"].items():

@@ -174,14 +174,14 @@ def test_progress_false_cancels_what_is_left() -> None:
 
     def stop_after_first(fraction: float, message: str) -> bool:
         seen.append(fraction)
-        return False
+        return fraction == 0.0
 
     items = [{"query": "solve", "model": tiny(c), "T": 3} for c in (1.0, 2.0, 3.0, 4.0)]
     res = run_batch(items, LocalExecutor(workers=1), progress=stop_after_first)
     statuses = [o.status for o in res.items]
     assert statuses[0] == "succeeded" and "cancelled" in statuses
     assert set(statuses) <= {"succeeded", "cancelled"}
-    assert seen[0] == pytest.approx(0.25)
+    assert seen[-1] == pytest.approx(0.25)
 
 
 # ==================================================================================== sweeps on M_T
@@ -223,3 +223,26 @@ def test_price_weights_agrees_with_the_weighted_solve() -> None:
         assert float(c @ col.z) == pytest.approx(ref.objectives["weighted"] * (c[0] + c[1]), rel=1e-8)
         assert col.ub >= float(c @ col.z) - 1e-9
         assert col.GIK.shape == (om.model.n_states, 3)
+
+
+# =============================================================================================== CLI
+def test_cli_batch_writes_one_outcome_per_item(tmp_path, capsys) -> None:
+    import json
+
+    from solver.cli import main
+
+    src = tmp_path / "items.jsonl"
+    src.write_text(json.dumps({"query": "solve", "model": tiny(1.0), "T": 2, "id": "x"}) + "\n\n"
+                   + json.dumps({"query": "solve", "model": tiny(1.0), "T": 2, "weights": [2, 1]}) + "\n"
+                   + json.dumps({"query": "solve", "preset": "nope", "T": 1}) + "\n")
+    out = tmp_path / "out.jsonl"
+    assert main(["batch", str(src), "--out", str(out), "--workers", "2"]) == 1  # one item failed
+    rows = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [r["status"] for r in rows] == ["succeeded", "succeeded", "failed"]
+    assert rows[0]["id"] == "x" and rows[2]["error"]["pointer"] == "/2/preset"
+    assert rows[1]["result"]["weights"] == pytest.approx([2 / 3, 1 / 3])
+    assert "3 items on local" in capsys.readouterr().err
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text('{"query": "solve"}\n{"query": \n')
+    assert main(["batch", str(bad)]) == 2
+    assert f"{bad}:2:" in capsys.readouterr().err

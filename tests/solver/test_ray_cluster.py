@@ -122,7 +122,7 @@ def scenario(tmp: Path) -> dict[str, Any]:
         killed: dict[str, Any] = {}
 
         def kill_after_first(fraction: float, message: str) -> bool:
-            if not killed:
+            if not killed and fraction > 0:  # the first item is done: both nodes are at work
                 killed["at"] = fraction
                 killed["pending_items"] = round((1 - fraction) * len(loss_items))
                 LocalCluster.kill_node(worker)

@@ -1,0 +1,84 @@
+"""POST /v1/batch: many (model, query) items as one job; per-item statuses and results; progress; cancel.
+
+The reference for an item's result is the synchronous route answering the same body (itself tested against the
+solver and Storm elsewhere): the batch must give the same numbers.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pytest
+
+from .support import SLOW, SLOW_T, TINY, assert_problem, wait_job
+
+VOLATILE = ("timings", "solve_time", "model_id", "cache_hit", "iterations", "sweeps_warm", "sweeps_cold",
+            "sweeps_saved", "values")
+
+
+def _stable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: _stable(v) for k, v in x.items() if k not in VOLATILE}
+    if isinstance(x, list):
+        return [_stable(v) for v in x]
+    return x
+
+
+def test_batch_job_answers_every_item_as_its_route_does(client) -> None:
+    cheap = {**TINY, "sensing_costs": [2.0, 2.0]}
+    items = [{"query": "solve", "model": TINY, "T": 2, "weights": [0.6, 0.4], "id": "first"},
+             {"query": "constrained", "model": TINY, "T": 2, "maximize": "G",
+              "bounds": [{"objective": "K", "op": "<=", "value": 9.0}]},
+             {"query": "solve", "model": cheap, "T": 1},
+             {"query": "solve", "model": {**TINY, "gamma": 7}, "T": 1}]  # a bad model fails alone
+    r = client.post("/v1/batch", json={"items": items})
+    assert r.status_code == 202, r.text
+    assert r.json()["kind"] == "batch"
+    job = wait_job(client, r.headers["location"], timeout=120)
+    assert job["status"] == "succeeded", job
+    assert job["progress"] == pytest.approx(1.0)
+    res = job["result"]
+    assert res["counts"] == {"succeeded": 3, "failed": 1, "cancelled": 0}
+    assert res["executor"] == "local"
+    outcomes = res["items"]
+    assert [o["status"] for o in outcomes] == ["succeeded", "succeeded", "succeeded", "failed"]
+    assert outcomes[0]["id"] == "first" and outcomes[0]["model_id"] == outcomes[1]["model_id"]
+    assert outcomes[3]["error"]["kind"] == "invalid" and outcomes[3]["error"]["pointer"] == "/3/model/gamma"
+    for item, outcome in zip(items[:3], outcomes[:3]):
+        body = {k: v for k, v in item.items() if k not in ("query", "id")}
+        sync = client.post(f"/v1/{item['query']}", json=body)
+        assert sync.status_code == 200, sync.text
+        assert _stable(outcome["result"]) == _stable(sync.json())
+
+
+@pytest.mark.parametrize("items, pointer", [
+    ([{"query": "solve", "model": TINY, "T": True}], "/items/0/solve/T"),
+    ([{"query": "solve", "preset": "paper-9x9", "T": 1}], "/items/0/preset"),
+    ([{"query": "solve", "model": TINY, "T": 1}, {"query": "solve", "model": TINY, "T": 99}], "/items/1/T"),
+    ([{"query": "solve", "model": TINY, "T": 1, "colour": 1}], "/items/0/solve/colour"),
+], ids=["strict-type", "unknown-preset", "limit", "unknown-field"])
+def test_bad_items_are_422_naming_the_item(client, items, pointer) -> None:
+    body = assert_problem(client.post("/v1/batch", json={"items": items}), 422)
+    pointers = [e["pointer"] for e in body.get("errors", [])]
+    assert any(p.startswith(pointer) or p == pointer for p in pointers), body
+
+
+def test_unknown_query_and_empty_batch_are_422(client) -> None:
+    assert_problem(client.post("/v1/batch", json={"items": [{"query": "integrate", "model": TINY}]}), 422)
+    assert_problem(client.post("/v1/batch", json={"items": []}), 422, "/items")
+
+
+def test_delete_cancels_the_items_left(client) -> None:
+    items = [{"query": "solve", "model": {**SLOW, "sensing_costs": [float(c)] * 3}, "T": SLOW_T}
+             for c in range(1, 5)]
+    r = client.post("/v1/batch", json={"items": items})
+    assert r.status_code == 202, r.text
+    loc = r.headers["location"]
+    wait_job(client, loc, until=("running",))
+    d = client.delete(loc)
+    if d.status_code == 409:
+        pytest.skip("the batch finished before it could be cancelled")
+    assert d.status_code == 202, d.text
+    job = wait_job(client, loc, timeout=60)
+    assert job["status"] == "cancelled" and job["reason"] == "cancelled"
+    assert client.post("/v1/solve", json={"model": TINY, "T": 1}).status_code == 200
