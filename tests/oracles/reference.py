@@ -109,7 +109,7 @@ def abstraction(model: CompiledMDP, attended: Sequence[int], weights: np.ndarray
     agg /= agg.sum(axis=1, keepdims=True)
     proj = np.zeros((S, Y))
     proj[np.arange(S), y_of_x] = 1.0
-    P = tuple(agg @ Pa.toarray() @ proj for Pa in model.P)
+    P = tuple(agg @ Pa.toarray() @ proj for Pa in model.joint())
     r = np.stack([agg @ model.R[model.task, a] for a in range(model.n_actions)])
     return Abstraction(y_of_x, agg, P, r)
 
@@ -154,7 +154,8 @@ def semi_mdp(model: CompiledMDP, modes: Sequence[tuple[str, Sequence[int], np.nd
     labels, D, RG, RI, RF = [], [], [], [], []
     for name, attended, act in modes:
         saving = float(costs.sum() - costs[list(attended)].sum())
-        Pk = np.stack([model.P[act[s]][s].toarray().ravel() for s in range(S)])
+        joint = model.joint()
+        Pk = np.stack([joint[act[s]][s].toarray().ravel() for s in range(S)])
         r_pi = model.R[model.task, act, np.arange(S)]
         M = np.eye(S)
         g_sum, h_sum = np.zeros(S), np.zeros(S)

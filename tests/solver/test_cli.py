@@ -39,7 +39,7 @@ def test_solve_example_matches_the_reference(path: Path, capsys: pytest.CaptureF
     doc = run_json(capsys, "--model", str(path), "--T", "1..3", "--weights", "0.6,0.4")
     model = load_model(json.loads(path.read_text()))
     # M_0: exact policy iteration on the model's own matrices
-    V, _ = reference.policy_iteration([Pa.toarray() for Pa in model.P], model.R[model.task], model.gamma)
+    V, _ = reference.policy_iteration([Pa.toarray() for Pa in model.joint()], model.R[model.task], model.gamma)
     assert doc["m0"]["status"] == "optimal"
     assert doc["m0"]["objectives"]["G"] == pytest.approx(float(model.mu0 @ V), rel=1e-8, abs=1e-8)
     assert doc["model"]["n_states"] == model.n_states
