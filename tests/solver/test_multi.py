@@ -303,8 +303,9 @@ def front_checks(sm: reference.SemiMDP | None, res: Any) -> None:
         np.testing.assert_allclose(sm.mu0 @ reference.evaluate_option_policy(sm, v.policy.choice),
                                    vec(v.objectives), rtol=0, atol=1e-8)
     scale = max(1.0, float(np.abs(Z).max()))
-    # reference LPs in at most three face directions (the first, a middle and the last): each LP costs seconds
-    probe = {0, len(res.faces) // 2, len(res.faces) - 1} if sm is not None and res.faces else set()
+    # a reference LP in one face direction (a middle face; each LP costs seconds): no policy is better there by
+    # more than the certified error (the two ends of a 2-D front are checked against the single-objective LPs)
+    probe = {len(res.faces) // 2} if sm is not None and res.faces else set()
     for i, face in enumerate(res.faces):  # the vertices of a face tie in its weight direction, no policy beats it
         w = np.array(face.weight)
         vals = Z[list(face.vertices)] @ w
