@@ -77,7 +77,7 @@ def build(mdp: Mapping[str, Any], gamma: float | None = None) -> Any:
     if row_state.size != P.shape[0] or np.any(np.diff(row_state) < 0):
         raise ValueError("rows must be grouped by state in ascending order")
     coo = P.tocoo()  # row-major with sorted columns: the order the bulk builder expects
-    builder = ds.SparseMatrixBuilder[float](rows=P.shape[0], columns=n, entries=P.nnz, force_dimensions=False,
+    builder = ds.SparseMatrixBuilder[float](rows=P.shape[0], columns=n, entries=P.nnz, force_dimensions=True,
                                              has_custom_row_grouping=True, row_groups=n)
     builder.add_next_values(coo.row.tolist(), coo.col.tolist(), coo.data.tolist(),
                             np.searchsorted(row_state, np.arange(n)).tolist())
