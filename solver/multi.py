@@ -29,7 +29,7 @@ import numpy as np
 
 from .backends import choose_backend, get_backend
 from .backends.base import Progress, check_progress
-from .backends.dp import occupancy_options, solve_options
+from .backends.dp import occupancy_options, optimal_options, solve_options
 from .backends.lp import option_transitions, solve_occupancy_lp
 from .checks import certify, check_tol
 from .errors import InvalidOptionError, SolverError
@@ -115,18 +115,36 @@ class _Pricer:
         self.dp_time = 0.0
         self.eval_time = 0.0
         self.dp_inaccurate = 0
+        self.last: tuple[np.ndarray, np.ndarray, float] = (np.zeros(3), np.zeros(om.model.n_states), 0.0)
 
     def solve(self, c: np.ndarray, warm: Sequence[int] = ()) -> tuple[int, float, bool]:
         """Maximise ``c . z``: returns (column index, certified upper bound on ``max c . z``, new column?).
 
         ``warm``: columns whose per-state values seed value iteration (``V0 = max_i X_i c``, a lower bound).
         """
-        om = self.om
+        sol = self._dp(c, warm, None)
+        self.last = (c.copy(), sol.V, float(sol.bound))
+        ub = float(self.om.model.mu0 @ sol.V) + float(sol.bound)
+        i, new = self._column(sol.choice, warm)
+        return i, max(ub, float(c @ self.columns[i].z)), new
+
+    def lexicographic(self, c2: np.ndarray, col: int) -> tuple[int, bool]:
+        """Among the policies optimal for the last solve's ``c`` (column ``col`` is one), one maximising ``c2``.
+
+        The DP runs on the sub-MDP of the options tied for ``c`` (``optimal_options``); returns (column, new?).
+        With ``c2 > 0`` on the objectives ``c`` leaves free, no achievable point weakly dominates the answer.
+        """
+        c, V, bound = self.last
+        allowed = optimal_options(self.om, gif_weights(c), V, bound)
+        sol = self._dp(c2, [col], allowed)
+        return self._column(sol.choice, [col])
+
+    def _dp(self, c: np.ndarray, warm: Sequence[int], allowed: np.ndarray | None) -> Any:
         V0 = None
         if warm:
             V0 = np.max(np.stack([self.columns[i].X.astype(float) @ c for i in warm]), axis=0)
         t0 = time.perf_counter()
-        sol = solve_options(om, gif_weights(c), tol=self.dp_tol, V0=V0)
+        sol = solve_options(self.om, gif_weights(c), tol=self.dp_tol, V0=V0, allowed=allowed)
         self.dp_time += time.perf_counter() - t0
         self.solves += 1
         self.sweeps += int(sol.iterations)
@@ -134,17 +152,20 @@ class _Pricer:
             raise SolverError(f"weighted DP solve failed ({sol.status.value}) for weights {gif_weights(c)}")
         if sol.status is Status.INACCURATE:  # the certificate below uses the DP's own bound either way
             self.dp_inaccurate += 1
-        ub = float(om.model.mu0 @ sol.V) + float(sol.bound)
+        return sol
+
+    def _column(self, choice: np.ndarray, warm: Sequence[int]) -> tuple[int, bool]:
+        """The column of a deterministic policy (evaluated exactly when new): (index, new?)."""
         for i, col in enumerate(self.columns):
-            if np.array_equal(col.choice, sol.choice):
-                return i, ub, False
+            if np.array_equal(col.choice, choice):
+                return i, False
         t0 = time.perf_counter()
         # started from a neighbouring policy's values: they differ in few states, so the iteration stops sooner
-        GIK, ev = evaluate_policy(om, sol.choice, None if not warm else self.columns[warm[0]].X.astype(float))
+        GIK, ev = evaluate_policy(self.om, choice, None if not warm else self.columns[warm[0]].X.astype(float))
         self.eval_time += time.perf_counter() - t0
-        z = om.model.mu0 @ GIK
-        self.columns.append(_Column(sol.choice.copy(), np.asarray(z, dtype=float), GIK.astype(np.float32), float(ev)))
-        return len(self.columns) - 1, max(ub, float(c @ z)), True
+        z = self.om.model.mu0 @ GIK
+        self.columns.append(_Column(choice.copy(), np.asarray(z, dtype=float), GIK.astype(np.float32), float(ev)))
+        return len(self.columns) - 1, True
 
     def Z(self, idx: Sequence[int] | None = None) -> np.ndarray:
         cols = self.columns if idx is None else [self.columns[i] for i in idx]
@@ -699,8 +720,17 @@ class _Front:
         return c
 
     def solve(self, w: np.ndarray, warm: Sequence[int]) -> tuple[int, float]:
+        """The point maximising ``w . zz`` and the bound ``UB >= max w . zz`` (kept as a halfspace).
+
+        Where ``w`` leaves objectives free (zero weights, e.g. at each objective's own optimum) the point is
+        refined lexicographically: among the optimal policies for ``w``, one maximising the sum of the free
+        objectives, so that no achievable point weakly dominates it (a front holds non-dominated points only).
+        """
         col, ub, _ = self.pricer.solve(self.c_of(w), warm)
         self.halfspaces.append((w.copy(), ub))
+        free = w <= 0.0
+        if free.any() and not free.all():
+            col, _ = self.pricer.lexicographic(self.c_of(free.astype(float)), col)
         return col, ub
 
     def ZZ(self, cols: Sequence[int] | None = None) -> np.ndarray:

@@ -24,6 +24,7 @@ from .base import BackendSolution, Capabilities, Progress, check_progress
 TIE_REL = 1e-9  # SPEC §7: ties within 1e-9 * max(1, |best|) go to the first choice
 DIRECT_MAX_STATES = 60_000  # sparse LU fallback for policy evaluation up to this size
 VI_FIRST_STATES = 5_000  # flat solves above this size start with value iteration (measured 3x faster at 4e4)
+KRYLOV_START = True  # M_T policy evaluations start from a BiCGSTAB solve (benchmarks/bench_interactive.py toggles it)
 
 
 def greedy(Q: np.ndarray, prefer: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -135,18 +136,39 @@ def solve_flat(trans: TransitionOperator, R: np.ndarray, gamma: float, tol: floa
 
 
 # ------------------------------------------------------------------------------------------------ M_T
+def _krylov(apply: Any, b: np.ndarray, x0: np.ndarray | None, rtol: float) -> np.ndarray:
+    """Approximate solution of ``(I - D) x = b`` column by column by BiCGSTAB (``apply(x) = D x``).
+
+    Only a starting point: the fixed-point steps that follow certify the answer (or keep iterating when the Krylov
+    solve stalled).  Measured on paper-4x4 (``T = 4``): about 20 products a column to 1e-12 where the fixed point
+    needs 32 block steps, and a block step of the product-structure chains costs one product per column.
+    """
+    S = b.shape[0]
+    A = spla.LinearOperator((S, S), matvec=lambda v: v - apply(v), dtype=float)
+    B = b.reshape(S, -1)
+    X0 = None if x0 is None else x0.reshape(S, -1)
+    out = np.empty_like(B, dtype=float)
+    for j in range(B.shape[1]):
+        start = None if X0 is None else X0[:, j]
+        x, info = spla.bicgstab(A, B[:, j], x0=start, rtol=rtol, atol=0.0, maxiter=200)
+        out[:, j] = x if info >= 0 and np.isfinite(x).all() else (B[:, j] if start is None else start)
+    return out.reshape(b.shape)
+
+
 def evaluate_options(om: OptionModel, choice: np.ndarray, rewards: np.ndarray,
-                     X0: np.ndarray | None = None, tol: float = 1e-11, max_iter: int = 5000
-                     ) -> tuple[np.ndarray, float, int]:
+                     X0: np.ndarray | None = None, tol: float = 1e-11, max_iter: int = 5000,
+                     krylov: bool | None = None) -> tuple[np.ndarray, float, int]:
     """Value of a deterministic ``M_T`` policy for each column of ``rewards`` (``(S,)`` or ``(S, c)``).
 
-    Fixed-point iteration ``X <- rewards + D_pi X`` on the whole block at once (a sup-norm contraction with
-    modulus ``gamma``; one block product costs about as much as one vector product, which is why this beat
-    per-column GMRES when measured), stopped when ``gamma/(1-gamma) ||X_{n+1} - X_n|| <= tol * max(1, ||X||)``.
-    Returns ``(X, certified bound on ||X - X_pi||, iterations)``.
+    A Krylov solve (``_krylov``, unless ``krylov=False``) then fixed-point iteration ``X <- rewards + D_pi X`` on
+    the whole block (a sup-norm contraction with modulus ``gamma``), stopped when
+    ``gamma/(1-gamma) ||X_{n+1} - X_n|| <= tol * max(1, ||X||)``: the certificate is the fixed point's whatever
+    produced the start.  Returns ``(X, certified bound on ||X - X_pi||, iterations)``.
     """
     g = om.gamma
     X = rewards.copy() if X0 is None or np.shape(X0) != np.shape(rewards) else np.array(X0, dtype=float)
+    if (KRYLOV_START if krylov is None else krylov) and X.size:
+        X = _krylov(lambda v: om.apply_policy(choice, v), rewards, X, 0.1 * tol)
     bound = np.inf
     for it in range(1, max_iter + 1):
         Xn = rewards + om.apply_policy(choice, X)
@@ -159,15 +181,18 @@ def evaluate_options(om: OptionModel, choice: np.ndarray, rewards: np.ndarray,
 
 
 def occupancy_options(om: OptionModel, choice: np.ndarray, mu0: np.ndarray, tol: float = 1e-11,
-                      max_iter: int = 5000) -> tuple[np.ndarray, float, int]:
+                      max_iter: int = 5000, krylov: bool | None = None) -> tuple[np.ndarray, float, int]:
     """Discounted decision-epoch occupancy ``d = mu0 + D_pi^T d`` of a deterministic ``M_T`` policy.
 
     Any objective of the policy at ``mu0`` is then ``d . R_pi`` with the per-state option rewards ``R_pi``:
     one vector iteration gives ``G``, ``I`` and ``F`` at once.  ``D_pi^T`` contracts the l1 norm with modulus
-    ``gamma``, so the returned bound is ``||d - d_pi||_1 <= gamma ||d_{n+1} - d_n||_1 / (1 - gamma)``.
+    ``gamma``, so the returned bound is ``||d - d_pi||_1 <= gamma ||d_{n+1} - d_n||_1 / (1 - gamma)``.  As in
+    ``evaluate_options``, a Krylov solve gives the start and the fixed-point steps certify it.
     """
     g = om.gamma
     d = mu0.astype(float).copy()
+    if (KRYLOV_START if krylov is None else krylov) and d.size:
+        d = _krylov(lambda v: om.apply_policy_transpose(choice, v), mu0.astype(float), d, 0.1 * tol)
     bound = np.inf
     for it in range(1, max_iter + 1):
         dn = mu0 + om.apply_policy_transpose(choice, d)
@@ -180,18 +205,26 @@ def occupancy_options(om: OptionModel, choice: np.ndarray, mu0: np.ndarray, tol:
 
 
 def solve_options(om: OptionModel, weights: Sequence[float], tol: float = 1e-9, V0: np.ndarray | None = None,
-                  max_iter: int = 100_000, progress: Progress | None = None) -> BackendSolution:
+                  max_iter: int = 100_000, progress: Progress | None = None, allowed: np.ndarray | None = None
+                  ) -> BackendSolution:
     """Optimal deterministic policy of ``M_T`` for the weighted reward ``w_G R^G + w_I R^I``.
 
     Value iteration over options (``m * T`` sparse products a sweep; ``P^t`` is never formed), warm-started
     from ``V0`` if given (for ``T' > T`` the old value is a valid lower start), then policy-iteration steps to
     fix the policy, then the SPEC §7 greedy policy and its exact evaluation.
+
+    ``allowed`` (boolean ``(n_options, S)``, at least one option per decision state) restricts the options each
+    state may take: the optimum is then over that sub-MDP (the lexicographic steps of ``optimal_options``).
     """
     t0 = time.perf_counter()
     g = om.gamma
     active = om.active
     S = om.model.n_states
     Rw = om.weighted_rewards(weights)  # (n_options, S), built once
+    if allowed is not None:
+        if allowed.shape != Rw.shape or not (allowed | ~active[None, :]).any(axis=0).all():
+            raise ValueError("allowed must be (n_options, S) with an option for every decision state")
+        Rw = np.where(allowed, Rw, -np.inf)  # a forbidden option is never the best one
     V = np.zeros(S) if V0 is None else np.where(active, V0, 0.0)
     scale = 1.0
     sweeps = 0
@@ -238,6 +271,24 @@ def solve_options(om: OptionModel, weights: Sequence[float], tol: float = 1e-9, 
     status = certify(status, bound, tol, value_scale(V))
     return BackendSolution(status, V, choice, bound, sweeps, time.perf_counter() - t0,
                       {"bellman_residual": residual, "policy_iterations": float(pi_steps)})
+
+
+def optimal_options(om: OptionModel, weights: Sequence[float], V: np.ndarray, bound: float,
+                    allowed: np.ndarray | None = None) -> np.ndarray:
+    """The options within ties of optimal for ``weights`` in every decision state, given the optimal value ``V``
+    (accurate to ``bound``): ``Q(o, x) >= V(x) - delta`` with ``delta = max(TIE_REL * max(1, |V|), 4 bound)``.
+
+    A policy of ``M_T`` is optimal for ``weights`` at ``mu0`` exactly when it takes such options in the states it
+    reaches, so optimising another reward over this sub-MDP is the lexicographic step (ties that are within
+    ``delta`` but not exact cost at most ``delta / (1 - gamma)`` of the first reward).
+    """
+    Q = om.q_values(V, weights)
+    if allowed is not None:
+        Q = np.where(allowed, Q, -np.inf)
+    delta = max(TIE_REL * max(1.0, float(np.abs(V).max(initial=0.0))), 4.0 * float(bound))
+    ok: np.ndarray = Q >= Q.max(axis=0) - delta
+    ok[:, ~om.active] = True
+    return ok
 
 
 class DPBackend:
