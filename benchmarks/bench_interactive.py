@@ -10,8 +10,8 @@ On paper-4x4 at ``T`` (default 4), in one process run one after the other:
    ratio of each change is measured on the same machine state;
 2. uncached weighted solves on a warm planner (``M_T`` and ``M_0`` built, one earlier solve): median and spread
    over 15 distinct weights, in milliseconds;
-3. Storm (stormpy) on the countdown MDP of the same ``M_T``: the multi-objective Pareto query at 1e-3 (sink trick,
-   in a child process killed after ``--storm-timeout``) and one ``Cdiscount`` check per weight of the same 15
+3. Storm (stormpy) on the countdown MDP of the same ``M_T``: the multi-objective Pareto query at 1e-3 (sink trick, sound
+   environment as in ``bench_pareto.py``, in a child process killed after ``--storm-timeout``) and one ``Cdiscount`` check per weight of the same 15
    weighted rewards (median), precision 1e-6.
 
 Writes markdown to ``benchmarks/results_interactive.md`` (or ``--out``) with the command, the machine, ``uptime``
@@ -105,12 +105,13 @@ def ours_weighted(T: int, flags: dict[str, bool]) -> dict[str, Any]:
 def _storm_child(T: int, prec: float, kind: str, out: Any) -> None:
     try:
         import stormpy
+        from stormpy import environments as envs
 
         planner = Planner(preset_model("paper-4x4"))
         cd = countdown_mdp(planner.option_model(T))
         g = float(cd["gamma"])
         r = cd["rewards"]
-        env = stormpy.Environment()
+        env = envs.sound()  # as in bench_pareto.py / bench_scale.py (the issue's Storm figures)
         if kind == "pareto":
             shift = max(0.0, -float(np.min(r["G"])))
             data = dict(cd)
@@ -118,7 +119,8 @@ def _storm_child(T: int, prec: float, kind: str, out: Any) -> None:
             t0 = time.perf_counter()
             M = to_stormpy(data, gamma=g)
             build = time.perf_counter() - t0
-            env.modelchecker().multi_objective().precision = stormpy.Rational(prec)
+            env.solver().min_max().precision = stormpy.Rational("1/100000000")
+            env.modelchecker().multi().precision = stormpy.Rational(repr(prec))  # absolute
             prop = stormpy.parse_properties('multi(R{"G"}max=? [ C ], R{"I"}max=? [ C ])')[0]
             t0 = time.perf_counter()
             res = stormpy.model_checking(M, prop, environment=env)
@@ -131,16 +133,15 @@ def _storm_child(T: int, prec: float, kind: str, out: Any) -> None:
             t0 = time.perf_counter()
             M = to_stormpy(data)
             build = time.perf_counter() - t0
-            env.solver().min_max().precision = stormpy.Rational(prec)
+            env.solver().min_max().precision = stormpy.Rational(repr(prec))
             times, vals = [], []
-            init = int(cd["s0"]) if "s0" in cd else None
+            s0 = int(cd["s0"])
             for i in range(len(WEIGHTS)):
                 prop = stormpy.parse_properties(f'R{{"w{i}"}}max=? [ Cdiscount={g!r} ]')[0]
                 t0 = time.perf_counter()
                 res = stormpy.model_checking(M, prop, environment=env)
                 times.append(time.perf_counter() - t0)
-                v = np.asarray(res.get_values())
-                vals.append(float(v[init]) if init is not None else float("nan"))
+                vals.append(float(res.get_value(s0)))
             out.put({"ok": True, "build": build, "median_ms": 1e3 * statistics.median(times),
                      "min_ms": 1e3 * min(times), "max_ms": 1e3 * max(times), "values": vals})
     except Exception as exc:  # noqa: BLE001 - reported in the table

@@ -24,6 +24,7 @@ from .base import BackendSolution, Capabilities, Progress, check_progress
 TIE_REL = 1e-9  # SPEC §7: ties within 1e-9 * max(1, |best|) go to the first choice
 DIRECT_MAX_STATES = 60_000  # sparse LU fallback for policy evaluation up to this size
 VI_FIRST_STATES = 5_000  # flat solves above this size start with value iteration (measured 3x faster at 4e4)
+KRYLOV_MAX_ITER = 40  # BiCGSTAB iterations (2 products each) before the start falls back to the fixed point
 KRYLOV_START = True  # M_T policy evaluations start from a BiCGSTAB solve (benchmarks/bench_interactive.py toggles it)
 
 
@@ -150,8 +151,9 @@ def _krylov(apply: Any, b: np.ndarray, x0: np.ndarray | None, rtol: float) -> np
     out = np.empty_like(B, dtype=float)
     for j in range(B.shape[1]):
         start = None if X0 is None else X0[:, j]
-        x, info = spla.bicgstab(A, B[:, j], x0=start, rtol=rtol, atol=0.0, maxiter=200)
-        out[:, j] = x if info >= 0 and np.isfinite(x).all() else (B[:, j] if start is None else start)
+        # capped near the fixed point's own step count: a stalled solve costs little and is simply not used
+        x, info = spla.bicgstab(A, B[:, j], x0=start, rtol=rtol, atol=0.0, maxiter=KRYLOV_MAX_ITER)
+        out[:, j] = x if info == 0 and np.isfinite(x).all() else (B[:, j] if start is None else start)
     return out.reshape(b.shape)
 
 

@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# Issue 12, item 3: closed-loop clients sending *distinct* weighted solves of paper-4x4 (T=4), so no request is
+# answered from the result cache.  wrk (C, little CPU) on loopback only; the run stops by itself.
+#   benchmarks/load_wrk_distinct.sh [DURATION_S] [CONNECTIONS]      (defaults: 60 s, 20 connections)
+# Prints wrk's latency distribution; refused (429) and failed requests show as non-2xx responses.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+DURATION=${1:-60}
+CONNS=${2:-20}
+command -v wrk >/dev/null || { apt-get update -qq && apt-get install -y -qq wrk >/dev/null; }
+PORT=$(.venv/bin/python -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
+DATA=$(mktemp -d)
+LUA=$(mktemp --suffix .lua)
+cat >"$LUA" <<'LUA'
+-- every request a new w_G in (0, 1): a counter walked with an irrational step, never repeating in a run
+local n = 0
+wrk.method = "POST"
+wrk.headers["Content-Type"] = "application/json"
+request = function()
+  n = n + 1
+  local w = (0.5 + n * 0.6180339887498949) % 1.0
+  w = 0.001 + 0.998 * w
+  return wrk.format(nil, "/v1/solve", nil,
+    string.format('{"preset": "paper-4x4", "T": 4, "weights": [%.12f, %.12f]}', w, 1.0 - w))
+end
+done = function(summary, latency, requests)
+  io.write(string.format("p50 %.1f ms, p90 %.1f ms, p99 %.1f ms, max %.1f ms\n", latency:percentile(50) / 1000,
+    latency:percentile(90) / 1000, latency:percentile(99) / 1000, latency.max / 1000))
+end
+LUA
+# refused (429) or failed requests appear in wrk's summary as "Non-2xx or 3xx responses" / "Socket errors"
+ATTNPLAN_DATA_DIR=$DATA .venv/bin/attnplan serve --port "$PORT" >"$DATA/server.log" 2>&1 &
+SERVER=$!
+trap 'kill $SERVER 2>/dev/null || true; wait $SERVER 2>/dev/null || true; rm -rf "$DATA" "$LUA"' EXIT
+for _ in $(seq 1 180); do curl -sf "http://127.0.0.1:$PORT/readyz" >/dev/null && break; sleep 1; done
+# one request first so the option model is built (the clients then measure uncached solves on a warm server)
+curl -sf -X POST -H 'Content-Type: application/json' -d '{"preset": "paper-4x4", "T": 4, "weights": [0.7, 0.3]}' \
+  "http://127.0.0.1:$PORT/v1/solve" >/dev/null
+uptime
+wrk -t1 -c"$CONNS" -d"${DURATION}s" --timeout 30s --latency -s "$LUA" "http://127.0.0.1:$PORT"
+uptime
