@@ -18,7 +18,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from . import metrics, problems
 from .deps import require_token
 from .planning import PlanningService
-from .routes import batch, controllers, health, jobs, models, planning, presets
+from .routes import batch, controllers, health, jobs, models, planning, presets, ui
 from .settings import Settings, get_settings
 
 VERSION = "1.0.0"
@@ -163,24 +163,20 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
         generate_unique_id_function=operation_id,
         separate_input_output_schemas=False,
-        docs_url=None if protected_docs else "/docs",
-        redoc_url=None if protected_docs else "/redoc",
+        docs_url=None,  # /docs and /redoc come from packaged assets, no CDN (service/routes/ui.py)
+        redoc_url=None,
         openapi_url=None if protected_docs else "/openapi.json",
     )
     app.state.settings = settings
     problems.install(app)
     protected: list[Any] = [Depends(require_token)]
     if protected_docs:  # the documents follow the token (ATTNPLAN_PUBLIC_DOCS=true opens them)
-        from fastapi.openapi.docs import get_swagger_ui_html
-        from fastapi.responses import HTMLResponse, JSONResponse
+        from fastapi.responses import JSONResponse
 
         @app.get("/openapi.json", include_in_schema=False, dependencies=protected)
         async def openapi_document() -> JSONResponse:
             return JSONResponse(app.openapi())
-
-        @app.get("/docs", include_in_schema=False, dependencies=protected)
-        async def docs() -> HTMLResponse:
-            return get_swagger_ui_html(openapi_url="/openapi.json", title=app.title)
+    ui.install(app, docs_dependencies=protected if protected_docs else [])
 
     app.include_router(health.router)
     for r in (presets.router, models.router, planning.router, batch.router, jobs.router, controllers.router):
