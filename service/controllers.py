@@ -38,15 +38,16 @@ _PROCESS_KEY = secrets.token_bytes(32)  # used when ATTNPLAN_CONTROLLER_TOKEN_KE
 TABLE = """
 CREATE TABLE IF NOT EXISTS controllers (
     id TEXT PRIMARY KEY,
+    tenant TEXT NOT NULL,              -- who created it (the bearer token's tenant; '' when anonymous)
     source TEXT NOT NULL,              -- JSON of the solver task's model source
     definition TEXT NOT NULL,          -- JSON: T, weights | budget, randomization, seed
     info TEXT NOT NULL,                -- JSON of the controller's description (answered by GET)
     model_id TEXT NOT NULL,
     state TEXT NOT NULL,               -- JSON of the option state of the stateful episode
     version INTEGER NOT NULL,          -- bumped by every stateful write (conditional update)
-    created REAL NOT NULL,
-    updated REAL NOT NULL
-);
+    created DOUBLE PRECISION NOT NULL,
+    updated DOUBLE PRECISION NOT NULL
+)
 """
 
 
@@ -207,24 +208,26 @@ def verify(key: bytes, cid: str, token: str) -> dict[str, Any]:
 
 # ------------------------------------------------------------------------------------------ the table
 class ControllerTable:
-    """The ``controllers`` table, in the service's store file (its own schema, created on first use)."""
+    """The ``controllers`` table in the service's store (SQLite or PostgreSQL: one portable statement each),
+    created on first use.  A tenant sees only its own controllers."""
 
     def __init__(self, store: Store) -> None:
         self.store = store
-        store._conn().executescript(TABLE)
+        with store._tx() as c:
+            c.execute(TABLE)
 
-    def put(self, cid: str, source: dict[str, Any], definition: dict[str, Any], info: dict[str, Any],
+    def put(self, cid: str, tenant: str, source: dict[str, Any], definition: dict[str, Any], info: dict[str, Any],
             model_id: str, state: dict[str, Any]) -> float:
         now = time.time()
         with self.store._tx() as c:
-            c.execute("INSERT INTO controllers(id, source, definition, info, model_id, state, version, created, "
-                      "updated) VALUES (?, ?, ?, ?, ?, ?, 0, ?, ?)",
-                      (cid, json.dumps(source), json.dumps(definition), json.dumps(info), model_id,
+            c.execute("INSERT INTO controllers(id, tenant, source, definition, info, model_id, state, version, "
+                      "created, updated) VALUES (?, ?, ?, ?, ?, ?, ?, 0, ?, ?)",
+                      (cid, tenant, json.dumps(source), json.dumps(definition), json.dumps(info), model_id,
                        json.dumps(state), now, now))
         return now
 
-    def get(self, cid: str) -> dict[str, Any] | None:
-        r = self.store._conn().execute("SELECT * FROM controllers WHERE id=?", (cid,)).fetchone()
+    def get(self, cid: str, tenant: str) -> dict[str, Any] | None:
+        r = self.store._conn().execute("SELECT * FROM controllers WHERE id=? AND tenant=?", (cid, tenant)).fetchone()
         if r is None:
             return None
         return {"id": r["id"], "source": json.loads(r["source"]), "definition": json.loads(r["definition"]),
@@ -279,7 +282,7 @@ def _view(planning: PlanningService, row: dict[str, Any]) -> dict[str, Any]:
             "created": row["created"], **nxt}
 
 
-async def create(planning: PlanningService, req: ControllerCreateRequest) -> dict[str, Any]:
+async def create(planning: PlanningService, tenant: str, req: ControllerCreateRequest) -> dict[str, Any]:
     """Validate the definition by building its controller in a solver process, then store it."""
     if req.budget is not None and req.weights is not None:
         raise ProblemError(422, "invalid-query", "Weights and a budget", "a controller runs one query",
@@ -292,22 +295,22 @@ async def create(planning: PlanningService, req: ControllerCreateRequest) -> dic
     res = await _run(planning, source, definition, {"action": "create"})
     info = {**res["controller"], "sense_now": res["sense_now"], "needs_draw": res["needs_draw"]}
     cid = uuid.uuid4().hex
-    created = table_of(planning).put(cid, source, definition, info, res["model_id"], res["state"])
-    row = table_of(planning).get(cid)
+    created = table_of(planning).put(cid, tenant, source, definition, info, res["model_id"], res["state"])
+    row = table_of(planning).get(cid, tenant)
     assert row is not None and row["created"] == created
     return _view(planning, row)
 
 
-def get(planning: PlanningService, cid: str) -> dict[str, Any]:
-    row = table_of(planning).get(cid)
+def get(planning: PlanningService, tenant: str, cid: str) -> dict[str, Any]:
+    row = table_of(planning).get(cid, tenant)
     if row is None:
         raise _not_found(cid)
     return _view(planning, row)
 
 
-async def step(planning: PlanningService, cid: str, req: ControllerStepRequest) -> dict[str, Any]:
+async def step(planning: PlanningService, tenant: str, cid: str, req: ControllerStepRequest) -> dict[str, Any]:
     """One step, on the token's state (stateless) or the stored one (stateful, conditional write)."""
-    row = table_of(planning).get(cid)
+    row = table_of(planning).get(cid, tenant)
     if row is None:
         raise _not_found(cid)
     state = verify(token_key(planning), cid, req.token) if req.token is not None else row["state"]
@@ -319,9 +322,9 @@ async def step(planning: PlanningService, cid: str, req: ControllerStepRequest) 
     return {**res["step"], **_next(planning, cid, res)}
 
 
-async def reset(planning: PlanningService, cid: str, req: ControllerResetRequest) -> dict[str, Any]:
+async def reset(planning: PlanningService, tenant: str, cid: str, req: ControllerResetRequest) -> dict[str, Any]:
     """A new episode (the mixture policy is drawn here); stored unless ``stateless``."""
-    row = table_of(planning).get(cid)
+    row = table_of(planning).get(cid, tenant)
     if row is None:
         raise _not_found(cid)
     episode = row["state"]["episode"] + 1 if req.episode is None else req.episode

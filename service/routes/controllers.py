@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import APIRouter, Path
+from fastapi import APIRouter, Depends, Path
 
 from .. import controllers
 from ..controllers import (
@@ -15,34 +15,38 @@ from ..controllers import (
     ControlStepResponse,
     EpisodeResponse,
 )
-from ..deps import Planning
+from ..deps import CallerDep, Planning, get_tenant
 from ..problems import problem_responses
 
 router = APIRouter(prefix="/v1/controllers", tags=["controllers"])
 
 ERRORS = problem_responses(400, 401, 404, 409, 413, 422, 429, 500, 503, 504)
+Tenant = Annotated[str, Depends(get_tenant)]
 ControllerId = Path(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_-]+$", description="Controller id.")
 
 
 @router.post("", response_model=ControllerResponse, status_code=201, responses=ERRORS)
-async def create_controller(body: ControllerCreateRequest, planning: Planning) -> Any:
+async def create_controller(body: ControllerCreateRequest, planning: Planning, caller: CallerDep) -> Any:
     """Store a controller of a weighted or budget policy of M_T; answers its id and first option state."""
-    return await controllers.create(planning, body)
+    planning.admit(caller)  # a create runs a solve: the tenant's rate limit applies
+    return await controllers.create(planning, caller.tenant, body)
 
 
 @router.get("/{controller_id}", response_model=ControllerResponse, status_code=200, responses=ERRORS)
-async def get_controller(planning: Planning, controller_id: str = ControllerId) -> Any:
+async def get_controller(planning: Planning, tenant: Tenant, controller_id: str = ControllerId) -> Any:
     """A stored controller with its current (stateful) option state."""
-    return controllers.get(planning, controller_id)
+    return controllers.get(planning, tenant, controller_id)
 
 
 @router.post("/{controller_id}/step", response_model=ControlStepResponse, status_code=200, responses=ERRORS)
-async def step_controller(body: ControllerStepRequest, planning: Planning, controller_id: str = ControllerId) -> Any:
+async def step_controller(body: ControllerStepRequest, planning: Planning, tenant: Tenant,
+                          controller_id: str = ControllerId) -> Any:
     """The action for this observation, the variables to sense next and the steps left in the option."""
-    return await controllers.step(planning, controller_id, body)
+    return await controllers.step(planning, tenant, controller_id, body)
 
 
 @router.post("/{controller_id}/episodes", response_model=EpisodeResponse, status_code=200, responses=ERRORS)
-async def start_episode(body: ControllerResetRequest, planning: Planning, controller_id: str = ControllerId) -> Any:
+async def start_episode(body: ControllerResetRequest, planning: Planning, tenant: Tenant,
+                        controller_id: str = ControllerId) -> Any:
     """Start a new episode (a mixture controller draws its deterministic policy here)."""
-    return await controllers.reset(planning, controller_id, body)
+    return await controllers.reset(planning, tenant, controller_id, body)

@@ -14,7 +14,7 @@ from solver.gridworld import PRESETS, build_capture
 from solver.simulate import simulate
 from tests.controller_driver import drive
 
-from .support import PAPER_X0, assert_problem
+from .support import PAPER_X0, TINY, assert_problem
 
 BUDGET = {"maximize": "G", "bounds": [{"objective": "K", "op": "<=", "value": 80.0}]}
 
@@ -154,3 +154,18 @@ def test_bad_definitions(client) -> None:
     assert_problem(client.post("/v1/controllers", json={"preset": "paper-4x4", "T": 0}), 422, "/T")
     assert_problem(client.get("/v1/controllers/unknown"), 404)
     assert_problem(client.post("/v1/controllers/unknown/step", json={"observation": PAPER_X0}), 404)
+
+
+def test_a_tenant_sees_only_its_own_controllers(tmp_path) -> None:
+    from .support import service_client
+
+    alice, bob = {"Authorization": "Bearer a-token"}, {"Authorization": "Bearer b-token"}
+    with service_client(tmp_path, solver_workers=1, api_tokens={"alice": "a-token", "bob": "b-token"}) as c:
+        r = c.post("/v1/controllers", json={"model": TINY, "T": 2}, headers=alice)
+        assert r.status_code == 201, r.text
+        cid = r.json()["id"]
+        assert c.get(f"/v1/controllers/{cid}", headers=alice).status_code == 200
+        assert_problem(c.get(f"/v1/controllers/{cid}", headers=bob), 404)
+        obs = {v: "(0,0)" for v in r.json()["sense_now"]}
+        assert_problem(c.post(f"/v1/controllers/{cid}/step", json={"observation": obs}, headers=bob), 404)
+        assert_problem(c.post(f"/v1/controllers/{cid}/step", json={"observation": obs}), 401)
