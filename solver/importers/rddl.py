@@ -713,6 +713,7 @@ def _cost_and_modes(d: Mapping[str, Any], m: RDDLModel, variables: list[Key]) ->
                      f"{next(iter(names))!r})")
     spec_modes = d.get("modes", "by-object")
     modes: list[dict[str, Any]] = []
+    att: list[str]
     if spec_modes == "none":
         pass
     elif spec_modes == "by-object":
@@ -735,7 +736,7 @@ def _cost_and_modes(d: Mapping[str, Any], m: RDDLModel, variables: list[Key]) ->
             att_in = mo["attended"]
             if not isinstance(att_in, list) or not att_in:
                 _fail(f"{w}/attended", "must be a non-empty array of fluent names")
-            att: list[str] = []
+            att = []
             for j, a in enumerate(att_in):
                 if a in names:
                     att.append(a)
@@ -801,18 +802,16 @@ def rddl_to_spec(d: Mapping[str, Any]) -> dict[str, Any]:
                     cpt[names[a]] = tab[a]
         transitions[display(key)] = {
             "parents": [display(p) for p in cur] + [display(p) + "'" for p in nxt], "cpt": cpt}
-    for k in list(m.domains):
-        if k not in variables:
-            del m.domains[k]
-    for k in list(m.ranges):
-        if k.endswith("'"):
-            del m.ranges[k]
+    for dk in list(m.domains):
+        if dk not in variables:
+            del m.domains[dk]
     costs, modes = _cost_and_modes(d, m, variables)
     x0 = {}
-    for k in variables:
-        v = m.defaults[k]
-        x0[display(k)] = m.domains[k][int(_index_of(m, k, v if v is not None else (0 if m.ranges[k[0]] != "int" else
-                                                                                m.int_lo[k])))]
+    for vk in variables:
+        v = m.defaults[vk]
+        if v is None:  # an intermediate variable: its first value
+            v = m.int_lo[vk] if m.ranges[vk[0]] == "int" else 0
+        x0[display(vk)] = m.domains[vk][int(_index_of(m, vk, v))]
     disc, horizon = float(lifted.discount), lifted.horizon
     gamma = d.get("gamma", disc if disc < 1 else None)
     if gamma is None:

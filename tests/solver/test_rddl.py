@@ -236,3 +236,100 @@ def test_policy_monte_carlo_return_matches_exact_evaluation(imported):
     trunc = g ** H * np.abs(model.R).max() / (1 - g)
     half = 4 * returns.std(ddof=1) / np.sqrt(E)
     assert abs(returns.mean() - exact) <= half + trunc, (returns.mean(), exact, half)
+
+
+# ============================================================================ ints, enums, switch, concurrency
+COUNTER = """
+domain counter {
+	requirements = { reward-deterministic };
+	types { machine : object; mood : {@calm, @busy}; };
+	pvariables {
+		count(machine) : { state-fluent, int, default = 0 };
+		status : { state-fluent, mood, default = @calm };
+		push(machine) : { action-fluent, bool, default = false };
+	};
+	cpfs {
+		count'(?m) = if (push(?m)) then min[2, count(?m) + Bernoulli(0.5)] else count(?m);
+		status' = switch (status) {
+			case @calm : if (exists_{?m : machine} push(?m)) then @busy else @calm,
+			default : @calm };
+	};
+	reward = sum_{?m : machine} count(?m);
+}
+non-fluents counter_nf { domain = counter; objects { machine : {a, b}; }; }
+instance counter_inst {
+	domain = counter; non-fluents = counter_nf;
+	init-state { count(a) = 1; };
+	max-nondef-actions = 2; horizon = 10; discount = 0.5;
+}
+"""
+
+
+def test_int_enum_switch_and_concurrent_actions_by_hand():
+    m = compile_spec({"kind": "rddl", "domain": COUNTER, "int_ranges": {"count": [0, 2]}})
+    assert m.variables == ("count(a)", "count(b)", "status")
+    assert m.domains == (("0", "1", "2"), ("0", "1", "2"), ("calm", "busy"))
+    assert m.actions == ("noop", "push(a)", "push(b)", "push(a)+push(b)")  # max-nondef-actions = 2
+    assert m.state_values(int(np.argmax(m.mu0))) == {"count(a)": "1", "count(b)": "0", "status": "calm"}
+    row = _row(m, ["1", "0", "calm"], "push(a)+push(b)").reshape(3, 3, 2)
+    expect = np.zeros((3, 3, 2))
+    expect[1:3, 0:2, 1] = 0.25  # count(a)' = min(2, 1 + B), count(b)' = 0 + B, state' = busy
+    np.testing.assert_allclose(row, expect, atol=1e-12)
+    row = _row(m, ["2", "1", "busy"], "push(a)").reshape(3, 3, 2)
+    expect = np.zeros((3, 3, 2))
+    expect[2, 1, 0] = 1.0  # min(2, 2 + B) = 2; switch default: calm
+    np.testing.assert_allclose(row, expect, atol=1e-12)
+    s = m.state_index(["2", "1", "busy"])
+    np.testing.assert_allclose(m.R[m.task, :, s], 3.0)
+
+
+@pytest.mark.parametrize("extra, field, words", [
+    ({}, "/int_ranges/count", "range"),
+    ({"int_ranges": {"count": [0, 1]}}, "/domain", "outside the domain"),
+])
+def test_int_ranges_are_required_and_enforced(extra, field, words):
+    with pytest.raises(InvalidModelError) as ei:
+        compile_spec({"kind": "rddl", "domain": COUNTER, **extra})
+    assert ei.value.field == field
+    assert words in ei.value.reason
+
+
+def test_generated_spec_limits_are_addressed_to_the_source():
+    from solver.spec import Limits
+
+    with pytest.raises(InvalidModelError) as ei:
+        compile_spec({"kind": "rddl", "domain": LAMPS}, limits=Limits(max_actions=2))
+    assert ei.value.field == "/instance" and "/actions" in ei.value.reason
+
+
+def test_lamps_interm_semantics_match_pyrddlgym(tmp_path):
+    """The shared surge (an intermediate fluent) against pyRDDLGym's simulator, marginalised over ``surge``."""
+    from pyRDDLGym.core.env import RDDLEnv
+    from scipy.stats import chisquare
+
+    (tmp_path / "d.rddl").write_text(LAMPS)
+    env = RDDLEnv(str(tmp_path / "d.rddl"), None)
+    model = compile_spec({"kind": "rddl", "domain": LAMPS})
+    sampler = env.sampler
+    sampler.seed(3)
+    sampler.reset()
+    P = model.joint()
+    N = 3000
+    for lit, charge, action in [((False, False), "high", "flip(r1)"), ((True, False), "low", "noop"),
+                                ((True, True), "high", "flip(r2)")]:
+        s = model.state_index([str(lit[0]).lower(), str(lit[1]).lower(), charge, "false"])
+        a = model.actions.index(action)
+        act = sampler.prepare_actions_for_sim(_action_dict(action))
+        counts = np.zeros((2, 2, 2))
+        for _ in range(N):
+            sampler.subs["lit"] = np.array(lit)
+            sampler.subs["charge"] = np.array(["low", "high"].index(charge))
+            obs, _, _ = sampler.step(act)
+            ch = obs["charge"]
+            ch = ["low", "high"].index(str(ch).lstrip("@")) if isinstance(ch, str) else int(ch)
+            counts[int(obs["lit___r1"]), int(obs["lit___r2"]), ch] += 1
+        p = np.asarray(P[a][s].todense()).ravel().reshape(2, 2, 2, 2).sum(axis=3)  # marginal over surge'
+        assert counts[p == 0].sum() == 0
+        keep = p.ravel() > 0
+        pval = chisquare(counts.ravel()[keep], N * p.ravel()[keep]).pvalue
+        assert pval > 1e-4, (lit, charge, action, pval)
