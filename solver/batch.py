@@ -6,9 +6,7 @@
 - ``weight_grid(om, w_G, executor)``: the paper's weight sweep, one task per weight, the option model shared once.
 - ``sweep_T(om, T_max, executor)``: the weighted value for every ``T = 1..T_max`` (one task per ``T``) and the
   sustaining bound read off the curve.
-- ``price_weights(executor, om_handle, C, dp_tol, V0s)``: weighted DP solves of ``M_T`` for many linear
-  functionals of ``(G, I, K)`` at once, each evaluated exactly: the step a Pareto search repeats for every open
-  interval or corner weight (``solver.multi``'s ``_Pricer.solve`` does the same for one weight).
+(``solver.executor.price_weights``, below ``solver.multi`` in the pipeline, is the Pareto search's parallel step.)
 
 Every function here gives the same answer on every executor (the same deterministic function runs on the same
 input); only where it runs differs.
@@ -27,10 +25,8 @@ from typing import Any
 import numpy as np
 
 from .backends.base import Progress
-from .backends.dp import solve_options
 from .checks import check_int, check_tol, normalise_weights
 from .errors import CancelledError, InvalidModelError, InvalidOptionError, PlannerError
-from .evaluation import evaluate_policy, gif_weights
 from .executor import Executor, LocalExecutor, Task, TaskFailed
 from .multi import WeightGridPoint, WeightGridResult
 from .options import OptionModel
@@ -415,57 +411,6 @@ def _sweep_task(om: OptionModel, args: tuple[int, float, tuple[float, float]]) -
     return _weighted_point(om, T, "dp", dp_tol, w)
 
 
-# ======================================================================================= Pareto hook
-@dataclass(frozen=True)
-class PricedColumn:
-    """One weighted DP solve of ``M_T`` for ``c . (G, I, K)``, with its policy evaluated exactly: what
-    ``solver.multi._Pricer.solve`` computes for one weight (``ub`` certified: ``max c . z <= ub``)."""
-
-    status: Status
-    choice: np.ndarray
-    ub: float
-    iterations: int
-    z: np.ndarray  # (3,) G, I, K at mu0
-    GIK: np.ndarray  # (S, 3) float32 per-state G, I, K (warm starts)
-    eval_bound: float
-
-
-def price(om: OptionModel, dp_tol: float, job: tuple[np.ndarray, np.ndarray | None, np.ndarray | None]
-          ) -> PricedColumn:
-    """Maximise ``c . z`` over deterministic policies of ``M_T`` (``job = (c, V0, X0)``: the weight, a lower
-    start of value iteration, per-state ``G, I, K`` of a neighbouring policy to start the evaluation)."""
-    c, V0, X0 = job
-    sol = solve_options(om, gif_weights(c), tol=dp_tol, V0=V0)
-    ub = float(om.model.mu0 @ sol.V) + float(sol.bound)
-    if not sol.status.ok:
-        return PricedColumn(sol.status, sol.choice, ub, int(sol.iterations), np.full(3, np.nan),
-                            np.zeros((0, 3), np.float32), math.inf)
-    GIK, ev = evaluate_policy(om, sol.choice, X0)
-    z = np.asarray(om.model.mu0 @ GIK, dtype=float)
-    return PricedColumn(sol.status, sol.choice, max(ub, float(c @ z)), int(sol.iterations), z,
-                        GIK.astype(np.float32), float(ev))
-
-
-def price_weights(executor: Executor, om_handle: Any, C: Sequence[np.ndarray], dp_tol: float,
-                  starts: Sequence[tuple[np.ndarray | None, np.ndarray | None]] | None = None
-                  ) -> list[PricedColumn]:
-    """Price every weight of ``C`` at once (one task each): the parallel expansion of a Pareto search's open
-    intervals (dichotomic) or corner weights (OLS).
-
-    ``om_handle`` is ``executor.share(om)``, made once per search; ``starts[i] = (V0, X0)`` are the warm starts of
-    weight ``i`` (``None`` for cold).  Answers come back in the order of ``C``.
-    """
-    jobs = [(np.asarray(c, dtype=float), *(starts[i] if starts is not None else (None, None)))
-            for i, c in enumerate(C)]
-    return executor.map(_price_task, [(dp_tol, j) for j in jobs], om_handle)
-
-
-def _price_task(om: OptionModel, args: tuple[float, tuple[np.ndarray, np.ndarray | None, np.ndarray | None]]
-                ) -> PricedColumn:
-    dp_tol, job = args
-    return price(om, dp_tol, job)
-
-
-__all__ = ["QUERIES", "BatchItem", "BatchResult", "ItemOutcome", "PricedColumn", "TSweepResult", "WeightedPoint",
-           "build_planner", "parse_item", "price", "price_weights", "run_batch", "run_query", "sweep_T",
+__all__ = ["QUERIES", "BatchItem", "BatchResult", "ItemOutcome", "TSweepResult", "WeightedPoint",
+           "build_planner", "parse_item", "run_batch", "run_query", "sweep_T",
            "weight_grid"]

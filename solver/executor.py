@@ -19,10 +19,14 @@ over ``T``, the open intervals of a Pareto search) are written once against the 
 lost: its worker died more often than the retry budget allows, or it was cancelled).  The functions and their
 arguments must be picklable (module-level functions, ``functools.partial`` of them); the same function on the
 same input gives the same answer on every executor, which the tests check to the last bit.
+
+``price_weights`` (the last section) is the step of a Pareto search that parallelises: weighted DP solves of one
+``M_T`` for many weights at once, each evaluated exactly (what ``solver.multi._Pricer.solve`` does for one).
 """
 
 from __future__ import annotations
 
+import math
 import os
 import threading
 from collections import OrderedDict
@@ -33,7 +37,13 @@ from dataclasses import dataclass, field
 from functools import partial
 from typing import Any, Protocol, TypeVar, runtime_checkable
 
+import numpy as np
+
+from .backends.dp import solve_options
 from .errors import InvalidOptionError, PlannerError
+from .evaluation import evaluate_policy, gif_weights
+from .options import OptionModel
+from .results import Status
 
 _R = TypeVar("_R")
 
@@ -396,4 +406,56 @@ def make_executor(kind: str = "local", address: str | None = None, workers: int 
     raise InvalidOptionError("/executor", f"unknown executor {kind!r}; choose one of {list(EXECUTORS)}")
 
 
-__all__ = ["EXECUTORS", "Executor", "LocalExecutor", "RayExecutor", "Task", "TaskFailed", "make_executor"]
+# ============================================================================ the Pareto search's step
+@dataclass(frozen=True)
+class PricedColumn:
+    """One weighted DP solve of ``M_T`` for ``c . (G, I, K)``, with its policy evaluated exactly: what
+    ``solver.multi._Pricer.solve`` computes for one weight (``ub`` certified: ``max c . z <= ub``)."""
+
+    status: Status
+    choice: np.ndarray
+    ub: float
+    iterations: int
+    z: np.ndarray  # (3,) G, I, K at mu0
+    GIK: np.ndarray  # (S, 3) float32 per-state G, I, K (warm starts)
+    eval_bound: float
+
+
+def price(om: OptionModel, dp_tol: float, job: tuple[np.ndarray, np.ndarray | None, np.ndarray | None]
+          ) -> PricedColumn:
+    """Maximise ``c . z`` over deterministic policies of ``M_T`` (``job = (c, V0, X0)``: the weight, a lower
+    start of value iteration, per-state ``G, I, K`` of a neighbouring policy to start the evaluation)."""
+    c, V0, X0 = job
+    sol = solve_options(om, gif_weights(c), tol=dp_tol, V0=V0)
+    ub = float(om.model.mu0 @ sol.V) + float(sol.bound)
+    if not sol.status.ok:
+        return PricedColumn(sol.status, sol.choice, ub, int(sol.iterations), np.full(3, np.nan),
+                            np.zeros((0, 3), np.float32), math.inf)
+    GIK, ev = evaluate_policy(om, sol.choice, X0)
+    z = np.asarray(om.model.mu0 @ GIK, dtype=float)
+    return PricedColumn(sol.status, sol.choice, max(ub, float(c @ z)), int(sol.iterations), z,
+                        GIK.astype(np.float32), float(ev))
+
+
+def price_weights(executor: Executor, om_handle: Any, C: Sequence[np.ndarray], dp_tol: float,
+                  starts: Sequence[tuple[np.ndarray | None, np.ndarray | None]] | None = None
+                  ) -> list[PricedColumn]:
+    """Price every weight of ``C`` at once (one task each): the parallel expansion of a Pareto search's open
+    intervals (dichotomic) or corner weights (OLS).
+
+    ``om_handle`` is ``executor.share(om)``, made once per search; ``starts[i] = (V0, X0)`` are the warm starts of
+    weight ``i`` (``None`` for cold).  Answers come back in the order of ``C``.
+    """
+    jobs = [(np.asarray(c, dtype=float), *(starts[i] if starts is not None else (None, None)))
+            for i, c in enumerate(C)]
+    return executor.map(_price_task, [(dp_tol, j) for j in jobs], om_handle)
+
+
+def _price_task(om: OptionModel, args: tuple[float, tuple[np.ndarray, np.ndarray | None, np.ndarray | None]]
+                ) -> PricedColumn:
+    dp_tol, job = args
+    return price(om, dp_tol, job)
+
+
+__all__ = ["EXECUTORS", "Executor", "LocalExecutor", "PricedColumn", "RayExecutor", "Task", "TaskFailed",
+           "make_executor", "price", "price_weights"]

@@ -75,10 +75,11 @@ def test_no_import_circle_in_solver() -> None:
 
 
 def test_queries_do_not_depend_on_the_planner() -> None:
-    # the facade is for front ends (the package's public API, the CLI, the paper reproduction), never for a step
+    # the facade is for front ends (the package's public API, the CLI, the paper reproduction, batches of
+    # (model spec, query) items), never for a step
     graph = import_graph()
     users = sorted(m for m, deps in graph.items() if "solver.planner" in deps)
-    assert users == ["solver", "solver.cli", "solver.reproduce"], users
+    assert users == ["solver", "solver.batch", "solver.cli", "solver.reproduce"], users
 
 
 def test_solver_never_imports_the_web_stack() -> None:

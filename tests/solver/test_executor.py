@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from solver import InvalidOptionError, Planner, build_capture
-from solver.batch import parse_item, price_weights, run_batch, sweep_T, weight_grid
-from solver.executor import Executor, LocalExecutor, TaskFailed, make_executor
+from solver.batch import parse_item, run_batch, sweep_T, weight_grid
+from solver.executor import Executor, LocalExecutor, TaskFailed, make_executor, price_weights
 from solver.gridworld import CaptureSpec
 from solver.multi import weight_grid as serial_weight_grid
 from solver.sustain import sustaining_bound

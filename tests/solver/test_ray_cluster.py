@@ -6,6 +6,7 @@ so no traffic can reach any other address; Ray's token authentication stays on. 
 
 - a batch of (model, query) items, a weight grid, a sweep over ``T`` and a Pareto-style map (``price_weights``)
   give the same answers on the cluster as on the local executor, to the last bit (timings aside);
+- a service job (``POST /v1/batch`` with ``ATTNPLAN_EXECUTOR=ray``) runs its items on the cluster;
 - a driver with a wrong token is refused;
 - a worker node killed mid-batch (``kill -9`` of its whole process tree) loses no item: Ray restarts its actors on
   the surviving node and retries their calls, and every item ends ``succeeded`` with the local answer.
@@ -63,11 +64,55 @@ def slow_runner(planner: Any, query: str, params: dict[str, Any]) -> dict[str, A
     return {"answer": out, "node": ray.get_runtime_context().get_node_id()}
 
 
+SERVICE_ITEMS = [{"query": "solve", "model": tiny(1.0), "T": 2, "weights": [0.6, 0.4]},
+                 {"query": "constrained", "model": tiny(2.0), "T": 2, "maximize": "G",
+                  "bounds": [{"objective": "K", "op": "<=", "value": 9.0}]},
+                 {"query": "sustaining_bound", "model": tiny(2.0), "T_max": 4}]
+
+
 # ================================================================================ inside the namespace
+def service_job(tmp: Path, address: str) -> dict[str, Any]:
+    """A batch job through the REST service configured with ATTNPLAN_EXECUTOR=ray, against the same items run
+    by the service's runner on the local executor."""
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+    from service.executor import service_runner
+    from service.routes.batch import BatchRequest
+    from service.settings import Settings
+    from solver.batch import BatchItem, run_batch
+    from solver.executor import LocalExecutor
+
+    settings = Settings(data_dir=tmp / "service", solver_workers=1, warm_presets=[], executor="ray",
+                        ray_address=address)
+    out: dict[str, Any] = {}
+    with TestClient(create_app(settings)) as c:
+        deadline = time.monotonic() + 300
+        while c.get("/readyz").status_code != 200 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        r = c.post("/v1/batch", json={"items": SERVICE_ITEMS})
+        out["service_submit"] = r.status_code
+        job = r.json()
+        while job["status"] in ("queued", "running") and time.monotonic() < deadline:
+            time.sleep(0.2)
+            job = c.get(r.headers["location"]).json()
+    out["service_status"] = job["status"]
+    res = job.get("result") or {}
+    out["service_executor"] = res.get("executor")
+    out["service_counts"] = res.get("counts")
+    req = BatchRequest.model_validate({"items": SERVICE_ITEMS})
+    local_items = [BatchItem(i.query, i.model, i.model_dump(exclude={"model", "model_id", "preset", "query", "id"}))
+                   for i in req.items]
+    ref = run_batch(local_items, LocalExecutor(), runner=service_runner)
+    out["service_equal"] = [strip_timings(o["result"]) for o in res.get("items", [])] == \
+        [strip_timings(o.result) for o in ref.items]
+    return out
+
+
 def scenario(tmp: Path) -> dict[str, Any]:
     from solver import Planner, build_capture
-    from solver.batch import price_weights, run_batch, sweep_T, weight_grid
-    from solver.executor import LocalExecutor, RayExecutor
+    from solver.batch import run_batch, sweep_T, weight_grid
+    from solver.executor import LocalExecutor, RayExecutor, price_weights
     from solver.gridworld import CaptureSpec
 
     out: dict[str, Any] = {}
@@ -113,6 +158,9 @@ def scenario(tmp: Path) -> dict[str, Any]:
         out["grid_equal"] = strip_timings(gr.to_dict()) == strip_timings(gl.to_dict())
         sr, sl = sweep_T(om, 5, ex), sweep_T(om, 5, local)
         out["sweep_equal"] = strip_timings(sr.to_dict()) == strip_timings(sl.to_dict())
+
+        # A service job on the cluster: POST /v1/batch with ATTNPLAN_EXECUTOR=ray (the solver process is the driver).
+        out.update(service_job(tmp, cluster.address))
 
         # A worker node dies mid-batch: every item must still complete, with the local answer.
         loss_items = [{"query": "solve", "model": tiny(c), "T": 2, "weights": [0.7, 0.3]}
@@ -174,6 +222,9 @@ def test_two_node_cluster_batch_pareto_map_and_node_loss() -> None:
     assert found["loss_counts"] == {"succeeded": 6, "failed": 0, "cancelled": 0}
     assert found["loss_equal"]
     assert found["alive_at_end"] == 1
+    assert found["service_submit"] == 202 and found["service_status"] == "succeeded"
+    assert found["service_executor"] == "ray" and found["service_counts"]["succeeded"] == len(SERVICE_ITEMS)
+    assert found["service_equal"]
 
 
 if __name__ == "__main__":
