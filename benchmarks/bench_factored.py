@@ -8,7 +8,7 @@ the same run.  Writes ``benchmarks/results-factored.md``.
     .venv/bin/python benchmarks/bench_factored.py --case dbn5-operator   # one case, JSON on stdout
 
 The DBN family of the issue: ``n`` variables of 10 values; variable ``i`` depends on itself and on its
-neighbour ``i + 1`` (mod ``n``) in the current slice and moves to one of 3 next values (``x_i - 1, x_i,
+neighbour ``i + 1`` (the last one on ``X_{n-2}``) in the current slice and moves to one of 3 next values (``x_i - 1, x_i,
 x_i + 1`` mod 10) with probabilities drawn per (own value, neighbour value, action) from a seeded Dirichlet;
 2 actions; task reward ``x_0 / 9`` plus ``0.1`` for action ``b`` when ``x_1 >= 5``; sensing cost 1 per
 variable; modes ``{X0, X1}`` and ``{X2, X3}``; ``gamma = 0.85``; ``x0 = 0``.  Weights (0.7, 0.3).
@@ -182,8 +182,8 @@ def write(results: dict[str, dict[str, Any]], elapsed: float, path: Path) -> Non
          f"**Machine:** {machine()}.", "",
          "Each case is one subprocess: build the model, then `Planner.solve(T, (0.7, 0.3), tol=1e-6)` for each T "
          "in turn (warm-started as the planner does). Peak = the subprocess's `ru_maxrss`. The DBN family is "
-         "described in the script's docstring (variable i depends on itself and on i+1 mod n, 3 next values, "
-         "2 actions, modes {X0, X1} and {X2, X3}, gamma 0.85).", "",
+         "described in the script's docstring (variable i depends on itself and on i+1, the last one on "
+         "X_{n-2}; 3 next values, 2 actions, modes {X0, X1} and {X2, X3}, gamma 0.85).", "",
          "| case | states | transitions | T | build s | total s | peak MB | work/sweep (flops) | "
          "weighted value at x0 per T | status |",
          "|---|---|---|---|---|---|---|---|---|---|"]
