@@ -8,8 +8,9 @@ the same run.  Writes ``benchmarks/results-factored.md``.
     .venv/bin/python benchmarks/bench_factored.py --case dbn5-operator   # one case, JSON on stdout
 
 The DBN family of the issue: ``n`` variables of 10 values; variable ``i`` depends on itself and on its
-neighbour ``i + 1`` (the last one on ``X_{n-2}``) in the current slice and moves to one of 3 next values (``x_i - 1, x_i,
-x_i + 1`` mod 10) with probabilities drawn per (own value, neighbour value, action) from a seeded Dirichlet;
+neighbour ``i + 1`` (the last one on ``X_{n-2}``) in the current slice and moves to one of 3 next values
+(``x_i - 1, x_i, x_i + 1`` mod 10) with probabilities drawn per (own value, neighbour value, action) from a seeded
+Dirichlet;
 2 actions; task reward ``x_0 / 9`` plus ``0.1`` for action ``b`` when ``x_1 >= 5``; sensing cost 1 per
 variable; modes ``{X0, X1}`` and ``{X2, X3}``; ``gamma = 0.85``; ``x0 = 0``.  Weights (0.7, 0.3).
 """
