@@ -15,7 +15,8 @@ from ..controllers import (
     ControlStepResponse,
     EpisodeResponse,
 )
-from ..deps import CallerDep, Planning, get_tenant
+from ..deps import Planning, get_tenant
+from ..planning import Caller
 from ..problems import problem_responses
 
 router = APIRouter(prefix="/v1/controllers", tags=["controllers"])
@@ -26,10 +27,10 @@ ControllerId = Path(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_-]+$", de
 
 
 @router.post("", response_model=ControllerResponse, status_code=201, responses=ERRORS)
-async def create_controller(body: ControllerCreateRequest, planning: Planning, caller: CallerDep) -> Any:
+async def create_controller(body: ControllerCreateRequest, planning: Planning, tenant: Tenant) -> Any:
     """Store a controller of a weighted or budget policy of M_T; answers its id and first option state."""
-    planning.admit(caller)  # a create runs a solve: the tenant's rate limit applies
-    return await controllers.create(planning, caller.tenant, body)
+    planning.admit(Caller(tenant=tenant))  # a create runs a solve: the tenant's rate limit applies
+    return await controllers.create(planning, tenant, body)
 
 
 @router.get("/{controller_id}", response_model=ControllerResponse, status_code=200, responses=ERRORS)
