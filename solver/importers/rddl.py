@@ -220,6 +220,8 @@ class RDDLModel:
     domains: dict[Key, tuple[str, ...]] = field(default_factory=dict)
     ranges: dict[str, str] = field(default_factory=dict)
     int_lo: dict[Key, int] = field(default_factory=dict)
+    # static values of subexpressions under a binding (keyed by the node's id: the AST lives as long as the model)
+    _static: dict[tuple[int, tuple[tuple[str, str], ...]], Any] = field(default_factory=dict)
 
     # ------------------------------------------------------------ helpers
     def grounded(self, name: str) -> list[Key]:
@@ -306,15 +308,19 @@ class RDDLModel:
         """The value of ``e`` if the non-fluents alone fix it (a scalar), else None."""
         if not hasattr(e, "etype"):
             return None
+        memo = (id(e), tuple(sorted(bind.items())))
+        if memo in self._static:
+            return self._static[memo]
         sc: set[Key] = set()
         self.scope(e, bind, where, sc)
-        if sc:
-            return None
-        outs = self.ev(e, bind, {}, where)
-        if len(outs) == 1 and np.ndim(outs[0][0]) == 0 and np.ndim(outs[0][1]) == 0:
-            v = outs[0][0]
-            return bool(v) if isinstance(v, bool | np.bool_) else v
-        return None
+        out = None
+        if not sc:
+            outs = self.ev(e, bind, {}, where)
+            if len(outs) == 1 and np.ndim(outs[0][0]) == 0 and np.ndim(outs[0][1]) == 0:
+                v = outs[0][0]
+                out = bool(v) if isinstance(v, bool | np.bool_) else v
+        self._static[memo] = out
+        return out
 
     def _bindings(self, tvars: Sequence[tuple[str, str]], bind: Mapping[str, str]) -> list[dict[str, str]]:
         res = []
