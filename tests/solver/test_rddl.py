@@ -333,3 +333,17 @@ def test_lamps_interm_semantics_match_pyrddlgym(tmp_path):
         keep = p.ravel() > 0
         pval = chisquare(counts.ravel()[keep], N * p.ravel()[keep]).pvalue
         assert pval > 1e-4, (lit, charge, action, pval)
+
+
+def test_cli_import_writes_the_spec_compile_spec_builds(tmp_path, lamps):
+    import json
+
+    from solver.cli import main
+
+    out = tmp_path / "lamps.json"
+    assert main(["import", "rddl", str(ROOT / "examples" / "lamps.rddl"), "--out", str(out)]) == 0
+    m = compile_spec(json.loads(out.read_text()))
+    assert m.variables == lamps.variables and m.actions == lamps.actions
+    for a, b in zip(m.joint(), lamps.joint(), strict=True):
+        assert abs(a - b).max() < 1e-15
+    np.testing.assert_array_equal(m.R, lamps.R)
