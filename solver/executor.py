@@ -9,8 +9,9 @@ over ``T``, the open intervals of a Pareto search) are written once against the 
   every query is deterministic, so a retry computes the same answer); shared handles among ``args`` arrive as
   the objects they stand for;
 - ``submit_keyed(key, init, fn, *args)`` runs ``fn(state, *args)`` where ``state = init()`` is built once per
-  ``key`` and kept warm (a planner per model id: on Ray an actor, restarted and its calls retried on node loss);
-  ``release(key)`` drops it;
+  ``key`` and kept warm, calls of one key in submission order (a planner per model id: on Ray it lives in one
+  long-lived planner actor, one per CPU of the cluster, restarted on another node with its calls retried when
+  its node dies); ``release(key)`` drops it;
 - ``map(fn, items, *shared)`` is ``[fn(*shared, item) for item in items]`` as tasks, answers in order;
 - ``wait(tasks, timeout)`` splits tasks into done and pending, ``cancel(task)`` cancels one (``ray.cancel``),
   ``close()`` cancels what is left and frees the workers.
@@ -29,6 +30,7 @@ from __future__ import annotations
 import math
 import os
 import threading
+import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor
@@ -49,7 +51,8 @@ _R = TypeVar("_R")
 
 EXECUTORS = ("local", "ray")
 DEFAULT_RETRIES = 3  # Ray re-runs a task (or restarts an actor) this often after losing its worker or node
-KEYED_STATE_CACHE = 64  # local executor: warm states (planners) kept, least recently used dropped first
+RESUBMIT_WAIT_S = 2.0  # before sending a call again to a planner actor that is being restarted
+KEYED_STATE_CACHE = 8  # warm states (planners) kept per executor (local) or per planner actor (Ray), LRU
 
 
 class TaskFailed(PlannerError):
@@ -226,8 +229,27 @@ class _RayTask:
     ref: Any  # ray.ObjectRef
     key: str | None = None
     cancelled: bool = field(default=False)
+    # A planner actor's call answered "temporarily unavailable" (its node died and Ray restarts it elsewhere)
+    # is not retried by Ray itself ("may or may not have been executed"); ours are idempotent, so it is sent
+    # again, to the same (restarting) actor, up to ``attempts_left`` times.
+    resubmit: Callable[[], Any] | None = None
+    attempts_left: int = 0
 
     def result(self, timeout: float | None = None) -> Any:
+        from ray import exceptions as rex
+
+        while True:
+            try:
+                return self._get(timeout)
+            except rex.ActorUnavailableError:
+                if self.cancelled or self.resubmit is None or self.attempts_left <= 0:
+                    raise TaskFailed("the planner actor stayed unavailable after "
+                                     f"{DEFAULT_RETRIES} retries") from None
+                self.attempts_left -= 1
+                time.sleep(RESUBMIT_WAIT_S)
+                self.ref = self.resubmit()
+
+    def _get(self, timeout: float | None) -> Any:
         ray = _ray()
         from ray import exceptions as rex
 
@@ -242,8 +264,10 @@ class _RayTask:
             if isinstance(cause, rex.TaskCancelledError) or self.cancelled:
                 raise TaskFailed("cancelled", cancelled=True) from None
             raise cause from None
-        except (rex.WorkerCrashedError, rex.NodeDiedError, rex.ActorDiedError, rex.ActorUnavailableError,
-                rex.ObjectLostError, rex.OwnerDiedError) as exc:
+        except rex.ActorUnavailableError:
+            raise
+        except (rex.WorkerCrashedError, rex.NodeDiedError, rex.ActorDiedError, rex.ObjectLostError,
+                rex.OwnerDiedError) as exc:
             if self.cancelled:
                 raise TaskFailed("cancelled", cancelled=True) from None
             raise TaskFailed(f"lost by the cluster after {DEFAULT_RETRIES} retries: {type(exc).__name__}: "
@@ -260,14 +284,28 @@ def _call(fn: Callable[..., Any], *args: Any) -> Any:
     return fn(*args)
 
 
-class _KeyedState:
-    """The body of a keyed actor: a state built once by ``init`` (a warm planner), then ``fn(state, *args)``."""
+class _PlannerHost:
+    """A long-lived actor holding warm states (planners) by key, least recently used dropped first.
 
-    def __init__(self, init: Callable[[], Any]) -> None:
-        self.state = init()
+    ``init`` comes with every call (a small picklable builder, e.g. a model spec): a host restarted on another
+    node after its node died has lost its states, and the retried calls rebuild them."""
 
-    def call(self, fn: Callable[..., Any], *args: Any) -> Any:
-        return fn(self.state, *args)
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self.states: OrderedDict[str, Any] = OrderedDict()
+
+    def call(self, key: str, init: Callable[[], Any], fn: Callable[..., Any], *args: Any) -> Any:
+        state = self.states.get(key)
+        if state is None:
+            state = self.states[key] = init()
+            while len(self.states) > self.capacity:
+                self.states.popitem(last=False)
+        else:
+            self.states.move_to_end(key)
+        return fn(state, *args)
+
+    def drop(self, key: str) -> None:
+        self.states.pop(key, None)
 
 
 class RayExecutor:
@@ -312,9 +350,16 @@ class RayExecutor:
         self.cpus_per_task = cpus_per_task
         self._remote = ray.remote(_call).options(num_cpus=cpus_per_task, max_retries=retries,
                                                  retry_exceptions=False)
-        self._actor_cls = ray.remote(_KeyedState).options(num_cpus=cpus_per_task, max_restarts=retries,
-                                                          max_task_retries=retries)
-        self._actors: dict[str, Any] = {}
+        # Planner hosts: one per CPU of the cluster, spread over the nodes; a model id is served by one host for
+        # as long as it is in use (its planner stays warm there).  They reserve no CPU so that a host restarted
+        # after its node died finds room on the nodes left (it then shares their CPUs).
+        # A host is restarted as often as it takes: until Ray has noticed that a killed node is gone, a restart
+        # may be tried there and fail (the host's state is only a cache, so a restart costs rebuilding it).
+        self._host_cls = ray.remote(_PlannerHost).options(num_cpus=0, max_restarts=-1, max_task_retries=retries,
+                                                          scheduling_strategy="SPREAD")
+        self._hosts: list[Any] = []
+        self._keys_on: list[int] = []  # keys in use per host (a new key goes to the least used host)
+        self._host_of: dict[str, int] = {}
         self._tasks: set[_RayTask] = set()
         self._lock = threading.Lock()
 
@@ -338,16 +383,27 @@ class RayExecutor:
 
     def submit_keyed(self, key: str, init: Callable[[], Any], fn: Callable[..., Any], *args: Any) -> _RayTask:
         with self._lock:
-            actor = self._actors.get(key)
-            if actor is None:
-                actor = self._actors[key] = self._actor_cls.remote(init)
-        return self._track(_RayTask(actor.call.remote(fn, *args), key=key))
+            index = self._host_of.get(key)
+            if index is None:
+                while len(self._hosts) < self.parallelism:  # nodes may have joined since the last new key
+                    self._hosts.append(self._host_cls.remote(KEYED_STATE_CACHE))
+                    self._keys_on.append(0)
+                index = self._host_of[key] = min(range(len(self._hosts)), key=self._keys_on.__getitem__)
+                self._keys_on[index] += 1
+            host = self._hosts[index]
+        def send() -> Any:
+            return host.call.remote(key, init, fn, *args)
+
+        return self._track(_RayTask(send(), key=key, resubmit=send, attempts_left=self.retries))
 
     def release(self, key: str) -> None:
         with self._lock:
-            actor = self._actors.pop(key, None)
-        if actor is not None:
-            _ray().kill(actor, no_restart=True)
+            index = self._host_of.pop(key, None)
+            if index is None:
+                return
+            self._keys_on[index] -= 1
+            host = self._hosts[index]
+        host.drop.remote(key)
 
     def map(self, fn: Callable[..., _R], items: Iterable[Any], *shared: Any) -> list[_R]:
         tasks = [self.submit(fn, *shared, item) for item in items]
@@ -372,8 +428,8 @@ class RayExecutor:
         if isinstance(task, _RayTask) and not task.cancelled:
             task.cancelled = True
             try:
-                # A plain task is interrupted (or removed from the queue); an actor call is removed from its queue
-                # and the actor itself is killed by ``release``/``close``.
+                # A plain task is interrupted (or removed from the queue); a host's call is removed from its queue
+                # (one already running on a host finishes, or stops when ``close`` kills the hosts).
                 _ray().cancel(task.ref, force=False)
             except Exception:  # noqa: BLE001 - the task may be finished or its owner gone: nothing to cancel
                 pass
@@ -381,11 +437,11 @@ class RayExecutor:
     def close(self) -> None:
         with self._lock:
             pending = [t for t in self._tasks if not t.done()]
-            keys = list(self._actors)
+            hosts, self._hosts, self._keys_on, self._host_of = self._hosts, [], [], {}
         for t in pending:
             self.cancel(t)
-        for k in keys:
-            self.release(k)
+        for h in hosts:
+            _ray().kill(h, no_restart=True)  # a call still running on a host stops with it
         if self._owns_init:
             _ray().shutdown()
 

@@ -70,7 +70,10 @@ class LocalCluster:
         token.write_text(secrets.token_hex(32))
         token.chmod(0o600)
         self.env = {**os.environ, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN_PATH": str(token),
-                    "RAY_USAGE_STATS_ENABLED": "0", "PYTHONPATH": str(REPO)}
+                    "RAY_USAGE_STATS_ENABLED": "0", "PYTHONPATH": str(REPO),
+                    # Ray runs its workers at nice 15 by default (the raylet first, on a dedicated node): on a
+                    # shared machine that starves them, so they run at the priority of the local executor.
+                    "RAY_worker_niceness": "0"}
         os.environ.update({k: self.env[k] for k in ("RAY_AUTH_MODE", "RAY_AUTH_TOKEN_PATH", "RAY_USAGE_STATS_ENABLED")})
         self.address = ""
         self.nodes: list[subprocess.Popen[bytes]] = []

@@ -182,6 +182,7 @@ def scenario(tmp: Path) -> dict[str, Any]:
         out["loss_s"] = time.monotonic() - t_loss
         ll = run_batch(loss_items, local)
         out["loss_counts"] = rl.counts
+        out["loss_errors"] = [o.error for o in rl.items if o.error]
         out["loss_killed"] = killed
         out["loss_equal"] = [strip_timings(o.result["answer"]) for o in rl.items if o.result] == \
             [strip_timings(o.result) for o in ll.items]
