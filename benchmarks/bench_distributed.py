@@ -126,8 +126,7 @@ def inside(args: argparse.Namespace) -> dict[str, Any]:
             out["second_node_up_s"] = time.perf_counter() - t0
             ex.map(_noop, range(4))
             r2, c2 = measure("ray-2-nodes", ex, items, om, C, out)
-            # actor start-up: one keyed call on a fresh key (a new actor, so a new worker process), trivial state,
-            # one after another (an actor holds its CPU until released)
+            # a keyed call on a new key (a new warm state on a running planner actor), trivial state
             starts = []
             for i in range(6):
                 t0 = time.perf_counter()
@@ -180,11 +179,11 @@ def report(res: dict[str, Any], cmd: str) -> str:
         f"- Ray overhead per task (no-op map of 200 tasks, round trip from the driver): "
         f"{one['noop_per_task_ms']:.2f} ms on 1 node, {two['noop_per_task_ms']:.2f} ms on 2 nodes "
         f"(local thread pool {loc['noop_per_task_ms']:.3f} ms).",
-        f"- Actor (warm planner) start-up, trivial state: {res['actor_start_s']:.2f} s (median of 6); an actor "
-        "that builds a planner also imports the solver in its fresh process: the difference between the "
-        "sum of item run times and the wall time above.",
-        f"- Object sizes: a model spec {res['sizes']['spec_bytes']} bytes (pickled; what a planner actor is sent "
-        f"once); paper-4x4's option model M_4 {res['sizes']['option_model_bytes'] / 1e6:.1f} MB "
+        f"- A keyed call on a new model id (new state on a running planner actor, trivial state): "
+        f"{res['actor_start_s'] * 1e3:.1f} ms (median of 6).",
+        f"- Object sizes: a model spec {res['sizes']['spec_bytes']} bytes (pickled; sent with each call to a planner "
+        f"actor, so that a restarted one can rebuild the planner); paper-4x4's option model M_4 "
+        f"{res['sizes']['option_model_bytes'] / 1e6:.1f} MB "
         f"(`ray.put` once: {one['share_s']:.3f} s), not once per task.",
         f"- Cluster start: head {res['head_up_s']:.1f} s, second node {res['second_node_up_s']:.1f} s.",
         f"- Answers identical to the local executor (timings aside): batch {res['batch_identical_to_local']}, "
