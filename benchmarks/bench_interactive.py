@@ -10,9 +10,9 @@ On paper-4x4 at ``T`` (default 4), in one process run one after the other:
    ratio of each change is measured on the same machine state;
 2. uncached weighted solves on a warm planner (``M_T`` and ``M_0`` built, one earlier solve): median and spread
    over 15 distinct weights, in milliseconds;
-3. Storm (stormpy) on the countdown MDP of the same ``M_T``: the multi-objective Pareto query at 1e-3 (sink trick, sound
-   environment as in ``bench_pareto.py``, in a child process killed after ``--storm-timeout``) and one ``Cdiscount`` check per weight of the same 15
-   weighted rewards (median), precision 1e-6.
+3. Storm (stormpy) on the countdown MDP of the same ``M_T``: the multi-objective Pareto query at 1e-3 (sink trick,
+   sound environment as in ``bench_pareto.py``, in a child process killed after ``--storm-timeout``) and one
+   ``Cdiscount`` check (plain environment) per weight of the same 15 weighted rewards (median), precision 1e-6.
 
 Writes markdown to ``benchmarks/results_interactive.md`` (or ``--out``) with the command, the machine, ``uptime``
 before and after (the machine is shared: compare ratios from the same run), and prints it.
@@ -111,7 +111,9 @@ def _storm_child(T: int, prec: float, kind: str, out: Any) -> None:
         cd = countdown_mdp(planner.option_model(T))
         g = float(cd["gamma"])
         r = cd["rewards"]
-        env = envs.sound()  # as in bench_pareto.py / bench_scale.py (the Storm figures)
+        # Pareto: the sound environment of bench_pareto.py (the 56.6 s); checks: the plain environment,
+        # the faster of the two that bench_scale.py measures (a sound check was 10-30x slower here)
+        env = envs.sound() if kind == "pareto" else envs.Environment()
         if kind == "pareto":
             shift = max(0.0, -float(np.min(r["G"])))
             data = dict(cd)
@@ -204,6 +206,7 @@ def main() -> int:
     ap.add_argument("--no-storm", action="store_true")
     ap.add_argument("--budget", action="store_true", help="also the 11x11 K-budget query (after the rest)")
     ap.add_argument("--only-budget", action="store_true")
+    ap.add_argument("--no-fronts", action="store_true", help="skip the fronts and Storm's Pareto query")
     ap.add_argument("--budget-tol", type=float, default=1e-6)
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results_interactive.md")
     args = ap.parse_args()
@@ -220,16 +223,17 @@ def main() -> int:
         # ---- fronts, each change off / on, then all on
         configs = [("all changes on", all_on)] + [(f"without {v}", {**all_on, v: False}) for v in args.variants]
         fronts = []
-        for label, flags in configs:
+        for label, flags in ([] if args.no_fronts else configs):
             log(f"front: {label}")
             fronts.append((label, ours_front(T, args.tol, flags)))
         log("weighted solves")
         weighted = [(label, ours_weighted(T, flags)) for label, flags in configs]
         set_variant(all_on)
         storm_p = storm_w = None
-        if not args.no_storm:
+        if not args.no_storm and not args.no_fronts:
             log("Storm Pareto")
             storm_p = run_storm(T, args.storm_precision, "pareto", args.storm_timeout)
+        if not args.no_storm:
             log("Storm Cdiscount checks")
             storm_w = run_storm(T, args.storm_check_precision, "check", args.storm_timeout)
         L += [f"## paper-4x4, T = {T}: exact (G, I) front at {args.tol:g}", "",
@@ -239,7 +243,7 @@ def main() -> int:
             L.append(f"| {label} | {f['time']:.2f} | {f['vertices']} | {f['solves']} | {f['dp_time']:.2f} | "
                      f"{f['eval_time']:.2f} | {f['error']:.1e} | {f['status']} | "
                      f"({f['first']['G']:.9f}, {f['first']['I']:.6f}) |")
-        base = fronts[0][1]["time"]
+        base = fronts[0][1]["time"] if fronts else float("nan")
         for label, f in fronts[1:]:
             L.append(f"\n{label}: {f['time'] / base:.2f}x the time with every change on.")
         if storm_p is not None:
