@@ -187,7 +187,10 @@ def scenario(tmp: Path) -> dict[str, Any]:
         out["loss_equal"] = [strip_timings(o.result["answer"]) for o in rl.items if o.result] == \
             [strip_timings(o.result) for o in ll.items]
         out["loss_nodes"] = [o.result["node"] == worker_id for o in rl.items if o.result]
-        time.sleep(1.0)
+        # the head marks the killed node dead after its health checks time out: wait for it, bounded in time
+        deadline = time.monotonic() + 90.0
+        while cluster.alive_nodes() != 1 and time.monotonic() < deadline:
+            time.sleep(0.5)
         out["alive_at_end"] = cluster.alive_nodes()
         ex.close()
         local.close()
