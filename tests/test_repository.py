@@ -1,6 +1,6 @@
 """The repository stands alone: its contract, style guide, licence and lock file are inside it, nothing reads
-``../shared``, every "SPEC §N" reference points at a section of docs/SPEC.md, and the image's lock keeps
-matplotlib out."""
+the shared folder beside the clone, every "SPEC §N" reference points at a section of docs/SPEC.md, and the
+image's lock keeps matplotlib out."""
 
 from __future__ import annotations
 
@@ -59,8 +59,9 @@ def test_every_spec_reference_names_an_existing_section() -> None:
 
 
 def test_nothing_reads_outside_the_repository() -> None:
-    """Only .ci/run may use ../shared (CI lays its copy of shared/ beside the clone for the container engine)."""
-    pattern = re.compile(r"\.\./shared|parent\s*/\s*[\"']shared[\"']|[\"']shared[\"']\s*/\s*[\"']oracles")
+    """Only .ci/run may use the shared folder beside the clone (CI lays it there for the container engine)."""
+    outside = re.escape("..") + "/" + "shared"  # spelt in pieces: this guard must not match itself
+    pattern = re.compile(outside + r"|parent\s*/\s*[\"']shared[\"']|[\"']shared[\"']\s*/\s*[\"']oracles")
     offenders = [str(p.relative_to(ROOT)) for p in tracked_files()
                  if p.relative_to(ROOT).as_posix() not in (".ci/run", "tests/test_repository.py")
                  and pattern.search(p.read_text(encoding="utf-8", errors="replace"))]
@@ -102,7 +103,7 @@ def test_scripts_parse(script: str) -> None:
 
 
 def test_ci_says_why_the_container_test_is_skipped(tmp_path: Path) -> None:
-    """Run the container branch of .ci/run with the test step replaced, in a copy with no ../shared beside it."""
+    """Run the container branch of .ci/run with the test step replaced, in a copy with no shared folder beside it."""
     ci = (ROOT / ".ci" / "run").read_text(encoding="utf-8")
     assert ci.splitlines()[3:5] == ['cd "$(dirname "$0")/.."', "bash scripts/test"], "scripts/test must run first"
     clone = tmp_path / "clone"
