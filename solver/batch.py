@@ -15,7 +15,6 @@ input); only where it runs differs.
 from __future__ import annotations
 
 import inspect
-import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -25,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from .backends.base import Progress
-from .checks import check_int, check_tol, normalise_weights
+from .checks import check_int, check_task_weights, check_tol, normalise_weights
 from .errors import CancelledError, InvalidModelError, InvalidOptionError, PlannerError
 from .executor import Executor, LocalExecutor, Task, TaskFailed
 from .multi import WeightGridPoint, WeightGridResult
@@ -319,11 +318,7 @@ def weight_grid(om: OptionModel, w_G: Sequence[float] = (0.1, 0.2, 0.3, 0.4, 0.5
     its numbers agree with ``multi.weight_grid`` within the certified bounds, and with every executor exactly.
     """
     t0 = time.perf_counter()
-    vals = []
-    for i, w in enumerate(w_G):
-        if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) or not 0 <= w <= 1:
-            raise InvalidOptionError(f"/w_G/{i}", f"must be in [0, 1], got {w!r}")
-        vals.append(float(w))
+    vals = check_task_weights(w_G)
     tol = check_tol(tol)
     ex = LocalExecutor() if executor is None else executor
     try:

@@ -55,6 +55,16 @@ def normalise_weights(weights: Sequence[float], field: str = "/weights") -> tupl
     return (w[0] / s, w[1] / s)
 
 
+def check_task_weights(w_G: Sequence[float], field: str = "/w_G") -> list[float]:
+    """Task weights of a weight sweep: each a finite number in ``[0, 1]`` (``w_I = 1 - w_G``)."""
+    vals = []
+    for i, w in enumerate(w_G):
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) or not 0 <= w <= 1:
+            raise InvalidOptionError(f"{field}/{i}", f"must be in [0, 1], got {w!r}")
+        vals.append(float(w))
+    return vals
+
+
 def value_scale(V: np.ndarray | float) -> float:
     """The scale relative tolerances refer to: ``max(1, ||V||_inf)``."""
     return max(1.0, float(np.abs(np.asarray(V, dtype=float)).max(initial=0.0)))
@@ -71,4 +81,4 @@ def certify(status: Status, bound: float, tol: float, scale: float) -> Status:
     return status
 
 
-__all__ = ["certify", "check_int", "check_tol", "normalise_weights", "value_scale"]
+__all__ = ["certify", "check_int", "check_task_weights", "check_tol", "normalise_weights", "value_scale"]

@@ -31,7 +31,7 @@ from .backends import choose_backend, get_backend
 from .backends.base import Progress, check_progress
 from .backends.dp import occupancy_options, optimal_options, solve_options
 from .backends.lp import option_transitions, solve_occupancy_lp
-from .checks import certify, check_tol
+from .checks import certify, check_task_weights, check_tol
 from .errors import InvalidOptionError, SolverError
 from .evaluation import OBJECTIVES, evaluate_policy, gif_weights
 from .options import OptionModel
@@ -1130,11 +1130,7 @@ def weight_grid(om: OptionModel, w_G: Sequence[float] = (0.1, 0.2, 0.3, 0.4, 0.5
         a starting value (any start converges, and the bound is certified after the solve).
     """
     t0 = time.perf_counter()
-    vals = []
-    for i, w in enumerate(w_G):
-        if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) or not 0 <= w <= 1:
-            raise InvalidOptionError(f"/w_G/{i}", f"must be in [0, 1], got {w!r}")
-        vals.append(float(w))
+    vals = check_task_weights(w_G)
     warm = get_backend(option_backend(om, backend)).capabilities.warm_start
     pts = []
     V0: np.ndarray | None = None
