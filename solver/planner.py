@@ -29,7 +29,7 @@ from .policy import OptionPolicy, RandomizedOptionPolicy
 from .simulate import SimulationResult, simulate
 from .sustain import SustainResult, sustaining_bound
 from .transitions import Disaggregation, JointTransitions
-from .weighted import AttentionResult, FlatResult, option_backend, solve_flat_model, solve_weighted
+from .weighted import AttentionResult, FlatResult, option_backend, solve_flat_model, solve_weighted_many
 
 RESULT_CACHE_SIZE = 128  # weighted results kept per planner (a result holds a few per-state vectors)
 SUBPOLICY_TOL = 1e-11  # relative accuracy of the sub-policies' values (their ties follow SPEC §7)
@@ -124,27 +124,39 @@ class Planner:
             lower start since ``Vhat_T`` is non-decreasing in ``T``), else from the nearest solved weights at
             this ``T``; used by backends with the ``warm_start`` capability.
         """
+        return self.solve_many(T, [weights], backend=backend, tol=tol, warm_start=warm_start, progress=progress)[0]
+
+    def solve_many(self, T: int, weights: Sequence[Sequence[float]], backend: str = "auto", tol: float = 1e-8,
+                   warm_start: bool = True, progress: Progress | None = None) -> tuple[AttentionResult, ...]:
+        """``solve`` for several weight vectors at once (answer ``i`` for ``weights[i]``, each exactly what
+        ``solve`` returns): cached answers are reused, the others are solved together on the one ``M_T``
+        (``solver.weighted.solve_weighted_many``)."""
         t_start = time.perf_counter()
         tol = check_tol(tol)
-        w = normalise_weights(weights)
+        ws = [normalise_weights(w) for w in weights]
         om = self.option_model(T, progress)
         name = option_backend(om, backend)
-        key = (om.T, w, name, tol, bool(warm_start))  # a cold solve is asked for its sweep count too
-        if key in self._results:  # results are deterministic and frozen: answer a repeated query from memory
-            self._results.move_to_end(key)
-            self.cache_hits += 1
-            return self._results[key]
-        V0 = self._warm_start(om.T, w) if warm_start and get_backend(name).capabilities.warm_start else None
-        m0 = self.m0()
-        res = solve_weighted(om, w, backend=name, tol=tol, V0=V0, m0=m0.objectives if m0.status.ok else None,
-                             progress=progress)
-        if res.status.ok:
-            self._last_value[w] = (om.T, res.weighted_values.copy())
-        res = replace(res, timings={**self.timings, **res.timings, "total": time.perf_counter() - t_start})
-        self._results[key] = res
+        keys = [(om.T, w, name, tol, bool(warm_start)) for w in ws]  # a cold solve is asked for its sweep count too
+        missing = list(dict.fromkeys(k for k in keys if k not in self._results))
+        self.cache_hits += len(keys) - sum(1 for k in keys if k in missing)
+        if missing:
+            takes_start = warm_start and get_backend(name).capabilities.warm_start
+            starts = [self._warm_start(om.T, k[1]) if takes_start else None for k in missing]
+            m0 = self.m0()
+            solved = solve_weighted_many(om, [k[1] for k in missing], backend=name, tol=tol, V0=starts,
+                                         m0=m0.objectives if m0.status.ok else None, progress=progress)
+            for k, res in zip(missing, solved, strict=True):
+                if res.status.ok:
+                    self._last_value[k[1]] = (om.T, res.weighted_values.copy())
+                self._results[k] = replace(res, timings={**self.timings, **res.timings,
+                                                         "total": time.perf_counter() - t_start})
+        out = []
+        for k in keys:  # results are deterministic and frozen: a repeated query is answered from memory
+            self._results.move_to_end(k)
+            out.append(self._results[k])
         while len(self._results) > RESULT_CACHE_SIZE:
             self._results.popitem(last=False)
-        return res
+        return tuple(out)
 
     def _warm_start(self, T: int, w: tuple[float, float]) -> np.ndarray | None:
         """A start for value iteration: ``Vhat`` of the same weights at a ``T' <= T`` (a lower bound, SPEC §4),

@@ -180,6 +180,27 @@ def solve_weighted(om: OptionModel, weights: Sequence[float] = (0.7, 0.3), backe
     return _with_timings(res, {"solve": sol.solve_time, "total": time.perf_counter() - t0})
 
 
+def solve_weighted_many(om: OptionModel, weights: Sequence[Sequence[float]], backend: str = "auto",
+                        tol: float = 1e-8, V0: Sequence[np.ndarray | None] | None = None,
+                        m0: dict[str, float] | None = None, progress: Progress | None = None
+                        ) -> tuple[AttentionResult, ...]:
+    """``solve_weighted`` for several weight vectors on one option model; result ``i`` is the answer for
+    ``weights[i]`` exactly as ``solve_weighted`` gives it (the same policy, value and certificate).
+
+    ``V0`` (optional, one start or ``None`` per weight vector) as in ``solve_weighted``.  This is the entry point
+    for callers that hold many concurrent queries on one ``M_T`` (the service coalesces its requests into it).
+    """
+    ws = [normalise_weights(w) for w in weights]
+    starts = [None] * len(ws) if V0 is None else list(V0)
+    if len(starts) != len(ws):
+        raise InvalidOptionError("/warm_start", f"one start per weight vector ({len(ws)}), got {len(starts)}")
+    out = []
+    for i, (w, v0) in enumerate(zip(ws, starts, strict=True)):
+        check_progress(progress, i / max(1, len(ws)), f"weights {i + 1} of {len(ws)}")
+        out.append(solve_weighted(om, w, backend=backend, tol=tol, V0=v0, m0=m0))
+    return tuple(out)
+
+
 def _with_timings(res: AttentionResult, timings: dict[str, float]) -> AttentionResult:
     return replace(res, timings={**res.timings, **timings})
 
@@ -212,4 +233,5 @@ def _report(om: OptionModel, w: tuple[float, float], sol: BackendSolution, backe
                            Bound("bellman-residual", subopt, info), sol.iterations, sol.solve_time, option_model=om)
 
 
-__all__ = ["AttentionResult", "FlatResult", "option_backend", "solve_flat_model", "solve_weighted", "status_message"]
+__all__ = ["AttentionResult", "FlatResult", "option_backend", "solve_flat_model", "solve_weighted",
+           "solve_weighted_many", "status_message"]

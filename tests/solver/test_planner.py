@@ -169,3 +169,28 @@ def test_repeated_query_is_answered_from_the_result_cache(small_planner: Planner
     assert b is a and small_planner.cache_hits == hits + 1
     c = small_planner.solve(2, weights=(0.6, 0.4), tol=1e-7)  # another accuracy is another query
     assert c is not a
+
+
+@pytest.mark.parametrize("backend", BACKEND_NAMES)
+def test_solve_many_answers_each_weight_as_solve_does(backend: str) -> None:
+    k = find_target(3)
+    weights = [(0.7, 0.3), (0.2, 0.8), (0.7, 0.3), (1.0, 0.0), (0.0, 1.0)]
+    many = Planner(k.model).solve_many(3, weights, backend=backend, warm_start=False)
+    assert len(many) == len(weights)
+    assert many[0] is many[2]  # a repeated weight vector is one query
+    for w, res in zip(weights, many, strict=True):
+        one = Planner(k.model).solve(3, weights=w, backend=backend, warm_start=False)
+        assert res.weights == one.weights and res.status is one.status is Status.OPTIMAL
+        assert res.policy.choice.tolist() == one.policy.choice.tolist()
+        for name in ("G", "I", "K", "weighted"):
+            assert res.objectives[name] == pytest.approx(one.objectives[name], rel=1e-9, abs=1e-12)
+    # the hand-computed answer at (0.7, 0.3), as in test_find_target_options
+    assert many[0].objectives["G"] == pytest.approx(10.0, rel=1e-8)
+
+
+def test_solve_many_reuses_cached_answers(small_planner: Planner) -> None:
+    a = small_planner.solve(2, weights=(0.6, 0.4))
+    hits = small_planner.cache_hits
+    b, c = small_planner.solve_many(2, [(6, 4), (0.3, 0.7)])
+    assert b is a and small_planner.cache_hits == hits + 1
+    assert c is small_planner.solve(2, weights=(0.3, 0.7))
