@@ -225,6 +225,7 @@ class _Operand:
         self.density = float(np.count_nonzero(table)) / max(1, table.size)
         self.sparse = table.size >= SPARSE_MIN_ENTRIES and self.density <= SPARSE_DENSITY
         self._blocks: dict[tuple[tuple[Label, ...], ...], sp.csr_matrix] = {}
+        self.merged: dict[tuple[tuple[Label, ...]], tuple[_Operand, _Operand]] = {}  # see ``_merge``
 
     def block(self, batch: list[Label], con: list[Label], kb: list[Label]) -> sp.csr_matrix:
         """``M[(b, k), (b, c)] = table[b, c, k]``: shape ``(|batch| |kb|, |batch| |con|)``."""
@@ -277,19 +278,27 @@ def _pair(A: np.ndarray, la: list[Label], op: _Operand, needed: set[Label]) -> t
     return np.asarray(C).reshape([size[lab] for lab in lc]), lc
 
 
+# Two factors that share a label may be multiplied together first (once, cached on the factor) and absorbed as
+# one operand, when that keeps the next intermediate strictly smaller than absorbing either alone: two variables
+# that are each other's parents (a 2-cycle between slices) otherwise put a whole extra variable in flight.
+MERGE_MAX_ENTRIES = 1 << 20
+
+
 @dataclass(frozen=True)
 class _Plan:
-    order: tuple[int, ...]  # operand indices, absorbed one after the other into the accumulator
+    order: tuple[tuple[int, ...], ...]  # operand indices (one, or a merged pair), absorbed one after the other
     cost: float             # multiply-adds of one execution (sparse factors: their non-zeros only)
     largest: int            # elements of the largest intermediate
 
 
 def _plan(acc: Sequence[Label], ops: Sequence[_Operand], out: Sequence[Label], size: dict[Label, int],
           priority: Sequence[int]) -> _Plan:
-    """Greedy order: absorb the operand that keeps the next intermediate smallest (ties: ``priority`` order)."""
+    """Greedy order: absorb the operand that keeps the next intermediate smallest (ties: ``priority`` order); a
+    pair of operands sharing a label is absorbed together (``MERGE_MAX_ENTRIES``) only when that is strictly
+    smaller than every single step."""
     cur = set(acc)
     left = list(priority)
-    order: list[int] = []
+    order: list[tuple[int, ...]] = []
     cost = 0.0
     largest = int(np.prod([size[lab] for lab in cur], dtype=np.float64))
 
@@ -297,21 +306,49 @@ def _plan(acc: Sequence[Label], ops: Sequence[_Operand], out: Sequence[Label], s
         return float(np.prod([size[lab] for lab in labels], dtype=np.float64))
 
     while left:
-        best: tuple[float, int, set[Label], float] | None = None
-        for rank, j in enumerate(left):
-            union = cur | set(ops[j].labels)
-            needed = set(out).union(*(set(ops[k].labels) for k in left if k != j))
+        cands: list[tuple[int, ...]] = [(j,) for j in left]
+        cands += [(j, k) for a, j in enumerate(left) for k in left[a + 1:]
+                  if set(ops[j].labels) & set(ops[k].labels)
+                  and numel(set(ops[j].labels) | set(ops[k].labels)) <= MERGE_MAX_ENTRIES]
+        best: tuple[tuple[float, int, int], tuple[int, ...], set[Label], float] | None = None
+        for rank, cand in enumerate(cands):
+            labs = set().union(*(set(ops[j].labels) for j in cand))
+            union = cur | labs
+            needed = set(out).union(*(set(ops[k].labels) for k in left if k not in cand))
             res = {lab for lab in union if lab in needed}
-            key = numel(res)
+            density = float(np.prod([ops[j].density for j in cand]))
+            sparse = all(ops[j].sparse for j in cand) and density <= SPARSE_DENSITY
+            key = (numel(res), len(cand), rank)
             if best is None or key < best[0]:
-                best = (key, rank, res, numel(union) * (ops[j].density if ops[j].sparse else 1.0))
+                best = (key, cand, res, numel(union) * (density if sparse else 1.0))
         assert best is not None
-        _, rank, res, flops = best
-        order.append(left.pop(rank))
+        _, cand, res, flops = best
+        order.append(cand)
+        left = [j for j in left if j not in cand]
         cost += flops
-        largest = max(largest, int(best[0]))
+        largest = max(largest, int(best[0][0]))
         cur = res
     return _Plan(tuple(order), cost, largest)
+
+
+def _merge(ops: Sequence[_Operand], cand: tuple[int, ...], keep: Sequence[Label]) -> _Operand:
+    """The product of a pair of operands over the labels ``keep`` (the others summed), cached on the first."""
+    if len(cand) == 1:
+        return ops[cand[0]]
+    first, second = ops[cand[0]], ops[cand[1]]
+    key = (tuple(keep),)
+    cache = first.merged
+    hit = cache.get(key)
+    if hit is not None and hit[0] is second:
+        return hit[1]
+    letters: dict[Label, str] = {}
+    for lab in list(first.labels) + list(second.labels):
+        letters.setdefault(lab, chr(ord("a") + len(letters)))
+    spec = (f"{''.join(letters[lab] for lab in first.labels)},{''.join(letters[lab] for lab in second.labels)}"
+            f"->{''.join(letters[lab] for lab in keep)}")
+    merged = _Operand(np.einsum(spec, first.table, second.table), list(keep))
+    cache[key] = (second, merged)
+    return merged
 
 
 def _execute(acc: np.ndarray, acc_labels: list[Label], ops: Sequence[_Operand], out: Sequence[Label],
@@ -319,9 +356,14 @@ def _execute(acc: np.ndarray, acc_labels: list[Label], ops: Sequence[_Operand], 
     A, la = acc, list(acc_labels)
     pending = list(plan.order)
     while pending:
-        j = pending.pop(0)
-        needed = set(out).union(*(set(ops[k].labels) for k in pending))
-        A, la = _pair(A, la, ops[j], needed)
+        cand = pending.pop(0)
+        needed = set(out).union(*(set(ops[k].labels) for c in pending for k in c))
+        if len(cand) == 1:
+            op = ops[cand[0]]
+        else:
+            keep = [lab for j in cand for lab in ops[j].labels if lab in needed or lab in la]
+            op = _merge(ops, cand, list(dict.fromkeys(keep)))
+        A, la = _pair(A, la, op, needed)
     extra = [lab for lab in la if lab not in out]
     if extra:
         A = A.sum(axis=tuple(la.index(lab) for lab in extra))
