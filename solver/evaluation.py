@@ -17,6 +17,7 @@ from .options import OptionModel
 
 OBJECTIVES: tuple[str, ...] = ("G", "I", "K")
 EVAL_TOL = 1e-11  # relative accuracy of every exact evaluation (far inside SPEC §7's 1e-6)
+OCCUPANCY_TOL = 1e-12  # default l1 accuracy of an occupancy measure (a weighted solve asks for what its tol needs)
 BLOCK_EVAL_MAX_STATES = 50_000  # evaluate G, I, F as one (S, 3) block up to here (faster on paper-4x4), by column above
 
 
@@ -62,11 +63,12 @@ def evaluate_policy(om: OptionModel, choice: np.ndarray, X0: np.ndarray | None =
     return gik(X), worst
 
 
-def objectives_at_mu0(om: OptionModel, choice: np.ndarray) -> tuple[dict[str, float], float]:
+def objectives_at_mu0(om: OptionModel, choice: np.ndarray, tol: float = OCCUPANCY_TOL
+                      ) -> tuple[dict[str, float], float]:
     """``G, I, K`` at ``mu0`` of a deterministic policy, from its decision-epoch occupancy (one vector for all three),
-    and the certified bound on each (``||d - d_pi||_1 * max |R_pi|``)."""
+    and the certified bound on each (``||d - d_pi||_1 * max |R_pi|``); ``tol`` bounds ``||d - d_pi||_1``."""
     R_pi = om.policy_rewards(choice)
-    d, occ_bound, _ = occupancy_options(om, choice, om.model.mu0, tol=1e-12)
+    d, occ_bound, _ = occupancy_options(om, choice, om.model.mu0, tol=tol)
     G, I, F = (float(d @ R_pi[:, j]) for j in range(3))
     return {"G": G, "I": I, "K": F - I}, float(occ_bound) * float(np.abs(R_pi).max(initial=0.0))
 
@@ -97,5 +99,6 @@ def evaluate_randomized(om: OptionModel, probs: np.ndarray, tol: float = EVAL_TO
     return gik(X), bound
 
 
-__all__ = ["BLOCK_EVAL_MAX_STATES", "EVAL_TOL", "OBJECTIVES", "evaluate_policy", "evaluate_randomized", "gif",
+__all__ = ["BLOCK_EVAL_MAX_STATES", "EVAL_TOL", "OBJECTIVES", "OCCUPANCY_TOL", "evaluate_policy", "evaluate_randomized",
+           "gif",
            "gif_weights", "gik", "objectives_at_mu0"]

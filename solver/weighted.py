@@ -22,7 +22,7 @@ from .backends.dp import evaluate_chain, evaluate_options
 from .checks import certify, check_tol, normalise_weights, value_scale
 from .compiled import CompiledMDP
 from .errors import InvalidOptionError
-from .evaluation import EVAL_TOL, evaluate_policy, objectives_at_mu0
+from .evaluation import EVAL_TOL, OCCUPANCY_TOL, evaluate_policy, objectives_at_mu0
 from .options import OptionModel
 from .policy import ActionPolicy, OptionPolicy
 from .results import Bound, Status, jsonable
@@ -219,7 +219,8 @@ def _report(om: OptionModel, w: tuple[float, float], sol: BackendSolution, backe
     R_pi = om.policy_rewards(sol.choice)
     rw = w[0] * R_pi[:, 0] + w[1] * R_pi[:, 1]
     weighted, ev_bound, _ = evaluate_options(om, sol.choice, rw, X0=sol.V, tol=EVAL_TOL)
-    at, obj_error = objectives_at_mu0(om, sol.choice)
+    # G, I, K at mu0 a thousand times finer than the answer's relative accuracy (never coarser than 1e-10 in l1)
+    at, obj_error = objectives_at_mu0(om, sol.choice, tol=min(1e-10, max(OCCUPANCY_TOL, 1e-3 * tol)))
     # The Bellman residual of the evaluated policy certifies its optimality.
     Q = om.q_values(weighted, w)
     best = np.where(om.active, Q.max(axis=0), 0.0)

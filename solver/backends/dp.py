@@ -137,12 +137,13 @@ def solve_flat(trans: TransitionOperator, R: np.ndarray, gamma: float, tol: floa
 
 
 # ------------------------------------------------------------------------------------------------ M_T
-def _krylov(apply: Any, b: np.ndarray, x0: np.ndarray | None, rtol: float) -> np.ndarray:
-    """Approximate solution of ``(I - D) x = b`` column by column by BiCGSTAB (``apply(x) = D x``).
+def _krylov(apply: Any, b: np.ndarray, x0: np.ndarray | None, atol: float) -> np.ndarray:
+    """Approximate solution of ``(I - D) x = b`` column by column by BiCGSTAB (``apply(x) = D x``), stopped when
+    the residual's 2-norm is at most ``atol`` (callers pass what their certificate's norm needs).
 
     Only a starting point: the fixed-point steps that follow certify the answer (or keep iterating when the Krylov
-    solve stalled).  Measured on paper-4x4 (``T = 4``): about 20 products a column to 1e-12 where the fixed point
-    needs 32 block steps, and a block step of the product-structure chains costs one product per column.
+    solve stalled; its last iterate is kept unless it is not finite).  Measured on paper-4x4 (``T = 4``): about 20
+    products a column to 1e-12 where the fixed point needs 32 block steps.
     """
     S = b.shape[0]
     A = spla.LinearOperator((S, S), matvec=lambda v: v - apply(v), dtype=float)
@@ -151,9 +152,9 @@ def _krylov(apply: Any, b: np.ndarray, x0: np.ndarray | None, rtol: float) -> np
     out = np.empty_like(B, dtype=float)
     for j in range(B.shape[1]):
         start = None if X0 is None else X0[:, j]
-        # capped near the fixed point's own step count: a stalled solve costs little and is simply not used
-        x, info = spla.bicgstab(A, B[:, j], x0=start, rtol=rtol, atol=0.0, maxiter=KRYLOV_MAX_ITER)
-        out[:, j] = x if info == 0 and np.isfinite(x).all() else (B[:, j] if start is None else start)
+        # capped near the fixed point's own step count: a stalled solve costs little
+        x, info = spla.bicgstab(A, B[:, j], x0=start, rtol=0.0, atol=atol, maxiter=KRYLOV_MAX_ITER)
+        out[:, j] = x if info >= 0 and np.isfinite(x).all() else (B[:, j] if start is None else start)
     return out.reshape(b.shape)
 
 
@@ -170,7 +171,9 @@ def evaluate_options(om: OptionModel, choice: np.ndarray, rewards: np.ndarray,
     g = om.gamma
     X = rewards.copy() if X0 is None or np.shape(X0) != np.shape(rewards) else np.array(X0, dtype=float)
     if (KRYLOV_START if krylov is None else krylov) and X.size:
-        X = _krylov(lambda v: om.apply_policy(choice, v), rewards, X, 0.1 * tol)
+        # the certificate below needs gamma/(1-gamma) ||r||_inf <= tol * scale, and ||r||_inf <= ||r||_2
+        scale = max(1.0, float(np.abs(X).max(initial=0.0)))
+        X = _krylov(lambda v: om.apply_policy(choice, v), rewards, X, 0.5 * tol * scale * (1.0 - g) / g)
     bound = np.inf
     for it in range(1, max_iter + 1):
         Xn = rewards + om.apply_policy(choice, X)
@@ -194,7 +197,9 @@ def occupancy_options(om: OptionModel, choice: np.ndarray, mu0: np.ndarray, tol:
     g = om.gamma
     d = mu0.astype(float).copy()
     if (KRYLOV_START if krylov is None else krylov) and d.size:
-        d = _krylov(lambda v: om.apply_policy_transpose(choice, v), mu0.astype(float), d, 0.1 * tol)
+        # the certificate needs gamma/(1-gamma) ||r||_1 <= tol, and ||r||_1 <= sqrt(S) ||r||_2
+        d = _krylov(lambda v: om.apply_policy_transpose(choice, v), mu0.astype(float), d,
+                    0.5 * tol * (1.0 - g) / (g * np.sqrt(max(1, d.size))))
     bound = np.inf
     for it in range(1, max_iter + 1):
         dn = mu0 + om.apply_policy_transpose(choice, d)
