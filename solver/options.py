@@ -156,6 +156,8 @@ class OptionModel:
     # ------------------------------------------------------------------ operators
     def continuations(self, V: np.ndarray) -> np.ndarray:
         """``gamma^t (P_k^t V)(x)`` for every option, shape ``(m, T, S)`` (or ``(m, T, S, c)`` for a block ``V``)."""
+        if V.ndim == 2 and V.shape[1] == 1:  # one column: the chains' vector products are the cheaper ones
+            return self.continuations(V[:, 0])[..., None]
         g = self.gamma
         out = np.empty((self.n_modes, self.T) + V.shape)
 
@@ -194,10 +196,17 @@ class OptionModel:
         return Q
 
     def _selection(self, choice: np.ndarray) -> list[tuple[int, int, np.ndarray]]:
-        """``(k, t_max, masks[t])`` per used mode: ``masks[t-1] = (choice == (k, t))`` (cached for the last choice)."""
+        """``(k, t_max, masks[t])`` per used mode: ``masks[t-1] = (choice == (k, t))`` (cached for the last choice).
+
+        ``choice`` is one policy ``(S,)`` or one policy per column ``(S, c)``; the masks have its shape (a single
+        column ``(S, 1)`` gives masks over states, as one policy does).
+        """
         cache = self.__dict__.get("_sel_cache")
         if cache is not None and cache[0] is choice:
             return cache[1]  # type: ignore[no-any-return,unused-ignore]
+        key = choice
+        if choice.ndim == 2 and choice.shape[1] == 1:
+            choice = choice[:, 0]
         out = []
         for k in range(self.n_modes):
             lo = k * self.T
@@ -205,14 +214,22 @@ class OptionModel:
             used = [t for t in range(self.T) if masks[t].any()]
             if used:
                 out.append((k, used[-1] + 1, np.stack(masks[:used[-1] + 1])))
-        self.__dict__["_sel_cache"] = (choice, out)  # a cache, not state: the model stays immutable
+        self.__dict__["_sel_cache"] = (key, out)  # a cache, not state: the model stays immutable
         return out
+
+    @staticmethod
+    def _where(mask: np.ndarray, V: np.ndarray) -> np.ndarray:
+        """A state mask ``(S,)`` broadcast over the columns of a block ``V``, or a per-column mask as it is."""
+        return mask[:, None] if mask.ndim < V.ndim else mask
 
     def apply_policy(self, choice: np.ndarray, V: np.ndarray) -> np.ndarray:
         """``(D_pi V)(x) = gamma^t P_k^t V(x)`` for the option ``choice[x]`` (``-1`` on terminal states -> 0).
 
-        ``V`` may be a block of shape ``(S, c)``; costs ``m * T`` sparse products, one per (mode, step).
+        ``V`` may be a block of shape ``(S, c)``, and ``choice`` then one policy per column ``(S, c)``; costs
+        ``m * T`` sparse products (of the block), one per (mode, step).
         """
+        if V.ndim == 2 and V.shape[1] == 1:  # one column: as a vector (see ``continuations``)
+            return self.apply_policy(choice, V[:, 0])[:, None]
         g = self.gamma
         out = np.zeros_like(V)
 
@@ -221,18 +238,21 @@ class OptionModel:
             c = V
             for t in range(tmax):
                 c = g * (self.chains[k] @ c)
-                # modes write disjoint states (each state takes one option), so threads never collide
-                np.copyto(out, c, where=masks[t] if V.ndim == 1 else masks[t][:, None])
+                # modes write disjoint entries (each state takes one option), so threads never collide
+                np.copyto(out, c, where=self._where(masks[t], V))
 
         per_mode(one, self._selection(choice))
         return out
 
     def apply_policy_transpose(self, choice: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """``D_pi^T y``: pushes a measure over decision states one decision epoch forward.
+        """``D_pi^T y``: pushes a measure over decision states one decision epoch forward (``choice`` and ``y`` as
+        in ``apply_policy``).
 
         Horner form per mode, ``z <- gamma P_k^T (z + 1[choice = (k, t)] y)`` for ``t = T..1``, so it costs the
         same ``m * T`` sparse products as ``apply_policy``.
         """
+        if y.ndim == 2 and y.shape[1] == 1:  # one column: as a vector (see ``continuations``)
+            return self.apply_policy_transpose(choice, y[:, 0])[:, None]
         g = self.gamma
         chains_T = self.chains_T
 
@@ -240,7 +260,7 @@ class OptionModel:
             k, tmax, masks = sel
             z = np.zeros_like(y)
             for t in range(tmax, 0, -1):
-                np.add(z, y, out=z, where=masks[t - 1] if y.ndim == 1 else masks[t - 1][:, None])
+                np.add(z, y, out=z, where=self._where(masks[t - 1], y))
                 z = g * (chains_T[k] @ z)
             return z
 

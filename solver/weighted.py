@@ -18,11 +18,11 @@ import numpy as np
 
 from .backends import choose_backend, get_backend
 from .backends.base import BackendSolution, Progress, check_progress
-from .backends.dp import evaluate_chain, evaluate_options
+from .backends.dp import evaluate_chain, evaluate_columns, occupancy_columns
 from .checks import certify, check_tol, normalise_weights, value_scale
 from .compiled import CompiledMDP
 from .errors import InvalidOptionError
-from .evaluation import EVAL_TOL, OCCUPANCY_TOL, evaluate_policy, objectives_at_mu0
+from .evaluation import EVAL_TOL, OCCUPANCY_TOL, evaluate_policy
 from .options import OptionModel
 from .policy import ActionPolicy, OptionPolicy
 from .results import Bound, Status, jsonable
@@ -167,71 +167,90 @@ def solve_weighted(om: OptionModel, weights: Sequence[float] = (0.7, 0.3), backe
     progress
         ``progress(fraction, message)``; returning ``False`` cancels.
     """
-    t0 = time.perf_counter()
-    tol = check_tol(tol)
-    w = normalise_weights(weights)
-    name = option_backend(om, backend)
-    be = get_backend(name)
-    if V0 is not None and not be.capabilities.warm_start:
-        raise InvalidOptionError("/warm_start", f"backend {name!r} takes no starting value")
-    sol = be.solve_options(om, w, tol=tol, V0=V0, progress=progress)
-    check_progress(progress, 0.95, "evaluating the policy")
-    res = _report(om, w, sol, name, tol, {} if m0 is None else {"G": float(m0["G"])})
-    return _with_timings(res, {"solve": sol.solve_time, "total": time.perf_counter() - t0})
+    return solve_weighted_many(om, [weights], backend=backend, tol=tol, V0=None if V0 is None else [V0], m0=m0,
+                               progress=progress)[0]
 
 
 def solve_weighted_many(om: OptionModel, weights: Sequence[Sequence[float]], backend: str = "auto",
                         tol: float = 1e-8, V0: Sequence[np.ndarray | None] | None = None,
                         m0: dict[str, float] | None = None, progress: Progress | None = None
                         ) -> tuple[AttentionResult, ...]:
-    """``solve_weighted`` for several weight vectors on one option model; result ``i`` is the answer for
-    ``weights[i]`` exactly as ``solve_weighted`` gives it (the same policy, value and certificate).
+    """``solve_weighted`` for several weight vectors on one option model: answer ``i`` for ``weights[i]``.
 
-    ``V0`` (optional, one start or ``None`` per weight vector) as in ``solve_weighted``.  This is the entry point
-    for callers that hold many concurrent queries on one ``M_T`` (the service coalesces its requests into it).
+    The DP solves them as the columns of one block (each sparse product serves every column; each column stops
+    by itself, so its answer does not depend on the others it was solved with) and evaluates them the same way;
+    ``V0`` (optional) holds one start or ``None`` per weight vector.  This is the entry point for callers with
+    many queries on one ``M_T`` (the service gathers concurrent requests into it).
     """
+    t0 = time.perf_counter()
+    tol = check_tol(tol)
     ws = [normalise_weights(w) for w in weights]
     starts = [None] * len(ws) if V0 is None else list(V0)
     if len(starts) != len(ws):
         raise InvalidOptionError("/warm_start", f"one start per weight vector ({len(ws)}), got {len(starts)}")
-    out = []
-    for i, (w, v0) in enumerate(zip(ws, starts, strict=True)):
-        check_progress(progress, i / max(1, len(ws)), f"weights {i + 1} of {len(ws)}")
-        out.append(solve_weighted(om, w, backend=backend, tol=tol, V0=v0, m0=m0))
-    return tuple(out)
+    if not ws:
+        return ()
+    name = option_backend(om, backend)
+    be = get_backend(name)
+    if any(v is not None for v in starts) and not be.capabilities.warm_start:
+        raise InvalidOptionError("/warm_start", f"backend {name!r} takes no starting value")
+    sols = be.solve_options_many(om, ws, tol=tol, V0=starts, progress=progress)
+    check_progress(progress, 0.95, "evaluating the policy")
+    reports = _report(om, ws, sols, name, tol, {} if m0 is None else {"G": float(m0["G"])})
+    total = time.perf_counter() - t0
+    return tuple(_with_timings(r, {"solve": s.solve_time, "total": total}) for r, s in zip(reports, sols, strict=True))
 
 
 def _with_timings(res: AttentionResult, timings: dict[str, float]) -> AttentionResult:
     return replace(res, timings={**res.timings, **timings})
 
 
-def _report(om: OptionModel, w: tuple[float, float], sol: BackendSolution, backend: str, tol: float,
-            m0: dict[str, float]) -> AttentionResult:
-    """Evaluate the backend's policy exactly and certify it (the post-solve check of every weighted solve)."""
+def _report(om: OptionModel, ws: Sequence[tuple[float, float]], sols: Sequence[BackendSolution], backend: str,
+            tol: float, m0: dict[str, float]) -> list[AttentionResult]:
+    """Evaluate each backend policy exactly and certify it (the post-solve check of every weighted solve); the
+    policies are evaluated as the columns of one block."""
     m = om.model
-    policy = OptionPolicy(m, tuple(om.option_labels()), sol.choice)
-    if not sol.status.ok:
-        nan = {"G": math.nan, "I": math.nan, "K": math.nan, "weighted": math.nan}
-        return AttentionResult(sol.status, om.T, w, om.convention, nan, m0, policy, np.zeros(m.n_states), backend,
-                               Bound("none", math.inf, sol.info), sol.iterations, sol.solve_time, option_model=om)
-    # Its weighted value per state (warm-started from the backend's V), and G, I, K at mu0 through its
-    # decision-epoch occupancy (one vector for all three).
-    R_pi = om.policy_rewards(sol.choice)
-    rw = w[0] * R_pi[:, 0] + w[1] * R_pi[:, 1]
-    weighted, ev_bound, _ = evaluate_options(om, sol.choice, rw, X0=sol.V, tol=EVAL_TOL)
-    # G, I, K at mu0 a thousand times finer than the answer's relative accuracy (never coarser than 1e-10 in l1)
-    at, obj_error = objectives_at_mu0(om, sol.choice, tol=min(1e-10, max(OCCUPANCY_TOL, 1e-3 * tol)))
-    # The Bellman residual of the evaluated policy certifies its optimality.
-    Q = om.q_values(weighted, w)
-    best = np.where(om.active, Q.max(axis=0), 0.0)
-    residual = float(np.abs(best - weighted).max())
-    subopt = (residual + ev_bound) / (1.0 - m.gamma)
-    at["weighted"] = float(m.mu0 @ weighted)
-    info = dict(sol.info)
-    info.update({"bellman_residual_of_policy": residual, "evaluation_error": ev_bound, "objective_error": obj_error})
-    status = certify(sol.status, subopt, tol, value_scale(weighted))
-    return AttentionResult(status, om.T, w, om.convention, at, m0, policy, weighted, backend,
-                           Bound("bellman-residual", subopt, info), sol.iterations, sol.solve_time, option_model=om)
+    S = m.n_states
+    out: list[AttentionResult | None] = [None] * len(sols)
+    ok = [j for j, sol in enumerate(sols) if sol.status.ok]
+    for j, sol in enumerate(sols):
+        if not sol.status.ok:
+            policy = OptionPolicy(m, tuple(om.option_labels()), sol.choice)
+            nan = {"G": math.nan, "I": math.nan, "K": math.nan, "weighted": math.nan}
+            out[j] = AttentionResult(sol.status, om.T, ws[j], om.convention, nan, m0, policy, np.zeros(S), backend,
+                                     Bound("none", math.inf, sol.info), sol.iterations, sol.solve_time,
+                                     option_model=om)
+    if ok:
+        choice = np.stack([sols[j].choice for j in ok], axis=1)
+        R_pi = [om.policy_rewards(sols[j].choice) for j in ok]
+        # Each weighted value per state (warm-started from the backend's V), and G, I, K at mu0 through each
+        # decision-epoch occupancy (one vector for all three).
+        rw = np.stack([ws[j][0] * R[:, 0] + ws[j][1] * R[:, 1] for j, R in zip(ok, R_pi, strict=True)], axis=1)
+        V0 = np.stack([sols[j].V for j in ok], axis=1)
+        weighted, ev_bound, _ = evaluate_columns(om, choice, rw, X0=V0, tol=EVAL_TOL)
+        # G, I, K at mu0 a thousand times finer than the answer's relative accuracy (never coarser than 1e-10 in l1)
+        occ_tol = min(1e-10, max(OCCUPANCY_TOL, 1e-3 * tol))
+        d, occ_bound, _ = occupancy_columns(om, choice, m.mu0, tol=occ_tol)
+        # The Bellman residual of each evaluated policy certifies its optimality.
+        Q = om.continuations(weighted).reshape((om.n_options,) + weighted.shape)
+        for i, j in enumerate(ok):
+            sol, R = sols[j], R_pi[i]
+            q = Q[:, :, i] + om.weighted_rewards(ws[j])
+            best = np.where(om.active, q.max(axis=0), 0.0)
+            residual = float(np.abs(best - weighted[:, i]).max()) if S else 0.0
+            subopt = (residual + float(ev_bound[i])) / (1.0 - m.gamma)
+            G, I, F = (float(d[:, i] @ R[:, c]) for c in range(3))
+            at = {"G": G, "I": I, "K": F - I, "weighted": float(m.mu0 @ weighted[:, i])}
+            info = dict(sol.info)
+            info.update({"bellman_residual_of_policy": residual, "evaluation_error": float(ev_bound[i]),
+                         "objective_error": float(occ_bound[i]) * float(np.abs(R).max(initial=0.0))})
+            status = certify(sol.status, subopt, tol, value_scale(weighted[:, i]))
+            policy = OptionPolicy(m, tuple(om.option_labels()), sol.choice)
+            out[j] = AttentionResult(status, om.T, ws[j], om.convention, at, m0, policy,
+                                     np.ascontiguousarray(weighted[:, i]), backend,
+                                     Bound("bellman-residual", subopt, info), sol.iterations, sol.solve_time,
+                                     option_model=om)
+    return [r for r in out if r is not None]
 
 
 __all__ = ["AttentionResult", "FlatResult", "option_backend", "solve_flat_model", "solve_weighted",

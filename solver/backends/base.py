@@ -69,6 +69,12 @@ class Backend(Protocol):
         """Optimal deterministic policy of ``M_T`` for a weighted reward."""
         ...
 
+    def solve_options_many(self, om: OptionModel, weights: Sequence[Sequence[float]], tol: float,
+                           V0: Sequence[np.ndarray | None] | None = None, progress: Progress | None = None
+                           ) -> list[BackendSolution]:
+        """``solve_options`` for each weight vector (answer ``i`` for ``weights[i]``)."""
+        ...
+
 
 def check_progress(progress: Progress | None, frac: float, msg: str) -> None:
     """Report progress; a callback returning ``False`` cancels the solve."""

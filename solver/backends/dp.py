@@ -137,88 +137,191 @@ def solve_flat(trans: TransitionOperator, R: np.ndarray, gamma: float, tol: floa
 
 
 # ------------------------------------------------------------------------------------------------ M_T
-def _krylov(apply: Any, b: np.ndarray, x0: np.ndarray | None, atol: float) -> np.ndarray:
-    """Approximate solution of ``(I - D) x = b`` column by column by BiCGSTAB (``apply(x) = D x``), stopped when
-    the residual's 2-norm is at most ``atol`` (callers pass what their certificate's norm needs).
+def _dots(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Column-wise inner products of two ``(S, c)`` blocks."""
+    return np.einsum("ij,ij->j", A, B)
+
+
+def _krylov(apply: Any, b: np.ndarray, x0: np.ndarray | None, atol: np.ndarray | float) -> np.ndarray:
+    """Approximate solution of ``(I - D) X = B`` by BiCGSTAB on every column at once (``apply(X, cols)`` is ``D``
+    on the columns ``cols`` of the block), each column with its own recurrence, stopped when its residual's
+    2-norm is at most its ``atol`` (callers pass what their certificate's norm needs) or after
+    ``KRYLOV_MAX_ITER`` iterations.
 
     Only a starting point: the fixed-point steps that follow certify the answer (or keep iterating when the Krylov
-    solve stalled; its last iterate is kept unless it is not finite).  Measured on paper-4x4 (``T = 4``): about 20
-    products a column to 1e-12 where the fixed point needs 32 block steps.
+    solve stalled; a column keeps its last finite iterate).  One product of the block serves every column: the
+    columns of a many-weights solve share each sparse product.  Measured on paper-4x4 (``T = 4``): about 20
+    products to 1e-12 where the fixed point needs 32 block steps.
     """
     S = b.shape[0]
-    A = spla.LinearOperator((S, S), matvec=lambda v: v - apply(v), dtype=float)
-    B = b.reshape(S, -1)
-    X0 = None if x0 is None else x0.reshape(S, -1)
-    out = np.empty_like(B, dtype=float)
-    for j in range(B.shape[1]):
-        start = None if X0 is None else X0[:, j]
-        # capped near the fixed point's own step count: a stalled solve costs little
-        x, info = spla.bicgstab(A, B[:, j], x0=start, rtol=0.0, atol=atol, maxiter=KRYLOV_MAX_ITER)
-        out[:, j] = x if info >= 0 and np.isfinite(x).all() else (B[:, j] if start is None else start)
-    return out.reshape(b.shape)
+    B = b.reshape(S, -1).astype(float)
+    c = B.shape[1]
+    X = B.copy() if x0 is None else np.array(x0, dtype=float).reshape(S, c)
+    tol = np.broadcast_to(np.asarray(atol, dtype=float), (c,))
+    R = B - X + apply(X, np.arange(c))
+    Rh = R.copy()
+    rho = np.ones(c)
+    alpha = np.ones(c)
+    omega = np.ones(c)
+    Vv = np.zeros_like(B)
+    P = np.zeros_like(B)
+    live = np.flatnonzero(np.sqrt(_dots(R, R)) > tol)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for _ in range(KRYLOV_MAX_ITER):
+            if not live.size:
+                break
+            r, rh = _take(R, live), _take(Rh, live)
+            rho_new = _dots(rh, r)
+            beta = (rho_new / rho[live]) * (alpha[live] / omega[live])
+            p = r + beta * (_take(P, live) - omega[live] * _take(Vv, live))
+            v = p - apply(p, live)
+            al = rho_new / _dots(rh, v)
+            h = _take(X, live) + al * p
+            sres = r - al * v
+            t = sres - apply(sres, live)
+            om_ = _dots(t, sres) / _dots(t, t)
+            xn = h + om_ * sres
+            rn = sres - om_ * t
+            ok = np.isfinite(xn).all(axis=0) & np.isfinite(om_) & np.isfinite(al) & (om_ != 0)
+            # a broken-down column keeps its last finite iterate and leaves the Krylov phase
+            X[:, live[ok]] = xn[:, ok]
+            R[:, live] = rn
+            P[:, live] = p
+            Vv[:, live] = v
+            rho[live], alpha[live], omega[live] = rho_new, al, om_
+            res = np.sqrt(_dots(rn, rn))
+            live = live[ok & (res > tol[live])]
+    return X.reshape(b.shape)
+
+
+def _take(A: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """``A[:, cols]``, without a copy when ``cols`` is every column in order (the common one-column case)."""
+    return A if cols.size == A.shape[1] else A[:, cols]
+
+
+def _columns(choice: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """The policies of the columns ``cols`` (a shared policy ``(S,)`` serves every column)."""
+    return choice if choice.ndim == 1 else _take(choice, cols)
+
+
+def evaluate_columns(om: OptionModel, choice: np.ndarray, rewards: np.ndarray, X0: np.ndarray | None = None,
+                     tol: float = 1e-11, max_iter: int = 5000, krylov: bool | None = None
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Values of deterministic ``M_T`` policies, one column of ``rewards`` (``(S, c)``) each: ``choice`` is one
+    policy ``(S,)`` for every column or one per column ``(S, c)``.
+
+    A Krylov start (``_krylov``, unless ``krylov=False``), then fixed-point iteration ``X <- rewards + D_pi X``
+    (a sup-norm contraction with modulus ``gamma``), each column stopped by itself when
+    ``gamma/(1-gamma) ||X_{n+1} - X_n|| <= tol * max(1, ||X||)``: the certificate is the fixed point's whatever
+    produced the start.  Returns ``(X, certified bound on ||X - X_pi|| per column, iterations per column)``.
+    """
+    g = om.gamma
+    R = rewards.reshape(rewards.shape[0], -1)
+    S, c = R.shape
+    X = R.copy() if X0 is None or np.shape(X0) != np.shape(rewards) else np.array(X0, dtype=float).reshape(S, c)
+    bound = np.full(c, np.inf)
+    its = np.full(c, max_iter)
+    if not X.size:
+        return X.reshape(rewards.shape), np.zeros(c), np.zeros(c, dtype=int)
+
+    def apply(V: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        return om.apply_policy(_columns(choice, cols), V)
+
+    if KRYLOV_START if krylov is None else krylov:
+        # the certificate below needs gamma/(1-gamma) ||r||_inf <= tol * scale, and ||r||_inf <= ||r||_2
+        scale = np.maximum(1.0, np.abs(X).max(axis=0))
+        X = _krylov(apply, R, X, 0.5 * tol * scale * (1.0 - g) / g)
+    live = np.arange(c)
+    for it in range(1, max_iter + 1):
+        Xl = _take(X, live)
+        Xn = _take(R, live) + apply(Xl, live)
+        b = g / (1.0 - g) * np.abs(Xn - Xl).max(axis=0)
+        X[:, live] = Xn
+        bound[live] = b
+        done = b <= tol * np.maximum(1.0, np.abs(Xn).max(axis=0))
+        its[live[done]] = it
+        live = live[~done]
+        if not live.size:
+            break
+    return X.reshape(rewards.shape), bound, its
 
 
 def evaluate_options(om: OptionModel, choice: np.ndarray, rewards: np.ndarray,
                      X0: np.ndarray | None = None, tol: float = 1e-11, max_iter: int = 5000,
                      krylov: bool | None = None) -> tuple[np.ndarray, float, int]:
-    """Value of a deterministic ``M_T`` policy for each column of ``rewards`` (``(S,)`` or ``(S, c)``).
+    """Value of a deterministic ``M_T`` policy for each column of ``rewards`` (``(S,)`` or ``(S, c)``):
+    ``evaluate_columns`` with the largest bound and iteration count of its columns."""
+    X, bound, its = evaluate_columns(om, choice, rewards, X0=X0, tol=tol, max_iter=max_iter, krylov=krylov)
+    return X, float(bound.max(initial=0.0)), int(its.max(initial=0))
 
-    A Krylov solve (``_krylov``, unless ``krylov=False``) then fixed-point iteration ``X <- rewards + D_pi X`` on
-    the whole block (a sup-norm contraction with modulus ``gamma``), stopped when
-    ``gamma/(1-gamma) ||X_{n+1} - X_n|| <= tol * max(1, ||X||)``: the certificate is the fixed point's whatever
-    produced the start.  Returns ``(X, certified bound on ||X - X_pi||, iterations)``.
+
+def occupancy_columns(om: OptionModel, choice: np.ndarray, mu0: np.ndarray, tol: float = 1e-11,
+                      max_iter: int = 5000, krylov: bool | None = None
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Discounted decision-epoch occupancies ``d = mu0 + D_pi^T d`` of deterministic ``M_T`` policies: ``choice``
+    ``(S,)`` gives ``(S,)``, one policy per column ``(S, c)`` gives ``(S, c)``.
+
+    Any objective of a policy at ``mu0`` is then ``d . R_pi`` with the per-state option rewards ``R_pi``: one
+    vector gives ``G``, ``I`` and ``F`` at once.  ``D_pi^T`` contracts the l1 norm with modulus ``gamma``, so
+    the returned bound (per column) is ``||d - d_pi||_1 <= gamma ||d_{n+1} - d_n||_1 / (1 - gamma)``.  As in
+    ``evaluate_columns``, a Krylov solve gives the start and the fixed-point steps certify each column.
     """
     g = om.gamma
-    X = rewards.copy() if X0 is None or np.shape(X0) != np.shape(rewards) else np.array(X0, dtype=float)
-    if (KRYLOV_START if krylov is None else krylov) and X.size:
-        # the certificate below needs gamma/(1-gamma) ||r||_inf <= tol * scale, and ||r||_inf <= ||r||_2
-        scale = max(1.0, float(np.abs(X).max(initial=0.0)))
-        X = _krylov(lambda v: om.apply_policy(choice, v), rewards, X, 0.5 * tol * scale * (1.0 - g) / g)
-    bound = np.inf
+    S = mu0.shape[0]
+    c = 1 if choice.ndim == 1 else choice.shape[1]
+    M = np.repeat(mu0.astype(float)[:, None], c, axis=1)
+    D = M.copy()
+    bound = np.full(c, np.inf)
+    its = np.full(c, max_iter)
+
+    def apply(V: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        return om.apply_policy_transpose(_columns(choice, cols), V)
+
+    if (KRYLOV_START if krylov is None else krylov) and S:
+        # the certificate needs gamma/(1-gamma) ||r||_1 <= tol, and ||r||_1 <= sqrt(S) ||r||_2
+        D = _krylov(apply, M, D, 0.5 * tol * (1.0 - g) / (g * np.sqrt(max(1, S))))
+    live = np.arange(c)
     for it in range(1, max_iter + 1):
-        Xn = rewards + om.apply_policy(choice, X)
-        diff = float(np.abs(Xn - X).max()) if X.size else 0.0
-        X = Xn
-        bound = g / (1.0 - g) * diff
-        if bound <= tol * max(1.0, float(np.abs(X).max(initial=0.0))):
-            return X, bound, it
-    return X, bound, max_iter
+        Dl = _take(D, live)
+        Dn = _take(M, live) + apply(Dl, live)
+        b = g / (1.0 - g) * np.abs(Dn - Dl).sum(axis=0)
+        D[:, live] = Dn
+        bound[live] = b
+        done = b <= tol
+        its[live[done]] = it
+        live = live[~done]
+        if not live.size:
+            break
+    return (D[:, 0] if choice.ndim == 1 else D), bound, its
 
 
 def occupancy_options(om: OptionModel, choice: np.ndarray, mu0: np.ndarray, tol: float = 1e-11,
                       max_iter: int = 5000, krylov: bool | None = None) -> tuple[np.ndarray, float, int]:
-    """Discounted decision-epoch occupancy ``d = mu0 + D_pi^T d`` of a deterministic ``M_T`` policy.
-
-    Any objective of the policy at ``mu0`` is then ``d . R_pi`` with the per-state option rewards ``R_pi``:
-    one vector iteration gives ``G``, ``I`` and ``F`` at once.  ``D_pi^T`` contracts the l1 norm with modulus
-    ``gamma``, so the returned bound is ``||d - d_pi||_1 <= gamma ||d_{n+1} - d_n||_1 / (1 - gamma)``.  As in
-    ``evaluate_options``, a Krylov solve gives the start and the fixed-point steps certify it.
-    """
-    g = om.gamma
-    d = mu0.astype(float).copy()
-    if (KRYLOV_START if krylov is None else krylov) and d.size:
-        # the certificate needs gamma/(1-gamma) ||r||_1 <= tol, and ||r||_1 <= sqrt(S) ||r||_2
-        d = _krylov(lambda v: om.apply_policy_transpose(choice, v), mu0.astype(float), d,
-                    0.5 * tol * (1.0 - g) / (g * np.sqrt(max(1, d.size))))
-    bound = np.inf
-    for it in range(1, max_iter + 1):
-        dn = mu0 + om.apply_policy_transpose(choice, d)
-        diff = float(np.abs(dn - d).sum())
-        d = dn
-        bound = g / (1.0 - g) * diff
-        if bound <= tol:
-            return d, bound, it
-    return d, bound, max_iter
+    """The occupancy of one deterministic ``M_T`` policy (``occupancy_columns``), its bound and iterations."""
+    d, bound, its = occupancy_columns(om, choice, mu0, tol=tol, max_iter=max_iter, krylov=krylov)
+    return d, float(bound.max(initial=0.0)), int(its.max(initial=0))
 
 
 def solve_options(om: OptionModel, weights: Sequence[float], tol: float = 1e-9, V0: np.ndarray | None = None,
                   max_iter: int = 100_000, progress: Progress | None = None, allowed: np.ndarray | None = None
                   ) -> BackendSolution:
-    """Optimal deterministic policy of ``M_T`` for the weighted reward ``w_G R^G + w_I R^I``.
+    """Optimal deterministic policy of ``M_T`` for the weighted reward ``w_G R^G + w_I R^I``
+    (``solve_options_many`` of one weight vector)."""
+    return solve_options_many(om, [weights], tol=tol, V0=None if V0 is None else [V0], max_iter=max_iter,
+                              progress=progress, allowed=allowed)[0]
+
+
+def solve_options_many(om: OptionModel, weights: Sequence[Sequence[float]], tol: float = 1e-9,
+                       V0: Sequence[np.ndarray | None] | None = None, max_iter: int = 100_000,
+                       progress: Progress | None = None, allowed: np.ndarray | None = None
+                       ) -> list[BackendSolution]:
+    """Optimal deterministic policies of ``M_T``, one per weight vector (``w_G, w_I`` or ``w_G, w_I, w_F``).
 
     Value iteration over options (``m * T`` sparse products a sweep; ``P^t`` is never formed), warm-started
     from ``V0`` if given (for ``T' > T`` the old value is a valid lower start), then policy-iteration steps to
-    fix the policy, then the SPEC §7 greedy policy and its exact evaluation.
+    fix the policy, then the SPEC §7 greedy policy and its exact evaluation.  The weight vectors are the columns
+    of one block: every sparse product serves all of them, and each column stops by itself (its answer does not
+    depend on which others it was solved with).
 
     ``allowed`` (boolean ``(n_options, S)``, at least one option per decision state) restricts the options each
     state may take: the optimum is then over that sub-MDP (the lexicographic steps of ``optimal_options``).
@@ -227,57 +330,92 @@ def solve_options(om: OptionModel, weights: Sequence[float], tol: float = 1e-9, 
     g = om.gamma
     active = om.active
     S = om.model.n_states
-    Rw = om.weighted_rewards(weights)  # (n_options, S), built once
+    n = len(weights)
+    Rw = np.stack([om.weighted_rewards(w) for w in weights], axis=-1)  # (n_options, S, c), built once
     if allowed is not None:
-        if allowed.shape != Rw.shape or not (allowed | ~active[None, :]).any(axis=0).all():
+        if allowed.shape != Rw.shape[:2] or not (allowed | ~active[None, :]).any(axis=0).all():
             raise ValueError("allowed must be (n_options, S) with an option for every decision state")
-        Rw = np.where(allowed, Rw, -np.inf)  # a forbidden option is never the best one
-    V = np.zeros(S) if V0 is None else np.where(active, V0, 0.0)
-    scale = 1.0
-    sweeps = 0
-    status = Status.MAX_ITERATIONS
-    # 1) value iteration to a moderate accuracy
+        Rw = np.where(allowed[:, :, None], Rw, -np.inf)  # a forbidden option is never the best one
+    starts = [None] * n if V0 is None else list(V0)
+    V = np.zeros((S, n))
+    for j, v0 in enumerate(starts):
+        if v0 is not None:
+            V[:, j] = np.where(active, v0, 0.0)
+    act = active[:, None]
+
+    def q_of(Vb: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        return om.continuations(Vb).reshape((om.n_options,) + Vb.shape) + (Rw if cols.size == n else Rw[:, :, cols])
+
+    def greedy_cols(Q: np.ndarray, prefer: np.ndarray | None = None) -> np.ndarray:
+        nq, s, c = Q.shape
+        ch, _ = greedy(Q.reshape(nq, s * c), None if prefer is None else prefer.reshape(-1))
+        return np.where(act, ch.reshape(s, c), -1)
+
+    sweeps = np.zeros(n, dtype=int)
+    vi_ok = np.zeros(n, dtype=bool)
+    # 1) value iteration to a moderate accuracy, each column until its own test holds
     vi_tol = max(tol, 1e-7)
-    while sweeps < max_iter:
-        Q = om.q_values(V, Rw)
-        Vn = np.where(active, Q.max(axis=0), 0.0)
-        diff = float(np.abs(Vn - V).max())
-        V = Vn
-        sweeps += 1
-        scale = max(1.0, float(np.abs(V).max()))
-        if sweeps % 10 == 0:
-            check_progress(progress, min(0.9, sweeps / 200), f"value iteration sweep {sweeps}")
-        if g / (1 - g) * diff <= vi_tol * scale:
-            status = Status.OPTIMAL
+    live = np.arange(n)
+    total = 0
+    Q = np.empty((om.n_options, S, n))
+    while live.size and total < max_iter:
+        Ql = q_of(_take(V, live), live)
+        Q[:, :, live] = Ql  # the greedy policy below is read off the last sweep's option values
+        Vn = np.where(act, Ql.max(axis=0), 0.0)
+        diff = np.abs(Vn - V[:, live]).max(axis=0)
+        V[:, live] = Vn
+        sweeps[live] += 1
+        total += 1
+        if total % 10 == 0:
+            check_progress(progress, min(0.9, total / 200), f"value iteration sweep {total}")
+        scale = np.maximum(1.0, np.abs(Vn).max(axis=0))
+        done = g / (1 - g) * diff <= vi_tol * scale
+        vi_ok[live[done]] = True
+        live = live[~done]
+    # 2) policy iteration from the greedy policies, each column until its policy is stable
+    cols = np.arange(n)
+    if total == 0:
+        Q = q_of(V, cols)
+    choice = greedy_cols(Q)
+    pi_steps = np.zeros(n, dtype=int)
+    live = cols
+    for _ in range(1, 50):
+        if not live.size:
             break
-    # 2) policy iteration from the greedy policy
-    choice, _ = greedy(Q)
-    choice = np.where(active, choice, -1)
-    pi_steps = 0
-    for pi_steps in range(1, 50):  # noqa: B007 (reported after the loop)
-        rw = np.where(active, Rw[np.maximum(choice, 0), np.arange(S)], 0.0)
-        V, _, n_eval = evaluate_options(om, choice, rw, X0=V, tol=tol * 1e-2)
-        sweeps += n_eval
-        Q = om.q_values(V, Rw)
-        new, _ = greedy(Q, prefer=np.maximum(choice, 0))
-        new = np.where(active, new, -1)
-        if np.array_equal(new, choice):
-            break
-        choice = new
-    final, _ = greedy(Q)
-    final = np.where(active, final, -1)
-    if not np.array_equal(final, choice):
-        choice = final
-        rw = np.where(active, Rw[np.maximum(choice, 0), np.arange(S)], 0.0)
-        V, _, n_eval = evaluate_options(om, choice, rw, X0=V, tol=tol * 1e-2)
-        sweeps += n_eval
-        Q = om.q_values(V, Rw)
-    best = np.where(active, Q.max(axis=0), 0.0)
-    residual = float(np.abs(best - V).max())
-    bound = residual / (1.0 - g)
-    status = certify(status, bound, tol, value_scale(V))
-    return BackendSolution(status, V, choice, bound, sweeps, time.perf_counter() - t0,
-                      {"bellman_residual": residual, "policy_iterations": float(pi_steps)})
+        ch = choice[:, live]
+        rw = np.where(act, np.take_along_axis(Rw[:, :, live], np.maximum(ch, 0)[None], axis=0)[0], 0.0)
+        Vl, _, n_eval = evaluate_columns(om, ch, rw, X0=V[:, live], tol=tol * 1e-2)
+        V[:, live] = Vl
+        sweeps[live] += n_eval
+        pi_steps[live] += 1
+        Ql = q_of(Vl, live)
+        Q[:, :, live] = Ql
+        new = greedy_cols(Ql, prefer=np.maximum(ch, 0))
+        same = (new == ch).all(axis=0)
+        choice[:, live] = new
+        live = live[~same]
+    # 3) the SPEC §7 greedy policy (ties to the first option); re-evaluated where it differs
+    final = greedy_cols(Q)
+    moved = np.flatnonzero((final != choice).any(axis=0))
+    if moved.size:
+        choice[:, moved] = final[:, moved]
+        ch = choice[:, moved]
+        rw = np.where(act, np.take_along_axis(Rw[:, :, moved], np.maximum(ch, 0)[None], axis=0)[0], 0.0)
+        Vm, _, n_eval = evaluate_columns(om, ch, rw, X0=V[:, moved], tol=tol * 1e-2)
+        V[:, moved] = Vm
+        sweeps[moved] += n_eval
+        Q[:, :, moved] = q_of(Vm, moved)
+    best = np.where(act, Q.max(axis=0), 0.0)
+    residual = np.abs(best - V).max(axis=0) if S else np.zeros(n)
+    elapsed = time.perf_counter() - t0
+    out = []
+    for j in range(n):
+        bound = float(residual[j]) / (1.0 - g)
+        status = certify(Status.OPTIMAL if vi_ok[j] else Status.MAX_ITERATIONS, bound, tol, value_scale(V[:, j]))
+        out.append(BackendSolution(status, V[:, j].copy(), choice[:, j].copy(), bound, int(sweeps[j]), elapsed,
+                                   {"bellman_residual": float(residual[j]),
+                                    "policy_iterations": float(pi_steps[j])}))
+    return out
 
 
 def optimal_options(om: OptionModel, weights: Sequence[float], V: np.ndarray, bound: float,
@@ -312,3 +450,8 @@ class DPBackend:
     def solve_options(self, om: OptionModel, weights: Sequence[float], tol: float, V0: np.ndarray | None = None,
                       progress: Progress | None = None) -> BackendSolution:
         return solve_options(om, weights, tol=tol, V0=V0, progress=progress)
+
+    def solve_options_many(self, om: OptionModel, weights: Sequence[Sequence[float]], tol: float,
+                           V0: Sequence[np.ndarray | None] | None = None, progress: Progress | None = None
+                           ) -> list[BackendSolution]:
+        return solve_options_many(om, weights, tol=tol, V0=V0, progress=progress)

@@ -184,6 +184,13 @@ class LPBackend:
         return BackendSolution(sol.status, V, choice, sol.residuals.get("gap", np.inf), sol.iterations,
                                sol.solve_time, dict(sol.residuals))
 
+    def solve_options_many(self, om: OptionModel, weights: Sequence[Sequence[float]], tol: float,
+                           V0: Sequence[np.ndarray | None] | None = None, progress: Progress | None = None
+                           ) -> list[BackendSolution]:
+        """One LP per weight vector (the LP shares nothing between objectives)."""
+        starts = [None] * len(weights) if V0 is None else list(V0)
+        return [self.solve_options(om, w, tol, V0=v0, progress=progress) for w, v0 in zip(weights, starts, strict=True)]
+
     def solve_options(self, om: OptionModel, weights: Sequence[float], tol: float, V0: np.ndarray | None = None,
                       progress: Progress | None = None) -> BackendSolution:
         if V0 is not None:
