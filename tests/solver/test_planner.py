@@ -194,3 +194,24 @@ def test_solve_many_reuses_cached_answers(small_planner: Planner) -> None:
     b, c = small_planner.solve_many(2, [(6, 4), (0.3, 0.7)])
     assert b is a and small_planner.cache_hits == hits + 1
     assert c is small_planner.solve(2, weights=(0.3, 0.7))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_a_block_of_weights_answers_each_column_as_alone(seed: int) -> None:
+    """Each weight vector of a block stops by itself: its policy and values are those of solving it alone (on
+    random models with terminal states, mixed-sign rewards and 1-2 modes), and optimal for its own weights."""
+    from solver.weighted import solve_weighted, solve_weighted_many
+    from tests.random_models import random_factored_model
+
+    model = random_factored_model(np.random.default_rng(seed))
+    om = Planner(model).option_model(3)
+    ws = [(0.9, 0.1), (0.5, 0.5), (0.05, 0.95), (1.0, 0.0)]
+    block = solve_weighted_many(om, ws, backend="dp", tol=1e-9)
+    for w, res in zip(ws, block, strict=True):
+        alone = solve_weighted(om, w, backend="dp", tol=1e-9)
+        assert res.status is alone.status is Status.OPTIMAL
+        assert res.policy.choice.tolist() == alone.policy.choice.tolist()
+        np.testing.assert_allclose(res.weighted_values, alone.weighted_values, rtol=1e-10, atol=1e-12)
+        # independent check of optimality: the LP on the same M_T reaches the same weighted value at mu0
+        lp = solve_weighted(om, w, backend="lp", tol=1e-8)
+        assert res.objectives["weighted"] == pytest.approx(lp.objectives["weighted"], rel=1e-6, abs=1e-7)
