@@ -26,9 +26,16 @@ _R = TypeVar("_R")
 _A = TypeVar("_A")
 
 
+# Below this many entries a sweep's products run in the calling thread: handing a small product to the pool costs
+# more than it saves (measured: SysAdmin-1, 1,024 states and 10 modes, T=1 took 3.8 s with two threads against
+# 2.1 s with one on a busy 2-core machine).
+THREAD_MIN_ENTRIES = 200_000
+
+
 class _ModeThreads:
-    """Modes' chains are independent within a sweep; scipy's sparse products release the GIL, so a small thread
-    pool uses every core (measured 1.7x on two 400k-state products).  ``set_threads(1)`` turns it off."""
+    """Modes' chains are independent within a sweep; scipy's sparse products and BLAS release the GIL, so a small
+    thread pool uses every core on large products (measured 1.7x on two 400k-state products).  ``set_threads(1)``
+    turns it off; products of fewer than ``THREAD_MIN_ENTRIES`` entries never use it."""
 
     def __init__(self) -> None:
         self.n = max(1, os.cpu_count() or 1)
@@ -64,8 +71,11 @@ def mode_threads() -> int:
     return _THREADS.n
 
 
-def per_mode(fn: Callable[[_A], _R], items: Iterable[_A]) -> list[_R]:
-    """``[fn(x) for x in items]``, on the mode thread pool when there is more than one item."""
+def per_mode(fn: Callable[[_A], _R], items: Iterable[_A], entries: int) -> list[_R]:
+    """``[fn(x) for x in items]``, on the mode thread pool when there is more than one item and each product is
+    over at least ``THREAD_MIN_ENTRIES`` entries (``entries``: the size of the vector or block each one moves)."""
+    if entries < THREAD_MIN_ENTRIES:
+        return [fn(x) for x in items]
     return _THREADS.map(fn, items)
 
 
@@ -167,7 +177,7 @@ class OptionModel:
                 c = g * (self.chains[k] @ c)
                 out[k, t] = c
 
-        per_mode(one, range(self.n_modes))
+        per_mode(one, range(self.n_modes), V.size)
         return out
 
     def weighted_rewards(self, weights: Sequence[float] | np.ndarray) -> np.ndarray:
@@ -241,7 +251,7 @@ class OptionModel:
                 # modes write disjoint entries (each state takes one option), so threads never collide
                 np.copyto(out, c, where=self._where(masks[t], V))
 
-        per_mode(one, self._selection(choice))
+        per_mode(one, self._selection(choice), V.size)
         return out
 
     def apply_policy_transpose(self, choice: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -265,7 +275,7 @@ class OptionModel:
             return z
 
         out = np.zeros_like(y)
-        for z in per_mode(one, self._selection(choice)):
+        for z in per_mode(one, self._selection(choice), y.size):
             out += z
         return out
 
