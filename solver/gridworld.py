@@ -1,24 +1,26 @@
-"""The capture gridworld of SPEC §6 (the paper's experiment), generated without a Python loop over states.
+"""The capture gridworld of SPEC §6 (the paper's experiment), compiled as an ordinary two-slice DBN.
 
 The joint transition factorises given the robot's new cell ``r'``: the robot moves by a small per-action kernel,
-and each agent's next value (a cell or ``captured``) depends only on its own value and ``r'``.  The generator
-builds those small kernels, then expands them over all states in chunks, writing CSR rows directly (successors are
-distinct by construction, so no duplicate merging or sorting of a COO list is needed).
+and each agent's next value (a cell or ``captured``) depends only on its own value and ``r'`` (an intra-slice
+arc).  ``capture_kernels`` builds those small kernels, ``capture_dbn`` writes them as the CPTs of a
+``solver.dbn.DBN`` (the one place they are written; ``CaptureSpec.to_factored`` reads them from there), and
+``build_capture`` serves the model through the operator every DBN gets (``solver.dbn.dbn_transitions``: the
+matrix-free contractions, or the joint CSR matrices when those are cheaper).  No operator here is specific to
+the capture world.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from functools import cached_property
 from typing import Any
 
 import numpy as np
-import scipy.sparse as sp
 
 from .compiled import AttentionMode, CompiledMDP
+from .dbn import DBN, JOINT_MAX_ENTRIES, DBNTransitions, Factor, dbn_transitions
 from .errors import InvalidModelError
-from .transitions import DescribeState, Disaggregation, JointTransitions, RowSampler, TransitionOperator
+from .transitions import JointTransitions, TransitionOperator
 
 DEFAULT_SENSING_COST = 5.0  # per variable and step, when a capture spec names none (SPEC §6)
 MOVES: dict[str, tuple[int, int]] = {"N": (-1, 0), "E": (0, 1), "S": (1, 0), "W": (0, -1)}
@@ -69,16 +71,16 @@ class CaptureSpec:
         robot's *new* cell: an agent is captured when it ends near the robot after both moved, SPEC §6).  The
         task reward is the same expectation as ``capture_rewards``: one term per agent over ``(robot, agent_i)``
         and one penalty term over every variable (zero where every agent is captured, i.e. on terminal states).
-        ``compile_spec(spec.to_factored())`` and ``build_capture(spec)`` give the same model (tested).
+        The CPTs are ``capture_dbn``'s, so ``compile_spec(spec.to_factored())`` and ``build_capture(spec)`` give
+        the same model (tested, and both against a brute-force joint written from SPEC §6 in the tests).
         """
         check_capture(self)
         kern = capture_kernels(self)
+        dbn = capture_dbn(self, kern)
         free, index = kern.free, kern.index
         nf, n_ag = len(free), len(self.agents)
         cells = [cell_name(c) for c in free]
-        agents = [f"agent{i + 1}" for i in range(n_ag)]
-        K = kern.K  # [r', v, v'']
-        agent_cpt = np.ascontiguousarray(K.transpose(1, 0, 2))  # axes: agent_i, robot', next agent_i
+        agents = list(dbn.names[1:])
         rob = kern.rob
         pen = rob @ kern.penalty  # [a, r]
         capt = np.zeros((len(MOVES), nf, nf + 1))
@@ -98,8 +100,11 @@ class CaptureSpec:
             "variables": [{"name": "robot", "values": cells}]
             + [{"name": ag, "values": cells + [CAPTURED]} for ag in agents],
             "actions": list(MOVES),
-            "transitions": {"robot": {"parents": ["robot"], "cpt": {act: rob[a] for a, act in enumerate(MOVES)}},
-                            **{ag: {"parents": [ag, "robot'"], "cpt": {"default": agent_cpt}} for ag in agents}},
+            "transitions": {  # the CPTs of capture_dbn, parents in its axis order (current, then next slice)
+                name: {"parents": [dbn.names[p] for p in f.cur_parents] + [f"{dbn.names[p]}'" for p in f.next_parents],
+                       "cpt": {"default": f.tables[0]} if not f.action_dependent
+                       else {act: f.tables[a] for a, act in enumerate(MOVES)}}
+                for name, f in zip(dbn.names, dbn.factors, strict=True)},
             "terminal": {"any_of": [{ag: CAPTURED for ag in agents}]},
             "objectives": {"task": {"terms": terms}},
             "x0": [cells[index[(int(c[0]), int(c[1]))]] for c in (self.robot, *self.agents)],
@@ -170,7 +175,7 @@ def check_capture(spec: CaptureSpec) -> None:
 
 @dataclass(frozen=True, eq=False)
 class CaptureKernels:
-    """The small per-cell kernels every capture-world operator is built from.
+    """The small per-cell kernels the capture world's CPTs (``capture_dbn``) and rewards are built from.
 
     ``rob[a, r, r']`` robot outcomes per action; ``K[r', v, v']`` an agent's next value given the robot's new
     cell (``v = n_cells`` is ``captured``, absorbing); ``capture_prob[r', v]`` the probability that an agent at
@@ -234,67 +239,6 @@ def capture_kernels(spec: CaptureSpec) -> CaptureKernels:
             penalty[index[key]] = spec.penalty
     return CaptureKernels(tuple(free), index, rob, K, capture_prob, penalty)
 
-def _padded(kernel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rows of a (..., n) kernel as padded outcome lists: (next index, probability), width = max row support."""
-    nz = kernel > 0
-    width = max(1, int(nz.sum(-1).max()))
-    order = np.argsort(~nz, axis=-1, kind="stable")[..., :width]
-    prob = np.take_along_axis(kernel, order, -1)
-    return order.astype(np.int64), prob
-
-def capture_P(kern: CaptureKernels, n_agents: int, action: int, selfloop_when_all_captured: float = 1.0,
-              chunk_states: int = 1 << 18) -> sp.csr_matrix:
-    """Joint CSR transition matrix of one action over ``(robot, agent_1..agent_n)`` built from the kernels.
-
-    Rows whose agents are all captured become ``(1 - w) * move + w * self-loop`` with
-    ``w = selfloop_when_all_captured``: ``w = 1`` is the real model's terminal self-loop; ``w = 1 / |U|`` is the
-    uniform aggregation over ``|U|`` unattended combinations of which one is terminal (``M_k``, SPEC §3).
-    """
-    rn, rp = _padded(kern.rob)  # [a, r, j]
-    kn, kp = _padded(kern.K)  # [r', v, m]
-    nf = len(kern.free)
-    shape = (nf,) + (nf + 1,) * n_agents
-    n = int(np.prod(shape, dtype=np.int64))
-    idx_dtype = np.int32 if n < 2**31 - 1 else np.int64
-    J, M = rn.shape[-1], kn.shape[-1]
-    strides = np.array([int(np.prod(shape[i + 1:], dtype=np.int64)) for i in range(len(shape))], dtype=np.int64)
-    indptr = np.zeros(n + 1, dtype=np.int64)
-    cols_parts: list[np.ndarray] = []
-    vals_parts: list[np.ndarray] = []
-    for lo in range(0, n, chunk_states):
-        hi = min(n, lo + chunk_states)
-        comp = np.stack(np.unravel_index(np.arange(lo, hi, dtype=np.int64), shape), axis=1)
-        r2 = rn[action, comp[:, 0]]  # (c, J) robot's new cell
-        prob = rp[action, comp[:, 0]]
-        col = r2 * strides[0]
-        for i in range(n_agents):
-            v = comp[:, 1 + i]
-            expand = (hi - lo, J) + (1,) * i + (M,)  # agent i's outcomes depend on r' (axis 1) only
-            col = col[..., None] + kn[r2, v[:, None]].reshape(expand) * strides[1 + i]
-            prob = prob[..., None] * kp[r2, v[:, None]].reshape(expand)
-        col = col.reshape(hi - lo, -1)
-        prob = prob.reshape(hi - lo, -1)
-        keep = prob > 0
-        indptr[lo + 1:hi + 1] = keep.sum(1)
-        cols_parts.append(col[keep].astype(idx_dtype))
-        vals_parts.append(prob[keep])
-    np.cumsum(indptr, out=indptr)
-    # indptr counts stored entries, which can pass 2**31 before the state count does.
-    ptr_dtype = idx_dtype if indptr[-1] < 2**31 - 1 else np.int64
-    P = sp.csr_matrix((np.concatenate(vals_parts), np.concatenate(cols_parts).astype(ptr_dtype),
-                       indptr.astype(ptr_dtype)), shape=(n, n))
-    w = float(selfloop_when_all_captured)
-    if w > 0:
-        allcap = np.ravel_multi_index([np.arange(nf)] + [np.full(nf, nf)] * n_agents, shape)
-        scale = np.ones(n)
-        scale[allcap] = 1.0 - w
-        loops = sp.csr_matrix((np.full(nf, w), (allcap, allcap)), shape=(n, n))
-        P = (sp.diags(scale) @ P + loops).tocsr()
-        P.eliminate_zeros()
-    P.sort_indices()
-    return P
-
-
 def capture_rewards(kern: CaptureKernels, spec: CaptureSpec, chunk_states: int = 1 << 18
                     ) -> tuple[np.ndarray, np.ndarray]:
     """Expected task reward ``R[a, x]`` (0 on terminal states) and the terminal mask, vectorised."""
@@ -321,19 +265,44 @@ def capture_rewards(kern: CaptureKernels, spec: CaptureSpec, chunk_states: int =
     return R, terminal
 
 
-def build_capture(spec: CaptureSpec, transitions: str = "auto", chunk_states: int = 1 << 18) -> CompiledMDP:
-    """Compile a capture gridworld (SPEC §6).
+def capture_dbn(spec: CaptureSpec, kern: CaptureKernels | None = None) -> DBN:
+    """The capture world's two-slice DBN (SPEC §6): the one place its CPTs are written.
+
+    ``robot`` (current parent ``robot``) moves by ``rob[a]``, per action; ``agent_i`` (current parent ``agent_i``,
+    next-slice parent ``robot'``) by ``K[r'][v, v']``, the same table for every action (one shared array, so the
+    operator knows it does not depend on the action).  ``captured`` is absorbing in ``K``.
+    """
+    kern = capture_kernels(spec) if kern is None else kern
+    nf, n_ag = len(kern.free), len(spec.agents)
+    robot = Factor((0,), (), tuple(kern.rob[a] for a in range(len(MOVES))))
+    agent_cpt = np.ascontiguousarray(kern.K.transpose(1, 0, 2))  # axes: agent_i, robot', next agent_i
+    agents = tuple(Factor((1 + i,), (0,), (agent_cpt,) * len(MOVES)) for i in range(n_ag))
+    return DBN((nf,) + (nf + 1,) * n_ag, len(MOVES), (robot, *agents),
+               ("robot",) + tuple(f"agent{i + 1}" for i in range(n_ag)))
+
+
+TRANSITIONS = ("auto", "factored", "joint")
+
+
+def build_capture(spec: CaptureSpec, transitions: str = "auto", chunk_states: int = 1 << 18,
+                  max_joint_entries: int = JOINT_MAX_ENTRIES) -> CompiledMDP:
+    """Compile a capture gridworld (SPEC §6) as the DBN ``capture_dbn(spec)``.
 
     Parameters
     ----------
     spec
         Grid, walls, penalty cells, start cells and dynamics.
     transitions
-        ``"factored"`` (or ``"auto"``, the default): the product structure (``CaptureFactors``), which applies
-        ``P`` without the joint matrices and builds them only when a step asks for them (the LP, exports);
-        ``"joint"``: the joint CSR matrices (``JointTransitions``), built now.
+        ``"auto"`` (the default): the operator every compiled DBN gets, ``solver.dbn.dbn_transitions`` (joint CSR
+        matrices when a product with them is estimated cheaper, e.g. small grids; otherwise the matrix-free
+        ``DBNTransitions``); ``"factored"``: the matrix-free ``DBNTransitions`` whatever the size (it builds the
+        joint matrices only when a step asks for them: the LP, exports); ``"joint"``: the joint CSR matrices
+        (``JointTransitions``), built now.  Anything else is an ``InvalidModelError`` at ``/transitions``.
     chunk_states
-        States expanded per chunk; bounds the temporary memory of building the joint matrices.
+        States per chunk of the vectorised reward computation (bounds its temporary memory).
+    max_joint_entries
+        Most joint entries the operator may ever build (``ModelTooLargeError`` beyond; the compiler passes
+        ``Limits.max_transitions``).
 
     Returns
     -------
@@ -342,235 +311,35 @@ def build_capture(spec: CaptureSpec, transitions: str = "auto", chunk_states: in
         terminal = every agent captured.
     """
     check_capture(spec)
-    if transitions not in ("auto", "joint", "factored"):
-        raise InvalidModelError("/transitions", f"must be 'auto', 'joint' or 'factored', got {transitions!r}")
+    if transitions not in TRANSITIONS:
+        raise InvalidModelError("/transitions", f"must be 'auto', 'factored' or 'joint', got {transitions!r}")
     kern = capture_kernels(spec)
-    free, index = kern.free, kern.index
-    nf, na, n_ag = len(free), len(free) + 1, len(spec.agents)
-    shape = (nf,) + (na,) * n_ag
-    n = int(np.prod(shape, dtype=np.int64))
+    dbn = capture_dbn(spec, kern)
+    shape, n, n_ag = dbn.shape, dbn.n_states, len(spec.agents)
     R, terminal = capture_rewards(kern, spec, chunk_states)
-    factors = CaptureFactors(kern, n_ag, terminal, chunk_states)
-    trans: TransitionOperator = factors
-    if transitions == "joint":
-        trans = JointTransitions(shape, factors.joint())
+    trans: TransitionOperator
+    if transitions == "auto":
+        trans = dbn_transitions(dbn, terminal, max_joint_entries)
+    else:
+        op = DBNTransitions(dbn, terminal, max_joint_entries=max_joint_entries)
+        trans = JointTransitions(shape, op.joint()) if transitions == "joint" else op
     mu0 = np.zeros(n)
+    index = kern.index
     x0 = [index[(spec.robot[0], spec.robot[1])]] + [index[(c[0], c[1])] for c in spec.agents]
     mu0[int(np.ravel_multi_index(x0, shape))] = 1.0
     costs = np.array(spec.costs(), dtype=float)
     modes = tuple(AttentionMode(name=f"f{k + 1}", attended=m) for k, m in enumerate(spec.mode_sets()))
-    cells = tuple(cell_name(c) for c in free)
+    cells = tuple(cell_name(c) for c in kern.free)
     return CompiledMDP(
-        variables=("robot",) + tuple(f"agent{i + 1}" for i in range(n_ag)),
-        domains=(cells,) + (cells + (CAPTURED,),) * n_ag,
-        actions=tuple(MOVES),
+        variables=dbn.names, domains=(cells,) + (cells + (CAPTURED,),) * n_ag, actions=tuple(MOVES),
         transitions=trans, R=R[None], objectives=("task",), mu0=mu0, terminal=terminal, gamma=float(spec.gamma),
         sensing_costs=costs, modes=modes, task=0, name=spec.name, kind="capture",
     )
 
 
-# ------------------------------------------------------------------------------- product-structure operator
-@dataclass(frozen=True, eq=False)
-class CaptureFactors:
-    """The capture world's transitions as a product structure (a ``TransitionOperator``).
-
-    ``P(x' | x, a) = rob[a][r, r'] * prod_i K[r'][v_i, v_i']`` for non-terminal ``x = (r, v_1..v_n)``;
-    terminal states (every agent captured) are self-loops.  ``BK`` is ``blockdiag_r'(K[r'])`` over pairs
-    ``(r', v)``, so applying ``K[r']`` along one agent axis of ``V[r', ...]`` is one sparse product: a product
-    costs about ``(6 n_agents + 3 |A|) |X|`` flops against ``~3 * 5^n_agents`` stored entries a state for the joint
-    CSR (measured 6x faster per product on 2e5 states).
-    """
-
-    kernels: CaptureKernels
-    n_agents: int
-    terminal: np.ndarray  # (S,) bool
-    chunk_states: int = 1 << 18
-
-    @property
-    def n_cells(self) -> int:
-        return len(self.kernels.free)
-
-    @property
-    def n_values(self) -> int:
-        return self.n_cells + 1  # free cells + captured
-
-    @property
-    def shape(self) -> tuple[int, ...]:
-        return (self.n_cells,) + (self.n_values,) * self.n_agents
-
-    @property
-    def n_states(self) -> int:
-        return self.n_cells * self.n_values ** self.n_agents
-
-    @property
-    def n_actions(self) -> int:
-        return len(MOVES)
-
-    @property
-    def work_per_sweep(self) -> float:
-        return float((6 * self.n_agents + 3 * self.n_actions) * self.n_states)
-
-    @cached_property
-    def rob(self) -> tuple[sp.csr_matrix, ...]:
-        return tuple(sp.csr_matrix(self.kernels.rob[a]) for a in range(self.n_actions))
-
-    @cached_property
-    def BK(self) -> sp.csr_matrix:
-        return sp.block_diag([sp.csr_matrix(self.kernels.K[r]) for r in range(self.n_cells)], format="csr")
-
-    @cached_property
-    def BKT(self) -> sp.csr_matrix:
-        return self.BK.T.tocsr()
-
-    def _agents(self, V: np.ndarray, BK: sp.csr_matrix) -> np.ndarray:
-        """Apply ``BK`` along every agent axis of ``V`` shaped ``(S, c)``."""
-        nf, nv, n = self.n_cells, self.n_values, self.n_agents
-        c = V.shape[1]
-        X = V.reshape((nf,) + (nv,) * n + (c,))
-        for i in range(1, n + 1):
-            Y = np.moveaxis(X, i, 1)  # (nf, nv_i, other agents..., c)
-            shp = Y.shape
-            Y = BK @ np.ascontiguousarray(Y).reshape(nf * nv, -1)
-            X = np.moveaxis(Y.reshape(shp), 1, i)
-        return np.ascontiguousarray(X).reshape(-1, c)
-
-    def apply_actions(self, V: np.ndarray) -> np.ndarray:
-        cols = V.reshape(self.n_states, -1)
-        W = self._agents(cols, self.BK).reshape(self.n_cells, -1)
-        out = np.stack([(Ra @ W).reshape(self.n_states, -1) for Ra in self.rob])
-        out[:, self.terminal] = cols[self.terminal][None]
-        return out.reshape((self.n_actions,) + V.shape)
-
-    def chain(self, action_of_state: np.ndarray) -> CaptureChain:
-        return CaptureChain(self, np.asarray(action_of_state, dtype=np.int64))
-
-    @cached_property
-    def _samplers(self) -> tuple[list[RowSampler], RowSampler]:
-        return [RowSampler(r) for r in self.rob], RowSampler(self.BK)
-
-    def sample(self, states: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """Robot first (its kernel per action), then each agent given the robot's new cell (SPEC §6)."""
-        rob, agent = self._samplers
-        comps = np.unravel_index(states, self.shape)
-        r = comps[0].astype(np.int64)
-        r2 = np.empty_like(r)
-        u = rng.random(states.size)
-        for act, smp in enumerate(rob):
-            sel = actions == act
-            if sel.any():
-                r2[sel] = smp.sample(r[sel], u[sel])
-        new = [r2]
-        nv = self.n_values
-        for i in range(self.n_agents):
-            v = comps[1 + i].astype(np.int64)
-            new.append(agent.sample(r2 * nv + v, rng.random(states.size)) % nv)
-        out = np.ravel_multi_index(tuple(new), self.shape).astype(np.int64)
-        term = self.terminal[states]
-        out[term] = states[term]
-        return out
-
-    def aggregate(self, attended: tuple[int, ...], weights: Disaggregation | None) -> tuple[sp.csr_matrix, ...]:
-        """``Agg_k P Proj_k`` from the kernels when the mode attends the robot (uniform weights).
-
-        Then unattended agents do not influence the attended variables' next values, so ``P_k`` is the capture
-        dynamics of the attended agents alone — except on rows whose attended agents are all captured: of the
-        ``|U|`` equally weighted unattended combinations exactly one is terminal (a self-loop), so those rows are
-        ``(1 - 1/|U|) move + 1/|U| self-loop``.  Other modes and weights take the generic product on the joint
-        matrices.  Tested equal to the sparse product.
-        """
-        if weights is not None or 0 not in attended:
-            return JointTransitions(self.shape, self.joint()).aggregate(attended, weights)
-        j = len(attended) - 1
-        w = 1.0 / float(self.n_values) ** (self.n_agents - j)
-        return tuple(capture_P(self.kernels, j, a, w, self.chunk_states) for a in range(self.n_actions))
-
-    @cached_property
-    def nnz(self) -> int:
-        """Stored joint transitions, counted from the kernels (what ``joint()`` would hold)."""
-        return kernel_transition_count(self.kernels, self.n_agents)
-
-    @cached_property
-    def _joint(self) -> tuple[sp.csr_matrix, ...]:
-        return tuple(capture_P(self.kernels, self.n_agents, a, 1.0, self.chunk_states) for a in range(self.n_actions))
-
-    def joint(self) -> tuple[sp.csr_matrix, ...]:
-        return self._joint
-
-    def validate(self, describe: DescribeState, actions: tuple[str, ...], terminal: np.ndarray) -> None:
-        """Row-stochastic with terminal self-loops by construction (the kernels' rows sum to 1; tested)."""
-
-
-class CaptureChain:
-    """``P_pi`` of a deterministic policy on a capture world: ``P_pi = R_pi @ A``.
-
-    ``A`` moves the agents given the robot's new cell (block-diagonal over ``r'``, applied by ``BK`` along each
-    agent axis); ``R_pi`` (CSR, at most 3 entries a row) moves the robot by the action each state takes, keeping
-    the agents' values.  Terminal rows need no special case: ``R_pi`` has a self-loop there and ``A`` is the
-    identity on states whose agents are all captured (``captured`` is absorbing in ``K``).  Measured on the
-    2e5-state model, this replaced per-action products with masked selection that cost 3x the products.
-    """
-
-    def __init__(self, factors: CaptureFactors, action: np.ndarray, transpose: bool = False,
-                 robot_matrix: sp.csr_matrix | None = None) -> None:
-        self.factors = factors
-        self.action = action
-        self.transpose = transpose
-        self._R = robot_matrix if robot_matrix is not None else self._robot_matrix()
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        n = self.factors.n_states
-        return (n, n)
-
-    @property
-    def T(self) -> CaptureChain:
-        return CaptureChain(self.factors, self.action, not self.transpose, self._R)
-
-    def _robot_matrix(self) -> sp.csr_matrix:
-        f = self.factors
-        S, nf = f.n_states, f.n_cells
-        inner = S // nf
-        x = np.arange(S, dtype=np.int64)
-        r = x // inner
-        width = max(int(np.diff(Ra.indptr).max()) for Ra in f.rob)
-        # padded robot outcomes per (action, cell)
-        nxt = np.zeros((f.n_actions, nf, width), dtype=np.int64)
-        prob = np.zeros((f.n_actions, nf, width))
-        for a, Ra in enumerate(f.rob):
-            counts = np.diff(Ra.indptr)
-            slot = np.arange(Ra.nnz) - np.repeat(Ra.indptr[:-1], counts)
-            rows = np.repeat(np.arange(nf), counts)
-            nxt[a, rows, slot] = Ra.indices
-            prob[a, rows, slot] = Ra.data
-        act = self.action
-        cols = nxt[act, r] * inner + (x % inner)[:, None]
-        vals = prob[act, r]
-        term = f.terminal
-        cols[term] = x[term, None]
-        vals[term] = 0.0
-        vals[term, 0] = 1.0
-        M = sp.csr_matrix((vals.ravel(), cols.ravel(), np.arange(0, S * width + 1, width)), shape=(S, S))
-        M.eliminate_zeros()
-        return M
-
-    @cached_property
-    def _RT(self) -> sp.csr_matrix:
-        return self._R.T.tocsr()
-
-    def __matmul__(self, V: np.ndarray) -> np.ndarray:
-        f = self.factors
-        cols = np.asarray(V, dtype=float).reshape(f.n_states, -1)
-        if cols.shape[1] > 1:  # column by column: measured 3x faster than one block through the axis moves
-            return np.column_stack([self @ cols[:, j] for j in range(cols.shape[1])]).reshape(V.shape)
-        if not self.transpose:
-            out = self._R @ f._agents(cols, f.BK)
-        else:
-            out = f._agents(self._RT @ cols, f.BKT)
-        return out.reshape(V.shape)
-
-
 def capture_transition_count(cs: CaptureSpec) -> int:
-    """Exact number of stored transitions of ``build_capture(cs)``'s joint matrices, without building them."""
+    """Exact number of stored transitions of ``build_capture(cs)``'s joint matrices, without building them or
+    allocating anything state-sized (the compiler's limit check; equals ``DBNTransitions.nnz``, tested)."""
     return kernel_transition_count(capture_kernels(cs), len(cs.agents))
 
 

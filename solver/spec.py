@@ -400,7 +400,7 @@ def _compile_capture(d: Mapping[str, Any], limits: Limits) -> CompiledMDP:
     nnz = capture_transition_count(cs)
     if nnz > limits.max_transitions:
         _too_large("/agents", f"{n} states need {nnz} transitions > limit {limits.max_transitions}")
-    return build_capture(cs).validate()
+    return build_capture(cs, max_joint_entries=limits.max_transitions).validate()
 
 
 # ============================================================================ explicit and factored

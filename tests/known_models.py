@@ -24,7 +24,8 @@ def capture_model(name: str = "3x3", slip: str = "lateral", transitions: str = "
                   sensing_costs: tuple[float, ...] | None = None) -> CompiledMDP:
     """``"3x3"`` (``CAPTURE_3X3``) or ``"paper-4x4"``, optionally with another slip mode or sensing costs.
 
-    ``transitions`` is passed to ``build_capture`` (``"factored"``: no joint matrices, so nothing to export).
+    ``transitions`` is passed to ``build_capture`` (``"factored"``: the matrix-free DBN operator, which builds the
+    joint matrices only when a step asks for them).
     Cached: build each variant once per test session (the models are frozen).
     """
     if name == "paper-4x4":

@@ -168,10 +168,10 @@ def test_countdown_layout() -> None:
 
 
 def test_factored_only_model_matches_storm() -> None:
-    """A capture model kept only as product structure (no joint matrices) vs Storm on the joint export."""
+    """A capture model kept as the matrix-free DBN operator (no joint matrices) vs Storm on the joint export."""
     factored = capture_model("3x3", "lateral", "factored")
     joint = capture_model("3x3", "lateral", "joint")
-    assert type(factored.transitions).__name__ == "CaptureFactors"
+    assert type(factored.transitions).__name__ == "DBNTransitions"
     fm = flat_mdp(joint)
     V0 = storm_discounted(fm, "G", joint.gamma)
     for conv in CONVENTIONS:

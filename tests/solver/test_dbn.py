@@ -327,8 +327,8 @@ def test_bell_light_known_answers() -> None:
 # ---------------------------------------------------------------------------- the capture world as a plain DBN
 CAPTURE_CASES = {
     "paper-4x4": "paper-4x4",
-    "3x3-three-agents": dict(rows=3, cols=3, walls=((1, 1),), robot=(0, 0), agents=((0, 2), (2, 0), (2, 2)),
-                             modes=((0, 1), (0, 2, 3), (1, 2))),
+    "three-agents": dict(rows=2, cols=3, walls=((0, 1),), robot=(0, 0), agents=((0, 2), (1, 0), (1, 2)),
+                         modes=((0, 1), (0, 2, 3), (1, 2))),
 }
 
 
@@ -341,17 +341,22 @@ def _capture_spec(case: str) -> Any:
 
 @pytest.mark.parametrize("case", list(CAPTURE_CASES))
 def test_capture_to_factored_transitions(case: str) -> None:
+    """The written-out spec and the capture kind compile to the SPEC §6 world (the brute-force joint of
+    ``tests.oracles.capture``, a loop over states that uses none of the library's kernels)."""
     from solver.gridworld import build_capture
     from solver.spec import compile_spec
+    from tests.oracles.capture import brute_capture
 
     cs = _capture_spec(case)
+    ref = brute_capture(cs)
     fact = compile_spec(cs.to_factored())
-    gen = build_capture(cs, transitions="joint")
+    gen = build_capture(cs)
     assert fact.variables == gen.variables and fact.domains == gen.domains and fact.actions == gen.actions
-    for Pf, Pg in zip(fact.joint(), gen.joint(), strict=True):
-        assert abs(Pf - Pg).max() <= 1e-12
-    np.testing.assert_allclose(fact.R, gen.R, rtol=0, atol=1e-12)
-    np.testing.assert_array_equal(fact.terminal, gen.terminal)
+    for m in (fact, gen):
+        for Pm, Pr in zip(m.joint(), ref.P, strict=True):
+            assert abs(Pm - Pr).max() <= 1e-12
+        np.testing.assert_allclose(m.R[0], ref.R, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(m.terminal, ref.terminal)
     np.testing.assert_array_equal(fact.mu0, gen.mu0)
     np.testing.assert_array_equal(fact.sensing_costs, gen.sensing_costs)
     assert fact.modes == gen.modes and fact.gamma == gen.gamma
@@ -359,25 +364,26 @@ def test_capture_to_factored_transitions(case: str) -> None:
 
 @pytest.mark.parametrize("case", list(CAPTURE_CASES))
 def test_capture_to_factored_planner_numbers(case: str) -> None:
-    from solver.gridworld import build_capture
+    """Every SPEC number of the written-out spec equals the same query on the brute-force joint (to 1e-9)."""
+    from solver.abstraction import attentional_mdp
     from solver.planner import Planner
     from solver.spec import compile_spec
+    from tests.oracles.capture import brute_model
 
     cs = _capture_spec(case)
     pf = Planner(compile_spec(cs.to_factored()))
-    pg = Planner(build_capture(cs, transitions="joint"))
-    assert abs(pf.m0().objectives["G"] - pg.m0().objectives["G"]) <= 1e-9
+    pb = Planner(brute_model(cs))
+    assert abs(pf.m0().objectives["G"] - pb.m0().objectives["G"]) <= 1e-9
     for T in (1, 2, 3, 4):
-        rf, rg = pf.solve(T, (0.7, 0.3)), pg.solve(T, (0.7, 0.3))
+        rf, rb = pf.solve(T, (0.7, 0.3)), pb.solve(T, (0.7, 0.3))
         for key in ("G", "I", "K", "weighted"):
-            assert abs(rf.objectives[key] - rg.objectives[key]) <= 1e-9 * max(1.0, abs(rg.objectives[key])), key
-        np.testing.assert_array_equal(rf.policy.choice, rg.policy.choice)
-    # the parent-closed modes {robot, agent_i} give the generator's attentional MDPs
-    from solver.abstraction import attentional_mdp
-
-    mf, mg = pf.model, pg.model
+            assert abs(rf.objectives[key] - rb.objectives[key]) <= 1e-9 * max(1.0, abs(rb.objectives[key])), key
+        np.testing.assert_array_equal(rf.policy.choice, rb.policy.choice)
+    # every mode's attentional MDP (parent-closed from the marginal DBN, the others by contraction) equals
+    # Agg_k P Proj_k on the brute-force joint
+    mf, mb = pf.model, pb.model
     for k in range(len(mf.modes)):
-        for Pa, Pb in zip(attentional_mdp(mf, k).P, attentional_mdp(mg, k).P, strict=True):
+        for Pa, Pb in zip(attentional_mdp(mf, k).P, attentional_mdp(mb, k).P, strict=True):
             assert abs(Pa - Pb).max() <= 1e-12
 
 
@@ -394,7 +400,10 @@ def test_summary_reports_parent_closed_modes() -> None:
     assert s["n_transitions"] == 16 and s["work_per_sweep"] > 0
     cap = compile_spec(PRESETS["paper-4x4"].to_factored()).summary()
     assert [x["parent_closed"] for x in cap["modes"]] == [True, True]  # {robot, agent_i}: robot' is attended
-    assert compile_spec(PRESETS["paper-4x4"].to_dict()).summary()["modes"][0]["parent_closed"] is None
+    # the capture kind is compiled as the same DBN (``capture_dbn``) and paper-4x4 keeps its matrix-free operator
+    native = compile_spec(PRESETS["paper-4x4"].to_dict())
+    assert type(native.transitions) is DBNTransitions
+    assert [x["parent_closed"] for x in native.summary()["modes"]] == [True, True]
 
 
 # ---------------------------------------------------------------------------- the whole pipeline on DBN operators

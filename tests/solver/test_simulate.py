@@ -64,11 +64,11 @@ def test_seeded_and_reproducible() -> None:
 
 
 def test_factored_sampler_agrees() -> None:
-    # A capture world kept in factored form samples from its robot and agent kernels instead of CSR rows.  This
+    # A capture world kept as the matrix-free DBN operator samples ancestrally from its CPTs instead of CSR rows.  This
     # is a second sampler checked on the same seed, so a 99.9% band (3.29 standard errors) keeps the four
     # comparisons together at a small false-alarm rate; a biased sampler is off by far more at 20 000 episodes.
     res = planner("factored").simulate(4, episodes=EPISODES, seed=SEED)
-    assert res.info["sampler"] == "CaptureFactors"
+    assert res.info["sampler"] == "DBNTransitions"
     for k in ("G", "I", "K", "weighted"):
         est = res.estimates[k]
         assert abs(est.mean - res.computed[k]) <= 3.29 * est.std_err, k

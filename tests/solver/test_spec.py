@@ -248,7 +248,8 @@ def test_capture_kind_dispatches_to_the_generator() -> None:
 def test_capture_transition_count_is_exact(cs: CaptureSpec) -> None:
     built = sum(Pa.nnz for Pa in build_capture(cs, transitions="joint").joint())
     assert capture_transition_count(cs) == built
-    assert build_capture(cs).nnz == built  # the product-structure operator counts without building
+    # the matrix-free DBN operator counts the same without building the joint
+    assert build_capture(cs, transitions="factored").transitions.nnz == built
 
 
 # ================================================================== canonical form and id
