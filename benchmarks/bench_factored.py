@@ -1,5 +1,9 @@
 """Factored-engine benchmark (issue #9): the matrix-free DBN operator against the joint matrices, and the capture
-world written as a plain DBN (``CaptureSpec.to_factored``) against its capture-specific operator.
+world written as a plain DBN (``CaptureSpec.to_factored``).
+
+The capture world's own product-structure operator (``CaptureFactors``) was retired once the general operator
+came within the issue's 1.5x of it (1.39x end to end on capture 11x11, T=1..4, in the run of 2026-12-16 06:10 UTC):
+``build_capture`` now compiles the same DBN as ``to_factored()``, so there is no capture-specific case to measure.
 
 Every case runs in its own subprocess (peak memory = that process's ``ru_maxrss``); baselines are measured in
 the same run.  Writes ``benchmarks/results-factored.md``.
@@ -107,7 +111,6 @@ def _solve_sequence(model: Any, Ts: list[int], partial: Path | None, t_start: fl
 def case(name: str, partial: Path | None = None) -> dict[str, Any]:
     from dataclasses import replace
 
-    from solver.gridworld import build_capture
     from solver.spec import Limits, compile_spec
     from solver.transitions import JointTransitions
 
@@ -119,9 +122,6 @@ def case(name: str, partial: Path | None = None) -> dict[str, Any]:
         if name.endswith("joint"):  # the path every factored model took before the DBN operator
             model = replace(model, transitions=JointTransitions(
                 model.shape, model.transitions.joint(max_entries=2_000_000_000)))
-    elif name == "capture-specific":
-        Ts = [1, 2, 3, 4]
-        model = build_capture(_capture_spec(), transitions="factored")
     elif name == "capture-to-factored":
         Ts = [1, 2, 3, 4]
         model = compile_spec(_capture_spec().to_factored())
@@ -135,7 +135,7 @@ def case(name: str, partial: Path | None = None) -> dict[str, Any]:
     return res
 
 
-CASES = ["capture-specific", "capture-to-factored", "dbn5-joint", "dbn5-operator", "dbn6-operator"]
+CASES = ["capture-to-factored", "dbn5-joint", "dbn5-operator", "dbn6-operator"]
 
 
 def run_child(name: str, timeout: float) -> dict[str, Any]:
@@ -226,15 +226,14 @@ def write(results: dict[str, dict[str, Any]], elapsed: float, path: Path) -> Non
         L.append(f"- 1e6-state DBN, T=1..4 weighted solve: **missed**: {s6.get('error')}"
                  + (" (" + ", ".join(f"T={T} finished after {t:.0f} s" for T, t in got.items()) + ")"
                     if got else "") + ".")
-    cs, cf = results.get("capture-specific", {}), results.get("capture-to-factored", {})
-    if "total_s" in cs and "total_s" in cf:
-        ratio = cf["total_s"] / cs["total_s"]
+    cf = results.get("capture-to-factored", {})
+    if "total_s" in cf:
         L.append(f"- Capture 11x11 (1.39e6 states), T=1..4: `to_factored()` through the DBN operator "
-                 f"{cf['total_s']:.1f} s vs the capture-specific operator {cs['total_s']:.1f} s = {ratio:.2f}x "
-                 f"(target within 1.5x: {ok(ratio <= 1.5)}); values agree to {_agree(cf, cs):.1e} relative "
-                 f"(target 1e-6: {ok(_agree(cf, cs) <= 1e-6)}); peaks {cf['peak_mb']:.0f} / {cs['peak_mb']:.0f} MB.")
+                 f"{cf['total_s']:.1f} s, peak {cf['peak_mb']:.0f} MB. The capture-specific operator it was "
+                 "measured against (target within 1.5x: met, 1.39x on 2026-12-16) is retired: `build_capture` "
+                 "compiles this same DBN.")
     else:
-        L.append(f"- Capture 11x11: a case failed ({cs.get('error') or cf.get('error')}).")
+        L.append(f"- Capture 11x11: the case failed ({cf.get('error')}).")
     L += ["", "## Raw results", "", "```json", json.dumps(results, indent=1, sort_keys=True), "```", ""]
     path.write_text("\n".join(L))
 

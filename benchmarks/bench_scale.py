@@ -13,8 +13,8 @@ memory, projected from measured bytes per stored entry, exceeds the budget are n
 Methods, all on the same ``M_T`` (same sub-policies ``pi_k``, weights (0.7, 0.3), tolerance 1e-6):
 
 - ``dp``: ``Planner(model).solve(T, weights, backend="dp", tol=1e-6)``, with build / sub-policies / option
-  model / ``M_0`` (needed by the report) / solve timed apart; ``transitions="auto"`` (``"factored"`` for the
-  3-agent model).
+  model / ``M_0`` (needed by the report) / solve timed apart; ``transitions="auto"`` (``"factored"``, the
+  matrix-free DBN operator whatever the size, for the 3-agent model).
 - ``storm``: ``countdown_mdp(planner.option_model(T))`` with reward ``w = 0.7 G + 0.3 I``, loaded into stormpy
   (construction) and checked with ``R{"w"}max=? [ Cdiscount=0.85 ]`` at precision 1e-6 (checking).
 - ``naive``: ``benchmarks/naive.py`` (explicit ``P_k^t``, then value iteration).
@@ -103,7 +103,7 @@ def case_dp(name: str, T: int) -> dict[str, Any]:
 
 
 def case_sample(name: str, T: int) -> dict[str, Any]:
-    """nnz growth of ``P_k^t`` (t = 1..T) from sampled rows, via the product-structure chain (no power formed)."""
+    """nnz growth of ``P_k^t`` (t = 1..T) from sampled rows, via the matrix-free DBN chain (no power formed)."""
     from naive import sampled_power_nnz
 
     from solver.gridworld import build_capture
@@ -710,7 +710,7 @@ def write_outputs(b: Bench) -> None:
                    f"{c['s_per_entry_sweep'] * 1e9:.2f} ns per entry-sweep, {c['sweeps']} sweeps"
                    for T, c in sorted(b.naive_consts.items()))
     L += ["", "nnz growth measured on every model from sampled rows of P_k^t (rows of (P_k^T)^t e_x through the "
-          "product-structure operator, no power formed; mean row nnz times states). Memory projection: "
+          "matrix-free chain operator, no power formed; mean row nnz times states). Memory projection: "
           f"{b.naive_bpe or 13:.1f} bytes an entry (measured peak per entry) + 0.5 GB. Time projection: SpGEMM "
           "flops (nnz(P^{t-1}) x mean row nnz of P_k) and VI entry-sweeps times the constants measured on the "
           f"largest naive run that fitted ({cs or 'none'}); for T=8 the T=4 sweep count is used.", ""]

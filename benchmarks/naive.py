@@ -7,7 +7,7 @@ For every mode ``k`` it forms the explicit sparse powers ``P_k^t`` (CSR, ``P^t =
 
 with the same stopping rule and SPEC conventions as ``solver.backends.dp`` (decision-full sensing by default).
 Its memory is ``sum_{k,t} nnz(P_k^t)`` entries, which grows about like ``t^(2 * (n_agents + 1))`` on a grid until
-the rows fill; ``sampled_power_nnz`` measures that growth on a sample of rows through the product-structure
+the rows fill; ``sampled_power_nnz`` measures that growth on a sample of rows through the matrix-free chain
 operator, without forming any power, so that cases that do not fit can be projected.
 """
 
@@ -134,8 +134,8 @@ def solve_naive(model: Any, subpolicies: Sequence[Any], T: int, weights: Sequenc
 def sampled_power_nnz(chain: Any, n_states: int, T: int, n_rows: int = 64, seed: int = 0) -> np.ndarray:
     """Mean nnz per row of ``P^t``, ``t = 1..T``, over ``n_rows`` uniformly sampled rows (without forming ``P^t``).
 
-    Row ``x`` of ``P^t`` is ``(P^T)^t e_x``: the transposed chain operator (a ``solver.transitions.CaptureChain``
-    or a CSR matrix) is applied to a dense block of unit vectors.  All entries are sums of products of
+    Row ``x`` of ``P^t`` is ``(P^T)^t e_x``: the transposed chain operator (a ``solver.dbn.DBNChain`` or a
+    CSR matrix) is applied to a dense block of unit vectors.  All entries are sums of products of
     probabilities, so a structural zero stays exactly 0 and ``> 0`` counts the stored entries.  The sample mean
     times ``n_states`` estimates ``nnz(P^t)`` without bias.
     """

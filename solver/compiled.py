@@ -36,8 +36,8 @@ class CompiledMDP:
     actions
         Action names; order matters for tie-breaking (SPEC §7).
     transitions
-        ``P(s' | s, a)`` over flat state indices, as a ``TransitionOperator`` (joint CSR matrices, the capture
-        world's product structure or a two-slice DBN); every step downstream uses only its protocol.
+        ``P(s' | s, a)`` over flat state indices, as a ``TransitionOperator`` (joint CSR matrices or a two-slice
+        DBN's matrix-free operator); every step downstream uses only its protocol.
     R
         Expected rewards, shape ``(n_objectives, n_actions, n_states)``: ``R[j, a, s] = r_j(s, a)``.
     objectives
