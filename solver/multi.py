@@ -468,6 +468,12 @@ def _infeasible(pricer: _Pricer, maximize: str, bounds: Sequence[tuple[str, str,
                              math.nan, Bound("lagrangian", math.nan, {}), best, method, iterations, 0.0, info)
 
 
+def value_error_of(c: np.ndarray, eval_error: float) -> float:
+    """Bound on the error of ``c . z`` when ``z = (G, I, K)`` comes from evaluations accurate to ``eval_error`` in
+    the sup norm over ``(G, I, F)`` (``K = F - I`` carries twice that)."""
+    return float(eval_error) * float(abs(c[0]) + abs(c[1]) + 2.0 * abs(c[2]))
+
+
 def _constrained_colgen(pricer: _Pricer, maximize: str, bounds: Sequence[tuple[str, str, float]], tol: float,
                         init_weights: Sequence[np.ndarray] = (), method: str = "colgen") -> ConstrainedResult:
     """Dantzig–Wolfe decomposition: master LP over policy vectors, DP pricing, Lagrangian bound."""
@@ -541,7 +547,11 @@ def _constrained_colgen(pricer: _Pricer, maximize: str, bounds: Sequence[tuple[s
     z = lam @ Z
     value = float(c @ z)
     gap = max(0.0, best_ub - value)
-    status = certify(status, gap, tol, max(1.0, abs(value)))
+    evals = max((pricer.columns[int(i)].eval_bound for i in supp), default=0.0)
+    # The mixture's value is known to its columns' evaluation error (sup norm over G, I, F; K = F - I doubles it),
+    # so the certificate is the gap plus that error: a gap below it proves nothing.
+    certified = gap + value_error_of(c, evals)
+    status = certify(status, certified, tol, max(1.0, abs(value)))
     mixture = tuple(MixtureComponent(float(lam[i]), _as_dict(Z[i]), pricer.policy(int(i))) for i in supp)
     policy = mix_policies(pricer.om, [pricer.columns[int(i)].choice for i in supp], lam[supp])
     info.update(dp_solves=pricer.solves, dp_sweeps=pricer.sweeps, columns=len(pricer.columns),
@@ -549,8 +559,7 @@ def _constrained_colgen(pricer: _Pricer, maximize: str, bounds: Sequence[tuple[s
                 phase1_iterations=phase1_iters, dp_time=pricer.dp_time, evaluation_time=pricer.eval_time,
                 bound_slack={f"{o} {op} {v!r}": float(z[OBJECTIVES.index(o)] - v) * (1 if op == ">=" else -1)
                              for o, op, v in bounds})
-    evals = max((pricer.columns[int(i)].eval_bound for i in supp), default=0.0)
-    bound = Bound("lagrangian", gap, {"gap": gap, "evaluation_error": evals})
+    bound = Bound("lagrangian", certified, {"gap": gap, "evaluation_error": evals})
     return ConstrainedResult(status, pricer.om.T, maximize, tuple(bounds), sense * value, _as_dict(z), mixture,
                              policy, sense * best_ub, bound, {}, method, it, 0.0, info)
 
@@ -595,7 +604,9 @@ def _constrained_lp(pricer: _Pricer, maximize: str, bounds: Sequence[tuple[str, 
     value = cg.value
     gap = max(0.0, ub - sense * value)
     res = dict(sol.residuals)
-    res.update(gap=gap, lp_gap=lp_gap, colgen_gap=cg.bound.value_error)
+    evals = float(cg.bound.residuals.get("evaluation_error", 0.0))
+    res.update(gap=gap, lp_gap=lp_gap, colgen_gap=cg.bound.residuals.get("gap", math.nan), evaluation_error=evals)
+    gap += value_error_of(c, evals)  # the mixture's value is known to its evaluation error (as in colgen)
     worst = max(gap, float(res.get("primal_residual", 0.0)), float(res.get("dual_residual", 0.0)))
     status = certify(Status.OPTIMAL, worst, tol, max(1.0, abs(value)))
     info = dict(cg.info)
