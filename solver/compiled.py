@@ -194,14 +194,14 @@ class CompiledMDP:
         return float(self.sensing_costs.sum())
 
     def summary(self) -> dict[str, Any]:
-        # A DBN operator knows whether a mode is parent-closed (its M_k is then the marginal DBN, built from the
-        # tables alone); other operators carry no parent structure: None.
+        # A DBN operator (or joint matrices expanded from a DBN) knows whether a mode is parent-closed (its M_k is
+        # then the marginal DBN, built from the tables alone); operators without parent structure say None.
         closed = getattr(self.transitions, "parent_closed", None)
         return {"name": self.name, "n_states": self.n_states, "n_actions": self.n_actions,
                 "n_transitions": self.nnz, "variables": list(self.variables),
                 "domain_sizes": list(self.shape), "objectives": list(self.objectives),
                 "modes": [{"name": m.name, "attended": [self.variables[i] for i in m.attended],
-                           "parent_closed": bool(closed(m.attended)) if closed is not None else None}
+                           "parent_closed": closed(m.attended) if closed is not None else None}
                           for m in self.modes],
                 "work_per_sweep": float(self.transitions.work_per_sweep),
                 "gamma": self.gamma, "n_terminal": int(self.terminal.sum()), "kind": self.kind,

@@ -41,9 +41,13 @@ __all__ = ["DBN", "DBNChain", "DBNTransitions", "Factor", "dbn_transitions", "to
 _CHUNK_ENTRIES = 1 << 22
 # ``joint()`` refuses to build more entries than this (~16 bytes each with the CSR copies) unless told otherwise.
 JOINT_MAX_ENTRIES = 100_000_000
-# Fixed cost of one planned contraction step (Python and numpy call overhead), in flops: measured ~10 us a step,
-# so tiny models keep their joint matrices (``dbn_transitions``).
-STEP_OVERHEAD_FLOPS = 2e4
+# Time of one stored joint entry in a sparse product, and the fixed cost of one planned contraction step (Python
+# and numpy call overhead, ~15 us), both in flops of a planned contraction (~0.1 ns each here): what
+# ``dbn_transitions`` weighs.  Calibrated on whole T=1..2 solves, both operators forced (CPU s, one thread):
+# SysAdmin-1 joint 6.9 / operator 3.2 (operator kept), Game of Life-1 0.8 / 1.6 and paper-4x4 at T=4 72 / 97 ms
+# (joint kept), the 1e5-state neighbour DBN ~20x faster with the operator.
+JOINT_FLOPS_PER_ENTRY = 10.0
+STEP_OVERHEAD_FLOPS = 1.5e5
 # Largest dense ``(A, |Y_k|, |Y_k|)`` output of a non-parent-closed aggregation (8 bytes each).
 MAX_DENSE_AGGREGATE = 50_000_000
 
@@ -935,13 +939,19 @@ def _joint(dbn: DBN, terminal: np.ndarray, a: int, max_entries: int | None, befo
 def dbn_transitions(dbn: DBN, terminal: np.ndarray, max_entries: int) -> TransitionOperator:
     """The operator a compiled DBN model keeps: the one rule choosing joint matrices or the matrix-free operator.
 
-    The joint CSR matrices are kept when a product with them is estimated cheaper than the planned contractions
-    (``2 nnz`` flops against ``work_per_sweep`` plus a fixed cost per contraction step) and they fit within
-    ``max_entries``; otherwise the ``DBNTransitions`` operator, which never builds them.
+    The pipeline's products are mostly policy chains (option chains, evaluations, occupancies), so the rule
+    compares a chain product: with the joint CSR matrices it reads one action's rows, ``nnz / A`` entries at
+    about ``JOINT_FLOPS_PER_ENTRY`` flops of time each (a sparse product is bound by memory, a contraction by
+    BLAS); with the operator it costs at most ``work_per_sweep`` plus ``STEP_OVERHEAD_FLOPS`` for each of its
+    contraction steps.  The joint matrices are kept when they fit within ``max_entries`` and are cheaper.
+    Calibrated as the constants say.
     """
     op = DBNTransitions(dbn, terminal, max_joint_entries=max_entries)
-    bound = op.joint_entries_bound()
-    steps = 2 * dbn.n_vars  # planned contractions of ``apply_actions`` plus the chain and transposed products
-    if bound <= max_entries and 2.0 * bound <= op.work_per_sweep + STEP_OVERHEAD_FLOPS * steps:
-        return JointTransitions(dbn.shape, op.joint(max_entries=max_entries))
+    if op.joint_entries_bound() > max_entries:
+        return op
+    nnz = op.nnz  # exact, counted by one contraction (the bound can be several times too large)
+    steps = 2 * dbn.n_vars  # contraction steps of a forward and a transposed product
+    joint_cost = JOINT_FLOPS_PER_ENTRY * nnz / max(1, dbn.n_actions)
+    if nnz <= max_entries and joint_cost <= op.work_per_sweep + STEP_OVERHEAD_FLOPS * steps:
+        return JointTransitions(dbn.shape, op.joint(max_entries=max_entries), structure=dbn)
     return op

@@ -322,7 +322,7 @@ def build_capture(spec: CaptureSpec, transitions: str = "auto", chunk_states: in
         trans = dbn_transitions(dbn, terminal, max_joint_entries)
     else:
         op = DBNTransitions(dbn, terminal, max_joint_entries=max_joint_entries)
-        trans = JointTransitions(shape, op.joint()) if transitions == "joint" else op
+        trans = JointTransitions(shape, op.joint(), structure=dbn) if transitions == "joint" else op
     mu0 = np.zeros(n)
     index = kern.index
     x0 = [index[(spec.robot[0], spec.robot[1])]] + [index[(c[0], c[1])] for c in spec.agents]

@@ -14,9 +14,10 @@ rows are self-loops for every action.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import scipy.sparse as sp
@@ -169,10 +170,19 @@ class RowSampler:
 # ----------------------------------------------------------------------------------------- joint matrices
 @dataclass(frozen=True, eq=False)
 class JointTransitions:
-    """Joint CSR matrices, one per action: ``P[a][s, s'] = P(s' | s, a)`` over flat state indices."""
+    """Joint CSR matrices, one per action: ``P[a][s, s'] = P(s' | s, a)`` over flat state indices.
+
+    ``structure`` is the factored model the matrices were expanded from, if any (anything with
+    ``parent_closed(attended)``, e.g. a ``solver.dbn.DBN``): model summaries read parent-closed modes from it.
+    """
 
     shape: tuple[int, ...]
     P: tuple[sp.csr_matrix, ...]
+    structure: Any = None
+
+    def parent_closed(self, attended: Sequence[int]) -> bool | None:
+        """Whether a mode is parent-closed in ``structure`` (``None`` without one)."""
+        return None if self.structure is None else bool(self.structure.parent_closed(attended))
 
     @property
     def n_states(self) -> int:

@@ -388,8 +388,11 @@ def test_capture_to_factored_planner_numbers(case: str) -> None:
 
 
 def test_summary_reports_parent_closed_modes() -> None:
+    from dataclasses import replace
+
     from solver.gridworld import PRESETS
     from solver.spec import Limits, compile_spec
+    from solver.transitions import JointTransitions
     from tests.known_models import bell_light_spec
 
     spec, _ = bell_light_spec()
@@ -400,10 +403,13 @@ def test_summary_reports_parent_closed_modes() -> None:
     assert s["n_transitions"] == 16 and s["work_per_sweep"] > 0
     cap = compile_spec(PRESETS["paper-4x4"].to_factored()).summary()
     assert [x["parent_closed"] for x in cap["modes"]] == [True, True]  # {robot, agent_i}: robot' is attended
-    # the capture kind is compiled as the same DBN (``capture_dbn``) and paper-4x4 keeps its matrix-free operator
+    # the capture kind is compiled as the same DBN (``capture_dbn``); paper-4x4 is small enough that the one rule
+    # (``dbn_transitions``) keeps its joint matrices, which still know the DBN they were expanded from
     native = compile_spec(PRESETS["paper-4x4"].to_dict())
-    assert type(native.transitions) is DBNTransitions
+    assert type(native.transitions) is JointTransitions
     assert [x["parent_closed"] for x in native.summary()["modes"]] == [True, True]
+    explicit = replace(native, transitions=JointTransitions(native.shape, native.transitions.joint()))
+    assert [x["parent_closed"] for x in explicit.summary()["modes"]] == [None, None]  # no structure to read
 
 
 # ---------------------------------------------------------------------------- the whole pipeline on DBN operators
