@@ -1,16 +1,22 @@
-"""Scale-out benchmark (#11): a batch of budget scenarios and a Pareto-style map on the local executor, on a
-1-node and on a 2-node Ray cluster on this machine (one CPU per node), and Ray's overhead per task.
+"""Scale-out benchmark (#11): a batch of budget scenarios, an exact Pareto front and a Pareto-style map on the
+local executor, on a 1-node and on a 2-node Ray cluster on this machine (one CPU per node), and Ray's overhead per
+task.
 
 Everything Ray runs inside a network namespace with only ``lo`` (tests/ray_support.py: nothing can leave the
 machine), with Ray's token authentication on.  Usage (as root, from the repository)::
 
-    .venv/bin/python benchmarks/bench_distributed.py [--models 16] [--budgets 4] [--out FILE.md]
+    .venv/bin/python benchmarks/bench_distributed.py [--models 16] [--budgets 4] [--front-T 4]
+        [--front-tol 1e-9] [--out FILE.md]
+
+(smoke test: ``--models 2 --budgets 2 --front-T 2 --front-tol 1e-4 --out /tmp/x.md``)
 
 The batch: ``models`` capture worlds (paper-4x4 with different sensing costs), each asked ``budgets`` budget
 questions (max G subject to K <= B at T = 3): ``models x budgets`` scenarios, one warm planner (actor) per model.
-The Pareto-style map: ``price_weights`` of 32 weights on paper-4x4's M_4 (the step a Pareto search repeats for
-its open intervals), the option model put into the object store once.  Speedups are ratios of wall times measured
-in the same run; the machine's load average is printed beside them (the machine is shared).
+The front: ``solver.multi.pareto`` of (G, I) on paper-4x4's ``M_{front_T}`` at ``front_tol`` (the default, 1e-9
+at T = 4, has about 1,600 vertices), its rounds priced on the executor (the extremes and the search's bookkeeping
+in the driver).  The Pareto-style map: ``price_weights`` of 32 weights on paper-4x4's M_4 (the step a Pareto
+search repeats for its open intervals), the option model put into the object store once.  Speedups are ratios of
+wall times measured in the same run; the machine's load average is printed beside them (the machine is shared).
 """
 
 from __future__ import annotations
@@ -64,9 +70,16 @@ def load() -> float:
     return round(os.getloadavg()[0], 2)
 
 
-def measure(label: str, ex: Any, items: list[dict[str, Any]], om: Any, C: list[Any], out: dict[str, Any]) -> Any:
+def front_signature(res: Any) -> Any:
+    """A front's answer bit for bit (timings aside), with its vertices' policies."""
+    return [strip_timings(res.to_dict()), [v.policy.choice.tolist() for v in res.vertices]]
+
+
+def measure(label: str, ex: Any, items: list[dict[str, Any]], om: Any, C: list[Any], out: dict[str, Any],
+            front_om: Any, front_tol: float) -> Any:
     from solver.batch import run_batch
     from solver.executor import price_weights
+    from solver.multi import pareto
 
     rec: dict[str, Any] = {"load_before": load()}
     t0 = time.perf_counter()
@@ -74,6 +87,16 @@ def measure(label: str, ex: Any, items: list[dict[str, Any]], om: Any, C: list[A
     rec["batch_s"] = time.perf_counter() - t0
     rec["batch_counts"] = res.counts
     rec["item_run_s_sum"] = sum(o.run_s for o in res.items)
+    rec["load_after_batch"] = load()
+    t0 = time.perf_counter()
+    front = pareto(front_om, ("G", "I"), tol=front_tol, executor=ex)
+    rec["front_s"] = time.perf_counter() - t0
+    rec["front_vertices"] = len(front.vertices)
+    rec["front_solves"] = front.n_solves
+    rec["front_tasks"] = sum(1 for w, _ in front.outer if min(w) > 0.0)  # weights priced on the executor
+    rec["front_task_s_sum"] = float(front.info["dp_time"] + front.info["evaluation_time"])
+    rec["front_status"] = front.status.value
+    rec["load_after_front"] = load()
     t0 = time.perf_counter()
     handle = ex.share(om)
     rec["share_s"] = time.perf_counter() - t0
@@ -87,7 +110,7 @@ def measure(label: str, ex: Any, items: list[dict[str, Any]], om: Any, C: list[A
     rec["load_after"] = load()
     out[label] = rec
     print(label, json.dumps(rec), flush=True)
-    return res, cols
+    return res, cols, front_signature(front)
 
 
 def inside(args: argparse.Namespace) -> dict[str, Any]:
@@ -97,15 +120,18 @@ def inside(args: argparse.Namespace) -> dict[str, Any]:
     from solver.batch import parse_item
     from solver.executor import LocalExecutor, RayExecutor
 
-    out: dict[str, Any] = {"models": args.models, "budgets": args.budgets}
+    out: dict[str, Any] = {"models": args.models, "budgets": args.budgets, "front_T": args.front_T,
+                           "front_tol": args.front_tol}
     items = scenarios(args.models, args.budgets)
-    om = Planner(preset_model("paper-4x4")).option_model(4)
+    planner = Planner(preset_model("paper-4x4"))
+    om = planner.option_model(4)
+    front_om = planner.option_model(args.front_T)
     C = [np.array([w, 1.0 - w, 0.0]) for w in np.linspace(0.0, 1.0, 32)]
     out["sizes"] = {"spec_bytes": len(pickle.dumps(parse_item(items[0]).spec)),
                     "option_model_bytes": len(pickle.dumps(om, protocol=5)),
                     "n_states": om.model.n_states, "n_options": om.n_options}
     local = LocalExecutor()
-    lres, lcols = measure("local", local, items, om, C, out)
+    lres, lcols, lfront = measure("local", local, items, om, C, out, front_om, args.front_tol)
     local.close()
     with tempfile.TemporaryDirectory(prefix="attnplan-bench-") as tmp:
         cluster = LocalCluster(Path(tmp))
@@ -119,13 +145,13 @@ def inside(args: argparse.Namespace) -> dict[str, Any]:
             out["head_up_s"] = time.perf_counter() - t0
             ex = RayExecutor(cluster.address)
             ex.map(_noop, range(4))  # a first worker process exists
-            r1, c1 = measure("ray-1-node", ex, items, om, C, out)
+            r1, c1, f1 = measure("ray-1-node", ex, items, om, C, out, front_om, args.front_tol)
             t0 = time.perf_counter()
             cluster.add_node()
             cluster.wait_nodes(2)
             out["second_node_up_s"] = time.perf_counter() - t0
             ex.map(_noop, range(4))
-            r2, c2 = measure("ray-2-nodes", ex, items, om, C, out)
+            r2, c2, f2 = measure("ray-2-nodes", ex, items, om, C, out, front_om, args.front_tol)
             # a keyed call on a new key (a new warm state on a running planner actor), trivial state
             starts = []
             for i in range(6):
@@ -140,6 +166,7 @@ def inside(args: argparse.Namespace) -> dict[str, Any]:
             cluster.stop()
     same = [strip_timings(r.to_dict()["items"]) == strip_timings(lres.to_dict()["items"]) for r in (r1, r2)]
     out["batch_identical_to_local"] = same
+    out["front_identical_to_local"] = [f == lfront for f in (f1, f2)]
     out["map_identical_to_local"] = [all(np.array_equal(a.choice, b.choice) and a.ub == b.ub for a, b in
                                          zip(c, lcols)) for c in (c1, c2)]
     return out
@@ -164,18 +191,26 @@ def report(res: dict[str, Any], cmd: str) -> str:
         f"Batch: {n} scenarios = {res['models']} paper-4x4 variants (sensing costs) x {res['budgets']} budgets "
         "(max G s.t. K <= B, T = 3), one planner per model. Map: `price_weights` of 32 weights on paper-4x4's M_4 "
         f"({res['sizes']['n_states']} states, {res['sizes']['n_options']} options).", "",
-        "| executor | batch wall s | speedup vs 1 node | sum of item run s | map (32 weights) s | map speedup vs 1 "
-        "node | no-op task ms | load before/after |",
-        "|---|---|---|---|---|---|---|---|",
+        f"Front: the exact (G, I) Pareto front of paper-4x4's M_{res['front_T']} at tol {res['front_tol']:g}: "
+        f"{loc['front_vertices']} vertices, {loc['front_solves']} weighted solves of which {loc['front_tasks']} "
+        "priced as tasks in rounds (the rest: the lexicographic extremes, in the driver).", "",
+        "| executor | batch wall s | batch speedup vs 1 node | sum of item run s | front wall s | front speedup vs "
+        "1 node | sum of front task s | map (32 weights) s | no-op task ms | load before / after batch / after "
+        "front / end |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for label, r in (("local (1 thread)", loc), ("Ray, 1 node", one), ("Ray, 2 nodes", two)):
         lines.append(f"| {label} | {r['batch_s']:.1f} | {one['batch_s'] / r['batch_s']:.2f} | "
-                     f"{r['item_run_s_sum']:.1f} | {r['map_s']:.1f} | {one['map_s'] / r['map_s']:.2f} | "
-                     f"{r['noop_per_task_ms']:.2f} | {r['load_before']} / {r['load_after']} |")
+                     f"{r['item_run_s_sum']:.1f} | {r['front_s']:.1f} | {one['front_s'] / r['front_s']:.2f} | "
+                     f"{r['front_task_s_sum']:.1f} | {r['map_s']:.1f} | {r['noop_per_task_ms']:.2f} | "
+                     f"{r['load_before']} / {r['load_after_batch']} / {r['load_after_front']} / {r['load_after']} |")
+    per_front_task = (one["front_s"] - loc["front_s"]) / max(1, one["front_tasks"]) * 1e3
     lines += [
         "",
         f"- 2 nodes vs 1 node on the batch: **{one['batch_s'] / two['batch_s']:.2f}x** (target 1.8x); "
-        f"on the map: {one['map_s'] / two['map_s']:.2f}x.",
+        f"on the front: **{one['front_s'] / two['front_s']:.2f}x**; on the map: {one['map_s'] / two['map_s']:.2f}x.",
+        f"- Ray's cost per priced weight of the front (1-node wall minus local wall, over "
+        f"{one['front_tasks']} tasks): {per_front_task:.1f} ms.",
         f"- Ray overhead per task (no-op map of 200 tasks, round trip from the driver): "
         f"{one['noop_per_task_ms']:.2f} ms on 1 node, {two['noop_per_task_ms']:.2f} ms on 2 nodes "
         f"(local thread pool {loc['noop_per_task_ms']:.3f} ms).",
@@ -187,7 +222,7 @@ def report(res: dict[str, Any], cmd: str) -> str:
         f"(`ray.put` once: {one['share_s']:.3f} s), not once per task.",
         f"- Cluster start: head {res['head_up_s']:.1f} s, second node {res['second_node_up_s']:.1f} s.",
         f"- Answers identical to the local executor (timings aside): batch {res['batch_identical_to_local']}, "
-        f"map {res['map_identical_to_local']} (1 node, 2 nodes).",
+        f"front {res['front_identical_to_local']}, map {res['map_identical_to_local']} (1 node, 2 nodes).",
         f"- Counts: {two['batch_counts']}.",
     ]
     return "\n".join(lines) + "\n"
@@ -197,6 +232,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--models", type=int, default=16)
     ap.add_argument("--budgets", type=int, default=4)
+    ap.add_argument("--front-T", dest="front_T", type=int, default=4)
+    ap.add_argument("--front-tol", dest="front_tol", type=float, default=1e-9)
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "results_distributed.md"))
     ap.add_argument("--inside", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -208,7 +245,8 @@ def main() -> int:
         print(f"cannot run: {reason}")
         return 1
     p = run_inside([str(Path(__file__).resolve()), "--inside", f"--models={args.models}",
-                    f"--budgets={args.budgets}"], timeout=3600)
+                    f"--budgets={args.budgets}", f"--front-T={args.front_T}", f"--front-tol={args.front_tol}"],
+                   timeout=7200)
     sys.stderr.write(p.stderr[-3000:] if p.returncode else "")
     lines = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
     if p.returncode != 0 or not lines:

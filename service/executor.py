@@ -1,6 +1,13 @@
-"""The service's side of ``solver.executor`` (runs inside a solver process): which executor a batch job uses
+"""The service's side of ``solver.executor`` (runs inside a solver process): where jobs run
 (``ATTNPLAN_EXECUTOR``: ``local`` in the solver process itself, or ``ray`` on the cluster at
-``ATTNPLAN_RAY_ADDRESS``) and the per-item runner that shapes answers as the synchronous routes do.
+``ATTNPLAN_RAY_ADDRESS``), the per-item runner of a batch that shapes answers as the synchronous routes do, and
+the planning jobs sent whole to the cluster (``op_job_on_cluster``).
+
+With ``ray``, a job of a planning route (``CLUSTER_OPS``) is one call to the planner actor of its model id
+(``Executor.submit_keyed``, as a batch's items are), which runs ``service.worker.run_task`` itself: the answer
+is the one the solver process would have given.  A Pareto job's search then prices its rounds on the cluster's
+CPUs (``pricing_executor``: the actor's own connection to the cluster).  The job itself stays in the store,
+so a replica that restarts re-queues it as any job.
 
 No numerics here: every number comes from ``solver`` (``solver.batch.run_batch`` and the Planner).
 """
@@ -8,11 +15,17 @@ No numerics here: every number comes from ``solver`` (``solver.batch.run_batch``
 from __future__ import annotations
 
 import threading
+from functools import partial
 from typing import Any
 
 _lock = threading.Lock()
 _ray_executor: Any = None  # one connection to the cluster per solver process (ray.init once)
 _config: dict[str, Any] = {"executor": "local", "ray_address": None}
+_in_cluster: dict[str, Any] = {"executor": None}  # inside a planner actor: the executor a Pareto search prices on
+
+# The planning jobs that run on the cluster with ATTNPLAN_EXECUTOR=ray (the batch runs there item by item).
+CLUSTER_OPS = ("solve", "constrained", "pareto", "sustaining_bound", "simulate")
+POLL_S = 0.2
 
 
 def configure(executor: str = "local", ray_address: str | None = None) -> None:
@@ -31,6 +44,76 @@ def executor_for(kind: str, address: str | None) -> tuple[Any, bool]:
         if _ray_executor is None:
             _ray_executor = RayExecutor(address)
         return _ray_executor, False
+
+
+def on_cluster() -> bool:
+    """Whether this solver process sends its planning jobs to a Ray cluster."""
+    return bool(_config["executor"] == "ray")
+
+
+def pricing_executor() -> Any:
+    """Where a Pareto search prices its rounds: on the cluster when it runs in a planner actor (a job sent there
+    by ``op_job_on_cluster``), else ``None`` (``solver.multi.pareto``'s default, this process)."""
+    return _in_cluster["executor"]
+
+
+def _actor_cache(limits: dict[str, int]) -> Any:
+    """The warm state of a model id on a planner actor: a one-model ``PlannerCache``."""
+    from .worker import PlannerCache
+
+    return PlannerCache(1, limits)
+
+
+def _run_on_actor(cache: Any, task: dict[str, Any]) -> dict[str, Any]:
+    """A job's task on a planner actor: ``run_task`` as the solver process runs it, a Pareto search's rounds
+    priced on the cluster through the actor's own connection."""
+    from solver.executor import RayExecutor
+
+    from .worker import run_task
+
+    if _in_cluster["executor"] is None:
+        _in_cluster["executor"] = RayExecutor()  # Ray is initialised in an actor: its connection is reused
+    return run_task(cache, task, _keep_going)
+
+
+def op_job_on_cluster(task: dict[str, Any], progress: Any, limits: dict[str, int]) -> dict[str, Any] | None:
+    """Run a planning job on the planner actor of its model id and wait for it (bounded polls reporting
+    progress); a cancel request cancels the call and, recursively, the tasks it started (a Pareto round's).
+    ``None`` when the model cannot be named (its spec is not even hashable): the solver process then runs the
+    task and reports the client's mistake as it always does."""
+    from solver.errors import CancelledError
+    from solver.executor import TaskFailed
+
+    from .worker import spec_identity
+
+    source = dict(task["source"])
+    try:
+        if source.get("preset") is not None:
+            from solver import preset_spec
+
+            key = spec_identity(preset_spec(source["preset"]))
+        else:
+            key = source.get("id") or spec_identity(source["spec"])
+    except Exception:  # noqa: BLE001 - a model that cannot even be named: the solver process reports why
+        return None
+    ex, _ = executor_for("ray", _config["ray_address"])
+    call = ex.submit_keyed(key, partial(_actor_cache, limits), _run_on_actor,
+                           {k: v for k, v in task.items() if k != "job"})
+    message = f"running on the Ray cluster (planner actor of model {key[:12]})"
+    try:
+        while True:
+            done, _ = ex.wait([call], timeout=POLL_S)
+            if done:
+                break
+            if progress(0.0, message) is False:
+                ex.cancel(call)
+                raise CancelledError("cancelled by the caller")
+        progress(1.0, message)
+        return dict(call.result())
+    except TaskFailed as exc:
+        if exc.cancelled:
+            raise CancelledError("cancelled by the caller") from None
+        raise
 
 
 def _keep_going(fraction: float, message: str = "") -> bool:

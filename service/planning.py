@@ -415,6 +415,7 @@ class PlanningService:
         """Store a job and hand it to a solver process (429 if the queue is full); answer 202 with its Location."""
         if self._room() <= 0:
             raise self._busy(QueueFull("no room for a job"))
+        task = {**task, "job": True}  # a job (not a synchronous query) may run on a cluster (service/executor.py)
         jid = self.store.create_job(op, request, task, tenant, self.settings.job_max_attempts)
         try:
             self._run_job(jid, op, task)

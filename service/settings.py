@@ -64,8 +64,9 @@ class Settings(BaseSettings):
         default=None, ge=1, description="Threads of each solver process for the per-mode products (unset: the "
         "number of CPUs). Each solver process sets it with solver.set_threads at start-up.")
     executor: Literal["local", "ray"] = Field(
-        default="local", description="Where batch jobs run: 'local' (in the solver process) or 'ray' (the Ray "
-        "cluster at ray_address; needs attnplan[ray]).")
+        default="local", description="Where jobs run: 'local' (in the solver process) or 'ray' (the Ray cluster "
+        "at ray_address: a batch's items and the jobs of the planning routes, on a planner actor per model id, "
+        "a Pareto job's rounds on the cluster's CPUs; needs attnplan[ray]).")
     ray_address: str | None = Field(default=None, description="Ray cluster address host:port for executor=ray "
                                     "(unset: RAY_ADDRESS, else a private single-machine cluster).")
     solver_workers: int = Field(default=2, ge=1, description="Solver processes per server process.")

@@ -19,6 +19,7 @@ from collections.abc import Callable
 from typing import Any
 
 from . import controller_ops
+from .executor import CLUSTER_OPS, on_cluster, op_job_on_cluster, pricing_executor
 
 log = logging.getLogger("attnplan.worker")
 
@@ -207,7 +208,8 @@ def op_constrained(planner: Any, params: dict[str, Any], progress: ProgressFn) -
 
 
 def op_pareto(planner: Any, params: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
-    res = planner.pareto(T=params["T"], objectives=tuple(params["objectives"]), tol=params["tol"], progress=progress)
+    res = planner.pareto(T=params["T"], objectives=tuple(params["objectives"]), tol=params["tol"], progress=progress,
+                         executor=pricing_executor())
     out = _dict(res)
     for vd, v in zip(out["vertices"], res.vertices):
         vd["policy"] = _policy_view(v.policy, params)  # each vertex's deterministic policy, on the user's values
@@ -285,6 +287,10 @@ def run_task(cache: PlannerCache, task: dict[str, Any], progress: ProgressFn) ->
             from .executor import op_batch
 
             return {"ok": True, **op_batch(params, progress, cache.limits), "meta": {}}
+        if task.get("job") and op in CLUSTER_OPS and on_cluster():  # ATTNPLAN_EXECUTOR=ray (service/executor.py)
+            answer = op_job_on_cluster(task, progress, cache.limits)
+            if answer is not None:
+                return answer
         mid, planner, hit = cache.get(task["source"])
         loaded = True
         t_model = time.perf_counter() - t0

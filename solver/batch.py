@@ -60,9 +60,10 @@ class BatchItem:
 
 
 def query_parameters(query: str) -> list[str]:
-    """Keyword parameters accepted by a query kind (the Planner method's, without ``progress``/``policy``)."""
+    """Keyword parameters accepted by a query kind (the Planner method's, without ``progress``, ``policy`` and
+    ``executor``: an item runs where the batch puts it)."""
     method = getattr(Planner, QUERIES[query])
-    return [p for p in inspect.signature(method).parameters if p not in ("self", "progress", "policy")]
+    return [p for p in inspect.signature(method).parameters if p not in ("self", "progress", "policy", "executor")]
 
 
 def parse_item(raw: Any, where: str = "") -> BatchItem:

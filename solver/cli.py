@@ -17,7 +17,7 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-from .errors import InvalidModelError, PlannerError
+from .errors import InvalidModelError, InvalidOptionError, PlannerError
 from .planner import Planner
 from .presets import preset_model
 from .spec import compile_spec
@@ -294,14 +294,14 @@ def _body_sustain(a: argparse.Namespace) -> dict[str, Any]:
 
 
 QUERIES: dict[str, tuple[str, Any, Any]] = {
-    "constrained": ("constrained", _body_constrained, lambda p, b, cb: p.constrained(
+    "constrained": ("constrained", _body_constrained, lambda p, b, cb, ex: p.constrained(
         b["T"], maximize=b["maximize"], bounds=[(x["objective"], x["op"], x["value"]) for x in b["bounds"]],
         method=b["method"], tol=b["tol"], progress=cb)),
-    "pareto": ("pareto", _body_pareto, lambda p, b, cb: p.pareto(
-        b["T"], objectives=tuple(b["objectives"]), tol=b["tol"], progress=cb)),
-    "simulate": ("simulate", _body_simulate, lambda p, b, cb: p.simulate(
+    "pareto": ("pareto", _body_pareto, lambda p, b, cb, ex: p.pareto(
+        b["T"], objectives=tuple(b["objectives"]), tol=b["tol"], progress=cb, executor=ex)),
+    "simulate": ("simulate", _body_simulate, lambda p, b, cb, ex: p.simulate(
         b["T"], weights=tuple(b["weights"]), episodes=b["episodes"], seed=b["seed"], progress=cb)),
-    "sustain": ("sustaining-bound", _body_sustain, lambda p, b, cb: p.sustaining_bound(
+    "sustain": ("sustaining-bound", _body_sustain, lambda p, b, cb, ex: p.sustaining_bound(
         T_max=b["T_max"], tol=b["tol"], weights=tuple(b["weights"]), progress=cb)),
 }
 
@@ -309,12 +309,21 @@ QUERIES: dict[str, tuple[str, Any, Any]] = {
 def cmd_query(args: argparse.Namespace) -> int:
     route, body_of, call = QUERIES[args.command]
     body = {**_source(args), **body_of(args)}
+    placed = hasattr(args, "executor") and (args.executor != "local" or args.workers != 1 or args.address)
+    if args.url and placed:
+        raise InvalidOptionError("/executor", "--executor, --address and --workers place a local run; a service "
+                                 "(--url) runs its jobs where ATTNPLAN_EXECUTOR says")
     with ProgressBar(args.progress, args.command) as bar:
         if args.url:
             answer = _service_query(args, route, body, bar)
         else:
             planner = Planner(_local_model(body))
-            answer = call(planner, body, bar.callback).to_dict()
+            executor = _executor(args) if hasattr(args, "executor") else None
+            try:
+                answer = call(planner, body, bar.callback, executor).to_dict()
+            finally:
+                if executor is not None:
+                    executor.close()
     if args.json:
         json.dump(answer, sys.stdout, indent=2)
         print()
@@ -539,6 +548,7 @@ def _add_queries(sub: Any) -> None:
     pa.add_argument("--T", type=int, default=4)
     pa.add_argument("--objectives", type=_objectives_list, default=["G", "I"], help="two or three of G,I,K")
     pa.add_argument("--tol", type=float, default=1e-6)
+    _add_executor(pa)  # where each round's weighted solves run (the front is the same on every executor)
     pa.set_defaults(func=cmd_query)
     si = sub.add_parser("simulate", help="Monte-Carlo run of the weighted policy, with its attention trace")
     _add_source(si)
@@ -569,10 +579,26 @@ def _add_queries(sub: Any) -> None:
     va.set_defaults(func=cmd_validate)
 
 
+def _add_executor(p: argparse.ArgumentParser) -> None:
+    """Where a local run's parallel work goes (``solver.executor.make_executor``): batch items, Pareto rounds."""
+    p.add_argument("--executor", default="local", choices=["local", "ray"])
+    p.add_argument("--address", help="Ray cluster address host:port (default: RAY_ADDRESS)")
+    p.add_argument("--workers", type=int, default=1, help="local executor threads (default 1)")
+
+
+def _executor(args: argparse.Namespace) -> Any:
+    from .executor import make_executor
+
+    if args.executor == "local" and args.address:
+        raise InvalidOptionError("/address", "--address is the Ray cluster of --executor ray")
+    if args.executor == "ray" and args.workers != 1:
+        raise InvalidOptionError("/workers", "--workers is the local executor's; a Ray cluster has its own CPUs")
+    return make_executor(args.executor, address=args.address, workers=args.workers)
+
+
 def cmd_batch(args: argparse.Namespace) -> int:
     """One JSON object per line in (``solver.batch.parse_item``), one outcome per line out, in the same order."""
     from .batch import run_batch
-    from .executor import make_executor
 
     items = []
     with open(args.file, encoding="utf-8") as fh:
@@ -583,7 +609,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
                 except json.JSONDecodeError as exc:
                     print(f"attnplan: error: {args.file}:{number}:{exc.colno}: {exc.msg}", file=sys.stderr)
                     return 2
-    executor = make_executor(args.executor, address=args.address, workers=args.workers)
+    executor = _executor(args)
     try:
         res = run_batch(items, executor)
     finally:
@@ -632,9 +658,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_queries(sub)
     b = sub.add_parser("batch", help="run a JSONL file of (model, query) items (docs/scale-out.md)")
     b.add_argument("file", help='one item per line: {"query": "solve", "preset": "paper-4x4", "T": 4, ...}')
-    b.add_argument("--executor", default="local", choices=["local", "ray"])
-    b.add_argument("--address", help="Ray cluster address host:port (default: RAY_ADDRESS)")
-    b.add_argument("--workers", type=int, default=1, help="local executor threads (default 1)")
+    _add_executor(b)
     b.add_argument("--out", help="write the outcomes (JSONL) here instead of stdout")
     b.set_defaults(func=cmd_batch)
     return p

@@ -466,7 +466,10 @@ def make_executor(kind: str = "local", address: str | None = None, workers: int 
 @dataclass(frozen=True)
 class PricedColumn:
     """One weighted DP solve of ``M_T`` for ``c . (G, I, K)``, with its policy evaluated exactly: what
-    ``solver.multi._Pricer.solve`` computes for one weight (``ub`` certified: ``max c . z <= ub``)."""
+    ``solver.multi._Pricer.solve`` computes for one weight (``ub`` certified: ``max c . z <= ub``).
+
+    ``known >= 0`` when the policy is the ``known``-th of the job's known choices (the search has it already):
+    then it is not evaluated again (``z`` is NaN, ``GIK`` empty) and ``ub`` is the DP's bound alone."""
 
     status: Status
     choice: np.ndarray
@@ -475,40 +478,71 @@ class PricedColumn:
     z: np.ndarray  # (3,) G, I, K at mu0
     GIK: np.ndarray  # (S, 3) float32 per-state G, I, K (warm starts)
     eval_bound: float
+    known: int = -1
+    dp_s: float = 0.0
+    eval_s: float = 0.0
 
 
-def price(om: OptionModel, dp_tol: float, job: tuple[np.ndarray, np.ndarray | None, np.ndarray | None]
-          ) -> PricedColumn:
-    """Maximise ``c . z`` over deterministic policies of ``M_T`` (``job = (c, V0, X0)``: the weight, a lower
-    start of value iteration, per-state ``G, I, K`` of a neighbouring policy to start the evaluation)."""
-    c, V0, X0 = job
+PriceJob = tuple[Any, ...]  # (c, V0, X0) or (c, V0, X0, known choices)
+
+
+def price(om: OptionModel, dp_tol: float, job: PriceJob) -> PricedColumn:
+    """Maximise ``c . z`` over deterministic policies of ``M_T`` (``job = (c, V0, X0[, known])``: the weight, a
+    lower start of value iteration, per-state ``G, I, K`` of a neighbouring policy to start the evaluation, and
+    the choice vectors of policies already evaluated, which are not evaluated again)."""
+    c, V0, X0 = job[:3]
+    known: Sequence[np.ndarray] = job[3] if len(job) > 3 else ()
+    t0 = time.perf_counter()
     sol = solve_options(om, gif_weights(c), tol=dp_tol, V0=V0)
+    dp_s = time.perf_counter() - t0
     ub = float(om.model.mu0 @ sol.V) + float(sol.bound)
     if not sol.status.ok:
         return PricedColumn(sol.status, sol.choice, ub, int(sol.iterations), np.full(3, np.nan),
-                            np.zeros((0, 3), np.float32), math.inf)
-    GIK, ev = evaluate_policy(om, sol.choice, X0)
+                            np.zeros((0, 3), np.float32), math.inf, dp_s=dp_s)
+    for k, ch in enumerate(known):
+        if np.array_equal(sol.choice, ch):
+            return PricedColumn(sol.status, sol.choice, ub, int(sol.iterations), np.full(3, np.nan),
+                                np.zeros((0, 3), np.float32), math.nan, known=k, dp_s=dp_s)
+    t1 = time.perf_counter()
+    GIK, ev = evaluate_policy(om, sol.choice, None if X0 is None else np.asarray(X0, dtype=float))
     z = np.asarray(om.model.mu0 @ GIK, dtype=float)
     return PricedColumn(sol.status, sol.choice, max(ub, float(c @ z)), int(sol.iterations), z,
-                        GIK.astype(np.float32), float(ev))
+                        GIK.astype(np.float32), float(ev), dp_s=dp_s, eval_s=time.perf_counter() - t1)
 
 
 def price_weights(executor: Executor, om_handle: Any, C: Sequence[np.ndarray], dp_tol: float,
-                  starts: Sequence[tuple[np.ndarray | None, np.ndarray | None]] | None = None
-                  ) -> list[PricedColumn]:
+                  starts: Sequence[tuple[np.ndarray | None, np.ndarray | None]] | None = None,
+                  known: Sequence[Sequence[np.ndarray]] | None = None,
+                  progress: Callable[[int, int], None] | None = None) -> list[PricedColumn]:
     """Price every weight of ``C`` at once (one task each): the parallel expansion of a Pareto search's open
     intervals (dichotomic) or corner weights (OLS).
 
     ``om_handle`` is ``executor.share(om)``, made once per search; ``starts[i] = (V0, X0)`` are the warm starts of
-    weight ``i`` (``None`` for cold).  Answers come back in the order of ``C``.
+    weight ``i`` (``None`` for cold) and ``known[i]`` choice vectors not to evaluate again (``price``).
+    ``progress(done, total)`` is called while the tasks run (every ``POLL_S``); an exception it raises (a
+    cancel) cancels the tasks left and propagates.  Answers come back in the order of ``C``, whatever order
+    the tasks finish in.
     """
-    jobs = [(np.asarray(c, dtype=float), *(starts[i] if starts is not None else (None, None)))
-            for i, c in enumerate(C)]
-    return executor.map(_price_task, [(dp_tol, j) for j in jobs], om_handle)
+    jobs = [(np.asarray(c, dtype=float), *(starts[i] if starts is not None else (None, None)),
+             tuple(known[i]) if known is not None else ()) for i, c in enumerate(C)]
+    if progress is None:
+        return executor.map(_price_task, [(dp_tol, j) for j in jobs], om_handle)
+    tasks = [executor.submit(_price_task, om_handle, (dp_tol, j)) for j in jobs]
+    pending: list[Task] = list(tasks)
+    try:
+        while pending:
+            _, pending = executor.wait(pending, timeout=POLL_S)
+            progress(len(tasks) - len(pending), len(tasks))
+        return [t.result() for t in tasks]
+    finally:
+        for t in pending:
+            executor.cancel(t)
 
 
-def _price_task(om: OptionModel, args: tuple[float, tuple[np.ndarray, np.ndarray | None, np.ndarray | None]]
-                ) -> PricedColumn:
+POLL_S = 0.2  # how often a waiting search reports progress (and sees a cancel request)
+
+
+def _price_task(om: OptionModel, args: tuple[float, PriceJob]) -> PricedColumn:
     dp_tol, job = args
     return price(om, dp_tol, job)
 

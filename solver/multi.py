@@ -34,6 +34,7 @@ from .backends.lp import option_transitions, solve_occupancy_lp
 from .checks import certify, check_task_weights, check_tol
 from .errors import InvalidOptionError, SolverError
 from .evaluation import OBJECTIVES, evaluate_policy, gif_weights
+from .executor import Executor, LocalExecutor, PricedColumn, price_weights
 from .options import OptionModel
 from .policy import OptionPolicy, RandomizedOptionPolicy
 from .results import Bound, Status, jsonable
@@ -713,8 +714,11 @@ def _parse_objectives(objectives: Any) -> tuple[str, ...]:
 class _Front:
     """Shared state of the Pareto searches: points in the maximisation orientation, solved halfspaces."""
 
-    def __init__(self, pricer: _Pricer, objectives: tuple[str, ...]) -> None:
+    def __init__(self, pricer: _Pricer, objectives: tuple[str, ...], executor: Executor | None = None,
+                 om_handle: Any = None) -> None:
         self.pricer = pricer
+        self.executor = executor
+        self.om_handle = om_handle  # executor.share(M_T), once per search
         self.idx = [OBJECTIVES.index(o) for o in objectives]
         self.sign = np.array([SENSE[o] for o in objectives])
         self.d = len(objectives)
@@ -742,6 +746,60 @@ class _Front:
         free = w <= 0.0
         if free.any() and not free.all():
             col, _ = self.pricer.lexicographic(self.c_of(free.astype(float)), col)
+        return col, ub
+
+    def solve_round(self, ws: Sequence[np.ndarray], warms: Sequence[Sequence[int]], fraction: float,
+                    message: str) -> list[tuple[int, float]]:
+        """``solve`` for every weight of a round, the strictly positive ones priced at once on the executor
+        (``solver.executor.price_weights``); a weight with a zero component (its point refined
+        lexicographically) is solved here, after them.  The answers, the columns and the halfspaces they add
+        are taken in the order of ``ws``: the same whatever the executor and whatever order its tasks finish in.
+        """
+        pr = self.pricer
+        par = [k for k, w in enumerate(ws) if (w > 0.0).all()]
+        out: dict[int, tuple[int, float]] = {}
+        if par:
+            cs = [self.c_of(ws[k]) for k in par]
+            starts = []
+            for k, c in zip(par, cs):  # the starts _Pricer.solve would use (V0 = max_i X_i c, X0 = X_warm[0])
+                warm = warms[k]
+                V0 = np.max(np.stack([pr.columns[i].X.astype(float) @ c for i in warm]), axis=0) if warm else None
+                starts.append((V0, pr.columns[warm[0]].X if warm else None))
+            known = [[pr.columns[i].choice for i in warms[k]] for k in par]
+            assert self.executor is not None
+
+            def tick(done: int, total: int) -> None:
+                check_progress(pr.progress, fraction, f"{message}: {done} of {total} weights priced")
+
+            priced = price_weights(self.executor, self.om_handle, cs, pr.dp_tol, starts, known,
+                                   progress=None if pr.progress is None else tick)
+            for k, c, p in zip(par, cs, priced):
+                out[k] = self._merge(ws[k], c, warms[k], p)
+        for k, w in enumerate(ws):
+            if k not in out:
+                out[k] = self.solve(w, warms[k])
+        return [out[k] for k in range(len(ws))]
+
+    def _merge(self, w: np.ndarray, c: np.ndarray, warm: Sequence[int], p: PricedColumn) -> tuple[int, float]:
+        """A priced weight into the search's state, exactly as ``_Pricer.solve`` and ``solve`` record one."""
+        pr = self.pricer
+        pr.solves += 1
+        pr.sweeps += int(p.iterations)
+        pr.dp_time += p.dp_s
+        pr.eval_time += p.eval_s
+        if not p.status.ok:
+            raise SolverError(f"weighted DP solve failed ({p.status.value}) for weights {gif_weights(c)}")
+        if p.status is Status.INACCURATE:
+            pr.dp_inaccurate += 1
+        if p.known >= 0:
+            col = warm[p.known]
+        else:
+            col = next((i for i, cl in enumerate(pr.columns) if np.array_equal(cl.choice, p.choice)), -1)
+            if col < 0:
+                pr.columns.append(_Column(p.choice.copy(), p.z, p.GIK, p.eval_bound))
+                col = len(pr.columns) - 1
+        ub = max(p.ub, float(c @ pr.columns[col].z))
+        self.halfspaces.append((w.copy(), ub))
         return col, ub
 
     def ZZ(self, cols: Sequence[int] | None = None) -> np.ndarray:
@@ -847,7 +905,8 @@ def _full_dimensional(poly: np.ndarray, d: int) -> bool:
 
 
 def pareto(om: OptionModel, objectives: Sequence[str] = ("G", "I"), tol: float = 1e-6,
-           progress: Progress | None = None, method: str = "auto", max_solves: int = 100_000) -> ParetoResult:
+           progress: Progress | None = None, method: str = "auto", max_solves: int = 100_000,
+           executor: Executor | None = None) -> ParetoResult:
     """Every vertex of the Pareto boundary of the achievable objective set of ``M_T`` (SPEC §5).
 
     Parameters
@@ -865,6 +924,10 @@ def pareto(om: OptionModel, objectives: Sequence[str] = ("G", "I"), tol: float =
         ``"auto"`` (dichotomic for two objectives, OLS for three), ``"dichotomic"`` or ``"ols"``.
     max_solves
         Safety cap on weighted solves (status ``max_iterations`` when reached).
+    executor
+        Where each round's weighted solves run (``solver.executor``): ``None`` is ``LocalExecutor()``, one
+        after another in this process; ``LocalExecutor(workers=n)`` or ``RayExecutor(address)`` price a round's
+        weights in parallel.  The search is the same on every executor, so is the front, to the last bit.
 
     Returns
     -------
@@ -880,6 +943,11 @@ def pareto(om: OptionModel, objectives: Sequence[str] = ("G", "I"), tol: float =
     normal of the segment joining them.  Three: optimistic linear support (Roijers et al.): the largest gap
     between the current front and the outer approximation is attained at a corner weight of the current front,
     so solving every corner until none can improve by more than the tolerance gives the front, certified.
+
+    Both run in rounds: a round prices every open segment (dichotomic) or every corner weight whose optimistic
+    gap exceeds the tolerance (OLS), all at once, then adds the points found in a fixed order; the next round
+    is made of the segments and corners the new points open.  The extremes (each objective's optimum,
+    refined lexicographically) and any weight with a zero component are solved in this process.
     """
     t0 = time.perf_counter()
     objs = _parse_objectives(objectives)
@@ -891,7 +959,18 @@ def pareto(om: OptionModel, objectives: Sequence[str] = ("G", "I"), tol: float =
     if method == "dichotomic" and len(objs) != 2:
         raise InvalidOptionError("/method", "dichotomic search is for two objectives; use 'ols'")
     pricer = _Pricer(om, dp_tol=min(1e-10, tol * 1e-3), progress=progress)
-    front = _Front(pricer, objs)
+    ex: Executor = LocalExecutor() if executor is None else executor
+    try:
+        front = _Front(pricer, objs, ex, ex.share(om))
+        return _pareto_search(front, objs, tol, method, max_solves, t0)
+    finally:
+        if executor is None:
+            ex.close()
+
+
+def _pareto_search(front: _Front, objs: tuple[str, ...], tol: float, method: str, max_solves: int, t0: float
+                   ) -> ParetoResult:
+    progress = front.pricer.progress
     d = len(objs)
     for j in range(d):  # the simplex vertices: each objective's optimum (bounds the outer approximation)
         check_progress(progress, 0.01 * j, f"optimum of {objs[j]}")
@@ -911,40 +990,54 @@ def pareto(om: OptionModel, objectives: Sequence[str] = ("G", "I"), tol: float =
 
 
 def _dichotomic(front: _Front, tol_abs: float, max_solves: int) -> Status:
-    """Aneja–Nair search between adjacent points, along the normal of the segment joining them.
+    """Aneja–Nair search between adjacent points, along the normal of the segment joining them, in rounds:
+    every open segment of a round is priced at once (``_Front.solve_round``), and each segment whose solve
+    finds a point improving on it by more than the tolerance opens its two halves for the next round.
 
-    A segment is accepted without a solve when the outer approximation (the halfspaces of the solves so far)
-    already bounds any improvement along its normal by the tolerance."""
+    A segment is accepted without a solve when the outer approximation (the halfspaces of the solves of the
+    rounds so far) already bounds any improvement along its normal by the tolerance."""
     a, b = front.points[0], front.points[-1]
-    stack = [(a, b)] if a != b else []
-    done = 0
-    while stack:
-        ia, ib = stack.pop()
-        za, zb = front.zz(ia), front.zz(ib)
-        w = np.array([zb[1] - za[1], za[0] - zb[0]])
-        if w.min() < 0 or w.sum() <= 0:  # not a front segment (one end dominates the other)
-            continue
-        w = w / w.sum()
-        base = max(float(w @ za), float(w @ zb))
-        if front.outer_bound(w) - base <= tol_abs:  # the outer approximation already certifies the segment
-            continue
-        col, ub = front.solve(w, [ia, ib])
-        done += 1
-        check_progress(front.pricer.progress, min(0.95, 0.05 + 0.9 * done / (done + len(stack) + 8)),
-                       f"Pareto: {len(front.points)} points, {len(stack)} open segments")
-        if ub - base <= tol_abs:
-            continue
-        if float(w @ front.zz(col)) - base > tol_abs and col not in front.points:
-            front.points.append(col)
-            stack.append((col, ib))
-            stack.append((ia, col))
-        if front.pricer.solves >= max_solves:
+    segments = [(a, b)] if a != b else []  # ordered from the first objective's optimum to the second's
+    rounds = 0
+    while segments:
+        todo: list[tuple[int, int, np.ndarray, float]] = []
+        for ia, ib in segments:
+            za, zb = front.zz(ia), front.zz(ib)
+            w = np.array([zb[1] - za[1], za[0] - zb[0]])
+            if w.min() < 0 or w.sum() <= 0:  # not a front segment (one end dominates the other)
+                continue
+            w = w / w.sum()
+            base = max(float(w @ za), float(w @ zb))
+            if front.outer_bound(w) - base <= tol_abs:  # the outer approximation already certifies the segment
+                continue
+            todo.append((ia, ib, w, base))
+        if not todo:
+            break
+        room = max_solves - front.pricer.solves
+        capped = len(todo) > room
+        todo = todo[:max(room, 0)]
+        rounds += 1
+        fraction = min(0.95, 0.05 + 0.9 * (1.0 - 0.5 ** rounds))
+        message = f"Pareto: {len(front.points)} points, round {rounds}: {len(todo)} open segments"
+        check_progress(front.pricer.progress, fraction, message)
+        found = front.solve_round([w for _, _, w, _ in todo], [[ia, ib] for ia, ib, _, _ in todo], fraction,
+                                  message)
+        segments = []
+        for (ia, ib, w, base), (col, ub) in zip(todo, found):
+            if ub - base <= tol_abs:
+                continue
+            if float(w @ front.zz(col)) - base > tol_abs and col not in front.points:
+                front.points.append(col)
+                segments += [(ia, col), (col, ib)]
+        if capped or front.pricer.solves >= max_solves:
             return Status.MAX_ITERATIONS
     return Status.OPTIMAL
 
 
 def _ols(front: _Front, tol_abs: float, max_solves: int) -> Status:
-    """Optimistic linear support: solve the corner weight with the largest optimistic gap until none is left.
+    """Optimistic linear support in rounds: every corner weight whose optimistic gap exceeds the tolerance is
+    solved at once (``_Front.solve_round``), the points found added in the corners' order, until no corner
+    is left (sequential OLS solves the largest gap first; a round solves them all).
 
     The weight region of every point (where it maximises ``w . zz``) is kept as a polygon and clipped
     incrementally when a point is added; the corner weights are the regions' vertices.
@@ -969,6 +1062,7 @@ def _ols(front: _Front, tol_abs: float, max_solves: int) -> Status:
         add(col)
     solved: set[tuple[float, ...]] = set()
     cache: dict[tuple[float, ...], tuple[int, float]] = {}  # corner -> (#halfspaces when computed, bound)
+    rounds = 0
     while True:
         ZZ = front.ZZ()
         polys = [r for r in regions.values() if r.shape[0]]
@@ -976,33 +1070,39 @@ def _ols(front: _Front, tol_abs: float, max_solves: int) -> Status:
             return Status.OPTIMAL
         W = np.unique(np.round(np.concatenate(polys), 12), axis=0)
         VS = (W @ ZZ.T).max(axis=1)
-        best_gap, best_k = -math.inf, -1
+        todo: list[int] = []  # the corners of this round, in the (sorted) order of W
         for k in range(W.shape[0]):
             key = tuple(W[k])
             if key in solved:
                 continue
             if key not in cache:
                 cache[key] = (len(front.halfspaces), front.outer_bound(W[k]))
-            gap = cache[key][1] - VS[k]
-            if gap > best_gap:
-                best_gap, best_k = gap, k
-        if best_k < 0 or best_gap <= tol_abs:
+            if cache[key][1] - VS[k] > tol_abs and cache[key][0] != len(front.halfspaces):
+                # a stale optimistic bound (bounds only shrink as halfspaces are added): refresh it
+                cache[key] = (len(front.halfspaces), front.outer_bound(W[k]))
+            if cache[key][1] - VS[k] > tol_abs:
+                todo.append(k)
+        if not todo:
             return Status.OPTIMAL
-        w = W[best_k]
-        key = tuple(w)
-        if cache[key][0] != len(front.halfspaces):  # stale optimistic bound: refresh it before solving
-            cache[key] = (len(front.halfspaces), front.outer_bound(w))
-            if cache[key][1] - VS[best_k] <= tol_abs:
-                continue
-        order = np.argsort(-(ZZ @ w))[:3]
-        col, ub = front.solve(w / w.sum(), [front.points[i] for i in order])
-        solved.add(key)
-        cache[key] = (len(front.halfspaces), ub)
-        check_progress(front.pricer.progress, min(0.95, 0.05 + 0.9 * len(solved) / (len(solved) + W.shape[0])),
-                       f"Pareto (OLS): {len(front.points)} points, {W.shape[0]} corners")
-        if float(w @ front.zz(col)) - VS[best_k] > tol_abs and col not in front.points:
-            add(col)
-        if front.pricer.solves >= max_solves:
+        room = max_solves - front.pricer.solves
+        capped = len(todo) > room
+        todo = todo[:max(room, 0)]
+        rounds += 1
+        fraction = min(0.95, 0.05 + 0.9 * (1.0 - 0.5 ** rounds))
+        message = f"Pareto (OLS): {len(front.points)} points, round {rounds}: {len(todo)} corners"
+        check_progress(front.pricer.progress, fraction, message)
+        ws = [W[k] / W[k].sum() for k in todo]
+        warms = [[front.points[i] for i in np.argsort(-(ZZ @ W[k]))[:3]] for k in todo]
+        found = front.solve_round(ws, warms, fraction, message)
+        for k, (col, ub) in zip(todo, found):
+            w = W[k]
+            key = tuple(w)
+            solved.add(key)
+            cache[key] = (len(front.halfspaces), ub)
+            # improving on the front as it stands now (points found earlier in the round included)
+            if float(w @ front.zz(col)) - float((front.ZZ() @ w).max()) > tol_abs and col not in front.points:
+                add(col)
+        if capped or front.pricer.solves >= max_solves:
             return Status.MAX_ITERATIONS
 
 

@@ -23,6 +23,7 @@ from .checks import check_int, check_tol, normalise_weights
 from .compiled import CompiledMDP
 from .errors import InvalidOptionError
 from .evaluation import evaluate_policy
+from .executor import Executor
 from .multi import ConstrainedResult, ParetoResult, WeightGridResult, constrained, pareto, weight_grid
 from .options import CONVENTIONS, OptionModel, option_model
 from .policy import OptionPolicy, RandomizedOptionPolicy
@@ -181,11 +182,12 @@ class Planner:
                            progress=progress)
 
     def pareto(self, T: int, objectives: Sequence[str] = ("G", "I"), tol: float = 1e-6, method: str = "auto",
-               progress: Progress | None = None) -> ParetoResult:
+               progress: Progress | None = None, executor: Executor | None = None) -> ParetoResult:
         """Every vertex of the Pareto boundary of the achievable objective set of ``M_T``; see
-        ``solver.multi.pareto``."""
+        ``solver.multi.pareto`` (``executor``: where each round's weighted solves run, e.g. a
+        ``solver.executor.RayExecutor``; the front is the same on every executor)."""
         return pareto(self.option_model(T, progress), objectives=objectives, tol=tol, method=method,
-                      progress=progress)
+                      progress=progress, executor=executor)
 
     def weight_grid(self, T: int, w_G: Sequence[float] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9),
                     progress: Progress | None = None) -> WeightGridResult:

@@ -65,6 +65,19 @@ def test_pareto(capsys) -> None:
     assert rc == 0 and len(rows) == len(lib.vertices)
 
 
+def test_pareto_on_two_local_workers_is_the_same_front(capsys) -> None:
+    """``--workers 2`` prices each round on two threads (the option pattern of ``attnplan batch``): the same
+    front, to the last digit printed; an executor option with ``--url`` is refused (it would be ignored)."""
+    one = run_json(capsys, "pareto", "--T", "2", "--tol", "1e-3")
+    two = run_json(capsys, "pareto", "--T", "2", "--tol", "1e-3", "--workers", "2")
+    assert [v["objectives"] for v in two["vertices"]] == [v["objectives"] for v in one["vertices"]]
+    assert two["outer"] == one["outer"] and two["n_solves"] == one["n_solves"]
+    rc, _, err = run(capsys, "pareto", "--T", "2", "--workers", "2", "--url", "http://127.0.0.1:9")
+    assert rc == 2 and "/executor" in err and "ATTNPLAN_EXECUTOR" in err
+    rc, _, err = run(capsys, "pareto", "--T", "2", "--address", "127.0.0.1:6379")
+    assert rc == 2 and "/address" in err
+
+
 def test_simulate(capsys) -> None:
     d = run_json(capsys, "simulate", "--T", "4", "--episodes", "300", "--seed", "5")
     lib = planner().simulate(4, episodes=300, seed=5)

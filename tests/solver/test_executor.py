@@ -21,6 +21,7 @@ from solver.batch import parse_item, run_batch, sweep_T, weight_grid
 from solver.executor import Executor, LocalExecutor, TaskFailed, make_executor, price_weights
 from solver.gridworld import CaptureSpec
 from solver.multi import weight_grid as serial_weight_grid
+from solver.presets import preset_model
 from solver.sustain import sustaining_bound
 from tests.ray_support import strip_timings
 
@@ -223,6 +224,93 @@ def test_price_weights_agrees_with_the_weighted_solve() -> None:
         assert float(c @ col.z) == pytest.approx(ref.objectives["weighted"] * (c[0] + c[1]), rel=1e-8)
         assert col.ub >= float(c @ col.z) - 1e-9
         assert col.GIK.shape == (om.model.n_states, 3)
+
+
+# ===================================================================================== Pareto rounds
+def _delayed(delay: float, fn: Any, *args: Any) -> Any:
+    time.sleep(delay)
+    return fn(*args)
+
+
+class ReversedExecutor(LocalExecutor):
+    """A local executor whose tasks finish in the reverse order of their submission (each waits a little less
+    than the one before): a search that merged answers in completion order would differ from one after
+    another."""
+
+    def __init__(self) -> None:
+        super().__init__(workers=8)
+        self.submitted = 0
+        self.largest_round = 0  # most weights priced at once
+
+    def submit(self, fn: Any, *args: Any) -> Any:
+        self.submitted += 1
+        return super().submit(_delayed, max(0.0, 0.05 - 0.002 * self.submitted), fn, *args)
+
+    def map(self, fn: Any, items: Any, *shared: Any) -> Any:
+        items = list(items)
+        self.largest_round = max(self.largest_round, len(items))
+        return super().map(fn, items, *shared)
+
+
+def front_signature(res: Any) -> list[Any]:
+    """Everything a front reports, bit for bit, except wall-clock times."""
+    return [strip_timings(res.to_dict()), [v.policy.choice.tolist() for v in res.vertices]]
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("objectives", [("G", "I"), ("G", "K"), ("G", "I", "K")])
+def test_pareto_front_is_the_same_on_every_executor_random_models(seed: int, objectives: tuple[str, ...]) -> None:
+    """Rounds priced on 2 threads, or finishing in reverse order, give the front of the search run one weight
+    after another (``executor=None``), to the last bit: same vertices, same order, same policies, same outer
+    approximation and solve count (3x3 worlds with two agents and random sensing costs)."""
+    from solver.multi import pareto
+
+    rng = np.random.default_rng(seed)
+    spec = CaptureSpec(rows=3, cols=3, walls=((1, 1),), robot=(0, 0), agents=((2, 2), (0, 2)),
+                       sensing_costs=tuple(float(c) for c in np.round(rng.uniform(0.5, 4.0, 3), 2)))
+    om = Planner(build_capture(spec)).option_model(2 + seed % 2)
+    tol = 1e-4 if len(objectives) == 2 else 1e-3
+    ref = pareto(om, objectives, tol=tol)
+    assert ref.status.ok and len(ref.vertices) >= 5
+    with LocalExecutor(workers=2) as ex:
+        two = pareto(om, objectives, tol=tol, executor=ex)
+    with ReversedExecutor() as rev:
+        back = pareto(om, objectives, tol=tol, executor=rev)
+    assert front_signature(two) == front_signature(ref)
+    assert front_signature(back) == front_signature(ref)
+    assert rev.submitted == sum(1 for w, _ in ref.outer if min(w) > 0.0)  # every interior weight on the executor
+    if len(objectives) == 2:  # (OLS corners with a zero weight are solved in the driver: often all of them here)
+        assert rev.largest_round >= 2
+
+
+@pytest.mark.slow
+def test_paper_front_in_parallel_rounds_is_the_sequential_front() -> None:
+    """paper-4x4, T = 2, tol 1e-6: the front priced two weights at a time is the sequential one, bit for bit,
+    and the rounds did price several weights at once."""
+    planner = Planner(preset_model("paper-4x4"))
+    ref = planner.pareto(2, ("G", "I"), tol=1e-6)
+    with ReversedExecutor() as rev:
+        par = planner.pareto(2, ("G", "I"), tol=1e-6, executor=rev)
+    assert ref.status.ok and len(ref.vertices) > 100
+    assert front_signature(par) == front_signature(ref)
+    assert rev.largest_round >= 16  # the dichotomic search's rounds widen as the front fills in
+
+
+def test_pareto_cancelled_while_a_round_is_priced() -> None:
+    """A progress callback answering False while a round's weights are priced cancels the search there."""
+    from solver import CancelledError
+    from solver.multi import pareto
+
+    om = small_om()
+    calls: list[str] = []
+
+    def stop_in_a_round(fraction: float, message: str) -> bool:
+        calls.append(message)
+        return "priced" not in message
+
+    with ReversedExecutor() as rev, pytest.raises(CancelledError):
+        pareto(om, ("G", "I"), tol=1e-9, executor=rev, progress=stop_in_a_round)
+    assert any("priced" in m for m in calls)
 
 
 # =============================================================================================== CLI

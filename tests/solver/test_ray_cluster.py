@@ -6,7 +6,9 @@ so no traffic can reach any other address; Ray's token authentication stays on. 
 
 - a batch of (model, query) items, a weight grid, a sweep over ``T`` and a Pareto-style map (``price_weights``)
   give the same answers on the cluster as on the local executor, to the last bit (timings aside);
-- a service job (``POST /v1/batch`` with ``ATTNPLAN_EXECUTOR=ray``) runs its items on the cluster;
+- the Pareto search with its rounds priced on the cluster gives the local front, to the last bit;
+- a service job (``POST /v1/batch`` with ``ATTNPLAN_EXECUTOR=ray``) runs its items on the cluster, and jobs of
+  the planning routes (a Pareto front, a budget query) run there too, with the local service's results;
 - a driver with a wrong token is refused;
 - a worker node killed mid-batch (``kill -9`` of its whole process tree) loses no item: Ray restarts its actors on
   the surviving node and retries their calls, and every item ends ``succeeded`` with the local answer.
@@ -71,9 +73,38 @@ SERVICE_ITEMS = [{"query": "solve", "model": tiny(1.0), "T": 2, "weights": [0.6,
 
 
 # ================================================================================ inside the namespace
+# Jobs of the planning routes (?mode=async): on the cluster with ATTNPLAN_EXECUTOR=ray, the Pareto job's rounds
+# priced on its CPUs; their results must be the local service's.
+SERVICE_JOBS = [("/v1/pareto", {"preset": "paper-4x4", "T": 2, "objectives": ["G", "I"], "tol": 1e-4}),
+                ("/v1/constrained", {"model": tiny(2.0), "T": 2, "maximize": "G",
+                                     "bounds": [{"objective": "K", "op": "<=", "value": 9.0}]})]
+
+
+def _wait_job(c: Any, r: Any, deadline: float) -> dict[str, Any]:
+    job = r.json()
+    while job["status"] in ("queued", "running") and time.monotonic() < deadline:
+        time.sleep(0.2)
+        job = c.get(r.headers["location"]).json()
+    return dict(job)
+
+
+def route_jobs(c: Any, deadline: float) -> list[dict[str, Any]]:
+    """Submit every job of SERVICE_JOBS at once, then wait for all of them."""
+    posted = [c.post(f"{route}?mode=async", json=body) for route, body in SERVICE_JOBS]
+    return [{"submit": r.status_code, **_wait_job(c, r, deadline)} for r in posted]
+
+
+def job_result(job: dict[str, Any]) -> Any:
+    """A job's result without what differs between runs or services (timings, whether the planner was warm)."""
+    res = dict(job.get("result") or {})
+    res.pop("cache_hit", None)
+    return strip_timings(res)
+
+
 def service_job(tmp: Path, address: str) -> dict[str, Any]:
-    """A batch job through the REST service configured with ATTNPLAN_EXECUTOR=ray, against the same items run
-    by the service's runner on the local executor."""
+    """A batch job and jobs of the planning routes through the REST service configured with
+    ATTNPLAN_EXECUTOR=ray, against the same items run by the service's runner on the local executor and the same
+    jobs on a service with the local executor."""
     from fastapi.testclient import TestClient
 
     from service.app import create_app
@@ -92,10 +123,21 @@ def service_job(tmp: Path, address: str) -> dict[str, Any]:
             time.sleep(0.2)
         r = c.post("/v1/batch", json={"items": SERVICE_ITEMS})
         out["service_submit"] = r.status_code
-        job = r.json()
-        while job["status"] in ("queued", "running") and time.monotonic() < deadline:
+        job = _wait_job(c, r, deadline)
+        t_jobs = time.monotonic()
+        ray_jobs = route_jobs(c, deadline)
+        out["route_jobs_s"] = time.monotonic() - t_jobs
+    local_settings = Settings(data_dir=tmp / "service-local", solver_workers=1, warm_presets=[])
+    with TestClient(create_app(local_settings)) as c:
+        deadline = time.monotonic() + 300
+        while c.get("/readyz").status_code != 200 and time.monotonic() < deadline:
             time.sleep(0.2)
-            job = c.get(r.headers["location"]).json()
+        local_jobs = route_jobs(c, deadline)
+    out["route_jobs"] = [{k: j.get(k) for k in ("submit", "kind", "status", "message")} for j in ray_jobs]
+    out["route_jobs_local"] = [{k: j.get(k) for k in ("submit", "kind", "status", "message")} for j in local_jobs]
+    out["route_jobs_equal"] = [job_result(a) == job_result(b) and a.get("result") is not None
+                               for a, b in zip(ray_jobs, local_jobs)]
+    out["route_pareto_vertices"] = (ray_jobs[0].get("result") or {}).get("n_vertices")
     out["service_status"] = job["status"]
     res = job.get("result") or {}
     out["service_executor"] = res.get("executor")
@@ -110,7 +152,7 @@ def service_job(tmp: Path, address: str) -> dict[str, Any]:
 
 
 def scenario(tmp: Path) -> dict[str, Any]:
-    from solver import Planner, build_capture
+    from solver import Planner, build_capture, preset_model
     from solver.batch import run_batch, sweep_T, weight_grid
     from solver.executor import LocalExecutor, RayExecutor, price_weights
     from solver.gridworld import CaptureSpec
@@ -154,6 +196,18 @@ def scenario(tmp: Path) -> dict[str, Any]:
         out["price_equal"] = all(np.array_equal(a.choice, b.choice) and np.array_equal(a.z, b.z) and a.ub == b.ub
                                  and np.array_equal(a.GIK, b.GIK) for a, b in zip(pr, pl))
         out["price_n"] = len(pr)
+        # The Pareto search with its rounds priced on the cluster: the local front, to the last bit.
+        from solver.multi import pareto
+        from tests.solver.test_executor import front_signature
+
+        paper = Planner(preset_model("paper-4x4")).option_model(2)
+        t_front = time.monotonic()
+        fronts = [(pareto(m, objs, tol=tol, executor=ex), pareto(m, objs, tol=tol, executor=local))
+                  for m, objs, tol in ((om, ("G", "I", "K"), 1e-9), (paper, ("G", "I"), 1e-4))]
+        out["pareto_s"] = time.monotonic() - t_front
+        out["pareto_equal"] = [front_signature(a) == front_signature(b) for a, b in fronts]
+        out["pareto_vertices"] = [len(a.vertices) for a, _ in fronts]
+        out["pareto_ok"] = [a.status.ok for a, _ in fronts]
         gr, gl = weight_grid(om, (0.1, 0.5, 0.9), ex), weight_grid(om, (0.1, 0.5, 0.9), local)
         out["grid_equal"] = strip_timings(gr.to_dict()) == strip_timings(gl.to_dict())
         sr, sl = sweep_T(om, 5, ex), sweep_T(om, 5, local)
@@ -229,6 +283,15 @@ def test_two_node_cluster_batch_pareto_map_and_node_loss() -> None:
     assert found["service_submit"] == 202 and found["service_status"] == "succeeded"
     assert found["service_executor"] == "ray" and found["service_counts"]["succeeded"] == len(SERVICE_ITEMS)
     assert found["service_equal"]
+    assert found["pareto_ok"] == [True, True] and found["pareto_equal"] == [True, True]
+    assert found["pareto_vertices"][1] >= 10  # paper-4x4 at 1e-4: several rounds of several weights
+    jobs, local_jobs = found["route_jobs"], found["route_jobs_local"]
+    assert [j["submit"] for j in jobs + local_jobs] == [202] * 4
+    assert [j["status"] for j in jobs + local_jobs] == ["succeeded"] * 4
+    assert all("Ray cluster" in (j["message"] or "") for j in jobs)  # they ran on the cluster ...
+    assert not any("Ray cluster" in (j["message"] or "") for j in local_jobs)  # ... and these did not
+    assert found["route_jobs_equal"] == [True, True]
+    assert found["route_pareto_vertices"] == found["pareto_vertices"][1]
 
 
 if __name__ == "__main__":
