@@ -27,6 +27,7 @@ import json
 import os
 import pickle
 import platform
+import re
 import subprocess
 import sys
 import tempfile
@@ -88,9 +89,18 @@ def measure(label: str, ex: Any, items: list[dict[str, Any]], om: Any, C: list[A
     rec["batch_counts"] = res.counts
     rec["item_run_s_sum"] = sum(o.run_s for o in res.items)
     rec["load_after_batch"] = load()
+    rounds: list[int] = [0]
+
+    def count_rounds(fraction: float, message: str) -> bool:
+        m = re.search(r"round (\d+)", message)
+        if m:
+            rounds[0] = max(rounds[0], int(m.group(1)))
+        return True
+
     t0 = time.perf_counter()
-    front = pareto(front_om, ("G", "I"), tol=front_tol, executor=ex)
+    front = pareto(front_om, ("G", "I"), tol=front_tol, executor=ex, progress=count_rounds)
     rec["front_s"] = time.perf_counter() - t0
+    rec["front_rounds"] = rounds[0]
     rec["front_vertices"] = len(front.vertices)
     rec["front_solves"] = front.n_solves
     rec["front_tasks"] = sum(1 for w, _ in front.outer if min(w) > 0.0)  # weights priced on the executor
@@ -193,7 +203,7 @@ def report(res: dict[str, Any], cmd: str) -> str:
         f"({res['sizes']['n_states']} states, {res['sizes']['n_options']} options).", "",
         f"Front: the exact (G, I) Pareto front of paper-4x4's M_{res['front_T']} at tol {res['front_tol']:g}: "
         f"{loc['front_vertices']} vertices, {loc['front_solves']} weighted solves of which {loc['front_tasks']} "
-        "priced as tasks in rounds (the rest: the lexicographic extremes, in the driver).", "",
+        f"priced as tasks in {loc['front_rounds']} rounds (the rest: the lexicographic extremes, in the driver).", "",
         "| executor | batch wall s | batch speedup vs 1 node | sum of item run s | front wall s | front speedup vs "
         "1 node | sum of front task s | map (32 weights) s | no-op task ms | load before / after batch / after "
         "front / end |",

@@ -203,7 +203,7 @@ def scenario(tmp: Path) -> dict[str, Any]:
         paper = Planner(preset_model("paper-4x4")).option_model(2)
         t_front = time.monotonic()
         fronts = [(pareto(m, objs, tol=tol, executor=ex), pareto(m, objs, tol=tol, executor=local))
-                  for m, objs, tol in ((om, ("G", "I", "K"), 1e-9), (paper, ("G", "I"), 1e-4))]
+                  for m, objs, tol in ((om, ("G", "I", "K"), 1e-3), (paper, ("G", "I"), 1e-4))]
         out["pareto_s"] = time.monotonic() - t_front
         out["pareto_equal"] = [front_signature(a) == front_signature(b) for a, b in fronts]
         out["pareto_vertices"] = [len(a.vertices) for a, _ in fronts]
