@@ -214,13 +214,17 @@ def report(res: dict[str, Any], cmd: str) -> str:
                      f"{r['item_run_s_sum']:.1f} | {r['front_s']:.1f} | {one['front_s'] / r['front_s']:.2f} | "
                      f"{r['front_task_s_sum']:.1f} | {r['map_s']:.1f} | {r['noop_per_task_ms']:.2f} | "
                      f"{r['load_before']} / {r['load_after_batch']} / {r['load_after_front']} / {r['load_after']} |")
-    per_front_task = (one["front_s"] - loc["front_s"]) / max(1, one["front_tasks"]) * 1e3
+    def outside_ms(r: dict[str, Any]) -> float:  # the front's wall time not spent in its tasks, per priced weight
+        return (r["front_s"] - r["front_task_s_sum"] / (2.0 if r is two else 1.0)) / max(1, r["front_tasks"]) * 1e3
+
     lines += [
         "",
         f"- 2 nodes vs 1 node on the batch: **{one['batch_s'] / two['batch_s']:.2f}x** (target 1.8x); "
         f"on the front: **{one['front_s'] / two['front_s']:.2f}x**; on the map: {one['map_s'] / two['map_s']:.2f}x.",
-        f"- Ray's cost per priced weight of the front (1-node wall minus local wall, over "
-        f"{one['front_tasks']} tasks): {per_front_task:.1f} ms.",
+        f"- The front's wall time outside its tasks, per priced weight (wall minus the tasks' summed time, halved "
+        f"on 2 nodes, over {one['front_tasks']} tasks: the driver's extremes and bookkeeping between rounds, "
+        f"dispatch and transfer): local {outside_ms(loc):.1f} ms, 1 node {outside_ms(one):.1f} ms, 2 nodes "
+        f"{outside_ms(two):.1f} ms.",
         f"- Ray overhead per task (no-op map of 200 tasks, round trip from the driver): "
         f"{one['noop_per_task_ms']:.2f} ms on 1 node, {two['noop_per_task_ms']:.2f} ms on 2 nodes "
         f"(local thread pool {loc['noop_per_task_ms']:.3f} ms).",
@@ -246,7 +250,15 @@ def main() -> int:
     ap.add_argument("--front-tol", dest="front_tol", type=float, default=1e-9)
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "results_distributed.md"))
     ap.add_argument("--inside", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--report-from", help="only write the markdown of a results JSON written by an earlier run "
+                    "(its command given by --command)")
+    ap.add_argument("--command", help="with --report-from: the command of that run")
     args = ap.parse_args()
+    if args.report_from:
+        text = report(json.loads(Path(args.report_from).read_text()), args.command or "")
+        Path(args.out).write_text(text)
+        print(text)
+        return 0
     if args.inside:
         print("RESULT " + json.dumps(inside(args)), flush=True)
         return 0

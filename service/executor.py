@@ -97,7 +97,9 @@ def op_job_on_cluster(task: dict[str, Any], progress: Any, limits: dict[str, int
     except Exception:  # noqa: BLE001 - a model that cannot even be named: the solver process reports why
         return None
     ex, _ = executor_for("ray", _config["ray_address"])
-    call = ex.submit_keyed(key, partial(_actor_cache, limits), _run_on_actor,
+    # "job:" keeps these states (a PlannerCache, kept warm for the model's next jobs: the actors' LRU of 8) apart
+    # from a batch's (a PlannerState, dropped after the batch's last item of the model)
+    call = ex.submit_keyed(f"job:{key}", partial(_actor_cache, limits), _run_on_actor,
                            {k: v for k, v in task.items() if k != "job"})
     message = f"running on the Ray cluster (planner actor of model {key[:12]})"
     try:
