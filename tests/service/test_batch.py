@@ -82,3 +82,40 @@ def test_delete_cancels_the_items_left(client) -> None:
     job = wait_job(client, loc, timeout=60)
     assert job["status"] == "cancelled" and job["reason"] == "cancelled"
     assert client.post("/v1/solve", json={"model": TINY, "T": 1}).status_code == 200
+
+
+def test_a_job_sent_to_the_cluster_answers_as_the_solver_process(monkeypatch) -> None:
+    """With ATTNPLAN_EXECUTOR=ray a planning job is one keyed call (the planner actor of its model id) running the
+    solver process's own task code, its Pareto rounds priced on the executor it finds there.  Here the cluster is
+    stood in for by local executors (tests/solver/test_ray_cluster.py runs the real one): the route is the same
+    and so must be the answer."""
+    import solver.executor as solver_executor
+    from service import executor as service_executor
+    from service.worker import PlannerCache, run_task
+    from solver.executor import LocalExecutor
+
+    keyed, pricing = LocalExecutor(), LocalExecutor(workers=2)
+    monkeypatch.setattr(service_executor, "executor_for", lambda kind, address: (keyed, False))
+    monkeypatch.setattr(solver_executor, "RayExecutor", lambda *a, **k: pricing)
+    monkeypatch.setitem(service_executor._config, "executor", "ray")
+    monkeypatch.setitem(service_executor._in_cluster, "executor", None)
+    two_agents = {"kind": "capture", "rows": 3, "cols": 3, "walls": [[1, 1]], "robot": [0, 0],
+                  "agents": [[2, 2], [0, 2]]}
+    task = {"op": "pareto", "source": {"spec": two_agents, "where": "/model"}, "job": True,
+            "params": {"T": 2, "objectives": ["G", "I"], "tol": 1e-4}}
+    messages: list[str] = []
+    try:
+        sent = run_task(PlannerCache(2, {}), task, lambda f, m: messages.append(m) is None)
+        here = run_task(PlannerCache(2, {}), {k: v for k, v in task.items() if k != "job"}, lambda f, m: True)
+        assert sent["ok"] and here["ok"], (sent, here)
+        assert _stable(sent["result"]) == _stable(here["result"]) and len(sent["result"]["vertices"]) >= 5
+        assert sent["meta"]["model_id"] == here["meta"]["model_id"]
+        assert list(keyed._states) == [f"job:{sent['meta']['model_id']}"]  # one keyed state: the model's
+        assert service_executor._in_cluster["executor"] is pricing  # the search found the pricing executor
+        assert any("Ray cluster" in m for m in messages)
+        bad = run_task(PlannerCache(2, {}), {**task, "source": {"spec": {**two_agents, "gamma": 7},
+                                                                 "where": "/model"}}, lambda f, m: True)
+        assert not bad["ok"] and bad["error"]["kind"] == "invalid" and bad["error"]["where"] == "/model"
+    finally:
+        keyed.close()
+        pricing.close()
