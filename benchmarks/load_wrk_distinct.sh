@@ -31,7 +31,7 @@ LUA
 # refused (429) or failed requests appear in wrk's summary as "Non-2xx or 3xx responses" / "Socket errors"
 ATTNPLAN_DATA_DIR=$DATA .venv/bin/attnplan serve --port "$PORT" >"$DATA/server.log" 2>&1 &
 SERVER=$!
-trap 'kill $SERVER 2>/dev/null || true; wait $SERVER 2>/dev/null || true; rm -rf "$DATA" "$LUA"' EXIT
+trap 'kill $SERVER 2>/dev/null || true; wait $SERVER 2>/dev/null || true; cp "$DATA/server.log" /tmp/service_load_server.log 2>/dev/null; rm -rf "$DATA" "$LUA"' EXIT
 for _ in $(seq 1 180); do curl -sf "http://127.0.0.1:$PORT/readyz" >/dev/null && break; sleep 1; done
 # one request first so the option model is built (the clients then measure uncached solves on a warm server)
 curl -sf -X POST -H 'Content-Type: application/json' -d '{"preset": "paper-4x4", "T": 4, "weights": [0.7, 0.3]}' \

@@ -27,6 +27,9 @@ DROPPED_KEYS = Counter("attnplan_response_dropped_keys_total", "Keys of a solver
 TENANT_REQUESTS = Counter("attnplan_tenant_requests_total", "Authenticated requests by tenant", ["tenant"])
 TENANT_REJECTED = Counter("attnplan_tenant_rejected_total", "Requests refused by a tenant limit (429)",
                           ["tenant", "limit"])
+BATCH_SIZE = Histogram("attnplan_solver_batch_size", "Work items per task sent to a solver process (coalesced "
+                       "weighted solves on one option model)", buckets=(1, 2, 4, 8, 16, 32, 64))
+BATCHED = Counter("attnplan_solver_batched_items_total", "Work items answered as part of a batch of two or more")
 JOBS = Counter("attnplan_jobs_total", "Jobs finished", ["kind", "status"])
 
 

@@ -92,7 +92,8 @@ class PlanningService:
             "limits": {"max_states": settings.max_states, "max_transitions": settings.max_transitions,
                        "max_objectives": settings.max_objectives},
             "warm_presets": list(settings.warm_presets), "preload": ["cvxpy", "clarabel"],
-            "threads": settings.threads, "executor": settings.executor, "ray_address": settings.ray_address})
+            "threads": settings.threads, "executor": settings.executor, "ray_address": settings.ray_address},
+            max_batch=settings.solve_batch_max, affinity=settings.solver_affinity)
         self.ready = False
         self._tasks: set[asyncio.Task[Any]] = set()
         self._responses: OrderedDict[str, dict[str, Any]] = OrderedDict()
@@ -359,7 +360,7 @@ class PlanningService:
         except WorkTimeout as exc:
             metrics.SOLVES.labels(kind=task["op"], backend="", outcome="timeout").inc()
             raise ProblemError(504, "timeout", "Solve timed out",
-                               f"{exc}; the solver process was replaced. Ask with ?mode=async for a job") from exc
+                               f"{exc}. Ask with ?mode=async for a job") from exc
         except WorkerCrashed as exc:
             raise ProblemError(503, "solver-crashed", "Solver process died",
                                f"{exc} ({self.settings.sync_retries + 1} attempts); the process was replaced, retry",
@@ -478,7 +479,7 @@ class PlanningService:
             await asyncio.to_thread(self.store.finish, jid, "cancelled", None, None, "cancelled")
             metrics.JOBS.labels(kind=op, status="cancelled").inc()
         except WorkTimeout as exc:
-            p = ProblemError(504, "timeout", "Job timed out", f"{exc}; the solver process was replaced")
+            p = ProblemError(504, "timeout", "Job timed out", str(exc))
             await asyncio.to_thread(self.store.finish, jid, "timed_out", None, self.problem_dict(p, jid), "timeout")
             metrics.JOBS.labels(kind=op, status="timed_out").inc()
         except WorkerCrashed as exc:

@@ -6,6 +6,18 @@ limit (killing and replacing the process when it is exceeded), and passes a canc
 the pipe (a ``("cancel", id)`` message that the solver's progress callback polls for); a process that does not
 stop within a grace period is killed and replaced too.  Results are handed back to the event loop through
 ``call_soon_threadsafe``.
+
+**Batches.**  Work items whose tasks have the same ``service.worker.coalesce_key`` (weighted solves on one option
+model) that are waiting when a slot takes one are taken with it, up to ``max_batch``, and sent as one
+``("tasks", ...)`` message: the process solves them together and answers each.  Nothing waits for a batch to fill:
+a batch is what queued up while every process was busy.  Time limits and cancellation stay per item: an item that
+times out or is cancelled is answered at once and detached from its batch, which runs on for the others; only when
+it was the last item still waiting is the process's work stopped (cancel, or kill on a time limit) as for a lone
+task.  A crash fails every item of the batch (each is retried or re-queued by its caller, as for a lone task).
+
+**Affinity.**  Each slot remembers which named models its process holds a planner for (``model_key``).  A slot
+passes over an item whose model is warm in another live process, but not in its own, while that item has waited
+less than a cold build is measured to cost on top of a warm answer for that model; after that, any slot takes it.
 """
 
 from __future__ import annotations
@@ -22,7 +34,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from . import metrics
-from .worker import worker_main
+from .worker import coalesce_key, model_key, worker_main
 
 log = logging.getLogger("attnplan.service.pool")
 
@@ -37,7 +49,7 @@ class QueueFull(Exception):
 
 
 class WorkTimeout(Exception):
-    """The task exceeded its time limit; its process was replaced."""
+    """The task exceeded its time limit (its process was replaced unless batch-mates still wait for it)."""
 
 
 class WorkCancelled(Exception):
@@ -52,7 +64,7 @@ class PoolClosed(Exception):
     """The pool is shutting down."""
 
 
-@dataclass
+@dataclass(eq=False)
 class WorkItem:
     task: dict[str, Any]
     timeout: float
@@ -65,6 +77,8 @@ class WorkItem:
     enqueued: float = field(default_factory=time.monotonic)
     started: float | None = None
     id: str = field(default_factory=lambda: uuid.uuid4().hex)
+    key: str | None = None  # coalesce_key of the task: equal keys may run as one batch
+    model: str | None = None  # model_key of the task (affinity)
 
     def cancelled(self) -> bool:
         return self.cancel.is_set() or (self.should_cancel is not None and self.should_cancel())
@@ -80,6 +94,7 @@ class _Slot:
         self.ready = False
         self.threads: int | None = None  # solver threads the process reported when ready
         self.busy = False
+        self.warm: collections.OrderedDict[str, None] = collections.OrderedDict()  # model_key -> planner held
         self.thread = threading.Thread(target=self._loop, name=f"solver-slot-{index}", daemon=True)
 
     # ------------------------------------------------------------ process life
@@ -98,6 +113,8 @@ class _Slot:
                     msg = self.conn.recv()
                     if msg[0] == "ready":
                         self.threads = int(msg[1]["threads"])
+                        self.warm = collections.OrderedDict(
+                            (f"preset:{name}", None) for name in self.pool.config.get("warm_presets", []))
                         self.ready = True
                         return True
             except (EOFError, OSError):
@@ -142,77 +159,130 @@ class _Slot:
                     backoff = min(10.0, backoff * 2)
                     continue
                 backoff = 0.5
-            item = self.pool._take()
-            if item is None:
+            items = self.pool._take(self)
+            if items is None:
                 break
             self.busy = True
             try:
-                self._run(item)
+                self._run(items)
             except Exception as exc:  # noqa: BLE001 - a slot must survive anything
                 log.exception("solver slot %d failed", self.index)
-                self.pool._resolve(item, exc=exc)
+                for item in items:
+                    self.pool._resolve(item, exc=exc)
                 self._replace("error")
             finally:
                 self.busy = False
                 self.pool._done_one()
         self.stop()
 
-    def _run(self, item: WorkItem) -> None:
-        if item.cancelled() or (item.on_start is not None and not item.on_start()):
-            self.pool._resolve(item, exc=WorkCancelled())
+    def _run(self, items: list[WorkItem]) -> None:
+        """Run a batch (one item, or several of one ``coalesce_key``); every item is answered exactly once."""
+        live = []
+        for item in items:
+            if item.cancelled() or (item.on_start is not None and not item.on_start()):
+                self.pool._resolve(item, exc=WorkCancelled())
+            else:
+                live.append(item)
+        if not live:
             return
-        item.started = time.monotonic()
-        self.conn.send(("task", item.id, item.task))
-        deadline = item.started + item.timeout
+        sent = list(live)  # answer i of the process is sent[i]'s
+        started = time.monotonic()
+        for item in sent:
+            item.started = started
+        task_id = sent[0].id
+        if len(sent) == 1:
+            self.conn.send(("task", task_id, sent[0].task))
+        else:
+            self.conn.send(("tasks", task_id, [item.task for item in sent]))
+            metrics.BATCHED.inc(len(sent))
+        metrics.BATCH_SIZE.observe(len(sent))
         cancel_sent: float | None = None
         next_cancel_check = 0.0
         while True:
             try:
                 if self.conn.poll(POLL_S):
                     kind, payload = self.conn.recv()
-                    if kind == "progress" and item.on_progress is not None:
-                        try:
-                            item.on_progress(payload[1], payload[2])
-                        except Exception:  # noqa: BLE001 - progress reporting must not kill the task
-                            log.exception("progress callback failed")
+                    if kind == "progress":
+                        for item in live:
+                            if item.on_progress is not None:
+                                try:
+                                    item.on_progress(payload[1], payload[2])
+                                except Exception:  # noqa: BLE001 - progress reporting must not kill the task
+                                    log.exception("progress callback failed")
                     elif kind == "done":
-                        if cancel_sent is not None:
-                            self.pool._resolve(item, exc=WorkCancelled())
-                        else:
-                            self.pool._resolve(item, value=payload[1])
+                        answers = [payload[1]] if len(sent) == 1 else list(payload[1])
+                        self._learn(sent, answers)
+                        for item, answer in zip(sent, answers, strict=True):
+                            if item not in live:
+                                continue  # answered already (timed out or cancelled, detached)
+                            if cancel_sent is not None:
+                                self.pool._resolve(item, exc=WorkCancelled())
+                            else:
+                                self.pool._resolve(item, value=answer)
                         return
                     continue
             except (EOFError, OSError):
                 pass
             now = time.monotonic()
             if self.proc is None or not self.proc.is_alive():
-                self.pool._resolve(item, exc=WorkerCrashed("the solver process died"))
+                for item in live:
+                    self.pool._resolve(item, exc=WorkerCrashed("the solver process died"))
                 self._replace("crash")
                 return
-            if now > deadline:
-                self.pool._resolve(item, exc=WorkTimeout(f"time limit of {item.timeout:g} s exceeded"))
+            expired = [item for item in live if now > item.started + item.timeout]  # type: ignore[operator]
+            for item in expired:
+                live.remove(item)
+                fate = ("the solver process was replaced" if not live else
+                        f"it left its batch, which runs on for {len(live)} other request(s)")
+                self.pool._resolve(item, exc=WorkTimeout(f"time limit of {item.timeout:g} s exceeded; {fate}"))
+            if expired and not live:  # nobody waits for this work any more: stop it the sure way
                 self._replace("timeout")
                 return
             if cancel_sent is None and now >= next_cancel_check:
                 next_cancel_check = now + CANCEL_POLL_S
-                if item.cancelled() or self.pool.closing:
+                gone = [item for item in live if self.pool.closing or item.cancelled()]
+                if gone and len(gone) == len(live):  # the last ones waiting: stop the process's work
                     try:
-                        self.conn.send(("cancel", item.id))
+                        self.conn.send(("cancel", task_id))
                     except (OSError, ValueError):
                         pass
                     cancel_sent = now
+                else:  # detach them; the batch runs on for the others
+                    for item in gone:
+                        self.pool._resolve(item, exc=WorkCancelled())
+                        live.remove(item)
             if cancel_sent is not None and now - cancel_sent > CANCEL_GRACE_S:
-                self.pool._resolve(item, exc=WorkCancelled())
+                for item in live:
+                    self.pool._resolve(item, exc=WorkCancelled())
                 self._replace("cancel")
                 return
+
+    def _learn(self, items: list[WorkItem], answers: list[Any]) -> None:
+        """Which models this process now holds, and what a cold and a warm answer cost on each (affinity)."""
+        cache_size = int(self.pool.config.get("cache_size", 8))
+        for item, answer in zip(items, answers):
+            meta = answer.get("meta") if isinstance(answer, dict) else None
+            if item.model is None or not isinstance(meta, dict) or "model_id" not in meta:
+                continue  # not a named model, or its planner was not built
+            self.warm[item.model] = None
+            self.warm.move_to_end(item.model)
+            while len(self.warm) > cache_size:
+                self.warm.popitem(last=False)
+            if "solve_s" in meta:
+                self.pool._observe(item.model, bool(meta.get("cache_hit")),
+                                   float(meta.get("model_s", 0.0)) + float(meta["solve_s"]))
 
 
 class SolverPool:
     """Solver processes behind a bounded queue."""
 
-    def __init__(self, workers: int, queue_size: int, config: dict[str, Any]) -> None:
+    def __init__(self, workers: int, queue_size: int, config: dict[str, Any], max_batch: int = 16,
+                 affinity: bool = True) -> None:
         self.queue_size = queue_size
         self.config = config
+        self.max_batch = max_batch
+        self.affinity = affinity
+        self._cost: dict[str, tuple[float | None, float | None]] = {}  # model_key -> (cold s, warm s) per answer
         self.closing = False
         self._pending: collections.deque[WorkItem] = collections.deque()
         self._cv = threading.Condition()
@@ -255,7 +325,8 @@ class SolverPool:
         """Queue a task; raise ``QueueFull`` if no process is free and the queue is full."""
         loop = asyncio.get_running_loop()
         item = WorkItem(task=task, timeout=timeout, loop=loop, future=loop.create_future(), on_start=on_start,
-                        on_progress=on_progress, should_cancel=should_cancel)
+                        on_progress=on_progress, should_cancel=should_cancel,
+                        key=coalesce_key(task) if self.max_batch > 1 else None, model=model_key(task))
         with self._cv:
             if self.closing:
                 raise PoolClosed("the server is shutting down")
@@ -263,7 +334,7 @@ class SolverPool:
             if len(self._pending) >= max(0, idle) + self.queue_size:
                 raise QueueFull(f"{len(self._pending)} tasks waiting, {self._running} running")
             self._pending.append(item)
-            self._cv.notify()
+            self._cv.notify_all()  # every idle slot looks: the item may be meant for a warm one
         metrics.QUEUE_DEPTH.set(len(self._pending))
         return item
 
@@ -283,16 +354,65 @@ class SolverPool:
             raise
 
     # ------------------------------------------------------------ slot side
-    def _take(self) -> WorkItem | None:
+    def _take(self, slot: _Slot) -> list[WorkItem] | None:
+        """The next batch for ``slot``: the oldest item it should take (``_pick``) and, if its task has a
+        ``coalesce_key``, the other waiting items of that key (oldest first, up to ``max_batch`` in all)."""
         with self._cv:
-            while not self._pending and not self.closing:
-                self._cv.wait(0.5)
-            if self.closing:
-                return None
+            while True:
+                if self.closing:
+                    return None
+                item, wait = self._pick(slot)
+                if item is not None:
+                    break
+                self._cv.wait(wait)
+            self._pending.remove(item)
+            batch = [item]
+            if item.key is not None:
+                for other in list(self._pending):
+                    if len(batch) >= self.max_batch:
+                        break
+                    if other.key == item.key:
+                        self._pending.remove(other)
+                        batch.append(other)
             self._running += 1
-            item = self._pending.popleft()
         metrics.QUEUE_DEPTH.set(len(self._pending))
-        return item
+        return batch
+
+    def _pick(self, slot: _Slot) -> tuple[WorkItem | None, float]:
+        """The oldest waiting item ``slot`` should take, else (None, how long to wait before looking again).
+
+        An item is passed over while its model is warm in another live process but not in this one and it has
+        waited less than the measured saving of a warm answer on that model (``_patience``)."""
+        wait = 0.5
+        if not self._pending:
+            return None, wait
+        now = time.monotonic()
+        for item in self._pending:
+            if not self.affinity or item.model is None or item.model in slot.warm:
+                return item, 0.0
+            if not any(s is not slot and s.ready and item.model in s.warm for s in self.slots):
+                return item, 0.0
+            left = item.enqueued + self._patience(item.model) - now
+            if left <= 0:
+                return item, 0.0
+            wait = min(wait, left)
+        return None, wait
+
+    def _patience(self, model: str) -> float:
+        """How long an item may wait for a process holding its model: what a cold answer cost beyond a warm one
+        (0 until both were measured)."""
+        cold, warm = self._cost.get(model, (None, None))
+        return 0.0 if cold is None or warm is None else max(0.0, cold - warm)
+
+    def _observe(self, model: str, hit: bool, seconds: float) -> None:
+        """Record an answer's time in the solver process: the last cold one, and a running mean of warm ones."""
+        with self._cv:
+            cold, warm = self._cost.get(model, (None, None))
+            if hit:
+                warm = seconds if warm is None else 0.8 * warm + 0.2 * seconds
+            else:
+                cold = seconds
+            self._cost[model] = (cold, warm)
 
     def _done_one(self) -> None:
         with self._cv:

@@ -8,6 +8,7 @@ A task is a dict ``{"op": ..., "source": {...}, "params": {...}}``; the answer i
 from __future__ import annotations
 
 import importlib
+import json
 import logging
 import os
 import signal
@@ -273,13 +274,50 @@ def _error(exc: BaseException, where: str) -> dict[str, Any]:
             "traceback": traceback.format_exception(exc)[-3:]}
 
 
+def model_key(task: dict[str, Any]) -> str | None:
+    """The named model a task's planner is built from (a preset or a stored model's id); None for an inline spec
+    (naming it would mean hashing it in the server's request path) or a task without a model."""
+    source = task.get("source") or {}
+    if source.get("preset") is not None:
+        return f"preset:{source['preset']}"
+    if source.get("id") is not None:
+        return f"id:{source['id']}"
+    return None
+
+
+SHARED_SOLVE_PARAMS = ("T", "backend", "tol")
+
+
+def coalesce_key(task: dict[str, Any]) -> str | None:
+    """The one rule of which tasks may share one solver call: weighted solves of the same named model with the same
+    ``T``, backend and tolerance ask one option model ``M_T`` for different weights, which ``Planner.solve_many``
+    answers together (``run_tasks``).  Tasks with equal keys may be handed to a solver process as one batch; None:
+    the task runs alone.  Everything else in a task (weights, lookups, table, time limit) stays its own.
+
+    The test hook's sleep (``ATTNPLAN_TEST_HOOKS``) stands in for a solve of known length: sleeps with the same
+    ``batch`` tag coalesce too (run one after the other), so the pool's per-item rules are tested without
+    depending on the solver's speed."""
+    params = task.get("params") or {}
+    if task.get("op") == "sleep":
+        return None if params.get("batch") is None else json.dumps(["sleep", params["batch"]])
+    if task.get("op") != "solve":
+        return None
+    model = model_key(task)
+    if model is None:
+        return None
+    return json.dumps([model, *(params.get(k) for k in SHARED_SOLVE_PARAMS)], default=str)
+
+
+def _to_cluster(task: dict[str, Any]) -> bool:
+    """A planning job that the configured executor runs on the Ray cluster (``service/executor.py``)."""
+    return bool(task.get("job")) and task["op"] in CLUSTER_OPS and on_cluster()
+
+
 def run_task(cache: PlannerCache, task: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
     """Run one task; never raises (errors come back as data)."""
     t0 = time.perf_counter()
     op = task["op"]
     params = task.get("params", {})
-    where = (task.get("source") or {}).get("where", "/model")
-    loaded = False
     try:
         if op == "sleep":
             return {"ok": True, **op_sleep(params, progress), "meta": {}}
@@ -287,20 +325,78 @@ def run_task(cache: PlannerCache, task: dict[str, Any], progress: ProgressFn) ->
             from .executor import op_batch
 
             return {"ok": True, **op_batch(params, progress, cache.limits), "meta": {}}
-        if task.get("job") and op in CLUSTER_OPS and on_cluster():  # ATTNPLAN_EXECUTOR=ray (service/executor.py)
+        if _to_cluster(task):  # ATTNPLAN_EXECUTOR=ray (service/executor.py)
             answer = op_job_on_cluster(task, progress, cache.limits)
             if answer is not None:
                 return answer
-        mid, planner, hit = cache.get(task["source"])
-        loaded = True
-        t_model = time.perf_counter() - t0
-        meta: dict[str, Any] = {"model_id": mid, "cache_hit": hit, "model_s": t_model}
-        threshold = task.get("async_threshold")
-        if threshold is not None:
-            est = estimate_work(summary_of(planner), op, params)
-            meta["estimate"] = est
-            if est > threshold:
-                return {"ok": False, "error": {"kind": "deferred", "estimate": est}, "meta": meta}
+    except Exception as exc:  # noqa: BLE001
+        return {"ok": False, "error": _error(exc, "")}
+    return run_tasks(cache, [task], progress, t0)[0]
+
+
+def run_tasks(cache: PlannerCache, tasks: list[dict[str, Any]], progress: ProgressFn,
+              t0: float | None = None) -> list[dict[str, Any]]:
+    """Tasks on one model (one ``coalesce_key`` when more than one), answer ``i`` for ``tasks[i]`` exactly as it
+    would be alone: the model is loaded once, the weighted solves of a batch are computed together
+    (``Planner.solve_many`` fills the planner's result cache), then each task runs its own op and finds its result
+    there.  If the shared solve fails (one task's bad weights, a cancel), each task simply runs on its own and
+    reports its own error.  Never raises."""
+    if tasks[0]["op"] == "sleep" or (len(tasks) > 1 and any(_to_cluster(t) for t in tasks)):
+        return [run_task(cache, task, progress) for task in tasks]  # each on its own path, one after the other
+    t0 = time.perf_counter() if t0 is None else t0
+    where = (tasks[0].get("source") or {}).get("where", "/model")
+    try:
+        mid, planner, hit = cache.get(tasks[0]["source"])
+    except _Where as w:
+        err = _error(w.exc, w.where)
+        if err["kind"] == "internal":
+            # The loader choked on the client's document without a clean InvalidModelError: still the
+            # client's mistake (422), never a 500; the message says what the loader tripped over.
+            err = {"kind": "invalid", "where": where, "field": "", "reason": err["reason"]}
+        return [{"ok": False, "error": err} for _ in tasks]
+    except Exception as exc:  # noqa: BLE001
+        return [{"ok": False, "error": _error(exc, "")} for _ in tasks]
+    t_model = time.perf_counter() - t0
+    shared: dict[str, Any] = {"model_id": mid, "cache_hit": hit, "model_s": t_model}
+    if len(tasks) > 1:
+        shared["batch_size"] = len(tasks)
+        _solve_together(planner, tasks, progress)
+    return [_run_on(planner, task, progress, dict(shared), t0 + t_model) for task in tasks]
+
+
+def _deferred(planner: Any, task: dict[str, Any], meta: dict[str, Any]) -> float | None:
+    """The work estimate if it exceeds the task's ``async_threshold`` (the route then makes it a job), else None."""
+    threshold = task.get("async_threshold")
+    if threshold is None:
+        return None
+    est = estimate_work(summary_of(planner), task["op"], task.get("params", {}))
+    meta["estimate"] = est
+    return est if est > threshold else None
+
+
+def _solve_together(planner: Any, tasks: list[dict[str, Any]], progress: ProgressFn) -> None:
+    """One ``Planner.solve_many`` for the weights of a batch's tasks (those not deferred to a job)."""
+    live = [t for t in tasks if _deferred(planner, t, {}) is None]
+    if not live:
+        return
+    p = live[0]["params"]
+    try:
+        planner.solve_many(T=p["T"], weights=[_weights(t["params"]) for t in live], backend=p["backend"],
+                           tol=p["tol"], progress=progress)
+    except Exception as exc:  # noqa: BLE001 - each task then runs alone and reports its own outcome
+        log.info("shared solve of %d tasks failed (%s: %s); each runs alone", len(live), type(exc).__name__, exc)
+
+
+def _run_on(planner: Any, task: dict[str, Any], progress: ProgressFn, meta: dict[str, Any],
+            t_start: float) -> dict[str, Any]:
+    """One task's op on its loaded planner (``run_tasks``); never raises."""
+    op = task["op"]
+    params = task.get("params", {})
+    where = (task.get("source") or {}).get("where", "/model")
+    try:
+        est = _deferred(planner, task, meta)
+        if est is not None:
+            return {"ok": False, "error": {"kind": "deferred", "estimate": est}, "meta": meta}
         try:
             out = OPS[op](planner, params, progress)
             if op == "describe":
@@ -314,15 +410,10 @@ def run_task(cache: PlannerCache, task: dict[str, Any], progress: ProgressFn) ->
             head = field.lstrip("/").split("/", 1)[0]
             raise _Where("" if (not field or head in params) else where, exc) from exc
         meta["summary"] = summary_of(planner)
-        meta["solve_s"] = time.perf_counter() - t0 - t_model
+        meta["solve_s"] = time.perf_counter() - t_start
         return {"ok": True, **out, "meta": meta}
     except _Where as w:
-        err = _error(w.exc, w.where)
-        if err["kind"] == "internal" and not loaded:
-            # The loader choked on the client's document without a clean InvalidModelError: still the
-            # client's mistake (422), never a 500; the message says what the loader tripped over.
-            err = {"kind": "invalid", "where": where, "field": "", "reason": err["reason"]}
-        return {"ok": False, "error": err}
+        return {"ok": False, "error": _error(w.exc, w.where)}
     except Exception as exc:  # noqa: BLE001
         return {"ok": False, "error": _error(exc, "")}
 
@@ -349,9 +440,9 @@ def _die_with_parent() -> None:
 def worker_main(conn: Any, config: dict[str, Any]) -> None:
     """Entry point of a solver process: warm the presets, then answer tasks until the pipe closes.
 
-    Messages in: ``("task", id, task)``, ``("cancel", id)`` (read by the progress callback while a task runs),
-    ``None`` (stop).  Messages out: ``("ready", {"threads": n})``, ``("progress", (id, fraction, message))``,
-    ``("done", (id, answer))``.
+    Messages in: ``("task", id, task)``, ``("tasks", id, [task, ...])`` (a batch of one ``coalesce_key``, answered
+    by a list), ``("cancel", id)`` (read by the progress callback while a task runs), ``None`` (stop).  Messages
+    out: ``("ready", {"threads": n})``, ``("progress", (id, fraction, message))``, ``("done", (id, answer))``.
     """
     logging.basicConfig(level=logging.WARNING)
     if config.get("threads") is not None:
@@ -384,10 +475,11 @@ def worker_main(conn: Any, config: dict[str, Any]) -> None:
             return
         if msg is None:
             return
-        if msg[0] != "task":  # a late cancel of a task that already finished
+        if msg[0] not in ("task", "tasks"):  # a late cancel of a task that already finished
             continue
-        _, task_id, task = msg
-        answer = run_task(cache, task, _Progress(conn, task_id))
+        kind, task_id, task = msg
+        progress = _Progress(conn, task_id)
+        answer: Any = run_task(cache, task, progress) if kind == "task" else run_tasks(cache, task, progress)
         try:
             conn.send(("done", (task_id, answer)))
         except (OSError, EOFError):

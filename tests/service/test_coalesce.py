@@ -1,0 +1,198 @@
+"""Coalesced weighted solves (issue 12, item 3): concurrent solves on one option model answered by one solver task.
+
+The rule of what may share a task is ``service.worker.coalesce_key``; a batch's answers must be the bodies each
+request gets alone, and time limits and cancellation stay per request (the test hook's sleeps coalesce like solves
+when they carry a ``batch`` tag, so those tests do not depend on the solver's speed).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import threading
+from pathlib import Path
+from typing import Any
+
+from fastapi.testclient import TestClient
+
+from service.planning import PlanningService
+from service.worker import PlannerCache, coalesce_key, run_task, run_tasks
+
+from .support import PAPER_X0, TINY, service_client, wait_job
+
+LIMITS = {"max_states": 200_000, "max_transitions": 50_000_000, "max_objectives": 8}
+# What legitimately differs between two answers to one query: wall-clock figures.
+VOLATILE = ("timings", "solve_time")
+
+
+def _solve(weights: list[float], T: int = 4, **params: Any) -> dict[str, Any]:
+    return {"op": "solve", "source": {"preset": "paper-4x4", "where": "/preset"},
+            "params": {"T": T, "weights": weights, "backend": "auto", "tol": 1e-8, "lookups": [],
+                       "table_limit": 0, **params}}
+
+
+def _stable(body: dict[str, Any]) -> str:
+    return json.dumps({k: v for k, v in body.items() if k not in VOLATILE}, sort_keys=True)
+
+
+def _no_progress(fraction: float, message: str = "") -> bool:
+    return True
+
+
+def _fresh_cache() -> PlannerCache:
+    """A solver process's cache just after start-up: paper-4x4 warmed with its preset query (as worker_main)."""
+    cache = PlannerCache(8, LIMITS)
+    assert run_task(cache, _solve([0.7, 0.3]), _no_progress)["ok"]
+    return cache
+
+
+def _metric(client: TestClient, name: str) -> float:
+    """A sample of /metrics (the registry is the test process's: compare before and after)."""
+    m = re.search(rf"^{re.escape(name)} (\S+)$", client.get("/metrics").text, re.M)
+    return float(m.group(1)) if m else 0.0
+
+
+BATCHED = "attnplan_solver_batched_items_total"
+
+
+def _restarts(client: TestClient) -> float:
+    return sum(_metric(client, f'attnplan_solver_restarts_total{{reason="{r}"}}')
+               for r in ("timeout", "cancel", "crash", "error"))
+
+
+def test_coalesce_key_is_the_option_model() -> None:
+    a = coalesce_key(_solve([0.2, 0.8]))
+    assert a is not None
+    assert coalesce_key(_solve([0.9, 0.1], lookups=[PAPER_X0], table_limit=5)) == a  # weights and views are own
+    assert coalesce_key(_solve([0.2, 0.8], T=3)) != a
+    assert coalesce_key(_solve([0.2, 0.8], tol=1e-6)) != a
+    assert coalesce_key(_solve([0.2, 0.8], backend="lp")) != a
+    by_id = {**_solve([0.2, 0.8]), "source": {"spec": {}, "id": "abc", "where": "/model_id"}}
+    assert coalesce_key(by_id) not in (None, a)
+    inline = {**_solve([0.2, 0.8]), "source": {"spec": TINY, "where": "/model"}}
+    assert coalesce_key(inline) is None  # an inline spec is not named: it runs alone
+    assert coalesce_key({**_solve([0.2, 0.8]), "op": "pareto"}) is None
+    assert coalesce_key({"op": "sleep", "source": None, "params": {"seconds": 1}}) is None
+    assert coalesce_key({"op": "sleep", "source": None, "params": {"batch": "x"}}) is not None
+
+
+def test_a_batch_answers_each_task_as_alone() -> None:
+    """The worker's batch path against its one-task path on two identical fresh caches: equal bodies, the
+    per-request views (lookups, table) kept per task, and a bad task in the batch reported alone."""
+    tasks = [_solve([0.21, 0.79]), _solve([0.55, 0.45], lookups=[PAPER_X0], table_limit=3), _solve([0.0, 0.0]),
+             _solve([0.93, 0.07])]
+    alone = [run_task(_fresh_cache(), t, _no_progress) for t in tasks]
+    together = run_tasks(_fresh_cache(), tasks, _no_progress)
+    assert [a["ok"] for a in alone] == [True, True, False, True]
+    for a, b in zip(alone, together, strict=True):
+        if not a["ok"]:
+            assert b == a and a["error"]["kind"] == "invalid" and a["error"]["field"] == "/weights"
+            continue
+        assert _stable(PlanningService.body_of("solve", a)) == _stable(PlanningService.body_of("solve", b))
+    assert together[1]["result"]["policy"]["lookups"][0]["state"] == PAPER_X0
+    assert len(together[1]["result"]["policy"]["table"]) == 3 and together[0]["result"]["policy"]["table"] is None
+    # without the bad task the weights are solved together (one solve_many) and still answered as alone
+    good = [t for t, a in zip(tasks, alone) if a["ok"]]
+    cache = _fresh_cache()
+    together = run_tasks(cache, good, _no_progress)
+    assert all(b["meta"]["batch_size"] == 3 for b in together)
+    assert [_stable(PlanningService.body_of("solve", b)) for b in together] == \
+        [_stable(PlanningService.body_of("solve", a)) for a in alone if a["ok"]]
+
+
+def _concurrently(client: TestClient, bodies: list[dict[str, Any]]) -> list[Any]:
+    out: list[Any] = [None] * len(bodies)
+
+    def post(i: int) -> None:
+        out[i] = client.post("/v1/solve", json=bodies[i])
+
+    threads = [threading.Thread(target=post, args=(i,)) for i in range(len(bodies))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return out
+
+
+def _block(client: TestClient, seconds: float) -> str:
+    """Occupy the only solver process with a sleeping job; its location once it runs."""
+    r = client.post(f"/v1/_test/sleep?mode=async&seconds={seconds}")
+    assert r.status_code == 202, r.text
+    wait_job(client, r.headers["location"], until=("running",))
+    return str(r.headers["location"])
+
+
+def test_concurrent_solves_are_coalesced_with_the_bodies_they_get_alone(tmp_path: Path) -> None:
+    """Over HTTP: three distinct solves that queue while the one solver process is busy run as one batch, and each
+    body equals the body of the same request sent alone to an identical fresh server."""
+    requests = [{"preset": "paper-4x4", "T": 4, "weights": [w, 1 - w]} for w in (0.15, 0.45, 0.8)]
+    requests[1]["lookups"] = [PAPER_X0]
+    opts = {"solver_workers": 1, "queue_size": 8, "warm_presets": ["paper-4x4"], "response_cache_size": 0}
+    alone = []
+    for i, req in enumerate(requests):
+        with service_client(tmp_path / f"alone{i}", **opts) as c:
+            r = c.post("/v1/solve", json=req)
+            assert r.status_code == 200, r.text
+            alone.append(r.json())
+    with service_client(tmp_path / "batched", **opts) as c:
+        before = _metric(c, BATCHED)
+        loc = _block(c, 1.5)
+        got = _concurrently(c, requests)
+        assert wait_job(c, loc)["status"] == "succeeded"
+        assert [r.status_code for r in got] == [200, 200, 200], [r.text for r in got]
+        assert _metric(c, BATCHED) - before == 3
+    for a, r in zip(alone, got, strict=True):
+        assert _stable(r.json()) == _stable(a)
+    assert got[1].json()["policy"]["lookups"][0]["state"] == PAPER_X0
+
+
+def test_a_timed_out_request_leaves_its_batch(tmp_path: Path) -> None:
+    """A synchronous request whose time limit passes inside a batch gets its 504; the batch's job runs on and
+    succeeds, and the solver process is not replaced."""
+    with service_client(tmp_path, solver_workers=1, solve_timeout_s=1.0) as c:
+        batched, restarts = _metric(c, BATCHED), _restarts(c)
+        loc = _block(c, 1.0)
+        job = c.post("/v1/_test/sleep?mode=async&seconds=3&batch=b")
+        assert job.status_code == 202
+        out: dict[str, Any] = {}
+        t = threading.Thread(target=lambda: out.setdefault("r", c.post("/v1/_test/sleep?seconds=2.5&batch=b")))
+        t.start()
+        assert wait_job(c, loc)["status"] == "succeeded"
+        t.join()
+        assert out["r"].status_code == 504, out["r"].text
+        assert "time limit of 1 s exceeded; it left its batch" in out["r"].json()["detail"]
+        done = wait_job(c, job.headers["location"])
+        assert done["status"] == "succeeded" and done["result"]["slept"] == 3.0
+        assert _metric(c, BATCHED) - batched == 2
+        assert _restarts(c) == restarts
+
+
+def test_a_cancelled_job_leaves_its_batch(tmp_path: Path) -> None:
+    """Cancelling one job of a running batch cancels that job at once; its batch-mate succeeds, no process is
+    replaced.  Cancelling every job of a batch stops the batch."""
+    with service_client(tmp_path, solver_workers=1) as c:
+        batched, restarts = _metric(c, BATCHED), _restarts(c)
+        loc = _block(c, 1.0)
+        first, second = (c.post(f"/v1/_test/sleep?mode=async&seconds={s}&batch=b").headers["location"]
+                         for s in (2.0, 2.0))
+        assert wait_job(c, loc)["status"] == "succeeded"
+        wait_job(c, first, until=("running",))
+        assert wait_job(c, second, until=("running",))["status"] == "running"  # taken together
+        assert c.delete(first).status_code == 202
+        cancelled = wait_job(c, first)
+        assert cancelled["status"] == "cancelled"
+        done = wait_job(c, second)
+        assert done["status"] == "succeeded" and done["result"]["slept"] == 2.0
+        assert cancelled["finished"] < done["finished"]  # answered at once, not when the batch ended
+        # both of a batch cancelled: the process's work is stopped (cooperatively, so no replacement either)
+        loc = _block(c, 1.0)
+        a, b = (c.post("/v1/_test/sleep?mode=async&seconds=30&batch=c").headers["location"] for _ in range(2))
+        assert wait_job(c, loc)["status"] == "succeeded"
+        wait_job(c, a, until=("running",))
+        assert c.delete(a).status_code == 202 and c.delete(b).status_code == 202
+        assert wait_job(c, a)["status"] == "cancelled" and wait_job(c, b)["status"] == "cancelled"
+        # the process stopped the work when asked (else it would have been killed after the grace period)
+        assert _restarts(c) == restarts
+        assert _metric(c, BATCHED) - batched == 4
+        r = c.post("/v1/solve", json={"model": TINY, "T": 1})  # the process is free again
+        assert r.status_code == 200, r.text
