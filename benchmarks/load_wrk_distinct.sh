@@ -2,7 +2,11 @@
 # Issue 12, item 3: closed-loop clients sending *distinct* weighted solves of paper-4x4 (T=4), so no request is
 # answered from the result cache.  wrk (C, little CPU) on loopback only; the run stops by itself.
 #   benchmarks/load_wrk_distinct.sh [DURATION_S] [CONNECTIONS]      (defaults: 60 s, 20 connections)
-# Prints wrk's latency distribution; refused (429) and failed requests show as non-2xx responses.
+# Prints wrk's latency distribution; refused (429) and failed requests show as non-2xx responses.  Then where the
+# time went: CPU seconds of the server process and of its solver processes during the run, per request (less
+# sensitive to other work on the machine than the latencies), the batch sizes of coalesced solves (/metrics) and
+# the mean time a request spent in the queue and in its solver task.  ATTNPLAN_* variables reach the server
+# (e.g. ATTNPLAN_SOLVE_BATCH_MAX=1 turns coalescing off for a comparison).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DURATION=${1:-60}
@@ -36,6 +40,28 @@ for _ in $(seq 1 180); do curl -sf "http://127.0.0.1:$PORT/readyz" >/dev/null &&
 # one request first so the option model is built (the clients then measure uncached solves on a warm server)
 curl -sf -X POST -H 'Content-Type: application/json' -d '{"preset": "paper-4x4", "T": 4, "weights": [0.7, 0.3]}' \
   "http://127.0.0.1:$PORT/v1/solve" >/dev/null
+cpu() { local t=0; for p in "$@"; do t=$((t + $(awk '{print $14 + $15}' /proc/$p/stat))); done; echo $t; }
+SOLVERS=$(pgrep -P $SERVER -f multiprocessing.spawn | tr '\n' ' ')
+s0=$(cpu $SERVER); w0=$(cpu $SOLVERS)
 uptime
-wrk -t1 -c"$CONNS" -d"${DURATION}s" --timeout 30s --latency -s "$LUA" "http://127.0.0.1:$PORT"
+wrk -t1 -c"$CONNS" -d"${DURATION}s" --timeout 30s --latency -s "$LUA" "http://127.0.0.1:$PORT" | tee "$DATA/wrk.txt"
 uptime
+s1=$(cpu $SERVER); w1=$(cpu $SOLVERS)
+N=$(awk '/requests in/ {print $1}' "$DATA/wrk.txt")
+TICK=$(getconf CLK_TCK)
+curl -s "http://127.0.0.1:$PORT/metrics" >"$DATA/metrics.txt"
+.venv/bin/python - "$N" "$TICK" "$s0" "$s1" "$w0" "$w1" "$DATA/metrics.txt" <<'PY'
+import re, sys
+n, tick, s0, s1, w0, w1 = (float(x) for x in sys.argv[1:7])
+text = open(sys.argv[7]).read()
+def m(name):
+    x = re.search(rf"^{re.escape(name)} (\S+)$", text, re.M)
+    return float(x.group(1)) if x else 0.0
+print(f"CPU per request: server {1000 * (s1 - s0) / tick / max(n, 1):.1f} ms, solver processes "
+      f"{1000 * (w1 - w0) / tick / max(n, 1):.1f} ms ({n:.0f} requests)")
+tasks, items = m("attnplan_solver_batch_size_count"), m("attnplan_solver_batch_size_sum")
+print(f"solver tasks {tasks:.0f} for {items:.0f} work items (mean batch {items / max(tasks, 1):.2f}), "
+      f"{m('attnplan_solver_batched_items_total'):.0f} items in batches of 2 or more")
+solves, solve_s = m('attnplan_solve_duration_seconds_count{kind="solve"}'), m('attnplan_solve_duration_seconds_sum{kind="solve"}')
+print(f"mean time of a solve request in its solver task {1000 * solve_s / max(solves, 1):.1f} ms ({solves:.0f})")
+PY

@@ -16,8 +16,9 @@ it was the last item still waiting is the process's work stopped (cancel, or kil
 task.  A crash fails every item of the batch (each is retried or re-queued by its caller, as for a lone task).
 
 **Affinity.**  Each slot remembers which named models its process holds a planner for (``model_key``).  A slot
-passes over an item whose model is warm in another live process, but not in its own, while that item has waited
-less than a cold build is measured to cost on top of a warm answer for that model; after that, any slot takes it.
+takes the oldest item whose model its process holds; failing that, it passes over an item whose model another live
+process holds while that item has waited less than a cold build is measured to cost on top of a warm answer for
+that model; after that, any slot takes it.
 """
 
 from __future__ import annotations
@@ -379,18 +380,21 @@ class SolverPool:
         return batch
 
     def _pick(self, slot: _Slot) -> tuple[WorkItem | None, float]:
-        """The oldest waiting item ``slot`` should take, else (None, how long to wait before looking again).
-
-        An item is passed over while its model is warm in another live process but not in this one and it has
-        waited less than the measured saving of a warm answer on that model (``_patience``)."""
+        """The item ``slot`` should take, else (None, how long to wait before looking again): the oldest whose model
+        its process holds warm; else the oldest that no other live process holds warm, or that has waited longer
+        than a warm answer on its model is measured to save (``_patience``)."""
         wait = 0.5
         if not self._pending:
             return None, wait
+        if not self.affinity:
+            return self._pending[0], 0.0
+        for item in self._pending:
+            if item.model is not None and item.model in slot.warm:
+                return item, 0.0
         now = time.monotonic()
         for item in self._pending:
-            if not self.affinity or item.model is None or item.model in slot.warm:
-                return item, 0.0
-            if not any(s is not slot and s.ready and item.model in s.warm for s in self.slots):
+            if item.model is None or not any(s is not slot and s.ready and item.model in s.warm
+                                             for s in self.slots):
                 return item, 0.0
             left = item.enqueued + self._patience(item.model) - now
             if left <= 0:

@@ -16,7 +16,8 @@ from typing import Any
 from fastapi.testclient import TestClient
 
 from service.planning import PlanningService
-from service.worker import PlannerCache, coalesce_key, run_task, run_tasks
+from service.pool import SolverPool, WorkItem
+from service.worker import PlannerCache, coalesce_key, model_key, run_task, run_tasks
 
 from .support import PAPER_X0, TINY, service_client, wait_job
 
@@ -196,3 +197,57 @@ def test_a_cancelled_job_leaves_its_batch(tmp_path: Path) -> None:
         assert _metric(c, BATCHED) - batched == 4
         r = c.post("/v1/solve", json={"model": TINY, "T": 1})  # the process is free again
         assert r.status_code == 200, r.text
+
+
+# ----------------------------------------------------------------------------------------------- affinity
+def _pool_with_items(*models: str | None, affinity: bool = True) -> tuple[SolverPool, list[WorkItem]]:
+    """A pool that is never started (no processes): two ready slots and waiting items for the given models."""
+    pool = SolverPool(2, 8, {"cache_size": 8, "warm_presets": []}, affinity=affinity)
+    for slot in pool.slots:
+        slot.ready = True
+    items = []
+    for m in models:
+        task = {"op": "solve", "source": {"id": m} if m else {"spec": TINY}, "params": {}}
+        items.append(WorkItem(task=task, timeout=60.0, loop=None, future=None,  # type: ignore[arg-type]
+                              model=model_key(task)))
+    pool._pending.extend(items)
+    return pool, items
+
+
+def test_affinity_leaves_a_warm_model_to_its_process_for_at_most_the_cold_cost() -> None:
+    pool, (x, y) = _pool_with_items("X", "Y")
+    cold, warm = pool.slots
+    warm.warm["id:X"] = None
+    # nothing measured for X yet: no patience, the cold slot takes the oldest item
+    assert pool._pick(cold) == (x, 0.0)
+    pool._observe("id:X", False, 2.0)  # a cold answer on X cost 2 s in the solver process
+    pool._observe("id:X", True, 0.5)  # a warm one 0.5 s: waiting up to 1.5 s for the warm process pays
+    assert pool._patience("id:X") == 1.5
+    assert pool._pick(warm) == (x, 0.0)
+    assert pool._pick(cold) == (y, 0.0)  # passes over X, takes the next item (warm nowhere)
+    pool._pending.remove(y)
+    item, wait = pool._pick(cold)
+    assert item is None and 0.0 < wait <= 0.5  # looks again before X's patience is spent
+    x.enqueued -= 1.5  # X has waited as long as a cold build costs more than a warm answer
+    assert pool._pick(cold) == (x, 0.0)
+    # a process takes what it holds first, before older items it would have to build
+    pool, (y, z, x) = _pool_with_items("Y", "Z", "X")
+    pool.slots[1].warm["id:X"] = None
+    assert pool._pick(pool.slots[1]) == (x, 0.0)
+    assert pool._pick(pool.slots[0]) == (y, 0.0)
+
+
+def test_affinity_ignores_dead_processes_unnamed_models_and_can_be_turned_off() -> None:
+    pool, (x, inline) = _pool_with_items("X", None)
+    cold, warm = pool.slots
+    warm.warm["id:X"] = None
+    pool._observe("id:X", False, 2.0)
+    pool._observe("id:X", True, 0.5)
+    assert pool._pick(cold) == (inline, 0.0)  # an inline model has no affinity
+    warm.ready = False  # the process holding X is being replaced: nobody holds it
+    assert pool._pick(cold) == (x, 0.0)
+    pool, (x, _) = _pool_with_items("X", "Y", affinity=False)
+    pool.slots[1].warm["id:X"] = None
+    pool._observe("id:X", False, 2.0)
+    pool._observe("id:X", True, 0.5)
+    assert pool._pick(pool.slots[0]) == (x, 0.0)
