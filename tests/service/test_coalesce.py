@@ -251,3 +251,24 @@ def test_affinity_ignores_dead_processes_unnamed_models_and_can_be_turned_off() 
     pool._observe("id:X", False, 2.0)
     pool._observe("id:X", True, 0.5)
     assert pool._pick(pool.slots[0]) == (x, 0.0)
+
+
+def test_a_crash_inside_a_batch_retries_each_request(tmp_path: Path) -> None:
+    """The process dies under a batch: its jobs are re-queued and its synchronous request retried, each on its own
+    terms (the durable-job and retry paths), and all of them succeed."""
+    with service_client(tmp_path, solver_workers=1, dispatch_s=0.1) as c:
+        batched = _metric(c, BATCHED)
+        marker = tmp_path / "crashed-once"
+        loc = _block(c, 1.0)
+        crashing = c.post(f"/v1/_test/sleep?mode=async&seconds=0.1&batch=b&crash_marker={marker}")
+        mate = c.post("/v1/_test/sleep?mode=async&seconds=0.2&batch=b")
+        out: dict[str, Any] = {}
+        t = threading.Thread(target=lambda: out.setdefault("r", c.post("/v1/_test/sleep?seconds=0.3&batch=b")))
+        t.start()
+        assert wait_job(c, loc)["status"] == "succeeded"
+        t.join()
+        assert out["r"].status_code == 200 and out["r"].json()["slept"] == 0.3, out["r"].text
+        jobs = [wait_job(c, r.headers["location"]) for r in (crashing, mate)]
+        assert [(j["status"], j["attempts"]) for j in jobs] == [("succeeded", 2), ("succeeded", 2)], jobs
+        assert marker.exists()
+        assert _metric(c, BATCHED) - batched >= 3
