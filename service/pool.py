@@ -9,11 +9,11 @@ stop within a grace period is killed and replaced too.  Results are handed back 
 
 **Batches.**  Work items whose tasks have the same ``service.worker.coalesce_key`` (weighted solves on one option
 model) that are waiting when a slot takes one are taken with it, up to ``max_batch``, and sent as one
-``("tasks", ...)`` message: the process solves them together and answers each.  Nothing waits for a batch to fill:
-a batch is what queued up while every process was busy.  Time limits and cancellation stay per item: an item that
-times out or is cancelled is answered at once and detached from its batch, which runs on for the others; only when
-it was the last item still waiting is the process's work stopped (cancel, or kill on a time limit) as for a lone
-task.  A crash fails every item of the batch (each is retried or re-queued by its caller, as for a lone task).
+``("tasks", ...)`` message: the process answers each in turn (``worker.run_tasks``).  Nothing waits for a batch to
+fill: a batch is what queued up while every process was busy.  Time limits and cancellation stay per item: an item
+that times out or is cancelled is answered at once and detached from its batch, which runs on for the others; only
+when it was the last item still waiting is the process's work stopped (cancel, or kill on a time limit) as for a
+lone task.  A crash fails every item of the batch (each is retried or re-queued by its caller, as for a lone task).
 
 **Affinity.**  Each slot remembers which named models its process holds a planner for (``model_key``).  A slot
 takes the oldest item whose model its process holds; failing that, it passes over an item whose model another live

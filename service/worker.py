@@ -289,10 +289,10 @@ SHARED_SOLVE_PARAMS = ("T", "backend", "tol")
 
 
 def coalesce_key(task: dict[str, Any]) -> str | None:
-    """The one rule of which tasks may share one solver call: weighted solves of the same named model with the same
-    ``T``, backend and tolerance ask one option model ``M_T`` for different weights, which ``Planner.solve_many``
-    answers together (``run_tasks``).  Tasks with equal keys may be handed to a solver process as one batch; None:
-    the task runs alone.  Everything else in a task (weights, lookups, table, time limit) stays its own.
+    """The one rule of which tasks may share one solver task: weighted solves of the same named model with the same
+    ``T``, backend and tolerance ask one option model ``M_T`` for different weights (``run_tasks``).  Tasks with
+    equal keys may be handed to a solver process as one batch; None: the task runs alone.  Everything else in a
+    task (weights, lookups, table, time limit) stays its own.
 
     The test hook's sleep (``ATTNPLAN_TEST_HOOKS``) stands in for a solve of known length: sleeps with the same
     ``batch`` tag coalesce too (run one after the other), so the pool's per-item rules are tested without
@@ -337,10 +337,13 @@ def run_task(cache: PlannerCache, task: dict[str, Any], progress: ProgressFn) ->
 def run_tasks(cache: PlannerCache, tasks: list[dict[str, Any]], progress: ProgressFn,
               t0: float | None = None) -> list[dict[str, Any]]:
     """Tasks on one model (one ``coalesce_key`` when more than one), answer ``i`` for ``tasks[i]`` exactly as it
-    would be alone: the model is loaded once, the weighted solves of a batch are computed together
-    (``Planner.solve_many`` fills the planner's result cache), then each task runs its own op and finds its result
-    there.  If the shared solve fails (one task's bad weights, a cancel), each task simply runs on its own and
-    reports its own error.  Never raises."""
+    would be alone in that order: the model is loaded once, then each task runs its own op on the planner.
+
+    The weights are deliberately not handed to ``Planner.solve_many`` as one block: its block solve answers a
+    column in other last bits than a lone solve does (``objectives`` to an ulp, the certificate's
+    ``objective_error`` in its third digit, measured on paper-4x4 at T=4), and a request must get the bytes it gets
+    alone; on paper-4x4 the block saves 4-10% a weight (batches of 4-16), while the batch's one pipe message and one
+    model resolution are kept.  Never raises."""
     if tasks[0]["op"] == "sleep" or (len(tasks) > 1 and any(_to_cluster(t) for t in tasks)):
         return [run_task(cache, task, progress) for task in tasks]  # each on its own path, one after the other
     t0 = time.perf_counter() if t0 is None else t0
@@ -360,8 +363,10 @@ def run_tasks(cache: PlannerCache, tasks: list[dict[str, Any]], progress: Progre
     shared: dict[str, Any] = {"model_id": mid, "cache_hit": hit, "model_s": t_model}
     if len(tasks) > 1:
         shared["batch_size"] = len(tasks)
-        _solve_together(planner, tasks, progress)
-    return [_run_on(planner, task, progress, dict(shared), t0 + t_model) for task in tasks]
+    out = []
+    for task in tasks:
+        out.append(_run_on(planner, task, progress, dict(shared), time.perf_counter()))
+    return out
 
 
 def _deferred(planner: Any, task: dict[str, Any], meta: dict[str, Any]) -> float | None:
@@ -372,19 +377,6 @@ def _deferred(planner: Any, task: dict[str, Any], meta: dict[str, Any]) -> float
     est = estimate_work(summary_of(planner), task["op"], task.get("params", {}))
     meta["estimate"] = est
     return est if est > threshold else None
-
-
-def _solve_together(planner: Any, tasks: list[dict[str, Any]], progress: ProgressFn) -> None:
-    """One ``Planner.solve_many`` for the weights of a batch's tasks (those not deferred to a job)."""
-    live = [t for t in tasks if _deferred(planner, t, {}) is None]
-    if not live:
-        return
-    p = live[0]["params"]
-    try:
-        planner.solve_many(T=p["T"], weights=[_weights(t["params"]) for t in live], backend=p["backend"],
-                           tol=p["tol"], progress=progress)
-    except Exception as exc:  # noqa: BLE001 - each task then runs alone and reports its own outcome
-        log.info("shared solve of %d tasks failed (%s: %s); each runs alone", len(live), type(exc).__name__, exc)
 
 
 def _run_on(planner: Any, task: dict[str, Any], progress: ProgressFn, meta: dict[str, Any],

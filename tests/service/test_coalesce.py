@@ -78,41 +78,24 @@ def test_coalesce_key_is_the_option_model() -> None:
 
 
 def test_a_batch_answers_each_task_as_alone() -> None:
-    """The worker's batch path against its one-task path on two identical fresh caches: equal bodies, the
-    per-request views (lookups, table) kept per task, and a bad task in the batch reported alone."""
+    """The worker's batch path against its one-task path on two identical fresh caches: each answer is the one the
+    task gets alone in the same order, the per-request views (lookups, table) kept per task, and a bad task in the
+    batch answered with its own error."""
     tasks = [_solve([0.21, 0.79]), _solve([0.55, 0.45], lookups=[PAPER_X0], table_limit=3), _solve([0.0, 0.0]),
              _solve([0.93, 0.07])]
-    alone = [run_task(_fresh_cache(), t, _no_progress) for t in tasks]
+    cache = _fresh_cache()
+    alone = [run_task(cache, t, _no_progress) for t in tasks]
     together = run_tasks(_fresh_cache(), tasks, _no_progress)
     assert [a["ok"] for a in alone] == [True, True, False, True]
+    assert [b["ok"] for b in together] == [True, True, False, True]
     for a, b in zip(alone, together, strict=True):
         if not a["ok"]:
             assert b == a and a["error"]["kind"] == "invalid" and a["error"]["field"] == "/weights"
             continue
+        assert b["meta"]["batch_size"] == 4 and "batch_size" not in a["meta"]
         assert _stable(PlanningService.body_of("solve", a)) == _stable(PlanningService.body_of("solve", b))
     assert together[1]["result"]["policy"]["lookups"][0]["state"] == PAPER_X0
     assert len(together[1]["result"]["policy"]["table"]) == 3 and together[0]["result"]["policy"]["table"] is None
-    # without the bad task the weights are solved together (one solve_many) and still answered as alone
-    good = [t for t, a in zip(tasks, alone) if a["ok"]]
-    cache = _fresh_cache()
-    together = run_tasks(cache, good, _no_progress)
-    assert all(b["meta"]["batch_size"] == 3 for b in together)
-    assert [_stable(PlanningService.body_of("solve", b)) for b in together] == \
-        [_stable(PlanningService.body_of("solve", a)) for a in alone if a["ok"]]
-
-
-def _concurrently(client: TestClient, bodies: list[dict[str, Any]]) -> list[Any]:
-    out: list[Any] = [None] * len(bodies)
-
-    def post(i: int) -> None:
-        out[i] = client.post("/v1/solve", json=bodies[i])
-
-    threads = [threading.Thread(target=post, args=(i,)) for i in range(len(bodies))]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    return out
 
 
 def _block(client: TestClient, seconds: float) -> str:
@@ -123,28 +106,31 @@ def _block(client: TestClient, seconds: float) -> str:
     return str(r.headers["location"])
 
 
-def test_concurrent_solves_are_coalesced_with_the_bodies_they_get_alone(tmp_path: Path) -> None:
-    """Over HTTP: three distinct solves that queue while the one solver process is busy run as one batch, and each
-    body equals the body of the same request sent alone to an identical fresh server."""
+def test_queued_solves_are_coalesced_with_the_bodies_they_get_alone(tmp_path: Path) -> None:
+    """Over HTTP: three distinct solves (as jobs, so that their order is known) that queue while the one solver
+    process is busy run as one batch, and each result equals the body of the same request sent alone, in the same
+    order, to an identical fresh server."""
     requests = [{"preset": "paper-4x4", "T": 4, "weights": [w, 1 - w]} for w in (0.15, 0.45, 0.8)]
     requests[1]["lookups"] = [PAPER_X0]
     opts = {"solver_workers": 1, "queue_size": 8, "warm_presets": ["paper-4x4"], "response_cache_size": 0}
-    alone = []
-    for i, req in enumerate(requests):
-        with service_client(tmp_path / f"alone{i}", **opts) as c:
+    with service_client(tmp_path / "alone", **opts) as c:
+        alone = []
+        for req in requests:
             r = c.post("/v1/solve", json=req)
             assert r.status_code == 200, r.text
             alone.append(r.json())
     with service_client(tmp_path / "batched", **opts) as c:
         before = _metric(c, BATCHED)
         loc = _block(c, 1.5)
-        got = _concurrently(c, requests)
+        jobs = [c.post("/v1/solve?mode=async", json=req) for req in requests]
+        assert [j.status_code for j in jobs] == [202, 202, 202], [j.text for j in jobs]
         assert wait_job(c, loc)["status"] == "succeeded"
-        assert [r.status_code for r in got] == [200, 200, 200], [r.text for r in got]
+        done = [wait_job(c, j.headers["location"]) for j in jobs]
+        assert [d["status"] for d in done] == ["succeeded"] * 3, done
         assert _metric(c, BATCHED) - before == 3
-    for a, r in zip(alone, got, strict=True):
-        assert _stable(r.json()) == _stable(a)
-    assert got[1].json()["policy"]["lookups"][0]["state"] == PAPER_X0
+    for a, d in zip(alone, done, strict=True):
+        assert _stable(d["result"]) == _stable(a)
+    assert done[1]["result"]["policy"]["lookups"][0]["state"] == PAPER_X0
 
 
 def test_a_timed_out_request_leaves_its_batch(tmp_path: Path) -> None:
