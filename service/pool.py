@@ -7,13 +7,14 @@ the pipe (a ``("cancel", id)`` message that the solver's progress callback polls
 stop within a grace period is killed and replaced too.  Results are handed back to the event loop through
 ``call_soon_threadsafe``.
 
-**Batches.**  Work items whose tasks have the same ``service.worker.coalesce_key`` (weighted solves on one option
-model) that are waiting when a slot takes one are taken with it, up to ``max_batch``, and sent as one
-``("tasks", ...)`` message: the process answers each in turn (``worker.run_tasks``).  Nothing waits for a batch to
-fill: a batch is what queued up while every process was busy.  Time limits and cancellation stay per item: an item
-that times out or is cancelled is answered at once and detached from its batch, which runs on for the others; only
-when it was the last item still waiting is the process's work stopped (cancel, or kill on a time limit) as for a
-lone task.  A crash fails every item of the batch (each is retried or re-queued by its caller, as for a lone task).
+**Batches.** Work items whose tasks have the same ``service.worker.coalesce_key`` (weighted solves on one option
+model) that are waiting when a slot takes one are taken with it, up to ``max_batch``, and sent as one ``("tasks",
+...)`` message: the process answers each in turn (``worker.run_tasks``) and sends each answer as soon as it is
+ready.  Nothing waits for a batch to fill: a batch is what queued up while every process was busy.  Time limits and
+cancellation stay per item: an item that times out or is cancelled is answered at once and detached from its batch,
+which runs on for the others; only when it was the last item still waiting is the process's work stopped (cancel, or
+kill on a time limit) as for a lone task.  A crash fails every item of the batch (each is retried or re-queued by
+its caller, as for a lone task).
 
 **Affinity.**  Each slot remembers which named models its process holds a planner for (``model_key``).  A slot
 takes the oldest item whose model its process holds; failing that, it passes over an item whose model another live
@@ -210,16 +211,26 @@ class _Slot:
                                     item.on_progress(payload[1], payload[2])
                                 except Exception:  # noqa: BLE001 - progress reporting must not kill the task
                                     log.exception("progress callback failed")
-                    elif kind == "done":
-                        answers = [payload[1]] if len(sent) == 1 else list(payload[1])
-                        self._learn(sent, answers)
-                        for item, answer in zip(sent, answers, strict=True):
-                            if item not in live:
-                                continue  # answered already (timed out or cancelled, detached)
+                    elif kind == "part":  # one answer of a batch, sent as soon as it was ready
+                        item, answer = sent[payload[1]], payload[2]
+                        self._learn([item], [answer])
+                        if item in live:  # else answered already (timed out or cancelled, detached)
+                            live.remove(item)
                             if cancel_sent is not None:
                                 self.pool._resolve(item, exc=WorkCancelled())
                             else:
                                 self.pool._resolve(item, value=answer)
+                    elif kind == "done":
+                        if len(sent) == 1:
+                            self._learn(sent, [payload[1]])
+                            if cancel_sent is not None:
+                                self.pool._resolve(sent[0], exc=WorkCancelled())
+                            else:
+                                self.pool._resolve(sent[0], value=payload[1])
+                        else:  # every answer came as a part; one still waiting was cancelled, or is a bug
+                            for item in live:
+                                self.pool._resolve(item, exc=WorkCancelled() if cancel_sent is not None else
+                                                   WorkerCrashed("the solver process sent no answer"))
                         return
                     continue
             except (EOFError, OSError):

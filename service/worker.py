@@ -335,7 +335,8 @@ def run_task(cache: PlannerCache, task: dict[str, Any], progress: ProgressFn) ->
 
 
 def run_tasks(cache: PlannerCache, tasks: list[dict[str, Any]], progress: ProgressFn,
-              t0: float | None = None) -> list[dict[str, Any]]:
+              t0: float | None = None, on_answer: Callable[[int, dict[str, Any]], None] | None = None
+              ) -> list[dict[str, Any]]:
     """Tasks on one model (one ``coalesce_key`` when more than one), answer ``i`` for ``tasks[i]`` exactly as it
     would be alone in that order: the model is loaded once, then each task runs its own op on the planner.
 
@@ -343,9 +344,16 @@ def run_tasks(cache: PlannerCache, tasks: list[dict[str, Any]], progress: Progre
     column in other last bits than a lone solve does (``objectives`` to an ulp, the certificate's
     ``objective_error`` in its third digit, measured on paper-4x4 at T=4), and a request must get the bytes it gets
     alone; on paper-4x4 the block saves 4-10% a weight (batches of 4-16), while the batch's one pipe message and one
-    model resolution are kept.  Never raises."""
+    model resolution are kept.  ``on_answer(i, answer)`` is called as each answer is ready (the solver process
+    sends it at once, so a request does not wait for its batch-mates).  Never raises."""
+    def emit(i: int, answer: dict[str, Any]) -> dict[str, Any]:
+        if on_answer is not None:
+            on_answer(i, answer)
+        return answer
+
     if tasks[0]["op"] == "sleep" or (len(tasks) > 1 and any(_to_cluster(t) for t in tasks)):
-        return [run_task(cache, task, progress) for task in tasks]  # each on its own path, one after the other
+        # each on its own path (the test hook's sleeps, jobs for the cluster), one after the other
+        return [emit(i, run_task(cache, task, progress)) for i, task in enumerate(tasks)]
     t0 = time.perf_counter() if t0 is None else t0
     where = (tasks[0].get("source") or {}).get("where", "/model")
     try:
@@ -356,17 +364,15 @@ def run_tasks(cache: PlannerCache, tasks: list[dict[str, Any]], progress: Progre
             # The loader choked on the client's document without a clean InvalidModelError: still the
             # client's mistake (422), never a 500; the message says what the loader tripped over.
             err = {"kind": "invalid", "where": where, "field": "", "reason": err["reason"]}
-        return [{"ok": False, "error": err} for _ in tasks]
+        return [emit(i, {"ok": False, "error": err}) for i in range(len(tasks))]
     except Exception as exc:  # noqa: BLE001
-        return [{"ok": False, "error": _error(exc, "")} for _ in tasks]
+        return [emit(i, {"ok": False, "error": _error(exc, "")}) for i in range(len(tasks))]
     t_model = time.perf_counter() - t0
     shared: dict[str, Any] = {"model_id": mid, "cache_hit": hit, "model_s": t_model}
     if len(tasks) > 1:
         shared["batch_size"] = len(tasks)
-    out = []
-    for task in tasks:
-        out.append(_run_on(planner, task, progress, dict(shared), time.perf_counter()))
-    return out
+    return [emit(i, _run_on(planner, task, progress, dict(shared), time.perf_counter()))
+            for i, task in enumerate(tasks)]
 
 
 def _deferred(planner: Any, task: dict[str, Any], meta: dict[str, Any]) -> float | None:
@@ -432,9 +438,10 @@ def _die_with_parent() -> None:
 def worker_main(conn: Any, config: dict[str, Any]) -> None:
     """Entry point of a solver process: warm the presets, then answer tasks until the pipe closes.
 
-    Messages in: ``("task", id, task)``, ``("tasks", id, [task, ...])`` (a batch of one ``coalesce_key``, answered
-    by a list), ``("cancel", id)`` (read by the progress callback while a task runs), ``None`` (stop).  Messages
-    out: ``("ready", {"threads": n})``, ``("progress", (id, fraction, message))``, ``("done", (id, answer))``.
+    Messages in: ``("task", id, task)``, ``("tasks", id, [task, ...])`` (a batch of one ``coalesce_key``),
+    ``("cancel", id)`` (read by the progress callback while a task runs), ``None`` (stop).  Messages out:
+    ``("ready", {"threads": n})``, ``("progress", (id, fraction, message))``, ``("part", (id, i, answer))`` (answer
+    ``i`` of a batch, as soon as it is ready), ``("done", (id, answer))`` (``None`` for a batch).
     """
     logging.basicConfig(level=logging.WARNING)
     if config.get("threads") is not None:
@@ -471,7 +478,17 @@ def worker_main(conn: Any, config: dict[str, Any]) -> None:
             continue
         kind, task_id, task = msg
         progress = _Progress(conn, task_id)
-        answer: Any = run_task(cache, task, progress) if kind == "task" else run_tasks(cache, task, progress)
+        answer: Any = None
+        try:
+            if kind == "task":
+                answer = run_task(cache, task, progress)
+            else:  # each answer goes out as soon as it is ready; "done" then closes the batch
+                def send_part(i: int, one: dict[str, Any], tid: str = task_id) -> None:
+                    conn.send(("part", (tid, i, one)))
+
+                run_tasks(cache, task, progress, on_answer=send_part)
+        except (OSError, EOFError):
+            return
         try:
             conn.send(("done", (task_id, answer)))
         except (OSError, EOFError):

@@ -258,3 +258,18 @@ def test_a_crash_inside_a_batch_retries_each_request(tmp_path: Path) -> None:
         assert [(j["status"], j["attempts"]) for j in jobs] == [("succeeded", 2), ("succeeded", 2)], jobs
         assert marker.exists()
         assert _metric(c, BATCHED) - batched >= 3
+
+
+def test_each_answer_of_a_batch_leaves_as_soon_as_it_is_ready(tmp_path: Path) -> None:
+    """A request does not wait for its batch-mates: the first of two batched sleeps (0.2 s, then 2 s) finishes when
+    its own sleep ends, not with the batch."""
+    with service_client(tmp_path, solver_workers=1) as c:
+        batched = _metric(c, BATCHED)
+        loc = _block(c, 1.0)
+        short, long_ = (c.post(f"/v1/_test/sleep?mode=async&seconds={s}&batch=b").headers["location"]
+                        for s in (0.2, 2.0))
+        assert wait_job(c, loc)["status"] == "succeeded"
+        a, b = wait_job(c, short), wait_job(c, long_)
+        assert (a["status"], b["status"]) == ("succeeded", "succeeded")
+        assert _metric(c, BATCHED) - batched == 2
+        assert a["finished"] + 1.0 < b["finished"]  # 2 s of batch-mate's sleep after the first answer
