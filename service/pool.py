@@ -288,7 +288,7 @@ class _Slot:
 class SolverPool:
     """Solver processes behind a bounded queue."""
 
-    def __init__(self, workers: int, queue_size: int, config: dict[str, Any], max_batch: int = 16,
+    def __init__(self, workers: int, queue_size: int, config: dict[str, Any], max_batch: int = 1,
                  affinity: bool = True) -> None:
         self.queue_size = queue_size
         self.config = config
@@ -368,7 +368,8 @@ class SolverPool:
     # ------------------------------------------------------------ slot side
     def _take(self, slot: _Slot) -> list[WorkItem] | None:
         """The next batch for ``slot``: the oldest item it should take (``_pick``) and, if its task has a
-        ``coalesce_key``, the other waiting items of that key (oldest first, up to ``max_batch`` in all)."""
+        ``coalesce_key``, the other waiting items of that key, oldest first, up to ``max_batch`` in all and at most
+        this slot's share of them (a batch runs its items in turn, so the other processes must keep work too)."""
         with self._cv:
             while True:
                 if self.closing:
@@ -379,13 +380,12 @@ class SolverPool:
                 self._cv.wait(wait)
             self._pending.remove(item)
             batch = [item]
-            if item.key is not None:
-                for other in list(self._pending):
-                    if len(batch) >= self.max_batch:
-                        break
-                    if other.key == item.key:
-                        self._pending.remove(other)
-                        batch.append(other)
+            if item.key is not None and self.max_batch > 1:
+                mates = [other for other in self._pending if other.key == item.key]
+                share = -(-(len(mates) + 1) // len(self.slots))  # ceil over the processes
+                for other in mates[:min(self.max_batch, share) - 1]:
+                    self._pending.remove(other)
+                    batch.append(other)
             self._running += 1
         metrics.QUEUE_DEPTH.set(len(self._pending))
         return batch

@@ -112,7 +112,8 @@ def test_queued_solves_are_coalesced_with_the_bodies_they_get_alone(tmp_path: Pa
     order, to an identical fresh server."""
     requests = [{"preset": "paper-4x4", "T": 4, "weights": [w, 1 - w]} for w in (0.15, 0.45, 0.8)]
     requests[1]["lookups"] = [PAPER_X0]
-    opts = {"solver_workers": 1, "queue_size": 8, "warm_presets": ["paper-4x4"], "response_cache_size": 0}
+    opts = {"solver_workers": 1, "queue_size": 8, "warm_presets": ["paper-4x4"], "response_cache_size": 0,
+            "solve_batch_max": 16}
     with service_client(tmp_path / "alone", **opts) as c:
         alone = []
         for req in requests:
@@ -136,7 +137,7 @@ def test_queued_solves_are_coalesced_with_the_bodies_they_get_alone(tmp_path: Pa
 def test_a_timed_out_request_leaves_its_batch(tmp_path: Path) -> None:
     """A synchronous request whose time limit passes inside a batch gets its 504; the batch's job runs on and
     succeeds, and the solver process is not replaced."""
-    with service_client(tmp_path, solver_workers=1, solve_timeout_s=1.0) as c:
+    with service_client(tmp_path, solver_workers=1, solve_timeout_s=1.0, solve_batch_max=16) as c:
         batched, restarts = _metric(c, BATCHED), _restarts(c)
         loc = _block(c, 1.0)
         job = c.post("/v1/_test/sleep?mode=async&seconds=3&batch=b")
@@ -157,7 +158,7 @@ def test_a_timed_out_request_leaves_its_batch(tmp_path: Path) -> None:
 def test_a_cancelled_job_leaves_its_batch(tmp_path: Path) -> None:
     """Cancelling one job of a running batch cancels that job at once; its batch-mate succeeds, no process is
     replaced.  Cancelling every job of a batch stops the batch."""
-    with service_client(tmp_path, solver_workers=1) as c:
+    with service_client(tmp_path, solver_workers=1, solve_batch_max=16) as c:
         batched, restarts = _metric(c, BATCHED), _restarts(c)
         loc = _block(c, 1.0)
         first, second = (c.post(f"/v1/_test/sleep?mode=async&seconds={s}&batch=b").headers["location"]
@@ -242,7 +243,7 @@ def test_affinity_ignores_dead_processes_unnamed_models_and_can_be_turned_off() 
 def test_a_crash_inside_a_batch_retries_each_request(tmp_path: Path) -> None:
     """The process dies under a batch: its jobs are re-queued and its synchronous request retried, each on its own
     terms (the durable-job and retry paths), and all of them succeed."""
-    with service_client(tmp_path, solver_workers=1, dispatch_s=0.1) as c:
+    with service_client(tmp_path, solver_workers=1, dispatch_s=0.1, solve_batch_max=16) as c:
         batched = _metric(c, BATCHED)
         marker = tmp_path / "crashed-once"
         loc = _block(c, 1.0)
@@ -263,7 +264,7 @@ def test_a_crash_inside_a_batch_retries_each_request(tmp_path: Path) -> None:
 def test_each_answer_of_a_batch_leaves_as_soon_as_it_is_ready(tmp_path: Path) -> None:
     """A request does not wait for its batch-mates: the first of two batched sleeps (0.2 s, then 2 s) finishes when
     its own sleep ends, not with the batch."""
-    with service_client(tmp_path, solver_workers=1) as c:
+    with service_client(tmp_path, solver_workers=1, solve_batch_max=16) as c:
         batched = _metric(c, BATCHED)
         loc = _block(c, 1.0)
         short, long_ = (c.post(f"/v1/_test/sleep?mode=async&seconds={s}&batch=b").headers["location"]
@@ -273,3 +274,19 @@ def test_each_answer_of_a_batch_leaves_as_soon_as_it_is_ready(tmp_path: Path) ->
         assert (a["status"], b["status"]) == ("succeeded", "succeeded")
         assert _metric(c, BATCHED) - batched == 2
         assert a["finished"] + 1.0 < b["finished"]  # 2 s of batch-mate's sleep after the first answer
+
+
+def test_a_slot_takes_at_most_its_share_of_a_batch() -> None:
+    """Four waiting solves of one option model and two processes: a slot takes two, so the other keeps work."""
+    pool = SolverPool(2, 8, {"cache_size": 8, "warm_presets": []}, max_batch=16)
+    tasks = [{"op": "solve", "source": {"id": "X"}, "params": {"T": 4, "backend": "auto", "tol": 1e-8,
+                                                               "weights": [w, 1 - w]}} for w in (0.1, 0.2, 0.3, 0.4)]
+    items = [WorkItem(task=t, timeout=60.0, loop=None, future=None,  # type: ignore[arg-type]
+                      key=coalesce_key(t), model=model_key(t)) for t in tasks]
+    pool._pending.extend(items)
+    assert pool._take(pool.slots[0]) == items[:2]
+    assert pool._take(pool.slots[1]) == items[2:3]  # half of the two left
+    assert pool._take(pool.slots[0]) == items[3:]
+    pool.max_batch = 1
+    pool._pending.extend(items)
+    assert pool._take(pool.slots[0]) == items[:1]
