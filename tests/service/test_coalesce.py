@@ -1,0 +1,292 @@
+"""Coalesced weighted solves (issue 12, item 3): concurrent solves on one option model answered by one solver task.
+
+The rule of what may share a task is ``service.worker.coalesce_key``; a batch's answers must be the bodies each
+request gets alone, and time limits and cancellation stay per request (the test hook's sleeps coalesce like solves
+when they carry a ``batch`` tag, so those tests do not depend on the solver's speed).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import threading
+from pathlib import Path
+from typing import Any
+
+from fastapi.testclient import TestClient
+
+from service.planning import PlanningService
+from service.pool import SolverPool, WorkItem
+from service.worker import PlannerCache, coalesce_key, model_key, run_task, run_tasks
+
+from .support import PAPER_X0, TINY, service_client, wait_job
+
+LIMITS = {"max_states": 200_000, "max_transitions": 50_000_000, "max_objectives": 8}
+# What legitimately differs between two answers to one query: wall-clock figures.
+VOLATILE = ("timings", "solve_time")
+
+
+def _solve(weights: list[float], T: int = 4, **params: Any) -> dict[str, Any]:
+    return {"op": "solve", "source": {"preset": "paper-4x4", "where": "/preset"},
+            "params": {"T": T, "weights": weights, "backend": "auto", "tol": 1e-8, "lookups": [],
+                       "table_limit": 0, **params}}
+
+
+def _stable(body: dict[str, Any]) -> str:
+    return json.dumps({k: v for k, v in body.items() if k not in VOLATILE}, sort_keys=True)
+
+
+def _no_progress(fraction: float, message: str = "") -> bool:
+    return True
+
+
+def _fresh_cache() -> PlannerCache:
+    """A solver process's cache just after start-up: paper-4x4 warmed with its preset query (as worker_main)."""
+    cache = PlannerCache(8, LIMITS)
+    assert run_task(cache, _solve([0.7, 0.3]), _no_progress)["ok"]
+    return cache
+
+
+def _metric(client: TestClient, name: str) -> float:
+    """A sample of /metrics (the registry is the test process's: compare before and after)."""
+    m = re.search(rf"^{re.escape(name)} (\S+)$", client.get("/metrics").text, re.M)
+    return float(m.group(1)) if m else 0.0
+
+
+BATCHED = "attnplan_solver_batched_items_total"
+
+
+def _restarts(client: TestClient) -> float:
+    return sum(_metric(client, f'attnplan_solver_restarts_total{{reason="{r}"}}')
+               for r in ("timeout", "cancel", "crash", "error"))
+
+
+def test_coalesce_key_is_the_option_model() -> None:
+    a = coalesce_key(_solve([0.2, 0.8]))
+    assert a is not None
+    assert coalesce_key(_solve([0.9, 0.1], lookups=[PAPER_X0], table_limit=5)) == a  # weights and views are own
+    assert coalesce_key(_solve([0.2, 0.8], T=3)) != a
+    assert coalesce_key(_solve([0.2, 0.8], tol=1e-6)) != a
+    assert coalesce_key(_solve([0.2, 0.8], backend="lp")) != a
+    by_id = {**_solve([0.2, 0.8]), "source": {"spec": {}, "id": "abc", "where": "/model_id"}}
+    assert coalesce_key(by_id) not in (None, a)
+    inline = {**_solve([0.2, 0.8]), "source": {"spec": TINY, "where": "/model"}}
+    assert coalesce_key(inline) is None  # an inline spec is not named: it runs alone
+    assert coalesce_key({**_solve([0.2, 0.8]), "op": "pareto"}) is None
+    assert coalesce_key({"op": "sleep", "source": None, "params": {"seconds": 1}}) is None
+    assert coalesce_key({"op": "sleep", "source": None, "params": {"batch": "x"}}) is not None
+
+
+def test_a_batch_answers_each_task_as_alone() -> None:
+    """The worker's batch path against its one-task path on two identical fresh caches: each answer is the one the
+    task gets alone in the same order, the per-request views (lookups, table) kept per task, and a bad task in the
+    batch answered with its own error."""
+    tasks = [_solve([0.21, 0.79]), _solve([0.55, 0.45], lookups=[PAPER_X0], table_limit=3), _solve([0.0, 0.0]),
+             _solve([0.93, 0.07])]
+    cache = _fresh_cache()
+    alone = [run_task(cache, t, _no_progress) for t in tasks]
+    together = run_tasks(_fresh_cache(), tasks, _no_progress)
+    assert [a["ok"] for a in alone] == [True, True, False, True]
+    assert [b["ok"] for b in together] == [True, True, False, True]
+    for a, b in zip(alone, together, strict=True):
+        if not a["ok"]:
+            assert b == a and a["error"]["kind"] == "invalid" and a["error"]["field"] == "/weights"
+            continue
+        assert b["meta"]["batch_size"] == 4 and "batch_size" not in a["meta"]
+        assert _stable(PlanningService.body_of("solve", a)) == _stable(PlanningService.body_of("solve", b))
+    assert together[1]["result"]["policy"]["lookups"][0]["state"] == PAPER_X0
+    assert len(together[1]["result"]["policy"]["table"]) == 3 and together[0]["result"]["policy"]["table"] is None
+
+
+def _block(client: TestClient, seconds: float) -> str:
+    """Occupy the only solver process with a sleeping job; its location once it runs."""
+    r = client.post(f"/v1/_test/sleep?mode=async&seconds={seconds}")
+    assert r.status_code == 202, r.text
+    wait_job(client, r.headers["location"], until=("running",))
+    return str(r.headers["location"])
+
+
+def test_queued_solves_are_coalesced_with_the_bodies_they_get_alone(tmp_path: Path) -> None:
+    """Over HTTP: three distinct solves (as jobs, so that their order is known) that queue while the one solver
+    process is busy run as one batch, and each result equals the body of the same request sent alone, in the same
+    order, to an identical fresh server."""
+    requests = [{"preset": "paper-4x4", "T": 4, "weights": [w, 1 - w]} for w in (0.15, 0.45, 0.8)]
+    requests[1]["lookups"] = [PAPER_X0]
+    opts = {"solver_workers": 1, "queue_size": 8, "warm_presets": ["paper-4x4"], "response_cache_size": 0,
+            "solve_batch_max": 16}
+    with service_client(tmp_path / "alone", **opts) as c:
+        alone = []
+        for req in requests:
+            r = c.post("/v1/solve", json=req)
+            assert r.status_code == 200, r.text
+            alone.append(r.json())
+    with service_client(tmp_path / "batched", **opts) as c:
+        before = _metric(c, BATCHED)
+        loc = _block(c, 1.5)
+        jobs = [c.post("/v1/solve?mode=async", json=req) for req in requests]
+        assert [j.status_code for j in jobs] == [202, 202, 202], [j.text for j in jobs]
+        assert wait_job(c, loc)["status"] == "succeeded"
+        done = [wait_job(c, j.headers["location"]) for j in jobs]
+        assert [d["status"] for d in done] == ["succeeded"] * 3, done
+        assert _metric(c, BATCHED) - before == 3
+    for a, d in zip(alone, done, strict=True):
+        assert _stable(d["result"]) == _stable(a)
+    assert done[1]["result"]["policy"]["lookups"][0]["state"] == PAPER_X0
+
+
+def test_a_timed_out_request_leaves_its_batch(tmp_path: Path) -> None:
+    """A synchronous request whose time limit passes inside a batch gets its 504; the batch's job runs on and
+    succeeds, and the solver process is not replaced."""
+    with service_client(tmp_path, solver_workers=1, solve_timeout_s=1.0, solve_batch_max=16) as c:
+        batched, restarts = _metric(c, BATCHED), _restarts(c)
+        loc = _block(c, 1.0)
+        job = c.post("/v1/_test/sleep?mode=async&seconds=3&batch=b")
+        assert job.status_code == 202
+        out: dict[str, Any] = {}
+        t = threading.Thread(target=lambda: out.setdefault("r", c.post("/v1/_test/sleep?seconds=2.5&batch=b")))
+        t.start()
+        assert wait_job(c, loc)["status"] == "succeeded"
+        t.join()
+        assert out["r"].status_code == 504, out["r"].text
+        assert "time limit of 1 s exceeded; it left its batch" in out["r"].json()["detail"]
+        done = wait_job(c, job.headers["location"])
+        assert done["status"] == "succeeded" and done["result"]["slept"] == 3.0
+        assert _metric(c, BATCHED) - batched == 2
+        assert _restarts(c) == restarts
+
+
+def test_a_cancelled_job_leaves_its_batch(tmp_path: Path) -> None:
+    """Cancelling one job of a running batch cancels that job at once; its batch-mate succeeds, no process is
+    replaced.  Cancelling every job of a batch stops the batch."""
+    with service_client(tmp_path, solver_workers=1, solve_batch_max=16) as c:
+        batched, restarts = _metric(c, BATCHED), _restarts(c)
+        loc = _block(c, 1.0)
+        first, second = (c.post(f"/v1/_test/sleep?mode=async&seconds={s}&batch=b").headers["location"]
+                         for s in (2.0, 2.0))
+        assert wait_job(c, loc)["status"] == "succeeded"
+        wait_job(c, first, until=("running",))
+        assert wait_job(c, second, until=("running",))["status"] == "running"  # taken together
+        assert c.delete(first).status_code == 202
+        cancelled = wait_job(c, first)
+        assert cancelled["status"] == "cancelled"
+        done = wait_job(c, second)
+        assert done["status"] == "succeeded" and done["result"]["slept"] == 2.0
+        assert cancelled["finished"] < done["finished"]  # answered at once, not when the batch ended
+        # both of a batch cancelled: the process's work is stopped (cooperatively, so no replacement either)
+        loc = _block(c, 1.0)
+        a, b = (c.post("/v1/_test/sleep?mode=async&seconds=30&batch=c").headers["location"] for _ in range(2))
+        assert wait_job(c, loc)["status"] == "succeeded"
+        wait_job(c, a, until=("running",))
+        assert c.delete(a).status_code == 202 and c.delete(b).status_code == 202
+        assert wait_job(c, a)["status"] == "cancelled" and wait_job(c, b)["status"] == "cancelled"
+        # the process stopped the work when asked (else it would have been killed after the grace period)
+        assert _restarts(c) == restarts
+        assert _metric(c, BATCHED) - batched == 4
+        r = c.post("/v1/solve", json={"model": TINY, "T": 1})  # the process is free again
+        assert r.status_code == 200, r.text
+
+
+# ----------------------------------------------------------------------------------------------- affinity
+def _pool_with_items(*models: str | None, affinity: bool = True) -> tuple[SolverPool, list[WorkItem]]:
+    """A pool that is never started (no processes): two ready slots and waiting items for the given models."""
+    pool = SolverPool(2, 8, {"cache_size": 8, "warm_presets": []}, affinity=affinity)
+    for slot in pool.slots:
+        slot.ready = True
+    items = []
+    for m in models:
+        task = {"op": "solve", "source": {"id": m} if m else {"spec": TINY}, "params": {}}
+        items.append(WorkItem(task=task, timeout=60.0, loop=None, future=None,  # type: ignore[arg-type]
+                              model=model_key(task)))
+    pool._pending.extend(items)
+    return pool, items
+
+
+def test_affinity_leaves_a_warm_model_to_its_process_for_at_most_the_cold_cost() -> None:
+    pool, (x, y) = _pool_with_items("X", "Y")
+    cold, warm = pool.slots
+    warm.warm["id:X"] = None
+    # nothing measured for X yet: no patience, the cold slot takes the oldest item
+    assert pool._pick(cold) == (x, 0.0)
+    pool._observe("id:X", False, 2.0)  # a cold answer on X cost 2 s in the solver process
+    pool._observe("id:X", True, 0.5)  # a warm one 0.5 s: waiting up to 1.5 s for the warm process pays
+    assert pool._patience("id:X") == 1.5
+    assert pool._pick(warm) == (x, 0.0)
+    assert pool._pick(cold) == (y, 0.0)  # passes over X, takes the next item (warm nowhere)
+    pool._pending.remove(y)
+    item, wait = pool._pick(cold)
+    assert item is None and 0.0 < wait <= 0.5  # looks again before X's patience is spent
+    x.enqueued -= 1.5  # X has waited as long as a cold build costs more than a warm answer
+    assert pool._pick(cold) == (x, 0.0)
+    # a process takes what it holds first, before older items it would have to build
+    pool, (y, z, x) = _pool_with_items("Y", "Z", "X")
+    pool.slots[1].warm["id:X"] = None
+    assert pool._pick(pool.slots[1]) == (x, 0.0)
+    assert pool._pick(pool.slots[0]) == (y, 0.0)
+
+
+def test_affinity_ignores_dead_processes_unnamed_models_and_can_be_turned_off() -> None:
+    pool, (x, inline) = _pool_with_items("X", None)
+    cold, warm = pool.slots
+    warm.warm["id:X"] = None
+    pool._observe("id:X", False, 2.0)
+    pool._observe("id:X", True, 0.5)
+    assert pool._pick(cold) == (inline, 0.0)  # an inline model has no affinity
+    warm.ready = False  # the process holding X is being replaced: nobody holds it
+    assert pool._pick(cold) == (x, 0.0)
+    pool, (x, _) = _pool_with_items("X", "Y", affinity=False)
+    pool.slots[1].warm["id:X"] = None
+    pool._observe("id:X", False, 2.0)
+    pool._observe("id:X", True, 0.5)
+    assert pool._pick(pool.slots[0]) == (x, 0.0)
+
+
+def test_a_crash_inside_a_batch_retries_each_request(tmp_path: Path) -> None:
+    """The process dies under a batch: its jobs are re-queued and its synchronous request retried, each on its own
+    terms (the durable-job and retry paths), and all of them succeed."""
+    with service_client(tmp_path, solver_workers=1, dispatch_s=0.1, solve_batch_max=16) as c:
+        batched = _metric(c, BATCHED)
+        marker = tmp_path / "crashed-once"
+        loc = _block(c, 1.0)
+        crashing = c.post(f"/v1/_test/sleep?mode=async&seconds=0.1&batch=b&crash_marker={marker}")
+        mate = c.post("/v1/_test/sleep?mode=async&seconds=0.2&batch=b")
+        out: dict[str, Any] = {}
+        t = threading.Thread(target=lambda: out.setdefault("r", c.post("/v1/_test/sleep?seconds=0.3&batch=b")))
+        t.start()
+        assert wait_job(c, loc)["status"] == "succeeded"
+        t.join()
+        assert out["r"].status_code == 200 and out["r"].json()["slept"] == 0.3, out["r"].text
+        jobs = [wait_job(c, r.headers["location"]) for r in (crashing, mate)]
+        assert [(j["status"], j["attempts"]) for j in jobs] == [("succeeded", 2), ("succeeded", 2)], jobs
+        assert marker.exists()
+        assert _metric(c, BATCHED) - batched >= 3
+
+
+def test_each_answer_of_a_batch_leaves_as_soon_as_it_is_ready(tmp_path: Path) -> None:
+    """A request does not wait for its batch-mates: the first of two batched sleeps (0.2 s, then 2 s) finishes when
+    its own sleep ends, not with the batch."""
+    with service_client(tmp_path, solver_workers=1, solve_batch_max=16) as c:
+        batched = _metric(c, BATCHED)
+        loc = _block(c, 1.0)
+        short, long_ = (c.post(f"/v1/_test/sleep?mode=async&seconds={s}&batch=b").headers["location"]
+                        for s in (0.2, 2.0))
+        assert wait_job(c, loc)["status"] == "succeeded"
+        a, b = wait_job(c, short), wait_job(c, long_)
+        assert (a["status"], b["status"]) == ("succeeded", "succeeded")
+        assert _metric(c, BATCHED) - batched == 2
+        assert a["finished"] + 1.0 < b["finished"]  # 2 s of batch-mate's sleep after the first answer
+
+
+def test_a_slot_takes_at_most_its_share_of_a_batch() -> None:
+    """Four waiting solves of one option model and two processes: a slot takes two, so the other keeps work."""
+    pool = SolverPool(2, 8, {"cache_size": 8, "warm_presets": []}, max_batch=16)
+    tasks = [{"op": "solve", "source": {"id": "X"}, "params": {"T": 4, "backend": "auto", "tol": 1e-8,
+                                                               "weights": [w, 1 - w]}} for w in (0.1, 0.2, 0.3, 0.4)]
+    items = [WorkItem(task=t, timeout=60.0, loop=None, future=None,  # type: ignore[arg-type]
+                      key=coalesce_key(t), model=model_key(t)) for t in tasks]
+    pool._pending.extend(items)
+    assert pool._take(pool.slots[0]) == items[:2]
+    assert pool._take(pool.slots[1]) == items[2:3]  # half of the two left
+    assert pool._take(pool.slots[0]) == items[3:]
+    pool.max_batch = 1
+    pool._pending.extend(items)
+    assert pool._take(pool.slots[0]) == items[:1]
