@@ -47,7 +47,7 @@ def evaluate_policy(om: OptionModel, choice: np.ndarray, X0: np.ndarray | None =
 
     ``X0`` (per-state ``G, I, K`` of a neighbouring policy) starts the fixed point close to the answer.  Up to
     ``BLOCK_EVAL_MAX_STATES`` the three columns iterate as one block; above, one column at a time (each stops at
-    its own iteration count; measured 6x faster at 2.2e5 states on product-structure chains).
+    its own iteration count; measured 6x faster at 2.2e5 states on the since retired capture-specific chains).
     """
     R = om.policy_rewards(choice)
     start = None if X0 is None else gif(X0)

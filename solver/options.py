@@ -101,7 +101,7 @@ class OptionModel:
     mode_names: tuple[str, ...]
     T: int
     convention: str
-    chains: tuple[Any, ...]  # CSR matrices or product-structure operators (solver.transitions)
+    chains: tuple[Any, ...]  # CSR matrices or matrix-free chain operators (solver.transitions, solver.dbn)
     RG: np.ndarray
     RI: np.ndarray
     RF: np.ndarray
