@@ -138,8 +138,11 @@ def solve_flat(trans: TransitionOperator, R: np.ndarray, gamma: float, tol: floa
 
 # ------------------------------------------------------------------------------------------------ M_T
 def _dots(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """Column-wise inner products of two ``(S, c)`` blocks."""
-    return np.einsum("ij,ij->j", A, B)
+    """Column-wise inner products of two ``(S, c)`` blocks, each computed as for that column alone (a contiguous
+    copy and one ``dot``), so that a column's Krylov iterates do not depend on the block it is in."""
+    if A.shape[1] == 1:
+        return np.array([np.dot(A[:, 0], B[:, 0])])
+    return np.array([np.dot(np.ascontiguousarray(A[:, j]), np.ascontiguousarray(B[:, j])) for j in range(A.shape[1])])
 
 
 def _krylov(apply: Any, b: np.ndarray, x0: np.ndarray | None, atol: np.ndarray | float) -> np.ndarray:
@@ -192,6 +195,11 @@ def _krylov(apply: Any, b: np.ndarray, x0: np.ndarray | None, atol: np.ndarray |
             res = np.sqrt(_dots(rn, rn))
             live = live[ok & (res > tol[live])]
     return X.reshape(b.shape)
+
+
+def _l1(A: np.ndarray) -> np.ndarray:
+    """Column-wise l1 norms of an ``(S, c)`` block, each summed as for that column alone (see ``_dots``)."""
+    return np.array([np.abs(np.ascontiguousarray(A[:, j])).sum() for j in range(A.shape[1])])
 
 
 def _take(A: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -284,7 +292,7 @@ def occupancy_columns(om: OptionModel, choice: np.ndarray, mu0: np.ndarray, tol:
     for it in range(1, max_iter + 1):
         Dl = _take(D, live)
         Dn = _take(M, live) + apply(Dl, live)
-        b = g / (1.0 - g) * np.abs(Dn - Dl).sum(axis=0)
+        b = g / (1.0 - g) * _l1(Dn - Dl)
         D[:, live] = Dn
         bound[live] = b
         done = b <= tol

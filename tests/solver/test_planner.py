@@ -215,3 +215,18 @@ def test_a_block_of_weights_answers_each_column_as_alone(seed: int) -> None:
         # independent check of optimality: the LP on the same M_T reaches the same weighted value at mu0
         lp = solve_weighted(om, w, backend="lp", tol=1e-8)
         assert res.objectives["weighted"] == pytest.approx(lp.objectives["weighted"], rel=1e-6, abs=1e-7)
+
+
+def test_a_column_of_a_block_is_bitwise_its_lone_solve() -> None:
+    """What a caller batching requests relies on: on CSR chains a weight vector's answer in a block is, to the last
+    bit, the one it gets alone (objectives, values and certificate)."""
+    from solver.weighted import solve_weighted, solve_weighted_many
+
+    om = Planner(build_capture(PRESETS["paper-4x4"], transitions="joint")).option_model(3)
+    ws = [(0.7, 0.3), (0.35, 0.65), (0.9, 0.1)]
+    for w, res in zip(ws, solve_weighted_many(om, ws, backend="dp", tol=1e-8), strict=True):
+        alone = solve_weighted(om, w, backend="dp", tol=1e-8)
+        assert res.objectives == alone.objectives
+        assert res.bound.value_error == alone.bound.value_error and res.bound.residuals == alone.bound.residuals
+        assert np.array_equal(res.weighted_values, alone.weighted_values)
+        assert np.array_equal(res.policy.choice, alone.policy.choice)
