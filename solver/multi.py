@@ -23,7 +23,7 @@ import time
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -48,6 +48,7 @@ MAX_COLGEN_ITERATIONS = 500
 PROB_EPS = 1e-10  # occupancy shares below this are LP noise, not randomisation
 
 # Wall-clock entries of ``info``: reported under ``timings`` by ``to_dict`` (they differ between runs).
+_T = TypeVar("_T")
 _TIMING_KEYS = frozenset({"dp_time", "evaluation_time", "time_per_solve", "lp_time"})
 
 _CLARABEL_MASTER: dict[str, Any] = {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12,
@@ -989,6 +990,19 @@ def _pareto_search(front: _Front, objs: tuple[str, ...], tol: float, method: str
     return _pareto_result(front, objs, status, tol, tol_abs, scale, method, t0)
 
 
+def _open_round(front: _Front, todo: list[_T], max_solves: int, rounds: int, search: str, what: str
+                ) -> tuple[list[_T], bool, float, str]:
+    """The one rule of a search round: keep what the solve budget still allows (``capped`` when something had to
+    be left), report progress; returns ``(todo, capped, fraction, message)``."""
+    room = max_solves - front.pricer.solves
+    capped = len(todo) > room
+    todo = todo[:max(room, 0)]
+    fraction = min(0.95, 0.05 + 0.9 * (1.0 - 0.5 ** rounds))
+    message = f"{search}: {len(front.points)} points, round {rounds}: {len(todo)} {what}"
+    check_progress(front.pricer.progress, fraction, message)
+    return todo, capped, fraction, message
+
+
 def _dichotomic(front: _Front, tol_abs: float, max_solves: int) -> Status:
     """Aneja–Nair search between adjacent points, along the normal of the segment joining them, in rounds:
     every open segment of a round is priced at once (``_Front.solve_round``), and each segment whose solve
@@ -1013,13 +1027,8 @@ def _dichotomic(front: _Front, tol_abs: float, max_solves: int) -> Status:
             todo.append((ia, ib, w, base))
         if not todo:
             break
-        room = max_solves - front.pricer.solves
-        capped = len(todo) > room
-        todo = todo[:max(room, 0)]
         rounds += 1
-        fraction = min(0.95, 0.05 + 0.9 * (1.0 - 0.5 ** rounds))
-        message = f"Pareto: {len(front.points)} points, round {rounds}: {len(todo)} open segments"
-        check_progress(front.pricer.progress, fraction, message)
+        todo, capped, fraction, message = _open_round(front, todo, max_solves, rounds, "Pareto", "open segments")
         found = front.solve_round([w for _, _, w, _ in todo], [[ia, ib] for ia, ib, _, _ in todo], fraction,
                                   message)
         segments = []
@@ -1084,13 +1093,8 @@ def _ols(front: _Front, tol_abs: float, max_solves: int) -> Status:
                 todo.append(k)
         if not todo:
             return Status.OPTIMAL
-        room = max_solves - front.pricer.solves
-        capped = len(todo) > room
-        todo = todo[:max(room, 0)]
         rounds += 1
-        fraction = min(0.95, 0.05 + 0.9 * (1.0 - 0.5 ** rounds))
-        message = f"Pareto (OLS): {len(front.points)} points, round {rounds}: {len(todo)} corners"
-        check_progress(front.pricer.progress, fraction, message)
+        todo, capped, fraction, message = _open_round(front, todo, max_solves, rounds, "Pareto (OLS)", "corners")
         ws = [W[k] / W[k].sum() for k in todo]
         warms = [[front.points[i] for i in np.argsort(-(ZZ @ W[k]))[:3]] for k in todo]
         found = front.solve_round(ws, warms, fraction, message)
