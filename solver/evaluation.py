@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from .backends.dp import evaluate_options, occupancy_options
+from .backends.dp import evaluate_options
 from .errors import InvalidOptionError
 from .options import OptionModel
 
@@ -63,16 +63,6 @@ def evaluate_policy(om: OptionModel, choice: np.ndarray, X0: np.ndarray | None =
     return gik(X), worst
 
 
-def objectives_at_mu0(om: OptionModel, choice: np.ndarray, tol: float = OCCUPANCY_TOL
-                      ) -> tuple[dict[str, float], float]:
-    """``G, I, K`` at ``mu0`` of a deterministic policy, from its decision-epoch occupancy (one vector for all three),
-    and the certified bound on each (``||d - d_pi||_1 * max |R_pi|``); ``tol`` bounds ``||d - d_pi||_1``."""
-    R_pi = om.policy_rewards(choice)
-    d, occ_bound, _ = occupancy_options(om, choice, om.model.mu0, tol=tol)
-    G, I, F = (float(d @ R_pi[:, j]) for j in range(3))
-    return {"G": G, "I": I, "K": F - I}, float(occ_bound) * float(np.abs(R_pi).max(initial=0.0))
-
-
 def evaluate_randomized(om: OptionModel, probs: np.ndarray, tol: float = EVAL_TOL, max_iter: int = 5000
                         ) -> tuple[np.ndarray, float]:
     """Per-state ``G, I, K`` of a randomized stationary ``M_T`` policy, and the certified evaluation error.
@@ -101,4 +91,4 @@ def evaluate_randomized(om: OptionModel, probs: np.ndarray, tol: float = EVAL_TO
 
 __all__ = ["BLOCK_EVAL_MAX_STATES", "EVAL_TOL", "OBJECTIVES", "OCCUPANCY_TOL", "evaluate_policy", "evaluate_randomized",
            "gif",
-           "gif_weights", "gik", "objectives_at_mu0"]
+           "gif_weights", "gik"]

@@ -22,7 +22,7 @@ from .backends.dp import evaluate_chain, evaluate_columns, occupancy_columns
 from .checks import certify, check_tol, normalise_weights, value_scale
 from .compiled import CompiledMDP
 from .errors import InvalidOptionError
-from .evaluation import EVAL_TOL, OCCUPANCY_TOL, evaluate_policy
+from .evaluation import EVAL_TOL, OCCUPANCY_TOL, evaluate_policy, gik
 from .options import OptionModel
 from .policy import ActionPolicy, OptionPolicy
 from .results import Bound, Status, jsonable
@@ -239,8 +239,8 @@ def _report(om: OptionModel, ws: Sequence[tuple[float, float]], sols: Sequence[B
             best = np.where(om.active, q.max(axis=0), 0.0)
             residual = float(np.abs(best - weighted[:, i]).max()) if S else 0.0
             subopt = (residual + float(ev_bound[i])) / (1.0 - m.gamma)
-            G, I, F = (float(d[:, i] @ R[:, c]) for c in range(3))
-            at = {"G": G, "I": I, "K": F - I, "weighted": float(m.mu0 @ weighted[:, i])}
+            G, I, K = (float(x) for x in gik(np.array([d[:, i] @ R[:, c] for c in range(3)])))
+            at = {"G": G, "I": I, "K": K, "weighted": float(m.mu0 @ weighted[:, i])}
             info = dict(sol.info)
             info.update({"bellman_residual_of_policy": residual, "evaluation_error": float(ev_bound[i]),
                          "objective_error": float(occ_bound[i]) * float(np.abs(R).max(initial=0.0))})
