@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from .backends.dp import evaluate_options
+from .backends.dp import evaluate_options, occupancy_columns
 from .errors import InvalidOptionError
 from .options import OptionModel
 
@@ -63,6 +63,24 @@ def evaluate_policy(om: OptionModel, choice: np.ndarray, X0: np.ndarray | None =
     return gik(X), worst
 
 
+def occupancy_objectives(om: OptionModel, choice: np.ndarray, tol: float = OCCUPANCY_TOL
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """``(G, I, K)`` at ``mu0`` of deterministic ``M_T`` policies (one per column of ``choice``, ``(S, c)``), through
+    their decision-epoch occupancies ``d`` (one vector per policy serves all three objectives: ``d . R_pi``).
+
+    Returns ``Z`` (``(c, 3)``) and the error bound of each policy's ``G``, ``I`` and ``F`` at ``mu0``
+    (``||d - d_pi||_1 max |R_pi|``, certified by ``occupancy_columns``; ``K = F - I`` carries twice it).
+    """
+    d, occ_bound, _ = occupancy_columns(om, choice, om.model.mu0, tol=tol)
+    Z = np.empty((choice.shape[1], 3))
+    err = np.empty(choice.shape[1])
+    for i in range(choice.shape[1]):
+        R = om.policy_rewards(choice[:, i])
+        Z[i] = gik(np.array([d[:, i] @ R[:, c] for c in range(3)]))
+        err[i] = float(occ_bound[i]) * float(np.abs(R).max(initial=0.0))
+    return Z, err
+
+
 def evaluate_randomized(om: OptionModel, probs: np.ndarray, tol: float = EVAL_TOL, max_iter: int = 5000
                         ) -> tuple[np.ndarray, float]:
     """Per-state ``G, I, K`` of a randomized stationary ``M_T`` policy, and the certified evaluation error.
@@ -90,5 +108,4 @@ def evaluate_randomized(om: OptionModel, probs: np.ndarray, tol: float = EVAL_TO
 
 
 __all__ = ["BLOCK_EVAL_MAX_STATES", "EVAL_TOL", "OBJECTIVES", "OCCUPANCY_TOL", "evaluate_policy", "evaluate_randomized",
-           "gif",
-           "gif_weights", "gik"]
+           "gif", "gif_weights", "gik", "occupancy_objectives"]

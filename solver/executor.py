@@ -22,7 +22,8 @@ arguments must be picklable (module-level functions, ``functools.partial`` of th
 same input gives the same answer on every executor, which the tests check to the last bit.
 
 ``price_weights`` (the last section) is the step of a Pareto search that parallelises: weighted DP solves of one
-``M_T`` for many weights at once, each evaluated exactly (what ``solver.multi._Pricer.solve`` does for one).
+``M_T`` for many weights at once, in blocks, each new policy's objectives evaluated exactly (``price``: what
+``solver.multi._Pricer`` does for every weight it prices).
 """
 
 from __future__ import annotations
@@ -41,9 +42,9 @@ from typing import Any, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 
-from .backends.dp import solve_options
+from .backends.dp import solve_options_many
 from .errors import InvalidOptionError, PlannerError
-from .evaluation import evaluate_policy, gif_weights
+from .evaluation import OCCUPANCY_TOL, gif_weights, occupancy_objectives
 from .options import OptionModel
 from .results import Status
 
@@ -463,77 +464,101 @@ def make_executor(kind: str = "local", address: str | None = None, workers: int 
 
 
 # ============================================================================ the Pareto search's step
-@dataclass(frozen=True)
-class PricedColumn:
-    """One weighted DP solve of ``M_T`` for ``c . (G, I, K)``, with its policy evaluated exactly: what
-    ``solver.multi._Pricer.solve`` computes for one weight (``ub`` certified: ``max c . z <= ub``).
+PRICE_BLOCK = 16  # weights priced as one block at most (16 columns of paper-4x4: 1.4-1.9x less CPU than one by one)
+PRICE_BLOCK_ENTRIES = 4_000_000  # and at most this many option values (n_options x S x columns) in a block
 
-    ``known >= 0`` when the policy is the ``known``-th of the job's known choices (the search has it already):
-    then it is not evaluated again (``z`` is NaN, ``GIK`` empty) and ``ub`` is the DP's bound alone."""
+
+@dataclass(frozen=True, eq=False)
+class PricedColumn:
+    """One weighted DP solve of ``M_T`` for ``c . (G, I, K)``, with its policy's objectives evaluated exactly:
+    what ``solver.multi._Pricer.solve`` computes for one weight (``ub`` certified: ``max c . z <= ub``).
+
+    ``V`` is the DP's value per state (``V*(c)`` to ``dp_bound``): the start of later solves and the ties of a
+    lexicographic step.  ``known >= 0`` when the policy is the ``known``-th of the job's known choices (the search
+    has it already): then it is not evaluated again (``z`` is NaN) and ``ub`` is the DP's bound alone."""
 
     status: Status
     choice: np.ndarray
     ub: float
     iterations: int
     z: np.ndarray  # (3,) G, I, K at mu0
-    GIK: np.ndarray  # (S, 3) float32 per-state G, I, K (warm starts)
-    eval_bound: float
+    eval_bound: float  # error bound of each of G, I, F at mu0 (evaluation.occupancy_objectives)
+    V: np.ndarray
+    dp_bound: float
     known: int = -1
     dp_s: float = 0.0
     eval_s: float = 0.0
 
 
-PriceJob = tuple[Any, ...]  # (c, V0, X0) or (c, V0, X0, known choices)
+PriceJob = tuple[Any, ...]  # (c, V0) or (c, V0, known choices)
 
 
-def price(om: OptionModel, dp_tol: float, job: PriceJob) -> PricedColumn:
-    """Maximise ``c . z`` over deterministic policies of ``M_T`` (``job = (c, V0, X0[, known])``: the weight, a
-    lower start of value iteration, per-state ``G, I, K`` of a neighbouring policy to start the evaluation, and
-    the choice vectors of policies already evaluated, which are not evaluated again)."""
-    c, V0, X0 = job[:3]
-    known: Sequence[np.ndarray] = job[3] if len(job) > 3 else ()
+def price_block_size(om: OptionModel) -> int:
+    """How many weights one pricing task solves as a block (the one rule: ``PRICE_BLOCK``, fewer when the block's
+    option values would pass ``PRICE_BLOCK_ENTRIES``)."""
+    return max(1, min(PRICE_BLOCK, PRICE_BLOCK_ENTRIES // max(1, om.n_options * om.model.n_states)))
+
+
+def price(om: OptionModel, dp_tol: float, jobs: Sequence[PriceJob], allowed: np.ndarray | None = None
+          ) -> list[PricedColumn]:
+    """Maximise ``c . z`` over deterministic policies of ``M_T`` for every job (``(c, V0[, known])``: the weight,
+    a start of value iteration or ``None``, and the choice vectors of policies already evaluated, which are not
+    evaluated again), as one block: the DP solves them as the columns of one block (``solve_options_many``) and
+    the new policies' objectives come from their occupancies, again as one block.  ``allowed`` restricts the
+    options (a lexicographic step, ``solve_options_many``)."""
     t0 = time.perf_counter()
-    sol = solve_options(om, gif_weights(c), tol=dp_tol, V0=V0)
-    dp_s = time.perf_counter() - t0
-    ub = float(om.model.mu0 @ sol.V) + float(sol.bound)
-    if not sol.status.ok:
-        return PricedColumn(sol.status, sol.choice, ub, int(sol.iterations), np.full(3, np.nan),
-                            np.zeros((0, 3), np.float32), math.inf, dp_s=dp_s)
-    for k, ch in enumerate(known):
-        if np.array_equal(sol.choice, ch):
-            return PricedColumn(sol.status, sol.choice, ub, int(sol.iterations), np.full(3, np.nan),
-                                np.zeros((0, 3), np.float32), math.nan, known=k, dp_s=dp_s)
+    sols = solve_options_many(om, [gif_weights(np.asarray(j[0], dtype=float)) for j in jobs], tol=dp_tol,
+                              V0=[j[1] for j in jobs], allowed=allowed)
+    dp_s = (time.perf_counter() - t0) / max(1, len(jobs))
+    known = [next((k for k, ch in enumerate(j[2] if len(j) > 2 else ()) if np.array_equal(sol.choice, ch)), -1)
+             for j, sol in zip(jobs, sols, strict=True)]
+    new = [i for i, sol in enumerate(sols) if sol.status.ok and known[i] < 0]
     t1 = time.perf_counter()
-    GIK, ev = evaluate_policy(om, sol.choice, None if X0 is None else np.asarray(X0, dtype=float))
-    z = np.asarray(om.model.mu0 @ GIK, dtype=float)
-    return PricedColumn(sol.status, sol.choice, max(ub, float(c @ z)), int(sol.iterations), z,
-                        GIK.astype(np.float32), float(ev), dp_s=dp_s, eval_s=time.perf_counter() - t1)
+    Z = np.full((len(jobs), 3), np.nan)
+    err = np.full(len(jobs), math.nan)
+    if new:
+        # as accurate as the DP (never finer than OCCUPANCY_TOL: past it the fixed point only meets rounding)
+        Z[new], err[new] = occupancy_objectives(om, np.stack([sols[i].choice for i in new], axis=1),
+                                                tol=max(OCCUPANCY_TOL, dp_tol))
+    eval_s = (time.perf_counter() - t1) / max(1, len(new))
+    out = []
+    for i, (job, sol) in enumerate(zip(jobs, sols, strict=True)):
+        ub = float(om.model.mu0 @ sol.V) + float(sol.bound)
+        if i in new:
+            ub = max(ub, float(np.asarray(job[0], dtype=float) @ Z[i]))
+        out.append(PricedColumn(sol.status, sol.choice, ub, int(sol.iterations), Z[i], float(err[i]), sol.V,
+                                float(sol.bound), known[i], dp_s=dp_s, eval_s=eval_s if i in new else 0.0))
+    return out
 
 
 def price_weights(executor: Executor, om_handle: Any, C: Sequence[np.ndarray], dp_tol: float,
-                  starts: Sequence[tuple[np.ndarray | None, np.ndarray | None]] | None = None,
-                  known: Sequence[Sequence[np.ndarray]] | None = None,
+                  starts: Sequence[np.ndarray | None] | None = None,
+                  known: Sequence[Sequence[np.ndarray]] | None = None, block: int = 1,
                   progress: Callable[[int, int], None] | None = None) -> list[PricedColumn]:
-    """Price every weight of ``C`` at once (one task each): the parallel expansion of a Pareto search's open
-    intervals (dichotomic) or corner weights (OLS).
+    """Price every weight of ``C`` at once: the parallel expansion of a Pareto search's open intervals
+    (dichotomic) or corner weights (OLS).
 
-    ``om_handle`` is ``executor.share(om)``, made once per search; ``starts[i] = (V0, X0)`` are the warm starts of
-    weight ``i`` (``None`` for cold) and ``known[i]`` choice vectors not to evaluate again (``price``).
-    ``progress(done, total)`` is called while the tasks run (every ``POLL_S``); an exception it raises (a
-    cancel) cancels the tasks left and propagates.  Answers come back in the order of ``C``, whatever order
-    the tasks finish in.
+    ``om_handle`` is ``executor.share(om)``, made once per search; ``starts[i]`` is the start of weight ``i``
+    (``None`` for cold) and ``known[i]`` choice vectors not to evaluate again (``price``).  The weights go to
+    the executor in consecutive blocks of ``block`` (``price_block_size``), one task each: the blocks depend
+    on ``C`` and ``block`` only, never on the executor, so neither do the answers.  ``progress(done, total)`` is
+    called while the tasks run (every ``POLL_S``); an exception it raises (a cancel) cancels the tasks left and
+    propagates.  Answers come back in the order of ``C``, whatever order the tasks finish in.
     """
-    jobs = [(np.asarray(c, dtype=float), *(starts[i] if starts is not None else (None, None)),
+    jobs = [(np.asarray(c, dtype=float), starts[i] if starts is not None else None,
              tuple(known[i]) if known is not None else ()) for i, c in enumerate(C)]
+    b = max(1, int(block))
+    chunks = [jobs[i:i + b] for i in range(0, len(jobs), b)]
     if progress is None:
-        return executor.map(_price_task, [(dp_tol, j) for j in jobs], om_handle)
-    tasks = [executor.submit(_price_task, om_handle, (dp_tol, j)) for j in jobs]
+        return [p for ps in executor.map(_price_task, [(dp_tol, ch) for ch in chunks], om_handle) for p in ps]
+    tasks = [executor.submit(_price_task, om_handle, (dp_tol, ch)) for ch in chunks]
+    size = {id(t): len(ch) for t, ch in zip(tasks, chunks, strict=True)}
     pending: list[Task] = list(tasks)
     try:
         while pending:
             _, pending = executor.wait(pending, timeout=POLL_S)
-            progress(len(tasks) - len(pending), len(tasks))
-        return [t.result() for t in tasks]
+            progress(len(jobs) - sum(size[id(t)] for t in pending), len(jobs))
+        return [p for t in tasks for p in t.result()]
     finally:
         for t in pending:
             executor.cancel(t)
@@ -542,10 +567,10 @@ def price_weights(executor: Executor, om_handle: Any, C: Sequence[np.ndarray], d
 POLL_S = 0.2  # how often a waiting search reports progress (and sees a cancel request)
 
 
-def _price_task(om: OptionModel, args: tuple[float, PriceJob]) -> PricedColumn:
-    dp_tol, job = args
-    return price(om, dp_tol, job)
+def _price_task(om: OptionModel, args: tuple[float, Sequence[PriceJob]]) -> list[PricedColumn]:
+    dp_tol, jobs = args
+    return price(om, dp_tol, jobs)
 
 
 __all__ = ["EXECUTORS", "Executor", "LocalExecutor", "PricedColumn", "RayExecutor", "Task", "TaskFailed",
-           "make_executor", "price", "price_weights"]
+           "make_executor", "price", "price_block_size", "price_weights"]

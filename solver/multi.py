@@ -26,15 +26,16 @@ from dataclasses import dataclass, field, replace
 from typing import Any, TypeVar
 
 import numpy as np
+from scipy.optimize import nnls
 
 from .backends import choose_backend, get_backend
 from .backends.base import Progress, check_progress
-from .backends.dp import occupancy_options, optimal_options, solve_options
+from .backends.dp import occupancy_options, optimal_options
 from .backends.lp import option_transitions, solve_occupancy_lp
 from .checks import certify, check_task_weights, check_tol
 from .errors import InvalidOptionError, SolverError
-from .evaluation import OBJECTIVES, evaluate_policy, gif_weights
-from .executor import Executor, LocalExecutor, PricedColumn, price_weights
+from .evaluation import OBJECTIVES, gif_weights
+from .executor import Executor, LocalExecutor, PricedColumn, price, price_block_size, price_weights
 from .options import OptionModel
 from .policy import OptionPolicy, RandomizedOptionPolicy
 from .results import Bound, Status, jsonable
@@ -98,12 +99,14 @@ def _policy_from_occupancy(om: OptionModel, rho: np.ndarray, fallback: np.ndarra
 # ============================================================================================ pricing
 @dataclass(frozen=True, eq=False)
 class _Column:
-    """A deterministic policy of ``M_T`` with its exact objective vector ``z = (G, I, K)`` at ``mu0``."""
+    """A deterministic policy of ``M_T`` with its exact objective vector ``z = (G, I, K)`` at ``mu0``, and the
+    weight ``c`` of a solve it is optimal for with that solve's value ``V ~ V*(c)`` (float32: starts only)."""
 
     choice: np.ndarray
     z: np.ndarray  # (3,)
-    X: np.ndarray  # (S, 3) float32 per-state G, I, K (warm starts only)
-    eval_bound: float
+    eval_bound: float  # each of G, I, F at mu0 is known to this (PricedColumn.eval_bound)
+    c: np.ndarray  # (3,)
+    V: np.ndarray  # (S,) float32
 
 
 class _Pricer:
@@ -112,6 +115,7 @@ class _Pricer:
     def __init__(self, om: OptionModel, dp_tol: float, progress: Progress | None = None) -> None:
         self.om, self.dp_tol, self.progress = om, dp_tol, progress
         self.columns: list[_Column] = []
+        self._index: dict[bytes, int] = {}  # choice bytes -> column
         self.solves = 0
         self.sweeps = 0
         self.dp_time = 0.0
@@ -119,55 +123,70 @@ class _Pricer:
         self.dp_inaccurate = 0
         self.last: tuple[np.ndarray, np.ndarray, float] = (np.zeros(3), np.zeros(om.model.n_states), 0.0)
 
-    def solve(self, c: np.ndarray, warm: Sequence[int] = ()) -> tuple[int, float, bool]:
-        """Maximise ``c . z``: returns (column index, certified upper bound on ``max c . z``, new column?).
+    def start(self, c: np.ndarray, warm: Sequence[int]) -> np.ndarray | None:
+        """The start of value iteration for ``c`` from the columns ``warm`` (the one warm-start rule).
 
-        ``warm``: columns whose per-state values seed value iteration (``V0 = max_i X_i c``, a lower bound).
-        """
-        sol = self._dp(c, warm, None)
-        self.last = (c.copy(), sol.V, float(sol.bound))
-        ub = float(self.om.model.mu0 @ sol.V) + float(sol.bound)
-        i, new = self._column(sol.choice, warm)
-        return i, max(ub, float(c @ self.columns[i].z)), new
+        ``V*`` is sublinear in the weight (convex and positively homogeneous: the maximum of linear functions of
+        ``c``), so ``c = sum_i lambda_i c_i`` with ``lambda >= 0`` gives ``V*(c) <= sum_i lambda_i V*(c_i)``: the
+        combination of the warm columns' values with the non-negative least-squares ``lambda`` is an upper start,
+        tight when the policies at ``c_i`` are nearly optimal at ``c`` (the ends of a dichotomic segment, the
+        columns around a master LP's duals).  When ``c`` is outside their cone it is still a start (value
+        iteration converges from any start and the bound is checked after the solve); ``None`` when every
+        ``lambda`` is 0."""
+        cols = [self.columns[i] for i in dict.fromkeys(warm)]
+        if not cols:
+            return None
+        lam, _ = nnls(np.array([col.c for col in cols]).T, np.asarray(c, dtype=float))
+        if not (lam > 0).any():
+            return None
+        V0 = np.zeros(self.om.model.n_states)
+        for lk, col in zip(lam, cols, strict=True):
+            if lk > 0:
+                V0 += lk * col.V
+        return V0
+
+    def solve(self, c: np.ndarray, warm: Sequence[int] = ()) -> tuple[int, float, bool]:
+        """Maximise ``c . z``: returns (column index, certified upper bound on ``max c . z``, new column?)."""
+        job = (c, self.start(c, warm), tuple(self.columns[i].choice for i in warm))
+        p = price(self.om, self.dp_tol, [job])[0]
+        return self.record(c, warm, p)
 
     def lexicographic(self, c2: np.ndarray, col: int) -> tuple[int, bool]:
         """Among the policies optimal for the last solve's ``c`` (column ``col`` is one), one maximising ``c2``.
 
         The DP runs on the sub-MDP of the options tied for ``c`` (``optimal_options``); returns (column, new?).
         With ``c2 > 0`` on the objectives ``c`` leaves free, no achievable point weakly dominates the answer.
+        The answer is optimal for ``c`` too, so its column keeps ``c`` and that solve's value as its start.
         """
         c, V, bound = self.last
         allowed = optimal_options(self.om, gif_weights(c), V, bound)
-        sol = self._dp(c2, [col], allowed)
-        return self._column(sol.choice, [col])
+        p = price(self.om, self.dp_tol, [(c2, self.start(c2, [col]), (self.columns[col].choice,))],
+                  allowed=allowed)[0]
+        i, _, new = self.record(c, [col], replace(p, V=V), lexicographic=True)
+        return i, new
 
-    def _dp(self, c: np.ndarray, warm: Sequence[int], allowed: np.ndarray | None) -> Any:
-        V0 = None
-        if warm:
-            V0 = np.max(np.stack([self.columns[i].X.astype(float) @ c for i in warm]), axis=0)
-        t0 = time.perf_counter()
-        sol = solve_options(self.om, gif_weights(c), tol=self.dp_tol, V0=V0, allowed=allowed)
-        self.dp_time += time.perf_counter() - t0
+    def record(self, c: np.ndarray, warm: Sequence[int], p: PricedColumn, lexicographic: bool = False
+               ) -> tuple[int, float, bool]:
+        """A priced weight into the pricer (the one place: counts, certificate checks, the column cache):
+        (column index, upper bound on ``max c . z``, new column?)."""
         self.solves += 1
-        self.sweeps += int(sol.iterations)
-        if not sol.status.ok:
-            raise SolverError(f"weighted DP solve failed ({sol.status.value}) for weights {gif_weights(c)}")
-        if sol.status is Status.INACCURATE:  # the certificate below uses the DP's own bound either way
+        self.sweeps += int(p.iterations)
+        self.dp_time += p.dp_s
+        self.eval_time += p.eval_s
+        if not p.status.ok:
+            raise SolverError(f"weighted DP solve failed ({p.status.value}) for weights {gif_weights(c)}")
+        if p.status is Status.INACCURATE:  # the certificate below uses the DP's own bound either way
             self.dp_inaccurate += 1
-        return sol
-
-    def _column(self, choice: np.ndarray, warm: Sequence[int]) -> tuple[int, bool]:
-        """The column of a deterministic policy (evaluated exactly when new): (index, new?)."""
-        for i, col in enumerate(self.columns):
-            if np.array_equal(col.choice, choice):
-                return i, False
-        t0 = time.perf_counter()
-        # started from a neighbouring policy's values: they differ in few states, so the iteration stops sooner
-        GIK, ev = evaluate_policy(self.om, choice, None if not warm else self.columns[warm[0]].X.astype(float))
-        self.eval_time += time.perf_counter() - t0
-        z = self.om.model.mu0 @ GIK
-        self.columns.append(_Column(choice.copy(), np.asarray(z, dtype=float), GIK.astype(np.float32), float(ev)))
-        return len(self.columns) - 1, True
+        if not lexicographic:
+            self.last = (np.array(c, dtype=float), p.V, p.dp_bound)
+        key = p.choice.tobytes()
+        i = warm[p.known] if p.known >= 0 else self._index.get(key, -1)
+        new = i < 0
+        if new:
+            self.columns.append(_Column(p.choice.copy(), np.asarray(p.z, dtype=float), p.eval_bound,
+                                        np.array(c, dtype=float), p.V.astype(np.float32)))
+            i = self._index[key] = len(self.columns) - 1
+        return i, max(p.ub, float(np.asarray(c, dtype=float) @ self.columns[i].z)), new
 
     def Z(self, idx: Sequence[int] | None = None) -> np.ndarray:
         cols = self.columns if idx is None else [self.columns[i] for i in idx]
@@ -471,8 +490,8 @@ def _infeasible(pricer: _Pricer, maximize: str, bounds: Sequence[tuple[str, str,
 
 
 def value_error_of(c: np.ndarray, eval_error: float) -> float:
-    """Bound on the error of ``c . z`` when ``z = (G, I, K)`` comes from evaluations accurate to ``eval_error`` in
-    the sup norm over ``(G, I, F)`` (``K = F - I`` carries twice that)."""
+    """Bound on the error of ``c . z`` when each of ``G, I, F`` at ``mu0`` is known to ``eval_error``
+    (``K = F - I`` carries twice that)."""
     return float(eval_error) * float(abs(c[0]) + abs(c[1]) + 2.0 * abs(c[2]))
 
 
@@ -751,8 +770,8 @@ class _Front:
 
     def solve_round(self, ws: Sequence[np.ndarray], warms: Sequence[Sequence[int]], fraction: float,
                     message: str) -> list[tuple[int, float]]:
-        """``solve`` for every weight of a round, the strictly positive ones priced at once on the executor
-        (``solver.executor.price_weights``); a weight with a zero component (its point refined
+        """``solve`` for every weight of a round, the strictly positive ones priced at once on the executor in
+        blocks (``solver.executor.price_weights``); a weight with a zero component (its point refined
         lexicographically) is solved here, after them.  The answers, the columns and the halfspaces they add
         are taken in the order of ``ws``: the same whatever the executor and whatever order its tasks finish in.
         """
@@ -761,11 +780,7 @@ class _Front:
         out: dict[int, tuple[int, float]] = {}
         if par:
             cs = [self.c_of(ws[k]) for k in par]
-            starts = []
-            for k, c in zip(par, cs):  # the starts _Pricer.solve would use (V0 = max_i X_i c, X0 = X_warm[0])
-                warm = warms[k]
-                V0 = np.max(np.stack([pr.columns[i].X.astype(float) @ c for i in warm]), axis=0) if warm else None
-                starts.append((V0, pr.columns[warm[0]].X if warm else None))
+            starts = [pr.start(c, warms[k]) for k, c in zip(par, cs, strict=True)]
             known = [[pr.columns[i].choice for i in warms[k]] for k in par]
             assert self.executor is not None
 
@@ -773,35 +788,15 @@ class _Front:
                 check_progress(pr.progress, fraction, f"{message}: {done} of {total} weights priced")
 
             priced = price_weights(self.executor, self.om_handle, cs, pr.dp_tol, starts, known,
-                                   progress=None if pr.progress is None else tick)
-            for k, c, p in zip(par, cs, priced):
-                out[k] = self._merge(ws[k], c, warms[k], p)
+                                   block=price_block_size(pr.om), progress=None if pr.progress is None else tick)
+            for k, c, p in zip(par, cs, priced, strict=True):
+                col, ub, _ = pr.record(c, warms[k], p)
+                self.halfspaces.append((ws[k].copy(), ub))
+                out[k] = (col, ub)
         for k, w in enumerate(ws):
             if k not in out:
                 out[k] = self.solve(w, warms[k])
         return [out[k] for k in range(len(ws))]
-
-    def _merge(self, w: np.ndarray, c: np.ndarray, warm: Sequence[int], p: PricedColumn) -> tuple[int, float]:
-        """A priced weight into the search's state, exactly as ``_Pricer.solve`` and ``solve`` record one."""
-        pr = self.pricer
-        pr.solves += 1
-        pr.sweeps += int(p.iterations)
-        pr.dp_time += p.dp_s
-        pr.eval_time += p.eval_s
-        if not p.status.ok:
-            raise SolverError(f"weighted DP solve failed ({p.status.value}) for weights {gif_weights(c)}")
-        if p.status is Status.INACCURATE:
-            pr.dp_inaccurate += 1
-        if p.known >= 0:
-            col = warm[p.known]
-        else:
-            col = next((i for i, cl in enumerate(pr.columns) if np.array_equal(cl.choice, p.choice)), -1)
-            if col < 0:
-                pr.columns.append(_Column(p.choice.copy(), p.z, p.GIK, p.eval_bound))
-                col = len(pr.columns) - 1
-        ub = max(p.ub, float(c @ pr.columns[col].z))
-        self.halfspaces.append((w.copy(), ub))
-        return col, ub
 
     def ZZ(self, cols: Sequence[int] | None = None) -> np.ndarray:
         cols = self.points if cols is None else cols
@@ -1187,7 +1182,8 @@ def _pareto_result(front: _Front, objs: tuple[str, ...], status: Status, tol: fl
         error = max(error, front.outer_bound(w) - best)
     if d == 2:  # the segments between consecutive vertices, at the normal weight of each
         faces = [ParetoFace((float(regs[k][0, 0]), float(regs[k][0, 1])), (k, k + 1)) for k in range(len(keep) - 1)]
-    error = max(0.0, error)
+    # the vertices' objectives are known to their evaluation error (K = F - I to twice it; weights sum to 1)
+    error = max(0.0, error) + 2.0 * max((pricer.columns[cols[i]].eval_bound for i in keep), default=0.0)
     status = certify(status, error, tol, scale)
     elapsed = time.perf_counter() - t0
     info = {"points_found": len(cols), "dp_time": pricer.dp_time, "evaluation_time": pricer.eval_time,

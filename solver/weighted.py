@@ -18,11 +18,11 @@ import numpy as np
 
 from .backends import choose_backend, get_backend
 from .backends.base import BackendSolution, Progress, check_progress
-from .backends.dp import evaluate_chain, evaluate_columns, occupancy_columns
+from .backends.dp import evaluate_chain, evaluate_columns
 from .checks import certify, check_tol, normalise_weights, value_scale
 from .compiled import CompiledMDP
 from .errors import InvalidOptionError
-from .evaluation import EVAL_TOL, OCCUPANCY_TOL, evaluate_policy, gik
+from .evaluation import EVAL_TOL, OCCUPANCY_TOL, evaluate_policy, occupancy_objectives
 from .options import OptionModel
 from .policy import ActionPolicy, OptionPolicy
 from .results import Bound, Status, jsonable
@@ -222,28 +222,29 @@ def _report(om: OptionModel, ws: Sequence[tuple[float, float]], sols: Sequence[B
                                      option_model=om)
     if ok:
         choice = np.stack([sols[j].choice for j in ok], axis=1)
-        R_pi = [om.policy_rewards(sols[j].choice) for j in ok]
         # Each weighted value per state (warm-started from the backend's V), and G, I, K at mu0 through each
         # decision-epoch occupancy (one vector for all three).
-        rw = np.stack([ws[j][0] * R[:, 0] + ws[j][1] * R[:, 1] for j, R in zip(ok, R_pi, strict=True)], axis=1)
+        rw = np.empty((S, len(ok)))
+        for i, j in enumerate(ok):
+            R = om.policy_rewards(sols[j].choice)
+            rw[:, i] = ws[j][0] * R[:, 0] + ws[j][1] * R[:, 1]
         V0 = np.stack([sols[j].V for j in ok], axis=1)
         weighted, ev_bound, _ = evaluate_columns(om, choice, rw, X0=V0, tol=EVAL_TOL)
         # G, I, K at mu0 a thousand times finer than the answer's relative accuracy (never coarser than 1e-10 in l1)
-        occ_tol = min(1e-10, max(OCCUPANCY_TOL, 1e-3 * tol))
-        d, occ_bound, _ = occupancy_columns(om, choice, m.mu0, tol=occ_tol)
+        Z, z_err = occupancy_objectives(om, choice, tol=min(1e-10, max(OCCUPANCY_TOL, 1e-3 * tol)))
         # The Bellman residual of each evaluated policy certifies its optimality.
         Q = om.continuations(weighted).reshape((om.n_options,) + weighted.shape)
         for i, j in enumerate(ok):
-            sol, R = sols[j], R_pi[i]
+            sol = sols[j]
             q = Q[:, :, i] + om.weighted_rewards(ws[j])
             best = np.where(om.active, q.max(axis=0), 0.0)
             residual = float(np.abs(best - weighted[:, i]).max()) if S else 0.0
             subopt = (residual + float(ev_bound[i])) / (1.0 - m.gamma)
-            G, I, K = (float(x) for x in gik(np.array([d[:, i] @ R[:, c] for c in range(3)])))
+            G, I, K = (float(x) for x in Z[i])
             at = {"G": G, "I": I, "K": K, "weighted": float(m.mu0 @ weighted[:, i])}
             info = dict(sol.info)
             info.update({"bellman_residual_of_policy": residual, "evaluation_error": float(ev_bound[i]),
-                         "objective_error": float(occ_bound[i]) * float(np.abs(R).max(initial=0.0))})
+                         "objective_error": float(z_err[i])})
             status = certify(sol.status, subopt, tol, value_scale(weighted[:, i]))
             policy = OptionPolicy(m, tuple(om.option_labels()), sol.choice)
             out[j] = AttentionResult(status, om.T, ws[j], om.convention, at, m0, policy,

@@ -24,6 +24,7 @@ from .base import BackendSolution, Capabilities, Progress, check_progress
 TIE_REL = 1e-9  # SPEC §7: ties within 1e-9 * max(1, |best|) go to the first choice
 DIRECT_MAX_STATES = 60_000  # sparse LU fallback for policy evaluation up to this size
 VI_FIRST_STATES = 5_000  # flat solves above this size start with value iteration (measured 3x faster at 4e4)
+VI_TOL = 1e-7  # value iteration stops here and hands over to policy iteration (relative)
 KRYLOV_MAX_ITER = 40  # BiCGSTAB iterations (2 products each) before the start falls back to the fixed point
 KRYLOV_START = True  # M_T policy evaluations start from a BiCGSTAB solve (benchmarks/bench_interactive.py toggles it)
 
@@ -362,7 +363,7 @@ def solve_options_many(om: OptionModel, weights: Sequence[Sequence[float]], tol:
     sweeps = np.zeros(n, dtype=int)
     vi_ok = np.zeros(n, dtype=bool)
     # 1) value iteration to a moderate accuracy, each column until its own test holds
-    vi_tol = max(tol, 1e-7)
+    vi_tol = max(tol, VI_TOL)
     live = np.arange(n)
     total = 0
     Q = np.empty((om.n_options, S, n))

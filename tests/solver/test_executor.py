@@ -223,7 +223,21 @@ def test_price_weights_agrees_with_the_weighted_solve() -> None:
         assert col.status.ok
         assert float(c @ col.z) == pytest.approx(ref.objectives["weighted"] * (c[0] + c[1]), rel=1e-8)
         assert col.ub >= float(c @ col.z) - 1e-9
-        assert col.GIK.shape == (om.model.n_states, 3)
+        assert col.V.shape == (om.model.n_states,)
+        assert col.eval_bound < 1e-8
+
+
+def test_priced_blocks_answer_each_weight_as_alone() -> None:
+    """Weights priced as the columns of one block give, bit for bit, what each gives priced alone (joint CSR
+    operator): so a search's answers do not depend on how a round is cut into blocks."""
+    om = small_om()
+    C = [np.array([w, 1.0 - w, 0.0]) for w in (0.15, 0.4, 0.55, 0.8, 0.95)] + [np.array([0.6, 0.1, -0.3])]
+    ex = LocalExecutor()
+    alone = price_weights(ex, om, C, 1e-10, block=1)
+    block = price_weights(ex, om, C, 1e-10, block=4)
+    for a, b in zip(alone, block, strict=True):
+        assert np.array_equal(a.choice, b.choice) and np.array_equal(a.z, b.z) and np.array_equal(a.V, b.V)
+        assert a.ub == b.ub and a.eval_bound == b.eval_bound and a.iterations == b.iterations
 
 
 # ===================================================================================== Pareto rounds
@@ -239,16 +253,18 @@ class ReversedExecutor(LocalExecutor):
 
     def __init__(self) -> None:
         super().__init__(workers=8)
-        self.submitted = 0
-        self.largest_round = 0  # most weights priced at once
+        self.submitted = 0  # weights priced on the executor (each task prices a block of them)
+        self.tasks = 0
+        self.largest_round = 0  # most weights of one round
 
     def submit(self, fn: Any, *args: Any) -> Any:
-        self.submitted += 1
-        return super().submit(_delayed, max(0.0, 0.05 - 0.002 * self.submitted), fn, *args)
+        self.tasks += 1
+        self.submitted += len(args[-1][1])  # _price_task(om, (dp_tol, jobs))
+        return super().submit(_delayed, max(0.0, 0.05 - 0.002 * self.tasks), fn, *args)
 
     def map(self, fn: Any, items: Any, *shared: Any) -> Any:
         items = list(items)
-        self.largest_round = max(self.largest_round, len(items))
+        self.largest_round = max(self.largest_round, sum(len(it[1]) for it in items))
         return super().map(fn, items, *shared)
 
 
@@ -260,9 +276,10 @@ def front_signature(res: Any) -> list[Any]:
 @pytest.mark.parametrize("seed", range(4))
 @pytest.mark.parametrize("objectives", [("G", "I"), ("G", "K"), ("G", "I", "K")])
 def test_pareto_front_is_the_same_on_every_executor_random_models(seed: int, objectives: tuple[str, ...]) -> None:
-    """Rounds priced on 2 threads, or finishing in reverse order, give the front of the search run one weight
-    after another (``executor=None``), to the last bit: same vertices, same order, same policies, same outer
-    approximation and solve count (3x3 worlds with two agents and random sensing costs)."""
+    """Rounds priced on 2 threads, or cut into blocks of 2 weights finishing in reverse order, give the front of
+    the search run in this process (``executor=None``), to the last bit: same vertices, same order, same
+    policies, same outer approximation and solve count (3x3 worlds with two agents and random sensing costs)."""
+    import solver.executor as executor_mod
     from solver.multi import pareto
 
     rng = np.random.default_rng(seed)
@@ -274,8 +291,13 @@ def test_pareto_front_is_the_same_on_every_executor_random_models(seed: int, obj
     assert ref.status.ok and len(ref.vertices) >= 5
     with LocalExecutor(workers=2) as ex:
         two = pareto(om, objectives, tol=tol, executor=ex)
-    with ReversedExecutor() as rev:
-        back = pareto(om, objectives, tol=tol, executor=rev)
+    block = executor_mod.PRICE_BLOCK
+    try:
+        executor_mod.PRICE_BLOCK = 2
+        with ReversedExecutor() as rev:
+            back = pareto(om, objectives, tol=tol, executor=rev)
+    finally:
+        executor_mod.PRICE_BLOCK = block
     assert front_signature(two) == front_signature(ref)
     assert front_signature(back) == front_signature(ref)
     assert rev.submitted == sum(1 for w, _ in ref.outer if min(w) > 0.0)  # every interior weight on the executor

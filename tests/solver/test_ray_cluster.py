@@ -194,7 +194,7 @@ def scenario(tmp: Path) -> dict[str, Any]:
         pr = price_weights(ex, ex.share(om), C, 1e-10)
         pl = price_weights(local, om, C, 1e-10)
         out["price_equal"] = all(np.array_equal(a.choice, b.choice) and np.array_equal(a.z, b.z) and a.ub == b.ub
-                                 and np.array_equal(a.GIK, b.GIK) for a, b in zip(pr, pl))
+                                 and np.array_equal(a.V, b.V) for a, b in zip(pr, pl))
         out["price_n"] = len(pr)
         # The Pareto search with its rounds priced on the cluster: the local front, to the last bit.
         from solver.multi import pareto
