@@ -540,14 +540,16 @@ def price_weights(executor: Executor, om_handle: Any, C: Sequence[np.ndarray], d
 
     ``om_handle`` is ``executor.share(om)``, made once per search; ``starts[i]`` is the start of weight ``i``
     (``None`` for cold) and ``known[i]`` choice vectors not to evaluate again (``price``).  The weights go to
-    the executor in consecutive blocks of ``block`` (``price_block_size``), one task each: the blocks depend
-    on ``C`` and ``block`` only, never on the executor, so neither do the answers.  ``progress(done, total)`` is
+    the executor in consecutive blocks of at most ``block`` (``price_block_size``), one task each, and in at
+    least ``executor.parallelism`` tasks when there are that many weights.  A column of a block is computed as it
+    is alone (``solve_options_many``; tested bit for bit on joint CSR and DBN chains), so the answers do not
+    depend on the executor.  ``progress(done, total)`` is
     called while the tasks run (every ``POLL_S``); an exception it raises (a cancel) cancels the tasks left and
     propagates.  Answers come back in the order of ``C``, whatever order the tasks finish in.
     """
     jobs = [(np.asarray(c, dtype=float), starts[i] if starts is not None else None,
              tuple(known[i]) if known is not None else ()) for i, c in enumerate(C)]
-    b = max(1, int(block))
+    b = max(1, min(int(block), math.ceil(len(jobs) / max(1, executor.parallelism))))
     chunks = [jobs[i:i + b] for i in range(0, len(jobs), b)]
     if progress is None:
         return [p for ps in executor.map(_price_task, [(dp_tol, ch) for ch in chunks], om_handle) for p in ps]

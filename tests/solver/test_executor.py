@@ -228,16 +228,22 @@ def test_price_weights_agrees_with_the_weighted_solve() -> None:
 
 
 def test_priced_blocks_answer_each_weight_as_alone() -> None:
-    """Weights priced as the columns of one block give, bit for bit, what each gives priced alone (joint CSR
-    operator): so a search's answers do not depend on how a round is cut into blocks."""
-    om = small_om()
+    """Weights priced as the columns of one block give, bit for bit, what each gives priced alone, on the joint
+    CSR operator and on the matrix-free DBN chains: so a search's answers do not depend on how a round is cut
+    into blocks (which depends on the executor's parallelism)."""
+    spec = CaptureSpec(rows=3, cols=3, walls=((1, 1),), robot=(0, 0), agents=((2, 2), (0, 2)))
+    dbn_om = Planner(build_capture(spec, transitions="factored")).option_model(3)
+    assert type(dbn_om.chains[0]).__name__ == "DBNChain"
     C = [np.array([w, 1.0 - w, 0.0]) for w in (0.15, 0.4, 0.55, 0.8, 0.95)] + [np.array([0.6, 0.1, -0.3])]
-    ex = LocalExecutor()
-    alone = price_weights(ex, om, C, 1e-10, block=1)
-    block = price_weights(ex, om, C, 1e-10, block=4)
-    for a, b in zip(alone, block, strict=True):
-        assert np.array_equal(a.choice, b.choice) and np.array_equal(a.z, b.z) and np.array_equal(a.V, b.V)
-        assert a.ub == b.ub and a.eval_bound == b.eval_bound and a.iterations == b.iterations
+    for om in (small_om(), dbn_om):
+        with LocalExecutor() as one, LocalExecutor(workers=3) as three:
+            alone = price_weights(one, om, C, 1e-10, block=1)
+            block = price_weights(one, om, C, 1e-10, block=4)  # blocks of 4 and 2
+            spread = price_weights(three, om, C, 1e-10, block=16)  # three tasks: blocks of 2
+        for a, b, c in zip(alone, block, spread, strict=True):
+            for x in (b, c):
+                assert np.array_equal(a.choice, x.choice) and np.array_equal(a.z, x.z) and np.array_equal(a.V, x.V)
+                assert a.ub == x.ub and a.eval_bound == x.eval_bound and a.iterations == x.iterations
 
 
 # ===================================================================================== Pareto rounds
