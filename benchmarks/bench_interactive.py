@@ -37,12 +37,17 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import solver.backends.dp as dp  # noqa: E402
+import solver.executor as executor  # noqa: E402
 from solver import Planner  # noqa: E402
 from solver.export import countdown_mdp, to_stormpy  # noqa: E402
 from solver.presets import preset_model  # noqa: E402
 
 WEIGHTS = [round(0.05 + 0.0625 * i, 4) for i in range(15)]  # 15 distinct w_G in (0, 1)
-VARIANTS = {"krylov": ("KRYLOV_START", dp)}  # name -> (module flag, module): the change measured alone
+# name -> (module, attribute, value on, value off): each change measured alone
+VARIANTS: dict[str, tuple[Any, str, Any, Any]] = {
+    "krylov": (dp, "KRYLOV_START", True, False),  # BiCGSTAB starts of the exact evaluations
+    "blocks": (executor, "PRICE_BLOCK", executor.PRICE_BLOCK, 1),  # a Pareto round's weights priced as blocks
+}
 
 
 def uptime() -> str:
@@ -68,8 +73,8 @@ def machine() -> str:
 
 def set_variant(flags: dict[str, bool]) -> None:
     for name, on in flags.items():
-        attr, mod = VARIANTS[name]
-        setattr(mod, attr, on)
+        mod, attr, yes, no = VARIANTS[name]
+        setattr(mod, attr, yes if on else no)
 
 
 # ------------------------------------------------------------------------------------------------ ours
