@@ -78,13 +78,14 @@ def set_variant(flags: dict[str, bool]) -> None:
 
 
 # ------------------------------------------------------------------------------------------------ ours
-def ours_front(T: int, tol: float, flags: dict[str, bool]) -> dict[str, Any]:
+def ours_front(T: int, tol: float, flags: dict[str, bool], workers: int = 1) -> dict[str, Any]:
     set_variant(flags)
     planner = Planner(preset_model("paper-4x4"))
     planner.option_model(T)
-    t0 = time.perf_counter()
-    res = planner.pareto(T, ("G", "I"), tol=tol)
-    el = time.perf_counter() - t0
+    with executor.LocalExecutor(workers) as ex:  # workers=1 is the default executor (one thread)
+        t0 = time.perf_counter()
+        res = planner.pareto(T, ("G", "I"), tol=tol, executor=ex)
+        el = time.perf_counter() - t0
     return {"time": el, "vertices": len(res.vertices), "solves": res.n_solves, "error": res.error,
             "status": res.status.value, "dp_time": res.info["dp_time"], "eval_time": res.info["evaluation_time"],
             "first": res.vertices[0].objectives}
@@ -205,6 +206,8 @@ def main() -> int:
     ap.add_argument("--T", type=int, default=4)
     ap.add_argument("--tol", type=float, default=1e-6)
     ap.add_argument("--variants", nargs="*", default=list(VARIANTS), help="changes to measure off and on")
+    ap.add_argument("--front-workers", type=int, default=0,
+                    help="also the front with every change on, its rounds priced on this many threads")
     ap.add_argument("--storm-precision", type=float, default=1e-3)
     ap.add_argument("--storm-check-precision", type=float, default=1e-6)
     ap.add_argument("--storm-timeout", type=float, default=900.0)
@@ -231,6 +234,10 @@ def main() -> int:
         for label, flags in ([] if args.no_fronts else configs):
             log(f"front: {label}")
             fronts.append((label, ours_front(T, args.tol, flags)))
+        if args.front_workers > 1 and not args.no_fronts:
+            log(f"front: {args.front_workers} threads")
+            fronts.append((f"all changes on, {args.front_workers} threads",
+                           ours_front(T, args.tol, all_on, args.front_workers)))
         log("weighted solves")
         weighted = [(label, ours_weighted(T, flags)) for label, flags in configs]
         set_variant(all_on)
@@ -250,7 +257,7 @@ def main() -> int:
                      f"({f['first']['G']:.9f}, {f['first']['I']:.6f}) |")
         base = fronts[0][1]["time"] if fronts else float("nan")
         for label, f in fronts[1:]:
-            L.append(f"\n{label}: {f['time'] / base:.2f}x the time with every change on.")
+            L.append(f"\n{label}: {f['time'] / base:.2f}x the time with every change on (one thread).")
         if storm_p is not None:
             if storm_p["ok"]:
                 L.append(f"\nStorm Pareto query (precision {args.storm_precision:g}, same M_T as a countdown MDP): "
