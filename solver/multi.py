@@ -26,7 +26,6 @@ from dataclasses import dataclass, field, replace
 from typing import Any, TypeVar
 
 import numpy as np
-from scipy.optimize import nnls
 
 from .backends import choose_backend, get_backend
 from .backends.base import Progress, check_progress
@@ -39,7 +38,7 @@ from .executor import Executor, LocalExecutor, PricedColumn, price, price_block_
 from .options import OptionModel
 from .policy import OptionPolicy, RandomizedOptionPolicy
 from .results import Bound, Status, jsonable
-from .weighted import option_backend, solve_weighted
+from .weighted import option_backend, solve_weighted, sublinear_start
 
 SENSE: dict[str, float] = {"G": 1.0, "I": 1.0, "K": -1.0}  # +1 maximised, -1 minimised
 OPS: tuple[str, ...] = ("<=", ">=")
@@ -124,26 +123,10 @@ class _Pricer:
         self.last: tuple[np.ndarray, np.ndarray, float] = (np.zeros(3), np.zeros(om.model.n_states), 0.0)
 
     def start(self, c: np.ndarray, warm: Sequence[int]) -> np.ndarray | None:
-        """The start of value iteration for ``c`` from the columns ``warm`` (the one warm-start rule).
-
-        ``V*`` is sublinear in the weight (convex and positively homogeneous: the maximum of linear functions of
-        ``c``), so ``c = sum_i lambda_i c_i`` with ``lambda >= 0`` gives ``V*(c) <= sum_i lambda_i V*(c_i)``: the
-        combination of the warm columns' values with the non-negative least-squares ``lambda`` is an upper start,
-        tight when the policies at ``c_i`` are nearly optimal at ``c`` (the ends of a dichotomic segment, the
-        columns around a master LP's duals).  When ``c`` is outside their cone it is still a start (value
-        iteration converges from any start and the bound is checked after the solve); ``None`` when every
-        ``lambda`` is 0."""
+        """The start of value iteration for ``c`` from the columns ``warm`` (``weighted.sublinear_start`` of
+        their weights and values)."""
         cols = [self.columns[i] for i in dict.fromkeys(warm)]
-        if not cols:
-            return None
-        lam, _ = nnls(np.array([col.c for col in cols]).T, np.asarray(c, dtype=float))
-        if not (lam > 0).any():
-            return None
-        V0 = np.zeros(self.om.model.n_states)
-        for lk, col in zip(lam, cols, strict=True):
-            if lk > 0:
-                V0 += lk * col.V
-        return V0
+        return sublinear_start([col.c for col in cols], [col.V for col in cols], c)
 
     def solve(self, c: np.ndarray, warm: Sequence[int] = ()) -> tuple[int, float, bool]:
         """Maximise ``c . z``: returns (column index, certified upper bound on ``max c . z``, new column?)."""

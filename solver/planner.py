@@ -30,7 +30,14 @@ from .policy import OptionPolicy, RandomizedOptionPolicy
 from .simulate import SimulationResult, simulate
 from .sustain import SustainResult, sustaining_bound
 from .transitions import Disaggregation, JointTransitions
-from .weighted import AttentionResult, FlatResult, option_backend, solve_flat_model, solve_weighted_many
+from .weighted import (
+    AttentionResult,
+    FlatResult,
+    option_backend,
+    solve_flat_model,
+    solve_weighted_many,
+    sublinear_start,
+)
 
 RESULT_CACHE_SIZE = 128  # weighted results kept per planner (a result holds a few per-state vectors)
 SUBPOLICY_TOL = 1e-11  # relative accuracy of the sub-policies' values (their ties follow SPEC §7)
@@ -161,13 +168,17 @@ class Planner:
 
     def _warm_start(self, T: int, w: tuple[float, float]) -> np.ndarray | None:
         """A start for value iteration: ``Vhat`` of the same weights at a ``T' <= T`` (a lower bound, SPEC §4),
-        else the solved weights nearest to ``w`` at the same ``T`` (any start converges; the bound is checked
-        after the solve, so a start only changes the sweep count)."""
+        else ``weighted.sublinear_start`` from the nearest solved weights on either side of ``w`` at the same
+        ``T`` (an upper start when both exist; any start converges and the bound is checked after the solve, so a
+        start only changes the sweep count)."""
         last = self._last_value.get(w)
         if last is not None and last[0] <= T:
             return last[1]
-        same_T = [(abs(v[0] - w[0]), vals) for v, (t, vals) in self._last_value.items() if t == T]
-        return min(same_T, key=lambda p: p[0])[1] if same_T else None
+        same_T = [(v, vals) for v, (t, vals) in self._last_value.items() if t == T]
+        below = max((p for p in same_T if p[0][0] < w[0]), key=lambda p: p[0][0], default=None)
+        above = min((p for p in same_T if p[0][0] > w[0]), key=lambda p: p[0][0], default=None)
+        near = [p for p in (below, above) if p is not None]
+        return sublinear_start([np.array(v) for v, _ in near], [vals for _, vals in near], np.array(w))
 
     def evaluate_choice(self, om: OptionModel, choice: np.ndarray) -> tuple[np.ndarray, float]:
         """Per-state ``G, I, K`` of a deterministic ``M_T`` policy, and the evaluation error bound."""

@@ -15,6 +15,7 @@ from functools import cached_property
 from typing import Any
 
 import numpy as np
+from scipy.optimize import nnls
 
 from .backends import choose_backend, get_backend
 from .backends.base import BackendSolution, Progress, check_progress
@@ -138,6 +139,30 @@ class AttentionResult:
                          "timings": self.timings})
 
 
+def sublinear_start(weights: Sequence[np.ndarray], values: Sequence[np.ndarray], c: np.ndarray
+                    ) -> np.ndarray | None:
+    """A start of value iteration at the weight ``c`` from solved weights and their optimal values
+    (``values[i] ~ V*(weights[i])`` per state): the one warm-start rule across weights.
+
+    ``V*`` is sublinear in the weight (convex and positively homogeneous: per state the maximum over policies of a
+    linear function of the weight), so ``c = sum_i lambda_i c_i`` with ``lambda >= 0`` gives
+    ``V*(c) <= sum_i lambda_i V*(c_i)``: the combination with the non-negative least-squares ``lambda`` is an upper
+    start, tight when the policies at the ``c_i`` are nearly optimal at ``c`` (weights on either side of ``c``,
+    the ends of a dichotomic segment, the columns around a master LP's duals).  Outside their cone it is still a
+    start (value iteration converges from any start and the bound is checked after the solve).  ``None`` when
+    there is nothing to combine."""
+    if not len(weights):
+        return None
+    lam, _ = nnls(np.array(weights, dtype=float).reshape(len(weights), -1).T, np.asarray(c, dtype=float))
+    if not (lam > 0).any():
+        return None
+    V0 = np.zeros(np.shape(values[0]))
+    for lk, v in zip(lam, values, strict=True):
+        if lk > 0:
+            V0 += lk * np.asarray(v, dtype=float)
+    return V0
+
+
 def option_backend(om: OptionModel, backend: str) -> str:
     """The backend of a weighted ``M_T`` solve (``"auto"`` by size: decision states x options)."""
     name = choose_backend(backend, int(om.active.sum()) * om.n_options)
@@ -255,4 +280,4 @@ def _report(om: OptionModel, ws: Sequence[tuple[float, float]], sols: Sequence[B
 
 
 __all__ = ["AttentionResult", "FlatResult", "option_backend", "solve_flat_model", "solve_weighted",
-           "solve_weighted_many", "status_message"]
+           "solve_weighted_many", "status_message", "sublinear_start"]

@@ -162,6 +162,27 @@ def test_warm_start_gives_the_same_answer() -> None:
     assert other.status is Status.OPTIMAL
 
 
+def test_start_between_two_solved_weights_is_an_upper_bound_and_changes_only_the_sweeps() -> None:
+    """Between two solved weights the start is the combination of their values that ``V*`` is sublinear
+    under: an upper bound of the optimum at the weight in between (checked against a cold solve), and the answer
+    from it is the cold answer."""
+    from solver.weighted import sublinear_start
+
+    model = capture_model("3x3")
+    p = Planner(model)
+    lo, hi = p.solve(3, weights=(0.3, 0.7)), p.solve(3, weights=(0.8, 0.2))
+    start = sublinear_start([np.array([0.3, 0.7]), np.array([0.8, 0.2])], [lo.weighted_values, hi.weighted_values],
+                            np.array([0.6, 0.4]))
+    np.testing.assert_allclose(start, 0.4 * lo.weighted_values + 0.6 * hi.weighted_values, rtol=1e-12, atol=1e-12)
+    assert start is not None and np.array_equal(start, p._warm_start(3, (0.6, 0.4)))
+    cold = Planner(model).solve(3, weights=(0.6, 0.4), warm_start=False)
+    assert (start >= cold.weighted_values - 1e-7).all()
+    warm = p.solve(3, weights=(0.6, 0.4))
+    assert np.array_equal(warm.policy.choice, cold.policy.choice)
+    np.testing.assert_allclose(warm.values, cold.values, rtol=1e-8, atol=1e-8)
+    assert warm.iterations < cold.iterations
+
+
 def test_repeated_query_is_answered_from_the_result_cache(small_planner: Planner) -> None:
     a = small_planner.solve(2, weights=(0.6, 0.4))
     hits = small_planner.cache_hits
