@@ -42,7 +42,7 @@ from typing import Any, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 
-from .backends.dp import solve_options_many
+from .backends.dp import below_ceilings, solve_options_many
 from .errors import InvalidOptionError, PlannerError
 from .evaluation import OCCUPANCY_TOL, gif_weights, occupancy_objectives
 from .options import OptionModel
@@ -486,11 +486,12 @@ class PricedColumn:
     V: np.ndarray
     dp_bound: float
     known: int = -1
+    bounded: bool = False  # answered by its ceiling's proof alone: ub <= ceiling, no policy (empty choice)
     dp_s: float = 0.0
     eval_s: float = 0.0
 
 
-PriceJob = tuple[Any, ...]  # (c, V0) or (c, V0, known choices)
+PriceJob = tuple[Any, ...]  # (c, V0), (c, V0, known choices) or (c, V0, known choices, ceiling)
 
 
 def price_block_size(om: OptionModel) -> int:
@@ -501,18 +502,41 @@ def price_block_size(om: OptionModel) -> int:
 
 def price(om: OptionModel, dp_tol: float, jobs: Sequence[PriceJob], allowed: np.ndarray | None = None
           ) -> list[PricedColumn]:
-    """Maximise ``c . z`` over deterministic policies of ``M_T`` for every job (``(c, V0[, known])``: the weight,
-    a start of value iteration or ``None``, and the choice vectors of policies already evaluated, which are not
-    evaluated again), as one block: the DP solves them as the columns of one block (``solve_options_many``) and
-    the new policies' objectives come from their occupancies, again as one block.  ``allowed`` restricts the
-    options (a lexicographic step, ``solve_options_many``)."""
+    """Maximise ``c . z`` over deterministic policies of ``M_T`` for every job (``(c, V0[, known[, ceiling]])``:
+    the weight, a start of value iteration or ``None``, the choice vectors of policies already evaluated, which
+    are not evaluated again, and a ceiling), as one block: the DP solves them as the columns of one block
+    (``solve_options_many``) and the new policies' objectives come from their occupancies, again as one block.
+    ``allowed`` restricts the options (a lexicographic step, ``solve_options_many``).
+
+    A job with a ceiling promises that its ``V0`` is an upper bound of ``V*(c)``; when a few Bellman sweeps from it
+    prove ``max c . z <= ceiling`` (``dp.below_ceilings``) the job is answered by that bound alone
+    (``bounded``: no policy, no evaluation).  The others go on to the DP from the swept values."""
     t0 = time.perf_counter()
-    sols = solve_options_many(om, [gif_weights(np.asarray(j[0], dtype=float)) for j in jobs], tol=dp_tol,
-                              V0=[j[1] for j in jobs], allowed=allowed)
+    ws = [gif_weights(np.asarray(j[0], dtype=float)) for j in jobs]
+    starts = [j[1] for j in jobs]
+    capped = [i for i, j in enumerate(jobs) if len(j) > 3 and j[3] is not None and j[1] is not None]
+    bounded: dict[int, float] = {}
+    sweeps = np.zeros(len(jobs), dtype=int)
+    if capped and allowed is None:
+        U = np.stack([np.asarray(jobs[i][1], dtype=float) for i in capped], axis=1)
+        V, cap_ub, met, count = below_ceilings(om, [ws[i] for i in capped], U,
+                                               np.array([float(jobs[i][3]) for i in capped]))
+        for n, i in enumerate(capped):
+            if met[n]:
+                bounded[i] = float(cap_ub[n])
+            else:
+                starts[i] = V[:, n]
+            sweeps[i] = count[n]
+    rest = [i for i in range(len(jobs)) if i not in bounded]
+    sols: dict[int, Any] = {}
+    if rest:
+        solved = solve_options_many(om, [ws[i] for i in rest], tol=dp_tol, V0=[starts[i] for i in rest],
+                                    allowed=allowed)
+        sols = dict(zip(rest, solved, strict=True))
     dp_s = (time.perf_counter() - t0) / max(1, len(jobs))
-    known = [next((k for k, ch in enumerate(j[2] if len(j) > 2 else ()) if np.array_equal(sol.choice, ch)), -1)
-             for j, sol in zip(jobs, sols, strict=True)]
-    new = [i for i, sol in enumerate(sols) if sol.status.ok and known[i] < 0]
+    known = {i: next((k for k, ch in enumerate(jobs[i][2] if len(jobs[i]) > 2 else ())
+                      if np.array_equal(sol.choice, ch)), -1) for i, sol in sols.items()}
+    new = [i for i, sol in sols.items() if sol.status.ok and known[i] < 0]
     t1 = time.perf_counter()
     Z = np.full((len(jobs), 3), np.nan)
     err = np.full(len(jobs), math.nan)
@@ -522,24 +546,32 @@ def price(om: OptionModel, dp_tol: float, jobs: Sequence[PriceJob], allowed: np.
                                                 tol=max(OCCUPANCY_TOL, dp_tol))
     eval_s = (time.perf_counter() - t1) / max(1, len(new))
     out = []
-    for i, (job, sol) in enumerate(zip(jobs, sols, strict=True)):
+    for i, job in enumerate(jobs):
+        if i in bounded:
+            out.append(PricedColumn(Status.OPTIMAL, np.zeros(0, dtype=int), bounded[i], int(sweeps[i]), Z[i], math.nan,
+                                    np.zeros(0), math.nan, bounded=True, dp_s=dp_s))
+            continue
+        sol = sols[i]
         ub = float(om.model.mu0 @ sol.V) + float(sol.bound)
         if i in new:
             ub = max(ub, float(np.asarray(job[0], dtype=float) @ Z[i]))
-        out.append(PricedColumn(sol.status, sol.choice, ub, int(sol.iterations), Z[i], float(err[i]), sol.V,
-                                float(sol.bound), known[i], dp_s=dp_s, eval_s=eval_s if i in new else 0.0))
+        out.append(PricedColumn(sol.status, sol.choice, ub, int(sol.iterations) + int(sweeps[i]), Z[i],
+                                float(err[i]), sol.V, float(sol.bound), known[i], dp_s=dp_s,
+                                eval_s=eval_s if i in new else 0.0))
     return out
 
 
 def price_weights(executor: Executor, om_handle: Any, C: Sequence[np.ndarray], dp_tol: float,
                   starts: Sequence[np.ndarray | None] | None = None,
                   known: Sequence[Sequence[np.ndarray]] | None = None, block: int = 1,
-                  progress: Callable[[int, int], None] | None = None) -> list[PricedColumn]:
+                  progress: Callable[[int, int], None] | None = None,
+                  ceilings: Sequence[float | None] | None = None) -> list[PricedColumn]:
     """Price every weight of ``C`` at once: the parallel expansion of a Pareto search's open intervals
     (dichotomic) or corner weights (OLS).
 
     ``om_handle`` is ``executor.share(om)``, made once per search; ``starts[i]`` is the start of weight ``i``
-    (``None`` for cold) and ``known[i]`` choice vectors not to evaluate again (``price``).  The weights go to
+    (``None`` for cold), ``known[i]`` choice vectors not to evaluate again and ``ceilings[i]`` a ceiling
+    (``price``; its start must then be an upper bound).  The weights go to
     the executor in consecutive blocks of at most ``block`` (``price_block_size``), one task each, and in at
     least ``executor.parallelism`` tasks when there are that many weights.  A column of a block is computed as it
     is alone (``solve_options_many``; tested bit for bit on joint CSR and DBN chains), so the answers do not
@@ -548,7 +580,8 @@ def price_weights(executor: Executor, om_handle: Any, C: Sequence[np.ndarray], d
     propagates.  Answers come back in the order of ``C``, whatever order the tasks finish in.
     """
     jobs = [(np.asarray(c, dtype=float), starts[i] if starts is not None else None,
-             tuple(known[i]) if known is not None else ()) for i, c in enumerate(C)]
+             tuple(known[i]) if known is not None else (), ceilings[i] if ceilings is not None else None)
+            for i, c in enumerate(C)]
     b = max(1, min(int(block), math.ceil(len(jobs) / max(1, executor.parallelism))))
     chunks = [jobs[i:i + b] for i in range(0, len(jobs), b)]
     if progress is None:

@@ -23,9 +23,11 @@ import time
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from typing import Any, TypeVar
 
 import numpy as np
+from scipy.optimize import nnls
 
 from .backends import choose_backend, get_backend
 from .backends.base import Progress, check_progress
@@ -106,6 +108,7 @@ class _Column:
     eval_bound: float  # each of G, I, F at mu0 is known to this (PricedColumn.eval_bound)
     c: np.ndarray  # (3,)
     V: np.ndarray  # (S,) float32
+    bound: float  # ||V*(c) - V||_inf <= bound (that solve's certificate; V before its rounding to float32)
 
 
 class _Pricer:
@@ -120,6 +123,7 @@ class _Pricer:
         self.dp_time = 0.0
         self.eval_time = 0.0
         self.dp_inaccurate = 0
+        self.bounded = 0  # weights answered by a ceiling's proof alone (PricedColumn.bounded)
         self.last: tuple[np.ndarray, np.ndarray, float] = (np.zeros(3), np.zeros(om.model.n_states), 0.0)
 
     def start(self, c: np.ndarray, warm: Sequence[int]) -> np.ndarray | None:
@@ -127,6 +131,31 @@ class _Pricer:
         their weights and values)."""
         cols = [self.columns[i] for i in dict.fromkeys(warm)]
         return sublinear_start([col.c for col in cols], [col.V for col in cols], c)
+
+    def upper_start(self, c: np.ndarray, warm: Sequence[int]) -> np.ndarray | None:
+        """A certified upper bound of ``V*(c)`` from the columns ``warm``, or ``None``: ``start``'s combination with
+        each column's certificate, its float32 rounding and the distance from ``c`` to the combined weight
+        (``|V*(c) - V*(c')| <= sum_j |c_j - c'_j| max |z_j|``) added."""
+        cols = [self.columns[i] for i in dict.fromkeys(warm)]
+        if not cols:
+            return None
+        C = np.array([col.c for col in cols])
+        lam, _ = nnls(C.T, np.asarray(c, dtype=float))
+        if not (lam > 0).any():
+            return None
+        U = np.full(self.om.model.n_states, float(np.abs(c - lam @ C) @ self._zmax))
+        for lk, col in zip(lam, cols, strict=True):
+            if lk > 0:
+                V = col.V.astype(float)
+                U += lk * (V + 2.0 ** -23 * np.abs(V) + col.bound)
+        return U
+
+    @cached_property
+    def _zmax(self) -> np.ndarray:
+        """Bounds of ``|G|``, ``|I|``, ``|K|`` per state over every policy (largest option reward / (1 - gamma))."""
+        om = self.om
+        rg, ri, rf = (float(np.abs(A).max(initial=0.0)) for A in (om.RG, om.RI, om.RF))
+        return np.array([rg, ri, rf + ri]) / (1.0 - om.gamma)
 
     def solve(self, c: np.ndarray, warm: Sequence[int] = ()) -> tuple[int, float, bool]:
         """Maximise ``c . z``: returns (column index, certified upper bound on ``max c . z``, new column?)."""
@@ -145,17 +174,20 @@ class _Pricer:
         allowed = optimal_options(self.om, gif_weights(c), V, bound)
         p = price(self.om, self.dp_tol, [(c2, self.start(c2, [col]), (self.columns[col].choice,))],
                   allowed=allowed)[0]
-        i, _, new = self.record(c, [col], replace(p, V=V), lexicographic=True)
+        i, _, new = self.record(c, [col], replace(p, V=V, dp_bound=bound), lexicographic=True)
         return i, new
 
     def record(self, c: np.ndarray, warm: Sequence[int], p: PricedColumn, lexicographic: bool = False
                ) -> tuple[int, float, bool]:
         """A priced weight into the pricer (the one place: counts, certificate checks, the column cache):
-        (column index, upper bound on ``max c . z``, new column?)."""
+        (column index, upper bound on ``max c . z``, new column?); a ``bounded`` answer has no column (-1)."""
         self.solves += 1
         self.sweeps += int(p.iterations)
         self.dp_time += p.dp_s
         self.eval_time += p.eval_s
+        if p.bounded:
+            self.bounded += 1
+            return -1, p.ub, False
         if not p.status.ok:
             raise SolverError(f"weighted DP solve failed ({p.status.value}) for weights {gif_weights(c)}")
         if p.status is Status.INACCURATE:  # the certificate below uses the DP's own bound either way
@@ -167,7 +199,7 @@ class _Pricer:
         new = i < 0
         if new:
             self.columns.append(_Column(p.choice.copy(), np.asarray(p.z, dtype=float), p.eval_bound,
-                                        np.array(c, dtype=float), p.V.astype(np.float32)))
+                                        np.array(c, dtype=float), p.V.astype(np.float32), p.dp_bound))
             i = self._index[key] = len(self.columns) - 1
         return i, max(p.ub, float(np.asarray(c, dtype=float) @ self.columns[i].z)), new
 
@@ -752,18 +784,27 @@ class _Front:
         return col, ub
 
     def solve_round(self, ws: Sequence[np.ndarray], warms: Sequence[Sequence[int]], fraction: float,
-                    message: str) -> list[tuple[int, float]]:
+                    message: str, ceilings: Sequence[float] | None = None) -> list[tuple[int, float]]:
         """``solve`` for every weight of a round, the strictly positive ones priced at once on the executor in
         blocks (``solver.executor.price_weights``); a weight with a zero component (its point refined
         lexicographically) is solved here, after them.  The answers, the columns and the halfspaces they add
         are taken in the order of ``ws``: the same whatever the executor and whatever order its tasks finish in.
+
+        ``ceilings[k]``: the search only needs to know whether ``max w . zz`` exceeds it; a weight whose warm
+        columns give a certified upper start may then be answered by a bound alone (column -1, ``price``).
         """
         pr = self.pricer
         par = [k for k, w in enumerate(ws) if (w > 0.0).all()]
         out: dict[int, tuple[int, float]] = {}
         if par:
             cs = [self.c_of(ws[k]) for k in par]
-            starts = [pr.start(c, warms[k]) for k, c in zip(par, cs, strict=True)]
+            caps: list[float | None] = [None] * len(par)
+            starts = []
+            for n, (k, c) in enumerate(zip(par, cs, strict=True)):
+                upper = pr.upper_start(c, warms[k]) if ceilings is not None else None
+                if upper is not None:
+                    caps[n] = ceilings[k] if ceilings is not None else None
+                starts.append(upper if upper is not None else pr.start(c, warms[k]))
             known = [[pr.columns[i].choice for i in warms[k]] for k in par]
             assert self.executor is not None
 
@@ -771,7 +812,8 @@ class _Front:
                 check_progress(pr.progress, fraction, f"{message}: {done} of {total} weights priced")
 
             priced = price_weights(self.executor, self.om_handle, cs, pr.dp_tol, starts, known,
-                                   block=price_block_size(pr.om), progress=None if pr.progress is None else tick)
+                                   block=price_block_size(pr.om), progress=None if pr.progress is None else tick,
+                                   ceilings=caps)
             for k, c, p in zip(par, cs, priced, strict=True):
                 col, ub, _ = pr.record(c, warms[k], p)
                 self.halfspaces.append((ws[k].copy(), ub))
@@ -1008,7 +1050,7 @@ def _dichotomic(front: _Front, tol_abs: float, max_solves: int) -> Status:
         rounds += 1
         todo, capped, fraction, message = _open_round(front, todo, max_solves, rounds, "Pareto", "open segments")
         found = front.solve_round([w for _, _, w, _ in todo], [[ia, ib] for ia, ib, _, _ in todo], fraction,
-                                  message)
+                                  message, ceilings=[base + tol_abs for _, _, _, base in todo])
         segments = []
         for (ia, ib, w, base), (col, ub) in zip(todo, found):
             if ub - base <= tol_abs:
@@ -1171,7 +1213,8 @@ def _pareto_result(front: _Front, objs: tuple[str, ...], status: Status, tol: fl
     elapsed = time.perf_counter() - t0
     info = {"points_found": len(cols), "dp_time": pricer.dp_time, "evaluation_time": pricer.eval_time,
             "dp_sweeps": pricer.sweeps, "time_per_solve": elapsed / max(1, pricer.solves),
-            "scale": scale, "tol_abs": tol_abs, "dp_inaccurate_solves": pricer.dp_inaccurate}
+            "scale": scale, "tol_abs": tol_abs, "dp_inaccurate_solves": pricer.dp_inaccurate,
+            "bounded_solves": pricer.bounded}
     outer = tuple((tuple(float(x) for x in w), float(u)) for w, u in front.halfspaces)
     return ParetoResult(status, front.pricer.om.T, objs, tuple("min" if SENSE[o] < 0 else "max" for o in objs),
                         tuple(vertices), tuple(faces), outer, error, error / scale, tol, method, pricer.solves,

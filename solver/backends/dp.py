@@ -26,6 +26,7 @@ DIRECT_MAX_STATES = 60_000  # sparse LU fallback for policy evaluation up to thi
 VI_FIRST_STATES = 5_000  # flat solves above this size start with value iteration (measured 3x faster at 4e4)
 VI_TOL = 1e-7  # value iteration stops here and hands over to policy iteration (relative)
 KRYLOV_MAX_ITER = 40  # BiCGSTAB iterations (2 products each) before the start falls back to the fixed point
+CEILING_SWEEPS = 8  # Bellman sweeps spent proving a weight's optimum below its ceiling (below_ceilings)
 KRYLOV_START = True  # M_T policy evaluations start from a BiCGSTAB solve (benchmarks/bench_interactive.py toggles it)
 
 
@@ -425,6 +426,42 @@ def solve_options_many(om: OptionModel, weights: Sequence[Sequence[float]], tol:
                                    {"bellman_residual": float(residual[j]),
                                     "policy_iterations": float(pi_steps[j])}))
     return out
+
+
+def below_ceilings(om: OptionModel, weights: Sequence[Sequence[float]], U: np.ndarray, ceilings: np.ndarray,
+                   max_sweeps: int = CEILING_SWEEPS) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Whether each weight's optimum at ``mu0`` is at most its ceiling, from an upper start ``U[:, j] >= V*``.
+
+    The Bellman operator ``B`` is monotone and ``V* = B V*``, so ``B^k U >= V*`` for every ``k``: each sweep gives a
+    certified upper bound ``mu0 . B^k U`` of the optimum (plus a rounding allowance of ``1e-12 max |V|`` a sweep),
+    and a column stops as soon as its bound is at most its ceiling, without a policy or an evaluation.  At most
+    ``max_sweeps`` sweeps (of the columns left); returns ``(B^k U, bound, met, k)`` per column: the swept values are
+    still upper starts, so value iteration can go on from them for the columns that did not meet their ceiling.
+    """
+    mu0 = om.model.mu0
+    act = om.active[:, None]
+    V = np.array(U, dtype=float)
+    n = V.shape[1]
+    Rw = np.stack([om.weighted_rewards(w) for w in weights], axis=-1)  # (n_options, S, c)
+    slack = np.zeros(n)
+    count = np.zeros(n, dtype=int)
+    ub = _dots(np.broadcast_to(mu0[:, None], V.shape), V)  # per column as alone (see _dots)
+    met = ub <= ceilings
+    live = np.flatnonzero(~met)
+    for _ in range(max_sweeps):
+        if not live.size:
+            break
+        Vl = _take(V, live)
+        Q = om.continuations(Vl).reshape((om.n_options,) + Vl.shape) + (Rw if live.size == n else Rw[:, :, live])
+        Vn = np.where(act, Q.max(axis=0), 0.0)
+        V[:, live] = Vn
+        count[live] += 1
+        slack[live] += 1e-12 * np.maximum(1.0, np.abs(Vn).max(axis=0))
+        ub[live] = _dots(np.broadcast_to(mu0[:, None], Vn.shape), Vn) + slack[live]
+        ok = ub[live] <= ceilings[live]
+        met[live[ok]] = True
+        live = live[~ok]
+    return V, ub, met, count
 
 
 def optimal_options(om: OptionModel, weights: Sequence[float], V: np.ndarray, bound: float,

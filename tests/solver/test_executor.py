@@ -322,6 +322,7 @@ def test_paper_front_in_parallel_rounds_is_the_sequential_front() -> None:
     assert ref.status.ok and len(ref.vertices) > 100
     assert front_signature(par) == front_signature(ref)
     assert rev.largest_round >= 16  # the dichotomic search's rounds widen as the front fills in
+    assert ref.info["bounded_solves"] > 0  # segments closed by a ceiling's proof, without a policy
 
 
 def test_pareto_cancelled_while_a_round_is_priced() -> None:

@@ -288,6 +288,34 @@ def test_colgen_at_an_unreachable_tolerance_is_not_optimal(T: int) -> None:
 
 
 # ------------------------------------------------------------------------------------------- Pareto
+@pytest.mark.parametrize("T", [1, 2])
+def test_a_ceiling_is_proved_only_above_the_optimum(T: int) -> None:
+    """The upper start between two priced weights and every Bellman sweep from it stay above the optimum at the
+    weight in between (the reference occupancy LP, HiGHS); a ceiling the sweeps reach is proved without a policy,
+    one below the optimum never is, and that weight is then solved to the reference optimum."""
+    from solver.backends.dp import below_ceilings
+    from solver.evaluation import gif_weights
+    from solver.executor import price
+    from solver.multi import _Pricer
+
+    om = small_planner().option_model(T)
+    pricer = _Pricer(om, dp_tol=1e-10)
+    ia, _, _ = pricer.solve(np.array([0.9, 0.1, 0.0]))
+    ib, _, _ = pricer.solve(np.array([0.2, 0.8, 0.0]))
+    c = np.array([0.6, 0.4, 0.0])
+    best = reference.occupancy_lp(small_ref(T), {"G": 0.6, "I": 0.4}).value
+    U = pricer.upper_start(c, [ia, ib])
+    assert U is not None
+    for k in range(6):
+        _, ub, met, count = below_ceilings(om, [gif_weights(c)], U[:, None], np.array([-np.inf]), max_sweeps=k)
+        assert not met[0] and count[0] == k and ub[0] >= best - 1e-9, (k, ub[0], best)
+    _, ub8, _, _ = below_ceilings(om, [gif_weights(c)], U[:, None], np.array([-np.inf]))
+    above, below = price(om, 1e-10, [(c, U, (), float(ub8[0])), (c, U, (), best - 1e-3)])
+    assert above.bounded and best - 1e-9 <= above.ub <= float(ub8[0]) and above.choice.size == 0
+    assert not below.bounded and float(c @ below.z) == pytest.approx(best, abs=1e-8)
+    assert below.ub >= best - 1e-9
+
+
 def front_checks(sm: reference.SemiMDP | None, res: Any) -> None:
     """Non-dominated vertices reproduced by their policies, faces, and the certified error against the
     reference LP: no policy improves on the front by more than ``res.error`` in any face's weight direction
