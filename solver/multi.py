@@ -1117,14 +1117,17 @@ def _ols(front: _Front, tol_abs: float, max_solves: int) -> Status:
         todo, capped, fraction, message = _open_round(front, todo, max_solves, rounds, "Pareto (OLS)", "corners")
         ws = [W[k] / W[k].sum() for k in todo]
         warms = [[front.points[i] for i in np.argsort(-(ZZ @ W[k]))[:3]] for k in todo]
-        found = front.solve_round(ws, warms, fraction, message)
+        found = front.solve_round(ws, warms, fraction, message,
+                                  ceilings=[(VS[k] + tol_abs) / W[k].sum() for k in todo])
         for k, (col, ub) in zip(todo, found):
             w = W[k]
             key = tuple(w)
             solved.add(key)
             cache[key] = (len(front.halfspaces), ub)
-            # improving on the front as it stands now (points found earlier in the round included)
-            if float(w @ front.zz(col)) - float((front.ZZ() @ w).max()) > tol_abs and col not in front.points:
+            # improving on the front as it stands now (points found earlier in the round included); a corner
+            # answered by its ceiling (col -1) cannot: the front only grew since the ceiling was set
+            if col >= 0 and col not in front.points \
+                    and float(w @ front.zz(col)) - float((front.ZZ() @ w).max()) > tol_abs:
                 add(col)
         if capped or front.pricer.solves >= max_solves:
             return Status.MAX_ITERATIONS
