@@ -39,7 +39,7 @@ _STATUS = {
     "infeasible_inaccurate": Status.INFEASIBLE,
     "unbounded": Status.UNBOUNDED,
     "unbounded_inaccurate": Status.UNBOUNDED,
-    "user_limit": Status.TIME_LIMIT,
+    "user_limit": Status.MAX_ITERATIONS,  # Clarabel's iteration cap (CLARABEL_SETTINGS sets no time limit)
 }
 
 CLARABEL_SETTINGS: dict[str, Any] = {

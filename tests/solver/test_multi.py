@@ -263,7 +263,7 @@ def test_iteration_capped_lp_gives_no_answer(clarabel_settings: Any) -> None:
     clarabel_settings({"max_iter": 2})
     p = Planner(capture_model("3x3"))
     res = p.solve(1, backend="lp")
-    assert not res.status.ok and res.status is not Status.OPTIMAL
+    assert res.status is Status.MAX_ITERATIONS  # Clarabel stopped at its iteration cap, not at a time limit
     assert math.isnan(res.objectives["weighted"]) and not math.isfinite(res.bound.value_error)
     assert not p.m0(backend="lp").status.ok
     lo, hi = k_range(1)
