@@ -458,6 +458,9 @@ class ParetoDiagnostics(_Closed):
     scale: OptFloat = None
     tol_abs: OptFloat = None
     dp_inaccurate_solves: int | None = None
+    bounded_solves: int | None = Field(None, description="Weights answered by a bound alone: a few Bellman sweeps "
+                                                         "from a certified upper start proved they cannot improve "
+                                                         "the front by the tolerance (no policy, no evaluation).")
 
 
 class ParetoResponse(_Solved):
