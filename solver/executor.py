@@ -38,7 +38,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor
 from concurrent.futures import wait as futures_wait
 from dataclasses import dataclass, field
 from functools import partial
-from typing import Any, Protocol, TypeVar, runtime_checkable
+from typing import Any, NamedTuple, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 
@@ -491,7 +491,13 @@ class PricedColumn:
     eval_s: float = 0.0
 
 
-PriceJob = tuple[Any, ...]  # (c, V0), (c, V0, known choices) or (c, V0, known choices, ceiling)
+class PriceJob(NamedTuple):
+    """One weight to price (``price``)."""
+
+    c: np.ndarray  # the weight over (G, I, K)
+    V0: np.ndarray | None = None  # start of value iteration (an upper bound of V*(c) when there is a ceiling)
+    known: tuple[np.ndarray, ...] = ()  # choice vectors of policies already evaluated (not evaluated again)
+    ceiling: float | None = None  # the caller only needs to know whether max c . z exceeds this
 
 
 def price_block_size(om: OptionModel) -> int:
@@ -502,25 +508,25 @@ def price_block_size(om: OptionModel) -> int:
 
 def price(om: OptionModel, dp_tol: float, jobs: Sequence[PriceJob], allowed: np.ndarray | None = None
           ) -> list[PricedColumn]:
-    """Maximise ``c . z`` over deterministic policies of ``M_T`` for every job (``(c, V0[, known[, ceiling]])``:
-    the weight, a start of value iteration or ``None``, the choice vectors of policies already evaluated, which
-    are not evaluated again, and a ceiling), as one block: the DP solves them as the columns of one block
-    (``solve_options_many``) and the new policies' objectives come from their occupancies, again as one block.
-    ``allowed`` restricts the options (a lexicographic step, ``solve_options_many``).
+    """Maximise ``c . z`` over deterministic policies of ``M_T`` for every job (``PriceJob``), as one block: the DP
+    solves them as the columns of one block (``solve_options_many``) and the new policies' objectives come from
+    their occupancies, again as one block.  ``allowed`` restricts the options (a lexicographic step,
+    ``solve_options_many``).
 
     A job with a ceiling promises that its ``V0`` is an upper bound of ``V*(c)``; when a few Bellman sweeps from it
     prove ``max c . z <= ceiling`` (``dp.below_ceilings``) the job is answered by that bound alone
     (``bounded``: no policy, no evaluation).  The others go on to the DP from the swept values."""
     t0 = time.perf_counter()
-    ws = [gif_weights(np.asarray(j[0], dtype=float)) for j in jobs]
-    starts = [j[1] for j in jobs]
-    capped = [i for i, j in enumerate(jobs) if len(j) > 3 and j[3] is not None and j[1] is not None]
+    jobs = [PriceJob(*j) for j in jobs]
+    ws = [gif_weights(np.asarray(j.c, dtype=float)) for j in jobs]
+    starts = [j.V0 for j in jobs]
+    capped = [i for i, j in enumerate(jobs) if j.ceiling is not None and j.V0 is not None]
     bounded: dict[int, float] = {}
     sweeps = np.zeros(len(jobs), dtype=int)
     if capped and allowed is None:
-        U = np.stack([np.asarray(jobs[i][1], dtype=float) for i in capped], axis=1)
+        U = np.stack([np.asarray(jobs[i].V0, dtype=float) for i in capped], axis=1)
         V, cap_ub, met, count = below_ceilings(om, [ws[i] for i in capped], U,
-                                               np.array([float(jobs[i][3]) for i in capped]))
+                                               np.array([jobs[i].ceiling for i in capped], dtype=float))
         for n, i in enumerate(capped):
             if met[n]:
                 bounded[i] = float(cap_ub[n])
@@ -534,8 +540,8 @@ def price(om: OptionModel, dp_tol: float, jobs: Sequence[PriceJob], allowed: np.
                                     allowed=allowed)
         sols = dict(zip(rest, solved, strict=True))
     dp_s = (time.perf_counter() - t0) / max(1, len(jobs))
-    known = {i: next((k for k, ch in enumerate(jobs[i][2] if len(jobs[i]) > 2 else ())
-                      if np.array_equal(sol.choice, ch)), -1) for i, sol in sols.items()}
+    known = {i: next((k for k, ch in enumerate(jobs[i].known) if np.array_equal(sol.choice, ch)), -1)
+             for i, sol in sols.items()}
     new = [i for i, sol in sols.items() if sol.status.ok and known[i] < 0]
     t1 = time.perf_counter()
     Z = np.full((len(jobs), 3), np.nan)
@@ -554,7 +560,7 @@ def price(om: OptionModel, dp_tol: float, jobs: Sequence[PriceJob], allowed: np.
         sol = sols[i]
         ub = float(om.model.mu0 @ sol.V) + float(sol.bound)
         if i in new:
-            ub = max(ub, float(np.asarray(job[0], dtype=float) @ Z[i]))
+            ub = max(ub, float(np.asarray(job.c, dtype=float) @ Z[i]))
         out.append(PricedColumn(sol.status, sol.choice, ub, int(sol.iterations) + int(sweeps[i]), Z[i],
                                 float(err[i]), sol.V, float(sol.bound), known[i], dp_s=dp_s,
                                 eval_s=eval_s if i in new else 0.0))
@@ -579,8 +585,8 @@ def price_weights(executor: Executor, om_handle: Any, C: Sequence[np.ndarray], d
     called while the tasks run (every ``POLL_S``); an exception it raises (a cancel) cancels the tasks left and
     propagates.  Answers come back in the order of ``C``, whatever order the tasks finish in.
     """
-    jobs = [(np.asarray(c, dtype=float), starts[i] if starts is not None else None,
-             tuple(known[i]) if known is not None else (), ceilings[i] if ceilings is not None else None)
+    jobs = [PriceJob(np.asarray(c, dtype=float), starts[i] if starts is not None else None,
+                     tuple(known[i]) if known is not None else (), ceilings[i] if ceilings is not None else None)
             for i, c in enumerate(C)]
     b = max(1, min(int(block), math.ceil(len(jobs) / max(1, executor.parallelism))))
     chunks = [jobs[i:i + b] for i in range(0, len(jobs), b)]
@@ -608,4 +614,4 @@ def _price_task(om: OptionModel, args: tuple[float, Sequence[PriceJob]]) -> list
 
 
 __all__ = ["EXECUTORS", "Executor", "LocalExecutor", "PricedColumn", "RayExecutor", "Task", "TaskFailed",
-           "make_executor", "price", "price_block_size", "price_weights"]
+           "PriceJob", "make_executor", "price", "price_block_size", "price_weights"]

@@ -36,7 +36,7 @@ from .backends.lp import option_transitions, solve_occupancy_lp
 from .checks import certify, check_task_weights, check_tol
 from .errors import InvalidOptionError, SolverError
 from .evaluation import OBJECTIVES, gif_weights
-from .executor import Executor, LocalExecutor, PricedColumn, price, price_block_size, price_weights
+from .executor import Executor, LocalExecutor, PricedColumn, PriceJob, price, price_block_size, price_weights
 from .options import OptionModel
 from .policy import OptionPolicy, RandomizedOptionPolicy
 from .results import Bound, Status, jsonable
@@ -159,7 +159,7 @@ class _Pricer:
 
     def solve(self, c: np.ndarray, warm: Sequence[int] = ()) -> tuple[int, float, bool]:
         """Maximise ``c . z``: returns (column index, certified upper bound on ``max c . z``, new column?)."""
-        job = (c, self.start(c, warm), tuple(self.columns[i].choice for i in warm))
+        job = PriceJob(c, self.start(c, warm), tuple(self.columns[i].choice for i in warm))
         p = price(self.om, self.dp_tol, [job])[0]
         return self.record(c, warm, p)
 
@@ -172,7 +172,7 @@ class _Pricer:
         """
         c, V, bound = self.last
         allowed = optimal_options(self.om, gif_weights(c), V, bound)
-        p = price(self.om, self.dp_tol, [(c2, self.start(c2, [col]), (self.columns[col].choice,))],
+        p = price(self.om, self.dp_tol, [PriceJob(c2, self.start(c2, [col]), (self.columns[col].choice,))],
                   allowed=allowed)[0]
         i, _, new = self.record(c, [col], replace(p, V=V, dp_bound=bound), lexicographic=True)
         return i, new

@@ -295,7 +295,7 @@ def test_a_ceiling_is_proved_only_above_the_optimum(T: int) -> None:
     one below the optimum never is, and that weight is then solved to the reference optimum."""
     from solver.backends.dp import below_ceilings
     from solver.evaluation import gif_weights
-    from solver.executor import price
+    from solver.executor import PriceJob, price
     from solver.multi import _Pricer
 
     om = small_planner().option_model(T)
@@ -310,7 +310,7 @@ def test_a_ceiling_is_proved_only_above_the_optimum(T: int) -> None:
         _, ub, met, count = below_ceilings(om, [gif_weights(c)], U[:, None], np.array([-np.inf]), max_sweeps=k)
         assert not met[0] and count[0] == k and ub[0] >= best - 1e-9, (k, ub[0], best)
     _, ub8, _, _ = below_ceilings(om, [gif_weights(c)], U[:, None], np.array([-np.inf]))
-    above, below = price(om, 1e-10, [(c, U, (), float(ub8[0])), (c, U, (), best - 1e-3)])
+    above, below = price(om, 1e-10, [PriceJob(c, U, (), float(ub8[0])), PriceJob(c, U, (), best - 1e-3)])
     assert above.bounded and best - 1e-9 <= above.ub <= float(ub8[0]) and above.choice.size == 0
     assert not below.bounded and float(c @ below.z) == pytest.approx(best, abs=1e-8)
     assert below.ub >= best - 1e-9
