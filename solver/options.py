@@ -79,6 +79,19 @@ def per_mode(fn: Callable[[_A], _R], items: Iterable[_A], entries: int) -> list[
     return _THREADS.map(fn, items)
 
 
+def product(P: Any, X: np.ndarray) -> np.ndarray:
+    """``P @ X`` for a chain (CSR matrix or matrix-free operator) and a vector or an ``(S, c)`` block.
+
+    A CSR matrix times a block of two columns is done column by column: scipy's block kernel (``csr_matvecs``) took
+    150 us there against 2 x 50 us for the vector kernel on paper-4x4 (from three columns on the block kernel costs
+    the same or less, 0.41x at 16).  Either way each column's sums run in the order of its product alone.
+    """
+    if X.ndim == 2 and X.shape[1] == 2 and sp.issparse(P):
+        return np.column_stack((P @ X[:, 0], P @ X[:, 1]))
+    out: np.ndarray = P @ X
+    return out
+
+
 @dataclass(frozen=True, eq=False)
 class OptionModel:
     """``M_T``: per mode the Markov chain of its sub-policy in the real MDP and the option rewards.
@@ -174,7 +187,7 @@ class OptionModel:
         def one(k: int) -> None:
             c = V
             for t in range(self.T):
-                c = g * (self.chains[k] @ c)
+                c = g * product(self.chains[k], c)
                 out[k, t] = c
 
         per_mode(one, range(self.n_modes), V.size)
@@ -247,7 +260,7 @@ class OptionModel:
             k, tmax, masks = sel
             c = V
             for t in range(tmax):
-                c = g * (self.chains[k] @ c)
+                c = g * product(self.chains[k], c)
                 # modes write disjoint entries (each state takes one option), so threads never collide
                 np.copyto(out, c, where=self._where(masks[t], V))
 
@@ -271,7 +284,7 @@ class OptionModel:
             z = np.zeros_like(y)
             for t in range(tmax, 0, -1):
                 np.add(z, y, out=z, where=self._where(masks[t - 1], y))
-                z = g * (chains_T[k] @ z)
+                z = g * product(chains_T[k], z)
             return z
 
         out = np.zeros_like(y)
