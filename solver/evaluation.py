@@ -11,12 +11,11 @@ import math
 
 import numpy as np
 
-from .backends.dp import evaluate_options, occupancy_columns
+from .backends.dp import EVAL_TOL, evaluate_options, occupancy_columns
 from .errors import InvalidOptionError
 from .options import OptionModel
 
 OBJECTIVES: tuple[str, ...] = ("G", "I", "K")
-EVAL_TOL = 1e-11  # relative accuracy of every exact evaluation (far inside SPEC §7's 1e-6)
 OCCUPANCY_TOL = 1e-12  # default l1 accuracy of an occupancy measure (a weighted solve asks for what its tol needs)
 BLOCK_EVAL_MAX_STATES = 50_000  # evaluate G, I, F as one (S, 3) block up to here (faster on paper-4x4), by column above
 

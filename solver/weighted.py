@@ -254,16 +254,25 @@ def _report(om: OptionModel, ws: Sequence[tuple[float, float]], sols: Sequence[B
             R = om.policy_rewards(sols[j].choice)
             rw[:, i] = ws[j][0] * R[:, 0] + ws[j][1] * R[:, 1]
         V0 = np.stack([sols[j].V for j in ok], axis=1)
-        weighted, ev_bound, _ = evaluate_columns(om, choice, rw, X0=V0, tol=EVAL_TOL)
+        ev = np.array([sols[j].info.get("evaluation_error", math.inf) for j in ok])
+        if (ev <= EVAL_TOL * np.maximum(1.0, np.abs(V0).max(axis=0, initial=0.0))).all():
+            # the backend's values are already exact evaluations of its policies (dp), with the Bellman residual
+            # of those very values
+            weighted, ev_bound = V0, ev
+            residuals = [float(sols[j].info["bellman_residual"]) for j in ok]
+        else:
+            weighted, ev_bound, _ = evaluate_columns(om, choice, rw, X0=V0, tol=EVAL_TOL)
+            # The Bellman residual of each evaluated policy certifies its optimality.
+            Q = om.continuations(weighted).reshape((om.n_options,) + weighted.shape)
+            residuals = []
+            for i, j in enumerate(ok):
+                best = np.where(om.active, (Q[:, :, i] + om.weighted_rewards(ws[j])).max(axis=0), 0.0)
+                residuals.append(float(np.abs(best - weighted[:, i]).max()) if S else 0.0)
         # G, I, K at mu0 a thousand times finer than the answer's relative accuracy (never coarser than 1e-10 in l1)
         Z, z_err = occupancy_objectives(om, choice, tol=min(1e-10, max(OCCUPANCY_TOL, 1e-3 * tol)))
-        # The Bellman residual of each evaluated policy certifies its optimality.
-        Q = om.continuations(weighted).reshape((om.n_options,) + weighted.shape)
         for i, j in enumerate(ok):
             sol = sols[j]
-            q = Q[:, :, i] + om.weighted_rewards(ws[j])
-            best = np.where(om.active, q.max(axis=0), 0.0)
-            residual = float(np.abs(best - weighted[:, i]).max()) if S else 0.0
+            residual = residuals[i]
             subopt = (residual + float(ev_bound[i])) / (1.0 - m.gamma)
             G, I, K = (float(x) for x in Z[i])
             at = {"G": G, "I": I, "K": K, "weighted": float(m.mu0 @ weighted[:, i])}

@@ -25,6 +25,7 @@ TIE_REL = 1e-9  # SPEC §7: ties within 1e-9 * max(1, |best|) go to the first ch
 DIRECT_MAX_STATES = 60_000  # sparse LU fallback for policy evaluation up to this size
 VI_FIRST_STATES = 5_000  # flat solves above this size start with value iteration (measured 3x faster at 4e4)
 VI_TOL = 1e-7  # value iteration stops here and hands over to policy iteration (relative)
+EVAL_TOL = 1e-11  # relative accuracy of every exact evaluation of a returned policy (far inside SPEC §7's 1e-6)
 KRYLOV_MAX_ITER = 40  # BiCGSTAB iterations (2 products each) before the start falls back to the fixed point
 CEILING_SWEEPS = 8  # Bellman sweeps spent proving a weight's optimum below its ceiling (below_ceilings)
 KRYLOV_START = True  # M_T policy evaluations start from a BiCGSTAB solve (benchmarks/bench_interactive.py toggles it)
@@ -362,6 +363,8 @@ def solve_options_many(om: OptionModel, weights: Sequence[Sequence[float]], tol:
         return np.where(act, ch.reshape(s, c), -1)
 
     sweeps = np.zeros(n, dtype=int)
+    ev_bound = np.full(n, np.inf)  # certified error of V as the value of the current policy (after an evaluation)
+    ev_tol = min(tol * 1e-2, EVAL_TOL)  # as exact as the report needs, so the final evaluation serves it too
     vi_ok = np.zeros(n, dtype=bool)
     # 1) value iteration to a moderate accuracy, each column until its own test holds
     vi_tol = max(tol, VI_TOL)
@@ -394,7 +397,7 @@ def solve_options_many(om: OptionModel, weights: Sequence[Sequence[float]], tol:
             break
         ch = choice[:, live]
         rw = np.where(act, np.take_along_axis(Rw[:, :, live], np.maximum(ch, 0)[None], axis=0)[0], 0.0)
-        Vl, _, n_eval = evaluate_columns(om, ch, rw, X0=V[:, live], tol=tol * 1e-2)
+        Vl, ev_bound[live], n_eval = evaluate_columns(om, ch, rw, X0=V[:, live], tol=ev_tol)
         V[:, live] = Vl
         sweeps[live] += n_eval
         pi_steps[live] += 1
@@ -411,7 +414,7 @@ def solve_options_many(om: OptionModel, weights: Sequence[Sequence[float]], tol:
         choice[:, moved] = final[:, moved]
         ch = choice[:, moved]
         rw = np.where(act, np.take_along_axis(Rw[:, :, moved], np.maximum(ch, 0)[None], axis=0)[0], 0.0)
-        Vm, _, n_eval = evaluate_columns(om, ch, rw, X0=V[:, moved], tol=tol * 1e-2)
+        Vm, ev_bound[moved], n_eval = evaluate_columns(om, ch, rw, X0=V[:, moved], tol=ev_tol)
         V[:, moved] = Vm
         sweeps[moved] += n_eval
         Q[:, :, moved] = q_of(Vm, moved)
@@ -423,7 +426,7 @@ def solve_options_many(om: OptionModel, weights: Sequence[Sequence[float]], tol:
         bound = float(residual[j]) / (1.0 - g)
         status = certify(Status.OPTIMAL if vi_ok[j] else Status.MAX_ITERATIONS, bound, tol, value_scale(V[:, j]))
         out.append(BackendSolution(status, V[:, j].copy(), choice[:, j].copy(), bound, int(sweeps[j]), elapsed,
-                                   {"bellman_residual": float(residual[j]),
+                                   {"bellman_residual": float(residual[j]), "evaluation_error": float(ev_bound[j]),
                                     "policy_iterations": float(pi_steps[j])}))
     return out
 
