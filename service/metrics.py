@@ -30,6 +30,8 @@ TENANT_REJECTED = Counter("attnplan_tenant_rejected_total", "Requests refused by
 BATCH_SIZE = Histogram("attnplan_solver_batch_size", "Work items per task sent to a solver process (coalesced "
                        "weighted solves on one option model)", buckets=(1, 2, 4, 8, 16, 32, 64))
 BATCHED = Counter("attnplan_solver_batched_items_total", "Work items answered as part of a batch of two or more")
+BLOCK_SOLVED = Counter("attnplan_solver_block_solved_items_total", "Weighted solves of a batch answered as a column "
+                       "of one block solve (Planner.solve_many)")
 JOBS = Counter("attnplan_jobs_total", "Jobs finished", ["kind", "status"])
 
 

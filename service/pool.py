@@ -214,6 +214,8 @@ class _Slot:
                     elif kind == "part":  # one answer of a batch, sent as soon as it was ready
                         item, answer = sent[payload[1]], payload[2]
                         self._learn([item], [answer])
+                        if isinstance(answer, dict) and (answer.get("meta") or {}).get("block_size"):
+                            metrics.BLOCK_SOLVED.inc()
                         if item in live:  # else answered already (timed out or cancelled, detached)
                             live.remove(item)
                             if cancel_sent is not None:

@@ -179,8 +179,12 @@ def _canonical(spec: Any) -> Any:
 
 
 def op_solve(planner: Any, params: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
-    res = planner.solve(T=params["T"], weights=_weights(params), backend=params["backend"], tol=params["tol"],
-                        progress=progress)
+    return solve_view(planner.solve(T=params["T"], weights=_weights(params), backend=params["backend"],
+                                    tol=params["tol"], progress=progress), params)
+
+
+def solve_view(res: Any, params: dict[str, Any]) -> dict[str, Any]:
+    """The answer of a weighted solve (a ``solver.weighted.AttentionResult``), solved alone or in a block."""
     out = _dict(res)
     # Maps keyed by solver labels become lists of typed items (a generated client reads them as attributes).
     out["option_usage"] = [{"mode": m, "t": t, "decision_states": n}
@@ -338,14 +342,13 @@ def run_tasks(cache: PlannerCache, tasks: list[dict[str, Any]], progress: Progre
               t0: float | None = None, on_answer: Callable[[int, dict[str, Any]], None] | None = None
               ) -> list[dict[str, Any]]:
     """Tasks on one model (one ``coalesce_key`` when more than one), answer ``i`` for ``tasks[i]`` exactly as it
-    would be alone in that order: the model is loaded once, then each task runs its own op on the planner.
-
-    The weights are deliberately not handed to ``Planner.solve_many`` as one block: its block solve answers a
-    column in other last bits than a lone solve does (``objectives`` to an ulp, the certificate's
-    ``objective_error`` in its third digit, measured on paper-4x4 at T=4), and a request must get the bytes it gets
-    alone; on paper-4x4 the block saves 4-10% a weight (batches of 4-16), while the batch's one pipe message and one
-    model resolution are kept.  ``on_answer(i, answer)`` is called as each answer is ready (the solver process
-    sends it at once, so a request does not wait for its batch-mates).  Never raises."""
+    would be alone: the model is loaded once, the batch's weighted solves are solved as the columns of one block
+    where that answers each column bit for bit as alone (``_solve_block``), then each task's answer is shaped
+    (and any other task run) in turn.  A task in a block gets the answer it gets alone on the planner as the block
+    found it (a lone solve's warm start is the nearest weights solved before it; a block's columns all start
+    from the weights solved before the block).  ``on_answer(i, answer)`` is called as each answer is ready (the
+    solver process sends it at once, so a request does not wait for batch-mates that run after it).  Never
+    raises."""
     def emit(i: int, answer: dict[str, Any]) -> dict[str, Any]:
         if on_answer is not None:
             on_answer(i, answer)
@@ -371,8 +374,52 @@ def run_tasks(cache: PlannerCache, tasks: list[dict[str, Any]], progress: Progre
     shared: dict[str, Any] = {"model_id": mid, "cache_hit": hit, "model_s": t_model}
     if len(tasks) > 1:
         shared["batch_size"] = len(tasks)
-    return [emit(i, _run_on(planner, task, progress, dict(shared), time.perf_counter()))
-            for i, task in enumerate(tasks)]
+    t_block = time.perf_counter()
+    solved = _solve_block(planner, tasks, progress)
+    share = (time.perf_counter() - t_block) / max(1, len(solved))  # each column's part of the block's time
+    out = []
+    for i, task in enumerate(tasks):
+        meta = dict(shared)
+        if i in solved:
+            meta["block_size"] = len(solved)
+        out.append(emit(i, _run_on(planner, task, progress, meta, time.perf_counter(), solved.get(i),
+                                   share if i in solved else 0.0)))
+    return out
+
+
+def _solve_block(planner: Any, tasks: list[dict[str, Any]], progress: ProgressFn) -> dict[int, Any]:
+    """The weighted solves of a batch (one ``coalesce_key``: one ``M_T``, backend and tolerance) solved by one
+    ``Planner.solve_many`` call, each sparse product serving every column: task index -> its result (or the
+    ``CancelledError`` that stopped the block).  Only where the option model answers a block's columns bit for
+    bit as alone (``OptionModel.exact_block_columns``, the solver's rule); tasks with invalid weights, or that
+    become jobs (``_deferred``), stay out, and if the block fails otherwise every task runs alone (and gets its
+    own error): what is not returned here runs alone in ``_run_on``."""
+    from solver.checks import normalise_weights
+    from solver.errors import CancelledError
+
+    if len(tasks) < 2 or any(t.get("op") != "solve" for t in tasks):
+        return {}
+    params = tasks[0]["params"]
+    members: list[int] = []
+    try:
+        if not planner.option_model(params["T"], progress).exact_block_columns:
+            return {}
+        for i, task in enumerate(tasks):
+            try:
+                normalise_weights(_weights(task["params"]))
+            except Exception:  # noqa: BLE001 - answered alone, with its own error
+                continue
+            if _deferred(planner, task, {}) is None:
+                members.append(i)
+        if len(members) < 2:
+            return {}
+        results = planner.solve_many(params["T"], [_weights(tasks[i]["params"]) for i in members],
+                                     backend=params["backend"], tol=params["tol"], progress=progress)
+    except CancelledError as exc:  # the pool cancels a batch's work only when none of its tasks waits any more
+        return {i: exc for i in (members or range(len(tasks)))}
+    except Exception:  # noqa: BLE001 - each task alone then says what is wrong with it
+        return {}
+    return dict(zip(members, results, strict=True))
 
 
 def _deferred(planner: Any, task: dict[str, Any], meta: dict[str, Any]) -> float | None:
@@ -386,8 +433,9 @@ def _deferred(planner: Any, task: dict[str, Any], meta: dict[str, Any]) -> float
 
 
 def _run_on(planner: Any, task: dict[str, Any], progress: ProgressFn, meta: dict[str, Any],
-            t_start: float) -> dict[str, Any]:
-    """One task's op on its loaded planner (``run_tasks``); never raises."""
+            t_start: float, solved: Any = None, solved_s: float = 0.0) -> dict[str, Any]:
+    """One task's op on its loaded planner (``run_tasks``); ``solved``: its weighted solve's result from a block
+    (``_solve_block``, which took ``solved_s`` of its time), else the op runs here.  Never raises."""
     op = task["op"]
     params = task.get("params", {})
     where = (task.get("source") or {}).get("where", "/model")
@@ -396,7 +444,9 @@ def _run_on(planner: Any, task: dict[str, Any], progress: ProgressFn, meta: dict
         if est is not None:
             return {"ok": False, "error": {"kind": "deferred", "estimate": est}, "meta": meta}
         try:
-            out = OPS[op](planner, params, progress)
+            if isinstance(solved, BaseException):
+                raise solved
+            out = OPS[op](planner, params, progress) if solved is None else solve_view(solved, params)
             if op == "describe":
                 out["spec"] = _canonical(task["source"].get("spec"))
         except _Where:
@@ -408,7 +458,7 @@ def _run_on(planner: Any, task: dict[str, Any], progress: ProgressFn, meta: dict
             head = field.lstrip("/").split("/", 1)[0]
             raise _Where("" if (not field or head in params) else where, exc) from exc
         meta["summary"] = summary_of(planner)
-        meta["solve_s"] = time.perf_counter() - t_start
+        meta["solve_s"] = time.perf_counter() - t_start + solved_s
         return {"ok": True, **out, "meta": meta}
     except _Where as w:
         return {"ok": False, "error": _error(w.exc, w.where)}

@@ -124,6 +124,15 @@ class OptionModel:
         """Decision states (non-terminal)."""
         return ~self.model.terminal
 
+    @property
+    def exact_block_columns(self) -> bool:
+        """Whether a column of a block solve on this option model (``solver.weighted.solve_weighted_many``) is bit
+        for bit the lone solve of its weights with the same start (objectives, values, certificate): true when every
+        chain is a sparse matrix, whose product with a block sums each column's terms in the order of the product
+        with that column alone; a matrix-free chain's contractions (BLAS) round a block's columns differently.
+        The one rule a caller that gathers requests into blocks and promises each its lone answer reads."""
+        return all(sp.issparse(c) for c in self.chains)
+
     def option(self, o: int) -> tuple[int, int]:
         """Option index -> (mode index, t), ``k`` major and ``t`` minor (SPEC §4)."""
         return o // self.T, o % self.T + 1

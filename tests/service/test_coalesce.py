@@ -7,12 +7,14 @@ when they carry a ``batch`` tag, so those tests do not depend on the solver's sp
 
 from __future__ import annotations
 
+import copy
 import json
 import re
 import threading
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from fastapi.testclient import TestClient
 
 from service.planning import PlanningService
@@ -54,6 +56,7 @@ def _metric(client: TestClient, name: str) -> float:
 
 
 BATCHED = "attnplan_solver_batched_items_total"
+BLOCKED = "attnplan_solver_block_solved_items_total"
 
 
 def _restarts(client: TestClient) -> float:
@@ -77,25 +80,134 @@ def test_coalesce_key_is_the_option_model() -> None:
     assert coalesce_key({"op": "sleep", "source": None, "params": {"batch": "x"}}) is not None
 
 
-def test_a_batch_answers_each_task_as_alone() -> None:
-    """The worker's batch path against its one-task path on two identical fresh caches: each answer is the one the
-    task gets alone in the same order, the per-request views (lookups, table) kept per task, and a bad task in the
-    batch answered with its own error."""
-    tasks = [_solve([0.21, 0.79]), _solve([0.55, 0.45], lookups=[PAPER_X0], table_limit=3), _solve([0.0, 0.0]),
-             _solve([0.93, 0.07])]
-    cache = _fresh_cache()
-    alone = [run_task(cache, t, _no_progress) for t in tasks]
-    together = run_tasks(_fresh_cache(), tasks, _no_progress)
-    assert [a["ok"] for a in alone] == [True, True, False, True]
-    assert [b["ok"] for b in together] == [True, True, False, True]
+def _alone_and_together(cache: PlannerCache, tasks: list[dict[str, Any]], in_turn: bool = False
+                        ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """Each task run alone on a copy of ``cache`` (the solver process as the batch finds it; ``in_turn``: one copy
+    for all, the tasks alone one after the other, as a batch without a block runs them), and the tasks run as one
+    batch on ``cache``.  A lone solve's warm start is the nearest weights solved before it, so which solves came
+    first can move its last bits."""
+    copied = copy.deepcopy(cache)
+    alone = [run_task(copied if in_turn else copy.deepcopy(cache), t, _no_progress) for t in tasks]
+    return alone, run_tasks(cache, tasks, _no_progress)
+
+
+def _assert_same_bodies(alone: list[dict[str, Any]], together: list[dict[str, Any]]) -> None:
     for a, b in zip(alone, together, strict=True):
+        assert a["ok"] == b["ok"]
         if not a["ok"]:
-            assert b == a and a["error"]["kind"] == "invalid" and a["error"]["field"] == "/weights"
+            assert b == a
             continue
-        assert b["meta"]["batch_size"] == 4 and "batch_size" not in a["meta"]
+        assert b["meta"]["batch_size"] == len(together) and "batch_size" not in a["meta"]
         assert _stable(PlanningService.body_of("solve", a)) == _stable(PlanningService.body_of("solve", b))
+
+
+def test_a_batch_answers_each_task_as_alone() -> None:
+    """The worker's batch path against its one-task path: each answer is, byte for byte, the one the task gets
+    alone on the solver process as the batch found it; paper-4x4's ``M_T`` (joint CSR chains) answers a block's
+    columns bit for bit as alone, so its valid solves are solved as one block (``Planner.solve_many``), the
+    per-request views (lookups, table) kept per task, and a bad task answered alone with its own error."""
+    tasks = [_solve([0.21, 0.79]), _solve([0.55, 0.45], lookups=[PAPER_X0], table_limit=3), _solve([0.0, 0.0]),
+             _solve([0.93, 0.07]), _solve([0.21, 0.79])]
+    cache = _fresh_cache()
+    _, planner, _ = cache.get(tasks[0]["source"])
+    assert planner.option_model(4).exact_block_columns
+    alone, together = _alone_and_together(cache, tasks)
+    assert [b["ok"] for b in together] == [True, True, False, True, True]
+    assert alone[2]["error"]["kind"] == "invalid" and alone[2]["error"]["field"] == "/weights"
+    _assert_same_bodies(alone, together)
+    assert [b.get("meta", {}).get("block_size") for b in together] == [4, 4, None, 4, 4]  # a repeat shares its column
     assert together[1]["result"]["policy"]["lookups"][0]["state"] == PAPER_X0
     assert len(together[1]["result"]["policy"]["table"]) == 3 and together[0]["result"]["policy"]["table"] is None
+
+
+def test_a_cancelled_block_answers_each_of_its_tasks_cancelled() -> None:
+    """The pool cancels a batch's work only when none of its requests waits any more; a cancel inside the block
+    solve stops the block and answers each of its tasks as cancelled (as each would be alone)."""
+    def cancel(fraction: float, message: str = "") -> bool:
+        return False
+
+    tasks = [_solve([0.3, 0.7]), _solve([0.6, 0.4]), _solve([0.0, 0.0])]
+    cache = _fresh_cache()
+    alone = [run_task(copy.deepcopy(cache), t, cancel) for t in tasks]
+    together = run_tasks(cache, tasks, cancel)
+    assert [a["error"]["kind"] for a in alone] == ["cancelled", "cancelled", "invalid"]
+    assert [b["error"] for b in together] == [a["error"] for a in alone]
+    assert run_tasks(cache, tasks[:2], _no_progress)[1]["meta"]["block_size"] == 2  # the planner is still usable
+
+
+def ring_spec(d: int = 4, seed: int = 0) -> dict[str, Any]:
+    """A factored model of three variables of ``d`` values in a ring (each depends on itself and its neighbour,
+    with random CPTs of a fixed seed): 64 states at ``d = 4``, whose joint matrices need 2 x 64 x 64 entries."""
+    rng = np.random.default_rng(seed)
+    names = ["x0", "x1", "x2"]
+
+    def cpt() -> list[Any]:
+        t = rng.random((d, d, d)) + 0.05
+        t = (t / t.sum(axis=-1, keepdims=True)).round(6)
+        t[..., -1] = 1.0 - t[..., :-1].sum(axis=-1)  # rows sum to 1 after the rounding
+        return list(t.tolist())
+
+    return {"kind": "factored", "name": "ring", "gamma": 0.9,
+            "variables": [{"name": v, "values": [str(k) for k in range(d)]} for v in names],
+            "actions": ["stay", "push"],
+            "transitions": {v: {"parents": [v, names[i - 1]], "cpt": {"stay": cpt(), "push": cpt()}}
+                            for i, v in enumerate(names)},
+            "objectives": {"task": {"terms": [{"vars": [v], "table": rng.normal(0.0, 2.0, d).round(3).tolist()}
+                                              for v in names]}},
+            "x0": {v: "0" for v in names}, "sensing_costs": {v: 1 + i for i, v in enumerate(names)},
+            "modes": [{"name": "first", "attended": names[:1]}, {"name": "rest", "attended": names[1:]}]}
+
+
+# the ring's joint matrices do not fit: its DBN keeps the matrix-free operator (solver.dbn.dbn_transitions)
+RING_LIMITS = {**LIMITS, "max_transitions": 2 * 64 + 2}
+
+
+def test_a_batch_on_a_matrix_free_model_runs_its_solves_alone() -> None:
+    """A DBN model on the matrix-free operator: its block columns are not bit for bit its lone solves (BLAS
+    contractions round a block differently; shown here on this model), so the option model says so
+    (``exact_block_columns``) and the batch runs its solves one after the other, each answer the bytes it gets
+    alone in that order."""
+    from solver.dbn import DBNTransitions
+
+    spec = ring_spec()
+    tasks = [{"op": "solve", "source": {"spec": spec, "id": "ring", "where": "/model_id"},
+              "params": {"T": 3, "weights": [w, 1 - w], "backend": "dp", "tol": 1e-8, "lookups": [],
+                         "table_limit": 0}} for w in (0.21, 0.55, 0.93, 0.4)]
+    cache = PlannerCache(8, RING_LIMITS)
+    assert run_task(cache, {**tasks[0], "params": {**tasks[0]["params"], "weights": [0.7, 0.3]}}, _no_progress)["ok"]
+    _, planner, _ = cache.get(tasks[0]["source"])
+    assert type(planner.model.transitions) is DBNTransitions
+    assert not planner.option_model(3).exact_block_columns
+    ws = [tuple(t["params"]["weights"]) for t in tasks]
+    block = copy.deepcopy(planner).solve_many(3, ws, backend="dp")
+    lone = [copy.deepcopy(planner).solve(3, w, backend="dp") for w in ws]
+    assert any(b.objectives != a.objectives or b.bound.residuals != a.bound.residuals
+               for a, b in zip(lone, block, strict=True))  # why the rule exists (if not, the rule may say True)
+    alone, together = _alone_and_together(cache, tasks, in_turn=True)
+    assert all(b["ok"] for b in together)
+    _assert_same_bodies(alone, together)
+    assert all("block_size" not in b["meta"] for b in together)
+
+
+def test_block_columns_are_exact_on_sparse_chains() -> None:
+    """The rule (``OptionModel.exact_block_columns``) on the ring's two operators: with its joint CSR matrices
+    every column of a block is bit for bit its lone solve (objectives, values, certificate, policy)."""
+    from solver import Planner, load_model
+    from solver.spec import Limits
+
+    planner = Planner(load_model(ring_spec(), limits=Limits(max_transitions=50_000_000)))
+    om = planner.option_model(3)
+    assert om.exact_block_columns
+    planner.solve(3, (0.7, 0.3), backend="dp")
+    ws = [(0.21, 0.79), (0.55, 0.45), (0.93, 0.07), (0.4, 0.6)]
+    for w, res in zip(ws, copy.deepcopy(planner).solve_many(3, ws, backend="dp"), strict=True):
+        alone = copy.deepcopy(planner).solve(3, w, backend="dp")
+        assert res.objectives == alone.objectives and res.bound.residuals == alone.bound.residuals
+        assert res.iterations == alone.iterations
+        assert np.array_equal(res.weighted_values, alone.weighted_values)
+        assert np.array_equal(res.policy.choice, alone.policy.choice)
+    matrix_free = Planner(load_model(ring_spec(), limits=Limits(max_transitions=RING_LIMITS["max_transitions"])))
+    assert not matrix_free.option_model(3).exact_block_columns
 
 
 def _block(client: TestClient, seconds: float) -> str:
@@ -108,27 +220,27 @@ def _block(client: TestClient, seconds: float) -> str:
 
 def test_queued_solves_are_coalesced_with_the_bodies_they_get_alone(tmp_path: Path) -> None:
     """Over HTTP: three distinct solves (as jobs, so that their order is known) that queue while the one solver
-    process is busy run as one batch, and each result equals the body of the same request sent alone, in the same
-    order, to an identical fresh server."""
+    process is busy run as one batch, solved as one block, and each result equals the body of the same request
+    sent alone to a fresh server (its solver process as the batch found it: just started)."""
     requests = [{"preset": "paper-4x4", "T": 4, "weights": [w, 1 - w]} for w in (0.15, 0.45, 0.8)]
     requests[1]["lookups"] = [PAPER_X0]
     opts = {"solver_workers": 1, "queue_size": 8, "warm_presets": ["paper-4x4"], "response_cache_size": 0,
             "solve_batch_max": 16}
-    with service_client(tmp_path / "alone", **opts) as c:
-        alone = []
-        for req in requests:
+    alone = []
+    for i, req in enumerate(requests):
+        with service_client(tmp_path / f"alone{i}", **opts) as c:
             r = c.post("/v1/solve", json=req)
             assert r.status_code == 200, r.text
             alone.append(r.json())
     with service_client(tmp_path / "batched", **opts) as c:
-        before = _metric(c, BATCHED)
+        before, blocked = _metric(c, BATCHED), _metric(c, BLOCKED)
         loc = _block(c, 1.5)
         jobs = [c.post("/v1/solve?mode=async", json=req) for req in requests]
         assert [j.status_code for j in jobs] == [202, 202, 202], [j.text for j in jobs]
         assert wait_job(c, loc)["status"] == "succeeded"
         done = [wait_job(c, j.headers["location"]) for j in jobs]
         assert [d["status"] for d in done] == ["succeeded"] * 3, done
-        assert _metric(c, BATCHED) - before == 3
+        assert _metric(c, BATCHED) - before == 3 and _metric(c, BLOCKED) - blocked == 3
     for a, d in zip(alone, done, strict=True):
         assert _stable(d["result"]) == _stable(a)
     assert done[1]["result"]["policy"]["lookups"][0]["state"] == PAPER_X0
