@@ -61,7 +61,8 @@ print(f"CPU per request: server {1000 * (s1 - s0) / tick / max(n, 1):.1f} ms, so
       f"{1000 * (w1 - w0) / tick / max(n, 1):.1f} ms ({n:.0f} requests)")
 tasks, items = m("attnplan_solver_batch_size_count"), m("attnplan_solver_batch_size_sum")
 print(f"solver tasks {tasks:.0f} for {items:.0f} work items (mean batch {items / max(tasks, 1):.2f}), "
-      f"{m('attnplan_solver_batched_items_total'):.0f} items in batches of 2 or more")
+      f"{m('attnplan_solver_batched_items_total'):.0f} items in batches of 2 or more, "
+      f"{m('attnplan_solver_block_solved_items_total'):.0f} solved as columns of a block")
 solves, solve_s = m('attnplan_solve_duration_seconds_count{kind="solve"}'), m('attnplan_solve_duration_seconds_sum{kind="solve"}')
 print(f"mean time of a solve request in its solver task {1000 * solve_s / max(solves, 1):.1f} ms ({solves:.0f})")
 PY
