@@ -9,12 +9,12 @@ stop within a grace period is killed and replaced too.  Results are handed back 
 
 **Batches.** Work items whose tasks have the same ``service.worker.coalesce_key`` (weighted solves on one option
 model) that are waiting when a slot takes one are taken with it, up to ``max_batch``, and sent as one ``("tasks",
-...)`` message: the process answers each in turn (``worker.run_tasks``) and sends each answer as soon as it is
-ready.  Nothing waits for a batch to fill: a batch is what queued up while every process was busy.  Time limits and
-cancellation stay per item: an item that times out or is cancelled is answered at once and detached from its batch,
-which runs on for the others; only when it was the last item still waiting is the process's work stopped (cancel, or
-kill on a time limit) as for a lone task.  A crash fails every item of the batch (each is retried or re-queued by
-its caller, as for a lone task).
+...)`` message: the process solves them as one block where that answers each as alone (``worker.run_tasks``) and
+sends each answer as soon as it is ready.  Nothing waits for a batch to fill: a batch is what queued up while every
+process was busy.  Time limits and cancellation stay per item: an item that times out or is cancelled is answered
+at once and detached from its batch, which runs on for the others; only when it was the last item still waiting is
+the process's work stopped (cancel, or kill on a time limit) as for a lone task.  A crash fails every item of the
+batch (each is retried or re-queued by its caller, as for a lone task).
 
 **Affinity.**  Each slot remembers which named models its process holds a planner for (``model_key``).  A slot
 takes the oldest item whose model its process holds; failing that, it passes over an item whose model another live
@@ -371,7 +371,7 @@ class SolverPool:
     def _take(self, slot: _Slot) -> list[WorkItem] | None:
         """The next batch for ``slot``: the oldest item it should take (``_pick``) and, if its task has a
         ``coalesce_key``, the other waiting items of that key, oldest first, up to ``max_batch`` in all and at most
-        this slot's share of them (a batch runs its items in turn, so the other processes must keep work too)."""
+        this slot's share of them (the other processes must keep work too)."""
         with self._cv:
             while True:
                 if self.closing:

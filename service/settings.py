@@ -70,10 +70,12 @@ class Settings(BaseSettings):
     ray_address: str | None = Field(default=None, description="Ray cluster address host:port for executor=ray "
                                     "(unset: RAY_ADDRESS, else a private single-machine cluster).")
     solver_workers: int = Field(default=2, ge=1, description="Solver processes per server process.")
-    solve_batch_max: int = Field(default=1, ge=1, description="Most waiting weighted solves on one option model "
-                                 "(same model, T, backend, tol) a solver process takes as one task, each answered "
-                                 "as alone; 1 (the default: measured not to pay while a batch's solves run in turn) "
-                                 "turns coalescing off. A batch never waits to fill.")
+    solve_batch_max: int = Field(default=16, ge=1, description="Most waiting weighted solves on one option model "
+                                 "(same named model, T, backend, tol) a solver process takes as one task, at most "
+                                 "its share of them over the processes: solved as the columns of one block "
+                                 "(Planner.solve_many) where the option model answers each column bit for bit "
+                                 "as alone, else one after the other; each answered as alone. 1 turns "
+                                 "coalescing off. A batch never waits to fill.")
     solver_affinity: bool = Field(default=True, description="A solver process leaves a request for a model that "
                                   "another process holds warm, for at most the measured cost of a cold build.")
     solve_timeout_s: float = Field(default=60.0, gt=0, description="Time limit of a synchronous solve (else 504).")
