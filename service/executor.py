@@ -15,6 +15,7 @@ No numerics here: every number comes from ``solver`` (``solver.batch.run_batch``
 from __future__ import annotations
 
 import threading
+import time
 from functools import partial
 from typing import Any
 
@@ -26,6 +27,7 @@ _in_cluster: dict[str, Any] = {"executor": None}  # inside a planner actor: the 
 # The planning jobs that run on the cluster with ATTNPLAN_EXECUTOR=ray (the batch runs there item by item).
 CLUSTER_OPS = ("solve", "constrained", "pareto", "sustaining_bound", "simulate")
 POLL_S = 0.2
+BOX_TIMEOUT_S = 10.0  # a progress box's answer (a tiny actor call on the cluster)
 
 
 def configure(executor: str = "local", ray_address: str | None = None) -> None:
@@ -64,16 +66,86 @@ def _actor_cache(limits: dict[str, int]) -> Any:
     return PlannerCache(1, limits)
 
 
-def _run_on_actor(cache: Any, task: dict[str, Any]) -> dict[str, Any]:
+class ProgressBox:
+    """A cluster job's latest progress and its cancel request, between the solver process that waits for the job
+    and the planner actor that runs it: a tiny Ray actor of its own (no CPU), since a planner actor answers one
+    call at a time and cannot be asked while it runs; on a local stand-in executor the object itself.  Ray ends
+    the actor when the last handle is gone (the waiting solver process's and the running call's)."""
+
+    def __init__(self) -> None:
+        self.fraction, self.message, self.cancelled = 0.0, "", False
+
+    def put(self, fraction: float, message: str) -> bool:
+        """Record the job's progress; whether the job may go on."""
+        self.fraction, self.message = float(fraction), str(message)
+        return not self.cancelled
+
+    def get(self) -> tuple[float, str]:
+        return self.fraction, self.message
+
+    def cancel(self) -> None:
+        self.cancelled = True
+
+
+class _Box:
+    """Either side's handle of a job's ``ProgressBox`` (picklable: a Ray actor handle, or the local object)."""
+
+    def __init__(self, on_ray: bool) -> None:
+        self.on_ray = on_ray
+        if on_ray:
+            import ray
+
+            self.box: Any = ray.remote(num_cpus=0)(ProgressBox).remote()
+        else:
+            self.box = ProgressBox()
+
+    def _call(self, method: str, *args: Any) -> Any:
+        if not self.on_ray:
+            return getattr(self.box, method)(*args)
+        import ray
+
+        return ray.get(getattr(self.box, method).remote(*args), timeout=BOX_TIMEOUT_S)
+
+    def reporter(self) -> _Reporter:
+        return _Reporter(self)
+
+    def latest(self) -> tuple[float, str]:
+        fraction, message = self._call("get")
+        return float(fraction), str(message)
+
+    def cancel(self) -> None:
+        self._call("cancel")
+
+
+class _Reporter:
+    """The progress callback of a job on a planner actor: puts its progress in the job's box at most every
+    ``POLL_S`` (and always the first time), and stops the job (``False``) once the box holds a cancel request."""
+
+    def __init__(self, box: _Box) -> None:
+        self.box, self.last, self.go_on = box, -1.0, True
+
+    def __call__(self, fraction: float, message: str = "") -> bool:
+        now = time.monotonic()
+        if self.go_on and (self.last < 0 or now - self.last >= POLL_S):
+            self.last = now
+            try:
+                self.go_on = bool(self.box._call("put", fraction, message))
+            except Exception:  # noqa: BLE001 - progress is best effort; losing the box must not fail the job
+                pass
+        return self.go_on
+
+
+def _run_on_actor(cache: Any, task: dict[str, Any], progress: Any = None) -> dict[str, Any]:
     """A job's task on a planner actor: ``run_task`` as the solver process runs it, a Pareto search's rounds
-    priced on the cluster through the actor's own connection."""
+    priced on the cluster through the actor's own connection; its progress goes to ``progress`` (a ``_Reporter``
+    of the job's box)."""
     from solver.executor import RayExecutor
 
     from .worker import run_task
 
     if _in_cluster["executor"] is None:
         _in_cluster["executor"] = RayExecutor()  # Ray is initialised in an actor: its connection is reused
-    return run_task(cache, task, _keep_going)
+    return run_task(cache, task, progress or _keep_going)
 
 
 def op_job_on_cluster(task: dict[str, Any], progress: Any, limits: dict[str, int]) -> dict[str, Any] | None:
@@ -97,20 +169,26 @@ def op_job_on_cluster(task: dict[str, Any], progress: Any, limits: dict[str, int
     except Exception:  # noqa: BLE001 - a model that cannot even be named: the solver process reports why
         return None
     ex, _ = executor_for("ray", _config["ray_address"])
+    box = _Box(on_ray=getattr(ex, "name", "") == "ray")
     # "job:" keeps these states (a PlannerCache, kept warm for the model's next jobs: the actors' LRU of 8) apart
     # from a batch's (a PlannerState, dropped after the batch's last item of the model)
     call = ex.submit_keyed(f"job:{key}", partial(_actor_cache, limits), _run_on_actor,
-                           {k: v for k, v in task.items() if k != "job"})
-    message = f"running on the Ray cluster (planner actor of model {key[:12]})"
+                           {k: v for k, v in task.items() if k != "job"}, box.reporter())
+    where = f"on the Ray cluster (planner actor of model {key[:12]})"
     try:
         while True:
             done, _ = ex.wait([call], timeout=POLL_S)
             if done:
                 break
-            if progress(0.0, message) is False:
-                ex.cancel(call)
+            try:
+                fraction, said = box.latest()
+            except Exception:  # noqa: BLE001 - the box is unreachable for a moment: report what is known
+                fraction, said = 0.0, ""
+            if progress(fraction, f"{said}, {where}" if said else f"running {where}") is False:
+                box.cancel()  # the actor's progress callback stops the job at its next report ...
+                ex.cancel(call)  # ... or the call is removed from the actor's queue before it starts
                 raise CancelledError("cancelled by the caller")
-        progress(1.0, message)
+        progress(1.0, f"done {where}")
         return dict(call.result())
     except TaskFailed as exc:
         if exc.cancelled:

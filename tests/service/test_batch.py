@@ -119,3 +119,63 @@ def test_a_job_sent_to_the_cluster_answers_as_the_solver_process(monkeypatch) ->
     finally:
         keyed.close()
         pricing.close()
+
+
+def test_a_cluster_job_reports_progress_and_stops_when_cancelled(monkeypatch, tmp_path) -> None:
+    """ATTNPLAN_EXECUTOR=ray (issue 11): the planner actor running a job puts its progress in the job's progress
+    box, which the solver process polls and forwards, so a job's progress moves before it is done; a cancel request
+    goes the other way and stops the running job at its next report.  The cluster is stood in for by a local
+    executor here (tests/service/test_ray_progress.py runs the same on a real cluster).  The test hook's sleep
+    (progress every 50 ms, honours a cancel, ``journal``: appends its tag when it completes) is the job."""
+    from service import executor as service_executor
+    from solver.executor import LocalExecutor
+
+    keyed = LocalExecutor()
+    monkeypatch.setattr(service_executor, "executor_for", lambda kind, address: (keyed, False))
+    monkeypatch.setitem(service_executor._in_cluster, "executor", keyed)  # no Ray connection from the "actor"
+    try:
+        found = progress_and_cancel(tmp_path / "journal")
+    finally:
+        keyed.close()
+    check_progress_and_cancel(found)
+
+
+def progress_and_cancel(journal: Any) -> dict[str, Any]:
+    """Three sleeps of one model key through ``op_job_on_cluster``: one watched to its end, one cancelled once it
+    has reported progress, one more after it (the key's calls run in order, so the cancelled one has ended on its
+    actor when the third is answered).  What was seen, for ``check_progress_and_cancel``."""
+    from service.executor import op_job_on_cluster
+    from solver.errors import CancelledError
+
+    def sleep(seconds: float, tag: str) -> dict[str, Any]:
+        return {"op": "sleep", "source": {"preset": "paper-4x4"},
+                "params": {"seconds": seconds, "journal": str(journal), "tag": tag}}
+
+    seen: list[tuple[float, str]] = []
+    answer = op_job_on_cluster(sleep(1.0, "watched"), lambda f, m: seen.append((f, m)) is None, {})
+    asked: list[float] = []
+
+    def cancel_once_moving(fraction: float, message: str) -> bool:
+        asked.append(fraction)
+        return fraction <= 0.0
+
+    try:
+        op_job_on_cluster(sleep(60.0, "cancelled"), cancel_once_moving, {})
+        cancelled = False
+    except CancelledError:
+        cancelled = True
+    after = op_job_on_cluster(sleep(0.1, "after"), lambda f, m: True, {})
+    return {"answer": answer, "seen": seen, "cancelled": cancelled, "asked": asked, "after": after,
+            "journal": journal.read_text().split() if journal.exists() else []}
+
+
+def check_progress_and_cancel(found: dict[str, Any]) -> None:
+    assert found["answer"]["ok"] and found["answer"]["result"] == {"slept": 1.0}, found["answer"]
+    moving = [(f, m) for f, m in found["seen"] if 0.0 < f < 1.0]
+    assert moving, found["seen"]  # progress arrived while the job ran
+    assert all(m.startswith("sleeping, on the Ray cluster") for _, m in moving), moving
+    assert [f for f, _ in moving] == sorted(f for f, _ in moving)
+    assert found["seen"][-1][0] == 1.0 and "Ray cluster" in found["seen"][-1][1]
+    assert found["cancelled"] and found["asked"][-1] > 0.0
+    assert found["after"]["ok"]
+    assert found["journal"] == ["watched", "after"]  # the cancelled sleep stopped: it never completed
