@@ -92,6 +92,8 @@ def test_cluster_jobs_report_progress_and_stop_when_cancelled() -> None:
         p = run_inside(["-m", "tests.service.test_ray_progress", "scenario", tmp], timeout=SCENARIO_TIMEOUT_S)
     assert p.returncode == 0, f"scenario failed:\n{p.stdout[-3000:]}\n{p.stderr[-6000:]}"
     found = json.loads(p.stdout.strip().splitlines()[-1])
+    print(json.dumps({"direct_progress": [f for f, _ in found["direct"]["seen"]],
+                      "service_progress": sorted({f for _, f, _ in found["service"]["seen"]})}))
     check_progress_and_cancel(found["direct"])
     svc = found["service"]
     assert svc["submit"] == 202 and svc["status"] == "succeeded", svc
