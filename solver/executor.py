@@ -500,10 +500,15 @@ class PriceJob(NamedTuple):
     ceiling: float | None = None  # the caller only needs to know whether max c . z exceeds this
 
 
-def price_block_size(om: OptionModel) -> int:
-    """How many weights one pricing task solves as a block (the one rule: ``PRICE_BLOCK``, fewer when the block's
-    option values would pass ``PRICE_BLOCK_ENTRIES``)."""
-    return max(1, min(PRICE_BLOCK, PRICE_BLOCK_ENTRIES // max(1, om.n_options * om.model.n_states)))
+def price_block_size(om: OptionModel, n: int, parallelism: int = 1) -> int:
+    """How many of ``n`` weights one pricing task solves as a block (the one rule): ``PRICE_BLOCK``, fewer when the
+    block's option values would pass ``PRICE_BLOCK_ENTRIES``; and where a block's columns are bit for bit their
+    lone solves (``OptionModel.exact_block_columns``), small enough that the weights make at least
+    ``parallelism`` tasks.  Elsewhere the blocks do not depend on the executor, so neither do the answers."""
+    b = max(1, min(PRICE_BLOCK, n, PRICE_BLOCK_ENTRIES // max(1, om.n_options * om.model.n_states)))
+    if om.exact_block_columns:
+        b = min(b, max(1, math.ceil(n / max(1, parallelism))))
+    return b
 
 
 def price(om: OptionModel, dp_tol: float, jobs: Sequence[PriceJob], allowed: np.ndarray | None = None
@@ -577,18 +582,15 @@ def price_weights(executor: Executor, om_handle: Any, C: Sequence[np.ndarray], d
 
     ``om_handle`` is ``executor.share(om)``, made once per search; ``starts[i]`` is the start of weight ``i``
     (``None`` for cold), ``known[i]`` choice vectors not to evaluate again and ``ceilings[i]`` a ceiling
-    (``price``; its start must then be an upper bound).  The weights go to
-    the executor in consecutive blocks of at most ``block`` (``price_block_size``), one task each, and in at
-    least ``executor.parallelism`` tasks when there are that many weights.  A column of a block is computed as it
-    is alone (``solve_options_many``; tested bit for bit on joint CSR and DBN chains), so the answers do not
-    depend on the executor.  ``progress(done, total)`` is
+    (``price``; its start must then be an upper bound).  The weights go to the executor in consecutive blocks of
+    ``block`` (``price_block_size``), one task each.  ``progress(done, total)`` is
     called while the tasks run (every ``POLL_S``); an exception it raises (a cancel) cancels the tasks left and
     propagates.  Answers come back in the order of ``C``, whatever order the tasks finish in.
     """
     jobs = [PriceJob(np.asarray(c, dtype=float), starts[i] if starts is not None else None,
                      tuple(known[i]) if known is not None else (), ceilings[i] if ceilings is not None else None)
             for i, c in enumerate(C)]
-    b = max(1, min(int(block), math.ceil(len(jobs) / max(1, executor.parallelism))))
+    b = max(1, int(block))
     chunks = [jobs[i:i + b] for i in range(0, len(jobs), b)]
     if progress is None:
         return [p for ps in executor.map(_price_task, [(dp_tol, ch) for ch in chunks], om_handle) for p in ps]

@@ -812,7 +812,8 @@ class _Front:
                 check_progress(pr.progress, fraction, f"{message}: {done} of {total} weights priced")
 
             priced = price_weights(self.executor, self.om_handle, cs, pr.dp_tol, starts, known,
-                                   block=price_block_size(pr.om), progress=None if pr.progress is None else tick,
+                                   block=price_block_size(pr.om, len(cs), self.executor.parallelism),
+                                   progress=None if pr.progress is None else tick,
                                    ceilings=caps)
             for k, c, p in zip(par, cs, priced, strict=True):
                 col, ub, _ = pr.record(c, warms[k], p)

@@ -18,7 +18,7 @@ import pytest
 
 from solver import InvalidOptionError, Planner, build_capture
 from solver.batch import parse_item, run_batch, sweep_T, weight_grid
-from solver.executor import Executor, LocalExecutor, TaskFailed, make_executor, price_weights
+from solver.executor import Executor, LocalExecutor, TaskFailed, make_executor, price_block_size, price_weights
 from solver.gridworld import CaptureSpec
 from solver.multi import weight_grid as serial_weight_grid
 from solver.presets import preset_model
@@ -229,17 +229,19 @@ def test_price_weights_agrees_with_the_weighted_solve() -> None:
 
 def test_priced_blocks_answer_each_weight_as_alone() -> None:
     """Weights priced as the columns of one block give, bit for bit, what each gives priced alone, on the joint
-    CSR operator and on the matrix-free DBN chains: so a search's answers do not depend on how a round is cut
-    into blocks (which depends on the executor's parallelism)."""
+    CSR operator (where ``price_block_size`` lets the blocks depend on the executor's parallelism) and, on this
+    model, on the matrix-free DBN chains too (where it does not)."""
     spec = CaptureSpec(rows=3, cols=3, walls=((1, 1),), robot=(0, 0), agents=((2, 2), (0, 2)))
     dbn_om = Planner(build_capture(spec, transitions="factored")).option_model(3)
     assert type(dbn_om.chains[0]).__name__ == "DBNChain"
     C = [np.array([w, 1.0 - w, 0.0]) for w in (0.15, 0.4, 0.55, 0.8, 0.95)] + [np.array([0.6, 0.1, -0.3])]
+    assert small_om().exact_block_columns and not dbn_om.exact_block_columns
+    assert price_block_size(small_om(), 6, 3) == 2 and price_block_size(dbn_om, 6, 3) == 6
     for om in (small_om(), dbn_om):
         with LocalExecutor() as one, LocalExecutor(workers=3) as three:
             alone = price_weights(one, om, C, 1e-10, block=1)
             block = price_weights(one, om, C, 1e-10, block=4)  # blocks of 4 and 2
-            spread = price_weights(three, om, C, 1e-10, block=16)  # three tasks: blocks of 2
+            spread = price_weights(three, om, C, 1e-10, block=2)  # three tasks: blocks of 2
         for a, b, c in zip(alone, block, spread, strict=True):
             for x in (b, c):
                 assert np.array_equal(a.choice, x.choice) and np.array_equal(a.z, x.z) and np.array_equal(a.V, x.V)
