@@ -148,11 +148,12 @@ def _dots(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     return np.array([np.dot(np.ascontiguousarray(A[:, j]), np.ascontiguousarray(B[:, j])) for j in range(A.shape[1])])
 
 
-def _krylov(apply: Any, b: np.ndarray, x0: np.ndarray | None, atol: np.ndarray | float) -> np.ndarray:
+def _krylov(apply: Any, b: np.ndarray, x0: np.ndarray | None, atol: np.ndarray | float,
+            norm: Any = None) -> np.ndarray:
     """Approximate solution of ``(I - D) X = B`` by BiCGSTAB on every column at once (``apply(X, cols)`` is ``D``
-    on the columns ``cols`` of the block), each column with its own recurrence, stopped when its residual's
-    2-norm is at most its ``atol`` (callers pass what their certificate's norm needs) or after
-    ``KRYLOV_MAX_ITER`` iterations.
+    on the columns ``cols`` of the block), each column with its own recurrence, stopped when its residual's norm
+    (``norm(R)`` per column: the norm of the caller's certificate, ``_linf`` or ``_l1``; the 2-norm if ``None``)
+    is at most its ``atol`` or after ``KRYLOV_MAX_ITER`` iterations.
 
     Only a starting point: the fixed-point steps that follow certify the answer (or keep iterating when the Krylov
     solve stalled; a column keeps its last finite iterate).  One product of the block serves every column: the
@@ -171,7 +172,8 @@ def _krylov(apply: Any, b: np.ndarray, x0: np.ndarray | None, atol: np.ndarray |
     omega = np.ones(c)
     Vv = np.zeros_like(B)
     P = np.zeros_like(B)
-    live = np.flatnonzero(np.sqrt(_dots(R, R)) > tol)
+    size = (lambda A: np.sqrt(_dots(A, A))) if norm is None else norm
+    live = np.flatnonzero(size(R) > tol)
     with np.errstate(divide="ignore", invalid="ignore"):
         for _ in range(KRYLOV_MAX_ITER):
             if not live.size:
@@ -195,7 +197,7 @@ def _krylov(apply: Any, b: np.ndarray, x0: np.ndarray | None, atol: np.ndarray |
             P[:, live] = p
             Vv[:, live] = v
             rho[live], alpha[live], omega[live] = rho_new, al, om_
-            res = np.sqrt(_dots(rn, rn))
+            res = size(rn)
             live = live[ok & (res > tol[live])]
     return X.reshape(b.shape)
 
@@ -203,6 +205,11 @@ def _krylov(apply: Any, b: np.ndarray, x0: np.ndarray | None, atol: np.ndarray |
 def _l1(A: np.ndarray) -> np.ndarray:
     """Column-wise l1 norms of an ``(S, c)`` block, each summed as for that column alone (see ``_dots``)."""
     return np.array([np.abs(np.ascontiguousarray(A[:, j])).sum() for j in range(A.shape[1])])
+
+
+def _linf(A: np.ndarray) -> np.ndarray:
+    """Column-wise sup norms of an ``(S, c)`` block (exact, so the same in any block)."""
+    return np.abs(A).max(axis=0, initial=0.0)
 
 
 def _take(A: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -239,9 +246,9 @@ def evaluate_columns(om: OptionModel, choice: np.ndarray, rewards: np.ndarray, X
         return om.apply_policy(_columns(choice, cols), V)
 
     if KRYLOV_START if krylov is None else krylov:
-        # the certificate below needs gamma/(1-gamma) ||r||_inf <= tol * scale, and ||r||_inf <= ||r||_2
+        # the certificate below needs gamma/(1-gamma) ||r||_inf <= tol * scale (one fixed-point step moves X by r)
         scale = np.maximum(1.0, np.abs(X).max(axis=0))
-        X = _krylov(apply, R, X, 0.5 * tol * scale * (1.0 - g) / g)
+        X = _krylov(apply, R, X, 0.5 * tol * scale * (1.0 - g) / g, norm=_linf)
     live = np.arange(c)
     for it in range(1, max_iter + 1):
         Xl = _take(X, live)
@@ -289,8 +296,8 @@ def occupancy_columns(om: OptionModel, choice: np.ndarray, mu0: np.ndarray, tol:
         return om.apply_policy_transpose(_columns(choice, cols), V)
 
     if (KRYLOV_START if krylov is None else krylov) and S:
-        # the certificate needs gamma/(1-gamma) ||r||_1 <= tol, and ||r||_1 <= sqrt(S) ||r||_2
-        D = _krylov(apply, M, D, 0.5 * tol * (1.0 - g) / (g * np.sqrt(max(1, S))))
+        # the certificate needs gamma/(1-gamma) ||r||_1 <= tol (one fixed-point step moves D by r)
+        D = _krylov(apply, M, D, 0.5 * tol * (1.0 - g) / g, norm=_l1)
     live = np.arange(c)
     for it in range(1, max_iter + 1):
         Dl = _take(D, live)
