@@ -40,6 +40,7 @@ from .weighted import (
 )
 
 RESULT_CACHE_SIZE = 128  # weighted results kept per planner (a result holds a few per-state vectors)
+START_CACHE_SIZE = 256  # solved weights whose values are kept as starts (one per-state vector each), LRU
 SUBPOLICY_TOL = 1e-11  # relative accuracy of the sub-policies' values (their ties follow SPEC §7)
 
 
@@ -73,7 +74,7 @@ class Planner:
         self._subpolicies: tuple[SubPolicy, ...] | None = None
         self._options: OptionModel | None = None
         self._m0: dict[tuple[str, float], FlatResult] = {}
-        self._last_value: dict[tuple[float, float], tuple[int, np.ndarray]] = {}
+        self._last_value: OrderedDict[tuple[float, float], tuple[int, np.ndarray]] = OrderedDict()
         self._results: OrderedDict[tuple[int, tuple[float, float], str, float, bool], AttentionResult] = OrderedDict()
         self.cache_hits = 0
         self.timings: dict[str, float] = {}
@@ -156,6 +157,9 @@ class Planner:
             for k, res in zip(missing, solved, strict=True):
                 if res.status.ok:
                     self._last_value[k[1]] = (om.T, res.weighted_values.copy())
+                    self._last_value.move_to_end(k[1])
+                    while len(self._last_value) > START_CACHE_SIZE:  # a service sees a new weight every request
+                        self._last_value.popitem(last=False)
                 self._results[k] = replace(res, timings={**self.timings, **res.timings,
                                                          "total": time.perf_counter() - t_start})
         out = []

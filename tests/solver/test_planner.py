@@ -183,6 +183,18 @@ def test_start_between_two_solved_weights_is_an_upper_bound_and_changes_only_the
     assert warm.iterations < cold.iterations
 
 
+def test_the_starts_kept_are_bounded(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A planner keeps the values of at most START_CACHE_SIZE solved weights as starts (a service sees a new weight
+    on every request: unbounded, they would grow by a per-state vector a request), the most recent ones."""
+    import solver.planner as planner_mod
+
+    monkeypatch.setattr(planner_mod, "START_CACHE_SIZE", 3)
+    p = Planner(capture_model("3x3"))
+    for w in (0.1, 0.2, 0.3, 0.4, 0.5):
+        p.solve(2, weights=(w, 1.0 - w))
+    assert [k[0] for k in p._last_value] == [0.3, 0.4, 0.5]
+
+
 def test_repeated_query_is_answered_from_the_result_cache(small_planner: Planner) -> None:
     a = small_planner.solve(2, weights=(0.6, 0.4))
     hits = small_planner.cache_hits
