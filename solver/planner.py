@@ -41,7 +41,31 @@ from .weighted import (
 
 RESULT_CACHE_SIZE = 128  # weighted results kept per planner (a result holds a few per-state vectors)
 START_CACHE_SIZE = 256  # solved weights whose values are kept as starts (one per-state vector each), LRU
+OBJECTIVES_CACHE_BYTES = 16 << 20  # policies whose G, I, K at mu0 are kept (each with its choice: 2 bytes a state)
 SUBPOLICY_TOL = 1e-11  # relative accuracy of the sub-policies' values (their ties follow SPEC §7)
+
+
+class _LRU(OrderedDict[Any, Any]):
+    """A dictionary that keeps its ``size`` most recently read or written entries."""
+
+    def __init__(self, size: int) -> None:
+        super().__init__()
+        self.size = size
+
+    def __reduce__(self) -> Any:  # copy and pickle: rebuilt with its size, then its entries in order
+        return type(self), (self.size,), None, None, iter(list(self.items()))
+
+    def get(self, key: Any, default: Any = None) -> Any:
+        if key in self:
+            self.move_to_end(key)
+            return self[key]
+        return default
+
+    def __setitem__(self, key: Any, value: Any) -> None:
+        super().__setitem__(key, value)
+        self.move_to_end(key)
+        while len(self) > self.size:
+            self.popitem(last=False)
 
 
 class Planner:
@@ -74,8 +98,10 @@ class Planner:
         self._subpolicies: tuple[SubPolicy, ...] | None = None
         self._options: OptionModel | None = None
         self._m0: dict[tuple[str, float], FlatResult] = {}
-        self._last_value: OrderedDict[tuple[float, float], tuple[int, np.ndarray]] = OrderedDict()
+        self._last_value: _LRU = _LRU(START_CACHE_SIZE)  # weights -> (T, Vhat), the starts of later solves
         self._results: OrderedDict[tuple[int, tuple[float, float], str, float, bool], AttentionResult] = OrderedDict()
+        # weighted.policy_key -> (choice, Z, error), LRU, at most OBJECTIVES_CACHE_BYTES of choices
+        self._objectives: _LRU = _LRU(max(1, OBJECTIVES_CACHE_BYTES // (2 * max(1, model.n_states))))
         self.cache_hits = 0
         self.timings: dict[str, float] = {}
 
@@ -153,13 +179,11 @@ class Planner:
             starts = [self._warm_start(om.T, k[1]) if takes_start else None for k in missing]
             m0 = self.m0()
             solved = solve_weighted_many(om, [k[1] for k in missing], backend=name, tol=tol, V0=starts,
-                                         m0=m0.objectives if m0.status.ok else None, progress=progress)
+                                         m0=m0.objectives if m0.status.ok else None, progress=progress,
+                                         objectives=self._objectives)
             for k, res in zip(missing, solved, strict=True):
                 if res.status.ok:
-                    self._last_value[k[1]] = (om.T, res.weighted_values.copy())
-                    self._last_value.move_to_end(k[1])
-                    while len(self._last_value) > START_CACHE_SIZE:  # a service sees a new weight every request
-                        self._last_value.popitem(last=False)
+                    self._last_value[k[1]] = (om.T, res.weighted_values.copy())  # bounded: a new weight a request
                 self._results[k] = replace(res, timings={**self.timings, **res.timings,
                                                          "total": time.perf_counter() - t_start})
         out = []

@@ -7,9 +7,10 @@ backend produced it; ``checks.certify`` turns that bound and the asked tolerance
 
 from __future__ import annotations
 
+import hashlib
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import MutableMapping, Sequence
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from typing import Any
@@ -198,14 +199,18 @@ def solve_weighted(om: OptionModel, weights: Sequence[float] = (0.7, 0.3), backe
 
 def solve_weighted_many(om: OptionModel, weights: Sequence[Sequence[float]], backend: str = "auto",
                         tol: float = 1e-8, V0: Sequence[np.ndarray | None] | None = None,
-                        m0: dict[str, float] | None = None, progress: Progress | None = None
-                        ) -> tuple[AttentionResult, ...]:
+                        m0: dict[str, float] | None = None, progress: Progress | None = None,
+                        objectives: MutableMapping[Any, Any] | None = None) -> tuple[AttentionResult, ...]:
     """``solve_weighted`` for several weight vectors on one option model: answer ``i`` for ``weights[i]``.
 
     The DP solves them as the columns of one block (each sparse product serves every column; each column stops
     by itself, so its answer does not depend on the others it was solved with) and evaluates them the same way;
     ``V0`` (optional) holds one start or ``None`` per weight vector.  This is the entry point for callers with
     many queries on one ``M_T`` (the service gathers concurrent requests into it).
+
+    ``objectives`` (optional, read and filled): the policies of this ``M_T`` whose ``G, I, K`` at ``mu0`` were
+    computed before (``policy_key`` -> ``(choice, Z, error)``): a returned policy found there is not evaluated
+    again (many weights share an optimal policy: a front's vertex is optimal on an interval of weights).
     """
     t0 = time.perf_counter()
     tol = check_tol(tol)
@@ -221,7 +226,7 @@ def solve_weighted_many(om: OptionModel, weights: Sequence[Sequence[float]], bac
         raise InvalidOptionError("/warm_start", f"backend {name!r} takes no starting value")
     sols = be.solve_options_many(om, ws, tol=tol, V0=starts, progress=progress)
     check_progress(progress, 0.95, "evaluating the policy")
-    reports = _report(om, ws, sols, name, tol, {} if m0 is None else {"G": float(m0["G"])})
+    reports = _report(om, ws, sols, name, tol, {} if m0 is None else {"G": float(m0["G"])}, objectives)
     total = time.perf_counter() - t0
     return tuple(_with_timings(r, {"solve": s.solve_time, "total": total}) for r, s in zip(reports, sols, strict=True))
 
@@ -230,8 +235,16 @@ def _with_timings(res: AttentionResult, timings: dict[str, float]) -> AttentionR
     return replace(res, timings={**res.timings, **timings})
 
 
+def policy_key(om: OptionModel, choice: np.ndarray, tol: float) -> tuple[int, float, bytes]:
+    """The key of a policy's objectives at ``mu0`` in a cache (``solve_weighted_many``'s ``objectives``): ``T``,
+    the accuracy they were computed at, and a 128-bit digest of the choice (the entry keeps the choice itself, and
+    a hit is checked against it)."""
+    return om.T, tol, hashlib.blake2b(np.ascontiguousarray(choice).tobytes(), digest_size=16).digest()
+
+
 def _report(om: OptionModel, ws: Sequence[tuple[float, float]], sols: Sequence[BackendSolution], backend: str,
-            tol: float, m0: dict[str, float]) -> list[AttentionResult]:
+            tol: float, m0: dict[str, float], objectives: MutableMapping[Any, Any] | None = None
+            ) -> list[AttentionResult]:
     """Evaluate each backend policy exactly and certify it (the post-solve check of every weighted solve); the
     policies are evaluated as the columns of one block."""
     m = om.model
@@ -268,8 +281,24 @@ def _report(om: OptionModel, ws: Sequence[tuple[float, float]], sols: Sequence[B
             for i, j in enumerate(ok):
                 best = np.where(om.active, (Q[:, :, i] + om.weighted_rewards(ws[j])).max(axis=0), 0.0)
                 residuals.append(float(np.abs(best - weighted[:, i]).max()) if S else 0.0)
-        # G, I, K at mu0 a thousand times finer than the answer's relative accuracy (never coarser than 1e-10 in l1)
-        Z, z_err = occupancy_objectives(om, choice, tol=min(1e-10, max(OCCUPANCY_TOL, 1e-3 * tol)))
+        # G, I, K at mu0 a thousand times finer than the answer's relative accuracy (never coarser than 1e-10 in l1),
+        # through each policy's occupancy, once per policy when the caller keeps them
+        occ_tol = min(1e-10, max(OCCUPANCY_TOL, 1e-3 * tol))
+        Z, z_err = np.empty((len(ok), 3)), np.empty(len(ok))
+        keys = [policy_key(om, sols[j].choice, occ_tol) for j in ok]
+        todo = []
+        for i, (j, key) in enumerate(zip(ok, keys, strict=True)):
+            hit = None if objectives is None else objectives.get(key)
+            if hit is not None and np.array_equal(hit[0], sols[j].choice):
+                Z[i], z_err[i] = hit[1], hit[2]
+            else:
+                todo.append(i)
+        if todo:
+            Z[todo], z_err[todo] = occupancy_objectives(om, choice[:, todo], tol=occ_tol)
+            if objectives is not None:
+                for i in todo:
+                    small = np.int16 if om.n_options < 2 ** 15 else np.int32
+                    objectives[keys[i]] = (sols[ok[i]].choice.astype(small), Z[i].copy(), float(z_err[i]))
         for i, j in enumerate(ok):
             sol = sols[j]
             residual = residuals[i]
@@ -288,5 +317,5 @@ def _report(om: OptionModel, ws: Sequence[tuple[float, float]], sols: Sequence[B
     return [r for r in out if r is not None]
 
 
-__all__ = ["AttentionResult", "FlatResult", "option_backend", "solve_flat_model", "solve_weighted",
+__all__ = ["AttentionResult", "FlatResult", "option_backend", "policy_key", "solve_flat_model", "solve_weighted",
            "solve_weighted_many", "status_message", "sublinear_start"]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -193,6 +195,31 @@ def test_the_starts_kept_are_bounded(monkeypatch: pytest.MonkeyPatch) -> None:
     for w in (0.1, 0.2, 0.3, 0.4, 0.5):
         p.solve(2, weights=(w, 1.0 - w))
     assert [k[0] for k in p._last_value] == [0.3, 0.4, 0.5]
+
+
+def test_a_policy_returned_again_is_not_evaluated_again(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Weights that share their optimal policy: the second solve takes that policy's G, I, K from the planner's
+    cache instead of a new occupancy pass, and reports exactly what a fresh planner computes for it."""
+    import solver.weighted as weighted_mod
+
+    calls: list[int] = []
+    real = weighted_mod.occupancy_objectives
+
+    def counting(om: Any, choice: np.ndarray, tol: float) -> Any:
+        calls.append(choice.shape[1])
+        return real(om, choice, tol=tol)
+
+    monkeypatch.setattr(weighted_mod, "occupancy_objectives", counting)
+    model = capture_model("3x3")
+    p = Planner(model)
+    a = p.solve(2, weights=(0.5, 0.5))
+    b = p.solve(2, weights=(0.5001, 0.4999))
+    assert np.array_equal(a.policy.choice, b.policy.choice)  # the same vertex (checked, not assumed)
+    assert calls == [1]
+    fresh = Planner(model).solve(2, weights=(0.5001, 0.4999))
+    assert np.array_equal(fresh.policy.choice, b.policy.choice)
+    assert {k: b.objectives[k] for k in "GIK"} == {k: fresh.objectives[k] for k in "GIK"}
+    assert b.bound.residuals["objective_error"] == fresh.bound.residuals["objective_error"]
 
 
 def test_repeated_query_is_answered_from_the_result_cache(small_planner: Planner) -> None:
