@@ -1,9 +1,13 @@
-"""Dependencies shared by the routes: the planning service, bearer-token auth (naming the tenant) and the caller."""
+"""Dependencies shared by the routes: the planning service, bearer-token auth (naming the tenant) and the caller.
+
+Each is ``async`` although none awaits anything: FastAPI runs a plain ``def`` dependency in its thread pool, a
+thread hand-off per dependency and request (a third of the server's time in a route under load, py-spy); these do
+no blocking I/O (a few dict lookups and constant-time compares), so they run on the event loop."""
 
 from __future__ import annotations
 
 import hmac
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from typing import Annotated
 
 from fastapi import Depends, Header, Request
@@ -17,7 +21,7 @@ bearer = HTTPBearer(auto_error=False, description="Needed when the server sets A
                                                   "names the tenant.")
 
 
-def get_planning(request: Request) -> PlanningService:
+async def get_planning(request: Request) -> PlanningService:
     """The process's planning service."""
     return request.app.state.planning
 
@@ -39,15 +43,15 @@ def tenant_of(request: Request, credentials: HTTPAuthorizationCredentials | None
     return found
 
 
-def require_token(request: Request,
-                  credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> None:
+async def require_token(request: Request,
+                        credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> None:
     """401 unless the request carries a configured bearer token; remembers the tenant for the route."""
     request.state.tenant = tenant_of(request, credentials)
     if request.state.tenant:
         metrics.TENANT_REQUESTS.labels(tenant=request.state.tenant).inc()
 
 
-def get_caller(request: Request, idempotency_key: Annotated[str | None, Header(
+async def get_caller(request: Request, idempotency_key: Annotated[str | None, Header(
         alias="Idempotency-Key", min_length=1, max_length=128, pattern=r"^[\x21-\x7e]+$",
         description="Submit at most once: the same key and body return the same job or answer; the same key "
                     "with another body is a 422.")] = None) -> Caller:
@@ -55,10 +59,10 @@ def get_caller(request: Request, idempotency_key: Annotated[str | None, Header(
     return Caller(tenant=getattr(request.state, "tenant", ""), idempotency_key=idempotency_key)
 
 
-def known_query(*names: str) -> Callable[[Request], None]:
+def known_query(*names: str) -> Callable[[Request], Awaitable[None]]:
     """A dependency: 422 naming ``query:<name>`` for a query parameter the route does not take (never ignored)."""
 
-    def check(request: Request) -> None:
+    async def check(request: Request) -> None:
         unknown = sorted(set(request.query_params) - set(names))
         if unknown:
             raise ProblemError(422, "validation-error", "Request validation failed",
@@ -68,7 +72,7 @@ def known_query(*names: str) -> Callable[[Request], None]:
     return check
 
 
-def get_tenant(request: Request) -> str:
+async def get_tenant(request: Request) -> str:
     return str(getattr(request.state, "tenant", ""))
 
 

@@ -345,7 +345,7 @@ def run_tasks(cache: PlannerCache, tasks: list[dict[str, Any]], progress: Progre
     would be alone: the model is loaded once, the batch's weighted solves are solved as the columns of one block
     where that answers each column bit for bit as alone (``_solve_block``), then each task's answer is shaped
     (and any other task run) in turn.  A task in a block gets the answer it gets alone on the planner as the block
-    found it (a lone solve's warm start is the nearest weights solved before it; a block's columns all start
+    found it (a lone solve's warm start comes from the weights solved before it; a block's columns all start
     from the weights solved before the block).  ``on_answer(i, answer)`` is called as each answer is ready (the
     solver process sends it at once, so a request does not wait for batch-mates that run after it).  Never
     raises."""
