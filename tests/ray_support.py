@@ -58,6 +58,24 @@ def run_inside(args: list[str], timeout: float, env: dict[str, str] | None = Non
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=REPO, env=full_env)
 
 
+def run_scenario(module: str, timeout: float, prefix: str) -> Any:
+    """Run ``python -m module scenario TMPDIR`` inside the loopback-only namespace (``run_inside``) and return the
+    JSON its last output line holds; skipped, with the reason printed, where Ray or the namespace is missing."""
+    import json
+    import tempfile
+
+    import pytest
+
+    reason = ray_missing() or netns_missing()
+    if reason:
+        print(f"SKIPPED: {reason}")
+        pytest.skip(reason)
+    with tempfile.TemporaryDirectory(prefix=prefix) as tmp:
+        p = run_inside(["-m", module, "scenario", tmp], timeout=timeout)
+    assert p.returncode == 0, f"scenario failed:\n{p.stdout[-3000:]}\n{p.stderr[-6000:]}"
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
 class LocalCluster:
     """Head and worker nodes started with Ray's CLI (call inside ``run_inside``: it needs the namespace)."""
 
@@ -139,3 +157,14 @@ def strip_timings(x: Any) -> Any:
     if isinstance(x, list):
         return [strip_timings(v) for v in x]
     return x
+
+
+def scenario_main(scenario: Any, module: str) -> None:
+    """The ``__main__`` of a scenario module: ``python -m module scenario TMPDIR`` prints ``scenario(TMPDIR)`` as
+    JSON (what ``run_scenario`` reads)."""
+    import json
+
+    if len(sys.argv) == 3 and sys.argv[1] == "scenario":
+        print(json.dumps(scenario(Path(sys.argv[2]))))
+    else:
+        sys.exit(f"usage: python -m {module} scenario TMPDIR")

@@ -17,16 +17,13 @@ Skipped, with the reason printed, only where Ray is not installed or the namespa
 from __future__ import annotations
 
 import json
-import os
-import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from tests.ray_support import LocalCluster, netns_missing, ray_missing, run_inside
+from tests.ray_support import LocalCluster, run_scenario, scenario_main
 
 from .test_batch import check_progress_and_cancel, progress_and_cancel
 
@@ -84,14 +81,7 @@ def scenario(tmp: Path) -> dict[str, Any]:
 
 @pytest.mark.slow
 def test_cluster_jobs_report_progress_and_stop_when_cancelled() -> None:
-    reason = ray_missing() or netns_missing()
-    if reason:
-        print(f"SKIPPED: {reason}")
-        pytest.skip(reason)
-    with tempfile.TemporaryDirectory(prefix="attnplan-ray-progress-") as tmp:
-        p = run_inside(["-m", "tests.service.test_ray_progress", "scenario", tmp], timeout=SCENARIO_TIMEOUT_S)
-    assert p.returncode == 0, f"scenario failed:\n{p.stdout[-3000:]}\n{p.stderr[-6000:]}"
-    found = json.loads(p.stdout.strip().splitlines()[-1])
+    found = run_scenario("tests.service.test_ray_progress", SCENARIO_TIMEOUT_S, "attnplan-ray-progress-")
     print(json.dumps({"direct_progress": [f for f, _ in found["direct"]["seen"]],
                       "service_progress": sorted({f for _, f, _ in found["service"]["seen"]})}))
     check_progress_and_cancel(found["direct"])
@@ -103,9 +93,4 @@ def test_cluster_jobs_report_progress_and_stop_when_cancelled() -> None:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) == 3 and sys.argv[1] == "scenario":
-        if os.environ.get("PYTHONPATH") is None:
-            sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-        print(json.dumps(scenario(Path(sys.argv[2]))))
-    else:
-        sys.exit("usage: python -m tests.service.test_ray_progress scenario TMPDIR")
+    scenario_main(scenario, "tests.service.test_ray_progress")

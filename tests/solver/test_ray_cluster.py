@@ -20,17 +20,15 @@ from __future__ import annotations
 
 import copy
 import json
-import os
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from tests.ray_support import LocalCluster, netns_missing, ray_missing, run_inside, strip_timings
+from tests.ray_support import LocalCluster, run_scenario, scenario_main, strip_timings
 
 SCENARIO_TIMEOUT_S = 900.0  # the whole scenario, cluster start to stop (about 2 minutes on an idle machine)
 TINY = {"kind": "capture", "rows": 3, "cols": 3, "walls": [[1, 1]], "robot": [0, 0], "agents": [[2, 2]]}
@@ -258,14 +256,7 @@ def scenario(tmp: Path) -> dict[str, Any]:
 # ==================================================================================== the test
 @pytest.mark.slow
 def test_two_node_cluster_batch_pareto_map_and_node_loss() -> None:
-    reason = ray_missing() or netns_missing()
-    if reason:
-        print(f"SKIPPED: {reason}")
-        pytest.skip(reason)
-    with tempfile.TemporaryDirectory(prefix="attnplan-ray-") as tmp:
-        p = run_inside(["-m", "tests.solver.test_ray_cluster", "scenario", tmp], timeout=SCENARIO_TIMEOUT_S)
-    assert p.returncode == 0, f"scenario failed:\n{p.stdout[-3000:]}\n{p.stderr[-6000:]}"
-    found = json.loads(p.stdout.strip().splitlines()[-1])
+    found = run_scenario("tests.solver.test_ray_cluster", SCENARIO_TIMEOUT_S, "attnplan-ray-")
     print(json.dumps(found, indent=1))
     assert found["cpus"] == 2.0
     assert found["wrong_token_refused"], found["wrong_token_message"]
@@ -295,9 +286,4 @@ def test_two_node_cluster_batch_pareto_map_and_node_loss() -> None:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) == 3 and sys.argv[1] == "scenario":
-        if os.environ.get("PYTHONPATH") is None:
-            sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-        print(json.dumps(scenario(Path(sys.argv[2]))))
-    else:
-        sys.exit("usage: python -m tests.solver.test_ray_cluster scenario TMPDIR")
+    scenario_main(scenario, "tests.solver.test_ray_cluster")
