@@ -27,7 +27,6 @@ from functools import cached_property
 from typing import Any, TypeVar
 
 import numpy as np
-from scipy.optimize import nnls
 
 from .backends import choose_backend, get_backend
 from .backends.base import Progress, check_progress
@@ -40,7 +39,7 @@ from .executor import Executor, LocalExecutor, PricedColumn, PriceJob, price, pr
 from .options import OptionModel
 from .policy import OptionPolicy, RandomizedOptionPolicy
 from .results import Bound, Status, jsonable
-from .weighted import option_backend, solve_weighted, sublinear_start
+from .weighted import option_backend, solve_weighted, sublinear_start, sublinear_weights
 
 SENSE: dict[str, float] = {"G": 1.0, "I": 1.0, "K": -1.0}  # +1 maximised, -1 minimised
 OPS: tuple[str, ...] = ("<=", ">=")
@@ -137,12 +136,10 @@ class _Pricer:
         each column's certificate, its float32 rounding and the distance from ``c`` to the combined weight
         (``|V*(c) - V*(c')| <= sum_j |c_j - c'_j| max |z_j|``) added."""
         cols = [self.columns[i] for i in dict.fromkeys(warm)]
-        if not cols:
+        lam = sublinear_weights([col.c for col in cols], c)
+        if lam is None:
             return None
         C = np.array([col.c for col in cols])
-        lam, _ = nnls(C.T, np.asarray(c, dtype=float))
-        if not (lam > 0).any():
-            return None
         U = np.full(self.om.model.n_states, float(np.abs(c - lam @ C) @ self._zmax))
         for lk, col in zip(lam, cols, strict=True):
             if lk > 0:

@@ -140,6 +140,15 @@ class AttentionResult:
                          "timings": self.timings})
 
 
+def sublinear_weights(weights: Sequence[np.ndarray], c: np.ndarray) -> np.ndarray | None:
+    """The non-negative least-squares ``lambda`` with ``sum_i lambda_i weights[i] ~ c`` (``sublinear_start``), or
+    ``None`` when there is nothing to combine (no weights, or every ``lambda`` 0)."""
+    if not len(weights):
+        return None
+    lam, _ = nnls(np.array(weights, dtype=float).reshape(len(weights), -1).T, np.asarray(c, dtype=float))
+    return lam if (lam > 0).any() else None
+
+
 def sublinear_start(weights: Sequence[np.ndarray], values: Sequence[np.ndarray], c: np.ndarray
                     ) -> np.ndarray | None:
     """A start of value iteration at the weight ``c`` from solved weights and their optimal values
@@ -152,10 +161,8 @@ def sublinear_start(weights: Sequence[np.ndarray], values: Sequence[np.ndarray],
     the ends of a dichotomic segment, the columns around a master LP's duals).  Outside their cone it is still a
     start (value iteration converges from any start and the bound is checked after the solve).  ``None`` when
     there is nothing to combine."""
-    if not len(weights):
-        return None
-    lam, _ = nnls(np.array(weights, dtype=float).reshape(len(weights), -1).T, np.asarray(c, dtype=float))
-    if not (lam > 0).any():
+    lam = sublinear_weights(weights, c)
+    if lam is None:
         return None
     V0 = np.zeros(np.shape(values[0]))
     for lk, v in zip(lam, values, strict=True):
@@ -260,12 +267,8 @@ def _report(om: OptionModel, ws: Sequence[tuple[float, float]], sols: Sequence[B
                                      option_model=om)
     if ok:
         choice = np.stack([sols[j].choice for j in ok], axis=1)
-        # Each weighted value per state (warm-started from the backend's V), and G, I, K at mu0 through each
+        # Each weighted value per state (the backend's, or evaluated from it), and G, I, K at mu0 through each
         # decision-epoch occupancy (one vector for all three).
-        rw = np.empty((S, len(ok)))
-        for i, j in enumerate(ok):
-            R = om.policy_rewards(sols[j].choice)
-            rw[:, i] = ws[j][0] * R[:, 0] + ws[j][1] * R[:, 1]
         V0 = np.stack([sols[j].V for j in ok], axis=1)
         ev = np.array([sols[j].info.get("evaluation_error", math.inf) for j in ok])
         if (ev <= EVAL_TOL * np.maximum(1.0, np.abs(V0).max(axis=0, initial=0.0))).all():
@@ -274,6 +277,10 @@ def _report(om: OptionModel, ws: Sequence[tuple[float, float]], sols: Sequence[B
             weighted, ev_bound = V0, ev
             residuals = [float(sols[j].info["bellman_residual"]) for j in ok]
         else:
+            rw = np.empty((S, len(ok)))
+            for i, j in enumerate(ok):
+                R = om.policy_rewards(sols[j].choice)
+                rw[:, i] = ws[j][0] * R[:, 0] + ws[j][1] * R[:, 1]
             weighted, ev_bound, _ = evaluate_columns(om, choice, rw, X0=V0, tol=EVAL_TOL)
             # The Bellman residual of each evaluated policy certifies its optimality.
             Q = om.continuations(weighted).reshape((om.n_options,) + weighted.shape)
@@ -318,4 +325,4 @@ def _report(om: OptionModel, ws: Sequence[tuple[float, float]], sols: Sequence[B
 
 
 __all__ = ["AttentionResult", "FlatResult", "option_backend", "policy_key", "solve_flat_model", "solve_weighted",
-           "solve_weighted_many", "status_message", "sublinear_start"]
+           "solve_weighted_many", "status_message", "sublinear_start", "sublinear_weights"]

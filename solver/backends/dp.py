@@ -320,6 +320,17 @@ def occupancy_options(om: OptionModel, choice: np.ndarray, mu0: np.ndarray, tol:
     return d, float(bound.max(initial=0.0)), int(its.max(initial=0))
 
 
+def _weighted_block(om: OptionModel, weights: Sequence[Sequence[float]]) -> np.ndarray:
+    """The weighted option rewards of several weight vectors, ``(n_options, S, c)``."""
+    return np.stack([om.weighted_rewards(w) for w in weights], axis=-1)
+
+
+def _option_values(om: OptionModel, Rw: np.ndarray, V: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Option values ``Rw + gamma^t P_k^t V`` of the columns ``cols`` of a block (``V`` holds those columns)."""
+    return om.continuations(V).reshape((om.n_options,) + V.shape) + (Rw if cols.size == Rw.shape[-1]
+                                                                     else Rw[:, :, cols])
+
+
 def solve_options(om: OptionModel, weights: Sequence[float], tol: float = 1e-9, V0: np.ndarray | None = None,
                   max_iter: int = 100_000, progress: Progress | None = None, allowed: np.ndarray | None = None
                   ) -> BackendSolution:
@@ -349,7 +360,7 @@ def solve_options_many(om: OptionModel, weights: Sequence[Sequence[float]], tol:
     active = om.active
     S = om.model.n_states
     n = len(weights)
-    Rw = np.stack([om.weighted_rewards(w) for w in weights], axis=-1)  # (n_options, S, c), built once
+    Rw = _weighted_block(om, weights)  # built once
     if allowed is not None:
         if allowed.shape != Rw.shape[:2] or not (allowed | ~active[None, :]).any(axis=0).all():
             raise ValueError("allowed must be (n_options, S) with an option for every decision state")
@@ -362,7 +373,7 @@ def solve_options_many(om: OptionModel, weights: Sequence[Sequence[float]], tol:
     act = active[:, None]
 
     def q_of(Vb: np.ndarray, cols: np.ndarray) -> np.ndarray:
-        return om.continuations(Vb).reshape((om.n_options,) + Vb.shape) + (Rw if cols.size == n else Rw[:, :, cols])
+        return _option_values(om, Rw, Vb, cols)
 
     def greedy_cols(Q: np.ndarray, prefer: np.ndarray | None = None) -> np.ndarray:
         nq, s, c = Q.shape
@@ -452,7 +463,7 @@ def below_ceilings(om: OptionModel, weights: Sequence[Sequence[float]], U: np.nd
     act = om.active[:, None]
     V = np.array(U, dtype=float)
     n = V.shape[1]
-    Rw = np.stack([om.weighted_rewards(w) for w in weights], axis=-1)  # (n_options, S, c)
+    Rw = _weighted_block(om, weights)
     slack = np.zeros(n)
     count = np.zeros(n, dtype=int)
     ub = _dots(np.broadcast_to(mu0[:, None], V.shape), V)  # per column as alone (see _dots)
@@ -461,9 +472,7 @@ def below_ceilings(om: OptionModel, weights: Sequence[Sequence[float]], U: np.nd
     for _ in range(max_sweeps):
         if not live.size:
             break
-        Vl = _take(V, live)
-        Q = om.continuations(Vl).reshape((om.n_options,) + Vl.shape) + (Rw if live.size == n else Rw[:, :, live])
-        Vn = np.where(act, Q.max(axis=0), 0.0)
+        Vn = np.where(act, _option_values(om, Rw, _take(V, live), live).max(axis=0), 0.0)
         V[:, live] = Vn
         count[live] += 1
         slack[live] += 1e-12 * np.maximum(1.0, np.abs(Vn).max(axis=0))
