@@ -511,8 +511,8 @@ def price_block_size(om: OptionModel, n: int, parallelism: int = 1) -> int:
     return b
 
 
-def price(om: OptionModel, dp_tol: float, jobs: Sequence[PriceJob], allowed: np.ndarray | None = None
-          ) -> list[PricedColumn]:
+def price(om: OptionModel, dp_tol: float, jobs: Sequence[PriceJob], allowed: np.ndarray | None = None,
+          occ_tol: float | None = None) -> list[PricedColumn]:
     """Maximise ``c . z`` over deterministic policies of ``M_T`` for every job (``PriceJob``), as one block: the DP
     solves them as the columns of one block (``solve_options_many``) and the new policies' objectives come from
     their occupancies, again as one block.  ``allowed`` restricts the options (a lexicographic step,
@@ -520,7 +520,10 @@ def price(om: OptionModel, dp_tol: float, jobs: Sequence[PriceJob], allowed: np.
 
     A job with a ceiling promises that its ``V0`` is an upper bound of ``V*(c)``; when a few Bellman sweeps from it
     prove ``max c . z <= ceiling`` (``dp.below_ceilings``) the job is answered by that bound alone
-    (``bounded``: no policy, no evaluation).  The others go on to the DP from the swept values."""
+    (``bounded``: no policy, no evaluation).  The others go on to the DP from the swept values.
+
+    ``occ_tol``: the l1 accuracy of the new policies' occupancies (``price_occupancy_tol(dp_tol)`` if ``None``),
+    so each ``eval_bound`` is at most ``occ_tol`` times the largest option reward."""
     t0 = time.perf_counter()
     jobs = [PriceJob(*j) for j in jobs]
     ws = [gif_weights(np.asarray(j.c, dtype=float)) for j in jobs]
@@ -552,9 +555,8 @@ def price(om: OptionModel, dp_tol: float, jobs: Sequence[PriceJob], allowed: np.
     Z = np.full((len(jobs), 3), np.nan)
     err = np.full(len(jobs), math.nan)
     if new:
-        # as accurate as the DP (never finer than OCCUPANCY_TOL: past it the fixed point only meets rounding)
         Z[new], err[new] = occupancy_objectives(om, np.stack([sols[i].choice for i in new], axis=1),
-                                                tol=max(OCCUPANCY_TOL, dp_tol))
+                                                tol=price_occupancy_tol(dp_tol) if occ_tol is None else occ_tol)
     eval_s = (time.perf_counter() - t1) / max(1, len(new))
     out = []
     for i, job in enumerate(jobs):
@@ -572,18 +574,25 @@ def price(om: OptionModel, dp_tol: float, jobs: Sequence[PriceJob], allowed: np.
     return out
 
 
+def price_occupancy_tol(dp_tol: float) -> float:
+    """The default l1 accuracy of a priced policy's occupancy: as accurate as the DP, never finer than
+    ``OCCUPANCY_TOL`` (past it the fixed point only meets rounding)."""
+    return max(OCCUPANCY_TOL, dp_tol)
+
+
 def price_weights(executor: Executor, om_handle: Any, C: Sequence[np.ndarray], dp_tol: float,
                   starts: Sequence[np.ndarray | None] | None = None,
                   known: Sequence[Sequence[np.ndarray]] | None = None, block: int = 1,
                   progress: Callable[[int, int], None] | None = None,
-                  ceilings: Sequence[float | None] | None = None) -> list[PricedColumn]:
+                  ceilings: Sequence[float | None] | None = None, occ_tol: float | None = None
+                  ) -> list[PricedColumn]:
     """Price every weight of ``C`` at once: the parallel expansion of a Pareto search's open intervals
     (dichotomic) or corner weights (OLS).
 
     ``om_handle`` is ``executor.share(om)``, made once per search; ``starts[i]`` is the start of weight ``i``
     (``None`` for cold), ``known[i]`` choice vectors not to evaluate again and ``ceilings[i]`` a ceiling
     (``price``; its start must then be an upper bound).  The weights go to the executor in consecutive blocks of
-    ``block`` (``price_block_size``), one task each.  ``progress(done, total)`` is
+    ``block`` (``price_block_size``), one task each; ``occ_tol`` as in ``price``.  ``progress(done, total)`` is
     called while the tasks run (every ``POLL_S``); an exception it raises (a cancel) cancels the tasks left and
     propagates.  Answers come back in the order of ``C``, whatever order the tasks finish in.
     """
@@ -593,8 +602,9 @@ def price_weights(executor: Executor, om_handle: Any, C: Sequence[np.ndarray], d
     b = max(1, int(block))
     chunks = [jobs[i:i + b] for i in range(0, len(jobs), b)]
     if progress is None:
-        return [p for ps in executor.map(_price_task, [(dp_tol, ch) for ch in chunks], om_handle) for p in ps]
-    tasks = [executor.submit(_price_task, om_handle, (dp_tol, ch)) for ch in chunks]
+        return [p for ps in executor.map(_price_task, [(dp_tol, ch, occ_tol) for ch in chunks], om_handle)
+                for p in ps]
+    tasks = [executor.submit(_price_task, om_handle, (dp_tol, ch, occ_tol)) for ch in chunks]
     size = {id(t): len(ch) for t, ch in zip(tasks, chunks, strict=True)}
     pending: list[Task] = list(tasks)
     try:
@@ -610,10 +620,10 @@ def price_weights(executor: Executor, om_handle: Any, C: Sequence[np.ndarray], d
 POLL_S = 0.2  # how often a waiting search reports progress (and sees a cancel request)
 
 
-def _price_task(om: OptionModel, args: tuple[float, Sequence[PriceJob]]) -> list[PricedColumn]:
-    dp_tol, jobs = args
-    return price(om, dp_tol, jobs)
+def _price_task(om: OptionModel, args: tuple[float, Sequence[PriceJob], float | None]) -> list[PricedColumn]:
+    dp_tol, jobs, occ_tol = args
+    return price(om, dp_tol, jobs, occ_tol=occ_tol)
 
 
 __all__ = ["EXECUTORS", "Executor", "LocalExecutor", "PricedColumn", "RayExecutor", "Task", "TaskFailed",
-           "PriceJob", "make_executor", "price", "price_block_size", "price_weights"]
+           "PriceJob", "make_executor", "price", "price_block_size", "price_occupancy_tol", "price_weights"]

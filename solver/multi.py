@@ -34,8 +34,17 @@ from .backends.dp import occupancy_options, optimal_options
 from .backends.lp import option_transitions, solve_occupancy_lp
 from .checks import certify, check_task_weights, check_tol
 from .errors import InvalidOptionError, SolverError
-from .evaluation import OBJECTIVES, gif_weights
-from .executor import Executor, LocalExecutor, PricedColumn, PriceJob, price, price_block_size, price_weights
+from .evaluation import OBJECTIVES, OCCUPANCY_TOL, gif_weights
+from .executor import (
+    Executor,
+    LocalExecutor,
+    PricedColumn,
+    PriceJob,
+    price,
+    price_block_size,
+    price_occupancy_tol,
+    price_weights,
+)
 from .options import OptionModel
 from .policy import OptionPolicy, RandomizedOptionPolicy
 from .results import Bound, Status, jsonable
@@ -46,6 +55,9 @@ OPS: tuple[str, ...] = ("<=", ">=")
 METHODS: tuple[str, ...] = ("auto", "lp", "colgen")
 PARETO_METHODS: tuple[str, ...] = ("auto", "dichotomic", "ols")
 MAX_COLGEN_ITERATIONS = 500
+DP_SHARE = 1e-3  # a search's weighted DP solves are certified to this share of its relative tolerance ...
+DP_TOL_MAX = 1e-9  # ... and never coarser than this (search_dp_tol)
+EVAL_SHARE = 1e-3  # a Pareto search's vertices' evaluation errors are budgeted to this share of its tolerance
 PROB_EPS = 1e-10  # occupancy shares below this are LP noise, not randomisation
 
 # Wall-clock entries of ``info``: reported under ``timings`` by ``to_dict`` (they differ between runs).
@@ -115,6 +127,7 @@ class _Pricer:
 
     def __init__(self, om: OptionModel, dp_tol: float, progress: Progress | None = None) -> None:
         self.om, self.dp_tol, self.progress = om, dp_tol, progress
+        self.occ_tol = price_occupancy_tol(dp_tol)  # l1 accuracy of new policies' occupancies (fit_evaluation)
         self.columns: list[_Column] = []
         self._index: dict[bytes, int] = {}  # choice bytes -> column
         self.solves = 0
@@ -154,10 +167,31 @@ class _Pricer:
         rg, ri, rf = (float(np.abs(A).max(initial=0.0)) for A in (om.RG, om.RI, om.RF))
         return np.array([rg, ri, rf + ri]) / (1.0 - om.gamma)
 
+    @cached_property
+    def _rmax(self) -> float:
+        """The largest option reward ``|R^G|``, ``|R^I|``, ``|R^F|``: a column's ``eval_bound`` is at most its
+        occupancy's l1 error times this (``evaluation.occupancy_objectives``)."""
+        om = self.om
+        return max(float(np.abs(A).max(initial=0.0)) for A in (om.RG, om.RI, om.RF))
+
+    def evaluation_error(self) -> float:
+        """The largest ``eval_bound`` of the columns found so far."""
+        return max((col.eval_bound for col in self.columns), default=0.0)
+
+    def fit_evaluation(self, tol_abs: float) -> float:
+        """Budget a search's absolute tolerance between its gaps and its points' evaluation errors (the one rule):
+        the occupancies are made accurate enough that twice the evaluation error (``K = F - I``) stays within
+        ``EVAL_SHARE`` of ``tol_abs`` (never finer than ``OCCUPANCY_TOL``), and the returned gap tolerance is
+        what is left: a front whose gaps are all within it is certified within ``tol_abs``."""
+        if self._rmax > 0:
+            self.occ_tol = min(self.occ_tol, max(OCCUPANCY_TOL, EVAL_SHARE * tol_abs / (2.0 * self._rmax)))
+        worst = max(self.occ_tol * self._rmax, self.evaluation_error())  # of the columns so far and to come
+        return max(0.5 * tol_abs, tol_abs - 2.0 * worst)
+
     def solve(self, c: np.ndarray, warm: Sequence[int] = ()) -> tuple[int, float, bool]:
         """Maximise ``c . z``: returns (column index, certified upper bound on ``max c . z``, new column?)."""
         job = PriceJob(c, self.start(c, warm), tuple(self.columns[i].choice for i in warm))
-        p = price(self.om, self.dp_tol, [job])[0]
+        p = price(self.om, self.dp_tol, [job], occ_tol=self.occ_tol)[0]
         return self.record(c, warm, p)
 
     def lexicographic(self, c2: np.ndarray, col: int) -> tuple[int, bool]:
@@ -170,7 +204,7 @@ class _Pricer:
         c, V, bound = self.last
         allowed = optimal_options(self.om, gif_weights(c), V, bound)
         p = price(self.om, self.dp_tol, [PriceJob(c2, self.start(c2, [col]), (self.columns[col].choice,))],
-                  allowed=allowed)[0]
+                  allowed=allowed, occ_tol=self.occ_tol)[0]
         i, _, new = self.record(c, [col], replace(p, V=V, dp_bound=bound), lexicographic=True)
         return i, new
 
@@ -377,12 +411,18 @@ def constrained(om: OptionModel, maximize: str = "G", bounds: Sequence[Any] = ()
     tol = check_tol(tol)
     if method == "auto":
         method = choose_backend("auto", int(om.active.sum()) * om.n_options, constraints=True) or "colgen"
-    pricer = _Pricer(om, dp_tol=min(1e-9, tol * 1e-3), progress=progress)
+    pricer = _Pricer(om, dp_tol=search_dp_tol(tol), progress=progress)
     if method == "lp":
         res = _constrained_lp(pricer, maximize, bnds, tol)
     else:
         res = _constrained_colgen(pricer, maximize, bnds, tol)
     return replace(res, solve_time=time.perf_counter() - t0)
+
+
+def search_dp_tol(tol: float) -> float:
+    """The relative accuracy of a search's weighted DP solves (Pareto, column generation): ``DP_SHARE`` of the
+    search's own tolerance, never coarser than ``DP_TOL_MAX`` (the one rule)."""
+    return min(DP_TOL_MAX, tol * DP_SHARE)
 
 
 def _extreme_directions(maximize: str, bounds: Sequence[tuple[str, str, float]]) -> list[np.ndarray]:
@@ -561,7 +601,9 @@ def _constrained_colgen(pricer: _Pricer, maximize: str, bounds: Sequence[tuple[s
         best_ub = min(best_ub, ub - float(y @ b))
         gap = best_ub - value
         check_progress(pricer.progress, min(0.95, 0.5 + 0.02 * it), f"column generation: gap {gap:.3g}")
-        if gap <= tol * max(1.0, abs(value)):
+        # done when the certificate below (the gap plus the evaluation error of the mixture's columns, at most
+        # that of any column) meets the tolerance
+        if gap + value_error_of(c, pricer.evaluation_error()) <= tol * max(1.0, abs(value)):
             break
         if not new or pricer.columns[i].z @ w <= Zw.max() + 1e-13 * scale:
             if not simplex_duals and len(bounds):
@@ -811,7 +853,7 @@ class _Front:
             priced = price_weights(self.executor, self.om_handle, cs, pr.dp_tol, starts, known,
                                    block=price_block_size(pr.om, len(cs), self.executor.parallelism),
                                    progress=None if pr.progress is None else tick,
-                                   ceilings=caps)
+                                   ceilings=caps, occ_tol=pr.occ_tol)
             for k, c, p in zip(par, cs, priced, strict=True):
                 col, ub, _ = pr.record(c, warms[k], p)
                 self.halfspaces.append((ws[k].copy(), ub))
@@ -977,7 +1019,7 @@ def pareto(om: OptionModel, objectives: Sequence[str] = ("G", "I"), tol: float =
         method = "dichotomic" if len(objs) == 2 else "ols"
     if method == "dichotomic" and len(objs) != 2:
         raise InvalidOptionError("/method", "dichotomic search is for two objectives; use 'ols'")
-    pricer = _Pricer(om, dp_tol=min(1e-10, tol * 1e-3), progress=progress)
+    pricer = _Pricer(om, dp_tol=search_dp_tol(tol), progress=progress)
     ex: Executor = LocalExecutor() if executor is None else executor
     try:
         front = _Front(pricer, objs, ex, ex.share(om))
@@ -1000,11 +1042,12 @@ def _pareto_search(front: _Front, objs: tuple[str, ...], tol: float, method: str
             front.points.append(col)
     scale = max(1.0, float(np.abs(front.ZZ()).max()))
     tol_abs = tol * scale
+    gap_tol = front.pricer.fit_evaluation(tol_abs)
     status = Status.OPTIMAL
     if method == "dichotomic":
-        status = _dichotomic(front, tol_abs, max_solves)
+        status = _dichotomic(front, gap_tol, max_solves)
     else:
-        status = _ols(front, tol_abs, max_solves)
+        status = _ols(front, gap_tol, max_solves)
     return _pareto_result(front, objs, status, tol, tol_abs, scale, method, t0)
 
 
@@ -1021,10 +1064,11 @@ def _open_round(front: _Front, todo: list[_T], max_solves: int, rounds: int, sea
     return todo, capped, fraction, message
 
 
-def _dichotomic(front: _Front, tol_abs: float, max_solves: int) -> Status:
+def _dichotomic(front: _Front, gap_tol: float, max_solves: int) -> Status:
     """Aneja–Nair search between adjacent points, along the normal of the segment joining them, in rounds:
     every open segment of a round is priced at once (``_Front.solve_round``), and each segment whose solve
-    finds a point improving on it by more than the tolerance opens its two halves for the next round.
+    finds a point improving on it by more than the tolerance ``gap_tol`` (what ``_Pricer.fit_evaluation`` leaves
+    of the absolute tolerance) opens its two halves for the next round.
 
     A segment is accepted without a solve when the outer approximation (the halfspaces of the solves of the
     rounds so far) already bounds any improvement along its normal by the tolerance."""
@@ -1040,7 +1084,7 @@ def _dichotomic(front: _Front, tol_abs: float, max_solves: int) -> Status:
                 continue
             w = w / w.sum()
             base = max(float(w @ za), float(w @ zb))
-            if front.outer_bound(w) - base <= tol_abs:  # the outer approximation already certifies the segment
+            if front.outer_bound(w) - base <= gap_tol:  # the outer approximation already certifies the segment
                 continue
             todo.append((ia, ib, w, base))
         if not todo:
@@ -1048,12 +1092,12 @@ def _dichotomic(front: _Front, tol_abs: float, max_solves: int) -> Status:
         rounds += 1
         todo, capped, fraction, message = _open_round(front, todo, max_solves, rounds, "Pareto", "open segments")
         found = front.solve_round([w for _, _, w, _ in todo], [[ia, ib] for ia, ib, _, _ in todo], fraction,
-                                  message, ceilings=[base + tol_abs for _, _, _, base in todo])
+                                  message, ceilings=[base + gap_tol for _, _, _, base in todo])
         segments = []
         for (ia, ib, w, base), (col, ub) in zip(todo, found):
-            if ub - base <= tol_abs:
+            if ub - base <= gap_tol:
                 continue
-            if float(w @ front.zz(col)) - base > tol_abs and col not in front.points:
+            if float(w @ front.zz(col)) - base > gap_tol and col not in front.points:
                 front.points.append(col)
                 segments += [(ia, col), (col, ib)]
         if capped or front.pricer.solves >= max_solves:
@@ -1061,7 +1105,7 @@ def _dichotomic(front: _Front, tol_abs: float, max_solves: int) -> Status:
     return Status.OPTIMAL
 
 
-def _ols(front: _Front, tol_abs: float, max_solves: int) -> Status:
+def _ols(front: _Front, gap_tol: float, max_solves: int) -> Status:
     """Optimistic linear support in rounds: every corner weight whose optimistic gap exceeds the tolerance is
     solved at once (``_Front.solve_round``), the points found added in the corners' order, until no corner
     is left (sequential OLS solves the largest gap first; a round solves them all).
@@ -1104,10 +1148,10 @@ def _ols(front: _Front, tol_abs: float, max_solves: int) -> Status:
                 continue
             if key not in cache:
                 cache[key] = (len(front.halfspaces), front.outer_bound(W[k]))
-            if cache[key][1] - VS[k] > tol_abs and cache[key][0] != len(front.halfspaces):
+            if cache[key][1] - VS[k] > gap_tol and cache[key][0] != len(front.halfspaces):
                 # a stale optimistic bound (bounds only shrink as halfspaces are added): refresh it
                 cache[key] = (len(front.halfspaces), front.outer_bound(W[k]))
-            if cache[key][1] - VS[k] > tol_abs:
+            if cache[key][1] - VS[k] > gap_tol:
                 todo.append(k)
         if not todo:
             return Status.OPTIMAL
@@ -1116,7 +1160,7 @@ def _ols(front: _Front, tol_abs: float, max_solves: int) -> Status:
         ws = [W[k] / W[k].sum() for k in todo]
         warms = [[front.points[i] for i in np.argsort(-(ZZ @ W[k]))[:3]] for k in todo]
         found = front.solve_round(ws, warms, fraction, message,
-                                  ceilings=[(VS[k] + tol_abs) / W[k].sum() for k in todo])
+                                  ceilings=[(VS[k] + gap_tol) / W[k].sum() for k in todo])
         for k, (col, ub) in zip(todo, found):
             w = W[k]
             key = tuple(w)
@@ -1125,7 +1169,7 @@ def _ols(front: _Front, tol_abs: float, max_solves: int) -> Status:
             # improving on the front as it stands now (points found earlier in the round included); a corner
             # answered by its ceiling (col -1) cannot: the front only grew since the ceiling was set
             if col >= 0 and col not in front.points \
-                    and float(w @ front.zz(col)) - float((front.ZZ() @ w).max()) > tol_abs:
+                    and float(w @ front.zz(col)) - float((front.ZZ() @ w).max()) > gap_tol:
                 add(col)
         if capped or front.pricer.solves >= max_solves:
             return Status.MAX_ITERATIONS
