@@ -190,16 +190,39 @@ class OptionModel:
         """``gamma^t (P_k^t V)(x)`` for every option, shape ``(m, T, S)`` (or ``(m, T, S, c)`` for a block ``V``)."""
         if V.ndim == 2 and V.shape[1] == 1:  # one column: the chains' vector products are the cheaper ones
             return self.continuations(V[:, 0])[..., None]
-        g = self.gamma
         out = np.empty((self.n_modes, self.T) + V.shape)
 
         def one(k: int) -> None:
             c = V
             for t in range(self.T):
-                c = g * product(self.chains[k], c)
+                c = self.step(k, c)
                 out[k, t] = c
 
         per_mode(one, range(self.n_modes), V.size)
+        return out
+
+    def best_values(self, V: np.ndarray, Rw: np.ndarray) -> np.ndarray:
+        """``max_o Rw[o] + gamma^t (P_k^t V)`` over the options ``o = (k, t)`` (``Rw``: ``(n_options, S)``, or
+        ``(n_options, S, c)`` for a block ``V``): the Bellman operator's maximum without forming every option's
+        value (a block's ``(n_options, S, c)`` values outgrow the cache).  The same numbers as
+        ``continuations(V) + Rw`` maximised over options (a maximum is exact in any order)."""
+        if V.ndim == 2 and V.shape[1] == 1:  # one column: the chains' vector products are the cheaper ones
+            return self.best_values(V[:, 0], Rw[..., 0])[:, None]
+
+        def one(k: int) -> np.ndarray:
+            c = V
+            best: np.ndarray | None = None
+            for t in range(self.T):
+                c = self.step(k, c)
+                q = c + Rw[k * self.T + t]
+                best = q if best is None else np.maximum(best, q, out=best)
+            assert best is not None
+            return best
+
+        parts = per_mode(one, range(self.n_modes), V.size)
+        out = parts[0]
+        for part in parts[1:]:
+            np.maximum(out, part, out=out)
         return out
 
     def weighted_rewards(self, weights: Sequence[float] | np.ndarray) -> np.ndarray:
@@ -262,14 +285,13 @@ class OptionModel:
         """
         if V.ndim == 2 and V.shape[1] == 1:  # one column: as a vector (see ``continuations``)
             return self.apply_policy(choice, V[:, 0])[:, None]
-        g = self.gamma
         out = np.zeros_like(V)
 
         def one(sel: tuple[int, int, np.ndarray]) -> None:
             k, tmax, masks = sel
             c = V
             for t in range(tmax):
-                c = g * product(self.chains[k], c)
+                c = self.step(k, c)
                 # modes write disjoint entries (each state takes one option), so threads never collide
                 np.copyto(out, c, where=self._where(masks[t], V))
 
@@ -285,15 +307,13 @@ class OptionModel:
         """
         if y.ndim == 2 and y.shape[1] == 1:  # one column: as a vector (see ``continuations``)
             return self.apply_policy_transpose(choice, y[:, 0])[:, None]
-        g = self.gamma
-        chains_T = self.chains_T
 
         def one(sel: tuple[int, int, np.ndarray]) -> np.ndarray:
             k, tmax, masks = sel
             z = np.zeros_like(y)
             for t in range(tmax, 0, -1):
                 np.add(z, y, out=z, where=self._where(masks[t - 1], y))
-                z = g * product(chains_T[k], z)
+                z = self.step(k, z, transpose=True)
             return z
 
         out = np.zeros_like(y)
@@ -305,6 +325,27 @@ class OptionModel:
     def chains_T(self) -> tuple[sp.csr_matrix, ...]:
         """``P_k^T`` in CSR (built on first use; the transposed products run as fast as the forward ones)."""
         return tuple(Pk.T.tocsr() if sp.issparse(Pk) else Pk.T for Pk in self.chains)
+
+    @cached_property
+    def _discounted(self) -> tuple[tuple[Any, ...], tuple[Any, ...]]:
+        """``gamma P_k`` and ``gamma P_k^T`` as CSR matrices for the sparse chains (``None`` for a matrix-free one),
+        built on first use: a step then costs one sparse product and no scaling of its result."""
+        g = self.gamma
+        return (tuple((g * Pk).tocsr() if sp.issparse(Pk) else None for Pk in self.chains),
+                tuple((g * Pk).tocsr() if sp.issparse(Pk) else None for Pk in self.chains_T))
+
+    def step(self, k: int, X: np.ndarray, transpose: bool = False) -> np.ndarray:
+        """``gamma P_k X`` (``gamma P_k^T X`` with ``transpose``): one step of mode ``k``'s chain, the one product
+        behind every operator below."""
+        M = self._discounted[1 if transpose else 0][k]
+        if M is not None:
+            return product(M, X)
+        return self.gamma * product((self.chains_T if transpose else self.chains)[k], X)
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickled without what is rebuilt on first use (transposed and discounted chains, the last selection):
+        an option model travels to a cluster's workers at its own size."""
+        return {k: v for k, v in self.__dict__.items() if k not in ("chains_T", "_discounted", "_sel_cache")}
 
     def policy_rewards(self, choice: np.ndarray) -> np.ndarray:
         """Per-state option rewards of a policy: columns ``G, I, F``, shape ``(S, 3)`` (0 on terminal states)."""

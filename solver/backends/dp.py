@@ -472,7 +472,7 @@ def below_ceilings(om: OptionModel, weights: Sequence[Sequence[float]], U: np.nd
     for _ in range(max_sweeps):
         if not live.size:
             break
-        Vn = np.where(act, _option_values(om, Rw, _take(V, live), live).max(axis=0), 0.0)
+        Vn = np.where(act, om.best_values(_take(V, live), Rw if live.size == n else Rw[:, :, live]), 0.0)
         V[:, live] = Vn
         count[live] += 1
         slack[live] += 1e-12 * np.maximum(1.0, np.abs(Vn).max(axis=0))
