@@ -264,6 +264,10 @@ def main() -> int:
                          f"{storm_p['query']:.2f} s query ({storm_p['build']:.1f} s building the model), "
                          f"{storm_p['points']} points. **Ours / Storm = {base / storm_p['query']:.3f} "
                          f"(Storm / ours = {storm_p['query'] / base:.1f}x; target >= 20x)**.")
+                for label, f in fronts[1:]:
+                    if "threads" in label:
+                        L.append(f"\nWith {label.split(', ')[-1]} (Storm's query runs on one): Storm / ours = "
+                                 f"**{storm_p['query'] / f['time']:.1f}x**.")
             else:
                 L.append(f"\nStorm Pareto query: {storm_p['error']} (wall {storm_p['wall']:.0f} s).")
         L += ["", f"## paper-4x4, T = {T}: uncached weighted solve on a warm planner (15 distinct weights)", "",

@@ -33,6 +33,7 @@ from .transitions import Disaggregation, JointTransitions
 from .weighted import (
     AttentionResult,
     FlatResult,
+    extrapolated_start,
     option_backend,
     solve_flat_model,
     solve_weighted_many,
@@ -196,17 +197,21 @@ class Planner:
 
     def _warm_start(self, T: int, w: tuple[float, float]) -> np.ndarray | None:
         """A start for value iteration: ``Vhat`` of the same weights at a ``T' <= T`` (a lower bound, SPEC §4),
-        else ``weighted.sublinear_start`` from the nearest solved weights on either side of ``w`` at the same
-        ``T`` (an upper start when both exist; any start converges and the bound is checked after the solve, so a
-        start only changes the sweep count)."""
+        else from the solved weights at the same ``T`` nearest to ``w``: ``weighted.sublinear_start`` of the
+        nearest on either side (an upper start), or with solved weights on one side only
+        ``weighted.extrapolated_start`` of the two nearest there (a lower start; a lone one is scaled by
+        ``sublinear_start``).  Any start converges and the bound is checked after the solve, so a start only
+        changes the sweep count."""
         last = self._last_value.get(w)
         if last is not None and last[0] <= T:
             return last[1]
-        same_T = [(v, vals) for v, (t, vals) in self._last_value.items() if t == T]
-        below = max((p for p in same_T if p[0][0] < w[0]), key=lambda p: p[0][0], default=None)
-        above = min((p for p in same_T if p[0][0] > w[0]), key=lambda p: p[0][0], default=None)
-        near = [p for p in (below, above) if p is not None]
-        return sublinear_start([np.array(v) for v, _ in near], [vals for _, vals in near], np.array(w))
+        same_T = [(np.array(v), vals) for v, (t, vals) in self._last_value.items() if t == T]
+        below = sorted((p for p in same_T if p[0][0] < w[0]), key=lambda p: float(p[0][0]))
+        above = sorted((p for p in same_T if p[0][0] > w[0]), key=lambda p: float(p[0][0]))
+        near = [below[-1], above[0]] if below and above else below[-2:] or above[:2]
+        if len(near) == 2 and not (below and above):
+            return extrapolated_start([v for v, _ in near], [vals for _, vals in near], np.array(w))
+        return sublinear_start([v for v, _ in near], [vals for _, vals in near], np.array(w))
 
     def evaluate_choice(self, om: OptionModel, choice: np.ndarray) -> tuple[np.ndarray, float]:
         """Per-state ``G, I, K`` of a deterministic ``M_T`` policy, and the evaluation error bound."""

@@ -290,3 +290,43 @@ def test_a_column_of_a_block_is_bitwise_its_lone_solve() -> None:
         assert res.bound.value_error == alone.bound.value_error and res.bound.residuals == alone.bound.residuals
         assert np.array_equal(res.weighted_values, alone.weighted_values)
         assert np.array_equal(res.policy.choice, alone.policy.choice)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_start_beyond_two_solved_weights_is_a_lower_bound(seed: int) -> None:
+    """With solved weights on one side only (a slider moving one way), the start is the affine extrapolation of
+    the two nearest: a lower bound of the optimum at every state (``V*`` is convex in the weight), checked against
+    the optimum by brute force over every deterministic policy of the reference ``M_T``; the answer from it is
+    that optimum."""
+    import itertools
+
+    from solver.weighted import extrapolated_start
+    from tests.oracles import reference
+    from tests.solver.test_fronts import tied_model
+    from tests.solver.test_multi import reference_semi_mdp
+
+    model = tied_model(seed)
+    T = 1 + seed % 2
+    sm = reference_semi_mdp(model, T)
+    act = np.flatnonzero(sm.active)
+    values = []
+    for opts in itertools.product(range(len(sm.D)), repeat=act.size):
+        choice = np.full(model.n_states, -1)
+        choice[act] = opts
+        values.append(reference.evaluate_option_policy(sm, choice))
+    X = np.array(values)  # (policies, S, (G, I, K))
+    p = Planner(model)
+    ws = [(0.3, 0.7), (0.45, 0.55)]
+    solved = [p.solve(T, weights=w, tol=1e-10) for w in ws]
+    for target in [(0.5, 0.5), (0.7, 0.3), (0.95, 0.05)]:
+        start = extrapolated_start([np.array(w) for w in ws], [r.weighted_values for r in solved], np.array(target))
+        best = (X[:, :, 0] * target[0] + X[:, :, 1] * target[1]).max(axis=0)  # V* per state, brute force
+        scale = max(1.0, float(np.abs(best).max()))
+        assert (start[act] <= best[act] + 1e-8 * scale).all(), (target, start - best)
+    p.solve(T, weights=(0.45, 0.55), tol=1e-10)
+    start = p._warm_start(T, (0.7, 0.3))
+    assert start is not None and np.allclose(
+        start, extrapolated_start([np.array(w) for w in ws], [r.weighted_values for r in solved], np.array((0.7, 0.3))))
+    res = p.solve(T, weights=(0.7, 0.3), tol=1e-10)
+    best = (X[:, :, 0] * 0.7 + X[:, :, 1] * 0.3).max(axis=0)
+    np.testing.assert_allclose(res.weighted_values[act], best[act], rtol=0, atol=1e-8 * max(1.0, np.abs(best).max()))
