@@ -24,6 +24,8 @@ CACHE = Counter("attnplan_planner_cache_total", "Cache lookups: planners in solv
 WORKER_RESTARTS = Counter("attnplan_solver_restarts_total", "Solver processes replaced", ["reason"])
 DROPPED_KEYS = Counter("attnplan_response_dropped_keys_total", "Keys of a solver result that its response model "
                        "does not declare (dropped; extend the model)", ["kind"])
+UNTYPED_JOB_RESULTS = Counter("attnplan_untyped_job_results_total", "Stored job results that their kind's response "
+                              "model rejects even with undeclared keys dropped (served as stored)", ["kind"])
 TENANT_REQUESTS = Counter("attnplan_tenant_requests_total", "Authenticated requests by tenant", ["tenant"])
 TENANT_REJECTED = Counter("attnplan_tenant_rejected_total", "Requests refused by a tenant limit (429)",
                           ["tenant", "limit"])

@@ -16,20 +16,12 @@ from dataclasses import dataclass
 from typing import Any
 
 from fastapi.responses import JSONResponse
-from pydantic import BaseModel
+from pydantic import BaseModel, ValidationError
 
 from . import metrics
 from .pool import PoolClosed, QueueFull, SolverPool, WorkCancelled, WorkerCrashed, WorkTimeout
 from .problems import TYPE_BASE, FieldError, ProblemError
-from .schemas import (
-    TINY_CAPTURE,
-    ConstrainedResponse,
-    ModelSource,
-    ParetoResponse,
-    SimulateResponse,
-    SolveResponse,
-    SustainingBoundResponse,
-)
+from .schemas import RESPONSE_MODELS, TINY_CAPTURE, JobStatus, ModelSource, OtherJob
 from .settings import Settings
 from .store import body_hash
 from .store_pg import open_store
@@ -39,11 +31,6 @@ log = logging.getLogger("attnplan.service")
 SOURCE_FIELDS = {"model", "model_id", "preset"}
 # Every solver query is deterministic (simulation is seeded), so identical queries can share one answer.
 CACHEABLE_OPS = {"solve", "constrained", "pareto", "sustaining_bound", "simulate"}
-
-
-RESPONSE_MODELS: dict[str, type[BaseModel]] = {
-    "solve": SolveResponse, "constrained": ConstrainedResponse, "pareto": ParetoResponse,
-    "sustaining_bound": SustainingBoundResponse, "simulate": SimulateResponse}
 
 
 def _dropped(raw: Any, kept: Any, path: str = "") -> list[str]:
@@ -241,9 +228,7 @@ class PlanningService:
         if seen["job_id"] is not None:
             job = self.store.get_job(seen["job_id"])
             if job is not None:
-                from .schemas import JobStatus
-
-                view = JobStatus.model_validate(self.job_view(job)).model_dump(mode="json")
+                view = self.job_status(job).model_dump(mode="json")
                 return JSONResponse(view, status_code=202, headers={"Location": view["location"]})
         headers = {"Idempotent-Replayed": "true"}
         if isinstance(seen["response"], dict) and isinstance(seen["response"].get("location"), str):
@@ -425,9 +410,7 @@ class PlanningService:
             raise self._busy(exc) from exc
         job = self.store.get_job(jid)
         assert job is not None  # just created
-        from .schemas import JobStatus
-
-        body = JobStatus.model_validate(self.job_view(job)).model_dump(mode="json")
+        body = self.job_status(job).model_dump(mode="json")
         return JSONResponse(body, status_code=202, headers={"Location": f"/v1/jobs/{jid}"})
 
     def _run_job(self, jid: str, op: str, task: dict[str, Any]) -> None:
@@ -510,6 +493,29 @@ class PlanningService:
         keys = ("id", "kind", "status", "progress", "message", "reason", "cancel_requested", "attempts",
                 "max_attempts", "created", "started", "finished", "result", "error")
         return {**{k: job[k] for k in keys}, "location": f"/v1/jobs/{job['id']}"}
+
+    @classmethod
+    def job_status(cls, job: dict[str, Any]) -> JobStatus:
+        """A stored job as its kind's view, its result typed by the kind's response model.  Never a 500: a stored
+        result that the model rejects (a row of an older version, a solver key the tests missed) is conformed as a
+        fresh one would be (undeclared keys dropped, logged, counted), and if that is not enough it is served as
+        stored (untyped), logged and counted: a bug for the service tests to find, not for the client."""
+        view = cls.job_view(job)
+        try:
+            return JobStatus.model_validate(view)
+        except ValidationError as exc:
+            error = exc
+        kind, result = job["kind"], view["result"]
+        model = RESPONSE_MODELS.get(kind)
+        if model is not None and isinstance(result, dict):
+            try:
+                return JobStatus.model_validate({**view, "result": conform(model, result, kind)})
+            except ValidationError as exc:
+                error = exc
+        log.error("job %s: its stored %s result does not conform to its model, served untyped: %s", job["id"],
+                  kind, error)
+        metrics.UNTYPED_JOB_RESULTS.labels(kind=kind).inc()
+        return JobStatus(OtherJob.model_validate(view))
 
     # ------------------------------------------------------------------------------ conversions
     @staticmethod

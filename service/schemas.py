@@ -2,9 +2,24 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal
+import operator
+from functools import reduce
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, GetJsonSchemaHandler, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    Field,
+    GetJsonSchemaHandler,
+    RootModel,
+    SerializationInfo,
+    SerializerFunctionWrapHandler,
+    Tag,
+    create_model,
+    field_serializer,
+    model_validator,
+)
 from pydantic.json_schema import JsonSchemaValue, SkipJsonSchema
 from pydantic_core import CoreSchema
 
@@ -601,11 +616,18 @@ class PresetList(_Response):
     presets: list[Preset]
 
 
+# -------------------------------------------------------------------------------------------- jobs
+# The one rule of what a finished job holds: the response model of its kind (the route it was submitted to).  The
+# service conforms a job's result to it before storing it (service.planning.conform), and JobStatus types it so.
+RESPONSE_MODELS: dict[str, type[_Answer]] = {
+    "solve": SolveResponse, "constrained": ConstrainedResponse, "pareto": ParetoResponse,
+    "sustaining_bound": SustainingBoundResponse, "simulate": SimulateResponse}
+
 JobState = Literal["queued", "running", "succeeded", "failed", "cancelled", "timed_out", "rejected"]
 
 
-class JobStatus(_Response):
-    """A job: its state, progress and, once succeeded, the result the synchronous route would have given."""
+class _Job(_Response):
+    """The fields of every job, in the order of its JSON body."""
 
     id: str
     kind: str
@@ -623,6 +645,61 @@ class JobStatus(_Response):
     result: dict[str, Any] | None = None
     error: Problem | None = None
     location: str
+
+
+class _TypedJob(_Job):
+    @field_serializer("result", mode="wrap")
+    def _as_stored(self, value: Any, handler: SerializerFunctionWrapHandler, info: SerializationInfo) -> Any:
+        """The result as it was conformed and stored: an optional field the solver did not report stays absent
+        (as the synchronous route answers it, ``response_model_exclude_unset``), whatever the job is dumped with."""
+        if isinstance(value, BaseModel):
+            return value.model_dump(mode="json" if info.mode_is_json() else "python", exclude_unset=True)
+        return handler(value)
+
+
+def _job_of(kind: str, model: type[_Answer]) -> type[_Job]:
+    """The job view of one kind: ``kind`` selects it, ``result`` is the kind's response model."""
+    route = "/v1/" + kind.replace("_", "-")
+    kind_type: Any = Literal[kind]  # types made at run time (typed Any: a type checker cannot follow them)
+    result_type: Any = model | None
+    return create_model(
+        model.__name__.removesuffix("Response") + "Job", __base__=_TypedJob, __module__=__name__,
+        __doc__=f"A {kind} job (POST {route}?mode=async): once succeeded, its result is the {model.__name__} "
+                f"that POST {route} answers.",
+        kind=(kind_type, Field(description=f"Always '{kind}'.")),
+        result=(result_type, Field(default=None, description=f"The {model.__name__}, once succeeded.")))
+
+
+TYPED_JOBS: dict[str, type[_Job]] = {kind: _job_of(kind, model) for kind, model in RESPONSE_MODELS.items()}
+
+
+class OtherJob(_Job):
+    """A job of a kind whose result has no response model here: a batch (``POST /v1/batch``: one outcome per
+    item, as that route documents)."""
+
+    kind: str = Field(description="Not one of the typed kinds.",
+                      json_schema_extra={"not": {"enum": list(RESPONSE_MODELS)}})
+
+
+def _job_tag(value: Any) -> str:
+    """Which view validates or dumps a job: its kind's, or OtherJob for any other kind (and for a stored result
+    that its kind's model rejects, served as stored: ``service.planning.PlanningService.job_status``)."""
+    if isinstance(value, OtherJob):
+        return "other"
+    kind = value.get("kind") if isinstance(value, dict) else getattr(value, "kind", None)
+    return kind if isinstance(kind, str) and kind in TYPED_JOBS else "other"
+
+
+if TYPE_CHECKING:  # the union is built from RESPONSE_MODELS at run time; a type checker sees the common fields
+    AnyJob = _Job
+else:
+    AnyJob = Annotated[reduce(operator.or_, (Annotated[v, Tag(k)] for k, v in {**TYPED_JOBS, "other": OtherJob}
+                                             .items())), Discriminator(_job_tag)]
+
+
+class JobStatus(RootModel[AnyJob]):
+    """A job: its state, progress and, once succeeded, the result the synchronous route would have given, typed
+    by the job's ``kind`` (``solve``: SolveResponse, ``pareto``: ParetoResponse, ...)."""
 
 
 class Health(_Response):

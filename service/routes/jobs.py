@@ -17,7 +17,7 @@ def _job(planning: Planning, job_id: str, tenant: str) -> JobStatus:
     job = planning.store.get_job(job_id)
     if job is None or job["tenant"] != tenant:  # another tenant's job does not exist for this one
         raise ProblemError(404, "not-found", "Not found", f"no job {job_id!r}")
-    return JobStatus.model_validate(planning.job_view(job))
+    return planning.job_status(job)
 
 
 @router.get("/{job_id}", response_model=JobStatus, status_code=200, responses=problem_responses(401, 404))

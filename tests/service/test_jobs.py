@@ -1,12 +1,35 @@
-"""GET and DELETE /v1/jobs/{id}: status, progress, result; cancellation of queued and running jobs."""
+"""GET and DELETE /v1/jobs/{id}: status, progress, result typed by the job's kind; cancellation of queued and
+running jobs."""
 
 from __future__ import annotations
 
+import json
+import re
 import time
+from typing import Any
 
 import pytest
+from pydantic import BaseModel
 
-from .support import SLOW, SLOW_T, TINY, assert_problem, service_client, sleep_job, wait_job
+from service.schemas import (
+    ConstrainedResponse,
+    ParetoResponse,
+    SimulateResponse,
+    SolveResponse,
+    SustainingBoundResponse,
+)
+
+from .support import (
+    PAPER_X0,
+    SLOW,
+    SLOW_T,
+    TINY,
+    assert_problem,
+    assert_same,
+    service_client,
+    sleep_job,
+    wait_job,
+)
 
 
 def test_unknown_job_is_404(client) -> None:
@@ -80,3 +103,110 @@ def test_cancel_queued_job(tmp_path) -> None:
         c.delete(running)
         assert wait_job(c, running, timeout=20)["status"] == "cancelled"
         assert c.get(queued.headers["location"]).json()["status"] == "cancelled"
+
+
+# ------------------------------------------------------------------------------------ typed results
+LOOKUP = {"robot": "(0,0)", "agent1": "(2,2)"}
+# Every query kind a planning route runs as a job: (route, the job's kind, the model its result must have, a query).
+JOB_QUERIES: list[tuple[str, str, type[BaseModel], dict[str, Any]]] = [
+    ("solve", "solve", SolveResponse, {"model": TINY, "T": 2, "lookups": [LOOKUP], "table_limit": 3}),
+    ("constrained", "constrained", ConstrainedResponse,
+     {"preset": "paper-4x4", "T": 2, "maximize": "G", "bounds": [{"objective": "K", "op": "<=", "value": 75.0}],
+      "lookups": [PAPER_X0], "table_limit": 2}),
+    ("pareto", "pareto", ParetoResponse,
+     {"preset": "paper-4x4", "T": 2, "objectives": ["G", "I"], "tol": 1e-3, "lookups": [PAPER_X0]}),
+    ("sustaining-bound", "sustaining_bound", SustainingBoundResponse, {"model": TINY, "T_max": 3}),
+    ("simulate", "simulate", SimulateResponse, {"model": TINY, "T": 2, "episodes": 50, "seed": 3}),
+]
+# Keys whose values legitimately differ between the job's run and the synchronous one: the planner-cache flag and
+# the timings (assert_same also skips its VOLATILE keys: solve times, warm-start iterations, bounds).
+RUN_KEYS = {"cache_hit", "timings"}
+
+
+def finished_job(client, location: str, polls: int = 1200, every_s: float = 0.05) -> dict[str, Any]:
+    """Poll a job until it leaves queued/running: at most ``polls`` polls (so at most ~polls * every_s seconds)."""
+    for _ in range(polls):
+        job = client.get(location).json()
+        if job["status"] not in ("queued", "running"):
+            return job
+        time.sleep(every_s)
+    raise AssertionError(f"job {location} still {job['status']} after {polls} polls")
+
+
+def key_paths(value: Any, path: str = "") -> list[str]:
+    """Every key of a JSON value as a pointer, in document order (the timings' own keys aside)."""
+    if isinstance(value, dict):
+        out = []
+        for k, v in value.items():
+            out.append(f"{path}/{k}")
+            if k != "timings":
+                out += key_paths(v, f"{path}/{k}")
+        return out
+    if isinstance(value, list):
+        return [p for i, v in enumerate(value) for p in key_paths(v, f"{path}/{i}")]
+    return []
+
+
+@pytest.mark.parametrize(("route", "kind", "model", "query"), JOB_QUERIES, ids=[q[1] for q in JOB_QUERIES])
+def test_job_result_is_the_kinds_response(client, route, kind, model, query) -> None:
+    r = client.post(f"/v1/{route}?mode=async", json=query)
+    assert r.status_code == 202, r.text
+    assert r.json()["kind"] == kind and r.json()["result"] is None
+    job = finished_job(client, r.headers["location"])
+    assert job["status"] == "succeeded", job
+    assert job["kind"] == kind
+    result = job["result"]
+    model.model_validate(result)  # closed models: an undeclared, missing or mistyped field fails here
+    # the body carries the result exactly as stored (no key added, dropped or reordered, e.g. no null for an
+    # optional field the solver did not report)
+    stored = client.app.state.planning.store.get_job(job["id"])
+    assert json.dumps(result) == json.dumps(stored["result"])
+    sync = client.post(f"/v1/{route}", json=query)
+    assert sync.status_code == 200, sync.text
+    answer = sync.json()
+    assert key_paths(result) == key_paths(answer)
+    assert_same({k: v for k, v in result.items() if k not in RUN_KEYS},
+                {k: v for k, v in answer.items() if k not in RUN_KEYS}, extra=set())
+
+
+def _metric(client, name: str, kind: str) -> float:
+    m = re.search(rf'^{re.escape(name)}{{kind="{kind}"}} (\S+)$', client.get("/metrics").text, re.M)
+    return float(m.group(1)) if m else 0.0
+
+
+def _stored_job(client, kind: str, result: dict[str, Any]) -> str:
+    """A succeeded job of ``kind`` with ``result`` written straight into the store (as an older version might
+    have left it); its location."""
+    store = client.app.state.planning.store
+    jid = store.create_job(kind, {}, None)
+    store.finish(jid, "succeeded", result)
+    return f"/v1/jobs/{jid}"
+
+
+def test_a_stored_result_that_does_not_conform_is_never_a_500(client) -> None:
+    r = client.post("/v1/solve?mode=async", json={"model": TINY, "T": 1})
+    assert r.status_code == 202, r.text
+    good = finished_job(client, r.headers["location"])["result"]
+    # a key the model does not declare: dropped (as conform drops it from a fresh result), logged and counted
+    dropped = _metric(client, "attnplan_response_dropped_keys_total", "solve")
+    job = client.get(_stored_job(client, "solve", {**good, "retired_field": 1}))
+    assert job.status_code == 200, job.text
+    assert job.json()["result"] == good
+    assert _metric(client, "attnplan_response_dropped_keys_total", "solve") == dropped + 1
+    # a required field missing: served as stored (untyped), logged and counted
+    untyped = _metric(client, "attnplan_untyped_job_results_total", "solve")
+    broken = {k: v for k, v in good.items() if k != "objectives"}
+    job = client.get(_stored_job(client, "solve", broken))
+    assert job.status_code == 200, job.text
+    assert job.json()["result"] == broken and job.json()["kind"] == "solve"
+    assert _metric(client, "attnplan_untyped_job_results_total", "solve") == untyped + 1
+
+
+def test_a_batch_job_keeps_its_untyped_result(client) -> None:
+    r = client.post("/v1/batch", json={"items": [{"query": "solve", "model": TINY, "T": 1, "id": "a"}]})
+    assert r.status_code == 202, r.text
+    job = finished_job(client, r.headers["location"])
+    assert job["status"] == "succeeded" and job["kind"] == "batch", job
+    stored = client.app.state.planning.store.get_job(job["id"])
+    assert json.dumps(job["result"]) == json.dumps(stored["result"])
+    assert job["result"]["items"][0]["id"] == "a" and job["result"]["items"][0]["status"] == "succeeded"

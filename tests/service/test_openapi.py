@@ -41,6 +41,43 @@ def test_operation_ids_are_stable_names() -> None:
                     assert list(resp["content"]) == ["application/problem+json"], (op["operationId"], code)
 
 
+
+def _refs(schema: dict) -> set[str]:
+    """The component names a schema refers to directly (itself or through anyOf / oneOf)."""
+    options = schema.get("anyOf") or schema.get("oneOf") or [schema]
+    return {o["$ref"].rsplit("/", 1)[1] for o in options if "$ref" in o}
+
+
+def test_job_status_types_the_result_of_every_kind() -> None:
+    """JobStatus is one view per kind, selected by ``kind``, whose result is the response model of the route
+    the job answers for: every planning route's 200 model is some kind's job result."""
+    doc = json.loads(SPEC_FILE.read_text())
+    schemas = doc["components"]["schemas"]
+    views = [schemas[name] for name in _refs(schemas["JobStatus"])]
+    typed = {v["properties"]["kind"]["const"]: _refs(v["properties"]["result"]) for v in views
+             if "const" in v["properties"]["kind"]}
+    assert typed == {"solve": {"SolveResponse"}, "constrained": {"ConstrainedResponse"},
+                     "pareto": {"ParetoResponse"}, "sustaining_bound": {"SustainingBoundResponse"},
+                     "simulate": {"SimulateResponse"}}
+    for v in views:
+        assert v["properties"]["result"]["anyOf"][-1] == {"type": "null"}  # null until it succeeds
+    # what the planning routes answer synchronously is exactly what their jobs hold
+    planning = {op["operationId"]: _refs(op["responses"]["200"]["content"]["application/json"]["schema"])
+                for path in doc["paths"].values() for op in path.values() if "planning" in op.get("tags", [])}
+    assert {name for refs in planning.values() for name in refs} == {m for refs in typed.values() for m in refs}
+    assert set(planning) == set(typed)
+    # any other kind (a batch) has one untyped view, which excludes the typed kinds (exactly one view matches)
+    (other,) = [v for v in views if "const" not in v["properties"]["kind"]]
+    assert set(other["properties"]["kind"]["not"]["enum"]) == set(typed)
+    # every answer that is a job refers to JobStatus
+    for path, ops in doc["paths"].items():
+        for op in ops.values():
+            for code, resp in op["responses"].items():
+                if code == "202" or path.startswith("/v1/jobs"):
+                    if code.startswith("2"):
+                        assert _refs(resp["content"]["application/json"]["schema"]) == {"JobStatus"}, (path, code)
+
+
 # Every check runs.  One is told one more thing: a model spec is an object in the document (its kind-specific
 # content is validated by the solver, with a JSON pointer), so a schema-valid request may still be a 422.
 CONFIG = SchemathesisConfig.from_dict({"checks": {"positive_data_acceptance": {
