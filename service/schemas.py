@@ -648,6 +648,8 @@ class _Job(_Response):
 
 
 class _TypedJob(_Job):
+    """A job whose result is typed (by ``_job_of``)."""
+
     @field_serializer("result", mode="wrap")
     def _as_stored(self, value: Any, handler: SerializerFunctionWrapHandler, info: SerializationInfo) -> Any:
         """The result as it was conformed and stored: an optional field the solver did not report stays absent
@@ -664,8 +666,8 @@ def _job_of(kind: str, model: type[_Answer]) -> type[_Job]:
     result_type: Any = model | None
     return create_model(
         model.__name__.removesuffix("Response") + "Job", __base__=_TypedJob, __module__=__name__,
-        __doc__=f"A {kind} job (POST {route}?mode=async): once succeeded, its result is the {model.__name__} "
-                f"that POST {route} answers.",
+        __doc__=f"A job of POST {route} (asked with ?mode=async, or work above the server's threshold): once "
+                f"succeeded, its result is the {model.__name__} that the route answers at once.",
         kind=(kind_type, Field(description=f"Always '{kind}'.")),
         result=(result_type, Field(default=None, description=f"The {model.__name__}, once succeeded.")))
 

@@ -8,8 +8,10 @@ the user's own names (a state: variable -> value), which the client reads by key
 from __future__ import annotations
 
 import importlib
+import json
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
@@ -19,7 +21,7 @@ import attrs
 import httpx
 import pytest
 
-from .support import PAPER_X0, ROOT, TINY, free_port, start_uvicorn, wait_ready
+from .support import PAPER_X0, ROOT, TINY, TINY_EXPLICIT, free_port, start_uvicorn, wait_ready
 
 SPEC_FILE = ROOT / "openapi" / "openapi.json"
 PACKAGE = "attnplan_generated_client"
@@ -231,3 +233,41 @@ def test_simulation_is_an_estimate(generated, base_url) -> None:
     assert first.state["robot"] == raw["trace"][0]["state"]["robot"]
     assert (parsed.episodes, parsed.seed, parsed.horizon) == (100, 3, raw["horizon"])
     assert parsed.info.steps_simulated == raw["info"]["steps_simulated"]
+
+
+# One small query of every kind that runs as a job: (route, the generated job class, its result's class, query).
+JOBS = [
+    ("solve", "SolveJob", "SolveResponse", {"model": TINY, "T": 2, "lookups": [{"robot": "(0,0)", "agent1": "(2,2)"}]}),
+    ("constrained", "ConstrainedJob", "ConstrainedResponse",
+     {"model": TINY_EXPLICIT, "T": 2, "maximize": "G", "bounds": [{"objective": "K", "op": "<=", "value": 12.0}]}),
+    ("pareto", "ParetoJob", "ParetoResponse", {"model": TINY_EXPLICIT, "T": 2}),
+    ("sustaining-bound", "SustainingBoundJob", "SustainingBoundResponse", {"model": TINY, "T_max": 3}),
+    ("simulate", "SimulateJob", "SimulateResponse", {"model": TINY, "T": 2, "episodes": 20, "seed": 1}),
+    ("batch", "OtherJob", None, {"items": [{"query": "solve", "model": TINY, "T": 1}]}),
+]
+
+
+@pytest.mark.parametrize(("route", "job_class", "result_class", "query"), JOBS, ids=[j[1] for j in JOBS])
+def test_job_result_is_typed_by_its_kind(generated, base_url, route, job_class, result_class, query) -> None:
+    """GET /v1/jobs/{id} parses into the job class of its kind, whose result is the route's typed answer."""
+    with httpx.Client(base_url=base_url, timeout=60) as c:
+        r = c.post(f"/v1/{route}?mode=async" if route != "batch" else "/v1/batch", json=query)
+    assert r.status_code == 202, r.text
+    get_job = importlib.import_module(f"{PACKAGE}.api.jobs.get_job")
+    client = generated.Client(base_url=base_url, timeout=httpx.Timeout(60.0))
+    for _ in range(600):  # at most ~30 s
+        resp = get_job.sync_detailed(job_id=r.json()["id"], client=client)
+        assert resp.status_code == 200, resp.content
+        if resp.parsed.status.value not in ("queued", "running"):
+            break
+        time.sleep(0.05)
+    job = resp.parsed
+    assert job.status.value == "succeeded", resp.content
+    assert type(job).__name__ == job_class
+    if result_class is None:  # a batch: its result stays a map
+        assert job.result.additional_properties["items"][0]["status"] == "succeeded"
+        return
+    assert type(job.result).__name__ == result_class
+    assert_closed(job.result)
+    raw = json.loads(resp.content)["result"]
+    assert job.result.to_dict() == raw  # every field parsed, none added
