@@ -448,8 +448,16 @@ class PlanningService:
         try:
             answer = await asyncio.shield(future)
             self._count(op, answer)
+            body = None
             if answer.get("ok"):
-                await asyncio.to_thread(self.store.finish, jid, "succeeded", self.body_of(op, answer))
+                try:
+                    body = self.body_of(op, answer)
+                except ValidationError as exc:  # a solver answer its response model rejects: the job fails, loudly
+                    log.error("job %s: the %s answer does not fit its response model: %s", jid, op, exc)
+                    answer = {"ok": False, "error": {"kind": "solver_error", "reason": "the solver's answer does not "
+                                                     f"fit the {op} response model ({exc.error_count()} errors)"}}
+            if body is not None:
+                await asyncio.to_thread(self.store.finish, jid, "succeeded", body)
                 status = "succeeded"
             else:
                 p = self.problem_of(answer["error"])

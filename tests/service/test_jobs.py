@@ -210,3 +210,22 @@ def test_a_batch_job_keeps_its_untyped_result(client) -> None:
     stored = client.app.state.planning.store.get_job(job["id"])
     assert json.dumps(job["result"]) == json.dumps(stored["result"])
     assert job["result"]["items"][0]["id"] == "a" and job["result"]["items"][0]["status"] == "succeeded"
+
+
+def test_a_job_whose_answer_does_not_fit_its_model_fails(client, monkeypatch) -> None:
+    """A solver answer that its response model rejects (a required field missing) ends the job ``failed`` with
+    reason ``solver-error`` and a 500 problem, never a job left ``running`` (the job's outcome was lost before)."""
+    from service.planning import PlanningService, conform
+    from service.schemas import SolveResponse
+
+    def broken(op: str, answer: dict[str, Any]) -> dict[str, Any]:
+        body = PlanningService.body_of(op, answer)
+        return conform(SolveResponse, {k: v for k, v in body.items() if k != "objectives"}, op)
+
+    monkeypatch.setattr(client.app.state.planning, "body_of", broken)
+    r = client.post("/v1/solve?mode=async", json={"model": TINY, "T": 1})
+    assert r.status_code == 202, r.text
+    job = finished_job(client, r.headers["location"])
+    assert job["status"] == "failed" and job["reason"] == "solver-error", job
+    assert job["error"]["status"] == 500 and "response model" in job["error"]["detail"], job["error"]
+    assert job["result"] is None
