@@ -503,15 +503,11 @@ class PriceJob(NamedTuple):
 def price_block_size(om: OptionModel, n: int, parallelism: int = 1) -> int:
     """How many of ``n`` weights one pricing task solves as a block (the one rule): ``PRICE_BLOCK``, fewer when the
     block's option values would pass ``PRICE_BLOCK_ENTRIES``; and where a block's columns are bit for bit their
-    lone solves (``OptionModel.exact_block_columns``), the weights are spread evenly over a number of tasks that is
-    a multiple of ``parallelism`` (a round's last task does not run alone while the other workers wait; measured
-    on paper-4x4 with two threads: rounds of 37 weights went out as 16 + 16 + 5).  Elsewhere the blocks do not
-    depend on the executor, so neither do the answers."""
+    lone solves (``OptionModel.exact_block_columns``), small enough that the weights make at least
+    ``parallelism`` tasks.  Elsewhere the blocks do not depend on the executor, so neither do the answers."""
     b = max(1, min(PRICE_BLOCK, n, PRICE_BLOCK_ENTRIES // max(1, om.n_options * om.model.n_states)))
-    if om.exact_block_columns and n > 0:
-        par = max(1, parallelism)
-        tasks = par * math.ceil(n / (par * b))
-        b = max(1, math.ceil(n / tasks))
+    if om.exact_block_columns:
+        b = min(b, max(1, math.ceil(n / max(1, parallelism))))
     return b
 
 

@@ -180,9 +180,13 @@ class _Pricer:
 
     def fit_evaluation(self, tol_abs: float) -> float:
         """Budget a search's absolute tolerance between its gaps and its points' evaluation errors (the one rule):
-        the occupancies are made accurate enough that twice the evaluation error (``K = F - I``) stays within
-        ``EVAL_SHARE`` of ``tol_abs`` (never finer than ``OCCUPANCY_TOL``), and the returned gap tolerance is
-        what is left: a front whose gaps are all within it is certified within ``tol_abs``."""
+        the occupancies of the policies found from now on are made accurate enough that twice their evaluation
+        error (``K = F - I``) stays within ``EVAL_SHARE`` of ``tol_abs`` (never finer than ``OCCUPANCY_TOL``; the
+        extremes, evaluated before the scale was known, may have a larger one), and the returned gap tolerance is
+        what is left after the largest of them: a front whose gaps are all within it is certified within
+        ``tol_abs``.  (A segment whose new point improves on it by less than the gap tolerance is closed with the
+        DP's certified bound, which may exceed it by that solve's DP accuracy, ``search_dp_tol``: the certificate
+        then reports it.)"""
         if self._rmax > 0:
             self.occ_tol = min(self.occ_tol, max(OCCUPANCY_TOL, EVAL_SHARE * tol_abs / (2.0 * self._rmax)))
         worst = max(self.occ_tol * self._rmax, self.evaluation_error())  # of the columns so far and to come
@@ -547,6 +551,15 @@ def value_error_of(c: np.ndarray, eval_error: float) -> float:
     return float(eval_error) * float(abs(c[0]) + abs(c[1]) + 2.0 * abs(c[2]))
 
 
+def _colgen_certificate(pricer: _Pricer, c: np.ndarray, lam: np.ndarray, gap: float) -> tuple[float, float]:
+    """Column generation's certificate of a mixture ``lam`` over the columns: its Lagrangian ``gap`` plus the
+    error of its value, known to its columns' evaluation error (sup norm over G, I, F; ``K = F - I`` doubles it),
+    so a gap below that error proves nothing.  Returns ``(certificate, evaluation error)``; the one rule of the
+    loop's stopping test and of the answer's bound."""
+    evals = max((pricer.columns[int(i)].eval_bound for i in np.flatnonzero(np.asarray(lam) > 0)), default=0.0)
+    return gap + value_error_of(c, evals), evals
+
+
 def _constrained_colgen(pricer: _Pricer, maximize: str, bounds: Sequence[tuple[str, str, float]], tol: float,
                         init_weights: Sequence[np.ndarray] = (), method: str = "colgen") -> ConstrainedResult:
     """Dantzig–Wolfe decomposition: master LP over policy vectors, DP pricing, Lagrangian bound."""
@@ -601,9 +614,7 @@ def _constrained_colgen(pricer: _Pricer, maximize: str, bounds: Sequence[tuple[s
         best_ub = min(best_ub, ub - float(y @ b))
         gap = best_ub - value
         check_progress(pricer.progress, min(0.95, 0.5 + 0.02 * it), f"column generation: gap {gap:.3g}")
-        # done when the certificate below (the gap plus the evaluation error of the mixture's columns, at most
-        # that of any column) meets the tolerance
-        if gap + value_error_of(c, pricer.evaluation_error()) <= tol * max(1.0, abs(value)):
+        if _colgen_certificate(pricer, c, lam, gap)[0] <= tol * max(1.0, abs(value)):  # as the answer's below
             break
         if not new or pricer.columns[i].z @ w <= Zw.max() + 1e-13 * scale:
             if not simplex_duals and len(bounds):
@@ -622,10 +633,7 @@ def _constrained_colgen(pricer: _Pricer, maximize: str, bounds: Sequence[tuple[s
     z = lam @ Z
     value = float(c @ z)
     gap = max(0.0, best_ub - value)
-    evals = max((pricer.columns[int(i)].eval_bound for i in supp), default=0.0)
-    # The mixture's value is known to its columns' evaluation error (sup norm over G, I, F; K = F - I doubles it),
-    # so the certificate is the gap plus that error: a gap below it proves nothing.
-    certified = gap + value_error_of(c, evals)
+    certified, evals = _colgen_certificate(pricer, c, lam, gap)
     status = certify(status, certified, tol, max(1.0, abs(value)))
     mixture = tuple(MixtureComponent(float(lam[i]), _as_dict(Z[i]), pricer.policy(int(i))) for i in supp)
     policy = mix_policies(pricer.om, [pricer.columns[int(i)].choice for i in supp], lam[supp])

@@ -30,6 +30,7 @@ _A = TypeVar("_A")
 # more than it saves (measured: SysAdmin-1, 1,024 states and 10 modes, T=1 took 3.8 s with two threads against
 # 2.1 s with one on a busy 2-core machine).
 THREAD_MIN_ENTRIES = 200_000
+CHAIN_CACHES = ("chains_T", "_discounted", "_discounted_T")  # built on first use, shared by truncations
 
 
 class _ModeThreads:
@@ -157,8 +158,9 @@ class OptionModel:
         """The same model restricted to ``t <= T`` (shares every array)."""
         if not 1 <= T <= self.T:
             raise InvalidOptionError("/T", f"must be in 1..{self.T}")
-        return OptionModel(self.model, self.subpolicies, self.mode_names, T, self.convention, self.chains,
-                           self.RG[:, :T], self.RI[:, :T], self.RF[:, :T], self.saving)
+        return self._sharing_chains(OptionModel(self.model, self.subpolicies, self.mode_names, T, self.convention,
+                                                self.chains, self.RG[:, :T], self.RI[:, :T], self.RF[:, :T],
+                                                self.saving))
 
     def with_T(self, T: int) -> OptionModel:
         """``M_T`` for any ``T``: a truncation when ``T <= self.T``, else extended by continuing the recursions
@@ -181,9 +183,10 @@ class OptionModel:
                 h_acc = nt + g * (self.chains[k] @ h_acc)
                 RG[k, t], H[k, t] = g_acc, h_acc
         RI, RF = _sensing_rewards(model, self.saving, H, nt, self.convention)
-        return OptionModel(model, self.subpolicies, self.mode_names, T, self.convention, self.chains,
-                           np.concatenate([self.RG, RG], axis=1), np.concatenate([self.RI, RI], axis=1),
-                           np.concatenate([self.RF, RF], axis=1), self.saving)
+        return self._sharing_chains(OptionModel(model, self.subpolicies, self.mode_names, T, self.convention,
+                                                self.chains, np.concatenate([self.RG, RG], axis=1),
+                                                np.concatenate([self.RI, RI], axis=1),
+                                                np.concatenate([self.RF, RF], axis=1), self.saving))
 
     # ------------------------------------------------------------------ operators
     def continuations(self, V: np.ndarray) -> np.ndarray:
@@ -327,25 +330,30 @@ class OptionModel:
         return tuple(Pk.T.tocsr() if sp.issparse(Pk) else Pk.T for Pk in self.chains)
 
     @cached_property
-    def _discounted(self) -> tuple[tuple[Any, ...], tuple[Any, ...]]:
-        """``gamma P_k`` and ``gamma P_k^T`` as CSR matrices for the sparse chains (``None`` for a matrix-free one),
-        built on first use: a step then costs one sparse product and no scaling of its result."""
+    def _discounted(self) -> tuple[Any, ...]:
+        """``gamma P_k`` as a CSR matrix for each sparse chain (``None`` for a matrix-free one), built on first use:
+        a step then costs one sparse product and no scaling of its result."""
         g = self.gamma
-        return (tuple((g * Pk).tocsr() if sp.issparse(Pk) else None for Pk in self.chains),
-                tuple((g * Pk).tocsr() if sp.issparse(Pk) else None for Pk in self.chains_T))
+        return tuple((g * Pk).tocsr() if sp.issparse(Pk) else None for Pk in self.chains)
+
+    @cached_property
+    def _discounted_T(self) -> tuple[Any, ...]:
+        """``gamma P_k^T`` in CSR for each sparse chain (``None`` for a matrix-free one), built on first use."""
+        return tuple(None if M is None else M.T.tocsr() for M in self._discounted)
 
     def step(self, k: int, X: np.ndarray, transpose: bool = False) -> np.ndarray:
         """``gamma P_k X`` (``gamma P_k^T X`` with ``transpose``): one step of mode ``k``'s chain, the one product
         behind every operator below."""
-        M = self._discounted[1 if transpose else 0][k]
+        M = (self._discounted_T if transpose else self._discounted)[k]
         if M is not None:
             return product(M, X)
         return self.gamma * product((self.chains_T if transpose else self.chains)[k], X)
 
-    def __getstate__(self) -> dict[str, Any]:
-        """Pickled without what is rebuilt on first use (transposed and discounted chains, the last selection):
-        an option model travels to a cluster's workers at its own size."""
-        return {k: v for k, v in self.__dict__.items() if k not in ("chains_T", "_discounted", "_sel_cache")}
+    def _sharing_chains(self, other: OptionModel) -> OptionModel:
+        """``other`` (made of the same chains) with this model's chain caches: a truncation or an extension does
+        not build its transposed or discounted chains again."""
+        other.__dict__.update({k: self.__dict__[k] for k in CHAIN_CACHES if k in self.__dict__})
+        return other
 
     def policy_rewards(self, choice: np.ndarray) -> np.ndarray:
         """Per-state option rewards of a policy: columns ``G, I, F``, shape ``(S, 3)`` (0 on terminal states)."""

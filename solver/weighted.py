@@ -152,7 +152,8 @@ def sublinear_weights(weights: Sequence[np.ndarray], c: np.ndarray) -> np.ndarra
 def sublinear_start(weights: Sequence[np.ndarray], values: Sequence[np.ndarray], c: np.ndarray
                     ) -> np.ndarray | None:
     """A start of value iteration at the weight ``c`` from solved weights and their optimal values
-    (``values[i] ~ V*(weights[i])`` per state): the one warm-start rule across weights.
+    (``values[i] ~ V*(weights[i])`` per state): the warm start between solved weights (``extrapolated_start``
+    beyond them).
 
     ``V*`` is sublinear in the weight (convex and positively homogeneous: per state the maximum over policies of a
     linear function of the weight), so ``c = sum_i lambda_i c_i`` with ``lambda >= 0`` gives
@@ -172,11 +173,11 @@ def sublinear_start(weights: Sequence[np.ndarray], values: Sequence[np.ndarray],
 
 
 def extrapolated_start(weights: Sequence[np.ndarray], values: Sequence[np.ndarray], c: np.ndarray) -> np.ndarray:
-    """A start of value iteration at a weight ``c`` beyond two solved weights (``weights[1]`` between
-    ``weights[0]`` and ``c``, as when a slider keeps moving one way): the affine extrapolation of their values.
+    """A start of value iteration at a weight ``c`` on the line through two solved weights but outside the segment
+    between them (as when a slider keeps moving one way): the affine extrapolation of their values.
 
-    ``V*`` is convex in the weight, so on the line through ``c_0`` and ``c_1`` past ``c_1`` it lies above that
-    line's extension: ``V*(c) >= (1 - lam) V*(c_0) + lam V*(c_1)`` per state with ``lam >= 1`` (a lower start, as
+    ``V*`` is convex in the weight, so outside the segment it lies above the line through its values at the two
+    ends: ``V*(c) >= (1 - lam) V*(c_0) + lam V*(c_1)`` per state, ``lam >= 1`` or ``lam <= 0`` (a lower start, as
     ``sublinear_start``'s is an upper one between its weights).  Measured on paper-4x4 (``T = 4``), weights moving by
     0.01: 14 value-iteration sweeps a solve against 22 from the nearest weight alone."""
     c0, c1 = (np.asarray(w, dtype=float) for w in weights)
@@ -297,11 +298,9 @@ def _report(om: OptionModel, ws: Sequence[tuple[float, float]], sols: Sequence[B
                 rw[:, i] = ws[j][0] * R[:, 0] + ws[j][1] * R[:, 1]
             weighted, ev_bound, _ = evaluate_columns(om, choice, rw, X0=V0, tol=EVAL_TOL)
             # The Bellman residual of each evaluated policy certifies its optimality.
-            Q = om.continuations(weighted).reshape((om.n_options,) + weighted.shape)
-            residuals = []
-            for i, j in enumerate(ok):
-                best = np.where(om.active, (Q[:, :, i] + om.weighted_rewards(ws[j])).max(axis=0), 0.0)
-                residuals.append(float(np.abs(best - weighted[:, i]).max()) if S else 0.0)
+            Rw = np.stack([om.weighted_rewards(ws[j]) for j in ok], axis=-1)
+            best = np.where(om.active[:, None], om.best_values(weighted, Rw), 0.0)
+            residuals = [float(np.abs(best[:, i] - weighted[:, i]).max()) if S else 0.0 for i in range(len(ok))]
         # G, I, K at mu0 a thousand times finer than the answer's relative accuracy (never coarser than 1e-10 in l1),
         # through each policy's occupancy, once per policy when the caller keeps them
         occ_tol = min(1e-10, max(OCCUPANCY_TOL, 1e-3 * tol))

@@ -10,7 +10,7 @@ import pytest
 
 from solver import InvalidModelError, Planner
 from tests.helpers import assert_solved
-from tests.known_models import find_target, find_target_one_mode
+from tests.known_models import capture_model, find_target, find_target_one_mode
 from tests.oracles import reference
 
 W = (0.7, 0.3)
@@ -122,3 +122,26 @@ def test_bad_disaggregation_names_the_field(weights: np.ndarray, reason: str) ->
     with pytest.raises(InvalidModelError) as exc:
         Planner(find_target().model, disaggregation=weights).solve(1, W, backend="dp")
     assert exc.value.field == "/disaggregation" and reason in exc.value.reason
+
+
+def test_truncations_and_extensions_share_the_chain_caches() -> None:
+    """A truncation or an extension of an option model is made of the same chains, so it reuses the transposed and
+    discounted chains already built (not one copy per query), and its operators answer as a fresh model's do."""
+    from solver.options import CHAIN_CACHES
+
+    planner = Planner(capture_model("3x3"))
+    om = planner.option_model(3)
+    choice = np.where(om.active, 0, -1)
+    x = np.linspace(0.0, 1.0, om.model.n_states)
+    om.apply_policy(choice, x)  # builds the caches
+    om.apply_policy_transpose(choice, x)
+    built = [name for name in CHAIN_CACHES if name in om.__dict__]
+    assert {"_discounted", "_discounted_T"} <= set(built)
+    for other in (om.truncated(2), om.with_T(5)):
+        for name in built:
+            assert other.__dict__[name] is om.__dict__[name], name
+    fresh = Planner(capture_model("3x3")).option_model(2)
+    two = om.truncated(2)
+    c2 = np.where(om.active, 1, -1)
+    assert np.array_equal(two.apply_policy(c2, x), fresh.apply_policy(c2, x))
+    assert np.array_equal(two.apply_policy_transpose(c2, x), fresh.apply_policy_transpose(c2, x))

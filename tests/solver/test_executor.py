@@ -267,7 +267,7 @@ class ReversedExecutor(LocalExecutor):
 
     def submit(self, fn: Any, *args: Any) -> Any:
         self.tasks += 1
-        self.submitted += len(args[-1][1])  # _price_task(om, (dp_tol, jobs))
+        self.submitted += len(args[-1][1])  # _price_task(om, (dp_tol, jobs, occ_tol))
         return super().submit(_delayed, max(0.0, 0.05 - 0.002 * self.tasks), fn, *args)
 
     def map(self, fn: Any, items: Any, *shared: Any) -> Any:

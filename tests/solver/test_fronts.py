@@ -118,12 +118,12 @@ def test_paper_front_extreme_is_lexicographic() -> None:
         assert not weakly_dominated(v, others, eps), (i, v)
 
 
-@pytest.mark.parametrize(("T", "tol"), [(2, 1e-6), (3, 1e-5)])
+@pytest.mark.parametrize(("T", "tol"), [(2, 1e-6), (2, 1e-7)])
 def test_a_finished_front_is_certified_within_its_tolerance(T: int, tol: float) -> None:
     """The search leaves room for its vertices' evaluation errors in the certificate: a dichotomic search that
     ran to the end reports ``optimal`` with a certified error at most ``tol * scale``.  (Before, it accepted
     segments up to the whole tolerance and then added the vertices' evaluation errors to the certificate: paper-4x4
-    at ``T = 2``, 1e-6, ended ``optimal_inaccurate`` with an error 3e-9 above its tolerance.)  The front's points
+    at ``T = 2``, 1e-6 and 1e-7, ended ``optimal_inaccurate``, 0.005% and 0.2% above its tolerance.)  The front's points
     are then checked against each other: no vertex weakly dominated, G decreasing and I increasing along it."""
     res = Planner(preset_model("paper-4x4")).pareto(T, ("G", "I"), tol=tol)
     assert res.status.value == "optimal", (res.status, res.error, res.info["tol_abs"])

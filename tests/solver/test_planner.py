@@ -318,7 +318,7 @@ def test_start_beyond_two_solved_weights_is_a_lower_bound(seed: int) -> None:
     p = Planner(model)
     ws = [(0.3, 0.7), (0.45, 0.55)]
     solved = [p.solve(T, weights=w, tol=1e-10) for w in ws]
-    for target in [(0.5, 0.5), (0.7, 0.3), (0.95, 0.05)]:
+    for target in [(0.5, 0.5), (0.7, 0.3), (0.95, 0.05), (0.1, 0.9), (0.0, 1.0)]:  # beyond either end
         start = extrapolated_start([np.array(w) for w in ws], [r.weighted_values for r in solved], np.array(target))
         best = (X[:, :, 0] * target[0] + X[:, :, 1] * target[1]).max(axis=0)  # V* per state, brute force
         scale = max(1.0, float(np.abs(best).max()))
@@ -327,6 +327,11 @@ def test_start_beyond_two_solved_weights_is_a_lower_bound(seed: int) -> None:
     start = p._warm_start(T, (0.7, 0.3))
     assert start is not None and np.allclose(
         start, extrapolated_start([np.array(w) for w in ws], [r.weighted_values for r in solved], np.array((0.7, 0.3))))
-    res = p.solve(T, weights=(0.7, 0.3), tol=1e-10)
-    best = (X[:, :, 0] * 0.7 + X[:, :, 1] * 0.3).max(axis=0)
-    np.testing.assert_allclose(res.weighted_values[act], best[act], rtol=0, atol=1e-8 * max(1.0, np.abs(best).max()))
+    below = p._warm_start(T, (0.1, 0.9))  # solved weights above only: the two nearest, nearest first
+    assert below is not None and np.allclose(
+        below, extrapolated_start([np.array(w) for w in ws], [r.weighted_values for r in solved], np.array((0.1, 0.9))))
+    for w_G in (0.7, 0.1):
+        res = p.solve(T, weights=(w_G, 1.0 - w_G), tol=1e-10)
+        best = (X[:, :, 0] * w_G + X[:, :, 1] * (1.0 - w_G)).max(axis=0)
+        np.testing.assert_allclose(res.weighted_values[act], best[act], rtol=0,
+                                   atol=1e-8 * max(1.0, np.abs(best).max()))
