@@ -424,16 +424,22 @@ def tiny_model(seed: int) -> CompiledMDP:
                        modes=(AttentionMode("f1", (0,)), AttentionMode("f2", (1,)))).validate()
 
 
-def brute_force_vectors(model: CompiledMDP, T: int) -> np.ndarray:
-    """``(G, I, K)`` at ``mu0`` of every deterministic policy of the reference ``M_T``, by exact linear solves."""
+def brute_force_values(model: CompiledMDP, T: int) -> np.ndarray:
+    """Per-state ``(G, I, K)`` of every deterministic policy of the reference ``M_T`` (``(policies, S, 3)``), by
+    exact linear solves."""
     sm = reference_semi_mdp(model, T)
     active = np.flatnonzero(sm.active)
     out = []
     for opts in itertools.product(range(len(sm.D)), repeat=active.size):
         choice = np.full(model.n_states, -1)
         choice[active] = opts
-        out.append(sm.mu0 @ reference.evaluate_option_policy(sm, choice))
+        out.append(reference.evaluate_option_policy(sm, choice))
     return np.array(out)
+
+
+def brute_force_vectors(model: CompiledMDP, T: int) -> np.ndarray:
+    """``(G, I, K)`` at ``mu0`` of every deterministic policy of the reference ``M_T``, by exact linear solves."""
+    return np.einsum("psk,s->pk", brute_force_values(model, T), np.asarray(model.mu0, dtype=float))
 
 
 def hull_front_2d(Z: np.ndarray) -> np.ndarray:

@@ -298,23 +298,14 @@ def test_start_beyond_two_solved_weights_is_a_lower_bound(seed: int) -> None:
     the two nearest: a lower bound of the optimum at every state (``V*`` is convex in the weight), checked against
     the optimum by brute force over every deterministic policy of the reference ``M_T``; the answer from it is
     that optimum."""
-    import itertools
-
     from solver.weighted import extrapolated_start
-    from tests.oracles import reference
     from tests.solver.test_fronts import tied_model
-    from tests.solver.test_multi import reference_semi_mdp
+    from tests.solver.test_multi import brute_force_values
 
     model = tied_model(seed)
     T = 1 + seed % 2
-    sm = reference_semi_mdp(model, T)
-    act = np.flatnonzero(sm.active)
-    values = []
-    for opts in itertools.product(range(len(sm.D)), repeat=act.size):
-        choice = np.full(model.n_states, -1)
-        choice[act] = opts
-        values.append(reference.evaluate_option_policy(sm, choice))
-    X = np.array(values)  # (policies, S, (G, I, K))
+    X = brute_force_values(model, T)  # (policies, S, (G, I, K))
+    act = np.flatnonzero(~model.terminal)
     p = Planner(model)
     ws = [(0.3, 0.7), (0.45, 0.55)]
     solved = [p.solve(T, weights=w, tol=1e-10) for w in ws]
