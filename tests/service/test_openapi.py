@@ -69,13 +69,21 @@ def test_job_status_types_the_result_of_every_kind() -> None:
     # any other kind (a batch) has one untyped view, which excludes the typed kinds (exactly one view matches)
     (other,) = [v for v in views if "const" not in v["properties"]["kind"]]
     assert set(other["properties"]["kind"]["not"]["enum"]) == set(typed)
-    # every answer that is a job refers to JobStatus
+    # every answer that is a job refers to JobStatus, a planning route's 202 to the view of its own kind (whose
+    # result is that route's 200 model)
+    view_of = {name: schemas[name]["properties"]["kind"].get("const") for name in _refs(schemas["JobStatus"])}
     for path, ops in doc["paths"].items():
         for op in ops.values():
             for code, resp in op["responses"].items():
-                if code == "202" or path.startswith("/v1/jobs"):
-                    if code.startswith("2"):
-                        assert _refs(resp["content"]["application/json"]["schema"]) == {"JobStatus"}, (path, code)
+                if not code.startswith("2") or not (code == "202" or path.startswith("/v1/jobs")):
+                    continue
+                refs = _refs(resp["content"]["application/json"]["schema"])
+                if "planning" in op.get("tags", []):
+                    (name,) = refs
+                    ok = _refs(schemas[name]["properties"]["result"]) == planning[op["operationId"]]
+                    assert view_of.get(name) is not None and ok, (path, code, name)
+                else:
+                    assert refs == {"JobStatus"}, (path, code)
 
 
 # Every check runs.  One is told one more thing: a model spec is an object in the document (its kind-specific
