@@ -161,18 +161,22 @@ class _Pricer:
         return U
 
     @cached_property
-    def _zmax(self) -> np.ndarray:
-        """Bounds of ``|G|``, ``|I|``, ``|K|`` per state over every policy (largest option reward / (1 - gamma))."""
+    def _reward_max(self) -> np.ndarray:
+        """The largest option reward ``|R^G|``, ``|R^I|``, ``|R^F|`` over options and states."""
         om = self.om
-        rg, ri, rf = (float(np.abs(A).max(initial=0.0)) for A in (om.RG, om.RI, om.RF))
-        return np.array([rg, ri, rf + ri]) / (1.0 - om.gamma)
+        return np.array([float(np.abs(A).max(initial=0.0)) for A in (om.RG, om.RI, om.RF)])
 
     @cached_property
+    def _zmax(self) -> np.ndarray:
+        """Bounds of ``|G|``, ``|I|``, ``|K|`` per state over every policy (largest option reward / (1 - gamma))."""
+        rg, ri, rf = self._reward_max
+        return np.array([rg, ri, rf + ri]) / (1.0 - self.om.gamma)
+
+    @property
     def _rmax(self) -> float:
-        """The largest option reward ``|R^G|``, ``|R^I|``, ``|R^F|``: a column's ``eval_bound`` is at most its
-        occupancy's l1 error times this (``evaluation.occupancy_objectives``)."""
-        om = self.om
-        return max(float(np.abs(A).max(initial=0.0)) for A in (om.RG, om.RI, om.RF))
+        """The largest of ``_reward_max``: a column's ``eval_bound`` is at most its occupancy's l1 error times this
+        (``evaluation.occupancy_objectives``)."""
+        return float(self._reward_max.max())
 
     def evaluation_error(self) -> float:
         """The largest ``eval_bound`` of the columns found so far."""

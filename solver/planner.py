@@ -209,9 +209,8 @@ class Planner:
         below = sorted((p for p in same_T if p[0][0] < w[0]), key=lambda p: float(p[0][0]))
         above = sorted((p for p in same_T if p[0][0] > w[0]), key=lambda p: float(p[0][0]))
         near = [below[-1], above[0]] if below and above else below[-2:] or above[:2]
-        if len(near) == 2 and not (below and above):
-            return extrapolated_start([v for v, _ in near], [vals for _, vals in near], np.array(w))
-        return sublinear_start([v for v, _ in near], [vals for _, vals in near], np.array(w))
+        start = extrapolated_start if len(near) == 2 and not (below and above) else sublinear_start
+        return start([v for v, _ in near], [vals for _, vals in near], np.array(w))
 
     def evaluate_choice(self, om: OptionModel, choice: np.ndarray) -> tuple[np.ndarray, float]:
         """Per-state ``G, I, K`` of a deterministic ``M_T`` policy, and the evaluation error bound."""

@@ -20,7 +20,7 @@ from scipy.optimize import nnls
 
 from .backends import choose_backend, get_backend
 from .backends.base import BackendSolution, Progress, check_progress
-from .backends.dp import evaluate_chain, evaluate_columns
+from .backends.dp import evaluate_chain, evaluate_columns, weighted_block
 from .checks import certify, check_tol, normalise_weights, value_scale
 from .compiled import CompiledMDP
 from .errors import InvalidOptionError
@@ -298,8 +298,7 @@ def _report(om: OptionModel, ws: Sequence[tuple[float, float]], sols: Sequence[B
                 rw[:, i] = ws[j][0] * R[:, 0] + ws[j][1] * R[:, 1]
             weighted, ev_bound, _ = evaluate_columns(om, choice, rw, X0=V0, tol=EVAL_TOL)
             # The Bellman residual of each evaluated policy certifies its optimality.
-            Rw = np.stack([om.weighted_rewards(ws[j]) for j in ok], axis=-1)
-            best = np.where(om.active[:, None], om.best_values(weighted, Rw), 0.0)
+            best = np.where(om.active[:, None], om.best_values(weighted, weighted_block(om, [ws[j] for j in ok])), 0.0)
             residuals = [float(np.abs(best[:, i] - weighted[:, i]).max()) if S else 0.0 for i in range(len(ok))]
         # G, I, K at mu0 a thousand times finer than the answer's relative accuracy (never coarser than 1e-10 in l1),
         # through each policy's occupancy, once per policy when the caller keeps them

@@ -320,7 +320,7 @@ def occupancy_options(om: OptionModel, choice: np.ndarray, mu0: np.ndarray, tol:
     return d, float(bound.max(initial=0.0)), int(its.max(initial=0))
 
 
-def _weighted_block(om: OptionModel, weights: Sequence[Sequence[float]]) -> np.ndarray:
+def weighted_block(om: OptionModel, weights: Sequence[Sequence[float]]) -> np.ndarray:
     """The weighted option rewards of several weight vectors, ``(n_options, S, c)``."""
     return np.stack([om.weighted_rewards(w) for w in weights], axis=-1)
 
@@ -360,7 +360,7 @@ def solve_options_many(om: OptionModel, weights: Sequence[Sequence[float]], tol:
     active = om.active
     S = om.model.n_states
     n = len(weights)
-    Rw = _weighted_block(om, weights)  # built once
+    Rw = weighted_block(om, weights)  # built once
     if allowed is not None:
         if allowed.shape != Rw.shape[:2] or not (allowed | ~active[None, :]).any(axis=0).all():
             raise ValueError("allowed must be (n_options, S) with an option for every decision state")
@@ -463,7 +463,7 @@ def below_ceilings(om: OptionModel, weights: Sequence[Sequence[float]], U: np.nd
     act = om.active[:, None]
     V = np.array(U, dtype=float)
     n = V.shape[1]
-    Rw = _weighted_block(om, weights)
+    Rw = weighted_block(om, weights)
     slack = np.zeros(n)
     count = np.zeros(n, dtype=int)
     ub = _dots(np.broadcast_to(mu0[:, None], V.shape), V)  # per column as alone (see _dots)
