@@ -32,6 +32,7 @@ from functools import cached_property
 import numpy as np
 import scipy.sparse as sp
 
+from .contraction import BoundContraction, ContractionPlan, plan_contraction
 from .errors import InvalidModelError, ModelTooLargeError
 from .transitions import PROB_TOL, DescribeState, Disaggregation, JointTransitions, TransitionOperator
 
@@ -213,172 +214,19 @@ class DBN:
 
 
 # ============================================================================ contraction machinery
-# A factor this sparse (and this large) is applied as a block-diagonal sparse matrix instead of a dense matmul
-# (scipy's sparse products run about 4x fewer flops a second than BLAS here, so only very sparse factors gain):
-# the capture world's robot kernel has 3 non-zeros in rows of 111 (measured 10x faster on 11x11).
-SPARSE_DENSITY = 0.1
-SPARSE_MIN_ENTRIES = 512
-
-
 class _Operand:
-    """A labelled factor; its sparse block-diagonal forms are cached per (batch, contracted, kept) layout."""
+    """A labelled factor (a CPT, with the action axis when its tables differ between actions, or a folded one)."""
 
     def __init__(self, table: np.ndarray, labels: Sequence[Label]) -> None:
         self.table = table
         self.labels = list(labels)
         self.density = float(np.count_nonzero(table)) / max(1, table.size)
-        self.sparse = table.size >= SPARSE_MIN_ENTRIES and self.density <= SPARSE_DENSITY
-        self._blocks: dict[tuple[tuple[Label, ...], ...], sp.csr_matrix] = {}
-        self.merged: dict[tuple[tuple[Label, ...]], tuple[_Operand, _Operand]] = {}  # see ``_merge``
-
-    def block(self, batch: list[Label], con: list[Label], kb: list[Label]) -> sp.csr_matrix:
-        """``M[(b, k), (b, c)] = table[b, c, k]``: shape ``(|batch| |kb|, |batch| |con|)``."""
-        key = (tuple(batch), tuple(con), tuple(kb))
-        M = self._blocks.get(key)
-        if M is None:
-            lb = self.labels
-            T = self.table.transpose([lb.index(lab) for lab in batch + kb + con])
-            nb = int(np.prod(T.shape[:len(batch)], dtype=np.int64))
-            nk = int(np.prod(T.shape[len(batch):len(batch) + len(kb)], dtype=np.int64))
-            nc = int(np.prod(T.shape[len(batch) + len(kb):], dtype=np.int64))
-            T = T.reshape(nb, nk, nc)
-            b, k, c = np.nonzero(T)
-            M = sp.csr_matrix((T[b, k, c], (b * nk + k, b * nc + c)), shape=(nb * nk, nb * nc))
-            self._blocks[key] = M
-        return M
 
 
-def _pair(A: np.ndarray, la: list[Label], op: _Operand, needed: set[Label]) -> tuple[np.ndarray, list[Label]]:
-    """Contract the accumulator with one factor: shared labels not needed later are summed, needed ones batched."""
-    B, lb = op.table, op.labels
-    sa = [lab for lab in la if lab not in lb and lab not in needed]
-    if sa:
-        A = A.sum(axis=tuple(la.index(lab) for lab in sa))
-        la = [lab for lab in la if lab not in sa]
-    sb = [lab for lab in lb if lab not in la and lab not in needed]
-    if sb:  # a factor label nothing needs (rare): sum it out, dense from here on
-        op = _Operand(B.sum(axis=tuple(lb.index(lab) for lab in sb)), [lab for lab in lb if lab not in sb])
-        op.sparse = False
-        B, lb = op.table, op.labels
-    batch = [lab for lab in la if lab in lb and lab in needed]
-    con = [lab for lab in la if lab in lb and lab not in needed]
-    ka = [lab for lab in la if lab not in lb]
-    kb = [lab for lab in lb if lab not in la]
-    size = {lab: A.shape[i] for i, lab in enumerate(la)}
-    size.update({lab: B.shape[i] for i, lab in enumerate(lb)})
-
-    def prod(labels: list[Label]) -> int:
-        return int(np.prod([size[lab] for lab in labels], dtype=np.int64))
-
-    if op.sparse:
-        A2 = np.ascontiguousarray(A.transpose([la.index(lab) for lab in batch + con + ka]))
-        C = op.block(batch, con, kb) @ A2.reshape(prod(batch) * prod(con), prod(ka))
-        lc = batch + kb + ka
-    else:
-        At = A.transpose([la.index(lab) for lab in batch + ka + con]).reshape(prod(batch), prod(ka), prod(con))
-        Bt = B.transpose([lb.index(lab) for lab in batch + con + kb]).reshape(prod(batch), prod(con), prod(kb))
-        C = np.matmul(At, Bt)
-        lc = batch + ka + kb
-    return np.asarray(C).reshape([size[lab] for lab in lc]), lc
-
-
-# Two factors that share a label may be multiplied together first (once, cached on the factor) and absorbed as
-# one operand, when that keeps the next intermediate strictly smaller than absorbing either alone: two variables
-# that are each other's parents (a 2-cycle between slices) otherwise put a whole extra variable in flight.
-MERGE_MAX_ENTRIES = 1 << 20
-
-
-@dataclass(frozen=True)
-class _Plan:
-    order: tuple[tuple[int, ...], ...]  # operand indices (one, or a merged pair), absorbed one after the other
-    cost: float             # multiply-adds of one execution (sparse factors: their non-zeros only)
-    largest: int            # elements of the largest intermediate
-
-
-def _plan(acc: Sequence[Label], ops: Sequence[_Operand], out: Sequence[Label], size: dict[Label, int],
-          priority: Sequence[int]) -> _Plan:
-    """Greedy order: absorb the operand that keeps the next intermediate smallest (ties: ``priority`` order); a
-    pair of operands sharing a label is absorbed together (``MERGE_MAX_ENTRIES``) only when that is strictly
-    smaller than every single step."""
-    cur = set(acc)
-    left = list(priority)
-    order: list[tuple[int, ...]] = []
-    cost = 0.0
-    largest = int(np.prod([size[lab] for lab in cur], dtype=np.float64))
-
-    def numel(labels: set[Label]) -> float:
-        return float(np.prod([size[lab] for lab in labels], dtype=np.float64))
-
-    while left:
-        cands: list[tuple[int, ...]] = [(j,) for j in left]
-        cands += [(j, k) for a, j in enumerate(left) for k in left[a + 1:]
-                  if set(ops[j].labels) & set(ops[k].labels)
-                  and numel(set(ops[j].labels) | set(ops[k].labels)) <= MERGE_MAX_ENTRIES]
-        best: tuple[tuple[float, int, int], tuple[int, ...], set[Label], float] | None = None
-        for rank, cand in enumerate(cands):
-            labs = set().union(*(set(ops[j].labels) for j in cand))
-            union = cur | labs
-            needed = set(out).union(*(set(ops[k].labels) for k in left if k not in cand))
-            res = {lab for lab in union if lab in needed}
-            density = float(np.prod([ops[j].density for j in cand]))
-            sparse = all(ops[j].sparse for j in cand) and density <= SPARSE_DENSITY
-            key = (numel(res), len(cand), rank)
-            if best is None or key < best[0]:
-                best = (key, cand, res, numel(union) * (density if sparse else 1.0))
-        assert best is not None
-        _, cand, res, flops = best
-        order.append(cand)
-        left = [j for j in left if j not in cand]
-        cost += flops
-        largest = max(largest, int(best[0][0]))
-        cur = res
-    return _Plan(tuple(order), cost, largest)
-
-
-def _merge(ops: Sequence[_Operand], cand: tuple[int, ...], keep: Sequence[Label]) -> _Operand:
-    """The product of a pair of operands over the labels ``keep`` (the others summed), cached on the first."""
-    if len(cand) == 1:
-        return ops[cand[0]]
-    first, second = ops[cand[0]], ops[cand[1]]
-    key = (tuple(keep),)
-    cache = first.merged
-    hit = cache.get(key)
-    if hit is not None and hit[0] is second:
-        return hit[1]
-    letters: dict[Label, str] = {}
-    for lab in list(first.labels) + list(second.labels):
-        letters.setdefault(lab, chr(ord("a") + len(letters)))
-    spec = (f"{''.join(letters[lab] for lab in first.labels)},{''.join(letters[lab] for lab in second.labels)}"
-            f"->{''.join(letters[lab] for lab in keep)}")
-    merged = _Operand(np.einsum(spec, first.table, second.table), list(keep))
-    cache[key] = (second, merged)
-    return merged
-
-
-def _execute(acc: np.ndarray, acc_labels: list[Label], ops: Sequence[_Operand], out: Sequence[Label],
-             plan: _Plan, size: dict[Label, int]) -> np.ndarray:
-    A, la = acc, list(acc_labels)
-    pending = list(plan.order)
-    while pending:
-        cand = pending.pop(0)
-        needed = set(out).union(*(set(ops[k].labels) for c in pending for k in c))
-        if len(cand) == 1:
-            op = ops[cand[0]]
-        else:
-            keep = [lab for j in cand for lab in ops[j].labels if lab in needed or lab in la]
-            op = _merge(ops, cand, list(dict.fromkeys(keep)))
-        A, la = _pair(A, la, op, needed)
-    extra = [lab for lab in la if lab not in out]
-    if extra:
-        A = A.sum(axis=tuple(la.index(lab) for lab in extra))
-        la = [lab for lab in la if lab not in extra]
-    # Labels of the output no operand carried (e.g. a current variable nothing depends on): broadcast.
-    full = [lab for lab in out if lab in la]
-    A = A.transpose([la.index(lab) for lab in full])
-    if len(full) == len(out):
-        return np.ascontiguousarray(A)
-    A = A.reshape([size[lab] if lab in la else 1 for lab in out])
-    return np.array(np.broadcast_to(A, [size[lab] for lab in out]))
+def _plan(acc: Sequence[Label], ops: Sequence[_Operand], out: Sequence[Label], size: dict[Label, int]
+          ) -> ContractionPlan:
+    """The contraction of ``acc`` with every operand, planned by ``solver.contraction`` on the actual sizes."""
+    return plan_contraction(acc, [o.labels for o in ops], out, size, [o.density for o in ops])
 
 
 # ============================================================================ the operator
@@ -409,7 +257,8 @@ class DBNTransitions:
         self.terminal = term
         self._has_terminal = bool(term.any())
         self._joint: tuple[sp.csr_matrix, ...] | None = None
-        self._plans: dict[Hashable, _Plan] = {}
+        self._plans: dict[Hashable, ContractionPlan] = {}
+        self._bound: dict[Hashable, BoundContraction] = {}
         n = dbn.n_vars
         self._size: dict[Label, int] = {_ACTION: dbn.n_actions}
         for i, d in enumerate(dbn.shape):
@@ -423,35 +272,46 @@ class DBNTransitions:
                 self._ops.append(_Operand(f.stacked, [_ACTION] + labels))
             else:
                 self._ops.append(_Operand(f.tables[0], labels))
-        self._rev = tuple(reversed(dbn.order))
-        self._fwd = dbn.order
         self._cur_labels = [_cur(i) for i in range(n)]
         self._next_labels = [_next(i) for i in range(n)]
 
     # ------------------------------------------------------------------ planning
-    def _contract(self, key: Hashable, acc: np.ndarray, acc_labels: list[Label], out: list[Label],
-                  priority: Sequence[int], ops: Sequence[_Operand] | None = None) -> np.ndarray:
-        ops = self._ops if ops is None else ops
+    def _sizes(self, acc: np.ndarray, acc_labels: Sequence[Label]) -> dict[Label, int]:
         size = dict(self._size)
         size[_COLUMN] = acc.shape[-1] if _COLUMN in acc_labels else 1
-        plan = self._plans.get(key)
-        if plan is None:
-            plan = _plan(acc_labels, ops, out, size, priority)
-            self._plans[key] = plan
-        return _execute(acc, acc_labels, ops, out, plan, size)
+        return size
+
+    def _contract(self, key: Hashable, acc: np.ndarray, acc_labels: list[Label], out: list[Label],
+                  ops: Sequence[_Operand] | None = None, bound: dict[Hashable, BoundContraction] | None = None
+                  ) -> np.ndarray:
+        """``acc`` contracted with ``ops`` (default: the model's factors): planned once per ``key`` and block
+        width, bound to the operands' arrays once (``bound``: the cache of the operands' owner)."""
+        if ops is None:
+            ops, bound = self._ops, self._bound
+        assert bound is not None
+        width = acc.shape[-1] if _COLUMN in acc_labels else 0
+        b = bound.get((key, width))
+        if b is None:
+            plan = self._plans.get((key, width))
+            if plan is None:
+                plan = _plan(acc_labels, ops, out, self._sizes(acc, acc_labels))
+                self._plans[(key, width)] = plan
+            b = bound[(key, width)] = plan.bind([o.table for o in ops])
+        return b(acc)
 
     @cached_property
+    def _sweep_plan(self) -> ContractionPlan:
+        return _plan(self._next_labels, self._ops, [_ACTION] + self._cur_labels, self._size)
+
+    @property
     def work_per_sweep(self) -> float:
-        """Estimated flops of ``apply_actions`` on one vector (2 per multiply-add of the planned contractions)."""
-        out = [_ACTION] + self._cur_labels
-        plan = _plan(self._next_labels, self._ops, out, self._size, self._rev)
-        return 2.0 * plan.cost
+        """Flops of ``apply_actions`` on one vector: those of the contraction plan it executes."""
+        return self._sweep_plan.flops
 
-    @cached_property
+    @property
     def largest_intermediate(self) -> int:
         """Elements of the largest intermediate of ``apply_actions`` on one vector."""
-        out = [_ACTION] + self._cur_labels
-        return _plan(self._next_labels, self._ops, out, self._size, self._rev).largest
+        return self._sweep_plan.largest
 
     # ------------------------------------------------------------------ products
     def _block(self, V: np.ndarray) -> tuple[np.ndarray, list[Label], bool]:
@@ -465,8 +325,7 @@ class DBNTransitions:
     def apply_actions(self, V: np.ndarray) -> np.ndarray:
         """``P_a @ V`` for every action, shape ``(A,) + V.shape``."""
         X, col, block = self._block(V)
-        out = self._contract(("fwd", block), X, self._next_labels + col, [_ACTION] + self._cur_labels + col,
-                             self._rev)
+        out = self._contract("fwd", X, self._next_labels + col, [_ACTION] + self._cur_labels + col)
         out = out.reshape((self.n_actions,) + np.shape(V))
         if self._has_terminal:
             out[:, self.terminal] = np.asarray(V, dtype=np.float64)[self.terminal][None]
@@ -481,8 +340,8 @@ class DBNTransitions:
         onehot = np.zeros((self.n_actions, self.n_states) + mu.shape[1:])
         onehot[np.asarray(action_of_state, dtype=np.int64), np.arange(self.n_states)] = live
         acc = onehot.reshape((self.n_actions,) + X.shape)
-        out = self._contract(("bwd", block), acc, [_ACTION] + self._cur_labels + col, self._next_labels + col,
-                             self._fwd).reshape(mu.shape)
+        out = self._contract("bwd", acc, [_ACTION] + self._cur_labels + col,
+                             self._next_labels + col).reshape(mu.shape)
         if self._has_terminal:
             out[self.terminal] += mu[self.terminal]
         return out
@@ -593,7 +452,7 @@ class DBNTransitions:
                                                    f"|Y_k| = {ny} is too large for the dense contraction")
             W = np.where(self.terminal, 0.0, D).reshape(self.shape)
             out = [_ACTION] + [_cur(i) for i in att] + [_next(i) for i in att]
-            dense = self._contract(("agg", att), W, list(self._cur_labels), out, self._fwd).reshape(
+            dense = self._contract(("agg", att), W, list(self._cur_labels), out).reshape(
                 self.n_actions, ny, ny)
             M = tuple(sp.csr_matrix(dense[a]) for a in range(self.n_actions))  # W excludes terminal states
         loop = sp.diags(tau)
@@ -667,6 +526,7 @@ class _PolicyFactors:
         self._ops: list[_Operand] | None = None
         self._op = op
         self.use: dict[tuple[bool, bool], str] = {}  # (transpose, block) -> chain method (DBNChain decides once)
+        self.bound: dict[Hashable, BoundContraction] = {}  # the contractions bound to these folded factors
 
     def ops(self) -> list[_Operand]:
         if self._ops is None:
@@ -690,7 +550,7 @@ class _PolicyFactors:
         est = []
         for i, labels in enumerate(self.labels):
             o = object.__new__(_Operand)
-            o.labels, o.density, o.sparse = labels, self._op._ops[i].density, self._op._ops[i].sparse
+            o.labels, o.density = labels, self._op._ops[i].density
             est.append(o)
         return est
 
@@ -710,9 +570,7 @@ class _PolicyGather:
         self.op, self.r = op, r
         f = op.dbn.factors[r]
         self.others = [o for j, o in enumerate(op._ops) if j != r]
-        pos = {j: k for k, j in enumerate(j for j in range(len(op._ops)) if j != r)}
-        self.rev = [pos[j] for j in op._rev if j != r]  # priorities as indices into ``others``
-        self.fwd = [pos[j] for j in op._fwd if j != r]
+        self._bound: dict[Hashable, BoundContraction] = {}
         carried = {lab for o in self.others for lab in o.labels}
         self.w_labels = ([lab for lab in op._cur_labels if lab in carried]
                          + [_next(p) for p in f.next_parents] + [_next(r)])
@@ -731,10 +589,10 @@ class _PolicyGather:
         size[_COLUMN] = 1
         col = [_COLUMN] if block else []
         if transpose:
-            plan = _plan(self.w_labels + col, self.others, op._next_labels + col, size, self.fwd)
+            plan = _plan(self.w_labels + col, self.others, op._next_labels + col, size)
         else:
-            plan = _plan(op._next_labels + col, self.others, self.w_labels + col, size, self.rev)
-        return plan.cost + float(self.entries)
+            plan = _plan(op._next_labels + col, self.others, self.w_labels + col, size)
+        return plan.flops + 2.0 * float(self.entries)
 
     def matrix(self, action_of_state: np.ndarray, transpose: bool) -> sp.csr_matrix:
         if transpose not in self._M:
@@ -768,16 +626,16 @@ class _PolicyGather:
         X, col, block = op._block(V)
         c = V.shape[1] if block else 1
         if not transpose:
-            W = op._contract(("gather-fwd", self.r, block), X, op._next_labels + col, self.w_labels + col,
-                             self.rev, self.others)
+            W = op._contract(("gather-fwd", self.r), X, op._next_labels + col, self.w_labels + col,
+                             self.others, self._bound)
             out = (self.matrix(action_of_state, False) @ W.reshape(-1, c)).reshape(V.shape)
             if op._has_terminal:
                 out[op.terminal] = V[op.terminal]
             return out
         Z = self.matrix(action_of_state, True) @ V.reshape(op.n_states, c)  # terminal rows of M are empty
         wshape = [op._size[lab] for lab in self.w_labels] + ([c] if block else [])
-        out = op._contract(("gather-bwd", self.r, block), Z.reshape(wshape), self.w_labels + col,
-                           op._next_labels + col, self.fwd, self.others).reshape(V.shape)
+        out = op._contract(("gather-bwd", self.r), Z.reshape(wshape), self.w_labels + col,
+                           op._next_labels + col, self.others, self._bound).reshape(V.shape)
         if op._has_terminal:
             out[op.terminal] += V[op.terminal]
         return out
@@ -831,17 +689,15 @@ class DBNChain:
             size[_COLUMN] = 1
             col = [_COLUMN] if block else []
             if self.transpose:
-                costs = {"select": _plan([_ACTION] + op._cur_labels + col, op._ops, op._next_labels + col, size,
-                                         op._fwd).cost}
+                costs = {"select": _plan([_ACTION] + op._cur_labels + col, op._ops, op._next_labels + col,
+                                         size).flops}
                 if f.fits:
-                    costs["fold"] = _plan(op._cur_labels + col, f.estimate(), op._next_labels + col, size,
-                                          op._fwd).cost
+                    costs["fold"] = _plan(op._cur_labels + col, f.estimate(), op._next_labels + col, size).flops
             else:
-                costs = {"select": _plan(op._next_labels + col, op._ops, [_ACTION] + op._cur_labels + col, size,
-                                         op._rev).cost}
+                costs = {"select": _plan(op._next_labels + col, op._ops, [_ACTION] + op._cur_labels + col,
+                                         size).flops}
                 if f.fits:
-                    costs["fold"] = _plan(op._next_labels + col, f.estimate(), op._cur_labels + col, size,
-                                          op._rev).cost
+                    costs["fold"] = _plan(op._next_labels + col, f.estimate(), op._cur_labels + col, size).flops
             g = self.gather
             if g is not None:
                 costs["gather"] = g.cost(self.transpose, block)
@@ -865,13 +721,13 @@ class DBNChain:
         term = op.terminal[:, None] if block else op.terminal
         if self.transpose:
             acc = np.where(term, 0.0, V).reshape(X.shape) if op._has_terminal else X
-            out = op._contract(("fold-bwd", f.reads, block), acc, op._cur_labels + col, op._next_labels + col,
-                               op._fwd, f.ops()).reshape(V.shape)
+            out = op._contract(("fold-bwd", f.reads), acc, op._cur_labels + col, op._next_labels + col,
+                               f.ops(), f.bound).reshape(V.shape)
             if op._has_terminal:
                 out[op.terminal] += V[op.terminal]
             return out
-        out = op._contract(("fold-fwd", f.reads, block), X, op._next_labels + col, op._cur_labels + col,
-                           op._rev, f.ops()).reshape(V.shape)
+        out = op._contract(("fold-fwd", f.reads), X, op._next_labels + col, op._cur_labels + col,
+                           f.ops(), f.bound).reshape(V.shape)
         if op._has_terminal:
             out[op.terminal] = V[op.terminal]
         return out

@@ -88,13 +88,13 @@ relaxed = settings(max_examples=40, deadline=None,  # the fixture only patches m
 @pytest.fixture(params=["dense", "sparse"])
 def factor_form(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
     """Run a test with dense factors only, and with every factor applied as a sparse block matrix."""
-    import solver.dbn as dbn_mod
+    import solver.contraction as contraction
 
     if request.param == "sparse":
-        monkeypatch.setattr(dbn_mod, "SPARSE_MIN_ENTRIES", 0)
-        monkeypatch.setattr(dbn_mod, "SPARSE_DENSITY", 1.0)
+        monkeypatch.setattr(contraction, "SPARSE_MIN_ENTRIES", 0)
+        monkeypatch.setattr(contraction, "SPARSE_DENSITY", 1.0)
     else:
-        monkeypatch.setattr(dbn_mod, "SPARSE_DENSITY", -1.0)
+        monkeypatch.setattr(contraction, "SPARSE_DENSITY", -1.0)
     return str(request.param)
 
 

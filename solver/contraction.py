@@ -1,0 +1,369 @@
+"""Planned tensor contractions of one variable operand with constant factors, executed at BLAS speed.
+
+Every product of the matrix-free DBN operator (``solver.dbn``) is one contraction
+``out[o...] = sum_{rest} X[l_X...] * F_1[l_1...] * ... * F_n[l_n...]`` of a state-sized operand ``X`` (a value
+vector, a block of columns, a measure) with the model's small constant factors (CPTs, folded policies).  This
+module does it in two stages:
+
+* ``plan_contraction`` -- from labels and sizes alone: the pairwise order chosen by ``opt_einsum``'s optimiser on
+  the actual sizes, and for every step a recipe (which axes to sum first, how to view both operands as a batched
+  matrix product, which operand stays in place).  Steps between constants only are marked: they are done once,
+  when the plan is bound to arrays.  ``flops`` counts the steps that touch ``X``, as they are executed.
+* ``ContractionPlan.bind`` -- with the constant arrays: the constant-only steps done once, and each constant that
+  meets ``X`` pre-arranged in the layout its step reads.  The bound contraction is then a short list of batched
+  ``numpy.matmul`` calls on views of ``X``'s intermediates (a copy only where no view exists), with no label logic
+  left at call time.
+
+A constant factor that is very sparse may be applied as a block-diagonal sparse matrix instead (the capture world's
+robot kernel: 3 non-zeros in rows of 111); the flop count then counts its non-zeros.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Hashable, Sequence
+from dataclasses import dataclass
+
+import functools
+
+import numpy as np
+import opt_einsum as oe
+import scipy.sparse as sp
+
+__all__ = ["BoundContraction", "ContractionPlan", "plan_contraction"]
+
+Label = Hashable
+
+# A constant this sparse (and this large) meets ``X`` as a block-diagonal sparse matrix: scipy's sparse products
+# run several times fewer flops a second than BLAS here, so only very sparse factors gain.
+SPARSE_DENSITY = 0.1
+SPARSE_MIN_ENTRIES = 512
+# The optimisers of opt_einsum tried on every network (its exact dynamic programme took 0.65 s on a SysAdmin
+# policy chain of 11 operands, too slow to run for each chain): the greedy search always; when the greedy plan
+# costs more than ``SEARCH_MIN_FLOPS`` an execution (a search of ~10-50 ms then pays for itself within a few
+# products), also randomised greedy searches (seeded by their run number: deterministic) and the branch-and-bound
+# search up to ``BRANCH_MAX_OPERANDS`` operands.  They minimise the flops of every step; the plan kept is the one
+# cheapest in what is done per execution (``_cost``): the steps that touch ``X``, plus a fixed cost per step.
+SEARCH_MIN_FLOPS = 1e7
+RANDOM_GREEDY_TRIALS = 16
+BRANCH_MAX_OPERANDS = 12
+# The fixed cost of one executed step (numpy call overhead, ~5 us), in flops at the machine's rate here.
+STEP_OVERHEAD_FLOPS = 5e4
+
+
+def _numel(labels: Sequence[Label], size: dict[Label, int]) -> int:
+    n = 1
+    for lab in labels:
+        n *= size[lab]
+    return n
+
+
+@dataclass(frozen=True)
+class _Arrange:
+    """How to view an operand with labels ``labels`` as a 3-D array ``(g0, g1, g2)``:
+    ``A.sum(axis=pre_sum).reshape(pre).transpose(perm).reshape(post)`` (``copy`` if that cannot be a view)."""
+
+    pre_sum: tuple[int, ...]
+    pre: tuple[int, ...]
+    perm: tuple[int, ...]
+    post: tuple[int, ...]
+    copy: bool
+
+    def __call__(self, A: np.ndarray) -> np.ndarray:
+        if self.pre_sum:
+            A = A.sum(axis=self.pre_sum)
+        return A.reshape(self.pre).transpose(self.perm).reshape(self.post)
+
+
+def _arrange(labels: list[Label], drop: set[Label], groups: Sequence[list[Label]], size: dict[Label, int],
+             allow_view: bool) -> _Arrange:
+    """Sum the ``drop`` labels, then lay the others out as ``groups`` (each group flattened, in order).
+
+    Where the operand's own order has each group as one contiguous run (any order of the runs), the result is a
+    view: the runs are reshaped, then permuted; otherwise a full transpose (numpy copies on the last reshape)."""
+    pre_sum = tuple(k for k, lab in enumerate(labels) if lab in drop)
+    kept = [lab for lab in labels if lab not in drop]
+    post = tuple(_numel(g, size) for g in groups)
+    which = {lab: gi for gi, g in enumerate(groups) for lab in g}
+    runs: list[int] = []
+    for lab in kept:
+        if not runs or runs[-1] != which[lab]:
+            runs.append(which[lab])
+    in_order = [lab for gi in runs for lab in groups[gi]]
+    if allow_view and len(set(runs)) == len(runs) and in_order == kept:
+        present = [gi for gi in range(len(groups))]
+        missing = [gi for gi in present if gi not in runs]
+        order = runs + missing  # empty groups are axes of length 1: put them anywhere
+        pre = tuple(post[gi] for gi in order)
+        perm = tuple(order.index(gi) for gi in range(len(groups)))
+        return _Arrange(pre_sum, pre, perm, post, False)
+    pre = tuple(size[lab] for lab in kept)
+    full = [lab for g in groups for lab in g]
+    perm = tuple(kept.index(lab) for lab in full)
+    return _Arrange(pre_sum, pre, perm, post, perm != tuple(range(len(perm))))
+
+
+@dataclass(frozen=True)
+class _Step:
+    """One pairwise contraction: ``C[batch, m, n] = sum_c A[batch, m, c] B[batch, c, n]`` on arranged views.
+
+    ``left`` is the operand (position in the working list) that supplies ``m``; ``swap`` says the big operand is
+    the right one of the matmul (its unit-stride axis is ``m``-like).  ``runtime``: the step involves ``X``."""
+
+    i: int
+    j: int
+    runtime: bool
+    arr_i: _Arrange
+    arr_j: _Arrange
+    i_is_left: bool
+    out_labels: tuple[Label, ...]
+    out_shape: tuple[int, ...]
+    flops: float          # 2 x multiply-adds as executed (dense), before any sparse substitution
+    sparse_groups: tuple[tuple[Label, ...], ...] | None  # (batch, con, kb) of a sparse constant j, else None
+
+
+def _pair_step(i: int, j: int, la: list[Label], lb: list[Label], keep: set[Label], size: dict[Label, int],
+               runtime_i: bool, runtime_j: bool, sparse_j: bool) -> _Step:
+    """The recipe contracting operand ``i`` (labels ``la``) with ``j`` (``lb``); ``keep``: labels still needed."""
+    drop_a = {lab for lab in la if lab not in lb and lab not in keep}
+    drop_b = {lab for lab in lb if lab not in la and lab not in keep}
+    batch = [lab for lab in la if lab in lb and lab in keep]
+    con = [lab for lab in la if lab in lb and lab not in keep]
+    ka = [lab for lab in la if lab not in lb and lab not in drop_a]
+    kb = [lab for lab in lb if lab not in la and lab not in drop_b]
+    nb, nc, nka, nkb = (_numel(g, size) for g in (batch, con, ka, kb))
+    flops = 2.0 * nb * nc * nka * nkb
+    runtime = runtime_i or runtime_j
+    if runtime and sparse_j and not runtime_j and not drop_b:
+        # A sparse constant: C[(b, kb), ka] = blockdiag_b(B[b, kb, c]) @ A[(b, c), ka]
+        arr_i = _arrange(la, drop_a, [batch, con, ka], size, allow_view=True)
+        arr_j = _Arrange((), (1,), (0,), (1,), False)  # unused: the block matrix is built at bind time
+        out = tuple(batch + kb + ka)
+        return _Step(i, j, runtime, arr_i, arr_j, True, out, tuple(size[lab] for lab in out), flops,
+                     (tuple(batch), tuple(con), tuple(kb)))
+    # The big operand (the runtime one) is kept in place where a view allows it: its unit-stride group decides
+    # the orientation (``c`` last: A @ B; ``m`` last: B^T-side product).  Constants are arranged once at bind.
+    big_is_i = runtime_i or not runtime_j
+    lbig, lsmall = (la, lb) if big_is_i else (lb, la)
+    dbig, dsmall = (drop_a, drop_b) if big_is_i else (drop_b, drop_a)
+    kbig, ksmall = (ka, kb) if big_is_i else (kb, ka)
+    kept_big = [lab for lab in lbig if lab not in dbig]
+    last = kept_big[-1] if kept_big else None
+    if last is not None and last in kbig and last not in con:
+        # C^T[b, kbig, ksmall] ... arranged as small(b, ksmall, c) @ big(b, c, kbig): the output is (b, ksmall, kbig)
+        arr_big = _arrange(lbig, dbig, [batch, con, kbig], size, allow_view=True)
+        arr_small = _arrange(lsmall, dsmall, [batch, ksmall, con], size, allow_view=False)
+        big_left = False
+        out = tuple(batch + ksmall + kbig)
+    else:
+        arr_big = _arrange(lbig, dbig, [batch, kbig, con], size, allow_view=True)
+        arr_small = _arrange(lsmall, dsmall, [batch, con, ksmall], size, allow_view=False)
+        big_left = True
+        out = tuple(batch + kbig + ksmall)
+    arr_i, arr_j = (arr_big, arr_small) if big_is_i else (arr_small, arr_big)
+    i_is_left = big_left if big_is_i else not big_left
+    return _Step(i, j, runtime, arr_i, arr_j, i_is_left, out, tuple(size[lab] for lab in out), flops, None)
+
+
+@dataclass(frozen=True)
+class ContractionPlan:
+    """The planned contraction (labels and sizes only): see the module docstring.
+
+    Attributes
+    ----------
+    flops
+        Floating-point operations of one execution (2 per multiply-add of the steps that touch ``X``; a sparse
+        step counts 2 per stored entry it multiplies), the work actually done.
+    largest
+        Elements of the largest intermediate that depends on ``X``.
+    n_steps
+        Steps done per execution (each one or two numpy calls).
+    """
+
+    var_labels: tuple[Label, ...]
+    const_labels: tuple[tuple[Label, ...], ...]
+    out_labels: tuple[Label, ...]
+    size: dict[Label, int]
+    steps: tuple[_Step | int, ...]
+    final_sum: tuple[int, ...]
+    final_perm: tuple[int, ...]
+    broadcast: tuple[int, ...] | None  # out shape with 1 for labels no operand carried, when there are any
+    flops: float
+    largest: int
+    n_steps: int
+    sparse_const: tuple[bool, ...]
+
+    def bind(self, consts: Sequence[np.ndarray]) -> BoundContraction:
+        """The plan with its constant arrays (``consts`` in the order of ``const_labels``)."""
+        return BoundContraction(self, consts)
+
+
+def plan_contraction(var_labels: Sequence[Label], const_labels: Sequence[Sequence[Label]],
+                     out_labels: Sequence[Label], size: dict[Label, int],
+                     const_density: Sequence[float] | None = None,
+                     memory_limit: int | None = None) -> ContractionPlan:
+    """Plan ``out = contract(X, consts...)`` (labels: hashable names; ``size`` of every label).
+
+    ``const_density``: the fraction of non-zeros of each constant (a sparse constant meeting ``X`` is applied as a
+    sparse matrix when that is cheaper).  ``memory_limit``: largest intermediate in elements, passed to the
+    optimiser.  Plans are remembered (the same network is planned once per process).
+    """
+    var_labels = tuple(var_labels)
+    const_labels = tuple(tuple(c) for c in const_labels)
+    out_labels = tuple(out_labels)
+    used = set(var_labels).union(out_labels, *const_labels)
+    sizes = tuple(sorted(((lab, int(size[lab])) for lab in used), key=repr))
+    density = tuple(float(d) for d in const_density) if const_density is not None else (1.0,) * len(const_labels)
+    # the sparse rule's thresholds are read here, so a changed threshold is a different plan
+    sparse = tuple(_numel(c, size) >= SPARSE_MIN_ENTRIES and d <= SPARSE_DENSITY for c, d in zip(const_labels, density))
+    return _plan_cached(var_labels, const_labels, out_labels, sizes, density, sparse, memory_limit)
+
+
+@functools.lru_cache(maxsize=4096)
+def _plan_cached(var_labels: tuple[Label, ...], const_labels: tuple[tuple[Label, ...], ...],
+                 out_labels: tuple[Label, ...], sizes: tuple[tuple[Label, int], ...], density: tuple[float, ...],
+                 sparse: tuple[bool, ...], memory_limit: int | None) -> ContractionPlan:
+    size = dict(sizes)
+    best = _plan_path(var_labels, const_labels, out_labels, size, density, sparse, memory_limit, "greedy")
+    if _cost(best) > SEARCH_MIN_FLOPS:
+        more: list[object] = [oe.RandomGreedy(max_repeats=RANDOM_GREEDY_TRIALS)]
+        if 1 + len(const_labels) <= BRANCH_MAX_OPERANDS:
+            more.append("branch-2")
+        for optimize in more:
+            plan = _plan_path(var_labels, const_labels, out_labels, size, density, sparse, memory_limit, optimize)
+            if _cost(plan) < _cost(best):
+                best = plan
+    return best
+
+
+def _cost(plan: ContractionPlan) -> float:
+    return plan.flops + STEP_OVERHEAD_FLOPS * plan.n_steps
+
+
+def _plan_path(var_labels: tuple[Label, ...], const_labels: tuple[tuple[Label, ...], ...],
+               out_labels: tuple[Label, ...], size: dict[Label, int], density: tuple[float, ...],
+               sparse_const: tuple[bool, ...], memory_limit: int | None, optimize: object) -> ContractionPlan:
+    carried = set(var_labels).union(*(set(c) for c in const_labels))
+    out_present = tuple(lab for lab in out_labels if lab in carried)
+    # opt_einsum plans on single-character symbols.
+    symbol: dict[Label, str] = {}
+    for lab in list(var_labels) + [lab for c in const_labels for lab in c]:
+        if lab not in symbol:
+            symbol[lab] = oe.get_symbol(len(symbol))
+    terms = [var_labels] + list(const_labels)
+    eq = ",".join("".join(symbol[lab] for lab in t) for t in terms) + "->" + "".join(symbol[lab] for lab in out_present)
+    shapes = [tuple(size[lab] for lab in t) for t in terms]
+    if len(terms) == 1:
+        path: list[tuple[int, ...]] = []
+    else:
+        path, _ = oe.contract_path(eq, *shapes, shapes=True, optimize=optimize, memory_limit=memory_limit)
+    # Replay the path on labels: the working list loses the pair and gains the result at its end.
+    work: list[tuple[list[Label], bool, int]] = [(list(t), k == 0, k - 1) for k, t in enumerate(terms)]
+    steps: list[_Step | int] = []  # an int k: operand k moves to the end of the list (opt_einsum's lone step)
+    flops = 0.0
+    largest = _numel(var_labels, size)
+    n_steps = 0
+    for pair in path:
+        if len(pair) == 1:  # a lone operand's own sums: opt_einsum moves it to the end; its next pair sums them
+            (k,) = pair
+            work = [w for q, w in enumerate(work) if q != k] + [work[k]]
+            steps.append(k)
+            continue
+        i, j = sorted(pair)
+        (la, ri, ci), (lb, rj, cj) = work[i], work[j]
+        rest = [w for k, w in enumerate(work) if k not in (i, j)]
+        keep = set(out_present).union(*(set(w[0]) for w in rest))
+        # the runtime operand goes first when it is j (so "i" of the step is the big one where it matters)
+        if rj and not ri:
+            i, j, la, lb, ri, rj, ci, cj = j, i, lb, la, rj, ri, cj, ci
+        sparse_j = (not rj) and cj >= 0 and sparse_const[cj]
+        st = _pair_step(i, j, la, lb, keep, size, ri, rj, sparse_j)
+        steps.append(st)
+        if st.runtime:
+            n_steps += 1
+            if st.sparse_groups is not None:
+                nka = _numel([lab for lab in la if lab not in lb and lab in keep], size)
+                flops += 2.0 * density[cj] * _numel(lb, size) * nka  # the block matrix's entries times columns
+            else:
+                flops += st.flops
+            largest = max(largest, int(np.prod(st.out_shape, dtype=np.float64)))
+        work = rest + [(list(st.out_labels), st.runtime, -1)]
+    (final_labels, _, _), = work
+    final_sum = tuple(k for k, lab in enumerate(final_labels) if lab not in out_present)
+    final_labels = [lab for lab in final_labels if lab in out_present]
+    final_perm = tuple(final_labels.index(lab) for lab in out_present)
+    broadcast = None
+    if len(out_present) != len(out_labels):
+        broadcast = tuple(size[lab] if lab in carried else 1 for lab in out_labels)
+    return ContractionPlan(var_labels, const_labels, out_labels, dict(size), tuple(steps), final_sum, final_perm, broadcast,
+                           flops, largest, n_steps, sparse_const)
+
+
+class BoundContraction:
+    """A ``ContractionPlan`` with its constants: ``bound(X)`` computes the contraction."""
+
+    def __init__(self, plan: ContractionPlan, consts: Sequence[np.ndarray]) -> None:
+        if len(consts) != len(plan.const_labels):
+            raise ValueError(f"{len(plan.const_labels)} constants expected, got {len(consts)}")
+        self.plan = plan
+        work: list[np.ndarray | None] = [None] + [np.asarray(c, dtype=np.float64) for c in consts]
+        sources: list[int] = [-2] + list(range(len(consts)))  # which original constant an entry is (-1: computed)
+        # Do the constant-only steps now; prepare the constant side of every runtime step.
+        self._ops: list[tuple[_Step, object]] = []
+        for st in plan.steps:
+            if isinstance(st, int):
+                work = [w for q, w in enumerate(work) if q != st] + [work[st]]
+                sources = [w for q, w in enumerate(sources) if q != st] + [sources[st]]
+                continue
+            A, B = work[st.i], work[st.j]
+            src_j = sources[st.j]
+            rest = [w for k, w in enumerate(work) if k not in (st.i, st.j)]
+            rsrc = [s for k, s in enumerate(sources) if k not in (st.i, st.j)]
+            if not st.runtime:
+                assert A is not None and B is not None
+                C = _run_dense(st, A, B)
+                work, sources = rest + [C], rsrc + [-1]
+                continue
+            assert B is not None  # the runtime operand is always i
+            if st.sparse_groups is not None and src_j >= 0:
+                prepared: object = _block_matrix(B, list(plan.const_labels[src_j]), st.sparse_groups, plan.size)
+            else:
+                prepared = np.ascontiguousarray(st.arr_j(B))
+            self._ops.append((st, prepared))
+            work, sources = rest + [None], rsrc + [-1]
+
+    def __call__(self, X: np.ndarray) -> np.ndarray:
+        plan = self.plan
+        A = X if self._ops else np.array(X)  # (never hand back the caller's array itself)
+        for st, prepared in self._ops:
+            if st.sparse_groups is not None and sp.issparse(prepared):
+                Ai = st.arr_i(A)
+                nb, nc, nka = Ai.shape
+                A = np.asarray(prepared @ Ai.reshape(nb * nc, nka)).reshape(st.out_shape)
+                continue
+            Ai = st.arr_i(A)
+            C = np.matmul(Ai, prepared) if st.i_is_left else np.matmul(prepared, Ai)
+            A = C.reshape(st.out_shape)
+        if plan.final_sum:
+            A = A.sum(axis=plan.final_sum)
+        A = A.transpose(plan.final_perm)
+        if plan.broadcast is None:
+            return A if A.flags.c_contiguous else A.copy()  # (ascontiguousarray would make a 0-d result 1-d)
+        A = A.reshape(plan.broadcast)
+        return np.array(np.broadcast_to(A, tuple(plan.size[lab] for lab in plan.out_labels)))
+
+
+def _run_dense(st: _Step, A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    Ai, Bj = st.arr_i(A), st.arr_j(B)
+    C = np.matmul(Ai, Bj) if st.i_is_left else np.matmul(Bj, Ai)
+    return C.reshape(st.out_shape)
+
+
+def _block_matrix(B: np.ndarray, labels: list[Label], groups: tuple[tuple[Label, ...], ...],
+                  size: dict[Label, int]) -> sp.csr_matrix:
+    """``M[(b, k), (b, c)] = B[b, c, k]``: shape ``(|batch| |kb|, |batch| |con|)``."""
+    batch, con, kb = (list(g) for g in groups)
+    T = B.transpose([labels.index(lab) for lab in batch + kb + con])
+    nb, nk, nc = _numel(batch, size), _numel(kb, size), _numel(con, size)
+    T = T.reshape(nb, nk, nc)
+    b, k, c = np.nonzero(T)
+    return sp.csr_matrix((T[b, k, c], (b * nk + k, b * nc + c)), shape=(nb * nk, nb * nc))
