@@ -165,6 +165,25 @@ def _pair_step(i: int, j: int, la: list[Label], lb: list[Label], keep: set[Label
 
 
 @dataclass(frozen=True)
+class _ConstStep:
+    """A product of two constants (done once, at bind time): node ``a`` times node ``b`` gives node ``new``."""
+
+    a: int
+    b: int
+    new: int
+    step: _Step
+
+
+@dataclass(frozen=True)
+class _RunStep:
+    """A step on ``X``'s intermediate with the constant node ``const``."""
+
+    const: int
+    step: _Step
+    sparse_source: int  # the original constant applied as a sparse block matrix, or -1
+
+
+@dataclass(frozen=True)
 class ContractionPlan:
     """The planned contraction (labels and sizes only): see the module docstring.
 
@@ -173,39 +192,61 @@ class ContractionPlan:
     flops
         Floating-point operations of one execution (2 per multiply-add of the steps that touch ``X``; a sparse
         step counts 2 per stored entry it multiplies), the work actually done.
+    writes
+        Elements written per execution (each step's result, and the copies made where a view is impossible).
     largest
         Elements of the largest intermediate that depends on ``X``.
     n_steps
         Steps done per execution (each one or two numpy calls).
+    result_labels
+        The labels of the result in its memory order: ``out_labels``, or the order the last step leaves (plans
+        made with ``any_order``, for intermediates whose layout the caller does not fix).
     """
 
     var_labels: tuple[Label, ...]
     const_labels: tuple[tuple[Label, ...], ...]
     out_labels: tuple[Label, ...]
+    result_labels: tuple[Label, ...]
     size: dict[Label, int]
-    steps: tuple[_Step | int, ...]
+    const_steps: tuple[_ConstStep, ...]
+    run_steps: tuple[_RunStep, ...]
     final_sum: tuple[int, ...]
-    final_perm: tuple[int, ...]
+    final_perm: tuple[int, ...] | None
     broadcast: tuple[int, ...] | None  # out shape with 1 for labels no operand carried, when there are any
     flops: float
+    writes: float
     largest: int
     n_steps: int
-    sparse_const: tuple[bool, ...]
+
+    @property
+    def cost(self) -> float:
+        """The time model the planner minimises, in flops: flops, writes and a fixed cost per step."""
+        return self.flops + WRITE_FLOPS * self.writes + STEP_OVERHEAD_FLOPS * self.n_steps
 
     def bind(self, consts: Sequence[np.ndarray]) -> BoundContraction:
         """The plan with its constant arrays (``consts`` in the order of ``const_labels``)."""
         return BoundContraction(self, consts)
 
 
+# One element written (a step's result or a copy: memory traffic), in flops at the machine's BLAS rate here
+# (a 2e6-element transposing copy took 5.7 ms, a (1e5, 10) x (10, 10) tensordot ran 13.5 Gflop/s).
+WRITE_FLOPS = 24.0
+# Two consecutive steps on ``X`` are fused (their constants multiplied once, at bind time) when that lowers the
+# time model and the fused constant has at most this many entries: binary variables otherwise cost one pass
+# over the whole intermediate each for a 2 x 2 product.
+FUSE_MAX_ENTRIES = 1 << 18
+
+
 def plan_contraction(var_labels: Sequence[Label], const_labels: Sequence[Sequence[Label]],
                      out_labels: Sequence[Label], size: dict[Label, int],
                      const_density: Sequence[float] | None = None,
-                     memory_limit: int | None = None) -> ContractionPlan:
+                     memory_limit: int | None = None, any_order: bool = False) -> ContractionPlan:
     """Plan ``out = contract(X, consts...)`` (labels: hashable names; ``size`` of every label).
 
     ``const_density``: the fraction of non-zeros of each constant (a sparse constant meeting ``X`` is applied as a
     sparse matrix when that is cheaper).  ``memory_limit``: largest intermediate in elements, passed to the
-    optimiser.  Plans are remembered (the same network is planned once per process).
+    optimiser.  ``any_order``: the result may come in any order of the output labels (``result_labels``), which
+    saves the final transposing copy.  Plans are remembered (the same network is planned once per process).
     """
     var_labels = tuple(var_labels)
     const_labels = tuple(tuple(c) for c in const_labels)
@@ -215,87 +256,179 @@ def plan_contraction(var_labels: Sequence[Label], const_labels: Sequence[Sequenc
     density = tuple(float(d) for d in const_density) if const_density is not None else (1.0,) * len(const_labels)
     # the sparse rule's thresholds are read here, so a changed threshold is a different plan
     sparse = tuple(_numel(c, size) >= SPARSE_MIN_ENTRIES and d <= SPARSE_DENSITY for c, d in zip(const_labels, density))
-    return _plan_cached(var_labels, const_labels, out_labels, sizes, density, sparse, memory_limit)
+    return _plan_cached(var_labels, const_labels, out_labels, sizes, density, sparse, memory_limit, any_order)
 
 
 @functools.lru_cache(maxsize=4096)
 def _plan_cached(var_labels: tuple[Label, ...], const_labels: tuple[tuple[Label, ...], ...],
                  out_labels: tuple[Label, ...], sizes: tuple[tuple[Label, int], ...], density: tuple[float, ...],
-                 sparse: tuple[bool, ...], memory_limit: int | None) -> ContractionPlan:
+                 sparse: tuple[bool, ...], memory_limit: int | None, any_order: bool) -> ContractionPlan:
     size = dict(sizes)
-    best = _plan_path(var_labels, const_labels, out_labels, size, density, sparse, memory_limit, "greedy")
-    if _cost(best) > SEARCH_MIN_FLOPS:
+    args = (var_labels, const_labels, out_labels, size, density, sparse, memory_limit, any_order)
+    best = _plan_path(*args, "greedy")
+    if best.cost > SEARCH_MIN_FLOPS:
         more: list[object] = [oe.RandomGreedy(max_repeats=RANDOM_GREEDY_TRIALS)]
         if 1 + len(const_labels) <= BRANCH_MAX_OPERANDS:
             more.append("branch-2")
         for optimize in more:
-            plan = _plan_path(var_labels, const_labels, out_labels, size, density, sparse, memory_limit, optimize)
-            if _cost(plan) < _cost(best):
+            plan = _plan_path(*args, optimize)
+            if plan.cost < best.cost:
                 best = plan
     return best
 
 
-def _cost(plan: ContractionPlan) -> float:
-    return plan.flops + STEP_OVERHEAD_FLOPS * plan.n_steps
+def _ssa(path: Sequence[tuple[int, ...]], n: int) -> list[tuple[int, int]]:
+    """opt_einsum's path (positions in a list that loses the pair and gains the result at its end) as pairs of
+    node ids (``0..n-1`` the terms, ``n, n+1, ...`` the results in order); a lone operand keeps its id."""
+    ids = list(range(n))
+    out: list[tuple[int, int]] = []
+    nxt = n
+    for pair in path:
+        if len(pair) == 1:
+            (k,) = pair
+            ids = [x for q, x in enumerate(ids) if q != k] + [ids[k]]
+            continue
+        i, j = sorted(pair)
+        a, b = ids[i], ids[j]
+        ids = [x for q, x in enumerate(ids) if q not in (i, j)] + [nxt]
+        out.append((a, b))
+        nxt += 1
+    return out
 
 
 def _plan_path(var_labels: tuple[Label, ...], const_labels: tuple[tuple[Label, ...], ...],
                out_labels: tuple[Label, ...], size: dict[Label, int], density: tuple[float, ...],
-               sparse_const: tuple[bool, ...], memory_limit: int | None, optimize: object) -> ContractionPlan:
+               sparse_const: tuple[bool, ...], memory_limit: int | None, any_order: bool,
+               optimize: object) -> ContractionPlan:
     carried = set(var_labels).union(*(set(c) for c in const_labels))
     out_present = tuple(lab for lab in out_labels if lab in carried)
-    # opt_einsum plans on single-character symbols.
-    symbol: dict[Label, str] = {}
-    for lab in list(var_labels) + [lab for c in const_labels for lab in c]:
-        if lab not in symbol:
-            symbol[lab] = oe.get_symbol(len(symbol))
     terms = [var_labels] + list(const_labels)
-    eq = ",".join("".join(symbol[lab] for lab in t) for t in terms) + "->" + "".join(symbol[lab] for lab in out_present)
-    shapes = [tuple(size[lab] for lab in t) for t in terms]
-    if len(terms) == 1:
-        path: list[tuple[int, ...]] = []
+    n = len(terms)
+    if n == 1:
+        pairs: list[tuple[int, int]] = []
     else:
+        symbol: dict[Label, str] = {}  # opt_einsum plans on single-character symbols
+        for t in terms:
+            for lab in t:
+                symbol.setdefault(lab, oe.get_symbol(len(symbol)))
+        eq = ",".join("".join(symbol[lab] for lab in t) for t in terms) + "->" + "".join(
+            symbol[lab] for lab in out_present)
+        shapes = [tuple(size[lab] for lab in t) for t in terms]
         path, _ = oe.contract_path(eq, *shapes, shapes=True, optimize=optimize, memory_limit=memory_limit)
-    # Replay the path on labels: the working list loses the pair and gains the result at its end.
-    work: list[tuple[list[Label], bool, int]] = [(list(t), k == 0, k - 1) for k, t in enumerate(terms)]
-    steps: list[_Step | int] = []  # an int k: operand k moves to the end of the list (opt_einsum's lone step)
-    flops = 0.0
+        pairs = _ssa(path, n)
+    # Which original terms each node holds; the constant tree (every pair not involving X's side) and the chain
+    # of constants X meets, in order.
+    holds: dict[int, frozenset[int]] = {k: frozenset([k]) for k in range(n)}
+    runtime = {0}
+    const_pairs: list[tuple[int, int, int]] = []
+    chain: list[int] = []
+    for k, (a, b) in enumerate(pairs):
+        new = n + k
+        holds[new] = holds[a] | holds[b]
+        if a in runtime or b in runtime:
+            runtime.add(new)
+            chain.append(b if a in runtime else a)
+        else:
+            const_pairs.append((a, b, new))
+    out_set = set(out_present)
+
+    def keep_outside(inside: frozenset[int]) -> set[Label]:
+        """Labels that must survive a product of the terms ``inside``: in the output or in any other term."""
+        return out_set.union(*(set(terms[t]) for t in range(n) if t not in inside))
+
+    labels: dict[int, list[Label]] = {k: list(t) for k, t in enumerate(terms)}
+    const_steps: list[_ConstStep] = []
+    for a, b, new in const_pairs:
+        st = _pair_step(0, 0, labels[a], labels[b], keep_outside(holds[new]), size, False, False, False)
+        labels[new] = list(st.out_labels)
+        const_steps.append(_ConstStep(a, b, new, st))
+    # Fuse consecutive steps on X while the time model says so (their constants multiplied at bind time).
+    nxt_id = n + len(pairs)
+    while len(chain) >= 2:
+        steps, _ = _replay(chain, labels, holds, var_labels, keep_outside, size, sparse_const, density, n)
+        best_gain, best_k = 0.0, -1
+        for k in range(len(chain) - 1):
+            c1, c2 = chain[k], chain[k + 1]
+            if any(_sparse_node(c, sparse_const, n) for c in (c1, c2)):
+                continue
+            merged_holds = holds[c1] | holds[c2]
+            keep_m = keep_outside(merged_holds)
+            mlabels = [lab for lab in dict.fromkeys(labels[c1] + labels[c2]) if lab in keep_m]
+            if _numel(mlabels, size) > FUSE_MAX_ENTRIES:
+                continue
+            la = list(var_labels) if k == 0 else list(steps[k - 1].step.out_labels)
+            inside = holds[0].union(*(holds[c] for c in chain[: k + 2]))
+            fused = _pair_step(0, 1, la, mlabels, keep_outside(inside), size, True, False, False)
+            gain = _step_cost(steps[k].step) + _step_cost(steps[k + 1].step) - _step_cost(fused)
+            if gain > best_gain:
+                best_gain, best_k = gain, k
+        if best_k < 0:
+            break
+        c1, c2 = chain[best_k], chain[best_k + 1]
+        new = nxt_id
+        nxt_id += 1
+        holds[new] = holds[c1] | holds[c2]
+        st = _pair_step(0, 0, labels[c1], labels[c2], keep_outside(holds[new]), size, False, False, False)
+        labels[new] = list(st.out_labels)
+        const_steps.append(_ConstStep(c1, c2, new, st))
+        chain[best_k: best_k + 2] = [new]
+    run_steps, result = _replay(chain, labels, holds, var_labels, keep_outside, size, sparse_const, density, n)
+    flops = writes = 0.0
     largest = _numel(var_labels, size)
-    n_steps = 0
-    for pair in path:
-        if len(pair) == 1:  # a lone operand's own sums: opt_einsum moves it to the end; its next pair sums them
-            (k,) = pair
-            work = [w for q, w in enumerate(work) if q != k] + [work[k]]
-            steps.append(k)
-            continue
-        i, j = sorted(pair)
-        (la, ri, ci), (lb, rj, cj) = work[i], work[j]
-        rest = [w for k, w in enumerate(work) if k not in (i, j)]
-        keep = set(out_present).union(*(set(w[0]) for w in rest))
-        # the runtime operand goes first when it is j (so "i" of the step is the big one where it matters)
-        if rj and not ri:
-            i, j, la, lb, ri, rj, ci, cj = j, i, lb, la, rj, ri, cj, ci
-        sparse_j = (not rj) and cj >= 0 and sparse_const[cj]
-        st = _pair_step(i, j, la, lb, keep, size, ri, rj, sparse_j)
-        steps.append(st)
-        if st.runtime:
-            n_steps += 1
-            if st.sparse_groups is not None:
-                nka = _numel([lab for lab in la if lab not in lb and lab in keep], size)
-                flops += 2.0 * density[cj] * _numel(lb, size) * nka  # the block matrix's entries times columns
-            else:
-                flops += st.flops
-            largest = max(largest, int(np.prod(st.out_shape, dtype=np.float64)))
-        work = rest + [(list(st.out_labels), st.runtime, -1)]
-    (final_labels, _, _), = work
-    final_sum = tuple(k for k, lab in enumerate(final_labels) if lab not in out_present)
-    final_labels = [lab for lab in final_labels if lab in out_present]
-    final_perm = tuple(final_labels.index(lab) for lab in out_present)
+    for rs in run_steps:
+        st = rs.step
+        if rs.sparse_source >= 0:
+            nka = _numel([lab for lab in st.out_labels if lab not in terms[rs.sparse_source]], size)
+            flops += 2.0 * density[rs.sparse_source - 1] * _numel(terms[rs.sparse_source], size) * nka
+        else:
+            flops += st.flops
+        out_n = float(np.prod(st.out_shape, dtype=np.float64))
+        writes += out_n + (float(np.prod(st.arr_i.pre, dtype=np.float64)) if st.arr_i.copy else 0.0)
+        largest = max(largest, int(out_n))
+    final = list(result)
+    final_sum = tuple(k for k, lab in enumerate(final) if lab not in out_set)
+    final = [lab for lab in final if lab in out_set]
     broadcast = None
-    if len(out_present) != len(out_labels):
-        broadcast = tuple(size[lab] if lab in carried else 1 for lab in out_labels)
-    return ContractionPlan(var_labels, const_labels, out_labels, dict(size), tuple(steps), final_sum, final_perm, broadcast,
-                           flops, largest, n_steps, sparse_const)
+    if any_order and len(out_present) == len(out_labels):
+        result_labels, final_perm = tuple(final), None
+    else:
+        perm = tuple(final.index(lab) for lab in out_present)
+        final_perm = None if perm == tuple(range(len(perm))) else perm
+        result_labels = out_labels
+        if final_perm is not None:
+            writes += float(_numel(out_present, size))
+        if len(out_present) != len(out_labels):
+            broadcast = tuple(size[lab] if lab in carried else 1 for lab in out_labels)
+    return ContractionPlan(var_labels, const_labels, out_labels, result_labels, dict(size), tuple(const_steps),
+                           tuple(run_steps), final_sum, final_perm, broadcast, flops, writes, largest,
+                           len(run_steps))
+
+
+def _sparse_node(c: int, sparse_const: tuple[bool, ...], n: int) -> bool:
+    return 1 <= c < n and sparse_const[c - 1]
+
+
+def _step_cost(st: _Step) -> float:
+    out_n = float(np.prod(st.out_shape, dtype=np.float64))
+    copy = float(np.prod(st.arr_i.pre, dtype=np.float64)) if st.arr_i.copy else 0.0
+    return st.flops + WRITE_FLOPS * (out_n + copy) + STEP_OVERHEAD_FLOPS
+
+
+def _replay(chain: list[int], labels: dict[int, list[Label]], holds: dict[int, frozenset[int]],
+            var_labels: tuple[Label, ...], keep_outside, size: dict[Label, int],  # type: ignore[no-untyped-def]
+            sparse_const: tuple[bool, ...], density: tuple[float, ...], n: int
+            ) -> tuple[list[_RunStep], list[Label]]:
+    """The steps on X's intermediate for a chain of constant nodes, and the labels of the result."""
+    la = list(var_labels)
+    inside = holds[0]
+    out: list[_RunStep] = []
+    for c in chain:
+        inside = inside | holds[c]
+        sparse = _sparse_node(c, sparse_const, n)
+        st = _pair_step(0, 1, la, labels[c], keep_outside(inside), size, True, False, sparse)
+        out.append(_RunStep(c, st, c if st.sparse_groups is not None else -1))
+        la = list(st.out_labels)
+    return out, la
 
 
 class BoundContraction:
@@ -305,47 +438,34 @@ class BoundContraction:
         if len(consts) != len(plan.const_labels):
             raise ValueError(f"{len(plan.const_labels)} constants expected, got {len(consts)}")
         self.plan = plan
-        work: list[np.ndarray | None] = [None] + [np.asarray(c, dtype=np.float64) for c in consts]
-        sources: list[int] = [-2] + list(range(len(consts)))  # which original constant an entry is (-1: computed)
-        # Do the constant-only steps now; prepare the constant side of every runtime step.
+        node: dict[int, np.ndarray] = {k + 1: np.asarray(c, dtype=np.float64) for k, c in enumerate(consts)}
+        for cs in plan.const_steps:  # the constant-only products, once
+            node[cs.new] = _run_dense(cs.step, node[cs.a], node[cs.b])
         self._ops: list[tuple[_Step, object]] = []
-        for st in plan.steps:
-            if isinstance(st, int):
-                work = [w for q, w in enumerate(work) if q != st] + [work[st]]
-                sources = [w for q, w in enumerate(sources) if q != st] + [sources[st]]
-                continue
-            A, B = work[st.i], work[st.j]
-            src_j = sources[st.j]
-            rest = [w for k, w in enumerate(work) if k not in (st.i, st.j)]
-            rsrc = [s for k, s in enumerate(sources) if k not in (st.i, st.j)]
-            if not st.runtime:
-                assert A is not None and B is not None
-                C = _run_dense(st, A, B)
-                work, sources = rest + [C], rsrc + [-1]
-                continue
-            assert B is not None  # the runtime operand is always i
-            if st.sparse_groups is not None and src_j >= 0:
-                prepared: object = _block_matrix(B, list(plan.const_labels[src_j]), st.sparse_groups, plan.size)
+        for rs in plan.run_steps:  # each constant X meets, arranged once in the layout its step reads
+            B = node[rs.const]
+            if rs.sparse_source >= 0:
+                prepared: object = _block_matrix(B, list(plan.const_labels[rs.sparse_source - 1]),
+                                                 rs.step.sparse_groups, plan.size)  # type: ignore[arg-type]
             else:
-                prepared = np.ascontiguousarray(st.arr_j(B))
-            self._ops.append((st, prepared))
-            work, sources = rest + [None], rsrc + [-1]
+                prepared = np.ascontiguousarray(rs.step.arr_j(B))
+            self._ops.append((rs.step, prepared))
 
     def __call__(self, X: np.ndarray) -> np.ndarray:
         plan = self.plan
         A = X if self._ops else np.array(X)  # (never hand back the caller's array itself)
         for st, prepared in self._ops:
-            if st.sparse_groups is not None and sp.issparse(prepared):
-                Ai = st.arr_i(A)
-                nb, nc, nka = Ai.shape
-                A = np.asarray(prepared @ Ai.reshape(nb * nc, nka)).reshape(st.out_shape)
-                continue
             Ai = st.arr_i(A)
-            C = np.matmul(Ai, prepared) if st.i_is_left else np.matmul(prepared, Ai)
+            if st.sparse_groups is not None:
+                nb, nc, nka = Ai.shape
+                A = np.asarray(prepared @ Ai.reshape(nb * nc, nka)).reshape(st.out_shape)  # type: ignore[operator]
+                continue
+            C = np.matmul(Ai, prepared) if st.i_is_left else np.matmul(prepared, Ai)  # type: ignore[call-overload]
             A = C.reshape(st.out_shape)
         if plan.final_sum:
             A = A.sum(axis=plan.final_sum)
-        A = A.transpose(plan.final_perm)
+        if plan.final_perm is not None:
+            A = A.transpose(plan.final_perm)
         if plan.broadcast is None:
             return A if A.flags.c_contiguous else A.copy()  # (ascontiguousarray would make a 0-d result 1-d)
         A = A.reshape(plan.broadcast)

@@ -42,13 +42,10 @@ __all__ = ["DBN", "DBNChain", "DBNTransitions", "Factor", "dbn_transitions", "to
 _CHUNK_ENTRIES = 1 << 22
 # ``joint()`` refuses to build more entries than this (~16 bytes each with the CSR copies) unless told otherwise.
 JOINT_MAX_ENTRIES = 100_000_000
-# Time of one stored joint entry in a sparse product, and the fixed cost of one planned contraction step (Python
-# and numpy call overhead, ~15 us), both in flops of a planned contraction (~0.1 ns each here): what
-# ``dbn_transitions`` weighs.  Calibrated on whole T=1..2 solves, both operators forced (CPU s, one thread):
-# SysAdmin-1 joint 6.9 / operator 3.2 (operator kept), Game of Life-1 0.8 / 1.6 and paper-4x4 at T=4 72 / 97 ms
-# (joint kept), the 1e5-state neighbour DBN ~20x faster with the operator.
+# Time of one stored joint entry in a sparse product, in flops of a planned contraction (a sparse product is
+# bound by memory, a contraction by BLAS): what ``dbn_transitions`` weighs against the operator's planned flops
+# time model (``DBNTransitions.cost_per_sweep``).
 JOINT_FLOPS_PER_ENTRY = 10.0
-STEP_OVERHEAD_FLOPS = 1.5e5
 # Largest dense ``(A, |Y_k|, |Y_k|)`` output of a non-parent-closed aggregation (8 bytes each).
 MAX_DENSE_AGGREGATE = 50_000_000
 
@@ -223,10 +220,10 @@ class _Operand:
         self.density = float(np.count_nonzero(table)) / max(1, table.size)
 
 
-def _plan(acc: Sequence[Label], ops: Sequence[_Operand], out: Sequence[Label], size: dict[Label, int]
-          ) -> ContractionPlan:
+def _plan(acc: Sequence[Label], ops: Sequence[_Operand], out: Sequence[Label], size: dict[Label, int],
+          any_order: bool = False) -> ContractionPlan:
     """The contraction of ``acc`` with every operand, planned by ``solver.contraction`` on the actual sizes."""
-    return plan_contraction(acc, [o.labels for o in ops], out, size, [o.density for o in ops])
+    return plan_contraction(acc, [o.labels for o in ops], out, size, [o.density for o in ops], any_order=any_order)
 
 
 # ============================================================================ the operator
@@ -259,6 +256,7 @@ class DBNTransitions:
         self._joint: tuple[sp.csr_matrix, ...] | None = None
         self._plans: dict[Hashable, ContractionPlan] = {}
         self._bound: dict[Hashable, BoundContraction] = {}
+        self._use_tree: dict[int, bool] = {}
         n = dbn.n_vars
         self._size: dict[Label, int] = {_ACTION: dbn.n_actions}
         for i, d in enumerate(dbn.shape):
@@ -303,14 +301,42 @@ class DBNTransitions:
     def _sweep_plan(self) -> ContractionPlan:
         return _plan(self._next_labels, self._ops, [_ACTION] + self._cur_labels, self._size)
 
+    @cached_property
+    def _sharing(self) -> _SharedActions:
+        return _SharedActions(self)
+
+    def _shared_tree(self, width: int) -> _Tree | None:
+        """The action-sharing tree for this block width when it is cheaper than one contraction over the action
+        axis (in the planner's time model, ``ContractionPlan.cost``), else ``None`` (decided once per width)."""
+        use = self._use_tree.get(width)
+        if use is None:
+            sh = self._sharing
+            use = False
+            if sh.useful:
+                size = dict(self._size)
+                size[_COLUMN] = max(1, width)
+                col = [_COLUMN] if width else []
+                plain = _plan(self._next_labels + col, self._ops, [_ACTION] + self._cur_labels + col, size)
+                tree = sh.tree(width)
+                use = tree.cost < plain.cost
+            self._use_tree[width] = use
+        return self._sharing.tree(width) if use else None
+
     @property
     def work_per_sweep(self) -> float:
-        """Flops of ``apply_actions`` on one vector: those of the contraction plan it executes."""
-        return self._sweep_plan.flops
+        """Flops of ``apply_actions`` on one vector: those of the contractions it executes."""
+        tree = self._shared_tree(0)
+        return tree.flops if tree is not None else self._sweep_plan.flops
+
+    @property
+    def cost_per_sweep(self) -> float:
+        """``apply_actions`` on one vector in the planner's time model (flops, writes, steps: all in flops)."""
+        tree = self._shared_tree(0)
+        return tree.cost if tree is not None else self._sweep_plan.cost
 
     @property
     def largest_intermediate(self) -> int:
-        """Elements of the largest intermediate of ``apply_actions`` on one vector."""
+        """Elements of the largest intermediate of the single contraction of ``apply_actions`` on one vector."""
         return self._sweep_plan.largest
 
     # ------------------------------------------------------------------ products
@@ -325,7 +351,12 @@ class DBNTransitions:
     def apply_actions(self, V: np.ndarray) -> np.ndarray:
         """``P_a @ V`` for every action, shape ``(A,) + V.shape``."""
         X, col, block = self._block(V)
-        out = self._contract("fwd", X, self._next_labels + col, [_ACTION] + self._cur_labels + col)
+        tree = self._shared_tree(V.shape[1] if block else 0)
+        if tree is not None:
+            out = np.empty((self.n_actions,) + X.shape)
+            tree.forward(X, out)
+        else:
+            out = self._contract("fwd", X, self._next_labels + col, [_ACTION] + self._cur_labels + col)
         out = out.reshape((self.n_actions,) + np.shape(V))
         if self._has_terminal:
             out[:, self.terminal] = np.asarray(V, dtype=np.float64)[self.terminal][None]
@@ -340,8 +371,12 @@ class DBNTransitions:
         onehot = np.zeros((self.n_actions, self.n_states) + mu.shape[1:])
         onehot[np.asarray(action_of_state, dtype=np.int64), np.arange(self.n_states)] = live
         acc = onehot.reshape((self.n_actions,) + X.shape)
-        out = self._contract("bwd", acc, [_ACTION] + self._cur_labels + col,
-                             self._next_labels + col).reshape(mu.shape)
+        tree = self._shared_tree(mu.shape[1] if block else 0)
+        if tree is not None:
+            out = tree.adjoint(acc).reshape(mu.shape)
+        else:
+            out = self._contract("bwd", acc, [_ACTION] + self._cur_labels + col,
+                                 self._next_labels + col).reshape(mu.shape)
         if self._has_terminal:
             out[self.terminal] += mu[self.terminal]
         return out
@@ -494,6 +529,177 @@ class DBNTransitions:
             y = int(np.flatnonzero(block <= 0)[0])
             raise InvalidModelError("/disaggregation", f"all weights are zero in the block of abstract state {y}")
         return w / block[y_of_x]
+
+
+class _SharedActions:
+    """``P_a V`` for every action, and ``sum_a P_a^T G_a``, with the work common to the actions done once.
+
+    In the IPPC domains most actions change one or two CPTs (``reboot(c)``, ``set(cell)``).  Per factor the
+    table most actions use is its *default*; an action *changes* the factors whose table differs.  Factors changed
+    together by one action form a *unit* (connected components); a unit's actions are those changing it, the
+    actions changing nothing go with the first unit.  Then ``P_a V`` for the actions of unit ``u`` is the
+    contraction of ``L_u`` -- ``V`` contracted with every other factor at its default -- with ``u``'s factors
+    (action axis over its actions).  The ``L_u`` of all units are computed by halving (each half's factors
+    applied to the other half's intermediate): ``log2(units)`` passes over the factors instead of one per action.
+    The transposed products run the same tree backwards (its adjoint), at the same cost.  Every contraction of the
+    tree is planned by ``solver.contraction``; ``flops`` is their sum, compared with the single contraction over
+    an action axis by ``DBNTransitions`` (the cheaper one runs).
+    """
+
+    def __init__(self, op: DBNTransitions) -> None:
+        self.op = op
+        dbn, A = op.dbn, op.n_actions
+        changed: list[set[int]] = [set() for _ in range(A)]
+        self.default: list[_Operand] = []
+        for j, f in enumerate(dbn.factors):
+            labels = [lab for lab in op._ops[j].labels if lab != _ACTION]
+            if not f.action_dependent:
+                self.default.append(_Operand(f.tables[0], labels))
+                continue
+            reps: list[tuple[np.ndarray, list[int]]] = []
+            for a, t in enumerate(f.tables):
+                for r in reps:
+                    if r[0] is t or np.array_equal(r[0], t):
+                        r[1].append(a)
+                        break
+                else:
+                    reps.append((t, [a]))
+            table, users = max(reps, key=lambda r: len(r[1]))
+            self.default.append(_Operand(table, labels))
+            for a in sorted(set(range(A)) - set(users)):
+                changed[a].add(j)
+        # units: factors changed together by one action (union-find), in model order
+        parent = list(range(dbn.n_vars))
+
+        def find(i: int) -> int:
+            while parent[i] != i:
+                parent[i] = parent[parent[i]]
+                i = parent[i]
+            return i
+
+        for ch in changed:
+            first, *rest = sorted(ch) or [None]
+            for j in rest:
+                parent[find(j)] = find(first)  # type: ignore[arg-type]
+        roots = sorted({find(j) for ch in changed for j in ch}, key=lambda r: min(
+            j for j in range(dbn.n_vars) if find(j) == r))
+        self.units: list[tuple[int, ...]] = [tuple(j for j in range(dbn.n_vars) if find(j) == r) for r in roots]
+        unit_of = {r: u for u, r in enumerate(roots)}
+        acts: list[list[int]] = [[] for _ in self.units]
+        for a, ch in enumerate(changed):
+            if self.units:
+                acts[unit_of[find(min(ch))] if ch else 0].append(a)
+        self.actions = [tuple(sorted(x)) for x in acts]
+        in_unit = {j for u in self.units for j in u}
+        self.common = [j for j in range(dbn.n_vars) if j not in in_unit]
+        self.useful = len(self.units) >= 2
+        self._trees: dict[int, _Tree] = {}
+
+    def tree(self, width: int) -> _Tree:
+        """The planned and bound tree for blocks of ``width`` columns (0: vectors)."""
+        t = self._trees.get(width)
+        if t is None:
+            t = self._trees[width] = _Tree(self, width)
+        return t
+
+
+class _Tree:
+    """The halving tree of ``_SharedActions`` for one block width: forward and adjoint, planned and bound."""
+
+    def __init__(self, sh: _SharedActions, width: int) -> None:
+        op = sh.op
+        self.sh = sh
+        col = [_COLUMN] if width else []
+        size = dict(op._size)
+        size[_COLUMN] = max(1, width)
+        self.size = size
+        self.col = col
+        self.flops = 0.0
+        self.cost = 0.0
+        self.steps = 0
+        final = set(op._cur_labels + col)
+        ylabels = op._next_labels + col
+        # each leaf's own action axis, over the actions of its unit
+        for u, acts in enumerate(sh.actions):
+            size[(_ACTION, u)] = len(acts)
+        self.leaf_out = [[(_ACTION, u)] + op._cur_labels + col for u in range(len(sh.units))]
+        self.leaf_ops = [[_Operand(np.stack([op.dbn.factors[j].tables[a] for a in sh.actions[u]]),
+                                   [(_ACTION, u)] + sh.default[j].labels) for j in unit]
+                         for u, unit in enumerate(sh.units)]
+        # root: the common factors first
+        pending = [j for u in sh.units for j in u]
+        if sh.common:
+            self.common_fwd, zlabels = self._apply(ylabels, sh.common, pending, final)
+            self.common_adj = self._adjoint(zlabels, sh.common, ylabels)
+        else:
+            self.common_fwd = self.common_adj = None
+            zlabels = ylabels
+        self.root = self._node(list(range(len(sh.units))), zlabels, final)
+
+    def _bind(self, var: Sequence[Label], ops: Sequence[_Operand], out: Sequence[Label], adjoint: bool = False,
+              any_order: bool = False) -> BoundContraction:
+        plan = _plan(var, ops, out, self.size, any_order)
+        if not adjoint:  # ``flops``/``cost``/``steps``: the forward products (the adjoint's are about the same)
+            self.flops += plan.flops
+            self.cost += plan.cost
+            self.steps += plan.n_steps
+        return plan.bind([o.table for o in ops])
+
+    def _apply(self, zlabels: list[Label], factors: Sequence[int], pending: Sequence[int], final: set[Label]
+               ) -> tuple[BoundContraction, list[Label]]:
+        """``Z`` contracted with ``factors`` at their defaults, keeping what ``pending`` factors or the output need."""
+        ops = [self.sh.default[j] for j in factors]
+        need = set(final).union(*(set(self.sh.default[j].labels) for j in pending))
+        seen = list(dict.fromkeys(list(zlabels) + [lab for o in ops for lab in o.labels]))
+        out = [lab for lab in seen if lab in need]
+        bound = self._bind(zlabels, ops, out, any_order=True)  # an intermediate: its layout is the plan's
+        return bound, list(bound.plan.result_labels)
+
+    def _adjoint(self, out_labels: list[Label], factors: Sequence[int], in_labels: list[Label]) -> BoundContraction:
+        return self._bind(out_labels, [self.sh.default[j] for j in factors], in_labels, adjoint=True)
+
+    def _node(self, units: list[int], zlabels: list[Label], final: set[Label]) -> tuple:
+        sh = self.sh
+        if len(units) == 1:
+            u = units[0]
+            fwd = self._bind(zlabels, self.leaf_ops[u], self.leaf_out[u])
+            adj = self._bind(self.leaf_out[u], self.leaf_ops[u], zlabels, adjoint=True)
+            return ("leaf", u, fwd, adj)
+        half = len(units) // 2
+        left, right = units[:half], units[half:]
+        fl = [j for u in left for j in sh.units[u]]
+        fr = [j for u in right for j in sh.units[u]]
+        apply_r, zr = self._apply(zlabels, fr, fl, final)   # then the left units' leaves
+        apply_l, zl = self._apply(zlabels, fl, fr, final)
+        return ("split", apply_r, self._adjoint(zr, fr, zlabels), self._node(left, zr, final),
+                apply_l, self._adjoint(zl, fl, zlabels), self._node(right, zl, final))
+
+    def forward(self, X: np.ndarray, out: np.ndarray) -> None:
+        """``out[a] = P_a X`` for every action (``out`` shaped ``(A,) + X.shape``, terminal rows not fixed)."""
+        Z = self.common_fwd(X) if self.common_fwd is not None else X
+        stack = [(self.root, Z)]
+        while stack:
+            node, Z = stack.pop()
+            if node[0] == "leaf":
+                _, u, fwd, _ = node
+                out[list(self.sh.actions[u])] = fwd(Z).reshape((-1,) + out.shape[1:])
+                continue
+            _, apply_r, _, left, apply_l, _, right = node
+            stack.append((right, apply_l(Z)))
+            stack.append((left, apply_r(Z)))
+
+    def adjoint(self, G: np.ndarray) -> np.ndarray:
+        """``sum_a P_a^T G[a]`` (``G`` shaped ``(A,) + X.shape``)."""
+        def run(node: tuple) -> np.ndarray:
+            if node[0] == "leaf":
+                _, u, _, adj = node
+                return adj(G[list(self.sh.actions[u])])
+            _, _, adj_r, left, _, adj_l, right = node
+            out = adj_r(run(left))
+            out += adj_l(run(right))
+            return out
+        Z = run(self.root)
+        return self.common_adj(Z) if self.common_adj is not None else Z
 
 
 class _PolicyFactors:
@@ -798,16 +1004,14 @@ def dbn_transitions(dbn: DBN, terminal: np.ndarray, max_entries: int) -> Transit
     The pipeline's products are mostly policy chains (option chains, evaluations, occupancies), so the rule
     compares a chain product: with the joint CSR matrices it reads one action's rows, ``nnz / A`` entries at
     about ``JOINT_FLOPS_PER_ENTRY`` flops of time each (a sparse product is bound by memory, a contraction by
-    BLAS); with the operator it costs at most ``work_per_sweep`` plus ``STEP_OVERHEAD_FLOPS`` for each of its
-    contraction steps.  The joint matrices are kept when they fit within ``max_entries`` and are cheaper.
+    BLAS); with the operator it costs ``cost_per_sweep`` (its plan's flops, writes and steps, in flops).  The joint matrices are kept when they fit within ``max_entries`` and are cheaper.
     Calibrated as the constants say.
     """
     op = DBNTransitions(dbn, terminal, max_joint_entries=max_entries)
     if op.joint_entries_bound() > max_entries:
         return op
     nnz = op.nnz  # exact, counted by one contraction (the bound can be several times too large)
-    steps = 2 * dbn.n_vars  # contraction steps of a forward and a transposed product
     joint_cost = JOINT_FLOPS_PER_ENTRY * nnz / max(1, dbn.n_actions)
-    if nnz <= max_entries and joint_cost <= op.work_per_sweep + STEP_OVERHEAD_FLOPS * steps:
+    if nnz <= max_entries and joint_cost <= op.cost_per_sweep:
         return JointTransitions(dbn.shape, op.joint(max_entries=max_entries), structure=dbn)
     return op
