@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import scipy.sparse as sp
 
 from solver import AttentionMode, CompiledMDP
+from solver.dbn import DBN, Factor
 from solver.transitions import JointTransitions
 
 
@@ -60,3 +63,186 @@ def random_factored_model(rng: np.random.Generator, *, zero_costs: bool = False,
         objectives=("task",) + tuple(f"obj{j}" for j in range(1, n_obj)), mu0=mu0, terminal=terminal,
         gamma=float(np.round(rng.uniform(0.5, 0.95), 3)), sensing_costs=costs, modes=tuple(modes),
         name="random").validate()
+
+
+# ---------------------------------------------------------------------------- structured random DBNs
+STRUCTURES = ("ring", "grid", "dag")
+SHARING = ("independent", "mixed", "ippc")
+
+
+@dataclass(frozen=True, eq=False)
+class RandomDBN:
+    """A random two-slice DBN written as plain arrays (what the brute-force references read), and its ``DBN``.
+
+    ``tables[i][a]`` has axes ``(cur[i]..., nxt[i]..., own next value)`` (the order ``Factor`` uses); actions
+    that share a table may share the array object.  ``functions[i]`` is ``None`` or, for a deterministic variable,
+    one integer next-value table per action (over the same parent axes), built into the ``DBN`` with
+    ``Factor.from_function`` when ``use_from_function`` is set.  ``terminal`` is a mask over the flat states
+    (``X_0`` most significant), ``description`` a one-line summary for failure messages.
+    """
+
+    shape: tuple[int, ...]
+    n_actions: int
+    cur: tuple[tuple[int, ...], ...]
+    nxt: tuple[tuple[int, ...], ...]
+    tables: tuple[tuple[np.ndarray, ...], ...]
+    functions: tuple[tuple[np.ndarray, ...] | None, ...]
+    terminal: np.ndarray
+    use_from_function: bool
+    description: str
+
+    @property
+    def n_vars(self) -> int:
+        return len(self.shape)
+
+    @property
+    def n_states(self) -> int:
+        return int(np.prod(self.shape, dtype=np.int64))
+
+    def dbn(self) -> DBN:
+        factors = []
+        for i in range(self.n_vars):
+            fn = self.functions[i]
+            if fn is not None and self.use_from_function:
+                factors.append(Factor.from_function(self.cur[i], self.nxt[i], fn, self.shape[i]))
+            else:
+                factors.append(Factor(self.cur[i], self.nxt[i], self.tables[i]))
+        return DBN(self.shape, self.n_actions, tuple(factors))
+
+
+def _grid_parents(n: int, rng: np.random.Generator) -> list[list[int]]:
+    """Each cell of a rows x cols torus (rows * cols = n) depends on itself and its von Neumann or Moore
+    neighbours (deduplicated: on a 2-wide torus both neighbours along an axis are the same cell)."""
+    splits = [(r, n // r) for r in range(1, n + 1) if n % r == 0]
+    rows, cols = splits[int(rng.integers(len(splits)))]
+    moore = bool(rng.random() < 0.5)
+    steps = [(dr, dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if moore or abs(dr) + abs(dc) <= 1]
+    out = []
+    for r in range(rows):
+        for c in range(cols):
+            ps = dict.fromkeys(((r + dr) % rows) * cols + (c + dc) % cols for dr, dc in steps)
+            out.append(list(ps))
+    return out
+
+
+def _random_table(rng: np.random.Generator, tshape: tuple[int, ...], kind: str) -> np.ndarray:
+    d = tshape[-1]
+    if kind == "dense":
+        t = rng.random(tshape) + 0.05
+    else:  # sparse: about half the entries zero, at least one non-zero per row
+        t = rng.random(tshape) * (rng.random(tshape) < 0.5)
+        keep = rng.integers(0, d, size=tshape[:-1])
+        np.put_along_axis(t, keep[..., None], 0.1 + rng.random(tshape[:-1] + (1,)), axis=-1)
+    return t / t.sum(axis=-1, keepdims=True)
+
+
+def structured_dbn(rng: np.random.Generator, *, structure: str, shape: tuple[int, ...], n_actions: int,
+                   sharing: str = "mixed", intra: bool = False, orphan: bool = False, rootless: bool = False,
+                   p_deterministic: float = 0.25, p_sparse: float = 0.35, terminal: str = "none",
+                   shuffle_parents: bool = True) -> RandomDBN:
+    """A random DBN of a given shape.
+
+    structure
+        ``"ring"`` (``X_i`` depends on ``X_i`` and ``X_{i+1 mod n}``), ``"grid"`` (a torus neighbourhood,
+        ``_grid_parents``) or ``"dag"`` (0-3 random current-slice parents and 0-2 intra-slice arcs along a random
+        permutation).
+    sharing
+        ``"independent"``: every action draws its own tables; ``"mixed"``: per variable, one array object shared
+        by every action, equal copies, or one table per action; ``"ippc"``: every table shared (objects or equal
+        copies) except for one or two target variables that action ``a >= 1`` sets deterministically (as
+        SysAdmin's ``reboot(c)`` or Game of Life's ``set(cell)``); action 0 is the no-op.
+    intra
+        Also add intra-slice arcs (``X_j'`` parent of ``X_i'`` for ``j`` before ``i`` in a random order).
+    orphan, rootless
+        Make one variable that no factor reads (either slice, its own included), and one with no parents at all.
+    terminal
+        ``"none"``, ``"random"`` (about 20% of the states) or ``"var"`` (every state with ``X_0`` at its last value).
+    """
+    n = len(shape)
+    if structure == "ring":
+        cur = [[i, (i + 1) % n] if n > 1 else [i] for i in range(n)]
+    elif structure == "grid":
+        cur = _grid_parents(n, rng)
+    elif structure == "dag":
+        cur = [[int(p) for p in rng.permutation(n)[: int(rng.integers(0, min(n, 3) + 1))]] for _ in range(n)]
+    else:
+        raise ValueError(structure)
+    nxt: list[list[int]] = [[] for _ in range(n)]
+    if intra or structure == "dag":
+        perm = [int(v) for v in rng.permutation(n)]
+        for r, i in enumerate(perm):
+            earlier = perm[:r]
+            k = int(rng.integers(0, min(len(earlier), 2) + 1))
+            nxt[i] = [int(p) for p in rng.permutation(earlier)[:k]] if earlier else []
+    notes = []
+    if orphan:
+        j = int(rng.integers(n))
+        cur = [[p for p in ps if p != j] for ps in cur]
+        nxt = [[p for p in ps if p != j] for ps in nxt]
+        notes.append(f"orphan X{j}")
+    if rootless:
+        j = int(rng.integers(n))
+        cur[j], nxt[j] = [], []
+        notes.append(f"rootless X{j}")
+    if shuffle_parents:
+        cur = [[int(p) for p in rng.permutation(ps)] if ps else [] for ps in cur]
+    A = n_actions
+    targets: list[int] = []
+    if sharing == "ippc" and A > 1:
+        targets = [int(t) for t in rng.permutation(n)[: int(rng.integers(1, min(2, n) + 1))]]
+        target_of_action = [None] + [targets[(a - 1) % len(targets)] for a in range(1, A)]
+        notes.append(f"set-actions on {targets}")
+    tables: list[tuple[np.ndarray, ...]] = []
+    functions: list[tuple[np.ndarray, ...] | None] = []
+    kinds = []
+    for i in range(n):
+        pshape = tuple(shape[p] for p in cur[i] + nxt[i])
+        tshape = pshape + (shape[i],)
+        u = rng.random()
+        kind = "det" if u < p_deterministic else "sparse" if u < p_deterministic + p_sparse else "dense"
+        kinds.append(kind)
+        if sharing == "independent" or (sharing == "mixed" and rng.random() < 1 / 3):
+            share = "per-action"
+        elif sharing == "mixed" and rng.random() < 0.5:
+            share = "copies"
+        elif sharing == "ippc":
+            share = "object" if rng.random() < 0.5 else "copies"
+        else:
+            share = "object"
+        n_draw = A if share == "per-action" else 1
+        if kind == "det":
+            fns = [rng.integers(0, shape[i], size=pshape) for _ in range(n_draw)]
+            tabs = [np.eye(shape[i])[f] for f in fns]
+        else:
+            fns = None
+            tabs = [_random_table(rng, tshape, kind) for _ in range(n_draw)]
+        if share == "object":
+            tabs, fns = tabs * A, (fns * A if fns is not None else None)
+        elif share == "copies":
+            tabs = [tabs[0]] + [tabs[0].copy() for _ in range(A - 1)]
+            fns = [fns[0]] + [fns[0].copy() for _ in range(A - 1)] if fns is not None else None
+        if i in targets:  # action a sets X_i to value (a mod d) whatever the parents; other actions keep the default
+            base_t, base_f = tabs[0], (fns[0] if fns is not None else None)
+            tabs, fl = [], []
+            for a in range(A):
+                if target_of_action[a] == i:
+                    f = np.full(pshape, a % shape[i], dtype=np.int64)
+                    tabs.append(np.eye(shape[i])[f])
+                    fl.append(f)
+                else:
+                    tabs.append(base_t)
+                    fl.append(base_f if base_f is not None else np.zeros(pshape, dtype=np.int64))
+            fns = fl if base_f is not None else None
+        tables.append(tuple(tabs))
+        functions.append(tuple(fns) if fns is not None else None)
+    S = int(np.prod(shape, dtype=np.int64))
+    if terminal == "random":
+        term = rng.random(S) < 0.2
+    elif terminal == "var":
+        term = (np.unravel_index(np.arange(S), shape)[0] == shape[0] - 1) if shape[0] > 1 else np.zeros(S, bool)
+    else:
+        term = np.zeros(S, dtype=bool)
+    desc = (f"{structure} shape={shape} A={A} sharing={sharing} intra={intra} cur={cur} nxt={nxt} "
+            f"kinds={kinds} terminal={terminal}({int(term.sum())})" + (f" {' '.join(notes)}" if notes else ""))
+    return RandomDBN(tuple(shape), A, tuple(tuple(c) for c in cur), tuple(tuple(c) for c in nxt), tuple(tables),
+                     tuple(functions), term, bool(rng.random() < 0.5), desc)
