@@ -514,10 +514,16 @@ class DBNTransitions:
                 if wi.shape != (self.shape[i],) or not np.all(np.isfinite(wi)) or (wi < 0).any():
                     raise InvalidModelError(f"/disaggregation/{i}", f"{self.shape[i]} finite weights >= 0")
                 if i in att:
-                    continue  # constant within a block
+                    continue  # constant within a block (a zero block is refused below)
                 if wi.sum() <= 0:
                     raise InvalidModelError(f"/disaggregation/{i}", "the weights of an unattended variable are all 0")
                 w = w * (wi / wi.sum())[full[i]]
+            block = np.ones(1)  # the weight of each block f_k^{-1}(y): zero where an attended value weighs 0
+            for i in att:
+                block = np.multiply.outer(block, np.asarray(weights[i], dtype=float)).ravel()
+            if (block <= 0).any():
+                y = int(np.flatnonzero(block <= 0)[0])
+                raise InvalidModelError("/disaggregation", f"all weights are zero in the block of abstract state {y}")
             return w
         w = np.asarray(weights, dtype=float)
         if w.shape != (n,) or not np.all(np.isfinite(w)) or (w < 0).any():

@@ -576,10 +576,13 @@ def test_planner_m0_and_subpolicy_values_equal_brute_force(seed: int) -> None:
 #                          factor applied last as a policy-selected sparse matrix; only when chain.gather is not
 #                          None) and caches the choice in chain.folded.use[(transpose, block)]; pre-filling that
 #                          dict for all four keys forces one method in both directions (chain.T shares it).
-#   factor_form(form)      module constants of solver.dbn: SPARSE_DENSITY / SPARSE_MIN_ENTRIES (a factor is applied
-#                          as a block-diagonal sparse matrix when big and sparse enough; read when DBNTransitions
-#                          builds its operands) and MERGE_MAX_ENTRIES (two factors sharing a label are multiplied
-#                          first; read when a contraction is planned).
+#   factor_form(form)      module constants of solver.contraction, read when a contraction is planned:
+#                          SPARSE_DENSITY / SPARSE_MIN_ENTRIES (a constant is applied as a block-diagonal sparse
+#                          matrix when big and sparse enough), FUSE_MAX_ENTRIES (consecutive steps on X fused, their
+#                          constants multiplied first: 0 fuses none) and STEP_OVERHEAD_FLOPS (a huge per-step cost
+#                          fuses every pair that fits); and the action-sharing tree of DBNTransitions
+#                          (``_use_tree[width]``, decided once per block width: "tree" forces it where the model
+#                          has an action-dependent factor, "no-tree" forbids it).
 #
 # When the rewrite renames or drops these, the helpers raise HookMissing and the tests below SKIP with that
 # message (the public tests above still run): adapt these two helpers to the new engine's internal choices.
@@ -591,8 +594,23 @@ CHAIN_METHODS = ("select", "fold", "gather")
 FACTOR_FORMS = {
     "dense": {"SPARSE_DENSITY": -1.0},
     "sparse": {"SPARSE_DENSITY": 1.0, "SPARSE_MIN_ENTRIES": 0},
-    "no-merge": {"MERGE_MAX_ENTRIES": 0},
+    "no-fuse": {"FUSE_MAX_ENTRIES": 0},
+    "fuse-all": {"STEP_OVERHEAD_FLOPS": 1e30},
+    "tree": {},
+    "no-tree": {},
 }
+TREE_FORMS = {"tree": True, "no-tree": False}
+
+
+def force_tree(op: DBNTransitions, form: str) -> None:
+    """For the "tree"/"no-tree" forms: pre-decide the action-sharing tree for every block width the checks use."""
+    if form not in TREE_FORMS:
+        return
+    if not hasattr(op, "_use_tree") or not hasattr(op, "_sharing"):
+        raise HookMissing("DBNTransitions._use_tree / _sharing no longer exist")
+    use = TREE_FORMS[form] and bool(op._sharing.units)
+    for width in range(0, 9):
+        op._use_tree[width] = use
 
 
 def forced_chains(op: DBNTransitions, pi: np.ndarray) -> dict[str, Any]:
@@ -615,17 +633,17 @@ def forced_chains(op: DBNTransitions, pi: np.ndarray) -> dict[str, Any]:
 
 
 def factor_form(form: str) -> contextlib.ExitStack:
-    """Patch ``solver.dbn``'s factor-form constants for ``form`` (``FACTOR_FORMS``) now; leaving the returned
+    """Patch ``solver.contraction``'s planning constants for ``form`` (``FACTOR_FORMS``) now; leaving the returned
     context undoes it.  ``HookMissing`` if the constants are gone."""
-    import solver.dbn as dbn_mod
+    import solver.contraction as contraction_mod
 
     values = FACTOR_FORMS[form]
-    missing = [k for k in values if not hasattr(dbn_mod, k)]
+    missing = [k for k in values if not hasattr(contraction_mod, k)]
     if missing:
-        raise HookMissing(f"solver.dbn.{', '.join(missing)} no longer exist")
+        raise HookMissing(f"solver.contraction.{', '.join(missing)} no longer exist")
     stack = contextlib.ExitStack()
     for k, v in values.items():
-        stack.enter_context(mock.patch.object(dbn_mod, k, v))
+        stack.enter_context(mock.patch.object(contraction_mod, k, v))
     return stack
 
 
@@ -676,6 +694,7 @@ def test_factor_forms_equal_brute_force(form: str, m: RandomDBN, seed: int) -> N
     cm = _or_skip(lambda: factor_form(form))
     with cm:
         op = DBNTransitions(m.dbn(), m.terminal)
+        _or_skip(lambda: force_tree(op, form))
         _or_skip(lambda: forced_chains(op, pols[0][1]))
         check_products(f"operator[{form}]", op, m, P, np.random.default_rng(seed), pols,
                        chains=lambda pi: forced_chains(op, pi))
