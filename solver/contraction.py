@@ -24,6 +24,7 @@ from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
 
 import functools
+import itertools
 
 import numpy as np
 import opt_einsum as oe
@@ -122,8 +123,10 @@ class _Step:
 
 
 def _pair_step(i: int, j: int, la: list[Label], lb: list[Label], keep: set[Label], size: dict[Label, int],
-               runtime_i: bool, runtime_j: bool, sparse_j: bool) -> _Step:
-    """The recipe contracting operand ``i`` (labels ``la``) with ``j`` (``lb``); ``keep``: labels still needed."""
+               runtime_i: bool, runtime_j: bool, sparse_j: bool, hint: dict[Label, int | None] | None = None
+               ) -> _Step:
+    """The recipe contracting operand ``i`` (labels ``la``) with ``j`` (``lb``); ``keep``: labels still needed;
+    ``hint``: the labels' roles in the next step (``_layout_for_next``)."""
     drop_a = {lab for lab in la if lab not in lb and lab not in keep}
     drop_b = {lab for lab in lb if lab not in la and lab not in keep}
     batch = [lab for lab in la if lab in lb and lab in keep]
@@ -148,8 +151,12 @@ def _pair_step(i: int, j: int, la: list[Label], lb: list[Label], keep: set[Label
     kbig, ksmall = (ka, kb) if big_is_i else (kb, ka)
     kept_big = [lab for lab in lbig if lab not in dbig]
     last = kept_big[-1] if kept_big else None
-    if last is not None and last in kbig and last not in con:
-        # C^T[b, kbig, ksmall] ... arranged as small(b, ksmall, c) @ big(b, c, kbig): the output is (b, ksmall, kbig)
+    swapped = last is not None and last in kbig and last not in con
+    if hint is not None:
+        view = _arrange(lbig, dbig, [batch, con, kbig] if swapped else [batch, kbig, con], size, True)
+        batch, kbig, con, ksmall, swapped = _layout_for_next(batch, kbig, con, ksmall, swapped, not view.copy, hint)
+    if swapped:
+        # small(b, ksmall, c) @ big(b, c, kbig): the output is (b, ksmall, kbig)
         arr_big = _arrange(lbig, dbig, [batch, con, kbig], size, allow_view=True)
         arr_small = _arrange(lsmall, dsmall, [batch, ksmall, con], size, allow_view=False)
         big_left = False
@@ -162,6 +169,36 @@ def _pair_step(i: int, j: int, la: list[Label], lb: list[Label], keep: set[Label
     arr_i, arr_j = (arr_big, arr_small) if big_is_i else (arr_small, arr_big)
     i_is_left = big_left if big_is_i else not big_left
     return _Step(i, j, runtime, arr_i, arr_j, i_is_left, out, tuple(size[lab] for lab in out), flops, None)
+
+
+_RANKINGS = tuple(itertools.permutations(range(3)))
+
+
+def _layout_for_next(batch: list[Label], kbig: list[Label], con: list[Label], ksmall: list[Label], swapped: bool,
+                     view: bool, hint: dict[Label, int | None]
+                     ) -> tuple[list[Label], list[Label], list[Label], list[Label], bool]:
+    """Orders of the groups (and the orientation) that leave the result in a layout the next step can view.
+
+    ``hint``: each label's role in the next step (0 batch, 1 contracted, 2 kept from this side, ``None`` summed
+    before it).  The next step views its operand when each role is one run in memory and the last run is not
+    the batch.  Where this step views its own operand, only ``ksmall`` (the constant's side) can be reordered;
+    where it copies anyway, every group and the orientation are free.  Unchanged when no choice works."""
+    def ranked(group: list[Label], rank: tuple[int, ...]) -> list[Label]:
+        return sorted(group, key=lambda lab: -1 if hint.get(lab) is None else rank[hint[lab]])  # type: ignore[index]
+
+    def ok(seq: list[Label], rank: tuple[int, ...]) -> bool:
+        r = [rank[hint[lab]] for lab in seq if hint.get(lab) is not None]  # type: ignore[index]
+        return r == sorted(r) and (not r or r[-1] != rank[0] or all(x == rank[0] for x in r))
+
+    orients = [swapped] if view else [swapped, not swapped]
+    for rank in _RANKINGS:
+        for sw in orients:
+            b, kb_, ks = (batch, kbig, ranked(ksmall, rank)) if view else (
+                ranked(batch, rank), ranked(kbig, rank), ranked(ksmall, rank))
+            seq = b + ks + kb_ if sw else b + kb_ + ks
+            if ok(seq, rank):
+                return b, kb_, con, ks, sw
+    return batch, kbig, con, ksmall, swapped
 
 
 @dataclass(frozen=True)
@@ -240,41 +277,52 @@ FUSE_MAX_ENTRIES = 1 << 18
 def plan_contraction(var_labels: Sequence[Label], const_labels: Sequence[Sequence[Label]],
                      out_labels: Sequence[Label], size: dict[Label, int],
                      const_density: Sequence[float] | None = None,
-                     memory_limit: int | None = None, any_order: bool = False) -> ContractionPlan:
+                     memory_limit: int | None = None, any_order: bool = False,
+                     decide_size: dict[Label, int] | None = None) -> ContractionPlan:
     """Plan ``out = contract(X, consts...)`` (labels: hashable names; ``size`` of every label).
 
     ``const_density``: the fraction of non-zeros of each constant (a sparse constant meeting ``X`` is applied as a
     sparse matrix when that is cheaper).  ``memory_limit``: largest intermediate in elements, passed to the
     optimiser.  ``any_order``: the result may come in any order of the output labels (``result_labels``), which
-    saves the final transposing copy.  Plans are remembered (the same network is planned once per process).
+    saves the final transposing copy.  ``decide_size``: sizes the order and the fusions are chosen on (default
+    ``size``): a block of columns planned with its column label at size 1 is executed in the same order as one
+    column alone, so that every column's sums are those of the column alone.  Plans are remembered (the same
+    network is planned once per process).
     """
     var_labels = tuple(var_labels)
     const_labels = tuple(tuple(c) for c in const_labels)
     out_labels = tuple(out_labels)
     used = set(var_labels).union(out_labels, *const_labels)
     sizes = tuple(sorted(((lab, int(size[lab])) for lab in used), key=repr))
+    dsize = size if decide_size is None else decide_size
+    dsizes = tuple(sorted(((lab, int(dsize[lab])) for lab in used), key=repr))
     density = tuple(float(d) for d in const_density) if const_density is not None else (1.0,) * len(const_labels)
     # the sparse rule's thresholds are read here, so a changed threshold is a different plan
     sparse = tuple(_numel(c, size) >= SPARSE_MIN_ENTRIES and d <= SPARSE_DENSITY for c, d in zip(const_labels, density))
-    return _plan_cached(var_labels, const_labels, out_labels, sizes, density, sparse, memory_limit, any_order)
+    return _plan_cached(var_labels, const_labels, out_labels, sizes, dsizes, density, sparse, memory_limit,
+                        any_order)
 
 
 @functools.lru_cache(maxsize=4096)
 def _plan_cached(var_labels: tuple[Label, ...], const_labels: tuple[tuple[Label, ...], ...],
-                 out_labels: tuple[Label, ...], sizes: tuple[tuple[Label, int], ...], density: tuple[float, ...],
-                 sparse: tuple[bool, ...], memory_limit: int | None, any_order: bool) -> ContractionPlan:
-    size = dict(sizes)
-    args = (var_labels, const_labels, out_labels, size, density, sparse, memory_limit, any_order)
-    best = _plan_path(*args, "greedy")
+                 out_labels: tuple[Label, ...], sizes: tuple[tuple[Label, int], ...],
+                 dsizes: tuple[tuple[Label, int], ...], density: tuple[float, ...], sparse: tuple[bool, ...],
+                 memory_limit: int | None, any_order: bool) -> ContractionPlan:
+    size, dsize = dict(sizes), dict(dsizes)
+    args = (var_labels, const_labels, out_labels, density, sparse, memory_limit, any_order)
+    best = _plan_path(*args, dsize, dsize, "greedy")
+    chosen: object = "greedy"
     if best.cost > SEARCH_MIN_FLOPS:
         more: list[object] = [oe.RandomGreedy(max_repeats=RANDOM_GREEDY_TRIALS)]
         if 1 + len(const_labels) <= BRANCH_MAX_OPERANDS:
             more.append("branch-2")
         for optimize in more:
-            plan = _plan_path(*args, optimize)
+            plan = _plan_path(*args, dsize, dsize, optimize)
             if plan.cost < best.cost:
-                best = plan
-    return best
+                best, chosen = plan, optimize
+    if dsize == size:
+        return best
+    return _plan_path(*args, size, dsize, chosen)  # the same decisions, executed at the real sizes
 
 
 def _ssa(path: Sequence[tuple[int, ...]], n: int) -> list[tuple[int, int]]:
@@ -297,9 +345,10 @@ def _ssa(path: Sequence[tuple[int, ...]], n: int) -> list[tuple[int, int]]:
 
 
 def _plan_path(var_labels: tuple[Label, ...], const_labels: tuple[tuple[Label, ...], ...],
-               out_labels: tuple[Label, ...], size: dict[Label, int], density: tuple[float, ...],
-               sparse_const: tuple[bool, ...], memory_limit: int | None, any_order: bool,
+               out_labels: tuple[Label, ...], density: tuple[float, ...], sparse_const: tuple[bool, ...],
+               memory_limit: int | None, any_order: bool, size: dict[Label, int], dsize: dict[Label, int],
                optimize: object) -> ContractionPlan:
+    """One plan: the order by ``optimize`` and the fusions, both decided on ``dsize``; the steps at ``size``."""
     carried = set(var_labels).union(*(set(c) for c in const_labels))
     out_present = tuple(lab for lab in out_labels if lab in carried)
     terms = [var_labels] + list(const_labels)
@@ -313,7 +362,7 @@ def _plan_path(var_labels: tuple[Label, ...], const_labels: tuple[tuple[Label, .
                 symbol.setdefault(lab, oe.get_symbol(len(symbol)))
         eq = ",".join("".join(symbol[lab] for lab in t) for t in terms) + "->" + "".join(
             symbol[lab] for lab in out_present)
-        shapes = [tuple(size[lab] for lab in t) for t in terms]
+        shapes = [tuple(dsize[lab] for lab in t) for t in terms]
         path, _ = oe.contract_path(eq, *shapes, shapes=True, optimize=optimize, memory_limit=memory_limit)
         pairs = _ssa(path, n)
     # Which original terms each node holds; the constant tree (every pair not involving X's side) and the chain
@@ -345,7 +394,7 @@ def _plan_path(var_labels: tuple[Label, ...], const_labels: tuple[tuple[Label, .
     # Fuse consecutive steps on X while the time model says so (their constants multiplied at bind time).
     nxt_id = n + len(pairs)
     while len(chain) >= 2:
-        steps, _ = _replay(chain, labels, holds, var_labels, keep_outside, size, sparse_const, density, n)
+        steps, _ = _replay(chain, labels, holds, var_labels, keep_outside, dsize, sparse_const, density, n)
         best_gain, best_k = 0.0, -1
         for k in range(len(chain) - 1):
             c1, c2 = chain[k], chain[k + 1]
@@ -358,7 +407,7 @@ def _plan_path(var_labels: tuple[Label, ...], const_labels: tuple[tuple[Label, .
                 continue
             la = list(var_labels) if k == 0 else list(steps[k - 1].step.out_labels)
             inside = holds[0].union(*(holds[c] for c in chain[: k + 2]))
-            fused = _pair_step(0, 1, la, mlabels, keep_outside(inside), size, True, False, False)
+            fused = _pair_step(0, 1, la, mlabels, keep_outside(inside), dsize, True, False, False)
             gain = _step_cost(steps[k].step) + _step_cost(steps[k + 1].step) - _step_cost(fused)
             if gain > best_gain:
                 best_gain, best_k = gain, k
@@ -422,10 +471,18 @@ def _replay(chain: list[int], labels: dict[int, list[Label]], holds: dict[int, f
     la = list(var_labels)
     inside = holds[0]
     out: list[_RunStep] = []
-    for c in chain:
+    for k, c in enumerate(chain):
         inside = inside | holds[c]
+        keep = keep_outside(inside)
         sparse = _sparse_node(c, sparse_const, n)
-        st = _pair_step(0, 1, la, labels[c], keep_outside(inside), size, True, False, sparse)
+        hint = None
+        if k + 1 < len(chain):  # the roles of this step's result labels in the next one
+            nxt = set(labels[chain[k + 1]])
+            keep_next = keep_outside(inside | holds[chain[k + 1]])
+            result = [lab for lab in dict.fromkeys(la + labels[c]) if lab in keep]
+            hint = {lab: (0 if lab in keep_next else 1) if lab in nxt else (2 if lab in keep_next else None)
+                    for lab in result}
+        st = _pair_step(0, 1, la, labels[c], keep, size, True, False, sparse, hint)
         out.append(_RunStep(c, st, c if st.sparse_groups is not None else -1))
         la = list(st.out_labels)
     return out, la

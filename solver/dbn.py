@@ -25,7 +25,7 @@ Terminal states (absorbing, zero reward; SPEC §1) are part of the operator: the
 
 from __future__ import annotations
 
-from collections.abc import Hashable, Sequence
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -42,10 +42,11 @@ __all__ = ["DBN", "DBNChain", "DBNTransitions", "Factor", "dbn_transitions", "to
 _CHUNK_ENTRIES = 1 << 22
 # ``joint()`` refuses to build more entries than this (~16 bytes each with the CSR copies) unless told otherwise.
 JOINT_MAX_ENTRIES = 100_000_000
-# Time of one stored joint entry in a sparse product, in flops of a planned contraction (a sparse product is
-# bound by memory, a contraction by BLAS): what ``dbn_transitions`` weighs against the operator's planned flops
-# time model (``DBNTransitions.cost_per_sweep``).
-JOINT_FLOPS_PER_ENTRY = 10.0
+# Time of one stored joint entry in a sparse product, in flops at the machine's BLAS rate (a sparse product is
+# bound by memory: value, column index and a gathered operand per entry; measured 4 ns an entry on the 1e5-state
+# ring DBN's 9.7e7 entries against 13.5 Gflop/s for a tensordot): what ``dbn_transitions`` weighs against the
+# operator's time model (``DBNTransitions.cost_per_sweep``, in the same flops).
+JOINT_FLOPS_PER_ENTRY = 40.0
 # Largest dense ``(A, |Y_k|, |Y_k|)`` output of a non-parent-closed aggregation (8 bytes each).
 MAX_DENSE_AGGREGATE = 50_000_000
 
@@ -222,8 +223,15 @@ class _Operand:
 
 def _plan(acc: Sequence[Label], ops: Sequence[_Operand], out: Sequence[Label], size: dict[Label, int],
           any_order: bool = False) -> ContractionPlan:
-    """The contraction of ``acc`` with every operand, planned by ``solver.contraction`` on the actual sizes."""
-    return plan_contraction(acc, [o.labels for o in ops], out, size, [o.density for o in ops], any_order=any_order)
+    """The contraction of ``acc`` with every operand, planned by ``solver.contraction`` on the actual sizes; a
+    block's column label is planned at size 1, so that a block is computed column by column exactly as a vector
+    block of one column (the bit-for-bit column independence the Pareto pricing relies on)."""
+    decide = size
+    if size.get(_COLUMN, 1) != 1:
+        decide = dict(size)
+        decide[_COLUMN] = 1
+    return plan_contraction(acc, [o.labels for o in ops], out, size, [o.density for o in ops], any_order=any_order,
+                            decide_size=decide)
 
 
 # ============================================================================ the operator
@@ -307,19 +315,21 @@ class DBNTransitions:
 
     def _shared_tree(self, width: int) -> _Tree | None:
         """The action-sharing tree for this block width when it is cheaper than one contraction over the action
-        axis (in the planner's time model, ``ContractionPlan.cost``), else ``None`` (decided once per width)."""
-        use = self._use_tree.get(width)
+        axis (in the planner's time model, ``ContractionPlan.cost``), else ``None`` (decided once for vectors and
+        once for blocks)."""
+        kind = min(width, 1)  # decided for vectors, and once for blocks (every width the same way)
+        use = self._use_tree.get(kind)
         if use is None:
             sh = self._sharing
             use = False
             if sh.useful:
                 size = dict(self._size)
-                size[_COLUMN] = max(1, width)
+                size[_COLUMN] = 1
                 col = [_COLUMN] if width else []
                 plain = _plan(self._next_labels + col, self._ops, [_ACTION] + self._cur_labels + col, size)
-                tree = sh.tree(width)
+                tree = sh.tree(kind)
                 use = tree.cost < plain.cost
-            self._use_tree[width] = use
+            self._use_tree[kind] = use
         return self._sharing.tree(width) if use else None
 
     @property
@@ -350,6 +360,8 @@ class DBNTransitions:
 
     def apply_actions(self, V: np.ndarray) -> np.ndarray:
         """``P_a @ V`` for every action, shape ``(A,) + V.shape``."""
+        if np.ndim(V) == 2:
+            return _by_column(self.apply_actions, V, axis=-1)
         X, col, block = self._block(V)
         tree = self._shared_tree(V.shape[1] if block else 0)
         if tree is not None:
@@ -364,6 +376,8 @@ class DBNTransitions:
 
     def apply_policy_transpose(self, action_of_state: np.ndarray, mu: np.ndarray) -> np.ndarray:
         """``P_pi^T mu`` (``mu`` shaped ``(S,)`` or ``(S, c)``)."""
+        if np.ndim(mu) == 2:
+            return _by_column(lambda m: self.apply_policy_transpose(action_of_state, m), mu, axis=-1)
         mu = np.asarray(mu, dtype=np.float64)
         X, col, block = self._block(mu)
         live = mu if not self._has_terminal else np.where(
@@ -535,6 +549,19 @@ class DBNTransitions:
             y = int(np.flatnonzero(block <= 0)[0])
             raise InvalidModelError("/disaggregation", f"all weights are zero in the block of abstract state {y}")
         return w / block[y_of_x]
+
+
+def _by_column(fn: Callable[[np.ndarray], np.ndarray], V: np.ndarray, axis: int) -> np.ndarray:
+    """``fn`` on each column of a block ``(S, c)``, stacked on ``axis``.
+
+    A block's columns are products of their own, executed exactly as a vector: every column's sums are then
+    those of the column alone, bit for bit (what the Pareto pricing's column independence needs, and what a
+    plan shared by the columns cannot promise: BLAS picks kernels, and so summation orders, by matrix shape).
+    The contractions are bound by memory, so the columns lose little by not sharing a pass."""
+    V = np.asarray(V, dtype=np.float64)
+    if V.shape[1] == 0:
+        return np.zeros(np.shape(fn(np.zeros(V.shape[0]))) + (0,))
+    return np.stack([fn(np.ascontiguousarray(V[:, j])) for j in range(V.shape[1])], axis=axis)
 
 
 class _SharedActions:
@@ -862,6 +889,10 @@ class DBNChain:
     factor depends on the action, that factor applied last as a policy-selected sparse matrix (``_PolicyGather``).
     """
 
+    # A block is multiplied column by column, each exactly as a vector (``_by_column``): bit for bit the lone
+    # product of every column (``OptionModel.exact_block_columns`` reads this).
+    columns_exact = True
+
     def __init__(self, op: DBNTransitions, action_of_state: np.ndarray, transpose: bool,
                  folded: _PolicyFactors | None = None, gather: _PolicyGather | None = None) -> None:
         self.op = op
@@ -919,6 +950,8 @@ class DBNChain:
     def __matmul__(self, V: np.ndarray) -> np.ndarray:
         op = self.op
         V = np.asarray(V, dtype=np.float64)
+        if V.ndim == 2:
+            return _by_column(self.__matmul__, V, axis=-1)
         X, col, block = op._block(V)
         how = self.method(block)
         if how == "select":

@@ -609,8 +609,8 @@ def force_tree(op: DBNTransitions, form: str) -> None:
     if not hasattr(op, "_use_tree") or not hasattr(op, "_sharing"):
         raise HookMissing("DBNTransitions._use_tree / _sharing no longer exist")
     use = TREE_FORMS[form] and bool(op._sharing.units)
-    for width in range(0, 9):
-        op._use_tree[width] = use
+    for kind in (0, 1):  # vectors, blocks
+        op._use_tree[kind] = use
 
 
 def forced_chains(op: DBNTransitions, pi: np.ndarray) -> dict[str, Any]:

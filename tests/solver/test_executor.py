@@ -229,14 +229,14 @@ def test_price_weights_agrees_with_the_weighted_solve() -> None:
 
 def test_priced_blocks_answer_each_weight_as_alone() -> None:
     """Weights priced as the columns of one block give, bit for bit, what each gives priced alone, on the joint
-    CSR operator (where ``price_block_size`` lets the blocks depend on the executor's parallelism) and, on this
-    model, on the matrix-free DBN chains too (where it does not)."""
+    CSR operator and on the matrix-free DBN chains (which multiply a block column by column, each as a vector:
+    ``price_block_size`` lets the blocks depend on the executor's parallelism on both)."""
     spec = CaptureSpec(rows=3, cols=3, walls=((1, 1),), robot=(0, 0), agents=((2, 2), (0, 2)))
     dbn_om = Planner(build_capture(spec, transitions="factored")).option_model(3)
     assert type(dbn_om.chains[0]).__name__ == "DBNChain"
     C = [np.array([w, 1.0 - w, 0.0]) for w in (0.15, 0.4, 0.55, 0.8, 0.95)] + [np.array([0.6, 0.1, -0.3])]
-    assert small_om().exact_block_columns and not dbn_om.exact_block_columns
-    assert price_block_size(small_om(), 6, 3) == 2 and price_block_size(dbn_om, 6, 3) == 6
+    assert small_om().exact_block_columns and dbn_om.exact_block_columns
+    assert price_block_size(small_om(), 6, 3) == 2 and price_block_size(dbn_om, 6, 3) == 2
     for om in (small_om(), dbn_om):
         with LocalExecutor() as one, LocalExecutor(workers=3) as three:
             alone = price_weights(one, om, C, 1e-10, block=1)
