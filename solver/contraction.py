@@ -20,11 +20,11 @@ robot kernel: 3 non-zeros in rows of 111); the flop count then counts its non-ze
 
 from __future__ import annotations
 
-from collections.abc import Hashable, Sequence
-from dataclasses import dataclass
-
 import functools
 import itertools
+from collections.abc import Callable, Hashable, Sequence
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import opt_einsum as oe
@@ -464,7 +464,8 @@ def _step_cost(st: _Step) -> float:
 
 
 def _replay(chain: list[int], labels: dict[int, list[Label]], holds: dict[int, frozenset[int]],
-            var_labels: tuple[Label, ...], keep_outside, size: dict[Label, int],  # type: ignore[no-untyped-def]
+            var_labels: tuple[Label, ...], keep_outside: Callable[[frozenset[int]], set[Label]],
+            size: dict[Label, int],
             sparse_const: tuple[bool, ...], density: tuple[float, ...], n: int
             ) -> tuple[list[_RunStep], list[Label]]:
     """The steps on X's intermediate for a chain of constant nodes, and the labels of the result."""
@@ -498,11 +499,11 @@ class BoundContraction:
         node: dict[int, np.ndarray] = {k + 1: np.asarray(c, dtype=np.float64) for k, c in enumerate(consts)}
         for cs in plan.const_steps:  # the constant-only products, once
             node[cs.new] = _run_dense(cs.step, node[cs.a], node[cs.b])
-        self._ops: list[tuple[_Step, object]] = []
+        self._ops: list[tuple[_Step, Any]] = []  # the constant side: an arranged array or a sparse matrix
         for rs in plan.run_steps:  # each constant X meets, arranged once in the layout its step reads
             B = node[rs.const]
             if rs.sparse_source >= 0:
-                prepared: object = _block_matrix(B, list(plan.const_labels[rs.sparse_source - 1]),
+                prepared: Any = _block_matrix(B, list(plan.const_labels[rs.sparse_source - 1]),
                                                  rs.step.sparse_groups, plan.size)  # type: ignore[arg-type]
             else:
                 prepared = np.ascontiguousarray(rs.step.arr_j(B))
@@ -515,9 +516,9 @@ class BoundContraction:
             Ai = st.arr_i(A)
             if st.sparse_groups is not None:
                 nb, nc, nka = Ai.shape
-                A = np.asarray(prepared @ Ai.reshape(nb * nc, nka)).reshape(st.out_shape)  # type: ignore[operator]
+                A = np.asarray(prepared @ Ai.reshape(nb * nc, nka)).reshape(st.out_shape)
                 continue
-            C = np.matmul(Ai, prepared) if st.i_is_left else np.matmul(prepared, Ai)  # type: ignore[call-overload]
+            C = np.matmul(Ai, prepared) if st.i_is_left else np.matmul(prepared, Ai)
             A = C.reshape(st.out_shape)
         if plan.final_sum:
             A = A.sum(axis=plan.final_sum)

@@ -8,17 +8,21 @@ the current slice (``x``) and in the next slice (``x'``, intra-slice arcs), per 
 as long as the next-slice graph (``j -> i`` when ``X_j'`` is a parent of ``X_i'``) is acyclic.
 
 ``DBNTransitions`` serves the ``TransitionOperator`` protocol of ``solver.transitions`` from the CPT factors
-alone: ``P_a V``, ``P_pi V``, ``P_pi^T mu`` and the attentional MDPs ``Agg_k P_a Proj_k`` are sums of products
-of the factors with one operand over the states, computed as a sequence of pairwise contractions (a batched
-``numpy.matmul``, or a block-diagonal sparse product for a very sparse factor), never the joint matrix.  The
-order of the contractions is planned once per operand signature and cached: greedily the factor that keeps the
-next intermediate smallest, ties in reverse topological order (forward products) or topological order
-(transposed products).  The memory is that of the largest intermediate (for a DBN whose variables depend on a
-few neighbours, a small multiple of ``|X|``).  A policy's chain ``P_pi`` picks, per direction and by planned
-cost, between every action's product then selection, the policy folded into the factors (sub-policies read
-few variables), and -- when one factor alone depends on the action -- that factor applied last as a
-policy-selected sparse matrix.  ``dbn_transitions`` is the one rule that keeps the joint CSR matrices instead
-when they are cheaper.
+alone: ``P_a V``, ``P_pi V``, ``P_pi^T mu`` and the attentional MDPs ``Agg_k P_a Proj_k`` are contractions of one
+state-sized operand with the factors, never the joint matrix.  Each is planned once per network by
+``solver.contraction`` (the order by ``opt_einsum``'s optimisers on the actual sizes, consecutive steps fused where
+a time model of flops, memory writes and per-step cost says so) and executed as batched matrix products on views.
+
+Work common to the actions is shared (``_SharedActions``): when each action changes one or a few CPTs (the IPPC
+domains' ``reboot(c)``, ``set(cell)``), ``P_a V`` for all actions costs about ``log2(units)`` passes over the
+factors instead of one per action, and the transposed products run the same tree backwards.  A policy's chain
+``P_pi`` picks, per direction and by planned cost, between every action's product then selection, the policy
+folded into the factors (sub-policies read few variables: the chain is itself a DBN, planned once per mode and
+reused for every ``t`` and sweep), and -- when one factor alone depends on the action -- that factor applied last
+as a policy-selected sparse matrix.  A block of columns is multiplied column by column through the vector plan
+(each column's sums are then those of the column alone).  ``work_per_sweep`` is the flop count of the plan
+``apply_actions`` executes; ``dbn_transitions`` is the one rule that keeps the joint CSR matrices instead when
+they are cheaper in the same time model.
 
 Terminal states (absorbing, zero reward; SPEC §1) are part of the operator: their rows are self-loops.
 """
@@ -544,11 +548,11 @@ class DBNTransitions:
             raise InvalidModelError("/disaggregation", f"weights must be {n} finite numbers >= 0")
         ysh = tuple(self.shape[i] for i in att)
         y_of_x = np.ravel_multi_index([full[i] for i in att], ysh)
-        block = np.bincount(y_of_x, weights=w, minlength=int(np.prod(ysh, dtype=np.int64)))
-        if (block <= 0).any():
-            y = int(np.flatnonzero(block <= 0)[0])
+        blocks = np.bincount(y_of_x, weights=w, minlength=int(np.prod(ysh, dtype=np.int64)))
+        if (blocks <= 0).any():
+            y = int(np.flatnonzero(blocks <= 0)[0])
             raise InvalidModelError("/disaggregation", f"all weights are zero in the block of abstract state {y}")
-        return w / block[y_of_x]
+        return w / blocks[y_of_x]
 
 
 def _by_column(fn: Callable[[np.ndarray], np.ndarray], V: np.ndarray, axis: int) -> np.ndarray:
@@ -611,9 +615,9 @@ class _SharedActions:
             return i
 
         for ch in changed:
-            first, *rest = sorted(ch) or [None]
-            for j in rest:
-                parent[find(j)] = find(first)  # type: ignore[arg-type]
+            members = sorted(ch)
+            for j in members[1:]:
+                parent[find(j)] = find(members[0])
         roots = sorted({find(j) for ch in changed for j in ch}, key=lambda r: min(
             j for j in range(dbn.n_vars) if find(j) == r))
         self.units: list[tuple[int, ...]] = [tuple(j for j in range(dbn.n_vars) if find(j) == r) for r in roots]
@@ -661,12 +665,12 @@ class _Tree:
                          for u, unit in enumerate(sh.units)]
         # root: the common factors first
         pending = [j for u in sh.units for j in u]
+        self.common_fwd: BoundContraction | None = None
+        self.common_adj: BoundContraction | None = None
+        zlabels = ylabels
         if sh.common:
             self.common_fwd, zlabels = self._apply(ylabels, sh.common, pending, final)
             self.common_adj = self._adjoint(zlabels, sh.common, ylabels)
-        else:
-            self.common_fwd = self.common_adj = None
-            zlabels = ylabels
         self.root = self._node(list(range(len(sh.units))), zlabels, final)
 
     def _bind(self, var: Sequence[Label], ops: Sequence[_Operand], out: Sequence[Label], adjoint: bool = False,
@@ -1043,8 +1047,9 @@ def dbn_transitions(dbn: DBN, terminal: np.ndarray, max_entries: int) -> Transit
     The pipeline's products are mostly policy chains (option chains, evaluations, occupancies), so the rule
     compares a chain product: with the joint CSR matrices it reads one action's rows, ``nnz / A`` entries at
     about ``JOINT_FLOPS_PER_ENTRY`` flops of time each (a sparse product is bound by memory, a contraction by
-    BLAS); with the operator it costs ``cost_per_sweep`` (its plan's flops, writes and steps, in flops).  The joint matrices are kept when they fit within ``max_entries`` and are cheaper.
-    Calibrated as the constants say.
+    BLAS); with the operator it costs ``cost_per_sweep`` (its plan's flops, writes and steps, in flops).  The
+    joint matrices are kept when they fit within ``max_entries`` and are cheaper.  Calibrated as the constants
+    say.
     """
     op = DBNTransitions(dbn, terminal, max_joint_entries=max_entries)
     if op.joint_entries_bound() > max_entries:
