@@ -7,7 +7,7 @@ Storm) is measured in the same run.  Only the public API is used (``compile_spec
 ``Planner``, ``TransitionOperator.apply_actions`` / ``chain`` / ``work_per_sweep``, ``solver.export``), so the
 script runs unchanged on the old and the new contraction engine.  Writes ``benchmarks/results-factored.md``.
 
-    .venv/bin/python benchmarks/bench_factored.py --timeout 600       # every case (about an hour on the old engine)
+    .venv/bin/python benchmarks/bench_factored.py --timeout 150       # every case (~40 min on the old engine)
     .venv/bin/python benchmarks/bench_factored.py --only ring5 sysadmin1 --timeout 120
     .venv/bin/python benchmarks/bench_factored.py --case ring5        # one case in this process, JSON on stdout
     .venv/bin/python benchmarks/bench_factored.py --case storm-m0:sysadmin1   # Storm's M_0 of one case, JSON
@@ -32,17 +32,21 @@ Cases (``--list`` prints them):
   solve against Storm's ``Cdiscount`` check of the same ``M_T`` at 1e-6 (``bench_scale.case_dp`` /
   ``case_storm``, reused: the child ``storm-mt:capture-7x6``).
 
-Per case (one subprocess): build (import + compile); then the operator measurement -- the dense reference rate
-(``np.tensordot`` of an ``(n/d, d)`` by ``(d, d)`` array, ``n`` the states, ``d`` = max(largest domain, 8); the
-rate at the largest domain itself is kept too), ``apply_actions`` on random vectors (first call, with its
-planning, apart; then repeated for ``--op-budget`` seconds), throughput = ``work_per_sweep`` / median time, the
-same for the matrix-free ``DBNTransitions`` of the model's DBN when the model kept the joint matrices, and a
-random policy's chain product; then the whole query: ``Planner.m0()`` then ``Planner.solve(T, (0.7, 0.3),
-tol=1e-6)`` for each T in turn (warm-started as the planner does; sub-policies and option models included);
-finally one chain product per mode's sub-policy.  Query times exclude the operator measurement.  For a model
-whose joint matrices have at most ``--storm-max-entries`` entries, a second subprocess exports ``M_0``
-(``solver.export.flat_mdp``), loads it into stormpy and checks ``R{"G"}max=? [ Cdiscount=gamma ]`` at precision
-1e-6 (plain environment); its value is compared with attnplan's ``M_0`` value at x0.
+Per case, up to three subprocesses (each builds the model: import + compile):
+
+- ``op:NAME``, the operator measurement: the dense reference rate (``np.tensordot`` of an ``(n/d, d)`` by ``(d, d)``
+  array, ``n`` the states, ``d`` = max(largest domain, 8); best time of repeats, measured before and after the
+  operator, the faster kept; the rate at the largest domain itself too); ``apply_actions`` on a random vector
+  (first call, with its planning, apart; then repeated for ``--op-budget`` s), throughput = ``work_per_sweep`` /
+  best time; the same for the matrix-free ``DBNTransitions`` of the model's DBN when the model kept the joint
+  matrices; a random policy's chain products (vector, 3 columns, transposed).  Apart from the query, so that its
+  temporaries do not count in the query's peak memory.
+- ``NAME``, the whole query: ``Planner.m0()`` then ``Planner.solve(T, (0.7, 0.3), tol=1e-6)`` for each T in turn
+  (warm-started as the planner does; sub-policies and option models included); peak memory taken here; then each
+  mode's sub-policy chain products (times only: no flop count of a chain is public).
+- ``storm-m0:NAME``, for a model whose joint matrices have at most ``--storm-max-entries`` entries: ``M_0``
+  exported (``solver.export.flat_mdp``), loaded into stormpy, ``R{"G"}max=? [ Cdiscount=gamma ]`` checked at
+  precision 1e-6 (plain environment); its value is compared with attnplan's ``M_0`` value at x0.
 
 The DBN family of issue #9: ``n`` variables of 10 values; variable ``i`` depends on itself and on its
 neighbour ``i + 1`` (the last one on ``X_{n-2}``) in the current slice and moves to one of 3 next values
@@ -79,6 +83,9 @@ TOL = 1e-6
 D = 10
 RDDL_GAMMA = 0.9  # the IPPC instances are undiscounted (discount 1.0); the planner is discounted (bench_import's)
 STORM_PRECISION = 1e-6
+# A DBN model's joint entries are counted exactly (``nnz``: one contraction) when its cheap upper bound is above
+# 5e7 but within this factor of it (Wildfire 1: bound 1.9e9, exact 3.2e7); above, the bound decides.
+STORM_BOUND_SLACK = 100
 GB = 1024 ** 3
 
 
@@ -279,14 +286,16 @@ def tensordot_rate(n: int, d: int, budget: float = 0.5) -> dict[str, Any]:
     X, M = rng.random((rows, d)), rng.random((d, d))
     t = _timed(lambda: np.tensordot(X, M, axes=(1, 0)), budget, max_reps=1000)
     flops = 2.0 * rows * d * d
-    return {"n": n, "d": d, "flops": flops, "s": t["s"], "flops_per_s": flops / t["s"]}
+    return {"n": n, "d": d, "flops": flops, "s": t["s"], "min_s": t["min_s"], "reps": t["reps"],
+            "flops_per_s": flops / t["min_s"], "flops_per_s_median": flops / t["s"]}
 
 
 def _operator_rate(tr: Any, V: np.ndarray, budget: float) -> dict[str, Any]:
     wps = float(tr.work_per_sweep)
     t = _timed(lambda: tr.apply_actions(V), budget)
     return {"operator": type(tr).__name__, "work_per_sweep": wps, "apply_first_s": t["first_s"],
-            "apply_s": t["s"], "apply_reps": t["reps"], "flops_per_s": wps / t["s"]}
+            "apply_s": t["s"], "apply_min_s": t["min_s"], "apply_reps": t["reps"], "flops_per_s": wps / t["min_s"],
+            "flops_per_s_median": wps / t["s"]}
 
 
 def measure_operator(model: Any, budget: float, partial: Any) -> dict[str, Any]:
@@ -297,6 +306,7 @@ def measure_operator(model: Any, budget: float, partial: Any) -> dict[str, Any]:
     n = model.n_states
     dmax = max(model.transitions.shape)
     out: dict[str, Any] = {"tensordot": tensordot_rate(n, max(dmax, 8))}
+    partial(op=out)
     if dmax != max(dmax, 8):
         out["tensordot_at_domain"] = tensordot_rate(n, dmax)
     rng = np.random.default_rng(1)
@@ -308,8 +318,16 @@ def measure_operator(model: Any, budget: float, partial: Any) -> dict[str, Any]:
     if isinstance(structure, DBN):  # joint kept: the matrix-free operator of the same DBN, for the record
         out["dbn"] = _operator_rate(DBNTransitions(structure, model.terminal), V, budget)
         partial(op=out)
-    out["random_chain"] = _chain_times(model.chain(rng.integers(model.n_actions, size=n)), V, budget / 2)
+    if out["kept"]["apply_first_s"] <= 10 * budget:
+        out["random_chain"] = _chain_times(model.chain(rng.integers(model.n_actions, size=n)), V, budget / 2)
+    else:
+        out["random_chain_skipped"] = f"apply_actions took {out['kept']['apply_first_s']:.0f} s"
     partial(op=out)
+    # the reference again, after the operator (the machine is shared): the faster of the two counts
+    again = tensordot_rate(n, out["tensordot"]["d"])
+    out["tensordot_runs"] = [out["tensordot"]["flops_per_s"], again["flops_per_s"]]
+    if again["flops_per_s"] > out["tensordot"]["flops_per_s"]:
+        out["tensordot"] = again
     ref = out["tensordot"]["flops_per_s"]
     out["ratio"] = out["kept"]["flops_per_s"] / ref
     if "dbn" in out:
@@ -319,6 +337,10 @@ def measure_operator(model: Any, budget: float, partial: Any) -> dict[str, Any]:
         out["joint_entries"], out["joint_entries_exact"] = int(tr.nnz), True
     elif callable(bound):
         out["joint_entries"], out["joint_entries_exact"] = int(bound()), False
+        if STORM_BOUND_SLACK * 5e7 >= out["joint_entries"] > 5e7:  # a loose bound: count them (one sweep's work)
+            t0 = time.perf_counter()
+            out["joint_entries"], out["joint_entries_exact"] = int(tr.nnz), True
+            out["joint_entries_count_s"] = time.perf_counter() - t0
     return out
 
 
@@ -553,8 +575,8 @@ def _ok(c: bool) -> str:
 
 
 def write(results: dict[str, dict[str, Any]], elapsed: float, path: Path, command: str, load_before: str,
-          storm_limit: float = 4e7, storm: bool = True) -> None:
-    L = ["# Factored engine benchmark (issues #9 and #20)", "",
+          storm_limit: float = 4e7, storm: bool = True, label: str = "") -> None:
+    L = ["# Factored engine benchmark (issues #9 and #20)", ""] + ([f"**{label}**", ""] if label else []) + [
          f"Generated by `{command}` in {elapsed:.0f} s ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}), "
          f"tree at commit {commit()}.", "",
          f"**Machine:** {machine()}. Load average when the run started: {load_before}.", "",
@@ -590,14 +612,16 @@ def write(results: dict[str, dict[str, Any]], elapsed: float, path: Path, comman
         if why:
             L.append(f"\n‡ {n}: refused by the default `Limits` ({why}); compiled with `Limits(**{RAISED_LIMITS})`.")
     L += ["", "## Operator throughput against the dense `tensordot` rate (same subprocess, same run)", "",
-          "flop/s = the operator's `work_per_sweep` (its own flop count of one `apply_actions`) / the median time "
-          "of `apply_actions` on a random vector (the first call, with its planning, apart). Dense reference: "
+          "flop/s = the operator's `work_per_sweep` (its own flop count of one `apply_actions`) / the best time "
+          "of `apply_actions` on a random vector (repeated for `--op-budget` s; the first call, with its planning, "
+          "apart and used only when it is the only one; medians in the raw results). Dense reference, best time "
+          "too (the machine is shared; measured before and after the operator, the faster kept): "
           "`np.tensordot` of a random `(n/d, d)` by `(d, d)` array, `n` the states, `d` = max(largest domain, 8) "
           "(the rate at the largest domain itself, when smaller, in brackets). When the model kept the joint CSR "
           "matrices, the matrix-free `DBNTransitions` of its DBN is measured too. Chain products: "
           "`model.chain(pi) @ V` for a random policy and for each mode's sub-policy (no flop count is public for "
           "them, so times only).", "",
-          "| case | states | operator kept | flops/sweep | `apply_actions` ms (first) | GF/s | tensordot d | "
+          "| case | states | operator kept | flops/sweep | `apply_actions` ms, best (first) | GF/s | tensordot d | "
           "tensordot GF/s | ratio | DBN operator: flops/sweep, ms (first), GF/s, ratio | random-policy chain ms: "
           "vector / 3 columns / transposed | sub-policy chains ms (median over modes): vector / 3 columns / "
           "transposed |",
@@ -613,7 +637,8 @@ def write(results: dict[str, dict[str, Any]], elapsed: float, path: Path, comman
         td = op["tensordot"]
         tdd = op.get("tensordot_at_domain")
         dbn = op.get("dbn")
-        dcell = "–" if not dbn else (f"{dbn['work_per_sweep']:.3g}, {1e3 * dbn['apply_s']:.1f} "
+        dbest = None if not dbn else dbn.get("apply_min_s", dbn["apply_s"])
+        dcell = "–" if not dbn else (f"{dbn['work_per_sweep']:.3g}, {1e3 * dbest:.1f} "
                                      f"({1e3 * dbn['apply_first_s']:.1f}), {_gf(dbn['flops_per_s'])}, "
                                      f"{op['dbn_ratio']:.1%}")
         rc = op.get("random_chain")
@@ -622,7 +647,8 @@ def write(results: dict[str, dict[str, Any]], elapsed: float, path: Path, comman
             "vec", "block3", "transpose")) + f" ({sc['measured']} of {sc['modes']} modes; first calls up to "
                                                    f"{1e3 * sc['max_first_s']:.0f})")
         L.append(f"| {name} | {_f(r.get('states'), ',')} | {k['operator']} | {k['work_per_sweep']:.3g} | "
-                 f"{1e3 * k['apply_s']:.1f} ({1e3 * k['apply_first_s']:.1f}) | {_gf(k['flops_per_s'])} | {td['d']} | "
+                 f"{1e3 * k.get('apply_min_s', k['apply_s']):.1f} ({1e3 * k['apply_first_s']:.1f}) | "
+                 f"{_gf(k['flops_per_s'])} | {td['d']} | "
                  f"{_gf(td['flops_per_s'])}" + (f" [{_gf(tdd['flops_per_s'])} at d={tdd['d']}]" if tdd else "")
                  + f" | {op['ratio']:.1%} | {dcell} | "
                  + (" / ".join(f"{1e3 * rc[k]['s']:.1f}" for k in ("vec", "block3", "transpose") if k in rc)
@@ -780,6 +806,7 @@ def main() -> None:
     ap.add_argument("--storm-max-entries", type=float, default=4e7, help="run Storm's M_0 up to this many entries")
     ap.add_argument("--no-storm", action="store_true")
     ap.add_argument("--out", type=Path, default=HERE / "results-factored.md")
+    ap.add_argument("--label", default="", help="a line put under the title (e.g. which engine this run measures)")
     ap.add_argument("--partial", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.list:
@@ -816,7 +843,7 @@ def main() -> None:
         elif name != "dbn5-joint" and storm_fits(results[f"op:{name}"], args.storm_max_entries):
             results[f"storm-m0:{name}"] = run(f"storm-m0:{name}")
     write(results, time.perf_counter() - t0, args.out, command, load_before, args.storm_max_entries,
-          not args.no_storm)
+          not args.no_storm, args.label)
     print(f"wrote {args.out}")
 
 
