@@ -64,6 +64,7 @@ import math
 import os
 import platform
 import resource
+import shlex
 import statistics
 import subprocess
 import sys
@@ -815,7 +816,7 @@ def main() -> None:
     if args.case:
         print(json.dumps(case(args.case, args.partial, args.op_budget), default=str))
         return
-    command = " ".join([".venv/bin/python", "benchmarks/bench_factored.py"] + sys.argv[1:])
+    command = shlex.join([".venv/bin/python", "benchmarks/bench_factored.py"] + sys.argv[1:])
     load_before = " / ".join(f"{x:.1f}" for x in os.getloadavg())
     t0 = time.perf_counter()
     results: dict[str, dict[str, Any]] = {}
