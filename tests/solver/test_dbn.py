@@ -403,11 +403,13 @@ def test_summary_reports_parent_closed_modes() -> None:
     assert s["n_transitions"] == 16 and s["work_per_sweep"] > 0
     cap = compile_spec(PRESETS["paper-4x4"].to_factored()).summary()
     assert [x["parent_closed"] for x in cap["modes"]] == [True, True]  # {robot, agent_i}: robot' is attended
-    # the capture kind is compiled as the same DBN (``capture_dbn``); paper-4x4 is small enough that the one rule
-    # (``dbn_transitions``) keeps its joint matrices, which still know the DBN they were expanded from
+    # the capture kind is compiled as the same DBN (``capture_dbn``), whichever operator the one rule
+    # (``dbn_transitions``) keeps; joint matrices expanded from it still know the DBN they came from
     native = compile_spec(PRESETS["paper-4x4"].to_dict())
-    assert type(native.transitions) is JointTransitions
     assert [x["parent_closed"] for x in native.summary()["modes"]] == [True, True]
+    dbn = native.transitions.dbn if type(native.transitions) is DBNTransitions else native.transitions.structure
+    joint = replace(native, transitions=JointTransitions(native.shape, native.transitions.joint(), structure=dbn))
+    assert [x["parent_closed"] for x in joint.summary()["modes"]] == [True, True]
     explicit = replace(native, transitions=JointTransitions(native.shape, native.transitions.joint()))
     assert [x["parent_closed"] for x in explicit.summary()["modes"]] == [None, None]  # no structure to read
 
