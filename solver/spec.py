@@ -68,11 +68,11 @@ class Limits:
 
     max_states: int = 2_000_000
     max_transitions: int = 50_000_000
-    max_work_per_sweep: int = 4_000_000_000
+    max_work_per_sweep: int = 20_000_000_000
     max_variables: int = 32
     max_actions: int = 64
     max_objectives: int = 8
-    max_modes: int = 16
+    max_modes: int = 64
 
     def __post_init__(self) -> None:
         for f in fields(self):
