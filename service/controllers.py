@@ -291,7 +291,7 @@ async def create(planning: PlanningService, tenant: str, req: ControllerCreateRe
                   "budget": None if req.budget is None else req.budget.model_dump(mode="json"),
                   "randomization": req.randomization, "seed": req.seed}
     planning._check_limits({"T": req.T})
-    source = planning.source_of(req)
+    source = planning.source_of(req, tenant)
     res = await _run(planning, source, definition, {"action": "create"})
     info = {**res["controller"], "sense_now": res["sense_now"], "needs_draw": res["needs_draw"]}
     cid = uuid.uuid4().hex

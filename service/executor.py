@@ -156,7 +156,7 @@ def op_job_on_cluster(task: dict[str, Any], progress: Any, limits: dict[str, int
     from solver.errors import CancelledError
     from solver.executor import TaskFailed
 
-    from .worker import spec_identity
+    from .worker import cache_scope, spec_identity
 
     source = dict(task["source"])
     try:
@@ -172,7 +172,8 @@ def op_job_on_cluster(task: dict[str, Any], progress: Any, limits: dict[str, int
     box = _Box(on_ray=getattr(ex, "name", "") == "ray")
     # "job:" keeps these states (a PlannerCache, kept warm for the model's next jobs: the actors' LRU of 8) apart
     # from a batch's (a PlannerState, dropped after the batch's last item of the model)
-    call = ex.submit_keyed(f"job:{key}", partial(_actor_cache, limits), _run_on_actor,
+    scope = cache_scope(source, key) if source.get("preset") is None else key  # a tenant's model: its own actor
+    call = ex.submit_keyed(f"job:{scope}", partial(_actor_cache, limits), _run_on_actor,
                            {k: v for k, v in task.items() if k != "job"}, box.reporter())
     where = f"on the Ray cluster (planner actor of model {key[:12]})"
     try:

@@ -23,7 +23,7 @@ from .pool import PoolClosed, QueueFull, SolverPool, WorkCancelled, WorkerCrashe
 from .problems import TYPE_BASE, FieldError, ProblemError
 from .schemas import RESPONSE_MODELS, TINY_CAPTURE, JobStatus, ModelSource, OtherJob
 from .settings import Settings
-from .store import body_hash
+from .store import ClaimLost, IdempotencyKey, body_hash
 from .store_pg import open_store
 
 log = logging.getLogger("attnplan.service")
@@ -61,6 +61,15 @@ class Caller:
 
     tenant: str = ""
     idempotency_key: str | None = None
+
+
+@dataclass(frozen=True)
+class Claim:
+    """A request's idempotency key; ``held``: the request holds its pending claim (it runs; a job it makes
+    completes the claim), else the key is claimed by the job's own transaction."""
+
+    key: IdempotencyKey
+    held: bool
 
 
 class _NoSharedAnswer(Exception):
@@ -141,8 +150,10 @@ class PlanningService:
             await asyncio.sleep(1.0)
 
     # ------------------------------------------------------------------------------- the sources
-    def source_of(self, req: ModelSource) -> dict[str, Any]:
-        """The task's model source, or a 422 naming the field."""
+    def source_of(self, req: ModelSource, tenant: str = "") -> dict[str, Any]:
+        """The task's model source, or a 422 naming the field.  A stored model is the tenant's own (another
+        tenant's id is unknown here, answered exactly as an id that was never stored); a source that is not a
+        preset carries its tenant, which keys every cache it warms (``service.worker.cache_scope``)."""
         if req.preset is not None:
             from solver import preset_names
 
@@ -151,12 +162,12 @@ class PlanningService:
                                    [FieldError(pointer="/preset", detail=f"unknown preset {req.preset!r}")])
             return {"preset": req.preset, "where": "/preset"}
         if req.model_id is not None:
-            stored = self.store.get_model(req.model_id)
+            stored = self.store.get_model(tenant, req.model_id)
             if stored is None:
                 raise ProblemError(422, "unknown-model", "Unknown model id", "store it with POST /v1/models",
                                    [FieldError(pointer="/model_id", detail=f"no model {req.model_id!r}")])
-            return {"spec": stored["spec"], "id": req.model_id, "where": "/model_id"}
-        return {"spec": req.model, "where": "/model"}
+            return {"spec": stored["spec"], "id": req.model_id, "where": "/model_id", "tenant": tenant}
+        return {"spec": req.model, "where": "/model", "tenant": tenant}
 
     def _check_limits(self, params: dict[str, Any]) -> None:
         s = self.settings
@@ -206,46 +217,70 @@ class PlanningService:
                                f"tenant {tenant or 'anonymous'!r} has {active} solves in flight (limit {limit})",
                                headers={"Retry-After": str(self.settings.retry_after_s)})
 
-    async def idempotent(self, caller: Caller, route: str, body: Any,
-                         run: Callable[[], Awaitable[Any]]) -> Any:
-        """``run()`` once per ``Idempotency-Key``: the same key and body give the same job (202) or answer (200);
-        the same key with another body is a 422.  Errors are not recorded (a retry may succeed)."""
+    async def idempotent(self, caller: Caller, route: str, body: Any, run: Callable[[Claim | None], Awaitable[Any]],
+                         job: bool = False) -> Any:
+        """``run(claim)`` once per ``Idempotency-Key`` of the tenant on ``route``: the same key and body give the
+        same job (202) or answer (replayed); the same key with another body is a 422.  The key is claimed by the
+        store's unique index, never by a lookup before an insert: a request that only makes a job (``job``)
+        claims it in the job's own transaction (``submit_job``); any other request holds a pending claim while it
+        runs, and a concurrent request with the key waits (up to the synchronous time limit) for its answer.
+        Errors are not recorded (a retry may succeed)."""
         if caller.idempotency_key is None:
-            return await run()
-        key = caller.idempotency_key
-        digest = body_hash(route, body)
-        seen = await asyncio.to_thread(self.store.get_idempotent, caller.tenant, key)
-        if seen is None:
-            out = await run()
-            seen = await asyncio.to_thread(self._record, caller.tenant, key, route, digest, out)
+            return await run(None)
+        key = IdempotencyKey(caller.tenant, route, caller.idempotency_key, body_hash(route, body))
+        if job:
+            return await run(Claim(key, held=False))
+        deadline = time.monotonic() + self.settings.solve_timeout_s
+        delay = 0.02
+        while True:
+            seen = await asyncio.to_thread(self.store.claim_key, key)
             if seen is None:
-                return out
-        if seen["body_hash"] != digest or seen["route"] != route:
+                break  # this request holds the key
+            if seen["body_hash"] != key.digest or seen["state"] == "done":
+                return self.replay(key, seen)
+            if time.monotonic() + delay > deadline:  # bounded: the holder outlived the time limit
+                raise ProblemError(409, "idempotency-key-in-use", "Idempotency-Key in use",
+                                   "a request with this key is still running; retry later",
+                                   [FieldError(pointer="header:Idempotency-Key", detail="in use by a request "
+                                               "that has not ended")],
+                                   headers={"Retry-After": str(self.settings.retry_after_s)})
+            await asyncio.sleep(delay)
+            delay = min(0.25, delay * 2)
+        try:
+            out = await run(Claim(key, held=True))
+        except BaseException:
+            await asyncio.shield(asyncio.to_thread(self.store.release_key, key))
+            raise
+        if isinstance(out, JSONResponse) and out.status_code == 202:
+            return out  # a job: submit_job completed the claim in the job's transaction
+        if isinstance(out, JSONResponse):
+            status, response = out.status_code, json.loads(bytes(out.body))
+        else:
+            status, response = 200, out.model_dump(mode="json", exclude_unset=True)
+        await asyncio.to_thread(self.store.complete_key, key, status, response)
+        return out
+
+    def replay(self, key: IdempotencyKey, seen: dict[str, Any]) -> JSONResponse:
+        """The answer recorded for ``key`` (its job's current view, or the stored answer); a 422 when ``seen``
+        was recorded for another body."""
+        if seen["body_hash"] != key.digest:
             raise ProblemError(422, "idempotency-key-reused", "Idempotency-Key reused",
-                               f"the key was used with another request (on {seen['route']})",
+                               f"the key was used with another request body on {key.route}",
                                [FieldError(pointer="header:Idempotency-Key", detail="used with another body")])
         metrics.CACHE.labels(result="idempotent-replay").inc()
         if seen["job_id"] is not None:
             job = self.store.get_job(seen["job_id"])
-            if job is not None:
-                view = self.job_status(job).model_dump(mode="json")
-                return JSONResponse(view, status_code=202, headers={"Location": view["location"]})
+            if job is None:
+                raise ProblemError(409, "idempotency-key-expired", "Idempotency-Key expired",
+                                   "the job this key made no longer exists (finished jobs are deleted after "
+                                   "ATTNPLAN_JOB_RETENTION_S); use a new key",
+                                   [FieldError(pointer="header:Idempotency-Key", detail="its job was deleted")])
+            view = self.job_status(job).model_dump(mode="json")
+            return JSONResponse(view, status_code=202, headers={"Location": view["location"]})
         headers = {"Idempotent-Replayed": "true"}
         if isinstance(seen["response"], dict) and isinstance(seen["response"].get("location"), str):
             headers["Location"] = seen["response"]["location"]
         return JSONResponse(seen["response"], status_code=int(seen["status_code"] or 200), headers=headers)
-
-    def _record(self, tenant: str, key: str, route: str, digest: str, out: Any) -> dict[str, Any] | None:
-        """Store what the key produced; None if stored, else the record that won a race for the key."""
-        if isinstance(out, JSONResponse):
-            job = json.loads(bytes(out.body)) if out.status_code == 202 else None
-            done = self.store.put_idempotent(tenant, key, route, digest, job_id=job["id"] if job else None,
-                                             status_code=out.status_code, response=None if job else
-                                             json.loads(bytes(out.body)))
-        else:
-            done = self.store.put_idempotent(tenant, key, route, digest, status_code=200,
-                                             response=out.model_dump(mode="json", exclude_unset=True))
-        return None if done else self.store.get_idempotent(tenant, key)
 
     # --------------------------------------------------------------------------------- the calls
     async def query(self, op: str, req: ModelSource, mode: str, response_model: type[BaseModel],
@@ -255,23 +290,24 @@ class PlanningService:
         caller = caller or Caller()
         self.admit(caller)
 
-        async def run() -> Any:
+        async def run(claim: Claim | None) -> Any:
             self._check_concurrency(caller.tenant)
             self._solving[caller.tenant] = self._solving.get(caller.tenant, 0) + 1
             try:
-                return await self._query(op, req, mode, response_model, caller.tenant)
+                return await self._query(op, req, mode, response_model, caller.tenant, claim)
             finally:
                 self._solving[caller.tenant] -= 1
 
-        return await self.idempotent(caller, f"/v1/{op}", req.model_dump(mode="json", exclude_unset=True), run)
+        return await self.idempotent(caller, f"/v1/{op}", req.model_dump(mode="json", exclude_unset=True), run,
+                                     job=mode == "async")
 
     async def _query(self, op: str, req: ModelSource, mode: str, response_model: type[BaseModel],
-                     tenant: str) -> Any:
+                     tenant: str, claim: Claim | None = None) -> Any:
         params = req.model_dump(exclude=SOURCE_FIELDS)
         self._check_limits(params)
-        task: dict[str, Any] = {"op": op, "source": self.source_of(req), "params": params}
+        task: dict[str, Any] = {"op": op, "source": self.source_of(req, tenant), "params": params}
         if mode == "async":
-            return self.submit_job(op, task, req.model_dump(mode="json"), tenant)
+            return self.submit_job(op, task, req.model_dump(mode="json"), tenant, claim)
         key = self._cache_key(op, task)
         if key is not None:
             if key in self._responses:
@@ -296,7 +332,7 @@ class PlanningService:
             answer = await self._run_now(task, self.settings.solve_timeout_s)
             if not answer["ok"] and answer["error"]["kind"] == "deferred":
                 task.pop("async_threshold")
-                return self.submit_job(op, task, req.model_dump(mode="json"), tenant)
+                return self.submit_job(op, task, req.model_dump(mode="json"), tenant, claim)
             body = self.body_of(op, answer)
             if key is not None:
                 self._responses[key] = body
@@ -314,21 +350,28 @@ class PlanningService:
     @staticmethod
     def _cache_key(op: str, task: dict[str, Any]) -> str | None:
         """Responses are deterministic functions of (content-addressed model, query): cache those whose model
-        is named by preset or id (an inline spec would need hashing in the request path)."""
-        source = task["source"]
-        name = source.get("preset") or source.get("id")
-        if op not in CACHEABLE_OPS or name is None:
-            return None
-        return json.dumps([op, name, task["params"]], sort_keys=True, default=str)
+        is named by preset or id (an inline spec would need hashing in the request path), per tenant for a
+        stored model (``service.worker.cache_scope``: one tenant's answers never serve another)."""
+        from .worker import cache_scope
 
-    async def sleep(self, seconds: float, ignore_cancel: bool, mode: str, tenant: str = "",
+        scope = cache_scope(task["source"])
+        if op not in CACHEABLE_OPS or scope is None:
+            return None
+        return json.dumps([op, scope, task["params"]], sort_keys=True, default=str)
+
+    async def sleep(self, seconds: float, ignore_cancel: bool, mode: str, caller: Caller | None = None,
                     extra: dict[str, Any] | None = None) -> Any:
-        """Test hook: a solver-independent task of known length (sync, or as a job)."""
+        """Test hook: a solver-independent task of known length (sync, or as a job), once per idempotency key."""
+        caller = caller or Caller()
         params: dict[str, Any] = {"seconds": seconds, "ignore_cancel": ignore_cancel, **(extra or {})}
         task: dict[str, Any] = {"op": "sleep", "source": None, "params": params}
-        if mode == "async":
-            return self.submit_job("sleep", task, params, tenant)
-        return self.body_of("sleep", await self._run_now(task, self.settings.solve_timeout_s))
+
+        async def run(claim: Claim | None) -> Any:
+            if mode == "async":
+                return self.submit_job("sleep", task, params, caller.tenant, claim)
+            return JSONResponse(self.body_of("sleep", await self._run_now(task, self.settings.solve_timeout_s)))
+
+        return await self.idempotent(caller, "/v1/_test/sleep", params, run, job=mode == "async")
 
     async def describe(self, spec: dict[str, Any]) -> tuple[str, dict[str, Any], dict[str, Any]]:
         """Validate a model in a solver process; (id, summary, canonical spec)."""
@@ -397,12 +440,27 @@ class PlanningService:
         idle = max(0, len(self.pool.slots) - self.pool.running())
         return self.settings.queue_size + idle - self.pool.depth()
 
-    def submit_job(self, op: str, task: dict[str, Any], request: dict[str, Any], tenant: str = "") -> JSONResponse:
-        """Store a job and hand it to a solver process (429 if the queue is full); answer 202 with its Location."""
+    def submit_job(self, op: str, task: dict[str, Any], request: dict[str, Any], tenant: str = "",
+                   claim: Claim | None = None) -> JSONResponse:
+        """Store a job (with its idempotency key, in one transaction) and hand it to a solver process (429 if the
+        queue is full); answer 202 with its Location.  A key another request claimed first answers that
+        request's job instead (no job is made)."""
+        if claim is not None and not claim.held:
+            seen = self.store.get_key(claim.key)
+            if seen is not None:  # the common case of a retry: answered without looking at the queue
+                return self.replay(claim.key, seen)
         if self._room() <= 0:
             raise self._busy(QueueFull("no room for a job"))
         task = {**task, "job": True}  # a job (not a synchronous query) may run on a cluster (service/executor.py)
-        jid = self.store.create_job(op, request, task, tenant, self.settings.job_max_attempts)
+        try:
+            jid, seen = self.store.submit_job(op, request, task, tenant, self.settings.job_max_attempts,
+                                              claim.key if claim else None, bool(claim and claim.held))
+        except ClaimLost as exc:
+            raise ProblemError(503, "idempotency-claim-lost", "Retry", f"{exc}; retry with the same key",
+                               headers={"Retry-After": str(self.settings.retry_after_s)}) from exc
+        if jid is None:
+            assert claim is not None and seen is not None  # lost the race for the key: the winner's job
+            return self.replay(claim.key, seen)
         try:
             self._run_job(jid, op, task)
         except QueueFull as exc:  # lost a race for the last place: the client never hears of this job

@@ -17,6 +17,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import secrets
 import socket
 import sqlite3
 import threading
@@ -24,6 +25,7 @@ import time
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -101,9 +103,60 @@ CREATE TABLE idempotency (
     PRIMARY KEY (tenant, key)
 );
 """,
+    # 3: every stored object has an owner; idempotency keys per tenant *and route*, claimed by their unique index
+    """
+CREATE TABLE idempotency_v3 (
+    tenant TEXT NOT NULL,
+    route TEXT NOT NULL,
+    key TEXT NOT NULL,
+    body_hash TEXT NOT NULL,
+    state TEXT NOT NULL,               -- pending (a synchronous request holds it) | done
+    owner TEXT,                        -- the instance holding a pending claim (released if it dies)
+    job_id TEXT,                       -- the job it created, or
+    status_code INTEGER,               -- the answer it got
+    response TEXT,
+    created REAL NOT NULL,
+    PRIMARY KEY (tenant, route, key)
+);
+INSERT INTO idempotency_v3(tenant, route, key, body_hash, state, job_id, status_code, response, created)
+    SELECT tenant, route, key, body_hash, 'done', job_id, status_code, response, created FROM idempotency;
+DROP TABLE idempotency;
+ALTER TABLE idempotency_v3 RENAME TO idempotency;
+CREATE TABLE models_v3 (
+    tenant TEXT NOT NULL,
+    id TEXT NOT NULL,
+    spec TEXT NOT NULL,
+    summary TEXT NOT NULL,
+    created REAL NOT NULL,
+    PRIMARY KEY (tenant, id)
+);
+INSERT INTO models_v3(tenant, id, spec, summary, created) SELECT '', id, spec, summary, created FROM models;
+DROP TABLE models;
+ALTER TABLE models_v3 RENAME TO models;
+CREATE TABLE service_keys (
+    name TEXT PRIMARY KEY,
+    value TEXT NOT NULL,
+    created REAL NOT NULL
+);
+""",
 ]
 
 ACTIVE = ("queued", "running")
+
+
+@dataclass(frozen=True)
+class IdempotencyKey:
+    """An ``Idempotency-Key`` as the store keeps it: unique per tenant and route; ``digest`` is the request's
+    ``body_hash`` (the same key with another body is refused by the service)."""
+
+    tenant: str
+    route: str
+    key: str
+    digest: str
+
+
+class ClaimLost(Exception):
+    """A pending idempotency claim was taken away (its instance was taken for dead) before the request ended."""
 FINISHED = ("succeeded", "failed", "cancelled", "timed_out", "rejected")
 
 
@@ -213,6 +266,8 @@ class Store:
                 dead.append(r["id"])
         owners = {r["owner"] for r in self._conn().execute(
             "SELECT DISTINCT owner FROM jobs WHERE status IN ('queued', 'running') AND owner IS NOT NULL").fetchall()}
+        owners |= {r["owner"] for r in self._conn().execute(
+            "SELECT DISTINCT owner FROM idempotency WHERE state='pending' AND owner IS NOT NULL").fetchall()}
         known = {r["id"] for r in rows}
         dead += [o for o in owners if o not in known and o != self.instance]
         n = sum(self._release(d, "interrupted") for d in dead)
@@ -233,6 +288,8 @@ class Store:
             n += c.execute("UPDATE jobs SET status='queued', owner=NULL, progress=0, message=? "
                            "WHERE owner=? AND status IN ('queued', 'running')",
                            (f"re-queued: {reason}", owner)).rowcount
+            # the pending idempotency claims of the requests it was answering: a retry may run them again
+            c.execute("DELETE FROM idempotency WHERE state='pending' AND owner=?", (owner,))
             return n
 
     def requeue(self, jid: str, reason: str) -> bool:
@@ -278,16 +335,14 @@ class Store:
     def create_job(self, kind: str, request: dict[str, Any], task: dict[str, Any] | None = None,
                    tenant: str = "", max_attempts: int = 3) -> str:
         """A queued job owned by this instance (which submits it to its solver processes at once)."""
-        jid = uuid.uuid4().hex
-        with self._tx() as c:
-            c.execute("INSERT INTO jobs(id, kind, status, request, task, owner, tenant, max_attempts, created) "
-                      "VALUES (?, ?, 'queued', ?, ?, ?, ?, ?, ?)",
-                      (jid, kind, json.dumps(request), json.dumps(task) if task is not None else None, self.instance,
-                       tenant, max_attempts, time.time()))
+        jid, _ = self.submit_job(kind, request, task, tenant, max_attempts)
+        assert jid is not None  # no key: nothing to lose
         return jid
 
     def delete_job(self, jid: str) -> None:
+        """Undo a job nobody heard of (and the idempotency key it completed)."""
         with self._tx() as c:
+            c.execute("DELETE FROM idempotency WHERE job_id = ?", (jid,))
             c.execute("DELETE FROM jobs WHERE id = ?", (jid,))
 
     def get_job(self, jid: str) -> dict[str, Any] | None:
@@ -347,23 +402,79 @@ class Store:
         return r is None or bool(r["cancel_requested"]) or r["status"] not in ACTIVE
 
     # -------------------------------------------------------------- idempotency
-    def get_idempotent(self, tenant: str, key: str) -> dict[str, Any] | None:
-        r = self._conn().execute("SELECT * FROM idempotency WHERE tenant=? AND key=?", (tenant, key)).fetchone()
+    # A key is claimed by the unique index (tenant, route, key) and nothing else: ``INSERT ... ON CONFLICT DO
+    # NOTHING`` either makes this request its owner or finds the row of the request that got there first.  A job
+    # and its key are written in one transaction (``submit_job``), so concurrent requests with one key make one
+    # job.  A synchronous request holds a *pending* claim while it runs; it ends ``done`` with the answer, or is
+    # deleted when the request fails (errors are not recorded) or when its instance dies (``_release``).
+    @staticmethod
+    def _key_row(r: Any) -> dict[str, Any] | None:
         if r is None:
             return None
         d = dict(r)
         d["response"] = json.loads(d["response"]) if d["response"] is not None else None
         return d
 
-    def put_idempotent(self, tenant: str, key: str, route: str, digest: str, job_id: str | None = None,
-                       status_code: int | None = None, response: Any = None) -> bool:
-        """Record what a key produced; False if the key was recorded meanwhile (the first one wins)."""
+    def get_key(self, key: IdempotencyKey) -> dict[str, Any] | None:
+        return self._key_row(self._conn().execute(
+            "SELECT * FROM idempotency WHERE tenant=? AND route=? AND key=?",
+            (key.tenant, key.route, key.key)).fetchone())
+
+    def claim_key(self, key: IdempotencyKey) -> dict[str, Any] | None:
+        """Claim ``key`` for a synchronous request (a pending row owned by this instance): None if this request
+        now holds it, else the row that holds it already (pending or done)."""
         with self._tx() as c:
-            cur = c.execute("INSERT INTO idempotency(tenant, key, route, body_hash, job_id, status_code, "
-                            "response, created) VALUES (?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT DO NOTHING",
-                            (tenant, key, route, digest, job_id, status_code,
-                             json.dumps(response) if response is not None else None, time.time()))
+            cur = c.execute("INSERT INTO idempotency(tenant, route, key, body_hash, state, owner, created) "
+                            "VALUES (?, ?, ?, ?, 'pending', ?, ?) ON CONFLICT (tenant, route, key) DO NOTHING",
+                            (key.tenant, key.route, key.key, key.digest, self.instance, time.time()))
+            if cur.rowcount == 1:
+                return None
+            return self._key_row(c.execute("SELECT * FROM idempotency WHERE tenant=? AND route=? AND key=?",
+                                           (key.tenant, key.route, key.key)).fetchone())
+
+    def complete_key(self, key: IdempotencyKey, status_code: int, response: Any) -> bool:
+        """Record the answer of the pending claim this instance holds; False if it lost the claim meanwhile."""
+        with self._tx() as c:
+            cur = c.execute("UPDATE idempotency SET state='done', owner=NULL, status_code=?, response=? "
+                            "WHERE tenant=? AND route=? AND key=? AND state='pending' AND owner=?",
+                            (status_code, json.dumps(response), key.tenant, key.route, key.key, self.instance))
             return cur.rowcount == 1
+
+    def release_key(self, key: IdempotencyKey) -> None:
+        """Forget the pending claim this instance holds (the request failed: a retry may succeed)."""
+        with self._tx() as c:
+            c.execute("DELETE FROM idempotency WHERE tenant=? AND route=? AND key=? AND state='pending' "
+                      "AND owner=?", (key.tenant, key.route, key.key, self.instance))
+
+    def submit_job(self, kind: str, request: dict[str, Any], task: dict[str, Any] | None = None,
+                   tenant: str = "", max_attempts: int = 3, key: IdempotencyKey | None = None,
+                   held: bool = False) -> tuple[str | None, dict[str, Any] | None]:
+        """A queued job owned by this instance, and its idempotency key in the same transaction: ``(job id,
+        None)``; or ``(None, row)`` when another request claimed the key first (no job is made).  ``held``: this
+        request holds the key's pending claim (a synchronous request that became a job), which the job completes;
+        if the claim was lost meanwhile (its instance was taken for dead) no job is made either."""
+        jid = uuid.uuid4().hex
+        now = time.time()
+        with self._tx() as c:
+            if key is not None and held:
+                cur = c.execute("UPDATE idempotency SET state='done', owner=NULL, job_id=? WHERE tenant=? AND "
+                                "route=? AND key=? AND state='pending' AND owner=?",
+                                (jid, key.tenant, key.route, key.key, self.instance))
+                if cur.rowcount != 1:
+                    raise ClaimLost(f"the claim of Idempotency-Key {key.key!r} was lost")
+            elif key is not None:
+                cur = c.execute("INSERT INTO idempotency(tenant, route, key, body_hash, state, job_id, created) "
+                                "VALUES (?, ?, ?, ?, 'done', ?, ?) ON CONFLICT (tenant, route, key) DO NOTHING",
+                                (key.tenant, key.route, key.key, key.digest, jid, now))
+                if cur.rowcount != 1:
+                    return None, self._key_row(c.execute(
+                        "SELECT * FROM idempotency WHERE tenant=? AND route=? AND key=?",
+                        (key.tenant, key.route, key.key)).fetchone())
+            c.execute("INSERT INTO jobs(id, kind, status, request, task, owner, tenant, max_attempts, created) "
+                      "VALUES (?, ?, 'queued', ?, ?, ?, ?, ?, ?)",
+                      (jid, kind, json.dumps(request), json.dumps(task) if task is not None else None, self.instance,
+                       tenant, max_attempts, now))
+        return jid, None
 
     def count_active(self, tenant: str | None = None) -> int:
         if tenant is None:
@@ -374,20 +485,29 @@ class Store:
             (tenant,)).fetchone()["n"])
 
     # ----------------------------------------------------------------- models
-    def put_model(self, mid: str, spec: dict[str, Any], summary: dict[str, Any]) -> bool:
-        """Store a model; True if it was new."""
+    def put_model(self, tenant: str, mid: str, spec: dict[str, Any], summary: dict[str, Any]) -> bool:
+        """Store a tenant's model; True if it was new for this tenant (another tenant's copy is another row)."""
         with self._tx() as c:
-            cur = c.execute("INSERT INTO models(id, spec, summary, created) VALUES (?, ?, ?, ?) "
-                            "ON CONFLICT DO NOTHING",
-                            (mid, json.dumps(spec), json.dumps(summary), time.time()))
+            cur = c.execute("INSERT INTO models(tenant, id, spec, summary, created) VALUES (?, ?, ?, ?, ?) "
+                            "ON CONFLICT (tenant, id) DO NOTHING",
+                            (tenant, mid, json.dumps(spec), json.dumps(summary), time.time()))
             return cur.rowcount == 1
 
-    def get_model(self, mid: str) -> dict[str, Any] | None:
-        r = self._conn().execute("SELECT * FROM models WHERE id=?", (mid,)).fetchone()
+    def get_model(self, tenant: str, mid: str) -> dict[str, Any] | None:
+        """A tenant's stored model (None for another tenant's: it does not exist for this one)."""
+        r = self._conn().execute("SELECT * FROM models WHERE tenant=? AND id=?", (tenant, mid)).fetchone()
         if r is None:
             return None
         return {"id": r["id"], "spec": json.loads(r["spec"]), "summary": json.loads(r["summary"]),
                 "created": r["created"]}
+
+    # ------------------------------------------------------------------ keys
+    def service_key(self, name: str) -> str:
+        """A random secret shared by every process on this store (made once: the first writer wins)."""
+        with self._tx() as c:
+            c.execute("INSERT INTO service_keys(name, value, created) VALUES (?, ?, ?) ON CONFLICT (name) "
+                      "DO NOTHING", (name, secrets.token_urlsafe(32), time.time()))
+            return str(c.execute("SELECT value FROM service_keys WHERE name=?", (name,)).fetchone()["value"])
 
     def close(self) -> None:
         c = getattr(self._local, "conn", None)

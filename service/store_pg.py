@@ -70,6 +70,21 @@ CREATE TABLE idempotency (
     PRIMARY KEY (tenant, key)
 );
 """,
+    # 3: as SQLite's: owners for models, idempotency keys per tenant and route (claimed by the unique index)
+    """
+ALTER TABLE idempotency ADD COLUMN state TEXT NOT NULL DEFAULT 'done';
+ALTER TABLE idempotency ADD COLUMN owner TEXT;
+ALTER TABLE idempotency DROP CONSTRAINT idempotency_pkey;
+ALTER TABLE idempotency ADD PRIMARY KEY (tenant, route, key);
+ALTER TABLE models ADD COLUMN tenant TEXT NOT NULL DEFAULT '';
+ALTER TABLE models DROP CONSTRAINT models_pkey;
+ALTER TABLE models ADD PRIMARY KEY (tenant, id);
+CREATE TABLE service_keys (
+    name TEXT PRIMARY KEY,
+    value TEXT NOT NULL,
+    created DOUBLE PRECISION NOT NULL
+);
+""",
 ]
 _MIGRATION_LOCK = 0x617474_6E706C  # pg_advisory_xact_lock key ("attnpl")
 

@@ -80,33 +80,34 @@ class PlannerCache:
         self._lru: OrderedDict[str, Any] = OrderedDict()
         self._preset_ids: dict[str, str] = {}
 
-    def resolve(self, source: dict[str, Any]) -> tuple[str, dict[str, Any] | None]:
-        """(model id, spec or None if the id is already cached) of a task's model source."""
+    def resolve(self, source: dict[str, Any]) -> tuple[str, str, dict[str, Any] | None]:
+        """(model id, cache key, spec or None if the planner is already cached) of a task's model source."""
         if source.get("preset") is not None:
             name = source["preset"]
-            if name in self._preset_ids and self._preset_ids[name] in self._lru:
-                return self._preset_ids[name], None
+            key = str(cache_scope(source))
+            if name in self._preset_ids and key in self._lru:
+                return self._preset_ids[name], key, None
             spec = _solver().preset_spec(name)
-            mid = spec_identity(spec)
-            self._preset_ids[name] = mid
-            return mid, spec
+            self._preset_ids[name] = spec_identity(spec)
+            return self._preset_ids[name], key, spec
         spec = source["spec"]
         mid = source.get("id") or spec_identity(spec)
-        return mid, (None if mid in self._lru else spec)
+        key = str(cache_scope(source, mid))
+        return mid, key, (None if key in self._lru else spec)
 
     def get(self, source: dict[str, Any]) -> tuple[str, Any, bool]:
         """(model id, Planner, cache hit)."""
         where = source.get("where", "/model")
         try:
-            mid, spec = self.resolve(source)
+            mid, key, spec = self.resolve(source)
             if spec is None:
-                self._lru.move_to_end(mid)
-                return mid, self._lru[mid], True
+                self._lru.move_to_end(key)
+                return mid, self._lru[key], True
             model = _load_model(spec, self.limits)
             planner = _solver().Planner(model, convention=self.convention)
         except Exception as exc:  # noqa: BLE001 - every failure to read the client's model is the client's
             raise _Where(where, exc) from exc
-        self._lru[mid] = planner
+        self._lru[key] = planner
         while len(self._lru) > self.size:
             self._lru.popitem(last=False)
         return mid, planner, False
@@ -278,15 +279,25 @@ def _error(exc: BaseException, where: str) -> dict[str, Any]:
             "traceback": traceback.format_exception(exc)[-3:]}
 
 
-def model_key(task: dict[str, Any]) -> str | None:
-    """The named model a task's planner is built from (a preset or a stored model's id); None for an inline spec
-    (naming it would mean hashing it in the server's request path) or a task without a model."""
-    source = task.get("source") or {}
+def cache_scope(source: dict[str, Any], mid: str | None = None) -> str | None:
+    """The key of everything a model source warms (planners, option models, answers, affinity, coalescing, a
+    cluster's planner actor): a preset is public and shared (``preset:<name>``); any other model is its tenant's
+    (``model:<tenant>/<id>``), so two tenants that send the same spec share no cache and neither can see, from a
+    ``cache_hit`` or a warm answer's speed, that the other used it.  ``mid``: the model id when known (an inline
+    spec has none until hashed in the solver process); None without either."""
     if source.get("preset") is not None:
         return f"preset:{source['preset']}"
-    if source.get("id") is not None:
-        return f"id:{source['id']}"
-    return None
+    mid = mid or source.get("id")
+    if mid is None:
+        return None
+    return f"model:{source.get('tenant', '')}/{mid}"
+
+
+def model_key(task: dict[str, Any]) -> str | None:
+    """The named model a task's planner is built from (a preset or a stored model's id, in its tenant's scope);
+    None for an inline spec (naming it would mean hashing it in the server's request path) or a task without a
+    model."""
+    return cache_scope(task.get("source") or {})
 
 
 SHARED_SOLVE_PARAMS = ("T", "backend", "tol")

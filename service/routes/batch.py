@@ -8,7 +8,7 @@ from fastapi import APIRouter
 from pydantic import Field
 
 from ..deps import CallerDep, Planning
-from ..planning import SOURCE_FIELDS
+from ..planning import SOURCE_FIELDS, Claim
 from ..problems import FieldError, ProblemError, problem_responses
 from ..schemas import (
     ConstrainedRequest,
@@ -64,12 +64,12 @@ class BatchRequest(_Body):
          "bounds": [{"objective": "K", "op": "<=", "value": 68}]}]])
 
 
-def _item_task(planning: Any, i: int, item: Any) -> dict[str, Any]:
+def _item_task(planning: Any, i: int, item: Any, tenant: str) -> dict[str, Any]:
     """The solver side of one item (its full spec and parameters), or a 422 pointing into ``/items/i``."""
     from solver import preset_spec
 
     try:
-        source = planning.source_of(item)
+        source = planning.source_of(item, tenant)
         params = item.model_dump(exclude=SOURCE_FIELDS | {"query", "id"})
         planning._check_limits(params)
     except ProblemError as p:
@@ -89,10 +89,12 @@ async def batch(body: BatchRequest, planning: Planning, caller: CallerDep) -> An
     the items not yet done."""
     planning.admit(caller)
 
-    async def run() -> Any:
+    async def run(claim: Claim | None) -> Any:
         planning._check_concurrency(caller.tenant)
-        items = [_item_task(planning, i, item) for i, item in enumerate(body.items)]
+        items = [_item_task(planning, i, item, caller.tenant) for i, item in enumerate(body.items)]
         task: dict[str, Any] = {"op": "batch", "source": None, "params": {"items": items}}
-        return planning.submit_job("batch", task, body.model_dump(mode="json", exclude_unset=True), caller.tenant)
+        return planning.submit_job("batch", task, body.model_dump(mode="json", exclude_unset=True), caller.tenant,
+                                   claim)
 
-    return await planning.idempotent(caller, "/v1/batch", body.model_dump(mode="json", exclude_unset=True), run)
+    return await planning.idempotent(caller, "/v1/batch", body.model_dump(mode="json", exclude_unset=True), run,
+                                     job=True)

@@ -7,7 +7,7 @@ from typing import Any
 from fastapi import APIRouter, Path
 from fastapi.responses import JSONResponse
 
-from ..deps import CallerDep, Planning
+from ..deps import CallerDep, Planning, Tenant
 from ..problems import ProblemError, problem_responses
 from ..schemas import ModelCreateRequest, ModelInfo
 
@@ -18,12 +18,13 @@ router = APIRouter(prefix="/v1/models", tags=["models"])
              responses={200: {"model": ModelInfo, "description": "The same model was already stored"},
                         **problem_responses(400, 401, 413, 422, 429, 500, 503, 504)})
 async def create_model(body: ModelCreateRequest, planning: Planning, caller: CallerDep) -> Any:
-    """Validate a model spec and store it; its id is the hash of its canonical form (idempotent)."""
+    """Validate a model spec and store it for the caller's tenant; its id is the hash of its canonical form
+    (idempotent: 201 the first time this tenant stores it, 200 after; another tenant's copy is not seen)."""
 
-    async def run() -> JSONResponse:
+    async def run(claim: Any) -> JSONResponse:
         mid, summary, canonical = await planning.describe(body.model)
-        created = planning.store.put_model(mid, canonical, summary)
-        stored = planning.store.get_model(mid) or {"spec": canonical, "summary": summary}
+        created = planning.store.put_model(caller.tenant, mid, canonical, summary)
+        stored = planning.store.get_model(caller.tenant, mid) or {"spec": canonical, "summary": summary}
         info = ModelInfo(id=mid, summary=stored["summary"], spec=stored["spec"], location=f"/v1/models/{mid}")
         return JSONResponse(info.model_dump(mode="json"), status_code=201 if created else 200,
                             headers={"Location": info.location})
@@ -33,9 +34,9 @@ async def create_model(body: ModelCreateRequest, planning: Planning, caller: Cal
 
 
 @router.get("/{model_id}", response_model=ModelInfo, status_code=200, responses=problem_responses(401, 404))
-async def get_model(planning: Planning, model_id: str = Path(max_length=128)) -> ModelInfo:
-    """A stored model: its spec and summary."""
-    stored = planning.store.get_model(model_id)
+async def get_model(planning: Planning, tenant: Tenant, model_id: str = Path(max_length=128)) -> ModelInfo:
+    """A stored model of the caller's tenant: its spec and summary (another tenant's is a 404)."""
+    stored = planning.store.get_model(tenant, model_id)
     if stored is None:
         raise ProblemError(404, "not-found", "Not found", f"no model {model_id!r}")
     return ModelInfo(id=model_id, summary=stored["summary"], spec=stored["spec"], location=f"/v1/models/{model_id}")

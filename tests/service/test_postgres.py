@@ -14,7 +14,7 @@ from collections.abc import Iterator
 import httpx
 import pytest
 
-from service.store import MIGRATIONS, Store
+from service.store import MIGRATIONS, IdempotencyKey, Store
 from service.store_pg import PG_MIGRATIONS, PostgresStore, open_store
 
 from . import pg
@@ -59,11 +59,13 @@ def test_ownership_rules_as_on_sqlite(server) -> None:
     b.finish(jid, "failed", None, None, "crashed")
     job = b.get_job(jid)
     assert (job["status"], job["result"], job["attempts"]) == ("succeeded", {"ok": True}, 2)
-    assert a.put_model("m", {"kind": "capture"}, {}) and not b.put_model("m", {}, {})
-    assert b.get_model("m")["spec"] == {"kind": "capture"}
-    assert a.put_idempotent("t", "k", "/v1/solve", "h", status_code=200, response={"x": 1})
-    assert not b.put_idempotent("t", "k", "/v1/solve", "other")
-    assert b.get_idempotent("t", "k")["response"] == {"x": 1}
+    assert a.put_model("t", "m", {"kind": "capture"}, {}) and not b.put_model("t", "m", {}, {})
+    assert b.get_model("t", "m")["spec"] == {"kind": "capture"}
+    assert b.get_model("u", "m") is None and b.put_model("u", "m", {}, {})  # another tenant's is another row
+    key = IdempotencyKey("t", "/v1/solve", "k", "h")
+    assert a.claim_key(key) is None and a.complete_key(key, 200, {"x": 1})
+    assert b.claim_key(IdempotencyKey("t", "/v1/solve", "k", "other"))["response"] == {"x": 1}
+    assert b.claim_key(IdempotencyKey("t", "/v1/pareto", "k", "other")) is None  # per route
 
 
 def test_racing_claims_take_each_job_once(server) -> None:
