@@ -29,7 +29,7 @@ from pathlib import Path
 import httpx
 
 ROOT = Path(__file__).resolve().parents[1]
-TOKEN = "fault-token"
+TOKEN = "fault-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 

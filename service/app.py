@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import ipaddress
 import json
-import os
-import sys
+import logging
 import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -22,6 +21,7 @@ from .routes import batch, controllers, health, jobs, models, planning, presets,
 from .settings import Settings, get_settings
 
 VERSION = "1.0.0"
+log = logging.getLogger("attnplan.service")
 
 
 def operation_id(route: APIRoute) -> str:
@@ -108,34 +108,91 @@ class Metrics:
 
 
 def is_loopback(host: str) -> bool:
-    if host in ("localhost", ""):
-        return host == "localhost"
+    """A loopback address (IPv4, IPv6, an IPv4-mapped IPv6 one as a dual-stack socket reports it, or
+    ``localhost``)."""
+    if host == "localhost":
+        return True
     try:
-        return ipaddress.ip_address(host.strip("[]")).is_loopback
+        ip = ipaddress.ip_address(host.strip("[]"))
     except ValueError:
         return False
+    if isinstance(ip, ipaddress.IPv6Address) and ip.ipv4_mapped is not None:
+        ip = ip.ipv4_mapped
+    return ip.is_loopback
 
 
-def bind_host(settings: Settings, argv: list[str] | None = None) -> str:
-    """The address this server listens on: uvicorn's ``--host`` when started by the uvicorn command line (as the
-    container is), else ``ATTNPLAN_HOST`` (``attnplan serve`` / ``scripts/run``)."""
-    argv = sys.argv if argv is None else argv
-    if argv and "uvicorn" in os.path.basename(os.path.dirname(argv[0])) + os.path.basename(argv[0]):
-        host = os.environ.get("UVICORN_HOST", "127.0.0.1")
-        for i, a in enumerate(argv):
-            if a == "--host" and i + 1 < len(argv):
-                host = argv[i + 1]
-            elif a.startswith("--host="):
-                host = a.split("=", 1)[1]
-        return host
-    return settings.host
+def anonymous_refusal(settings: Settings, server: Any) -> str | None:
+    """Protected mode (like Redis's), decided per connection from the address the server reports for the socket
+    it accepted the connection on (ASGI ``scope["server"]``: uvicorn, gunicorn's uvicorn workers and hypercorn
+    alike, whatever their command line or environment said): why this connection must not be served
+    anonymously, or None.  With a token configured, or ``ATTNPLAN_ALLOW_ANONYMOUS``, nothing is refused here (the
+    token is checked per route); otherwise an IP address must be loopback, and a socket without one (a unix
+    socket: ``[path, None]`` or no ``server`` at all, which a reverse proxy may feed from anywhere) is refused.  A
+    host *name* is not a socket's address (servers report the IP they accepted on): it is what an in-process
+    client says (Starlette's TestClient: ``testserver``), no network involved, and is served."""
+    if settings.tokens() or settings.allow_anonymous:
+        return None
+    pair = isinstance(server, list | tuple) and len(server) == 2
+    host = server[0] if pair and isinstance(server[0], str) else None
+    port = server[1] if pair and isinstance(server[1], int) else None
+    if host is not None and port is not None:
+        try:
+            ipaddress.ip_address(host.strip("[]"))
+        except ValueError:
+            return None  # a name, not a socket's address: an in-process client
+        if is_loopback(host):
+            return None
+        where = f"{host}:{port}"
+    else:
+        where = f"a socket without an IP address ({host or 'none reported'}: a unix socket?)"
+    return (f"refusing to serve anonymously on {where}: set ATTNPLAN_API_TOKEN (or ATTNPLAN_API_TOKENS), or "
+            "ATTNPLAN_ALLOW_ANONYMOUS=true to serve anonymously")
 
 
 def check_protected(settings: Settings, host: str) -> None:
-    """Protected by default (like Redis's protected mode): no anonymous server on a non-loopback address."""
-    if not is_loopback(host) and not settings.tokens() and not settings.allow_anonymous:
-        raise RuntimeError(f"refusing to serve on {host} without a token: set ATTNPLAN_API_TOKEN (or "
-                           "ATTNPLAN_API_TOKENS), or ATTNPLAN_ALLOW_ANONYMOUS=true to serve anonymously")
+    """The same rule for an address about to be bound (``attnplan serve`` fails before it starts)."""
+    try:
+        ipaddress.ip_address(host.strip("[]"))
+        reason = anonymous_refusal(settings, (host, 0))
+    except ValueError:  # a host name to bind: only localhost is loopback
+        reason = None if host == "localhost" else anonymous_refusal(settings, ("0.0.0.0", 0))
+    if reason is not None:
+        raise RuntimeError(reason.replace("0.0.0.0:0", host).replace(f"{host}:0", host))
+
+
+class ProtectedMode:
+    """Refuse (503, problem+json, logged once per address) every request on a connection that
+    ``anonymous_refusal`` refuses; the outermost layer, so nothing else of the app runs for it."""
+
+    def __init__(self, app: ASGIApp, settings: Settings) -> None:
+        self.app, self.settings = app, settings
+        self._decided: dict[Any, str | None] = {}
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] not in ("http", "websocket"):
+            await self.app(scope, receive, send)
+            return
+        server = scope.get("server")
+        key = tuple(server) if isinstance(server, list | tuple) else server
+        if key not in self._decided:
+            self._decided[key] = anonymous_refusal(self.settings, server)
+            if self._decided[key] is not None:
+                log.error("%s", self._decided[key])
+            else:
+                log.info("serving on %s", key)
+        reason = self._decided[key]
+        if reason is None:
+            await self.app(scope, receive, send)
+            return
+        if scope["type"] == "websocket":
+            await send({"type": "websocket.close", "code": 1008})
+            return
+        body = json.dumps({"type": problems.TYPE_BASE + "protected-mode", "title": "Refusing to serve anonymously",
+                           "status": 503, "detail": reason, "instance": scope.get("path", "")}).encode()
+        await send({"type": "http.response.start", "status": 503,
+                    "headers": [(b"content-type", problems.PROBLEM_JSON.encode()),
+                                (b"content-length", str(len(body)).encode())]})
+        await send({"type": "http.response.body", "body": body})
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -145,7 +202,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        check_protected(settings, bind_host(settings))
         service = PlanningService(settings)
         app.state.planning = service
         await service.start()
@@ -191,6 +247,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                                if isinstance(r, APIRoute)]
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(Metrics)
+    app.add_middleware(ProtectedMode, settings=settings)  # added last: the outermost layer
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
     return app
 

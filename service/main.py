@@ -4,9 +4,17 @@ from __future__ import annotations
 
 import os
 
-from .app import create_app
+from pydantic import ValidationError
 
-app = create_app()
+from .app import create_app
+from .settings import get_settings
+
+try:
+    _settings = get_settings()
+except ValidationError as exc:  # a clear message at start-up, not a traceback (or a server that is not protected)
+    raise SystemExit("attnplan: invalid settings:\n" + "\n".join(
+        f"  {'.'.join(map(str, e['loc'])) or 'settings'}: {e['msg']}" for e in exc.errors())) from None
+app = create_app(_settings)
 
 
 def serve(host: str = "127.0.0.1", port: int = 8000, workers: int | None = None, log_level: str = "info") -> None:
@@ -18,13 +26,11 @@ def serve(host: str = "127.0.0.1", port: int = 8000, workers: int | None = None,
     import uvicorn
 
     from .app import check_protected
-    from .settings import get_settings
 
     try:
         check_protected(get_settings(), host)
     except RuntimeError as exc:
         raise SystemExit(f"attnplan serve: {exc}") from None
-    os.environ["ATTNPLAN_HOST"] = host  # the server processes' own check sees the address they serve
     n = workers if workers is not None else int(os.environ.get("WEB_CONCURRENCY", "1"))
     uvicorn.run("service.main:app", host=host, port=port, workers=n, log_level=log_level,
                 timeout_graceful_shutdown=10)

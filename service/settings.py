@@ -3,14 +3,19 @@
 from __future__ import annotations
 
 import os
+import re
 from functools import lru_cache
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import Field, SecretStr, model_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 ENV_PREFIX = "ATTNPLAN_"
+MIN_TOKEN_CHARS = 16  # bearer tokens; the controller-token key needs 32
+MIN_KEY_CHARS = 32
+TENANT_NAME = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+MAKE_ONE = "python3 -c 'import secrets; print(secrets.token_urlsafe(32))'"
 
 
 class Settings(BaseSettings):
@@ -122,6 +127,45 @@ class Settings(BaseSettings):
                              f"(see service/README.md); known: {', '.join(ENV_PREFIX + k for k in sorted(known))}")
         return data
 
+    @field_validator("api_token")
+    @classmethod
+    def _token_strong_enough(cls, v: SecretStr | None) -> SecretStr | None:
+        if v is not None:
+            _check_secret("ATTNPLAN_API_TOKEN", v.get_secret_value(), MIN_TOKEN_CHARS)
+        return v
+
+    @field_validator("api_tokens")
+    @classmethod
+    def _tokens_strong_and_distinct(cls, v: dict[str, SecretStr]) -> dict[str, SecretStr]:
+        seen: dict[str, str] = {}
+        for tenant, token in v.items():
+            if not TENANT_NAME.match(tenant):
+                raise ValueError(f"ATTNPLAN_API_TOKENS: tenant name {tenant!r} must be 1-64 characters of "
+                                 "A-Z a-z 0-9 _ . -")
+            _check_secret(f"ATTNPLAN_API_TOKENS[{tenant!r}]", token.get_secret_value(), MIN_TOKEN_CHARS)
+            if token.get_secret_value() in seen:
+                raise ValueError(f"ATTNPLAN_API_TOKENS: tenants {seen[token.get_secret_value()]!r} and {tenant!r} "
+                                 "have the same token (a token names one tenant)")
+            seen[token.get_secret_value()] = tenant
+        return v
+
+    @field_validator("controller_token_key")
+    @classmethod
+    def _key_strong_enough(cls, v: SecretStr | None) -> SecretStr | None:
+        if v is not None:
+            _check_secret("ATTNPLAN_CONTROLLER_TOKEN_KEY", v.get_secret_value(), MIN_KEY_CHARS)
+        return v
+
+    @model_validator(mode="after")
+    def _one_default_tenant(self) -> Settings:
+        if self.api_token is not None and "default" in self.api_tokens:
+            raise ValueError("ATTNPLAN_API_TOKEN is the token of the tenant 'default', which ATTNPLAN_API_TOKENS "
+                             "names too: set one of them")
+        if self.api_token is not None and self.api_token.get_secret_value() in {
+                t.get_secret_value() for t in self.api_tokens.values()}:
+            raise ValueError("ATTNPLAN_API_TOKEN is also the token of a tenant of ATTNPLAN_API_TOKENS")
+        return self
+
     def tokens(self) -> dict[str, str]:
         """Tenant -> token: ``api_tokens`` plus ``api_token`` as tenant 'default'."""
         out = {name: t.get_secret_value() for name, t in self.api_tokens.items()}
@@ -132,6 +176,18 @@ class Settings(BaseSettings):
     @property
     def db_path(self) -> Path:
         return self.data_dir / "attnplan.sqlite3"
+
+
+def _check_secret(name: str, value: str, min_chars: int) -> None:
+    """Refuse a secret that would protect nothing: empty, blank or short (an empty token used to switch auth off)."""
+    if not value.strip():
+        raise ValueError(f"{name} is empty: that would protect nothing. Unset it, or set a random secret of at "
+                         f"least {min_chars} characters, e.g. {MAKE_ONE}")
+    if value != value.strip():
+        raise ValueError(f"{name} starts or ends with white space (a quoting mistake?)")
+    if len(value) < min_chars:
+        raise ValueError(f"{name} has {len(value)} characters; at least {min_chars} are needed (a random "
+                         f"secret, e.g. {MAKE_ONE})")
 
 
 @lru_cache(maxsize=1)

@@ -10,7 +10,7 @@ from .support import SLOW, SLOW_T, TINY, assert_problem, service_client, sleep_j
 @pytest.fixture(scope="module")
 def guarded(tmp_path_factory):
     """An app with a token and a small body limit."""
-    with service_client(tmp_path_factory.mktemp("guarded"), solver_workers=1, api_token="s3cret",
+    with service_client(tmp_path_factory.mktemp("guarded"), solver_workers=1, api_token="s3cret-token-0123456789",
                         max_body_bytes=4096) as c:
         yield c
 
@@ -23,7 +23,7 @@ def test_token_required(guarded) -> None:
     assert r.headers["www-authenticate"].startswith("Bearer")
     assert_problem(guarded.get("/v1/presets", headers={"Authorization": "Basic czNjcmV0"}), 401)
     assert_problem(guarded.get("/metrics"), 401)
-    ok = guarded.post("/v1/solve", json={"model": TINY, "T": 1}, headers={"Authorization": "Bearer s3cret"})
+    ok = guarded.post("/v1/solve", json={"model": TINY, "T": 1}, headers={"Authorization": "Bearer s3cret-token-0123456789"})
     assert ok.status_code == 200, ok.text
 
 
@@ -34,7 +34,7 @@ def test_health_stays_open(guarded) -> None:
 
 def test_body_too_large(guarded) -> None:
     big = {"model": {**TINY, "name": "x" * 5000}, "T": 1}
-    r = guarded.post("/v1/solve", json=big, headers={"Authorization": "Bearer s3cret"})
+    r = guarded.post("/v1/solve", json=big, headers={"Authorization": "Bearer s3cret-token-0123456789"})
     assert_problem(r, 413)
 
     def chunks():  # streamed without Content-Length
@@ -43,7 +43,7 @@ def test_body_too_large(guarded) -> None:
             yield b"y" * 1000
         yield b'"}}'
 
-    r = guarded.post("/v1/models", content=chunks(), headers={"Authorization": "Bearer s3cret",
+    r = guarded.post("/v1/models", content=chunks(), headers={"Authorization": "Bearer s3cret-token-0123456789",
                                                               "Content-Type": "application/json"})
     assert_problem(r, 413)
 

@@ -17,7 +17,7 @@ from schemathesis.config import SchemathesisConfig
 from .support import ROOT, free_port, start_uvicorn, wait_ready
 
 SPEC_FILE = ROOT / "openapi" / "openapi.json"
-TOKEN = "fuzz-token"
+TOKEN = "fuzz-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 

@@ -1,56 +1,26 @@
-"""Protected by default, tenants (job ownership, metrics, limits), documents behind the token, idempotency keys,
-queue sizing."""
+"""Tenants (job ownership, metrics, limits), documents behind the token, idempotency keys, queue sizing (protected
+mode: test_protection.py; every route with two tenants: test_tenancy.py)."""
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 
-from service.app import bind_host, check_protected
 from service.settings import Settings
 
-from .support import ROOT, TINY, assert_problem, service_client, wait_job
+from .support import TINY, assert_problem, service_client, wait_job
 
-ALICE = {"Authorization": "Bearer alice-token"}
-BOB = {"Authorization": "Bearer bob-token"}
+ALICE = {"Authorization": "Bearer alice-token-0123456789"}
+BOB = {"Authorization": "Bearer bob-token-0123456789ab"}
 
 
 @pytest.fixture(scope="module")
 def tenants(tmp_path_factory):
     with service_client(tmp_path_factory.mktemp("tenants"), solver_workers=1,
-                        api_tokens={"alice": "alice-token", "bob": "bob-token"}) as c:
+                        api_tokens={"alice": "alice-token-0123456789", "bob": "bob-token-0123456789ab"}) as c:
         yield c
-
-
-def test_protected_by_default() -> None:
-    anonymous = Settings(warm_presets=[])
-    for host in ("0.0.0.0", "::", "192.168.1.7", "example.org"):
-        with pytest.raises(RuntimeError, match="ATTNPLAN_ALLOW_ANONYMOUS"):
-            check_protected(anonymous, host)
-    for host in ("127.0.0.1", "::1", "localhost", "127.0.0.2"):
-        check_protected(anonymous, host)
-    check_protected(Settings(warm_presets=[], allow_anonymous=True), "0.0.0.0")
-    check_protected(Settings(warm_presets=[], api_token="t"), "0.0.0.0")
-
-
-def test_bind_host_of_the_uvicorn_command_line() -> None:
-    s = Settings(warm_presets=[], host="10.0.0.1")
-    assert bind_host(s, ["/opt/venv/bin/uvicorn", "service.main:app", "--host", "0.0.0.0"]) == "0.0.0.0"
-    assert bind_host(s, ["/x/uvicorn/__main__.py", "service.main:app", "--host=::"]) == "::"
-    assert bind_host(s, ["/x/bin/uvicorn", "service.main:app"]) == "127.0.0.1"
-    assert bind_host(s, ["/x/bin/attnplan", "serve"]) == "10.0.0.1"
-
-
-def test_anonymous_server_on_all_addresses_refuses_to_start(tmp_path) -> None:
-    env = {"ATTNPLAN_DATA_DIR": str(tmp_path), "ATTNPLAN_WARM_PRESETS": "[]", "PATH": "/usr/bin:/bin"}
-    r = subprocess.run([sys.executable, "-m", "uvicorn", "service.main:app", "--host", "0.0.0.0", "--port", "0"],
-                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
-    assert r.returncode != 0
-    assert "refusing to serve on 0.0.0.0 without a token" in r.stderr
 
 
 def test_each_tenant_sees_only_its_own_jobs(tenants) -> None:
@@ -71,7 +41,7 @@ def test_documents_follow_the_token(tenants, tmp_path) -> None:
     assert tenants.get("/openapi.json", headers=ALICE).json()["info"]["title"].startswith("attnplan")
     assert tenants.get("/docs", headers=ALICE).status_code == 200
     assert tenants.get("/healthz").status_code == 200
-    with service_client(tmp_path, solver_workers=1, api_token="t", public_docs=True) as c:
+    with service_client(tmp_path, solver_workers=1, api_token="docs-token-0123456789", public_docs=True) as c:
         assert c.get("/openapi.json").status_code == 200
 
 
@@ -101,7 +71,8 @@ def test_idempotent_submit(tenants) -> None:
 
 
 def test_per_tenant_rate_and_solve_limits(tmp_path) -> None:
-    with service_client(tmp_path, solver_workers=1, api_tokens={"alice": "alice-token", "bob": "bob-token"},
+    with service_client(tmp_path, solver_workers=1,
+                        api_tokens={"alice": "alice-token-0123456789", "bob": "bob-token-0123456789ab"},
                         tenant_rate_per_s=0.5, tenant_burst=2, tenant_max_solves=1) as c:
         codes = [c.post("/v1/solve", json={"model": TINY, "T": 1}, headers=ALICE).status_code for _ in range(3)]
         assert codes == [200, 200, 429]
