@@ -25,11 +25,21 @@ import weakref
 from typing import Annotated, Any, Literal
 
 from pydantic import Field
-from pydantic.json_schema import SkipJsonSchema
 
 from .planning import PlanningService
 from .problems import FieldError, ProblemError
-from .schemas import BoundConstraint, ModelSource, ObjectiveName, Objectives, Weight, _Closed, _Request
+from .schemas import (
+    TOL_DOC,
+    TOL_MIN,
+    BoundConstraint,
+    ModelSource,
+    ObjectiveName,
+    Objectives,
+    Omittable,
+    Weight,
+    _Closed,
+    _Request,
+)
 from .store import Store
 
 TOKEN_CONTEXT = b"attnplan-controller-token-v1."
@@ -58,16 +68,16 @@ class BudgetQuery(_Request):
     maximize: ObjectiveName = "G"
     bounds: list[BoundConstraint] = Field(min_length=1, max_length=16)
     method: str = Field(default="auto", min_length=1, max_length=32)
-    tol: float = Field(default=1e-6, gt=0, lt=1)
+    tol: float = Field(default=1e-6, ge=TOL_MIN, lt=1, description=TOL_DOC)
 
 
 class ControllerCreateRequest(ModelSource):
     """A controller of the weighted optimum (``weights``) or of a budget answer (``budget``) of ``M_T``."""
 
     T: int = Field(default=4, ge=1, le=1000)
-    weights: Annotated[list[Weight], Field(min_length=2, max_length=2)] | SkipJsonSchema[None] = Field(
+    weights: Omittable[Annotated[list[Weight], Field(min_length=2, max_length=2)]] = Field(
         default=None, description="(w_G, w_I); default (0.7, 0.3) when no budget.")
-    budget: BudgetQuery | SkipJsonSchema[None] = Field(default=None, description="Run a budget answer instead.")
+    budget: Omittable[BudgetQuery] = Field(default=None, description="Run a budget answer instead.")
     randomization: Literal["stationary", "mixture"] = Field(
         default="stationary", description="Budget answers: sample the stationary randomized policy at every "
         "decision, or draw one deterministic policy of the mixture per episode.")
@@ -78,18 +88,18 @@ class ControllerStepRequest(_Request):
     """What the robot observed: every variable at a decision, only the attended ones while an option runs."""
 
     observation: dict[str, str] = Field(description="Variable -> value name (exactly the variables of sense_now).")
-    u: Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)] | SkipJsonSchema[None] = Field(
+    u: Omittable[Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)]] = Field(
         default=None, description="Your own uniform draw for a randomized decision (only when needs_draw).")
-    token: Annotated[str, Field(min_length=3, max_length=4096)] | SkipJsonSchema[None] = Field(
+    token: Omittable[Annotated[str, Field(min_length=3, max_length=4096)]] = Field(
         default=None, description="Stateless step: the token of the previous answer (the store is not used).")
 
 
 class ControllerResetRequest(_Request):
     """Start an episode."""
 
-    episode: Annotated[int, Field(ge=0, le=2**62)] | SkipJsonSchema[None] = Field(
+    episode: Omittable[Annotated[int, Field(ge=0, le=2**62)]] = Field(
         default=None, description="Episode number (default: the stored episode + 1).")
-    u: Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)] | SkipJsonSchema[None] = Field(
+    u: Omittable[Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)]] = Field(
         default=None, description="Your own uniform draw of the mixture policy (mixture controllers only).")
     stateless: bool = Field(default=False, description="Answer the new state's token without storing it.")
 

@@ -91,9 +91,29 @@ def model_error(exc: InvalidModelError, where: str) -> ProblemError:
                         errors=[FieldError(pointer=pointer or "/", detail=str(exc.reason))])
 
 
+def _without_null_branches(errors: Sequence[Any]) -> list[Any]:
+    """Errors of a field ``X | SkipJsonSchema[None]`` (None only as the default of a field left out; an explicit
+    null is refused by ``schemas._Request`` at the field) come as one error per union member: drop the ``none``
+    member's and the member tag from the others' locations, so that pointers name the request's own fields
+    (``/budget/tol``, not ``/budget/BudgetQuery/tol``)."""
+    unions = {tuple(e["loc"][:-1]) for e in errors if e.get("type") == "none_required" and e.get("loc")
+              and e["loc"][-1] == "none"}
+    out = []
+    for e in errors:
+        loc = tuple(e.get("loc", ()))
+        if e.get("type") == "none_required" and loc[:-1] in unions:
+            continue
+        for n in range(len(loc) - 1, 0, -1):
+            if loc[:n] in unions:
+                e = {**e, "loc": loc[:n] + loc[n + 1:]}
+                break
+        out.append(e)
+    return out
+
+
 def _validation_errors(exc: RequestValidationError) -> list[FieldError]:
     out: list[FieldError] = []
-    for e in exc.errors():
+    for e in _without_null_branches(exc.errors()):
         loc = list(e.get("loc", ()))
         msg = str(e.get("msg", "invalid"))
         if e.get("type") == "extra_forbidden":

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import operator
 from functools import reduce
-from typing import TYPE_CHECKING, Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal, TypeVar
 
 from pydantic import (
+    AfterValidator,
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Discriminator,
     Field,
@@ -29,11 +31,40 @@ TINY_CAPTURE: dict[str, Any] = {"kind": "capture", "rows": 3, "cols": 3, "walls"
                                 "agents": [[2, 2]]}
 PAPER_X0: dict[str, Any] = {"robot": "(1,0)", "agent1": "(3,2)", "agent2": "(0,3)"}
 
-Weight = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+# Work a request may ask for is bounded by its fields, checked before any work: a relative tolerance below
+# TOL_MIN cannot be certified in double precision (a solve would only run into its time limit), and a weight is
+# 0 or within [WEIGHT_MIN, WEIGHT_MAX] (a subnormal weight slows every product it enters; two huge ones overflow
+# their normalisation).  The schema says the same (``not`` the open interval (0, WEIGHT_MIN)).
+TOL_MIN = 1e-12
+WEIGHT_MIN, WEIGHT_MAX = 1e-12, 1e12
+
+
+def _weight_floor(w: float) -> float:
+    if 0 < w < WEIGHT_MIN:
+        raise ValueError(f"a weight is 0 or at least {WEIGHT_MIN:g}, got {w!r}")
+    return w
+
+
+Weight = Annotated[float, Field(ge=0, le=WEIGHT_MAX, allow_inf_nan=False,
+                                json_schema_extra={"not": {"exclusiveMinimum": 0, "exclusiveMaximum": WEIGHT_MIN}}),
+                   AfterValidator(_weight_floor)]
+TOL_DOC = f"Relative accuracy asked for, at least {TOL_MIN:g}."
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 ObjectiveName = Literal["G", "I", "K"]
 StateValues = dict[str, str | int]
 RunMode = Literal["sync", "async"]
+
+
+def _not_null(v: Any) -> Any:
+    if v is None:
+        raise ValueError("must not be null (leave the field out for its default)")
+    return v
+
+
+T_ = TypeVar("T_")
+# The one rule of optional request fields whose schema does not allow null: None is only the default of a field
+# left out; an explicit null is refused at the field's pointer (the schema and the code agree).
+Omittable = Annotated[T_ | SkipJsonSchema[None], BeforeValidator(_not_null)]
 
 
 class _Request(BaseModel):
@@ -86,19 +117,16 @@ class ModelSource(_Body):
     """Exactly one of ``model`` (inline spec), ``model_id`` (stored with POST /v1/models) or ``preset``."""
 
     # None is the "not given" default only: an explicit null is refused (the schema says object / string).
-    model: dict[str, Any] | SkipJsonSchema[None] = Field(
+    model: Omittable[dict[str, Any]] = Field(
         default=None, description="A model spec: {'kind': 'capture' | 'explicit' | 'factored', ...}.",
         examples=[TINY_CAPTURE])
-    model_id: Annotated[str, Field(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.:-]+$")] \
-        | SkipJsonSchema[None] = Field(default=None, description="Id returned by POST /v1/models.")
-    preset: Annotated[str, Field(min_length=1, max_length=64)] | SkipJsonSchema[None] = Field(
+    model_id: Omittable[Annotated[str, Field(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.:-]+$")]] \
+        = Field(default=None, description="Id returned by POST /v1/models.")
+    preset: Omittable[Annotated[str, Field(min_length=1, max_length=64)]] = Field(
         default=None, description="Name of a built-in model.", examples=["paper-4x4"])
 
     @model_validator(mode="after")
     def _exactly_one(self) -> ModelSource:
-        nulls = [k for k in SOURCES if k in self.model_fields_set and getattr(self, k) is None]
-        if nulls:
-            raise ValueError(f"{nulls[0]} must not be null (leave it out)")
         given = [k for k in SOURCES if getattr(self, k) is not None]
         if len(given) != 1:
             raise ValueError(f"give exactly one of model, model_id, preset (got {given or 'none'})")
@@ -134,7 +162,8 @@ class SolveRequest(ModelSource, PolicyQuery):
     T: int = Field(default=4, ge=1, le=1000, description="Sustaining bound: options (k, t) with t = 1..T.")
     weights: list[Weight] = Field(default=[0.7, 0.3], min_length=2, max_length=2, description="(w_G, w_I), normalised.")
     backend: Literal["auto", "dp", "lp"] = "auto"
-    tol: float = Field(default=1e-8, gt=0, lt=1, description="Relative accuracy asked for the weighted value.")
+    tol: float = Field(default=1e-8, ge=TOL_MIN, lt=1, description="Relative accuracy asked for the weighted "
+                       f"value, at least {TOL_MIN:g}.")
 
 
 class BoundConstraint(_Request):
@@ -155,7 +184,7 @@ class ConstrainedRequest(ModelSource, PolicyQuery):
     maximize: ObjectiveName = "G"
     bounds: list[BoundConstraint] = Field(default_factory=list, max_length=16)
     method: str = Field(default="auto", min_length=1, max_length=32, description="Solver method (see the solver docs).")
-    tol: float = Field(default=1e-6, gt=0, lt=1)
+    tol: float = Field(default=1e-6, ge=TOL_MIN, lt=1, description=TOL_DOC)
 
 
 class ParetoRequest(ModelSource, PolicyQuery):
@@ -166,7 +195,7 @@ class ParetoRequest(ModelSource, PolicyQuery):
 
     T: int = Field(default=4, ge=1, le=1000)
     objectives: list[ObjectiveName] = Field(default=["G", "I"], min_length=2, max_length=3)
-    tol: float = Field(default=1e-6, gt=0, lt=1)
+    tol: float = Field(default=1e-6, ge=TOL_MIN, lt=1, description=TOL_DOC)
 
 
 class SustainingBoundRequest(ModelSource):
@@ -175,7 +204,7 @@ class SustainingBoundRequest(ModelSource):
     model_config = ConfigDict(json_schema_extra={"examples": [{"preset": "paper-4x4", "T_max": 8}]})
 
     T_max: int = Field(default=20, ge=1, le=1000)
-    tol: float = Field(default=1e-6, gt=0, lt=1)
+    tol: float = Field(default=1e-6, ge=TOL_MIN, lt=1, description=TOL_DOC)
     weights: list[Weight] = Field(default=[0.7, 0.3], min_length=2, max_length=2)
 
 

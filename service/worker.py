@@ -151,6 +151,18 @@ def _policy_view(policy: Any, params: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _check_lookups(planner: Any, params: dict[str, Any]) -> None:
+    """Each listed state names a state of the model (``CompiledMDP.state_index``, the rule ``policy.lookup``
+    applies), checked before the query runs: a bad lookup is a 422 before any solve, not after it."""
+    for i, state in enumerate(params.get("lookups") or []):
+        try:
+            planner.model.state_index(state)
+        except Exception as exc:  # noqa: BLE001
+            field = getattr(exc, "field", "")
+            field = field[len("/state"):] if field.startswith("/state") else ""
+            raise _Where(f"/lookups/{i}" + field, exc) from exc
+
+
 def _jsonable(x: Any) -> Any:
     from solver.results import jsonable
 
@@ -451,6 +463,7 @@ def _run_on(planner: Any, task: dict[str, Any], progress: ProgressFn, meta: dict
     params = task.get("params", {})
     where = (task.get("source") or {}).get("where", "/model")
     try:
+        _check_lookups(planner, params)  # every field is checked before the work starts (or becomes a job)
         est = _deferred(planner, task, meta)
         if est is not None:
             return {"ok": False, "error": {"kind": "deferred", "estimate": est}, "meta": meta}

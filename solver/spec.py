@@ -325,7 +325,7 @@ def compile_spec(spec: Mapping[str, Any], limits: Limits | None = None) -> Compi
     if kind == "capture":
         return _compile_capture(d, limits)
     if kind in IMPORT_KINDS:  # RDDL / PRISM sources become an ordinary spec, compiled by the one pipeline
-        gen = import_source(d)
+        gen = import_source(d, limits)
         try:
             return _compile_general(gen, gen["kind"], limits)
         except InvalidModelError as exc:

@@ -25,9 +25,11 @@ import math
 import os
 import tempfile
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any, NoReturn
 
 from ..errors import InvalidModelError
+from . import check_domains
 
 __all__ = ["prism_to_spec"]
 
@@ -38,7 +40,8 @@ def _fail(where: str, reason: str) -> NoReturn:
     raise InvalidModelError(where, reason)
 
 
-def _build(d: Mapping[str, Any]) -> tuple[Any, Any]:
+def _parse(d: Mapping[str, Any]) -> Any:
+    """The program with its constants instantiated (nothing state-sized is built yet)."""
     try:
         import stormpy
     except ImportError:
@@ -64,38 +67,49 @@ def _build(d: Mapping[str, Any]) -> tuple[Any, Any]:
     for k in consts:
         if k not in names:
             _fail(f"/constants/{k}", f"not a constant of the program; constants: {sorted(names)}")
-    try:
-        if consts:
+    if consts:
+        try:
             prog, _ = stormpy.instantiate_constants(prog, dict(consts))
-        opts = stormpy.BuilderOptions(build_full=True)
-        opts.set_build_state_valuations()
-        opts.set_build_choice_labels()
-        model = stormpy.build_model(prog, options=opts)
-    except Exception as exc:
-        _fail("/constants" if "constant" in str(exc).lower() else "/program", f"Storm could not build the model: {exc}")
-    return prog, model
+        except Exception as exc:
+            _fail("/constants", f"Storm could not instantiate the constants: {exc}")
+    return prog
 
 
-def prism_to_spec(d: Mapping[str, Any]) -> dict[str, Any]:
-    """The ordinary ``"explicit"`` spec of a ``{"kind": "prism", ...}`` source (see the module docstring)."""
-    for k in d:
-        if k not in _SOURCE_FIELDS:
-            _fail(f"/{k}", f"unknown field; a prism source has {list(_SOURCE_FIELDS)}")
-    if "gamma" not in d:
-        _fail("/gamma", "required: PRISM programs have no discount and attnplan plans with one in (0, 1)")
-    prog, model = _build(d)
-    mtype = str(prog.model_type).rsplit(".", 1)[-1]
-    if mtype not in ("MDP", "DTMC"):
-        _fail("/program", f"a {mtype} program: only mdp and dtmc are supported")
-    # variables: globals first, then each module's, as declared
-    variables: list[tuple[str, list[str], str | None]] = []
+@dataclass(frozen=True)
+class _Declared:
+    """A program variable as declared: bool, or a bounded int ``lo..hi`` (its size known without listing it)."""
+
+    name: str
+    module: str | None
+    lo: int
+    hi: int
+    is_bool: bool
+
+    @property
+    def size(self) -> int:
+        return self.hi - self.lo + 1
+
+    def values(self) -> list[str]:
+        return ["false", "true"] if self.is_bool else [str(x) for x in range(self.lo, self.hi + 1)]
+
+
+def _declared(prog: Any) -> list[_Declared]:
+    """The variables, globals first, then each module's, as declared; their bounds evaluated (an undefined
+    constant in a bound is the source's mistake, named)."""
+    out: list[_Declared] = []
 
     def add(v: Any, module: str | None, is_bool: bool) -> None:
         if is_bool:
-            variables.append((v.name, ["false", "true"], module))
-        else:
+            out.append(_Declared(v.name, module, 0, 1, True))
+            return
+        try:
             lo, hi = v.lower_bound_expression.evaluate_as_int(), v.upper_bound_expression.evaluate_as_int()
-            variables.append((v.name, [str(x) for x in range(lo, hi + 1)], module))
+        except Exception as exc:
+            _fail("/constants", f"the bounds of variable {v.name} cannot be evaluated (an undefined constant?): "
+                                f"{exc}")
+        if hi < lo:
+            _fail("/program", f"variable {v.name} has the empty range [{lo}..{hi}]")
+        out.append(_Declared(v.name, module, lo, hi, False))
 
     for v in prog.global_boolean_variables:
         add(v, None, True)
@@ -106,6 +120,46 @@ def prism_to_spec(d: Mapping[str, Any]) -> dict[str, Any]:
             add(v, mod.name, True)
         for v in mod.integer_variables:
             add(v, mod.name, False)
+    return out
+
+
+def _build(prog: Any) -> Any:
+    """Storm's model of the program (reachable states, with valuations and choice labels)."""
+    import stormpy
+
+    try:
+        opts = stormpy.BuilderOptions(build_full=True)
+        opts.set_build_state_valuations()
+        opts.set_build_choice_labels()
+        return stormpy.build_model(prog, options=opts)
+    except Exception as exc:
+        _fail("/constants" if "constant" in str(exc).lower() else "/program", f"Storm could not build the model: {exc}")
+
+
+def prism_to_spec(d: Mapping[str, Any], limits: Any = None) -> dict[str, Any]:
+    """The ordinary ``"explicit"`` spec of a ``{"kind": "prism", ...}`` source (see the module docstring).
+
+    ``limits`` (``solver.spec.Limits``, its defaults when None): the declared domains' product and count are
+    checked against them before Storm builds the program (``ModelTooLargeError`` at ``/program``)."""
+    if limits is None:
+        from ..spec import Limits
+
+        limits = Limits()
+    for k in d:
+        if k not in _SOURCE_FIELDS:
+            _fail(f"/{k}", f"unknown field; a prism source has {list(_SOURCE_FIELDS)}")
+    if "gamma" not in d:
+        _fail("/gamma", "required: PRISM programs have no discount and attnplan plans with one in (0, 1)")
+    prog = _parse(d)
+    mtype = str(prog.model_type).rsplit(".", 1)[-1]
+    if mtype not in ("MDP", "DTMC"):
+        _fail("/program", f"a {mtype} program: only mdp and dtmc are supported")
+    declared = _declared(prog)
+    # The cost is decided before any work: the product of the declared domains (the explicit spec lists every
+    # product state, the unreachable ones as terminal) against the limits, before Storm explores anything.
+    check_domains("/program", [v.name for v in declared], [v.size for v in declared], limits)
+    variables = [(v.name, v.values(), v.module) for v in declared]
+    model = _build(prog)
     vnames = [v[0] for v in variables]
 
     S = model.nr_states

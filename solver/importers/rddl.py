@@ -47,7 +47,8 @@ from typing import Any, NoReturn
 
 import numpy as np
 
-from ..errors import InvalidModelError
+from ..errors import InvalidModelError, ModelTooLargeError
+from . import check_domains, check_table
 
 __all__ = ["RDDLModel", "load_rddl", "rddl_to_spec"]
 
@@ -659,7 +660,7 @@ def _split_sum(m: RDDLModel, e: Any, bind: Mapping[str, str], sign: float,
         out.append((sign, e, dict(bind)))
 
 
-def _reward_terms(m: RDDLModel, names: list[str], acts: list[dict[Key, bool]]) -> list[dict[str, Any]]:
+def _reward_terms(m: RDDLModel, names: list[str], acts: list[dict[Key, bool]], limits: Any) -> list[dict[str, Any]]:
     addends: list[tuple[float, Any, dict[str, str]]] = []
     _split_sum(m, m.lifted.reward, {}, 1.0, addends)
     by_scope: dict[tuple[Key, ...], np.ndarray] = {}
@@ -672,6 +673,8 @@ def _reward_terms(m: RDDLModel, names: list[str], acts: list[dict[Key, bool]]) -
                              f"({', '.join(display(k) for k in bad)}): the reward must depend on the current state "
                              "and the action only")
         svars = tuple(sorted((k for k in sc if m.kinds[k] == "state"), key=_order_key(m)))
+        check_table("/domain", f"a reward term over {[display(k) for k in svars]} (actions x their values)",
+                    (len(acts), *(len(m.domains[k]) for k in svars)), limits)
         env, shape = _grid(m, svars, acts)
         val = np.zeros(shape)
         for v, p in m.ev(e, bind, env, "reward"):
@@ -756,24 +759,36 @@ def _cost_and_modes(d: Mapping[str, Any], m: RDDLModel, variables: list[Key]) ->
     return costs, modes
 
 
-def rddl_to_spec(d: Mapping[str, Any]) -> dict[str, Any]:
+def rddl_to_spec(d: Mapping[str, Any], limits: Any = None) -> dict[str, Any]:
     """The ordinary ``"factored"`` spec of an ``{"kind": "rddl", ...}`` source (see the module docstring).
+
+    ``limits`` (``solver.spec.Limits``, its defaults when None) are checked before anything state-sized is
+    built: the groundings' count and the product of their domains, the actions, and the size of every CPT and
+    reward table before it is allocated (``ModelTooLargeError``).
 
     Raises
     ------
     InvalidModelError
         The source is malformed or uses an unsupported construct (``field`` names the source field; the reason
         names the construct and the CPF it is in).
+    ModelTooLargeError
+        The source exceeds ``limits``.
     """
+    if limits is None:
+        from ..spec import Limits
+
+        limits = Limits()
     for k in d:
         if k not in _SOURCE_FIELDS:
             _fail(f"/{k}", f"unknown field; an rddl source has {list(_SOURCE_FIELDS)}")
     m = load_rddl(d)
     lifted = m.lifted
-    names, acts = _actions(m)
     variables = list(m.domains)  # state fluents, then intermediate ones, in declaration order
     if not variables:
         _fail("/domain", "no state fluents")
+    check_domains("/instance", [display(k) for k in variables], [len(m.domains[k]) for k in variables], limits)
+    names, acts = _actions(m)  # at most _MAX_ACTION_COMBOS; compile_spec holds them to max_actions
+    cpt_entries = 0
     transitions: dict[str, Any] = {}
     for key in variables:
         lname = key[0] + "'" if m.kinds[key] == "state" else key[0]
@@ -796,6 +811,14 @@ def rddl_to_spec(d: Mapping[str, Any]) -> dict[str, Any]:
             m.domains.setdefault(ep, m.domains[p])
             m.int_lo.setdefault(ep, m.int_lo.get(p, 0))
             m.kinds.setdefault(ep, "next")
+        # the table's size is known from the parents' domains: checked before it (or its grid) is allocated
+        shape = (len(acts), *(len(m.domains[p]) for p in eval_parents), len(m.domains[key]))
+        check_table("/domain", f"the CPT of {display(key)} (actions x its parents' values x its values)", shape,
+                    limits)
+        cpt_entries += math.prod(shape)
+        if cpt_entries > limits.max_transitions:
+            raise ModelTooLargeError("/domain", f"the CPTs up to {display(key)} hold {cpt_entries:.3g} entries "
+                                                f"> limit {limits.max_transitions}")
         tab = _cpt(m, key, expr, bind, eval_parents, acts)
         groups: dict[bytes, list[int]] = {}
         for a in range(len(acts)):
@@ -833,7 +856,7 @@ def rddl_to_spec(d: Mapping[str, Any]) -> dict[str, Any]:
         "variables": [{"name": display(k), "values": list(m.domains[k])} for k in variables],
         "actions": names,
         "transitions": transitions,
-        "objectives": {"reward": {"terms": _reward_terms(m, names, acts)}},
+        "objectives": {"reward": {"terms": _reward_terms(m, names, acts, limits)}},
         "task": "reward",
         "x0": x0,
         "sensing_costs": costs,

@@ -81,3 +81,41 @@ def test_errors_name_the_field(src, field):
     with pytest.raises(InvalidModelError) as ei:
         compile_spec({"kind": "prism", **src})
     assert ei.value.field == field
+
+
+HUGE = """mdp
+module m
+  a : [0..1000] init 0;
+  b : [0..1000] init 0;
+  c : [0..1000] init 0;
+  [go] a < 1000 -> (a'=a+1);
+  [up] b < c -> (b'=b+1) & (c'=c-1);
+endmodule
+rewards "r" [go] true : 1; endrewards
+"""
+
+
+def test_the_declared_product_is_checked_before_storm_builds_anything(monkeypatch):
+    """Three [0..1000] variables declare 1e9 states (a 1 KB program used to grow the process by gigabytes while
+    the importer listed the product space): refused at /program before Storm explores a state."""
+    from solver.errors import ModelTooLargeError
+    from solver.spec import Limits
+
+    def no_build(*args, **kwargs):
+        raise AssertionError("stormpy.build_model must not run for a program that is too large")
+
+    monkeypatch.setattr(stormpy, "build_model", no_build)
+    with pytest.raises(ModelTooLargeError) as ei:
+        compile_spec({"kind": "prism", "program": HUGE, "gamma": 0.9}, limits=Limits(max_states=200_000))
+    assert ei.value.field == "/program"
+    assert "1e+09 states > limit 200000" in ei.value.reason and "a 1001" in ei.value.reason
+    with pytest.raises(ModelTooLargeError, match="variables > limit 2"):
+        compile_spec({"kind": "prism", "program": HUGE, "gamma": 0.9}, limits=Limits(max_variables=2))
+
+
+def test_a_program_within_the_limits_still_imports():
+    from solver.spec import Limits
+
+    small = HUGE.replace("1000", "9")
+    model = compile_spec({"kind": "prism", "program": small, "gamma": 0.9}, limits=Limits(max_states=1000))
+    assert model.n_states == 1000

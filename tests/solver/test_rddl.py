@@ -347,3 +347,31 @@ def test_cli_import_writes_the_spec_compile_spec_builds(tmp_path, lamps):
     for a, b in zip(m.joint(), lamps.joint(), strict=True):
         assert abs(a - b).max() < 1e-15
     np.testing.assert_array_equal(m.R, lamps.R)
+
+
+def test_the_domains_product_is_checked_before_any_cpt(monkeypatch):
+    """The groundings' domains are sized before a CPT is evaluated (the same rule as compile_spec's)."""
+    from solver.errors import ModelTooLargeError
+    from solver.importers import rddl
+    from solver.spec import Limits
+
+    def no_cpt(*args, **kwargs):
+        raise AssertionError("no CPT may be evaluated for a model that is too large")
+
+    monkeypatch.setattr(rddl, "_cpt", no_cpt)
+    with pytest.raises(ModelTooLargeError) as ei:
+        compile_spec({"kind": "rddl", "domain": LAMPS}, limits=Limits(max_states=2))
+    assert ei.value.field == "/instance" and "> limit 2" in ei.value.reason
+
+
+def test_a_cpt_is_sized_before_it_is_allocated():
+    """PushYourLuck (IPPC 2018): one CPT of 8.4e7 entries (640 MiB of float64) used to be allocated unchecked;
+    it is refused by its size, naming the fluent, before the array exists."""
+    from solver.errors import ModelTooLargeError
+    from solver.spec import Limits
+
+    with pytest.raises(ModelTooLargeError) as ei:
+        compile_spec({"kind": "rddl", "domain": "PushYourLuck_ippc2018", "instance": "1"},
+                     limits=Limits(max_states=10**12, max_variables=64, max_transitions=50_000_000))
+    assert ei.value.field == "/domain"
+    assert "the CPT of die-value-seen(1)" in ei.value.reason and "8.39e+07 entries" in ei.value.reason
