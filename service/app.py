@@ -218,6 +218,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                     "application/problem+json (RFC 9457) with the JSON pointer of each offending field.",
         lifespan=lifespan,
         generate_unique_id_function=operation_id,
+        dependencies=[Depends(problems.no_repeated_query)],  # strict parsing: a repeated query parameter is a 422
         separate_input_output_schemas=False,
         docs_url=None,  # /docs and /redoc come from packaged assets, no CDN (service/routes/ui.py)
         redoc_url=None,

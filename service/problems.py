@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import json
 import logging
-from collections.abc import Sequence
+from collections import Counter
+from collections.abc import Callable, Coroutine, Sequence
 from typing import Any
 
-from fastapi import FastAPI, Request
+from fastapi import FastAPI, Request, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from fastapi.routing import APIRoute
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
@@ -180,6 +183,11 @@ def install(app: FastAPI) -> None:
         log.warning("solver error on %s: %s", request.url.path, exc)
         return problem_response(request, 500, "solver-error", "Solver failed", str(exc))
 
+    @app.exception_handler(DuplicateKeyError)
+    async def _duplicate(request: Request, exc: DuplicateKeyError) -> JSONResponse:
+        return problem_response(request, 400, "duplicate-key", "Duplicate key in the request body", str(exc.detail),
+                                [FieldError(pointer=exc.pointer, detail=f"duplicate key {exc.key!r}")])
+
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         titles = {400: "Bad request", 404: "Not found", 405: "Method not allowed", 401: "Unauthorized",
@@ -210,3 +218,98 @@ def problem_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
         out[c] = {"description": text.get(c, "Error"), "model": Problem,
                   "content": {PROBLEM_JSON: {"schema": {"$ref": "#/components/schemas/Problem"}}}}
     return out
+
+
+# ------------------------------------------------------------------------------------------ strict parsing
+class DuplicateKeyError(StarletteHTTPException):
+    """A JSON object of the body names a member twice (``{"T": 4, "T": 3}``): a 400 naming the key and its
+    pointer, never "the last one wins"."""
+
+    def __init__(self, pointer: str, key: str) -> None:
+        super().__init__(400, f"duplicate key {key!r} at {pointer} (a JSON object names each member once)")
+        self.pointer, self.key = pointer, key
+
+
+class _Pairs(list):  # type: ignore[type-arg]
+    """An object's members in order, duplicates kept (to find the first duplicate's pointer)."""
+
+
+def _unique_object(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    d = dict(pairs)
+    if len(d) != len(pairs):
+        raise _Duplicate
+    return d
+
+
+class _Duplicate(Exception):
+    pass
+
+
+def _escape(key: str) -> str:
+    return key.replace("~", "~0").replace("/", "~1")
+
+
+def _first_duplicate(x: Any, path: str) -> tuple[str, str] | None:
+    """(pointer, key) of the first duplicated member, in document order, top down."""
+    if isinstance(x, _Pairs):
+        seen: set[str] = set()
+        for k, _ in x:
+            if k in seen:
+                return f"{path}/{_escape(k)}", k
+            seen.add(k)
+        children = ((f"{path}/{_escape(k)}", v) for k, v in x)
+    elif isinstance(x, list):
+        children = ((f"{path}/{i}", v) for i, v in enumerate(x))
+    else:
+        return None
+    for p, v in children:
+        found = _first_duplicate(v, p)
+        if found is not None:
+            return found
+    return None
+
+
+def loads_strict(body: bytes | str) -> Any:
+    """``json.loads`` that refuses duplicate keys (``DuplicateKeyError`` naming the first one); otherwise the
+    same result and the same ``JSONDecodeError`` for text that is not JSON."""
+    try:
+        return json.loads(body, object_pairs_hook=_unique_object)
+    except _Duplicate:
+        found = _first_duplicate(json.loads(body, object_pairs_hook=_Pairs), "")
+        assert found is not None  # the first parse saw one
+        raise DuplicateKeyError(*found) from None
+
+
+class StrictJSONRequest(Request):
+    """A request whose JSON body is parsed by ``loads_strict``."""
+
+    async def json(self) -> Any:
+        if not hasattr(self, "_json"):
+            self._json = loads_strict(await self.body())
+        return self._json
+
+
+class StrictRoute(APIRoute):
+    """The route class of every router: bodies parsed strictly (FastAPI's documented custom-Request pattern)."""
+
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        handler = super().get_route_handler()
+
+        async def strict(request: Request) -> Response:
+            # the body is read (and kept) by the request the exception handlers see, then shared with ours
+            body = await request.body()
+            ours = StrictJSONRequest(request.scope, request.receive)
+            ours._body = body
+            return await handler(ours)
+
+        return strict
+
+
+async def no_repeated_query(request: Request) -> None:
+    """A query parameter given twice (``?mode=sync&mode=async``) is a 422 naming it, never "the last one wins"."""
+    counts = Counter(k for k, _ in request.query_params.multi_items())
+    repeated = sorted(k for k, n in counts.items() if n > 1)
+    if repeated:
+        raise ProblemError(422, "validation-error", "Request validation failed",
+                           f"query parameter(s) given more than once: {repeated}",
+                           [FieldError(pointer=f"query:{k}", detail="given more than once") for k in repeated])

@@ -9,7 +9,7 @@ from pydantic import Field
 
 from ..deps import CallerDep, Planning
 from ..planning import SOURCE_FIELDS, Claim
-from ..problems import FieldError, ProblemError, problem_responses
+from ..problems import FieldError, ProblemError, StrictRoute, problem_responses
 from ..schemas import (
     ConstrainedRequest,
     JobStatus,
@@ -20,7 +20,7 @@ from ..schemas import (
     _Body,
 )
 
-router = APIRouter(prefix="/v1", tags=["batch"])
+router = APIRouter(route_class=StrictRoute, prefix="/v1", tags=["batch"])
 
 MAX_ITEMS = 1000
 ItemId = Annotated[str, Field(min_length=1, max_length=128)]

@@ -17,9 +17,9 @@ from ..controllers import (
 )
 from ..deps import Planning, get_tenant
 from ..planning import Caller
-from ..problems import problem_responses
+from ..problems import StrictRoute, problem_responses
 
-router = APIRouter(prefix="/v1/controllers", tags=["controllers"])
+router = APIRouter(route_class=StrictRoute, prefix="/v1/controllers", tags=["controllers"])
 
 ERRORS = problem_responses(400, 401, 404, 409, 413, 422, 429, 500, 503, 504)
 Tenant = Annotated[str, Depends(get_tenant)]

@@ -6,10 +6,10 @@ from fastapi import APIRouter, Depends, Response
 
 from .. import metrics
 from ..deps import Planning, require_token
-from ..problems import ProblemError, problem_responses
+from ..problems import ProblemError, StrictRoute, problem_responses
 from ..schemas import Health, Readiness
 
-router = APIRouter(tags=["health"])
+router = APIRouter(route_class=StrictRoute, tags=["health"])
 
 
 @router.get("/healthz", response_model=Health, status_code=200, responses={})

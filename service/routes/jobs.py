@@ -5,10 +5,10 @@ from __future__ import annotations
 from fastapi import APIRouter, Path
 
 from ..deps import Planning, Tenant
-from ..problems import ProblemError, problem_responses
+from ..problems import ProblemError, StrictRoute, problem_responses
 from ..schemas import JobStatus
 
-router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+router = APIRouter(route_class=StrictRoute, prefix="/v1/jobs", tags=["jobs"])
 
 JobId = Path(max_length=64, pattern=r"^[0-9a-f]+$")
 

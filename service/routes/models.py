@@ -8,10 +8,10 @@ from fastapi import APIRouter, Path
 from fastapi.responses import JSONResponse
 
 from ..deps import CallerDep, Planning, Tenant
-from ..problems import ProblemError, problem_responses
+from ..problems import ProblemError, StrictRoute, problem_responses
 from ..schemas import ModelCreateRequest, ModelInfo
 
-router = APIRouter(prefix="/v1/models", tags=["models"])
+router = APIRouter(route_class=StrictRoute, prefix="/v1/models", tags=["models"])
 
 
 @router.post("", response_model=ModelInfo, status_code=201,

@@ -7,7 +7,7 @@ from typing import Any
 from fastapi import APIRouter, Depends, Query
 
 from ..deps import CallerDep, Planning, known_query
-from ..problems import problem_responses
+from ..problems import StrictRoute, problem_responses
 from ..schemas import (
     TYPED_JOBS,
     ConstrainedRequest,
@@ -23,7 +23,8 @@ from ..schemas import (
     SustainingBoundResponse,
 )
 
-router = APIRouter(prefix="/v1", tags=["planning"], dependencies=[Depends(known_query("mode"))])
+router = APIRouter(route_class=StrictRoute, prefix="/v1", tags=["planning"],
+                   dependencies=[Depends(known_query("mode"))])
 
 ModeQuery = Query("sync", description="'async' always answers 202 with a job; 'sync' does too when the "
                                        "estimated work exceeds the server's threshold.")

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Path
 
-from ..problems import ProblemError, problem_responses
+from ..problems import ProblemError, StrictRoute, problem_responses
 from ..schemas import Preset, PresetList
 from ..worker import spec_identity
 
-router = APIRouter(prefix="/v1/presets", tags=["models"])
+router = APIRouter(route_class=StrictRoute, prefix="/v1/presets", tags=["models"])
 
 
 def _preset(name: str) -> Preset:

@@ -7,9 +7,10 @@ from typing import Any
 from fastapi import APIRouter, Query
 
 from ..deps import CallerDep, Planning
+from ..problems import StrictRoute
 from ..schemas import RunMode
 
-router = APIRouter(prefix="/v1/_test", include_in_schema=False)
+router = APIRouter(route_class=StrictRoute, prefix="/v1/_test", include_in_schema=False)
 
 
 @router.post("/sleep", status_code=200)

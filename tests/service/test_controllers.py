@@ -159,8 +159,9 @@ def test_bad_definitions(client) -> None:
 def test_a_tenant_sees_only_its_own_controllers(tmp_path) -> None:
     from .support import service_client
 
-    alice, bob = {"Authorization": "Bearer alice-token-0123456789"}, {"Authorization": "Bearer bob-token-0123456789ab"}
-    with service_client(tmp_path, solver_workers=1, api_tokens={"alice": "alice-token-0123456789", "bob": "bob-token-0123456789ab"}) as c:
+    tokens = {"alice": "alice-token-0123456789", "bob": "bob-token-0123456789ab"}
+    alice, bob = ({"Authorization": f"Bearer {tokens[t]}"} for t in ("alice", "bob"))
+    with service_client(tmp_path, solver_workers=1, api_tokens=tokens) as c:
         r = c.post("/v1/controllers", json={"model": TINY, "T": 2}, headers=alice)
         assert r.status_code == 201, r.text
         cid = r.json()["id"]

@@ -23,7 +23,8 @@ def test_token_required(guarded) -> None:
     assert r.headers["www-authenticate"].startswith("Bearer")
     assert_problem(guarded.get("/v1/presets", headers={"Authorization": "Basic czNjcmV0"}), 401)
     assert_problem(guarded.get("/metrics"), 401)
-    ok = guarded.post("/v1/solve", json={"model": TINY, "T": 1}, headers={"Authorization": "Bearer s3cret-token-0123456789"})
+    ok = guarded.post("/v1/solve", json={"model": TINY, "T": 1},
+                      headers={"Authorization": "Bearer s3cret-token-0123456789"})
     assert ok.status_code == 200, ok.text
 
 
