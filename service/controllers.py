@@ -7,23 +7,21 @@ option state between steps:
 
 - **stateful**: the store holds it; each step reads it and writes the next one (a concurrent step on the same
   controller is a 409: the update is conditional on the version read);
-- **stateless**: the client sends back the ``token`` of the previous answer (the state, signed with HMAC-SHA256
-  under ``ATTNPLAN_CONTROLLER_TOKEN_KEY``); the store's state is then neither read nor written, so any replica
-  sharing the key and the store answers.  Every answer carries the token of its next state.
+- **stateless**: the client sends back the ``token`` of the previous answer (the state, signed and timed by
+  itsdangerous under one key for every process: ``ATTNPLAN_CONTROLLER_TOKEN_KEY``, else a random key kept in the
+  store; valid ``ATTNPLAN_CONTROLLER_TOKEN_TTL_S``); the store's state is then neither read nor written, so any
+  process or replica sharing the store answers.  Every answer carries the token of its next state.
 """
 
 from __future__ import annotations
 
-import base64
-import hashlib
-import hmac
 import json
-import secrets
 import time
 import uuid
 import weakref
 from typing import Annotated, Any, Literal
 
+from itsdangerous import BadSignature, SignatureExpired, URLSafeTimedSerializer
 from pydantic import Field
 
 from .planning import PlanningService
@@ -41,9 +39,6 @@ from .schemas import (
     _Request,
 )
 from .store import Store
-
-TOKEN_CONTEXT = b"attnplan-controller-token-v1."
-_PROCESS_KEY = secrets.token_bytes(32)  # used when ATTNPLAN_CONTROLLER_TOKEN_KEY is unset
 
 TABLE = """
 CREATE TABLE IF NOT EXISTS controllers (
@@ -175,24 +170,32 @@ class EpisodeResponse(_Next):
 
 
 # ------------------------------------------------------------------------------------------ the tokens
-def _b64(b: bytes) -> str:
-    return base64.urlsafe_b64encode(b).rstrip(b"=").decode()
+# Signed and timed by itsdangerous (its canonical compact-JSON payload, a timestamp, an HMAC-SHA1 signature under
+# a key derived from the secret and this salt): no hand-made encoding.
+TOKEN_SALT = "attnplan-controller-token-v1"
+STORE_KEY_NAME = "controller-token-key"
+_STORE_KEYS: weakref.WeakKeyDictionary[Store, str] = weakref.WeakKeyDictionary()
 
 
-def _unb64(s: str) -> bytes:
-    return base64.urlsafe_b64decode(s + "=" * (-len(s) % 4))
-
-
-def token_key(planning: PlanningService) -> bytes:
+def token_key(planning: PlanningService) -> str:
+    """The one signing key of every process: ``ATTNPLAN_CONTROLLER_TOKEN_KEY``, else a random key made once and
+    kept in the store (``service_keys``), which every process and replica sharing the store reads."""
     key = planning.settings.controller_token_key
-    return _PROCESS_KEY if key is None else key.get_secret_value().encode()
+    if key is not None:
+        return key.get_secret_value()
+    store = planning.store
+    if store not in _STORE_KEYS:
+        _STORE_KEYS[store] = store.service_key(STORE_KEY_NAME)
+    return _STORE_KEYS[store]
 
 
-def sign(key: bytes, cid: str, state: dict[str, Any]) -> str:
-    """``base64url(payload).base64url(HMAC-SHA256(key, context || payload))``; the payload names the controller."""
-    payload = _b64(json.dumps({"c": cid, "s": state}, sort_keys=True, separators=(",", ":")).encode())
-    mac = hmac.new(key, TOKEN_CONTEXT + payload.encode(), hashlib.sha256).digest()
-    return f"{payload}.{_b64(mac)}"
+def _serializer(key: str | bytes) -> URLSafeTimedSerializer:
+    return URLSafeTimedSerializer(key, salt=TOKEN_SALT)
+
+
+def sign(key: str | bytes, cid: str, state: dict[str, Any]) -> str:
+    """The token of an option state of controller ``cid`` (the payload names the controller)."""
+    return str(_serializer(key).dumps({"c": cid, "s": state}))
 
 
 def _bad_token(detail: str) -> ProblemError:
@@ -200,17 +203,17 @@ def _bad_token(detail: str) -> ProblemError:
                         [FieldError(pointer="/token", detail=detail)])
 
 
-def verify(key: bytes, cid: str, token: str) -> dict[str, Any]:
-    """The state a token carries, or a 422 at ``/token`` (bad form, bad signature, another controller)."""
-    payload, _, mac = token.partition(".")
+def verify(key: str | bytes, cid: str, token: str, max_age_s: float | None = None) -> dict[str, Any]:
+    """The state a token carries, or a 422 at ``/token`` (bad form or signature, expired, another controller)."""
     try:
-        given = _unb64(mac)
-    except ValueError:
-        raise _bad_token("not a controller token") from None
-    want = hmac.new(key, TOKEN_CONTEXT + payload.encode(), hashlib.sha256).digest()
-    if not mac or not hmac.compare_digest(given, want):
-        raise _bad_token("the signature does not match (a token of another server key, or altered)")
-    body = json.loads(_unb64(payload))
+        body = _serializer(key).loads(token, max_age=max_age_s)
+    except SignatureExpired as exc:
+        raise _bad_token(f"the token expired ({exc}); tokens are valid for {max_age_s:g} s: start an episode or "
+                         "step on the stored state") from None
+    except BadSignature:
+        raise _bad_token("the signature does not match (a token of another server key, or altered)") from None
+    if not isinstance(body, dict) or not isinstance(body.get("s"), dict):
+        raise _bad_token("not a controller token")
     if body.get("c") != cid:
         raise _bad_token("the token belongs to another controller")
     return dict(body["s"])
@@ -323,7 +326,8 @@ async def step(planning: PlanningService, tenant: str, cid: str, req: Controller
     row = table_of(planning).get(cid, tenant)
     if row is None:
         raise _not_found(cid)
-    state = verify(token_key(planning), cid, req.token) if req.token is not None else row["state"]
+    state = verify(token_key(planning), cid, req.token, planning.settings.controller_token_ttl_s) \
+        if req.token is not None else row["state"]
     res = await _run(planning, row["source"], row["definition"],
                      {"action": "step", "state": state, "observation": req.observation, "u": req.u})
     if req.token is None and not table_of(planning).update_state(cid, row["version"], res["state"]):

@@ -51,8 +51,10 @@ class Settings(BaseSettings):
 
     controller_token_key: SecretStr | None = Field(
         default=None,
-        description="HMAC-SHA256 key signing the option-state tokens of stateless controller steps. Set the same "
-        "key on every replica; unset: a random key per server process (its tokens are valid on that process only).")
+        description="Key (at least 32 characters) signing the option-state tokens of stateless controller steps. "
+        "Unset: a random key made once and kept in the store, shared by every server process and replica on it.")
+    controller_token_ttl_s: float = Field(default=86_400.0, gt=0, le=365 * 86_400.0,
+                                          description="How long a controller token is valid, in seconds.")
 
     # --- request and model limits
     max_body_bytes: int = Field(default=2_000_000, ge=1, description="Largest request body accepted (else 413).")

@@ -170,3 +170,64 @@ def test_a_tenant_sees_only_its_own_controllers(tmp_path) -> None:
         obs = {v: "(0,0)" for v in r.json()["sense_now"]}
         assert_problem(c.post(f"/v1/controllers/{cid}/step", json={"observation": obs}, headers=bob), 404)
         assert_problem(c.post(f"/v1/controllers/{cid}/step", json={"observation": obs}), 401)
+
+
+def test_a_token_of_one_server_process_is_valid_on_another(tmp_path) -> None:
+    """One key for every process (kept in the store when ATTNPLAN_CONTROLLER_TOKEN_KEY is unset): a stateless
+    token made by one server process steps on another (a random key per process refused it)."""
+    import os
+    import signal
+
+    import httpx
+
+    from .support import free_port, start_uvicorn, wait_ready
+
+    ports = [free_port(), free_port()]
+    procs = [start_uvicorn(p, tmp_path) for p in ports]
+    try:
+        a, b = (httpx.Client(base_url=f"http://127.0.0.1:{p}", timeout=60) for p in ports)
+        wait_ready(a)
+        wait_ready(b)
+        c = a.post("/v1/controllers", json={"model": TINY, "T": 2})
+        assert c.status_code == 201, c.text
+        ctl = c.json()
+        obs = {v: {"robot": "(0,0)"}.get(v, "(2,2)") for v in ctl["sense_now"]}
+        r = b.post(f"/v1/controllers/{ctl['id']}/step", json={"observation": obs, "token": ctl["token"]})
+        assert r.status_code == 200, r.text
+        e = b.post(f"/v1/controllers/{ctl['id']}/episodes", json={"stateless": True})
+        assert a.post(f"/v1/controllers/{ctl['id']}/step", json={"observation": obs, "token": e.json()["token"]}
+                      ).status_code == 200
+    finally:
+        for p in procs:
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            p.wait(10)
+
+
+def test_tokens_expire(client, monkeypatch) -> None:
+    import itsdangerous
+
+    real = itsdangerous.TimestampSigner.get_timestamp
+    c = _create(client, T=2, weights=[0.5, 0.5])
+    url = f"/v1/controllers/{c['id']}/step"
+    ttl = client.app.state.settings.controller_token_ttl_s
+    # a token signed longer ago than the time to live
+    monkeypatch.setattr(itsdangerous.TimestampSigner, "get_timestamp", lambda self: real(self) - int(ttl) - 5)
+    old = client.post(f"/v1/controllers/{c['id']}/episodes", json={"stateless": True}).json()["token"]
+    monkeypatch.setattr(itsdangerous.TimestampSigner, "get_timestamp", real)
+    problem = assert_problem(client.post(url, json={"observation": PAPER_X0, "token": old}), 422, "/token")
+    assert "expired" in problem["detail"]
+    fresh = client.post(f"/v1/controllers/{c['id']}/episodes", json={"stateless": True}).json()["token"]
+    assert client.post(url, json={"observation": PAPER_X0, "token": fresh}).status_code == 200
+
+
+def test_a_configured_key_signs_and_another_key_does_not_verify() -> None:
+    state = {"episode": 0, "time": 0, "option": -1, "step": 0, "component": -1, "done": False}
+    token = sign("k" * 32, "c1", state)
+    assert verify("k" * 32, "c1", token, 60) == state
+    with pytest.raises(ProblemError, match="signature"):
+        verify("j" * 32, "c1", token, 60)
+    with pytest.raises(ProblemError, match="another controller"):
+        verify("k" * 32, "c2", token, 60)
