@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import json
 import os
 import random
 import signal
@@ -24,13 +25,17 @@ import subprocess
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import httpx
 
 ROOT = Path(__file__).resolve().parents[1]
-TOKEN = "fault-token-0123456789"
+TOKEN = "fault-token-0123456789"  # the tenant "default"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
+OTHER_TOKEN = "fault-other-tenant-0123456789"  # the tenant "other"
+OTHER = {"Authorization": f"Bearer {OTHER_TOKEN}"}
+RACERS = 50  # concurrent requests with one Idempotency-Key, each over its own connection
 
 
 def free_port() -> int:
@@ -44,7 +49,8 @@ def start(port: int, data: Path, database_url: str | None = None) -> subprocess.
            **({"ATTNPLAN_DATABASE_URL": database_url} if database_url else {}),
            "ATTNPLAN_DATA_DIR": str(data), "ATTNPLAN_SOLVER_WORKERS": "2", "ATTNPLAN_WARM_PRESETS": "[]",
            "ATTNPLAN_HEARTBEAT_S": "0.5", "ATTNPLAN_TEST_HOOKS": "1", "ATTNPLAN_JOB_MAX_ATTEMPTS": "10",
-           "ATTNPLAN_API_TOKEN": TOKEN, "ATTNPLAN_DISPATCH_S": "0.2"}
+           "ATTNPLAN_API_TOKEN": TOKEN, "ATTNPLAN_API_TOKENS": json.dumps({"other": OTHER_TOKEN}),
+           "ATTNPLAN_DISPATCH_S": "0.2"}
     return subprocess.Popen([sys.executable, "-m", "uvicorn", "service.main:app", "--host", "127.0.0.1", "--port",
                              str(port), "--log-level", "error"], cwd=ROOT, env=env, start_new_session=True)
 
@@ -93,8 +99,15 @@ def hostile(c: httpx.Client) -> list[tuple[str, list[int]]]:
     for spec in ({**tiny, "rows": -1}, {**tiny, "gamma": 1.5}, {"kind": "explicit"}, {"kind": "nope"},
                  {**tiny, "agents": [[9, 9]]}, {**tiny, "rows": 10**6, "cols": 10**6}):
         classes["invalid or huge models"].append(c.post("/v1/solve", json={"model": spec}, headers=AUTH))
-    for q in ("T=1", "mode=later", "mode=", "mode=async&mode=sync"):
+    for q in ("T=1", "mode=later", "mode=", "mode=async&mode=sync", "mode=sync&mode=sync"):
         classes["bad query parameters"].append(c.post(f"/v1/solve?{q}", json={"model": tiny}, headers=AUTH))
+    for body in (b'{"model": {"kind": "capture", "rows": 3, "rows": 4}}', b'{"preset": "paper-4x4", "T": 4, "T": 3}'):
+        classes["duplicate keys"].append(c.post("/v1/solve", content=body, headers=raw))
+    for body in ({"preset": "paper-4x4", "tol": 5e-324}, {"preset": "paper-4x4", "weights": [5e-324, 1]},
+                 {"preset": "paper-4x4", "weights": [1e300, 1e300]}):
+        classes["work the contract does not bound"].append(c.post("/v1/pareto", json=body, headers=AUTH))
+    for body in ({"preset": "paper-4x4", "budget": None}, {"preset": "paper-4x4", "weights": None}):
+        classes["null where the schema has none"].append(c.post("/v1/controllers", json=body, headers=AUTH))
     classes["oversized body"].append(c.post("/v1/solve", content=b"{" + b" " * 3_000_000 + b"}", headers=raw))
     for method, path in (("OPTIONS", "/v1/jobs/abc"), ("PUT", "/v1/solve"), ("GET", "/v1/solve"),
                          ("DELETE", "/v1/models/x"), ("GET", "/v1/jobs/../../etc/passwd"), ("GET", "/v1/jobs/ZZ")):
@@ -108,6 +121,67 @@ def hostile(c: httpx.Client) -> list[tuple[str, list[int]]]:
         c.post("/v1/solve?mode=async", json={"model": tiny, "T": 1}, headers=key),
         c.post("/v1/solve?mode=async", json={"model": tiny, "T": 2}, headers=key)]
     return [(name, [r.status_code for r in rs]) for name, rs in classes.items()]
+
+
+def concurrent_idempotency(urls: list[str], journal: Path, tag: str, mode: str) -> dict[str, int]:
+    """``RACERS`` requests with one key sent at once, each over its own connection, spread over the servers: the
+    distinct answers (job ids, or bodies) and the executions the journal saw (both must be 1)."""
+    path = f"/v1/_test/sleep?mode={mode}&seconds=0.3&journal={journal}&tag={tag}"
+
+    def one(i: int) -> httpx.Response:
+        with httpx.Client(base_url=urls[i % len(urls)], timeout=120, headers=AUTH) as c:
+            return c.post(path, headers={"Idempotency-Key": tag})
+
+    with ThreadPoolExecutor(RACERS) as ex:
+        answers = list(ex.map(one, range(RACERS)))
+    ok = [r for r in answers if r.status_code in (200, 202)]
+    ids = {r.json()["id"] if mode == "async" else r.text for r in ok}
+    if mode == "async":
+        with httpx.Client(base_url=urls[0], timeout=60, headers=AUTH) as c:
+            deadline = time.monotonic() + 120
+            while time.monotonic() < deadline and any(
+                    c.get(f"/v1/jobs/{i}").json().get("status") in ("queued", "running") for i in ids):
+                time.sleep(0.2)
+    executions = collections.Counter(journal.read_text().split()).get(tag, 0) if journal.exists() else 0
+    return {"requests": RACERS, "errors": RACERS - len(ok), "answers": len(ids), "executions": executions}
+
+
+def _probe(c: httpx.Client, method: str, path: str, body: object, ids: dict[str, str]) -> str:
+    """The other tenant's answer to one request naming ``ids`` (masked in the answer)."""
+    b = json.loads(json.dumps(body).replace("{m}", ids["m"])) if body is not None else None
+    r = c.request(method, path.format(**ids), json=b, headers=OTHER)
+    text = r.text
+    for v in ids.values():
+        text = text.replace(v, "ID")
+    return f"{r.status_code} {text}"
+
+
+def cross_tenant(c: httpx.Client) -> tuple[int, list[str]]:
+    """The tenant "other" against the default tenant's model, job and controller, on every route that takes an
+    id: each answer must be exactly the answer for an id that was never stored (ids masked).  (checks, leaks)."""
+    tiny = {"kind": "capture", "rows": 3, "cols": 3, "walls": [[1, 1]], "robot": [0, 0], "agents": [[2, 0]]}
+    mid = c.post("/v1/models", json={"model": tiny}, headers=AUTH).json()["id"]
+    job = c.post("/v1/solve?mode=async", json={"model_id": mid, "T": 1}, headers=AUTH).json()["id"]
+    ctl = c.post("/v1/controllers", json={"model_id": mid, "T": 2}, headers=AUTH).json()
+    cid, never_m, never_j, never_c = ctl["id"], "0" * 64, "0" * 32, "0" * 32
+    obs = {v: "(0,0)" for v in ctl["sense_now"]}
+    probes = [("GET", "/v1/models/{m}", None), ("GET", "/v1/jobs/{j}", None), ("DELETE", "/v1/jobs/{j}", None),
+              ("GET", "/v1/controllers/{c}", None), ("POST", "/v1/controllers/{c}/step", {"observation": obs}),
+              ("POST", "/v1/controllers/{c}/step", {"observation": obs, "token": ctl["token"]}),
+              ("POST", "/v1/controllers/{c}/episodes", {}),
+              ("POST", "/v1/solve", {"model_id": "{m}", "T": 1}), ("POST", "/v1/pareto", {"model_id": "{m}", "T": 1}),
+              ("POST", "/v1/batch", {"items": [{"query": "solve", "model_id": "{m}", "T": 1}]}),
+              ("POST", "/v1/controllers", {"model_id": "{m}", "T": 2})]
+    leaks = []
+    for method, path, body in probes:
+        theirs = _probe(c, method, path, body, {"m": mid, "j": job, "c": cid})
+        never = _probe(c, method, path, body, {"m": never_m, "j": never_j, "c": never_c})
+        if theirs != never or theirs.startswith("2"):
+            leaks.append(f"{method} {path}: {theirs[:80]} vs {never[:80]}")
+    again = c.post("/v1/models", json={"model": tiny}, headers=OTHER)
+    if again.status_code != 201:  # the same spec is a new model for another tenant
+        leaks.append(f"POST /v1/models of the other tenant's spec: {again.status_code}")
+    return len(probes) + 1, leaks
 
 
 def run(store: str, cycles: int, n_jobs: int, rng: random.Random, database_url: str | None
@@ -157,6 +231,9 @@ def run(store: str, cycles: int, n_jobs: int, rng: random.Random, database_url: 
                     if j.get("status") not in ("queued", "running"):
                         final[tag] = j
             time.sleep(0.3)
+        urls = [f"http://127.0.0.1:{p}" for p in ports]
+        races = [concurrent_idempotency(urls, journal, f"race-{mode}", mode) for mode in ("async", "sync")]
+        tenant_checks, leaks = cross_tenant(clients[-1])
         hostile_rows = hostile(clients[-1])
     finally:
         for c in clients:
@@ -173,7 +250,9 @@ def run(store: str, cycles: int, n_jobs: int, rng: random.Random, database_url: 
         "succeeded": statuses.get("succeeded", 0), "lost": len(jobs) - statuses.get("succeeded", 0),
         "duplicated": sum(1 for n in done.values() if n > 1), "unfinished": len(jobs) - len(final),
         "attempts": ", ".join(f"{k}: {v}" for k, v in sorted(attempts.items())),
-        "seconds": round(time.monotonic() - t0)}
+        "seconds": round(time.monotonic() - t0),
+        "races": races, "race_bad": sum(r["errors"] + (r["answers"] != 1) + (r["executions"] != 1) for r in races),
+        "tenant_checks": tenant_checks, "leaks": leaks}
     return figures, hostile_rows
 
 
@@ -215,6 +294,16 @@ def main(argv: list[str] | None = None) -> int:
         *[f"| {f['store']} | {f['kills']} | {f['submitted']} | {f['succeeded']} | {f['lost']} | {f['duplicated']} | "
           f"{f['unfinished']} | {f['attempts']} | {f['seconds']} |" for f in rows],
         *([skipped, ""] if skipped else [""]),
+        f"## Concurrent idempotency: {RACERS} requests with one Idempotency-Key at once, each over its own "
+        "connection (spread over the replicas)", "",
+        "| store | mode | requests | errors | distinct answers | executions |", "|---|---|---|---|---|---|",
+        *[f"| {f['store']} | {mode} | {r['requests']} | {r['errors']} | {r['answers']} | {r['executions']} |"
+          for f in rows for mode, r in zip(("async (202, one job)", "sync (200, one answer)"), f["races"])],  # type: ignore[call-overload]
+        "", "## Cross-tenant: another tenant against a tenant's model, job and controller", "",
+        "| store | checks | leaks (an answer that differs from that for an id never stored) |", "|---|---|---|",
+        *[f"| {f['store']} | {f['tenant_checks']} | {len(f['leaks']) or 0}"  # type: ignore[arg-type]
+          f"{': ' + '; '.join(f['leaks']) if f['leaks'] else ''} |" for f in rows],  # type: ignore[arg-type]
+        "",
         "A duplicate execution is a task that ran to completion twice (its solver process finished, but its server "
         "died before recording the result, so it ran again).", "",
         f"## Hostile inputs: {sum(len(c) for _, c in hostile_rows)} requests in {len(hostile_rows)} classes, "
@@ -224,7 +313,8 @@ def main(argv: list[str] | None = None) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("\n".join(lines))
     print("\n".join(lines))
-    bad = sum(int(f["lost"]) + int(f["duplicated"]) for f in rows) + server_errors  # type: ignore[call-overload]
+    bad = sum(int(f["lost"]) + int(f["duplicated"]) + int(f["race_bad"]) + len(f["leaks"])  # type: ignore[call-overload, arg-type]
+              for f in rows) + server_errors
     return 0 if bad == 0 else 1
 
 
