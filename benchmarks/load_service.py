@@ -132,7 +132,9 @@ def main() -> int:
                 return 1
             time.sleep(0.2)
         rss_before = rss_kib(server.pid)
+        load_before = os.getloadavg()
         lat, errors, elapsed = asyncio.run(run(base, args.clients, duration, args.max_requests))
+        load_after = os.getloadavg()
         rss_after = rss_kib(server.pid)
     finally:
         server.terminate()
@@ -146,12 +148,13 @@ def main() -> int:
     print(f"### Service load: {args.clients} clients, weighted solve of cached paper-4x4 (T=4), {kind}, "
           f"{elapsed:.0f} s, {args.web_workers} server process(es) x {args.solver_workers} solver processes\n")
     print("| requests ok | errors | throughput (req/s) | p50 (ms) | p99 (ms) | mean (ms) | RSS before (MiB) "
-          "| RSS after (MiB) |")
-    print("|---:|---|---:|---:|---:|---:|---:|---:|")
+          "| RSS after (MiB) | load average (1 min) start -> end |")
+    print("|---:|---|---:|---:|---:|---:|---:|---:|---|")
     err = ", ".join(f"{k}: {v}" for k, v in sorted(errors.items())) or "0"
     mean = statistics.fmean(lat) * 1e3 if lat else float("nan")
     print(f"| {n} | {err} | {n / elapsed:.1f} | {pct(lat, 0.5) * 1e3:.1f} | {pct(lat, 0.99) * 1e3:.1f} "
-          f"| {mean:.1f} | {rss_before / 1024:.0f} | {rss_after / 1024:.0f} |")
+          f"| {mean:.1f} | {rss_before / 1024:.0f} | {rss_after / 1024:.0f} "
+          f"| {load_before[0]:.2f} -> {load_after[0]:.2f} |")
     return 0
 
 

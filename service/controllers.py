@@ -16,6 +16,7 @@ option state between steps:
 from __future__ import annotations
 
 import json
+import math
 import time
 import uuid
 import weakref
@@ -206,7 +207,7 @@ def _bad_token(detail: str) -> ProblemError:
 def verify(key: str | bytes, cid: str, token: str, max_age_s: float | None = None) -> dict[str, Any]:
     """The state a token carries, or a 422 at ``/token`` (bad form or signature, expired, another controller)."""
     try:
-        body = _serializer(key).loads(token, max_age=max_age_s)
+        body = _serializer(key).loads(token, max_age=None if max_age_s is None else math.ceil(max_age_s))
     except SignatureExpired as exc:
         raise _bad_token(f"the token expired ({exc}); tokens are valid for {max_age_s:g} s: start an episode or "
                          "step on the stored state") from None

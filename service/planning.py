@@ -239,11 +239,7 @@ class PlanningService:
             if seen["body_hash"] != key.digest or seen["state"] == "done":
                 return self.replay(key, seen)
             if time.monotonic() + delay > deadline:  # bounded: the holder outlived the time limit
-                raise ProblemError(409, "idempotency-key-in-use", "Idempotency-Key in use",
-                                   "a request with this key is still running; retry later",
-                                   [FieldError(pointer="header:Idempotency-Key", detail="in use by a request "
-                                               "that has not ended")],
-                                   headers={"Retry-After": str(self.settings.retry_after_s)})
+                raise self._key_in_use()
             await asyncio.sleep(delay)
             delay = min(0.25, delay * 2)
         try:
@@ -260,6 +256,12 @@ class PlanningService:
         await asyncio.to_thread(self.store.complete_key, key, status, response)
         return out
 
+    def _key_in_use(self) -> ProblemError:
+        return ProblemError(409, "idempotency-key-in-use", "Idempotency-Key in use",
+                            "a request with this key is still running; retry later",
+                            [FieldError(pointer="header:Idempotency-Key", detail="in use by a request that has not "
+                                        "ended")], headers={"Retry-After": str(self.settings.retry_after_s)})
+
     def replay(self, key: IdempotencyKey, seen: dict[str, Any]) -> JSONResponse:
         """The answer recorded for ``key`` (its job's current view, or the stored answer); a 422 when ``seen``
         was recorded for another body."""
@@ -267,6 +269,8 @@ class PlanningService:
             raise ProblemError(422, "idempotency-key-reused", "Idempotency-Key reused",
                                f"the key was used with another request body on {key.route}",
                                [FieldError(pointer="header:Idempotency-Key", detail="used with another body")])
+        if seen["state"] == "pending":  # a synchronous request with this key is still running (e.g. a job now)
+            raise self._key_in_use()
         metrics.CACHE.labels(result="idempotent-replay").inc()
         if seen["job_id"] is not None:
             job = self.store.get_job(seen["job_id"])

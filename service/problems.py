@@ -230,7 +230,7 @@ class DuplicateKeyError(StarletteHTTPException):
         self.pointer, self.key = pointer, key
 
 
-class _Pairs(list):  # type: ignore[type-arg]
+class _Pairs(list[tuple[str, Any]]):
     """An object's members in order, duplicates kept (to find the first duplicate's pointer)."""
 
 

@@ -9,6 +9,7 @@ import collections
 import os
 import signal
 import sqlite3
+import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
@@ -151,3 +152,22 @@ def test_concurrent_async_submits_make_one_job_on_two_postgres_replicas(tmp_path
             assert c.execute("SELECT COUNT(*) FROM jobs").fetchone()[0] == 1
             assert c.execute("SELECT COUNT(*) FROM idempotency").fetchone()[0] == 2
 
+
+
+def test_a_job_request_meets_a_running_synchronous_one_with_its_key(tmp_path) -> None:
+    """The same key and body, first synchronous (still running), then ?mode=async: a 409 while the first holds
+    the key, then the first one's answer."""
+    with servers(tmp_path, 1) as urls, httpx.Client(base_url=urls[0], timeout=60) as c, \
+            ThreadPoolExecutor(1) as pool:
+        key = {"Idempotency-Key": "mixed"}
+        first = pool.submit(c.post, "/v1/_test/sleep?seconds=1.5", headers=key)
+        deadline = time.monotonic() + 30
+        db = sqlite3.connect(tmp_path / "attnplan.sqlite3")
+        while db.execute("SELECT COUNT(*) FROM idempotency WHERE state='pending'").fetchone()[0] == 0:
+            assert time.monotonic() < deadline, "the first request never held its key"
+            time.sleep(0.02)
+        busy = c.post("/v1/_test/sleep?seconds=1.5&mode=async", headers=key)
+        assert busy.status_code == 409 and "idempotency-key-in-use" in busy.json()["type"], busy.text
+        assert first.result().status_code == 200
+        again = c.post("/v1/_test/sleep?seconds=1.5&mode=async", headers=key)
+        assert again.status_code == 200 and again.json() == first.result().json()
