@@ -236,12 +236,15 @@ class PlanningService:
             seen = await asyncio.to_thread(self.store.claim_key, key)
             if seen is None:
                 break  # this request holds the key
-            if seen["body_hash"] != key.digest or seen["state"] == "done":
+            # another request holds it: wait (reading, bounded) for its answer; if it fails, claim the key again
+            while seen is not None and seen["state"] == "pending" and seen["body_hash"] == key.digest:
+                if time.monotonic() + delay > deadline:  # the holder outlived the time limit
+                    raise self._key_in_use()
+                await asyncio.sleep(delay)
+                delay = min(0.25, delay * 2)
+                seen = await asyncio.to_thread(self.store.get_key, key)
+            if seen is not None:
                 return self.replay(key, seen)
-            if time.monotonic() + delay > deadline:  # bounded: the holder outlived the time limit
-                raise self._key_in_use()
-            await asyncio.sleep(delay)
-            delay = min(0.25, delay * 2)
         try:
             out = await run(Claim(key, held=True))
         except BaseException:
