@@ -1,7 +1,7 @@
 """Fault script for the service (bounded, loopback only): kill -9 of the server and of solver processes with jobs
 in flight, then hostile inputs.  Writes a markdown report (default benchmarks/out/fault.md).
 
-    .venv/bin/python benchmarks/fault_service.py [--cycles 6] [--jobs 6] [--out benchmarks/out/fault.md]
+    .venv/bin/python benchmarks/fault_service.py [--cycles 6] [--jobs 6] [--fuzz 100] [--out benchmarks/out/fault.md]
 
 Each job is the test hook's sleep task (ATTNPLAN_TEST_HOOKS=1) tagged with a unique tag; the solver process
 appends the tag to a journal file when the task completes, so a tag written twice is a duplicate execution (a
@@ -9,7 +9,9 @@ task that ran to completion more than once).  Even cycles kill -9 a server (its 
 and start a new one on the same store; odd cycles kill -9 one solver process.  A job is *lost* if it does not
 end ``succeeded``.  ``--store sqlite``: one server on the SQLite file; ``--store postgres``: two replicas on one
 PostgreSQL database (a throw-away server started as the tests do, tests/service/pg.py), jobs submitted to both,
-servers killed in turn.  ``--store both`` (default) runs the two and writes one report.
+servers killed in turn.  ``--store both`` (default) runs the two and writes one report.  Then 50 requests with one
+Idempotency-Key at once (each over its own connection), a second tenant against the first one's objects, and the
+hostile inputs; ``--fuzz N``: schemathesis too (all checks, N examples an operation) with each tenant's token.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import collections
 import json
 import os
 import random
+import re
 import signal
 import socket
 import subprocess
@@ -44,13 +47,13 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def start(port: int, data: Path, database_url: str | None = None) -> subprocess.Popen[bytes]:
+def start(port: int, data: Path, database_url: str | None = None, **extra: str) -> subprocess.Popen[bytes]:
     env = {**{k: v for k, v in os.environ.items() if not k.startswith("ATTNPLAN_")},
            **({"ATTNPLAN_DATABASE_URL": database_url} if database_url else {}),
            "ATTNPLAN_DATA_DIR": str(data), "ATTNPLAN_SOLVER_WORKERS": "2", "ATTNPLAN_WARM_PRESETS": "[]",
            "ATTNPLAN_HEARTBEAT_S": "0.5", "ATTNPLAN_TEST_HOOKS": "1", "ATTNPLAN_JOB_MAX_ATTEMPTS": "10",
            "ATTNPLAN_API_TOKEN": TOKEN, "ATTNPLAN_API_TOKENS": json.dumps({"other": OTHER_TOKEN}),
-           "ATTNPLAN_DISPATCH_S": "0.2"}
+           "ATTNPLAN_DISPATCH_S": "0.2", **extra}
     return subprocess.Popen([sys.executable, "-m", "uvicorn", "service.main:app", "--host", "127.0.0.1", "--port",
                              str(port), "--log-level", "error"], cwd=ROOT, env=env, start_new_session=True)
 
@@ -256,6 +259,41 @@ def run(store: str, cycles: int, n_jobs: int, rng: random.Random, database_url: 
     return figures, hostile_rows
 
 
+# A model spec is an object in the document (its kind-specific content is validated by the solver, with a JSON
+# pointer), so a schema-valid request may still be a 422 (as tests/service/test_openapi.py tells schemathesis).
+FUZZ_CONFIG = """[checks.positive_data_acceptance]
+expected-statuses = ["2xx", "401", "403", "404", "409", "422", "429"]
+"""
+
+
+def fuzz(examples: int, seed: int) -> list[dict[str, object]]:
+    """schemathesis (every check, every phase) against one live server with two tenants, once with each tenant's
+    token; small limits keep each case cheap (paper-4x4 is over the state limit: its cases are 422s)."""
+    work = Path(tempfile.mkdtemp(prefix="attnplan-fuzz-"))
+    (work / "schemathesis.toml").write_text(FUZZ_CONFIG)
+    port = free_port()
+    proc = start(port, work / "data", None, ATTNPLAN_MAX_T="3", ATTNPLAN_MAX_STATES="1000",
+                 ATTNPLAN_MAX_EPISODES="500", ATTNPLAN_WARM_PRESETS="[]")
+    out: list[dict[str, object]] = []
+    try:
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60, headers=AUTH) as c:
+            wait_ready(c)
+        for i, (tenant, token) in enumerate((("default", TOKEN), ("other", OTHER_TOKEN))):
+            r = subprocess.run([str(Path(sys.executable).parent / "schemathesis"), "--config-file",
+                                str(work / "schemathesis.toml"), "run", str(ROOT / "openapi" / "openapi.json"),
+                                "--url", f"http://127.0.0.1:{port}", "-H", f"Authorization: Bearer {token}",
+                                "--checks", "all", "-n", str(examples), "--seed", str(seed + i)],
+                               capture_output=True, text=True, timeout=1800, cwd=work)
+            m = re.search(r"(\d+) generated, (\d+) passed", r.stdout)
+            generated, passed = (int(m.group(1)), int(m.group(2))) if m else (0, 0)
+            out.append({"tenant": tenant, "seed": seed + i, "generated": generated, "passed": passed,
+                        "failed": generated - passed if r.returncode == 0 else max(1, generated - passed),
+                        "exit": r.returncode})
+    finally:
+        kill_group(proc)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cycles", type=int, default=6)
@@ -263,6 +301,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--store", choices=["sqlite", "postgres", "both"], default="both")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "out" / "fault.md")
+    ap.add_argument("--fuzz", type=int, default=0, metavar="N",
+                    help="also run schemathesis (all checks, N examples an operation) with each tenant's token")
     args = ap.parse_args(argv)
     rng = random.Random(args.seed)
     rows: list[dict[str, object]] = []
@@ -283,11 +323,13 @@ def main(argv: list[str] | None = None) -> int:
                 fig, more = run("postgres", args.cycles, args.jobs, rng, pg.fresh_database(url, "fault"))
             rows.append(fig)
             hostile_rows = hostile_rows or more
+    fuzzed = fuzz(args.fuzz, args.seed) if args.fuzz > 0 else []
     server_errors = sum(1 for _, codes in hostile_rows for s in codes if s >= 500)
     lines = [
         "# Service fault run", "",
         f"Command: `.venv/bin/python benchmarks/fault_service.py --cycles {args.cycles} --jobs {args.jobs} "
-        f"--seed {args.seed} --store {args.store}` (two solver processes per server, loopback only).", "",
+        f"--seed {args.seed} --store {args.store}{f' --fuzz {args.fuzz}' if args.fuzz else ''}` "
+        "(two solver processes per server, loopback only).", "",
         "| store | kill -9 (server / solver process) | jobs submitted | succeeded | lost | duplicate executions | "
         "not finished in 300 s | attempts used: jobs | run s |",
         "|---|---|---|---|---|---|---|---|---|",
@@ -306,6 +348,11 @@ def main(argv: list[str] | None = None) -> int:
         "",
         "A duplicate execution is a task that ran to completion twice (its solver process finished, but its server "
         "died before recording the result, so it ran again).", "",
+        *([f"## schemathesis: one server with two tenants, all checks, every phase, {args.fuzz} examples an "
+           "operation, once with each tenant's token", "",
+           "| tenant | seed | cases generated | passed | failed | exit code |", "|---|---|---|---|---|---|",
+           *[f"| {f['tenant']} | {f['seed']} | {f['generated']} | {f['passed']} | {f['failed']} | {f['exit']} |"
+             for f in fuzzed], ""] if fuzzed else []),
         f"## Hostile inputs: {sum(len(c) for _, c in hostile_rows)} requests in {len(hostile_rows)} classes, "
         f"{server_errors} x 5xx", "",
         "| class | status codes |", "|---|---|",
@@ -314,7 +361,7 @@ def main(argv: list[str] | None = None) -> int:
     args.out.write_text("\n".join(lines))
     print("\n".join(lines))
     bad = sum(int(f["lost"]) + int(f["duplicated"]) + int(f["race_bad"]) + len(f["leaks"])  # type: ignore[call-overload, arg-type]
-              for f in rows) + server_errors
+              for f in rows) + server_errors + sum(int(f["failed"]) for f in fuzzed)  # type: ignore[call-overload]
     return 0 if bad == 0 else 1
 
 
