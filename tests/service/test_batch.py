@@ -110,7 +110,8 @@ def test_a_job_sent_to_the_cluster_answers_as_the_solver_process(monkeypatch) ->
         assert sent["ok"] and here["ok"], (sent, here)
         assert _stable(sent["result"]) == _stable(here["result"]) and len(sent["result"]["vertices"]) >= 5
         assert sent["meta"]["model_id"] == here["meta"]["model_id"]
-        assert list(keyed._states) == [f"job:{sent['meta']['model_id']}"]  # one keyed state: the model's
+        # one keyed state: the model's, in its tenant's scope (here the anonymous tenant '')
+        assert list(keyed._states) == [f"job:model:/{sent['meta']['model_id']}"]
         assert service_executor._in_cluster["executor"] is pricing  # the search found the pricing executor
         assert any("Ray cluster" in m for m in messages)
         bad = run_task(PlannerCache(2, {}), {**task, "source": {"spec": {**two_agents, "gamma": 7},

@@ -316,12 +316,12 @@ def _pool_with_items(*models: str | None, affinity: bool = True) -> tuple[Solver
 def test_affinity_leaves_a_warm_model_to_its_process_for_at_most_the_cold_cost() -> None:
     pool, (x, y) = _pool_with_items("X", "Y")
     cold, warm = pool.slots
-    warm.warm["id:X"] = None
+    warm.warm["model:/X"] = None
     # nothing measured for X yet: no patience, the cold slot takes the oldest item
     assert pool._pick(cold) == (x, 0.0)
-    pool._observe("id:X", False, 2.0)  # a cold answer on X cost 2 s in the solver process
-    pool._observe("id:X", True, 0.5)  # a warm one 0.5 s: waiting up to 1.5 s for the warm process pays
-    assert pool._patience("id:X") == 1.5
+    pool._observe("model:/X", False, 2.0)  # a cold answer on X cost 2 s in the solver process
+    pool._observe("model:/X", True, 0.5)  # a warm one 0.5 s: waiting up to 1.5 s for the warm process pays
+    assert pool._patience("model:/X") == 1.5
     assert pool._pick(warm) == (x, 0.0)
     assert pool._pick(cold) == (y, 0.0)  # passes over X, takes the next item (warm nowhere)
     pool._pending.remove(y)
@@ -331,7 +331,7 @@ def test_affinity_leaves_a_warm_model_to_its_process_for_at_most_the_cold_cost()
     assert pool._pick(cold) == (x, 0.0)
     # a process takes what it holds first, before older items it would have to build
     pool, (y, z, x) = _pool_with_items("Y", "Z", "X")
-    pool.slots[1].warm["id:X"] = None
+    pool.slots[1].warm["model:/X"] = None
     assert pool._pick(pool.slots[1]) == (x, 0.0)
     assert pool._pick(pool.slots[0]) == (y, 0.0)
 
@@ -339,16 +339,16 @@ def test_affinity_leaves_a_warm_model_to_its_process_for_at_most_the_cold_cost()
 def test_affinity_ignores_dead_processes_unnamed_models_and_can_be_turned_off() -> None:
     pool, (x, inline) = _pool_with_items("X", None)
     cold, warm = pool.slots
-    warm.warm["id:X"] = None
-    pool._observe("id:X", False, 2.0)
-    pool._observe("id:X", True, 0.5)
+    warm.warm["model:/X"] = None
+    pool._observe("model:/X", False, 2.0)
+    pool._observe("model:/X", True, 0.5)
     assert pool._pick(cold) == (inline, 0.0)  # an inline model has no affinity
     warm.ready = False  # the process holding X is being replaced: nobody holds it
     assert pool._pick(cold) == (x, 0.0)
     pool, (x, _) = _pool_with_items("X", "Y", affinity=False)
-    pool.slots[1].warm["id:X"] = None
-    pool._observe("id:X", False, 2.0)
-    pool._observe("id:X", True, 0.5)
+    pool.slots[1].warm["model:/X"] = None
+    pool._observe("model:/X", False, 2.0)
+    pool._observe("model:/X", True, 0.5)
     assert pool._pick(pool.slots[0]) == (x, 0.0)
 
 
