@@ -121,6 +121,10 @@ def is_loopback(host: str) -> bool:
     return ip.is_loopback
 
 
+HOW_TO_PROTECT = ("set ATTNPLAN_API_TOKEN (or ATTNPLAN_API_TOKENS), or ATTNPLAN_ALLOW_ANONYMOUS=true to serve "
+                  "anonymously")
+
+
 def anonymous_refusal(settings: Settings, server: Any) -> str | None:
     """Protected mode (like Redis's), decided per connection from the address the server reports for the socket
     it accepted the connection on (ASGI ``scope["server"]``: uvicorn, gunicorn's uvicorn workers and hypercorn
@@ -145,19 +149,14 @@ def anonymous_refusal(settings: Settings, server: Any) -> str | None:
         where = f"{host}:{port}"
     else:
         where = f"a socket without an IP address ({host or 'none reported'}: a unix socket?)"
-    return (f"refusing to serve anonymously on {where}: set ATTNPLAN_API_TOKEN (or ATTNPLAN_API_TOKENS), or "
-            "ATTNPLAN_ALLOW_ANONYMOUS=true to serve anonymously")
+    return f"refusing to serve anonymously on {where}: {HOW_TO_PROTECT}"
 
 
 def check_protected(settings: Settings, host: str) -> None:
-    """The same rule for an address about to be bound (``attnplan serve`` fails before it starts)."""
-    try:
-        ipaddress.ip_address(host.strip("[]"))
-        reason = anonymous_refusal(settings, (host, 0))
-    except ValueError:  # a host name to bind: only localhost is loopback
-        reason = None if host == "localhost" else anonymous_refusal(settings, ("0.0.0.0", 0))
-    if reason is not None:
-        raise RuntimeError(reason.replace("0.0.0.0:0", host).replace(f"{host}:0", host))
+    """The same rule for an address about to be bound (``attnplan serve`` fails before it starts): loopback, or a
+    token, or ``ATTNPLAN_ALLOW_ANONYMOUS``."""
+    if not (settings.tokens() or settings.allow_anonymous or is_loopback(host)):
+        raise RuntimeError(f"refusing to serve anonymously on {host}: {HOW_TO_PROTECT}")
 
 
 class ProtectedMode:
