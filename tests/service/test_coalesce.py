@@ -162,11 +162,10 @@ def ring_spec(d: int = 4, seed: int = 0) -> dict[str, Any]:
 RING_LIMITS = {**LIMITS, "max_transitions": 2 * 64 + 2}
 
 
-def test_a_batch_on_a_matrix_free_model_runs_its_solves_alone() -> None:
-    """A DBN model on the matrix-free operator: its block columns are not bit for bit its lone solves (BLAS
-    contractions round a block differently; shown here on this model), so the option model says so
-    (``exact_block_columns``) and the batch runs its solves one after the other, each answer the bytes it gets
-    alone in that order."""
+def test_a_batch_on_a_matrix_free_model_is_one_block_with_the_lone_bodies() -> None:
+    """A DBN model on the matrix-free operator: its chains multiply a block column by column through the vector
+    plan, so the option model says its block columns are exact (``exact_block_columns``), the batch solves its
+    tasks as one block, and each answer is the bytes it gets alone."""
     from solver.dbn import DBNTransitions
 
     spec = ring_spec()
@@ -177,21 +176,17 @@ def test_a_batch_on_a_matrix_free_model_runs_its_solves_alone() -> None:
     assert run_task(cache, {**tasks[0], "params": {**tasks[0]["params"], "weights": [0.7, 0.3]}}, _no_progress)["ok"]
     _, planner, _ = cache.get(tasks[0]["source"])
     assert type(planner.model.transitions) is DBNTransitions
-    assert not planner.option_model(3).exact_block_columns
-    ws = [tuple(t["params"]["weights"]) for t in tasks]
-    block = copy.deepcopy(planner).solve_many(3, ws, backend="dp")
-    lone = [copy.deepcopy(planner).solve(3, w, backend="dp") for w in ws]
-    assert any(b.objectives != a.objectives or b.bound.residuals != a.bound.residuals
-               for a, b in zip(lone, block, strict=True))  # why the rule exists (if not, the rule may say True)
-    alone, together = _alone_and_together(cache, tasks, in_turn=True)
+    assert planner.option_model(3).exact_block_columns
+    alone, together = _alone_and_together(cache, tasks)
     assert all(b["ok"] for b in together)
     _assert_same_bodies(alone, together)
-    assert all("block_size" not in b["meta"] for b in together)
+    assert all(b["meta"].get("block_size") == len(tasks) for b in together)
 
 
 def test_block_columns_are_exact_on_sparse_chains() -> None:
-    """The rule (``OptionModel.exact_block_columns``) on the ring's two operators: with its joint CSR matrices
-    every column of a block is bit for bit its lone solve (objectives, values, certificate, policy)."""
+    """The rule (``OptionModel.exact_block_columns``) on the ring's two operators: with its joint CSR matrices and
+    with the matrix-free DBN operator every column of a block is bit for bit its lone solve (objectives, values,
+    certificate, policy)."""
     from solver import Planner, load_model
     from solver.spec import Limits
 
@@ -207,7 +202,13 @@ def test_block_columns_are_exact_on_sparse_chains() -> None:
         assert np.array_equal(res.weighted_values, alone.weighted_values)
         assert np.array_equal(res.policy.choice, alone.policy.choice)
     matrix_free = Planner(load_model(ring_spec(), limits=Limits(max_transitions=RING_LIMITS["max_transitions"])))
-    assert not matrix_free.option_model(3).exact_block_columns
+    om = matrix_free.option_model(3)
+    assert type(om.chains[0]).__name__ == "DBNChain" and om.exact_block_columns
+    matrix_free.solve(3, (0.7, 0.3), backend="dp")
+    for w, res in zip(ws, copy.deepcopy(matrix_free).solve_many(3, ws, backend="dp"), strict=True):
+        alone = copy.deepcopy(matrix_free).solve(3, w, backend="dp")
+        assert res.objectives == alone.objectives and res.bound.residuals == alone.bound.residuals
+        assert np.array_equal(res.weighted_values, alone.weighted_values)
 
 
 def _block(client: TestClient, seconds: float) -> str:
