@@ -10,11 +10,12 @@ dispatches ``{"kind": "rddl"}`` and ``{"kind": "prism"}`` sources through ``impo
 
 from __future__ import annotations
 
-import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 from typing import Any
 
-from ..errors import InvalidModelError, ModelTooLargeError
+from ..errors import InvalidModelError
+from ..limits import Limits
+from .sizing import check_domains, check_table
 
 __all__ = ["IMPORT_KINDS", "check_domains", "check_table", "import_source", "remap_error"]
 
@@ -24,12 +25,10 @@ IMPORT_KINDS: tuple[str, ...] = ("rddl", "prism")
 def import_source(d: Mapping[str, Any], limits: Any = None) -> dict[str, Any]:
     """The ordinary (``factored`` or ``explicit``) spec of an ``rddl`` or ``prism`` model source.
 
-    ``limits`` (a ``solver.spec.Limits``; its defaults when None) are checked by the importers *before* they
+    ``limits`` (a ``solver.limits.Limits``; its defaults when None) are checked by the importers *before* they
     build anything state-sized: the product of the declared domains (before Storm builds a PRISM program or the
     product space is listed), and each RDDL CPT's and reward table's size (before it is allocated)."""
     if limits is None:
-        from ..spec import Limits
-
         limits = Limits()
     kind = d.get("kind")
     if kind == "rddl":
@@ -58,27 +57,3 @@ def remap_error(exc: InvalidModelError, kind: str) -> InvalidModelError:
               "modes": "/modes", "sensing_costs": "/sensing_costs", "gamma": "/gamma"}.get(top, text)
     new = type(exc)(target, f"in the generated {kind} model at {where or '/'}: {exc.reason}")
     return new
-
-
-def check_domains(where: str, names: list[str], sizes: Iterable[int], limits: Any) -> None:
-    """``ModelTooLargeError`` at ``where`` if the declared domains give more variables or states (their product,
-    an exact Python int: no overflow, nothing allocated) than ``limits`` allow; the same rule as
-    ``compile_spec``'s, applied before an importer enumerates anything."""
-    sizes = list(sizes)
-    if len(sizes) > limits.max_variables:
-        raise ModelTooLargeError(where, f"{len(sizes)} variables > limit {limits.max_variables}")
-    n = math.prod(sizes)
-    if n > limits.max_states:
-        big = sorted(zip(sizes, names, strict=True), reverse=True)[:3]
-        raise ModelTooLargeError(where, f"the declared domains give {n:.3g} states > limit {limits.max_states} "
-                                        f"(largest domains: {', '.join(f'{k} {v}' for v, k in big)})")
-
-
-def check_table(where: str, what: str, shape: Iterable[int], limits: Any) -> None:
-    """``ModelTooLargeError`` at ``where`` if a table of ``shape`` would hold more entries than
-    ``limits.max_transitions`` (checked before it is allocated)."""
-    shape = tuple(shape)
-    n = math.prod(shape)
-    if n > limits.max_transitions:
-        raise ModelTooLargeError(where, f"{what} would hold {n:.3g} entries (shape {shape}) > limit "
-                                        f"{limits.max_transitions}")

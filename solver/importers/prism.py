@@ -29,7 +29,8 @@ from dataclasses import dataclass
 from typing import Any, NoReturn
 
 from ..errors import InvalidModelError
-from . import check_domains
+from ..limits import Limits
+from .sizing import check_domains
 
 __all__ = ["prism_to_spec"]
 
@@ -139,11 +140,9 @@ def _build(prog: Any) -> Any:
 def prism_to_spec(d: Mapping[str, Any], limits: Any = None) -> dict[str, Any]:
     """The ordinary ``"explicit"`` spec of a ``{"kind": "prism", ...}`` source (see the module docstring).
 
-    ``limits`` (``solver.spec.Limits``, its defaults when None): the declared domains' product and count are
+    ``limits`` (``solver.limits.Limits``, its defaults when None): the declared domains' product and count are
     checked against them before Storm builds the program (``ModelTooLargeError`` at ``/program``)."""
     if limits is None:
-        from ..spec import Limits
-
         limits = Limits()
     for k in d:
         if k not in _SOURCE_FIELDS:
