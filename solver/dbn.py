@@ -1041,7 +1041,8 @@ def _joint(dbn: DBN, terminal: np.ndarray, a: int, max_entries: int | None, befo
     return P
 
 
-def dbn_transitions(dbn: DBN, terminal: np.ndarray, max_entries: int) -> TransitionOperator:
+def dbn_transitions(dbn: DBN, terminal: np.ndarray, max_entries: int, op: DBNTransitions | None = None
+                    ) -> TransitionOperator:
     """The operator a compiled DBN model keeps: the one rule choosing joint matrices or the matrix-free operator.
 
     The pipeline's products are mostly policy chains (option chains, evaluations, occupancies), so the rule
@@ -1051,7 +1052,8 @@ def dbn_transitions(dbn: DBN, terminal: np.ndarray, max_entries: int) -> Transit
     joint matrices are kept when they fit within ``max_entries`` and are cheaper.  Calibrated as the constants
     say.
     """
-    op = DBNTransitions(dbn, terminal, max_joint_entries=max_entries)
+    if op is None:  # ``op``: the operator of these arguments, when the caller has built it already
+        op = DBNTransitions(dbn, terminal, max_joint_entries=max_entries)
     if op.joint_entries_bound() > max_entries:
         return op
     nnz = op.nnz  # exact, counted by one contraction (the bound can be several times too large)

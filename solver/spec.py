@@ -825,11 +825,12 @@ def _factored_transitions(v: Any, space: _Space, actions: tuple[str, ...], termi
                           limits: Limits) -> TransitionOperator:
     """The DBN's operator (``solver.dbn.dbn_transitions`` chooses joint matrices or matrix-free products)."""
     dbn = _parse_dbn(v, space, actions)
-    work = DBNTransitions(dbn, terminal).work_per_sweep
+    op = DBNTransitions(dbn, terminal, max_joint_entries=limits.max_transitions)
+    work = op.work_per_sweep  # planned once: the rule below reads the same plans
     if work > limits.max_work_per_sweep:
         _too_large("/transitions", f"the DBN needs about {work:.3g} flops a sweep over all actions > limit "
                                    f"{limits.max_work_per_sweep}")
-    return dbn_transitions(dbn, terminal, limits.max_transitions)
+    return dbn_transitions(dbn, terminal, limits.max_transitions, op=op)
 
 
 # ---------------------------------------------------------------------------- objectives
