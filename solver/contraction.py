@@ -91,8 +91,7 @@ def _arrange(labels: list[Label], drop: set[Label], groups: Sequence[list[Label]
             runs.append(which[lab])
     in_order = [lab for gi in runs for lab in groups[gi]]
     if allow_view and len(set(runs)) == len(runs) and in_order == kept:
-        present = [gi for gi in range(len(groups))]
-        missing = [gi for gi in present if gi not in runs]
+        missing = [gi for gi in range(len(groups)) if gi not in runs]
         order = runs + missing  # empty groups are axes of length 1: put them anywhere
         pre = tuple(post[gi] for gi in order)
         perm = tuple(order.index(gi) for gi in range(len(groups)))
@@ -107,11 +106,10 @@ def _arrange(labels: list[Label], drop: set[Label], groups: Sequence[list[Label]
 class _Step:
     """One pairwise contraction: ``C[batch, m, n] = sum_c A[batch, m, c] B[batch, c, n]`` on arranged views.
 
-    ``left`` is the operand (position in the working list) that supplies ``m``; ``swap`` says the big operand is
-    the right one of the matmul (its unit-stride axis is ``m``-like).  ``runtime``: the step involves ``X``."""
+    Operand ``i`` (the first: ``X``'s intermediate in a step on ``X``) is viewed by ``arr_i``, operand ``j`` by
+    ``arr_j``; ``i_is_left``: ``i`` is the left factor of the matmul (``False`` where its unit-stride axis is its
+    kept one, so the product is taken the other way round).  ``runtime``: the step involves ``X``."""
 
-    i: int
-    j: int
     runtime: bool
     arr_i: _Arrange
     arr_j: _Arrange
@@ -122,7 +120,7 @@ class _Step:
     sparse_groups: tuple[tuple[Label, ...], ...] | None  # (batch, con, kb) of a sparse constant j, else None
 
 
-def _pair_step(i: int, j: int, la: list[Label], lb: list[Label], keep: set[Label], size: dict[Label, int],
+def _pair_step(la: list[Label], lb: list[Label], keep: set[Label], size: dict[Label, int],
                runtime_i: bool, runtime_j: bool, sparse_j: bool, hint: dict[Label, int | None] | None = None
                ) -> _Step:
     """The recipe contracting operand ``i`` (labels ``la``) with ``j`` (``lb``); ``keep``: labels still needed;
@@ -141,7 +139,7 @@ def _pair_step(i: int, j: int, la: list[Label], lb: list[Label], keep: set[Label
         arr_i = _arrange(la, drop_a, [batch, con, ka], size, allow_view=True)
         arr_j = _Arrange((), (1,), (0,), (1,), False)  # unused: the block matrix is built at bind time
         out = tuple(batch + kb + ka)
-        return _Step(i, j, runtime, arr_i, arr_j, True, out, tuple(size[lab] for lab in out), flops,
+        return _Step(runtime, arr_i, arr_j, True, out, tuple(size[lab] for lab in out), flops,
                      (tuple(batch), tuple(con), tuple(kb)))
     # The big operand (the runtime one) is kept in place where a view allows it: its unit-stride group decides
     # the orientation (``c`` last: A @ B; ``m`` last: B^T-side product).  Constants are arranged once at bind.
@@ -168,7 +166,7 @@ def _pair_step(i: int, j: int, la: list[Label], lb: list[Label], keep: set[Label
         out = tuple(batch + kbig + ksmall)
     arr_i, arr_j = (arr_big, arr_small) if big_is_i else (arr_small, arr_big)
     i_is_left = big_left if big_is_i else not big_left
-    return _Step(i, j, runtime, arr_i, arr_j, i_is_left, out, tuple(size[lab] for lab in out), flops, None)
+    return _Step(runtime, arr_i, arr_j, i_is_left, out, tuple(size[lab] for lab in out), flops, None)
 
 
 _RANKINGS = tuple(itertools.permutations(range(3)))
@@ -388,7 +386,7 @@ def _plan_path(var_labels: tuple[Label, ...], const_labels: tuple[tuple[Label, .
     labels: dict[int, list[Label]] = {k: list(t) for k, t in enumerate(terms)}
     const_steps: list[_ConstStep] = []
     for a, b, new in const_pairs:
-        st = _pair_step(0, 0, labels[a], labels[b], keep_outside(holds[new]), size, False, False, False)
+        st = _pair_step(labels[a], labels[b], keep_outside(holds[new]), size, False, False, False)
         labels[new] = list(st.out_labels)
         const_steps.append(_ConstStep(a, b, new, st))
     # Fuse consecutive steps on X while the time model says so (their constants multiplied at bind time).
@@ -407,7 +405,7 @@ def _plan_path(var_labels: tuple[Label, ...], const_labels: tuple[tuple[Label, .
                 continue
             la = list(var_labels) if k == 0 else list(steps[k - 1].step.out_labels)
             inside = holds[0].union(*(holds[c] for c in chain[: k + 2]))
-            fused = _pair_step(0, 1, la, mlabels, keep_outside(inside), dsize, True, False, False)
+            fused = _pair_step(la, mlabels, keep_outside(inside), dsize, True, False, False)
             gain = _step_cost(steps[k].step) + _step_cost(steps[k + 1].step) - _step_cost(fused)
             if gain > best_gain:
                 best_gain, best_k = gain, k
@@ -417,7 +415,7 @@ def _plan_path(var_labels: tuple[Label, ...], const_labels: tuple[tuple[Label, .
         new = nxt_id
         nxt_id += 1
         holds[new] = holds[c1] | holds[c2]
-        st = _pair_step(0, 0, labels[c1], labels[c2], keep_outside(holds[new]), size, False, False, False)
+        st = _pair_step(labels[c1], labels[c2], keep_outside(holds[new]), size, False, False, False)
         labels[new] = list(st.out_labels)
         const_steps.append(_ConstStep(c1, c2, new, st))
         chain[best_k: best_k + 2] = [new]
@@ -483,7 +481,7 @@ def _replay(chain: list[int], labels: dict[int, list[Label]], holds: dict[int, f
             result = [lab for lab in dict.fromkeys(la + labels[c]) if lab in keep]
             hint = {lab: (0 if lab in keep_next else 1) if lab in nxt else (2 if lab in keep_next else None)
                     for lab in result}
-        st = _pair_step(0, 1, la, labels[c], keep, size, True, False, sparse, hint)
+        st = _pair_step(la, labels[c], keep, size, True, False, sparse, hint)
         out.append(_RunStep(c, st, c if st.sparse_groups is not None else -1))
         la = list(st.out_labels)
     return out, la
