@@ -20,11 +20,11 @@ from scipy.optimize import nnls
 
 from .backends import choose_backend, get_backend
 from .backends.base import BackendSolution, Progress, check_progress
-from .backends.dp import evaluate_chain, evaluate_columns, weighted_block
+from .backends.dp import evaluate_chain, evaluate_columns, evaluation_tol, weighted_block
 from .checks import certify, check_tol, normalise_weights, value_scale
 from .compiled import CompiledMDP
 from .errors import InvalidOptionError
-from .evaluation import EVAL_TOL, OCCUPANCY_TOL, evaluate_policy, occupancy_objectives
+from .evaluation import OCCUPANCY_TOL, evaluate_policy, occupancy_objectives
 from .options import OptionModel
 from .policy import ActionPolicy, OptionPolicy
 from .results import Bound, Status, jsonable
@@ -286,7 +286,8 @@ def _report(om: OptionModel, ws: Sequence[tuple[float, float]], sols: Sequence[B
         # decision-epoch occupancy (one vector for all three).
         V0 = np.stack([sols[j].V for j in ok], axis=1)
         ev = np.array([sols[j].info.get("evaluation_error", math.inf) for j in ok])
-        if (ev <= EVAL_TOL * np.maximum(1.0, np.abs(V0).max(axis=0, initial=0.0))).all():
+        ev_tol = evaluation_tol(tol, m.gamma)
+        if (ev <= ev_tol * np.maximum(1.0, np.abs(V0).max(axis=0, initial=0.0))).all():
             # the backend's values are already exact evaluations of its policies (dp), with the Bellman residual
             # of those very values
             weighted, ev_bound = V0, ev
@@ -296,13 +297,13 @@ def _report(om: OptionModel, ws: Sequence[tuple[float, float]], sols: Sequence[B
             for i, j in enumerate(ok):
                 R = om.policy_rewards(sols[j].choice)
                 rw[:, i] = ws[j][0] * R[:, 0] + ws[j][1] * R[:, 1]
-            weighted, ev_bound, _ = evaluate_columns(om, choice, rw, X0=V0, tol=EVAL_TOL)
+            weighted, ev_bound, _ = evaluate_columns(om, choice, rw, X0=V0, tol=ev_tol)
             # The Bellman residual of each evaluated policy certifies its optimality.
             best = np.where(om.active[:, None], om.best_values(weighted, weighted_block(om, [ws[j] for j in ok])), 0.0)
             residuals = [float(np.abs(best[:, i] - weighted[:, i]).max()) if S else 0.0 for i in range(len(ok))]
-        # G, I, K at mu0 a thousand times finer than the answer's relative accuracy (never coarser than 1e-10 in l1),
-        # through each policy's occupancy, once per policy when the caller keeps them
-        occ_tol = min(1e-10, max(OCCUPANCY_TOL, 1e-3 * tol))
+        # G, I, K at mu0 a thousand times finer than the answer's relative accuracy (in l1, never finer than
+        # OCCUPANCY_TOL), through each policy's occupancy, once per policy when the caller keeps them
+        occ_tol = max(OCCUPANCY_TOL, 1e-3 * tol)
         Z, z_err = np.empty((len(ok), 3)), np.empty(len(ok))
         keys = [policy_key(om, sols[j].choice, occ_tol) for j in ok]
         todo = []

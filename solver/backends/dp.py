@@ -24,8 +24,13 @@ from .base import BackendSolution, Capabilities, Progress, check_progress
 TIE_REL = 1e-9  # SPEC §7: ties within 1e-9 * max(1, |best|) go to the first choice
 DIRECT_MAX_STATES = 60_000  # sparse LU fallback for policy evaluation up to this size
 VI_FIRST_STATES = 5_000  # flat solves above this size start with value iteration (measured 3x faster at 4e4)
-VI_TOL = 1e-7  # value iteration stops here and hands over to policy iteration (relative)
-EVAL_TOL = 1e-11  # relative accuracy of every exact evaluation of a returned policy (far inside SPEC §7's 1e-6)
+VI_TOL = 1e-2  # value iteration stops here and hands over to (inexact) policy iteration (relative)
+FORCING = 0.1  # inexact policy iteration: a policy that still changes is evaluated to this share of its Bellman gap
+PI_MAX_STEPS = 49  # policy-iteration steps on M_T (each an evaluation and an improvement)
+EVAL_SHARE = 1e-2  # a returned policy's exact evaluation: this share of the query's tolerance ... (evaluation_tol)
+EVAL_FLOOR = 1e-14  # ... never finer than this (relative), where double precision ends
+EVAL_TOL = 1e-11  # relative accuracy of an evaluation asked for without a query's tolerance (evaluation.py)
+FLAT_EVAL_RTOL = 1e-14  # flat MDPs: the 2-norm relative residual of the exact evaluation of the returned policy
 KRYLOV_MAX_ITER = 40  # BiCGSTAB iterations (2 products each) before the start falls back to the fixed point
 CEILING_SWEEPS = 8  # Bellman sweeps spent proving a weight's optimum below its ceiling (below_ceilings)
 KRYLOV_START = True  # M_T policy evaluations start from a BiCGSTAB solve (benchmarks/bench_interactive.py toggles it)
@@ -95,9 +100,10 @@ def solve_flat(trans: TransitionOperator, R: np.ndarray, gamma: float, tol: floa
 
     V = np.zeros(S)
     sweeps = 0
+    gap = 1.0  # the last Bellman gap, relative to the value's scale
     if S > VI_FIRST_STATES:
-        # Large models: value iteration first.  A backup costs about one chain product, a Krylov evaluation
-        # dozens, so sweeping to 1e-7 and handing policy iteration a near-final policy was measured faster.
+        # Large models: value iteration first, to VI_TOL; an evaluation costs dozens of backups, so policy
+        # iteration starts from a near-final policy.
         while sweeps < 100_000:
             Vn = q_of(V).max(axis=0)
             diff = float(np.abs(Vn - V).max())
@@ -105,25 +111,28 @@ def solve_flat(trans: TransitionOperator, R: np.ndarray, gamma: float, tol: floa
             sweeps += 1
             if sweeps % 10 == 0:
                 check_progress(progress, min(0.9, sweeps / 200), f"value iteration sweep {sweeps}")
-            if gamma / (1 - gamma) * diff <= 1e-7 * max(1.0, float(np.abs(V).max())):
+            scale = max(1.0, float(np.abs(V).max()))
+            gap = diff / scale
+            if gamma / (1 - gamma) * diff <= VI_TOL * scale:
                 break
     Q = q_of(V)
     choice, _ = greedy(Q)
     it = 0
     status = Status.MAX_ITERATIONS
-    # Inexact policy iteration: cheap evaluations while the policy still changes, an exact one to confirm.
-    loose = 1e-8
+    # Inexact policy iteration: a policy that still changes is evaluated to a share (FORCING) of its Bellman gap,
+    # a stable one exactly (FLAT_EVAL_RTOL) to confirm it.
+    loose = max(FLAT_EVAL_RTOL, FORCING * gap)
     for it in range(1, max_iter + 1):
         V = evaluate(choice, V, rtol=loose)
         Q = q_of(V)
-        new, _ = greedy(Q, prefer=choice)
-        if np.array_equal(new, choice) and loose > 1e-14:
-            loose = 1e-14
-            continue
-        check_progress(progress, min(0.99, it / 20), f"policy iteration {it}")
-        if np.array_equal(new, choice):
+        new, best = greedy(Q, prefer=choice)
+        same = np.array_equal(new, choice)
+        if same and loose <= FLAT_EVAL_RTOL:
             status = Status.OPTIMAL
             break
+        check_progress(progress, min(0.99, it / 20), f"policy iteration {it}")
+        gap = float(np.abs(best - V).max()) / max(1.0, float(np.abs(V).max())) if S else 0.0
+        loose = FLAT_EVAL_RTOL if same else max(FLAT_EVAL_RTOL, FORCING * gap)
         choice = new
     final, best = greedy(Q)
     if not np.array_equal(final, choice):
@@ -140,6 +149,16 @@ def solve_flat(trans: TransitionOperator, R: np.ndarray, gamma: float, tol: floa
 
 
 # ------------------------------------------------------------------------------------------------ M_T
+def evaluation_tol(tol: float, gamma: float) -> float:
+    """Relative accuracy of the exact evaluation of a policy returned for a query asked at ``tol``.
+
+    The reported bound is ``(residual + evaluation error) / (1 - gamma)`` and the residual of an evaluated
+    optimal policy is at most about twice its evaluation error, so an error of ``EVAL_SHARE (1 - gamma) tol``
+    spends at most ``3 EVAL_SHARE`` of the tolerance on the evaluation.
+    """
+    return max(EVAL_FLOOR, EVAL_SHARE * (1.0 - gamma) * tol)
+
+
 def _dots(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     """Column-wise inner products of two ``(S, c)`` blocks, each computed as for that column alone (a contiguous
     copy and one ``dot``), so that a column's Krylov iterates do not depend on the block it is in."""
@@ -223,7 +242,7 @@ def _columns(choice: np.ndarray, cols: np.ndarray) -> np.ndarray:
 
 
 def evaluate_columns(om: OptionModel, choice: np.ndarray, rewards: np.ndarray, X0: np.ndarray | None = None,
-                     tol: float = 1e-11, max_iter: int = 5000, krylov: bool | None = None
+                     tol: float | np.ndarray = 1e-11, max_iter: int = 5000, krylov: bool | None = None
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Values of deterministic ``M_T`` policies, one column of ``rewards`` (``(S, c)``) each: ``choice`` is one
     policy ``(S,)`` for every column or one per column ``(S, c)``.
@@ -231,11 +250,13 @@ def evaluate_columns(om: OptionModel, choice: np.ndarray, rewards: np.ndarray, X
     A Krylov start (``_krylov``, unless ``krylov=False``), then fixed-point iteration ``X <- rewards + D_pi X``
     (a sup-norm contraction with modulus ``gamma``), each column stopped by itself when
     ``gamma/(1-gamma) ||X_{n+1} - X_n|| <= tol * max(1, ||X||)``: the certificate is the fixed point's whatever
-    produced the start.  Returns ``(X, certified bound on ||X - X_pi|| per column, iterations per column)``.
+    produced the start (``tol`` one for every column or one per column).  Returns ``(X, certified bound on
+    ||X - X_pi|| per column, iterations per column)``.
     """
     g = om.gamma
     R = rewards.reshape(rewards.shape[0], -1)
     S, c = R.shape
+    tol = np.broadcast_to(np.asarray(tol, dtype=float), (c,))
     X = R.copy() if X0 is None or np.shape(X0) != np.shape(rewards) else np.array(X0, dtype=float).reshape(S, c)
     bound = np.full(c, np.inf)
     its = np.full(c, max_iter)
@@ -256,7 +277,7 @@ def evaluate_columns(om: OptionModel, choice: np.ndarray, rewards: np.ndarray, X
         b = g / (1.0 - g) * np.abs(Xn - Xl).max(axis=0)
         X[:, live] = Xn
         bound[live] = b
-        done = b <= tol * np.maximum(1.0, np.abs(Xn).max(axis=0))
+        done = b <= tol[live] * np.maximum(1.0, np.abs(Xn).max(axis=0))
         its[live[done]] = it
         live = live[~done]
         if not live.size:
@@ -382,8 +403,9 @@ def solve_options_many(om: OptionModel, weights: Sequence[Sequence[float]], tol:
 
     sweeps = np.zeros(n, dtype=int)
     ev_bound = np.full(n, np.inf)  # certified error of V as the value of the current policy (after an evaluation)
-    ev_tol = min(tol * 1e-2, EVAL_TOL)  # as exact as the report needs, so the final evaluation serves it too
+    ev_tol = evaluation_tol(tol, g)  # as exact as the report needs, so the final evaluation serves it too
     vi_ok = np.zeros(n, dtype=bool)
+    gap = np.ones(n)  # each column's last Bellman gap, relative to its scale
     # 1) value iteration to a moderate accuracy, each column until its own test holds
     vi_tol = max(tol, VI_TOL)
     live = np.arange(n)
@@ -400,22 +422,27 @@ def solve_options_many(om: OptionModel, weights: Sequence[Sequence[float]], tol:
         if total % 10 == 0:
             check_progress(progress, min(0.9, total / 200), f"value iteration sweep {total}")
         scale = np.maximum(1.0, np.abs(Vn).max(axis=0))
+        gap[live] = diff / scale
         done = g / (1 - g) * diff <= vi_tol * scale
         vi_ok[live[done]] = True
         live = live[~done]
-    # 2) policy iteration from the greedy policies, each column until its policy is stable
+    # 2) inexact policy iteration from the greedy policies, each column until its policy is stable under an
+    # evaluation at ev_tol: while the policy still changes it is evaluated only to a share (FORCING) of its
+    # Bellman gap, enough for the next improvement step
     cols = np.arange(n)
     if total == 0:
         Q = q_of(V, cols)
+        gap[:] = np.abs(np.where(act, Q.max(axis=0), 0.0) - V).max(axis=0) / np.maximum(1.0, np.abs(V).max(axis=0))
     choice = greedy_cols(Q)
     pi_steps = np.zeros(n, dtype=int)
+    loose = np.maximum(ev_tol, FORCING * gap)
     live = cols
-    for _ in range(1, 50):
+    for _ in range(PI_MAX_STEPS):
         if not live.size:
             break
         ch = choice[:, live]
         rw = np.where(act, np.take_along_axis(Rw[:, :, live], np.maximum(ch, 0)[None], axis=0)[0], 0.0)
-        Vl, ev_bound[live], n_eval = evaluate_columns(om, ch, rw, X0=V[:, live], tol=ev_tol)
+        Vl, ev_bound[live], n_eval = evaluate_columns(om, ch, rw, X0=V[:, live], tol=loose[live])
         V[:, live] = Vl
         sweeps[live] += n_eval
         pi_steps[live] += 1
@@ -423,8 +450,11 @@ def solve_options_many(om: OptionModel, weights: Sequence[Sequence[float]], tol:
         Q[:, :, live] = Ql
         new = greedy_cols(Ql, prefer=np.maximum(ch, 0))
         same = (new == ch).all(axis=0)
+        exact = loose[live] <= ev_tol
+        g_l = np.abs(np.where(act, Ql.max(axis=0), 0.0) - Vl).max(axis=0) / np.maximum(1.0, np.abs(Vl).max(axis=0))
+        loose[live] = np.where(same, ev_tol, np.maximum(ev_tol, FORCING * g_l))  # stable: evaluate it exactly
         choice[:, live] = new
-        live = live[~same]
+        live = live[~(same & exact)]
     # 3) the SPEC §7 greedy policy (ties to the first option); re-evaluated where it differs
     final = greedy_cols(Q)
     moved = np.flatnonzero((final != choice).any(axis=0))
