@@ -33,7 +33,7 @@ GRIDS = {
 
 
 def _case(name: str, T: int, backend: str) -> dict:
-    from solver.gridworld import PRESETS, CaptureSpec, build_capture
+    from solver.model.gridworld import PRESETS, CaptureSpec, build_capture
     from solver.planner import Planner
 
     t0 = time.perf_counter()

@@ -79,8 +79,8 @@ def front_signature(res: Any) -> Any:
 def measure(label: str, ex: Any, items: list[dict[str, Any]], om: Any, C: list[Any], out: dict[str, Any],
             front_om: Any, front_tol: float) -> Any:
     from solver.batch import run_batch
-    from solver.executor import price_weights
-    from solver.multi import pareto
+    from solver.queries.multi import pareto
+    from solver.run.executor import price_weights
 
     rec: dict[str, Any] = {"load_before": load()}
     t0 = time.perf_counter()
@@ -128,7 +128,7 @@ def inside(args: argparse.Namespace) -> dict[str, Any]:
 
     from solver import Planner, preset_model
     from solver.batch import parse_item
-    from solver.executor import LocalExecutor, RayExecutor
+    from solver.run.executor import LocalExecutor, RayExecutor
 
     out: dict[str, Any] = {"models": args.models, "budgets": args.budgets, "front_T": args.front_T,
                            "front_tol": args.front_tol}

@@ -191,7 +191,7 @@ RAISED_LIMITS = dict(max_work_per_sweep=10 ** 12, max_transitions=200_000_000, m
 def _capture_spec() -> Any:
     from bench_core import GRIDS
 
-    from solver.gridworld import CaptureSpec
+    from solver.model.gridworld import CaptureSpec
 
     return CaptureSpec(name="capture-11x11", **GRIDS["capture-11x11"])
 
@@ -203,8 +203,8 @@ def _peak_mb() -> float:
 def _compile(spec: dict[str, Any], limits: Any = None) -> tuple[Any, dict[str, Any]]:
     """``compile_spec`` with the default ``Limits`` (or ``limits``); a refusal by the defaults is reported and
     the model compiled again with ``RAISED_LIMITS``."""
-    from solver.errors import ModelTooLargeError
-    from solver.spec import Limits, compile_spec
+    from solver.common.errors import ModelTooLargeError
+    from solver.model.spec import Limits, compile_spec
 
     info: dict[str, Any] = {}
     t0 = time.perf_counter()
@@ -222,8 +222,8 @@ def build_model(name: str) -> tuple[Any, dict[str, Any]]:
     """The compiled model of a case and how it was built (import / compile times, limits)."""
     from dataclasses import replace
 
-    from solver.spec import Limits
-    from solver.transitions import JointTransitions
+    from solver.model.spec import Limits
+    from solver.model.transitions import JointTransitions
 
     c = CASES[name]
     kind = c["kind"]
@@ -242,7 +242,7 @@ def build_model(name: str) -> tuple[Any, dict[str, Any]]:
     elif kind == "capture-factored":
         model, info = _compile(_capture_spec().to_factored())
     elif kind == "capture-storm":
-        from solver.gridworld import CaptureSpec, build_capture
+        from solver.model.gridworld import CaptureSpec, build_capture
 
         t0 = time.perf_counter()
         model = build_capture(CaptureSpec(name=name, **CAPTURE_7X6))
@@ -252,7 +252,7 @@ def build_model(name: str) -> tuple[Any, dict[str, Any]]:
         import pyRDDLGym.core.env  # noqa: F401  (the library itself, once per process: not the import's time)
 
         info["rddl_library_import_s"] = time.perf_counter() - t0
-        from solver.importers.rddl import rddl_to_spec
+        from solver.model.importers.rddl import rddl_to_spec
 
         t0 = time.perf_counter()
         spec = rddl_to_spec({"kind": "rddl", "domain": c["problem"], "instance": c["instance"],
@@ -302,7 +302,7 @@ def _operator_rate(tr: Any, V: np.ndarray, budget: float) -> dict[str, Any]:
 def measure_operator(model: Any, budget: float, partial: Any) -> dict[str, Any]:
     """Throughput of the kept operator (and of the DBN operator when the joint matrices were kept) on random
     vectors, against the dense ``tensordot`` rate measured here and now."""
-    from solver.dbn import DBN, DBNTransitions
+    from solver.model.dbn import DBN, DBNTransitions
 
     n = model.n_states
     dmax = max(model.transitions.shape)

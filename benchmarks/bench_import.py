@@ -28,9 +28,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from solver.importers.rddl import rddl_to_spec  # noqa: E402
+from solver.model.importers.rddl import rddl_to_spec  # noqa: E402
+from solver.model.spec import Limits, compile_spec  # noqa: E402
 from solver.planner import Planner  # noqa: E402
-from solver.spec import Limits, compile_spec  # noqa: E402
 
 
 def _peak_mb() -> float:

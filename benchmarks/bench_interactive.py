@@ -37,10 +37,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import solver.backends.dp as dp  # noqa: E402
-import solver.executor as executor  # noqa: E402
+import solver.run.executor as executor  # noqa: E402
 from solver import Planner  # noqa: E402
 from solver.export import countdown_mdp, to_stormpy  # noqa: E402
-from solver.presets import preset_model  # noqa: E402
+from solver.model.presets import preset_model  # noqa: E402
 
 WEIGHTS = [round(0.05 + 0.0625 * i, 4) for i in range(15)]  # 15 distinct w_G in (0, 1)
 # name -> (module, attribute, value on, value off): each change measured alone
@@ -180,7 +180,7 @@ def budget_11x11(T: int, tol: float) -> dict[str, Any]:
     from bench_core import GRIDS
 
     from solver import build_capture
-    from solver.gridworld import CaptureSpec
+    from solver.model.gridworld import CaptureSpec
 
     t0 = time.perf_counter()
     planner = Planner(build_capture(CaptureSpec(name="capture-11x11", **GRIDS["capture-11x11"])))

@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from solver import CaptureSpec, Planner, build_capture  # noqa: E402
-from solver.presets import preset_model  # noqa: E402
+from solver.model.presets import preset_model  # noqa: E402
 
 BIG = CaptureSpec(rows=8, cols=8, walls=((2, 2), (2, 5), (5, 2), (5, 5)), robot=(0, 0), agents=((7, 7), (0, 7)),
                   penalty_cells=((4, 4), (3, 6)), name="capture-8x8-2agents")

@@ -64,7 +64,7 @@ MODELS: dict[str, dict[str, Any]] = {
 
 
 def _spec(name: str) -> Any:
-    from solver.gridworld import CaptureSpec
+    from solver.model.gridworld import CaptureSpec
 
     return CaptureSpec(name=name, **MODELS[name]["spec"])
 
@@ -75,7 +75,7 @@ def _peak_mb() -> float:
 
 # ============================================================================================ child cases
 def case_dp(name: str, T: int) -> dict[str, Any]:
-    from solver.gridworld import build_capture
+    from solver.model.gridworld import build_capture
     from solver.planner import Planner
 
     t0 = time.perf_counter()
@@ -106,7 +106,7 @@ def case_sample(name: str, T: int) -> dict[str, Any]:
     """nnz growth of ``P_k^t`` (t = 1..T) from sampled rows, via the matrix-free DBN chain (no power formed)."""
     from naive import sampled_power_nnz
 
-    from solver.gridworld import build_capture
+    from solver.model.gridworld import build_capture
     from solver.planner import Planner
 
     model = build_capture(_spec(name), transitions="factored")
@@ -165,7 +165,7 @@ def case_storm(name: str, T: int, exporter: str = "chunked") -> dict[str, Any]:
     from stormpy import environments as envs
 
     from solver.export import countdown_mdp
-    from solver.gridworld import build_capture
+    from solver.model.gridworld import build_capture
     from solver.planner import Planner
 
     model = build_capture(_spec(name), transitions="joint")
@@ -207,7 +207,7 @@ def case_storm(name: str, T: int, exporter: str = "chunked") -> dict[str, Any]:
 def case_naive(name: str, T: int) -> dict[str, Any]:
     from naive import solve_naive
 
-    from solver.gridworld import build_capture
+    from solver.model.gridworld import build_capture
     from solver.planner import Planner
 
     model = build_capture(_spec(name), transitions="joint")
@@ -221,7 +221,7 @@ def case_naive(name: str, T: int) -> dict[str, Any]:
 
 def case_lp(name: str, T: int) -> dict[str, Any]:
     from solver.backends.lp import option_transitions
-    from solver.gridworld import build_capture
+    from solver.model.gridworld import build_capture
     from solver.planner import Planner
 
     model = build_capture(_spec(name), transitions="joint")
@@ -245,7 +245,7 @@ def case_profile(name: str, T: int) -> dict[str, Any]:
     import io
     import pstats
 
-    import solver.gridworld  # noqa: F401  (imports outside the profile)
+    import solver.model.gridworld  # noqa: F401  (imports outside the profile)
     import solver.planner  # noqa: F401
 
     prof = cProfile.Profile()

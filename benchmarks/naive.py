@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from solver.transitions import JointTransitions
+from solver.model.transitions import JointTransitions
 
 
 @dataclass

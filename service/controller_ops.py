@@ -1,4 +1,4 @@
-"""The controller task of the solver processes: build (once) the ``solver.controller.Controller`` of a stored
+"""The controller task of the solver processes: build (once) the ``solver.queries.controller.Controller`` of a stored
 definition and run one of its calls.  No numerics here: the policy comes from the planner, the step from the
 library controller; this module only maps the task's parameters onto them.
 
@@ -23,8 +23,8 @@ DEFINITION_KEYS = ("T", "weights", "budget", "randomization", "seed")
 
 
 def _build(planner: Any, params: dict[str, Any], progress: ProgressFn) -> Any:
-    from solver.controller import Controller
-    from solver.errors import InvalidOptionError
+    from solver.common.errors import InvalidOptionError
+    from solver.queries.controller import Controller
 
     T = params["T"]
     budget = params.get("budget")
@@ -59,8 +59,8 @@ def controller_of(planner: Any, params: dict[str, Any], progress: ProgressFn) ->
 
 
 def op_controller(planner: Any, params: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
-    from solver.controller import ControllerState
-    from solver.results import jsonable
+    from solver.common.results import jsonable
+    from solver.queries.controller import ControllerState
 
     ctl, objectives = controller_of(planner, params, progress)
     action = params["action"]

@@ -1,7 +1,7 @@
 """The runtime controller over HTTP: request/response models, the controllers table, signed option-state tokens.
 
 A controller is a stored *definition* (model source, ``T``, a weighted or budget query, randomization, seed) plus
-an option state (``solver.controller.ControllerState``).  Every call runs in a solver process
+an option state (``solver.queries.controller.ControllerState``).  Every call runs in a solver process
 (``service.controller_ops``), which builds the library ``Controller`` once per definition.  Two ways to keep the
 option state between steps:
 
@@ -101,7 +101,7 @@ class ControllerResetRequest(_Request):
 
 
 class ControllerState(_Closed):
-    """The option state (``solver.controller.ControllerState``)."""
+    """The option state (``solver.queries.controller.ControllerState``)."""
 
     episode: int
     time: int
@@ -150,7 +150,7 @@ class ControllerResponse(_Next):
 
 
 class ControlStepResponse(_Next):
-    """The action for this step and what to sense next (``solver.controller.ControlStep``)."""
+    """The action for this step and what to sense next (``solver.queries.controller.ControlStep``)."""
 
     time: int
     terminal: bool

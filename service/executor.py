@@ -1,4 +1,4 @@
-"""The service's side of ``solver.executor`` (runs inside a solver process): where jobs run
+"""The service's side of ``solver.run.executor`` (runs inside a solver process): where jobs run
 (``ATTNPLAN_EXECUTOR``: ``local`` in the solver process itself, or ``ray`` on the cluster at
 ``ATTNPLAN_RAY_ADDRESS``), the per-item runner of a batch that shapes answers as the synchronous routes do, and
 the planning jobs sent whole to the cluster (``op_job_on_cluster``).
@@ -37,7 +37,7 @@ def configure(executor: str = "local", ray_address: str | None = None) -> None:
 
 def executor_for(kind: str, address: str | None) -> tuple[Any, bool]:
     """(executor, close it after the batch?): a fresh local executor, or this process's Ray executor."""
-    from solver.executor import LocalExecutor, RayExecutor
+    from solver.run.executor import LocalExecutor, RayExecutor
 
     if kind != "ray":
         return LocalExecutor(), True
@@ -55,7 +55,7 @@ def on_cluster() -> bool:
 
 def pricing_executor() -> Any:
     """Where a Pareto search prices its rounds: on the cluster when it runs in a planner actor (a job sent there
-    by ``op_job_on_cluster``), else ``None`` (``solver.multi.pareto``'s default, this process)."""
+    by ``op_job_on_cluster``), else ``None`` (``solver.queries.multi.pareto``'s default, this process)."""
     return _in_cluster["executor"]
 
 
@@ -139,7 +139,7 @@ def _run_on_actor(cache: Any, task: dict[str, Any], progress: Any = None) -> dic
     """A job's task on a planner actor: ``run_task`` as the solver process runs it, a Pareto search's rounds
     priced on the cluster through the actor's own connection; its progress goes to ``progress`` (a ``_Reporter``
     of the job's box)."""
-    from solver.executor import RayExecutor
+    from solver.run.executor import RayExecutor
 
     from .worker import run_task
 
@@ -153,8 +153,8 @@ def op_job_on_cluster(task: dict[str, Any], progress: Any, limits: dict[str, int
     progress); a cancel request cancels the call and, recursively, the tasks it started (a Pareto round's).
     ``None`` when the model cannot be named (its spec is not even hashable): the solver process then runs the
     task and reports the client's mistake as it always does."""
-    from solver.errors import CancelledError
-    from solver.executor import TaskFailed
+    from solver.common.errors import CancelledError
+    from solver.run.executor import TaskFailed
 
     from .worker import cache_scope, spec_identity
 
@@ -215,7 +215,7 @@ def op_batch(params: dict[str, Any], progress: Any, limits: dict[str, int]) -> d
     """The ``batch`` task of a job: every item on the configured executor, per-item statuses and results;
     ``progress`` (the job's) after each item, and its cancel request cancels the items left."""
     from solver.batch import BatchItem, run_batch
-    from solver.spec import Limits
+    from solver.model.spec import Limits
 
     items = [BatchItem(i["query"], i["spec"], i["params"], i.get("id")) for i in params["items"]]
     ex, close = executor_for(_config["executor"], _config["ray_address"])
@@ -225,7 +225,7 @@ def op_batch(params: dict[str, Any], progress: Any, limits: dict[str, int]) -> d
         if close:
             ex.close()
     if res.counts["cancelled"] and progress(1.0, "batch cancelled") is False:
-        from solver.errors import CancelledError
+        from solver.common.errors import CancelledError
 
         raise CancelledError("the batch was cancelled")
     return {"result": res.to_dict()}

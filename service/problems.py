@@ -15,7 +15,7 @@ from fastapi.routing import APIRoute
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from solver.errors import CancelledError, InvalidModelError, ModelTooLargeError, PlannerError
+from solver.common.errors import CancelledError, InvalidModelError, ModelTooLargeError, PlannerError
 
 PROBLEM_JSON = "application/problem+json"
 TYPE_BASE = "https://attnplan.dev/problems/"

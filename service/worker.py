@@ -43,22 +43,22 @@ def _solver() -> Any:
 
 
 def spec_identity(spec: dict[str, Any]) -> str:
-    """The model id: ``solver.spec.spec_id``, the hash of the spec's canonical form."""
-    from solver.spec import spec_id
+    """The model id: ``solver.model.spec.spec_id``, the hash of the spec's canonical form."""
+    from solver.model.spec import spec_id
 
     return str(spec_id(spec))
 
 
 def _limits(limits: dict[str, int]) -> Any:
-    """A ``solver.spec.Limits`` from the service's settings."""
-    from solver.spec import Limits
+    """A ``solver.model.spec.Limits`` from the service's settings."""
+    from solver.model.spec import Limits
 
     return Limits(**limits)
 
 
 def _load_model(spec: dict[str, Any], limits: dict[str, int]) -> Any:
     """``solver.load_model`` with the service's limits."""
-    from solver.errors import InvalidModelError
+    from solver.common.errors import InvalidModelError
 
     if not isinstance(spec, dict):
         raise InvalidModelError("", "a model spec is a JSON object")
@@ -66,7 +66,7 @@ def _load_model(spec: dict[str, Any], limits: dict[str, int]) -> Any:
 
 
 def _dict(res: Any) -> dict[str, Any]:
-    from solver.results import jsonable
+    from solver.common.results import jsonable
 
     return dict(jsonable(res.to_dict()))
 
@@ -164,7 +164,7 @@ def _check_lookups(planner: Any, params: dict[str, Any]) -> None:
 
 
 def _jsonable(x: Any) -> Any:
-    from solver.results import jsonable
+    from solver.common.results import jsonable
 
     return jsonable(x)
 
@@ -186,7 +186,7 @@ def op_describe(planner: Any, params: dict[str, Any], progress: ProgressFn) -> d
 
 def _canonical(spec: Any) -> Any:
     """The canonical form of a spec (defaults written out), as stored for GET /v1/models/{id}."""
-    from solver.spec import canonical_spec
+    from solver.model.spec import canonical_spec
 
     return canonical_spec(spec) if spec is not None else None
 
@@ -197,7 +197,7 @@ def op_solve(planner: Any, params: dict[str, Any], progress: ProgressFn) -> dict
 
 
 def solve_view(res: Any, params: dict[str, Any]) -> dict[str, Any]:
-    """The answer of a weighted solve (a ``solver.weighted.AttentionResult``), solved alone or in a block."""
+    """The answer of a weighted solve (a ``solver.queries.weighted.AttentionResult``), solved alone or in a block."""
     out = _dict(res)
     # Maps keyed by solver labels become lists of typed items (a generated client reads them as attributes).
     out["option_usage"] = [{"mode": m, "t": t, "decision_states": n}
@@ -250,7 +250,7 @@ def op_sleep(params: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
     """Test hook (``ATTNPLAN_TEST_HOOKS``): sleep, reporting progress every 50 ms; ``ignore_cancel`` never stops;
     ``crash_marker``: the process dies at once (``"always"``, or the first time, when the marker file is absent);
     ``journal``: append ``tag`` to that file on completion (benchmarks/fault_service.py counts executions)."""
-    from solver.errors import CancelledError
+    from solver.common.errors import CancelledError
 
     seconds = float(params.get("seconds", 1.0))
     crash = params.get("crash_marker")
@@ -278,7 +278,7 @@ OPS: dict[str, Callable[[Any, dict[str, Any], ProgressFn], dict[str, Any]]] = {
 
 # --------------------------------------------------------------------------------- task runner
 def _error(exc: BaseException, where: str) -> dict[str, Any]:
-    from solver.errors import CancelledError, InvalidModelError, ModelTooLargeError, PlannerError
+    from solver.common.errors import CancelledError, InvalidModelError, ModelTooLargeError, PlannerError
 
     if isinstance(exc, InvalidModelError):
         return {"kind": "too_large" if isinstance(exc, ModelTooLargeError) else "invalid",
@@ -417,8 +417,8 @@ def _solve_block(planner: Any, tasks: list[dict[str, Any]], progress: ProgressFn
     bit as alone (``OptionModel.exact_block_columns``, the solver's rule); tasks with invalid weights, or that
     become jobs (``_deferred``), stay out, and if the block fails otherwise every task runs alone (and gets its
     own error): what is not returned here runs alone in ``_run_on``."""
-    from solver.checks import normalise_weights
-    from solver.errors import CancelledError
+    from solver.common.checks import normalise_weights
+    from solver.common.errors import CancelledError
 
     if len(tasks) < 2 or any(t.get("op") != "solve" for t in tasks):
         return {}

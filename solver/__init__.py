@@ -12,19 +12,19 @@ from __future__ import annotations
 
 from typing import Any
 
-from .compiled import AttentionMode, CompiledMDP
-from .errors import CancelledError, InvalidModelError, InvalidOptionError, PlannerError, SolverError
-from .gridworld import CaptureSpec, build_capture
-from .options import mode_threads, set_threads
+from .attention.options import mode_threads, set_threads
+from .common.errors import CancelledError, InvalidModelError, InvalidOptionError, PlannerError, SolverError
+from .common.results import Bound, Status
+from .model.compiled import AttentionMode, CompiledMDP
+from .model.gridworld import CaptureSpec, build_capture
+from .model.presets import preset_model, preset_names, preset_query, preset_spec
 from .planner import Planner
-from .presets import preset_model, preset_names, preset_query, preset_spec
-from .results import Bound, Status
-from .weighted import AttentionResult, FlatResult
+from .queries.weighted import AttentionResult, FlatResult
 
 
 def load_model(spec: dict[str, Any], limits: Any = None) -> CompiledMDP:
     """Compile a model spec (``kind``: ``capture``, ``explicit`` or ``factored``; see docs/model-format.md)."""
-    from .spec import compile_spec
+    from .model.spec import compile_spec
 
     return compile_spec(spec, limits=limits)
 

@@ -1,4 +1,4 @@
-"""Queries that are parallel at the level of whole solves, run on an ``Executor`` (solver/executor.py).
+"""Queries that are parallel at the level of whole solves, run on an ``Executor`` (solver/run/executor.py).
 
 - ``run_batch(items, executor)``: a list of (model, query) items; per item a status and a result.  Items of the
   same model (same ``spec_id``) go to one warm planner (``Executor.submit_keyed``: an actor per model id on Ray),
@@ -6,7 +6,7 @@
 - ``weight_grid(om, w_G, executor)``: the paper's weight sweep, one task per weight, the option model shared once.
 - ``sweep_T(om, T_max, executor)``: the weighted value for every ``T = 1..T_max`` (one task per ``T``) and the
   sustaining bound read off the curve.
-(``solver.executor.price_weights``, below ``solver.multi`` in the pipeline, is the Pareto search's parallel step.)
+(``solver.run.executor.price_weights``, below ``solver.queries.multi`` in the pipeline, is the Pareto search's parallel step.)
 
 Every function here gives the same answer on every executor (the same deterministic function runs on the same
 input); only where it runs differs.
@@ -23,18 +23,18 @@ from typing import Any
 
 import numpy as np
 
+from .attention.options import OptionModel
 from .backends.base import Progress
-from .checks import check_int, check_task_weights, check_tol, normalise_weights
-from .errors import CancelledError, InvalidModelError, InvalidOptionError, PlannerError
-from .executor import Executor, LocalExecutor, Task, TaskFailed
-from .multi import WeightGridPoint, WeightGridResult
-from .options import OptionModel
+from .common.checks import check_int, check_task_weights, check_tol, normalise_weights
+from .common.errors import CancelledError, InvalidModelError, InvalidOptionError, PlannerError
+from .common.results import Status, jsonable
+from .model.presets import preset_spec
+from .model.spec import Limits, compile_spec, spec_id
 from .planner import Planner
-from .policy import OptionPolicy
-from .presets import preset_spec
-from .results import Status, jsonable
-from .spec import Limits, compile_spec, spec_id
-from .weighted import solve_weighted
+from .queries.multi import WeightGridPoint, WeightGridResult
+from .queries.policy import OptionPolicy
+from .queries.weighted import solve_weighted
+from .run.executor import Executor, LocalExecutor, Task, TaskFailed
 
 # The query kinds of a batch item: the Planner method each one calls (its keyword parameters are the item's).
 QUERIES: dict[str, str] = {"solve": "solve", "constrained": "constrained", "pareto": "pareto",
@@ -313,7 +313,7 @@ def _weighted_point(om: OptionModel, T: int, backend: str, tol: float, w: tuple[
 
 def weight_grid(om: OptionModel, w_G: Sequence[float] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9),
                 executor: Executor | None = None, backend: str = "dp", tol: float = 1e-9) -> WeightGridResult:
-    """The paper's weight sweep (``solver.multi.weight_grid``) with one task per weight.
+    """The paper's weight sweep (``solver.queries.multi.weight_grid``) with one task per weight.
 
     Each point is a cold solve (no warm start from the previous point, which would serialise the sweep), so
     its numbers agree with ``multi.weight_grid`` within the certified bounds, and with every executor exactly.
@@ -367,7 +367,7 @@ class TSweepResult:
 def sweep_T(om: OptionModel, T_max: int = 20, executor: Executor | None = None,
             weights: Sequence[float] = (0.7, 0.3), tol: float = 1e-6, dp_tol: float = 1e-10) -> TSweepResult:
     """Weighted solves of ``M_1 .. M_{T_max}`` in parallel (the option model is extended to ``T_max`` once and
-    shared; each task truncates it), then the sustaining bound of ``solver.sustain`` read off the curve.
+    shared; each task truncates it), then the sustaining bound of ``solver.queries.sustain`` read off the curve.
 
     Parameters
     ----------

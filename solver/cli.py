@@ -17,10 +17,10 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-from .errors import InvalidModelError, InvalidOptionError, PlannerError
+from .common.errors import InvalidModelError, InvalidOptionError, PlannerError
+from .model.presets import preset_model
+from .model.spec import compile_spec
 from .planner import Planner
-from .presets import preset_model
-from .spec import compile_spec
 
 
 def parse_T(text: str) -> list[int]:
@@ -108,8 +108,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 def cmd_import(args: argparse.Namespace) -> int:
     """``attnplan import rddl|prism``: write the ordinary attnplan spec of an RDDL or PRISM model as JSON."""
-    from .importers import import_source
-    from .spec import canonical_spec
+    from .model.importers import import_source
+    from .model.spec import canonical_spec
 
     with open(args.file, encoding="utf-8") as fh:
         text = fh.read()
@@ -422,7 +422,7 @@ PRINTERS: dict[str, Any] = {"constrained": print_constrained, "pareto": print_pa
 # ================================================================ export and validate
 def cmd_export(args: argparse.Namespace) -> int:
     """``M_0``, ``M_T`` (its countdown MDP) or ``M_k`` as Storm/PRISM explicit files (``solver.export``)."""
-    from .abstraction import attentional_mdp
+    from .attention.abstraction import attentional_mdp
     from .export import to_prism_explicit
 
     source = _source(args)
@@ -580,14 +580,14 @@ def _add_queries(sub: Any) -> None:
 
 
 def _add_executor(p: argparse.ArgumentParser) -> None:
-    """Where a local run's parallel work goes (``solver.executor.make_executor``): batch items, Pareto rounds."""
+    """Where a local run's parallel work goes (``solver.run.executor.make_executor``): batch items, Pareto rounds."""
     p.add_argument("--executor", default="local", choices=["local", "ray"])
     p.add_argument("--address", help="Ray cluster address host:port (default: RAY_ADDRESS)")
     p.add_argument("--workers", type=int, default=1, help="local executor threads (default 1)")
 
 
 def _executor(args: argparse.Namespace) -> Any:
-    from .executor import make_executor
+    from .run.executor import make_executor
 
     if args.executor == "local" and args.address:
         raise InvalidOptionError("/address", "--address is the Ray cluster of --executor ray")

@@ -24,12 +24,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import scipy.sparse as sp
 
-from .compiled import CompiledMDP
-from .errors import InvalidOptionError
+from .common.errors import InvalidOptionError
+from .model.compiled import CompiledMDP
 
 if TYPE_CHECKING:  # only for annotations: keeps the import graph one-way
-    from .abstraction import AttentionalMDP
-    from .options import OptionModel
+    from .attention.abstraction import AttentionalMDP
+    from .attention.options import OptionModel
 
 DIALECTS = ("storm", "prism")
 _FLOAT = "%.17g"  # round-trips every double exactly
@@ -194,8 +194,8 @@ def countdown_policy_rows(cd: Mapping[str, Any], choice: np.ndarray) -> np.ndarr
 def as_mdp_data(obj: Any) -> dict[str, Any]:
     """MDP data of a ``CompiledMDP`` (``M_0``), an ``OptionModel`` (the countdown ``M_T``), an
     ``AttentionalMDP`` (``M_k``) or MDP data itself (returned as is)."""
-    from .abstraction import AttentionalMDP
-    from .options import OptionModel
+    from .attention.abstraction import AttentionalMDP
+    from .attention.options import OptionModel
 
     if isinstance(obj, Mapping):
         return dict(obj)

@@ -16,21 +16,20 @@ from typing import Any
 
 import numpy as np
 
-from .abstraction import SubPolicy, attentional_mdp
+from .attention.abstraction import SubPolicy, attentional_mdp
+from .attention.options import CONVENTIONS, OptionModel, option_model
 from .backends import get_backend
 from .backends.base import Progress, check_progress
-from .checks import check_int, check_tol, normalise_weights
-from .compiled import CompiledMDP
-from .errors import InvalidOptionError
-from .evaluation import evaluate_policy
-from .executor import Executor
-from .multi import ConstrainedResult, ParetoResult, WeightGridResult, constrained, pareto, weight_grid
-from .options import CONVENTIONS, OptionModel, option_model
-from .policy import OptionPolicy, RandomizedOptionPolicy
-from .simulate import SimulationResult, simulate
-from .sustain import SustainResult, sustaining_bound
-from .transitions import Disaggregation, JointTransitions
-from .weighted import (
+from .common.checks import check_int, check_tol, normalise_weights
+from .common.errors import InvalidOptionError
+from .model.compiled import CompiledMDP
+from .model.transitions import Disaggregation, JointTransitions
+from .queries.evaluation import evaluate_policy
+from .queries.multi import ConstrainedResult, ParetoResult, WeightGridResult, constrained, pareto, weight_grid
+from .queries.policy import OptionPolicy, RandomizedOptionPolicy
+from .queries.simulate import SimulationResult, simulate
+from .queries.sustain import SustainResult, sustaining_bound
+from .queries.weighted import (
     AttentionResult,
     FlatResult,
     extrapolated_start,
@@ -39,6 +38,7 @@ from .weighted import (
     solve_weighted_many,
     sublinear_start,
 )
+from .run.executor import Executor
 
 RESULT_CACHE_SIZE = 128  # weighted results kept per planner (a result holds a few per-state vectors)
 START_CACHE_SIZE = 256  # solved weights whose values are kept as starts (one per-state vector each), LRU
@@ -143,7 +143,7 @@ class Planner:
     # ------------------------------------------------------------------ weighted (SPEC §4)
     def solve(self, T: int, weights: Sequence[float] = (0.7, 0.3), backend: str = "auto", tol: float = 1e-8,
               warm_start: bool = True, progress: Progress | None = None) -> AttentionResult:
-        """Weighted attention-shift solve (SPEC §4); see ``solver.weighted.solve_weighted``.
+        """Weighted attention-shift solve (SPEC §4); see ``solver.queries.weighted.solve_weighted``.
 
         Parameters
         ----------
@@ -166,7 +166,7 @@ class Planner:
                    warm_start: bool = True, progress: Progress | None = None) -> tuple[AttentionResult, ...]:
         """``solve`` for several weight vectors at once (answer ``i`` for ``weights[i]``, each exactly what
         ``solve`` returns): cached answers are reused, the others are solved together on the one ``M_T``
-        (``solver.weighted.solve_weighted_many``)."""
+        (``solver.queries.weighted.solve_weighted_many``)."""
         t_start = time.perf_counter()
         tol = check_tol(tol)
         ws = [normalise_weights(w) for w in weights]
@@ -220,15 +220,15 @@ class Planner:
     def constrained(self, T: int, maximize: str = "G", bounds: Sequence[Any] = (), method: str = "auto",
                     tol: float = 1e-6, progress: Progress | None = None) -> ConstrainedResult:
         """Best ``maximize`` objective of ``M_T`` subject to bounds like ``("K", "<=", 20.0)``; see
-        ``solver.multi.constrained``."""
+        ``solver.queries.multi.constrained``."""
         return constrained(self.option_model(T, progress), maximize=maximize, bounds=bounds, method=method, tol=tol,
                            progress=progress)
 
     def pareto(self, T: int, objectives: Sequence[str] = ("G", "I"), tol: float = 1e-6, method: str = "auto",
                progress: Progress | None = None, executor: Executor | None = None) -> ParetoResult:
         """Every vertex of the Pareto boundary of the achievable objective set of ``M_T``; see
-        ``solver.multi.pareto`` (``executor``: where each round's weighted solves run, e.g. a
-        ``solver.executor.RayExecutor``; the front is the same on every executor)."""
+        ``solver.queries.multi.pareto`` (``executor``: where each round's weighted solves run, e.g. a
+        ``solver.run.executor.RayExecutor``; the front is the same on every executor)."""
         return pareto(self.option_model(T, progress), objectives=objectives, tol=tol, method=method,
                       progress=progress, executor=executor)
 
@@ -240,7 +240,7 @@ class Planner:
     def sustaining_bound(self, T_max: int = 20, tol: float = 1e-6, weights: Sequence[float] = (0.7, 0.3),
                          progress: Progress | None = None) -> SustainResult:
         """Increase ``T`` with warm starts until ``Vhat_{T+1} - Vhat_T <= tol`` element-wise; see
-        ``solver.sustain.sustaining_bound``."""
+        ``solver.queries.sustain.sustaining_bound``."""
         return sustaining_bound(self.option_model(1, progress), T_max=T_max, tol=tol, weights=weights,
                                 progress=progress)
 
@@ -248,7 +248,7 @@ class Planner:
                  policy: OptionPolicy | RandomizedOptionPolicy | AttentionResult | ConstrainedResult | None = None,
                  horizon: int | None = None, progress: Progress | None = None) -> SimulationResult:
         """Monte-Carlo run of the hierarchical controller (the weighted optimum when ``policy`` is None); see
-        ``solver.simulate.simulate``."""
+        ``solver.queries.simulate.simulate``."""
         om = self.option_model(T, progress)
         if policy is None:
             policy = self.solve(om.T, weights=weights, backend="dp")

@@ -17,10 +17,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
-from .errors import PlannerError
+from .common.errors import PlannerError
+from .common.results import jsonable
+from .model.presets import preset_model, preset_query
 from .planner import Planner
-from .presets import preset_model, preset_query
-from .results import jsonable
 
 FIGURES = ("task_reward_vs_T", "sensor_reward_vs_T", "pareto_front", "attention_trace")
 
@@ -84,7 +84,7 @@ def reproduce(preset: str = "paper-4x4", out_dir: str | Path = "out/paper-4x4", 
     Parameters
     ----------
     preset
-        Name of a built-in model (``solver.presets``); its query gives the ``T`` values and the weights.
+        Name of a built-in model (``solver.model.presets``); its query gives the ``T`` values and the weights.
     out_dir
         Output directory (created).
     seed

@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from solver.options import OptionModel
-from solver.simulate import TraceStep, horizon_for
+from solver.attention.options import OptionModel
+from solver.queries.simulate import TraceStep, horizon_for
 
 # step(observation, u) -> the controller's answer as a dict (ControlStep.to_dict() or the HTTP body)
 StepFn = Callable[[dict[str, str], float | None], dict[str, Any]]

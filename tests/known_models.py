@@ -10,8 +10,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from solver import CaptureSpec, CompiledMDP, build_capture, load_model, preset_model, preset_spec
-from solver.compiled import AttentionMode
-from solver.transitions import JointTransitions
+from solver.model.compiled import AttentionMode
+from solver.model.transitions import JointTransitions
 
 # The small capture world of the tests: 3x3 grid, wall in the centre, robot top-left, two agents, one penalty
 # cell; 8 free cells, so 8 x 9 x 9 = 648 states (SPEC §6 dynamics; modes {robot, agent i}, cost 5 each).

@@ -8,8 +8,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from solver import AttentionMode, CompiledMDP
-from solver.dbn import DBN, Factor
-from solver.transitions import JointTransitions
+from solver.model.dbn import DBN, Factor
+from solver.model.transitions import JointTransitions
 
 
 def random_factored_model(rng: np.random.Generator, *, zero_costs: bool = False,

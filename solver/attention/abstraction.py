@@ -7,8 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from .compiled import CompiledMDP
-from .transitions import Disaggregation, aggregation_matrix
+from ..model.compiled import CompiledMDP
+from ..model.transitions import Disaggregation, aggregation_matrix
 
 
 @dataclass(frozen=True, eq=False)

@@ -16,10 +16,10 @@ from typing import Any, TypeVar
 import numpy as np
 import scipy.sparse as sp
 
+from ..common.checks import check_int
+from ..common.errors import InvalidOptionError
+from ..model.compiled import CompiledMDP, reward_of_policy
 from .abstraction import SubPolicy
-from .checks import check_int
-from .compiled import CompiledMDP, reward_of_policy
-from .errors import InvalidOptionError
 
 CONVENTIONS = ("decision-full", "paper-formula")
 _R = TypeVar("_R")
@@ -115,7 +115,7 @@ class OptionModel:
     mode_names: tuple[str, ...]
     T: int
     convention: str
-    chains: tuple[Any, ...]  # CSR matrices or matrix-free chain operators (solver.transitions, solver.dbn)
+    chains: tuple[Any, ...]  # CSR matrices or matrix-free chain operators (solver.model.transitions, solver.model.dbn)
     RG: np.ndarray
     RI: np.ndarray
     RF: np.ndarray
@@ -140,7 +140,7 @@ class OptionModel:
 
     @property
     def exact_block_columns(self) -> bool:
-        """Whether a column of a block solve on this option model (``solver.weighted.solve_weighted_many``) is bit
+        """Whether a column of a block solve on this option model (``solver.queries.weighted.solve_weighted_many``) is bit
         for bit the lone solve of its weights with the same start (objectives, values, certificate): true when every
         chain is a sparse matrix, whose product with a block sums each column's terms in the order of the product
         with that column alone, or a chain that computes a block column by column (``columns_exact``: the DBN

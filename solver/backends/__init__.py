@@ -6,7 +6,7 @@
 
 from __future__ import annotations
 
-from ..errors import InvalidOptionError
+from ..common.errors import InvalidOptionError
 from .base import Backend, BackendSolution, Capabilities
 from .dp import DPBackend
 from .lp import LPBackend

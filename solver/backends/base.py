@@ -8,10 +8,10 @@ from typing import Protocol
 
 import numpy as np
 
-from ..errors import CancelledError
-from ..options import OptionModel
-from ..results import Status
-from ..transitions import TransitionOperator
+from ..attention.options import OptionModel
+from ..common.errors import CancelledError
+from ..common.results import Status
+from ..model.transitions import TransitionOperator
 
 Progress = Callable[[float, str], "bool | None"]
 

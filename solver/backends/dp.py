@@ -15,10 +15,10 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from ..checks import certify, value_scale
-from ..options import OptionModel
-from ..results import Status
-from ..transitions import TransitionOperator
+from ..attention.options import OptionModel
+from ..common.checks import certify, value_scale
+from ..common.results import Status
+from ..model.transitions import TransitionOperator
 from .base import BackendSolution, Capabilities, Progress, check_progress
 
 TIE_REL = 1e-9  # SPEC §7: ties within 1e-9 * max(1, |best|) go to the first choice

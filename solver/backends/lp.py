@@ -23,11 +23,11 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from ..checks import certify, value_scale
-from ..errors import InvalidOptionError, SolverError
-from ..options import OptionModel
-from ..results import Status
-from ..transitions import JointTransitions, TransitionOperator
+from ..attention.options import OptionModel
+from ..common.checks import certify, value_scale
+from ..common.errors import InvalidOptionError, SolverError
+from ..common.results import Status
+from ..model.transitions import JointTransitions, TransitionOperator
 from .base import BackendSolution, Capabilities, Progress, check_progress
 from .dp import greedy
 

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from .errors import InvalidModelError
+from ..common.errors import InvalidModelError
 from .transitions import PROB_TOL, ChainOperator, TransitionOperator
 
 

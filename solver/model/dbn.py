@@ -36,8 +36,8 @@ from functools import cached_property
 import numpy as np
 import scipy.sparse as sp
 
+from ..common.errors import InvalidModelError, ModelTooLargeError
 from .contraction import BoundContraction, ContractionPlan, plan_contraction
-from .errors import InvalidModelError, ModelTooLargeError
 from .transitions import PROB_TOL, DescribeState, Disaggregation, JointTransitions, TransitionOperator
 
 __all__ = ["DBN", "DBNChain", "DBNTransitions", "Factor", "dbn_transitions", "topological_order"]

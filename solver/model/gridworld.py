@@ -3,8 +3,8 @@
 The joint transition factorises given the robot's new cell ``r'``: the robot moves by a small per-action kernel,
 and each agent's next value (a cell or ``captured``) depends only on its own value and ``r'`` (an intra-slice
 arc).  ``capture_kernels`` builds those small kernels, ``capture_dbn`` writes them as the CPTs of a
-``solver.dbn.DBN`` (the one place they are written; ``CaptureSpec.to_factored`` reads them from there), and
-``build_capture`` serves the model through the operator every DBN gets (``solver.dbn.dbn_transitions``: the
+``solver.model.dbn.DBN`` (the one place they are written; ``CaptureSpec.to_factored`` reads them from there), and
+``build_capture`` serves the model through the operator every DBN gets (``solver.model.dbn.dbn_transitions``: the
 matrix-free contractions, or the joint CSR matrices when those are cheaper).  No operator here is specific to
 the capture world.
 """
@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
+from ..common.errors import InvalidModelError
 from .compiled import AttentionMode, CompiledMDP
 from .dbn import DBN, JOINT_MAX_ENTRIES, DBNTransitions, Factor, dbn_transitions
-from .errors import InvalidModelError
 from .transitions import JointTransitions, TransitionOperator
 
 DEFAULT_SENSING_COST = 5.0  # per variable and step, when a capture spec names none (SPEC §6)
@@ -293,7 +293,7 @@ def build_capture(spec: CaptureSpec, transitions: str = "auto", chunk_states: in
     spec
         Grid, walls, penalty cells, start cells and dynamics.
     transitions
-        ``"auto"`` (the default): the operator every compiled DBN gets, ``solver.dbn.dbn_transitions`` (joint CSR
+        ``"auto"`` (the default): the operator every compiled DBN gets, ``solver.model.dbn.dbn_transitions`` (joint CSR
         matrices when a product with them is estimated cheaper, e.g. small grids; otherwise the matrix-free
         ``DBNTransitions``); ``"factored"``: the matrix-free ``DBNTransitions`` whatever the size (it builds the
         joint matrices only when a step asks for them: the LP, exports); ``"joint"``: the joint CSR matrices

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields
 
-from .errors import InvalidOptionError
+from ..common.errors import InvalidOptionError
 
 __all__ = ["Limits"]
 

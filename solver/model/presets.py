@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from ..common.errors import InvalidModelError
 from .compiled import CompiledMDP
-from .errors import InvalidModelError
 from .gridworld import PRESET_QUERIES, PRESETS, build_capture
 
 

@@ -5,7 +5,7 @@ First step of the pipeline (SPEC §1–2): **spec (user names) → compiled spar
 be reported on the user's own variables and values.  The format is documented in ``docs/model-format.md``:
 
 - ``"kind"``: ``"explicit"`` (transition rows listed state by state), ``"factored"`` (a two-slice DBN: one conditional
-  probability or function table per variable, parents in the current and the next slice, ``solver.dbn``) or
+  probability or function table per variable, parents in the current and the next slice, ``solver.model.dbn``) or
   ``"capture"`` (the gridworld of SPEC §6, see ``capture_spec_from_dict``).
 - Every error is an ``InvalidModelError`` whose ``field`` is a JSON pointer (RFC 6901) into the spec; size
   limits (``Limits``) are checked before anything big is built and raise ``ModelTooLargeError``.
@@ -24,9 +24,9 @@ from typing import Any, NoReturn
 import numpy as np
 import scipy.sparse as sp
 
+from ..common.errors import InvalidModelError, InvalidOptionError, ModelTooLargeError
 from .compiled import AttentionMode, CompiledMDP
 from .dbn import DBN, DBNTransitions, Factor, dbn_transitions
-from .errors import InvalidModelError, InvalidOptionError, ModelTooLargeError
 from .gridworld import (
     CaptureSpec,
     build_capture,
@@ -373,7 +373,7 @@ def _compile_capture(d: Mapping[str, Any], limits: Limits) -> CompiledMDP:
 # ============================================================================ explicit and factored
 def _compile_general(d: Mapping[str, Any], kind: str, limits: Limits) -> CompiledMDP:
     if "limits" in d:
-        _fail("/limits", "limits are not part of the spec; pass solver.spec.Limits to compile_spec")
+        _fail("/limits", "limits are not part of the spec; pass solver.model.spec.Limits to compile_spec")
     _fields(d, "", _REQUIRED_TOP, _OPTIONAL_TOP)
     name = _str(d["name"], "/name") if "name" in d and d["name"] != "" else ""
     if "description" in d and not isinstance(d["description"], str):
@@ -823,7 +823,7 @@ def _function_table(v: Any, where: str, pdims: tuple[int, ...], i: int, names: l
 
 def _factored_transitions(v: Any, space: _Space, actions: tuple[str, ...], terminal: np.ndarray,
                           limits: Limits) -> TransitionOperator:
-    """The DBN's operator (``solver.dbn.dbn_transitions`` chooses joint matrices or matrix-free products)."""
+    """The DBN's operator (``solver.model.dbn.dbn_transitions`` chooses joint matrices or matrix-free products)."""
     dbn = _parse_dbn(v, space, actions)
     op = DBNTransitions(dbn, terminal, max_joint_entries=limits.max_transitions)
     work = op.work_per_sweep  # planned once: the rule below reads the same plans

@@ -4,7 +4,7 @@ Everything downstream of the compiled form — dynamic programming, the option c
 MDPs ``M_k``, exact evaluation, the simulator, the LP and the exporters — reaches the transitions only through
 ``TransitionOperator``.  A model keeps whichever implementation suits its structure: ``JointTransitions`` (one CSR
 matrix per action, for explicit models and small factored ones) or the matrix-free operator of a two-slice DBN
-(``solver.dbn.DBNTransitions``; the capture world is compiled as one, ``solver.gridworld.capture_dbn``).  No generic
+(``solver.model.dbn.DBNTransitions``; the capture world is compiled as one, ``solver.model.gridworld.capture_dbn``).  No generic
 step knows which.
 
 Index convention: a state is the tuple ``(x_0, ..., x_{n-1})`` of value indices; its flat index is
@@ -22,7 +22,7 @@ from typing import Any, Protocol
 import numpy as np
 import scipy.sparse as sp
 
-from .errors import InvalidModelError
+from ..common.errors import InvalidModelError
 
 PROB_TOL = 1e-9  # a row of a transition matrix must sum to 1 within this
 
@@ -173,7 +173,7 @@ class JointTransitions:
     """Joint CSR matrices, one per action: ``P[a][s, s'] = P(s' | s, a)`` over flat state indices.
 
     ``structure`` is the factored model the matrices were expanded from, if any (anything with
-    ``parent_closed(attended)``, e.g. a ``solver.dbn.DBN``): model summaries read parent-closed modes from it.
+    ``parent_closed(attended)``, e.g. a ``solver.model.dbn.DBN``): model summaries read parent-closed modes from it.
     """
 
     shape: tuple[int, ...]

@@ -1,6 +1,6 @@
 """The runtime controller of an ``M_T`` policy: what a robot calls every step (SPEC §4).
 
-The semantics are those of ``solver.simulate``: at a decision epoch the controller sees the full state and picks
+The semantics are those of ``solver.queries.simulate``: at a decision epoch the controller sees the full state and picks
 an option ``(k, t)`` (deterministically, or by one uniform draw from a randomized stationary policy); for the
 next ``t`` steps it answers ``pi_k(f_k(x))`` from the attended variables alone; after the ``t``-th step the next
 observation is full again.  Driving a ``Controller`` with the simulator's random draws therefore reproduces
@@ -14,7 +14,7 @@ by ``(seed, episode, time)``: reproducible, and no generator state to carry.
 Budget (constrained) answers can be run two ways (``randomization``): ``"stationary"`` samples the randomized
 stationary policy at every decision (as the simulator does), ``"mixture"`` draws one deterministic policy of the
 mixture at the start of the episode ("flip a coin at t = 0") and follows it; both achieve the answer's objective
-vector in expectation (``solver.multi.mix_policies``).
+vector in expectation (``solver.queries.multi.mix_policies``).
 """
 
 from __future__ import annotations
@@ -26,10 +26,10 @@ from typing import Any
 
 import numpy as np
 
-from .checks import check_int
-from .errors import InvalidModelError, InvalidOptionError
+from ..attention.options import OptionModel
+from ..common.checks import check_int
+from ..common.errors import InvalidModelError, InvalidOptionError
 from .multi import ConstrainedResult
-from .options import OptionModel
 from .policy import OptionPolicy, RandomizedOptionPolicy
 from .weighted import AttentionResult
 

@@ -11,9 +11,9 @@ import math
 
 import numpy as np
 
-from .backends.dp import EVAL_TOL, evaluate_options, occupancy_columns
-from .errors import InvalidOptionError
-from .options import OptionModel
+from ..attention.options import OptionModel
+from ..backends.dp import EVAL_TOL, evaluate_options, occupancy_columns
+from ..common.errors import InvalidOptionError
 
 OBJECTIVES: tuple[str, ...] = ("G", "I", "K")
 OCCUPANCY_TOL = 1e-12  # default l1 accuracy of an occupancy measure (a weighted solve asks for what its tol needs)

@@ -28,14 +28,15 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from .backends import choose_backend, get_backend
-from .backends.base import Progress, check_progress
-from .backends.dp import occupancy_options, optimal_options
-from .backends.lp import option_transitions, solve_occupancy_lp
-from .checks import certify, check_task_weights, check_tol
-from .errors import InvalidOptionError, SolverError
-from .evaluation import OBJECTIVES, OCCUPANCY_TOL, gif_weights
-from .executor import (
+from ..attention.options import OptionModel
+from ..backends import choose_backend, get_backend
+from ..backends.base import Progress, check_progress
+from ..backends.dp import occupancy_options, optimal_options
+from ..backends.lp import option_transitions, solve_occupancy_lp
+from ..common.checks import certify, check_task_weights, check_tol
+from ..common.errors import InvalidOptionError, SolverError
+from ..common.results import Bound, Status, jsonable
+from ..run.executor import (
     Executor,
     LocalExecutor,
     PricedColumn,
@@ -45,9 +46,8 @@ from .executor import (
     price_occupancy_tol,
     price_weights,
 )
-from .options import OptionModel
+from .evaluation import OBJECTIVES, OCCUPANCY_TOL, gif_weights
 from .policy import OptionPolicy, RandomizedOptionPolicy
-from .results import Bound, Status, jsonable
 from .weighted import option_backend, solve_weighted, sublinear_start, sublinear_weights
 
 SENSE: dict[str, float] = {"G": 1.0, "I": 1.0, "K": -1.0}  # +1 maximised, -1 minimised
@@ -837,7 +837,7 @@ class _Front:
     def solve_round(self, ws: Sequence[np.ndarray], warms: Sequence[Sequence[int]], fraction: float,
                     message: str, ceilings: Sequence[float] | None = None) -> list[tuple[int, float]]:
         """``solve`` for every weight of a round, the strictly positive ones priced at once on the executor in
-        blocks (``solver.executor.price_weights``); a weight with a zero component (its point refined
+        blocks (``solver.run.executor.price_weights``); a weight with a zero component (its point refined
         lexicographically) is solved here, after them.  The answers, the columns and the halfspaces they add
         are taken in the order of ``ws``: the same whatever the executor and whatever order its tasks finish in.
 
@@ -998,7 +998,7 @@ def pareto(om: OptionModel, objectives: Sequence[str] = ("G", "I"), tol: float =
     max_solves
         Safety cap on weighted solves (status ``max_iterations`` when reached).
     executor
-        Where each round's weighted solves run (``solver.executor``): ``None`` is ``LocalExecutor()``, one
+        Where each round's weighted solves run (``solver.run.executor``): ``None`` is ``LocalExecutor()``, one
         after another in this process; ``LocalExecutor(workers=n)`` or ``RayExecutor(address)`` price a round's
         weights in parallel.  The search is the same on every executor, so is the front, to the last bit.
 

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from .compiled import CompiledMDP
+from ..model.compiled import CompiledMDP
 
 
 @dataclass(frozen=True, eq=False)

@@ -22,14 +22,14 @@ from typing import Any
 
 import numpy as np
 
-from .backends.base import Progress, check_progress
-from .checks import check_int, normalise_weights
-from .errors import InvalidOptionError
+from ..attention.options import OptionModel
+from ..backends.base import Progress, check_progress
+from ..common.checks import check_int, normalise_weights
+from ..common.errors import InvalidOptionError
+from ..common.results import jsonable
 from .evaluation import evaluate_policy, evaluate_randomized
 from .multi import ConstrainedResult
-from .options import OptionModel
 from .policy import OptionPolicy, RandomizedOptionPolicy
-from .results import jsonable
 from .weighted import AttentionResult
 
 SimulatedPolicy = OptionPolicy | RandomizedOptionPolicy | AttentionResult | ConstrainedResult

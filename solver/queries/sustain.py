@@ -14,11 +14,11 @@ from typing import Any
 
 import numpy as np
 
-from .backends.base import Progress, check_progress
-from .backends.dp import solve_options
-from .checks import check_int, check_tol, normalise_weights
-from .options import OptionModel
-from .results import Status, jsonable
+from ..attention.options import OptionModel
+from ..backends.base import Progress, check_progress
+from ..backends.dp import solve_options
+from ..common.checks import check_int, check_tol, normalise_weights
+from ..common.results import Status, jsonable
 from .weighted import solve_weighted
 
 

@@ -18,16 +18,16 @@ from typing import Any
 import numpy as np
 from scipy.optimize import nnls
 
-from .backends import choose_backend, get_backend
-from .backends.base import BackendSolution, Progress, check_progress
-from .backends.dp import evaluate_chain, evaluate_columns, weighted_block
-from .checks import certify, check_tol, normalise_weights, value_scale
-from .compiled import CompiledMDP
-from .errors import InvalidOptionError
+from ..attention.options import OptionModel
+from ..backends import choose_backend, get_backend
+from ..backends.base import BackendSolution, Progress, check_progress
+from ..backends.dp import evaluate_chain, evaluate_columns, weighted_block
+from ..common.checks import certify, check_tol, normalise_weights, value_scale
+from ..common.errors import InvalidOptionError
+from ..common.results import Bound, Status, jsonable
+from ..model.compiled import CompiledMDP
 from .evaluation import EVAL_TOL, OCCUPANCY_TOL, evaluate_policy, occupancy_objectives
-from .options import OptionModel
 from .policy import ActionPolicy, OptionPolicy
-from .results import Bound, Status, jsonable
 
 
 def status_message(status: Status, backend: str) -> str:

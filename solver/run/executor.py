@@ -23,7 +23,7 @@ same input gives the same answer on every executor, which the tests check to the
 
 ``price_weights`` (the last section) is the step of a Pareto search that parallelises: weighted DP solves of one
 ``M_T`` for many weights at once, in blocks, each new policy's objectives evaluated exactly (``price``: what
-``solver.multi._Pricer`` does for every weight it prices).
+``solver.queries.multi._Pricer`` does for every weight it prices).
 """
 
 from __future__ import annotations
@@ -42,11 +42,11 @@ from typing import Any, NamedTuple, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 
-from .backends.dp import below_ceilings, solve_options_many
-from .errors import InvalidOptionError, PlannerError
-from .evaluation import OCCUPANCY_TOL, gif_weights, occupancy_objectives
-from .options import OptionModel
-from .results import Status
+from ..attention.options import OptionModel
+from ..backends.dp import below_ceilings, solve_options_many
+from ..common.errors import InvalidOptionError, PlannerError
+from ..common.results import Status
+from ..queries.evaluation import OCCUPANCY_TOL, gif_weights, occupancy_objectives
 
 _R = TypeVar("_R")
 
@@ -471,7 +471,7 @@ PRICE_BLOCK_ENTRIES = 4_000_000  # and at most this many option values (n_option
 @dataclass(frozen=True, eq=False)
 class PricedColumn:
     """One weighted DP solve of ``M_T`` for ``c . (G, I, K)``, with its policy's objectives evaluated exactly:
-    what ``solver.multi._Pricer.solve`` computes for one weight (``ub`` certified: ``max c . z <= ub``).
+    what ``solver.queries.multi._Pricer.solve`` computes for one weight (``ub`` certified: ``max c . z <= ub``).
 
     ``V`` is the DP's value per state (``V*(c)`` to ``dp_bound``): the start of later solves and the ties of a
     lexicographic step.  ``known >= 0`` when the policy is the ``known``-th of the job's known choices (the search

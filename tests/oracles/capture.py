@@ -1,6 +1,6 @@
 """The capture world's joint transitions and rewards written from docs/SPEC.md §6 alone, state by state.
 
-A Python loop over states, actions and outcomes that uses nothing of ``solver.gridworld`` but the ``CaptureSpec``
+A Python loop over states, actions and outcomes that uses nothing of ``solver.model.gridworld`` but the ``CaptureSpec``
 fields: no kernels, no DBN, no vectorisation.  Meant for small grids (a few thousand states), as the oracle the
 compiled capture world (``build_capture``, ``CaptureSpec.to_factored``) is compared with.
 """
@@ -15,9 +15,9 @@ from functools import cache
 import numpy as np
 import scipy.sparse as sp
 
-from solver.compiled import AttentionMode, CompiledMDP
-from solver.gridworld import CaptureSpec
-from solver.transitions import JointTransitions
+from solver.model.compiled import AttentionMode, CompiledMDP
+from solver.model.gridworld import CaptureSpec
+from solver.model.transitions import JointTransitions
 
 MOVES = ((-1, 0), (0, 1), (1, 0), (0, -1))  # N, E, S, W (SPEC §6 action order)
 

@@ -20,7 +20,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from solver import AttentionResult, Planner
-from solver.abstraction import attentional_mdp
+from solver.attention.abstraction import attentional_mdp
 from solver.export import (
     abstract_mdp,
     countdown_mdp,

@@ -89,10 +89,10 @@ def test_a_job_sent_to_the_cluster_answers_as_the_solver_process(monkeypatch) ->
     solver process's own task code, its Pareto rounds priced on the executor it finds there.  Here the cluster is
     stood in for by local executors (tests/solver/test_ray_cluster.py runs the real one): the route is the same
     and so must be the answer."""
-    import solver.executor as solver_executor
+    import solver.run.executor as solver_executor
     from service import executor as service_executor
     from service.worker import PlannerCache, run_task
-    from solver.executor import LocalExecutor
+    from solver.run.executor import LocalExecutor
 
     keyed, pricing = LocalExecutor(), LocalExecutor(workers=2)
     monkeypatch.setattr(service_executor, "executor_for", lambda kind, address: (keyed, False))
@@ -129,7 +129,7 @@ def test_a_cluster_job_reports_progress_and_stops_when_cancelled(monkeypatch, tm
     executor here (tests/service/test_ray_progress.py runs the same on a real cluster).  The test hook's sleep
     (progress every 50 ms, honours a cancel, ``journal``: appends its tag when it completes) is the job."""
     from service import executor as service_executor
-    from solver.executor import LocalExecutor
+    from solver.run.executor import LocalExecutor
 
     keyed = LocalExecutor()
     monkeypatch.setattr(service_executor, "executor_for", lambda kind, address: (keyed, False))
@@ -146,7 +146,7 @@ def progress_and_cancel(journal: Any) -> dict[str, Any]:
     has reported progress, one more after it (the key's calls run in order, so the cancelled one has ended on its
     actor when the third is answered).  What was seen, for ``check_progress_and_cancel``."""
     from service.executor import op_job_on_cluster
-    from solver.errors import CancelledError
+    from solver.common.errors import CancelledError
 
     def sleep(seconds: float, tag: str) -> dict[str, Any]:
         return {"op": "sleep", "source": {"preset": "paper-4x4"},

@@ -158,7 +158,7 @@ def ring_spec(d: int = 4, seed: int = 0) -> dict[str, Any]:
             "modes": [{"name": "first", "attended": names[:1]}, {"name": "rest", "attended": names[1:]}]}
 
 
-# the ring's joint matrices do not fit: its DBN keeps the matrix-free operator (solver.dbn.dbn_transitions)
+# the ring's joint matrices do not fit: its DBN keeps the matrix-free operator (solver.model.dbn.dbn_transitions)
 RING_LIMITS = {**LIMITS, "max_transitions": 2 * 64 + 2}
 
 
@@ -166,7 +166,7 @@ def test_a_batch_on_a_matrix_free_model_is_one_block_with_the_lone_bodies() -> N
     """A DBN model on the matrix-free operator: its chains multiply a block column by column through the vector
     plan, so the option model says its block columns are exact (``exact_block_columns``), the batch solves its
     tasks as one block, and each answer is the bytes it gets alone."""
-    from solver.dbn import DBNTransitions
+    from solver.model.dbn import DBNTransitions
 
     spec = ring_spec()
     tasks = [{"op": "solve", "source": {"spec": spec, "id": "ring", "where": "/model_id"},
@@ -188,7 +188,7 @@ def test_block_columns_are_exact_on_sparse_chains() -> None:
     with the matrix-free DBN operator every column of a block is bit for bit its lone solve (objectives, values,
     certificate, policy)."""
     from solver import Planner, load_model
-    from solver.spec import Limits
+    from solver.model.spec import Limits
 
     planner = Planner(load_model(ring_spec(), limits=Limits(max_transitions=50_000_000)))
     om = planner.option_model(3)

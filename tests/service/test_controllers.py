@@ -10,8 +10,8 @@ import pytest
 from service.controllers import sign, verify
 from service.problems import ProblemError
 from solver import Planner
-from solver.gridworld import PRESETS, build_capture
-from solver.simulate import simulate
+from solver.model.gridworld import PRESETS, build_capture
+from solver.queries.simulate import simulate
 from tests.controller_driver import drive
 
 from .support import PAPER_X0, TINY, assert_problem

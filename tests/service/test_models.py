@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from solver.spec import canonical_spec, spec_id
+from solver.model.spec import canonical_spec, spec_id
 
 from .support import TINY, TINY_EXPLICIT, assert_problem
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from solver import preset_spec
-from solver.spec import spec_id
+from solver.model.spec import spec_id
 
 from .support import assert_problem
 

@@ -127,7 +127,7 @@ def test_bad_disaggregation_names_the_field(weights: np.ndarray, reason: str) ->
 def test_truncations_and_extensions_share_the_chain_caches() -> None:
     """A truncation or an extension of an option model is made of the same chains, so it reuses the transposed and
     discounted chains already built (not one copy per query), and its operators answer as a fresh model's do."""
-    from solver.options import CHAIN_CACHES
+    from solver.attention.options import CHAIN_CACHES
 
     planner = Planner(capture_model("3x3"))
     om = planner.option_model(3)

@@ -1,4 +1,4 @@
-"""The runtime controller (solver.controller) reproduces the simulator's trace exactly and checks observations."""
+"""The runtime controller (solver.queries.controller) reproduces the simulator's trace exactly and checks observations."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from solver import InvalidModelError, InvalidOptionError, Planner, Status
-from solver.controller import Controller, ControllerState
-from solver.gridworld import PRESETS, build_capture
-from solver.simulate import simulate
+from solver.model.gridworld import PRESETS, build_capture
+from solver.queries.controller import Controller, ControllerState
+from solver.queries.simulate import simulate
 from tests.controller_driver import drive
 
 

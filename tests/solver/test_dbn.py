@@ -11,8 +11,8 @@ import scipy.sparse as sp
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from solver.dbn import DBN, DBNTransitions, Factor, topological_order
-from solver.errors import InvalidModelError, ModelTooLargeError
+from solver.common.errors import InvalidModelError, ModelTooLargeError
+from solver.model.dbn import DBN, DBNTransitions, Factor, topological_order
 
 
 # ---------------------------------------------------------------------------- random DBNs
@@ -88,7 +88,7 @@ relaxed = settings(max_examples=40, deadline=None,  # the fixture only patches m
 @pytest.fixture(params=["dense", "sparse"])
 def factor_form(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
     """Run a test with dense factors only, and with every factor applied as a sparse block matrix."""
-    import solver.contraction as contraction
+    import solver.model.contraction as contraction
 
     if request.param == "sparse":
         monkeypatch.setattr(contraction, "SPARSE_MIN_ENTRIES", 0)
@@ -162,7 +162,7 @@ def test_aggregate_equals_agg_P_proj(factor_form: str, seed: int, which: int) ->
 @given(seed=seeds)
 def test_chain_of_a_policy_reading_few_variables(factor_form: str, seed: int) -> None:
     """Sub-policies read only their attended variables; both chain forms (folded, select) equal the brute force."""
-    from solver.dbn import DBNChain
+    from solver.model.dbn import DBNChain
 
     dbn, term = random_dbn(seed)
     op = DBNTransitions(dbn, term)
@@ -305,9 +305,9 @@ def test_hand_computed_intra_slice() -> None:
 # ---------------------------------------------------------------------------- the spec format and the pipeline
 def test_bell_light_known_answers() -> None:
     """Hand-computed model with an intra-slice arc and a function table (tests/known_models.py)."""
-    from solver.abstraction import attentional_mdp
+    from solver.attention.abstraction import attentional_mdp
+    from solver.model.spec import compile_spec
     from solver.planner import Planner
-    from solver.spec import compile_spec
     from tests.known_models import bell_light_spec
 
     spec, ans = bell_light_spec()
@@ -333,7 +333,7 @@ CAPTURE_CASES = {
 
 
 def _capture_spec(case: str) -> Any:
-    from solver.gridworld import PRESETS, CaptureSpec
+    from solver.model.gridworld import PRESETS, CaptureSpec
 
     c = CAPTURE_CASES[case]
     return PRESETS[c] if isinstance(c, str) else CaptureSpec(**c)
@@ -343,8 +343,8 @@ def _capture_spec(case: str) -> Any:
 def test_capture_to_factored_transitions(case: str) -> None:
     """The written-out spec and the capture kind compile to the SPEC §6 world (the brute-force joint of
     ``tests.oracles.capture``, a loop over states that uses none of the library's kernels)."""
-    from solver.gridworld import build_capture
-    from solver.spec import compile_spec
+    from solver.model.gridworld import build_capture
+    from solver.model.spec import compile_spec
     from tests.oracles.capture import brute_capture
 
     cs = _capture_spec(case)
@@ -365,9 +365,9 @@ def test_capture_to_factored_transitions(case: str) -> None:
 @pytest.mark.parametrize("case", list(CAPTURE_CASES))
 def test_capture_to_factored_planner_numbers(case: str) -> None:
     """Every SPEC number of the written-out spec equals the same query on the brute-force joint (to 1e-9)."""
-    from solver.abstraction import attentional_mdp
+    from solver.attention.abstraction import attentional_mdp
+    from solver.model.spec import compile_spec
     from solver.planner import Planner
-    from solver.spec import compile_spec
     from tests.oracles.capture import brute_model
 
     cs = _capture_spec(case)
@@ -390,9 +390,9 @@ def test_capture_to_factored_planner_numbers(case: str) -> None:
 def test_summary_reports_parent_closed_modes() -> None:
     from dataclasses import replace
 
-    from solver.gridworld import PRESETS
-    from solver.spec import Limits, compile_spec
-    from solver.transitions import JointTransitions
+    from solver.model.gridworld import PRESETS
+    from solver.model.spec import Limits, compile_spec
+    from solver.model.transitions import JointTransitions
     from tests.known_models import bell_light_spec
 
     spec, _ = bell_light_spec()
@@ -417,8 +417,8 @@ def test_summary_reports_parent_closed_modes() -> None:
 # ---------------------------------------------------------------------------- the whole pipeline on DBN operators
 def dbn_models(seed: int) -> tuple[Any, Any]:
     """The same random MDP twice: on the matrix-free DBN operator, and on the brute-force joint of this file."""
-    from solver.compiled import AttentionMode, CompiledMDP
-    from solver.transitions import JointTransitions
+    from solver.model.compiled import AttentionMode, CompiledMDP
+    from solver.model.transitions import JointTransitions
 
     dbn, term = random_dbn(seed, max_vars=3, max_dom=3)
     rng = np.random.default_rng(seed + 5)
@@ -446,7 +446,7 @@ def dbn_models(seed: int) -> tuple[Any, Any]:
 def test_pipeline_on_dbn_operator_matches_storm(seed: int) -> None:
     """M_0, M_k, weighted M_T (values, G/I/K) of a DBN-operator model against Storm on the brute-force joint."""
     pytest.importorskip("stormpy")
-    from solver.abstraction import attentional_mdp
+    from solver.attention.abstraction import attentional_mdp
     from solver.export import abstract_mdp, countdown_mdp, countdown_policy_rows, flat_mdp
     from solver.planner import Planner
     from tests.oracles.reference import evaluate_rows
@@ -496,7 +496,7 @@ def test_constrained_on_dbn_operator(seed: int) -> None:
 @given(seed=seeds)
 def test_chain_with_one_action_dependent_factor(factor_form: str, seed: int) -> None:
     """One factor depends on the action (as in the capture world): the gathered chain equals the brute force."""
-    from solver.dbn import DBNChain
+    from solver.model.dbn import DBNChain
 
     dbn0, term = random_dbn(seed, max_vars=4)
     rng = np.random.default_rng(seed + 7)

@@ -28,9 +28,9 @@ import scipy.sparse as sp
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from solver.dbn import DBN, DBNTransitions, Factor, dbn_transitions
-from solver.errors import InvalidModelError, ModelTooLargeError
-from solver.transitions import JointTransitions
+from solver.common.errors import InvalidModelError, ModelTooLargeError
+from solver.model.dbn import DBN, DBNTransitions, Factor, dbn_transitions
+from solver.model.transitions import JointTransitions
 from tests.random_models import SHARING, STRUCTURES, RandomDBN, structured_dbn
 
 TOL = 1e-12  # absolute, on probabilities and on products with operands of order 1
@@ -518,8 +518,8 @@ def test_planner_m0_and_subpolicy_values_equal_brute_force(seed: int) -> None:
     and the attentional MDP's optimal values equal policy iteration on the brute-force joint to 1e-9, with the
     operator the rule keeps (default limits, and the tightest ``Limits.max_transitions`` the compiler accepts), the
     operator forced and the joint forced."""
+    from solver.model.spec import Limits, compile_spec
     from solver.planner import Planner
-    from solver.spec import Limits, compile_spec
 
     rng = np.random.default_rng(100 + seed)
     n = int(rng.integers(2, 4))
@@ -568,7 +568,7 @@ def test_planner_m0_and_subpolicy_values_equal_brute_force(seed: int) -> None:
 
 # ============================================================================ internal paths (current engine)
 # Everything above checks public behaviour.  The two helpers below are the ONLY code in this file that reaches
-# into the engine's internals, to force each internal path of the current engine (solver/dbn.py before issue 20's
+# into the engine's internals, to force each internal path of the current engine (solver/model/dbn.py before issue 20's
 # rewrite) rather than the one its cost model happens to choose:
 #
 #   forced_chains(op, pi)  DBNChain.method(block) picks "select" (every action's product, then the policy's rows),
@@ -576,7 +576,7 @@ def test_planner_m0_and_subpolicy_values_equal_brute_force(seed: int) -> None:
 #                          factor applied last as a policy-selected sparse matrix; only when chain.gather is not
 #                          None) and caches the choice in chain.folded.use[(transpose, block)]; pre-filling that
 #                          dict for all four keys forces one method in both directions (chain.T shares it).
-#   factor_form(form)      module constants of solver.contraction, read when a contraction is planned:
+#   factor_form(form)      module constants of solver.model.contraction, read when a contraction is planned:
 #                          SPARSE_DENSITY / SPARSE_MIN_ENTRIES (a constant is applied as a block-diagonal sparse
 #                          matrix when big and sparse enough), FUSE_MAX_ENTRIES (consecutive steps on X fused, their
 #                          constants multiplied first: 0 fuses none) and STEP_OVERHEAD_FLOPS (a huge per-step cost
@@ -633,14 +633,14 @@ def forced_chains(op: DBNTransitions, pi: np.ndarray) -> dict[str, Any]:
 
 
 def factor_form(form: str) -> contextlib.ExitStack:
-    """Patch ``solver.contraction``'s planning constants for ``form`` (``FACTOR_FORMS``) now; leaving the returned
+    """Patch ``solver.model.contraction``'s planning constants for ``form`` (``FACTOR_FORMS``) now; leaving the returned
     context undoes it.  ``HookMissing`` if the constants are gone."""
-    import solver.contraction as contraction_mod
+    import solver.model.contraction as contraction_mod
 
     values = FACTOR_FORMS[form]
     missing = [k for k in values if not hasattr(contraction_mod, k)]
     if missing:
-        raise HookMissing(f"solver.contraction.{', '.join(missing)} no longer exist")
+        raise HookMissing(f"solver.model.contraction.{', '.join(missing)} no longer exist")
     stack = contextlib.ExitStack()
     for k, v in values.items():
         stack.enter_context(mock.patch.object(contraction_mod, k, v))

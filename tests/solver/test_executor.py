@@ -1,7 +1,7 @@
 """The executor protocol on the local executor, and the queries written on it (solver/batch.py).
 
 References: the same queries through the Planner directly (itself checked against Storm and brute force in
-test_planner/test_multi), and ``solver.multi.weight_grid`` / ``solver.sustain.sustaining_bound``.  The Ray
+test_planner/test_multi), and ``solver.queries.multi.weight_grid`` / ``solver.queries.sustain.sustaining_bound``.  The Ray
 executor runs the same checks on a real cluster in test_ray_cluster.py.
 """
 
@@ -18,11 +18,11 @@ import pytest
 
 from solver import InvalidOptionError, Planner, build_capture
 from solver.batch import parse_item, run_batch, sweep_T, weight_grid
-from solver.executor import Executor, LocalExecutor, TaskFailed, make_executor, price_block_size, price_weights
-from solver.gridworld import CaptureSpec
-from solver.multi import weight_grid as serial_weight_grid
-from solver.presets import preset_model
-from solver.sustain import sustaining_bound
+from solver.model.gridworld import CaptureSpec
+from solver.model.presets import preset_model
+from solver.queries.multi import weight_grid as serial_weight_grid
+from solver.queries.sustain import sustaining_bound
+from solver.run.executor import Executor, LocalExecutor, TaskFailed, make_executor, price_block_size, price_weights
 from tests.ray_support import strip_timings
 
 TINY = {"kind": "capture", "rows": 3, "cols": 3, "walls": [[1, 1]], "robot": [0, 0], "agents": [[2, 2]]}
@@ -127,12 +127,12 @@ def test_batch_answers_are_the_planners() -> None:
     assert res.counts == {"succeeded": 4, "failed": 0, "cancelled": 0}
     assert res.items[0].id == "a" and res.executor == "local"
     assert res.items[0].model_id == res.items[2].model_id != res.items[1].model_id
-    from solver.spec import compile_spec
+    from solver.model.spec import compile_spec
 
     p1, p4 = Planner(compile_spec(tiny(1.0))), Planner(compile_spec(tiny(4.0)))
     expect = [p1.solve(2, (0.7, 0.3)), p4.solve(3, (0.5, 0.5)), p1.constrained(2, "G", [("K", "<=", 8.0)]),
               p4.weight_grid(2, (0.2, 0.8))]
-    from solver.results import jsonable
+    from solver.common.results import jsonable
 
     for got, want in zip(res.items, expect):  # same queries in the same order on a fresh planner: same numbers
         assert strip_timings(got.result) == strip_timings(jsonable(want.to_dict()))
@@ -216,7 +216,7 @@ def test_price_weights_agrees_with_the_weighted_solve() -> None:
     C = [np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]), np.array([0.7, 0.3, 0.0])]
     with LocalExecutor(workers=2) as ex:
         cols = price_weights(ex, ex.share(om), C, 1e-10)
-    from solver.weighted import solve_weighted
+    from solver.queries.weighted import solve_weighted
 
     for c, col in zip(C, cols):
         ref = solve_weighted(om, (c[0], c[1]), backend="dp", tol=1e-10)
@@ -287,8 +287,8 @@ def test_pareto_front_is_the_same_on_every_executor_random_models(seed: int, obj
     """Rounds priced on 2 threads, or cut into blocks of 2 weights finishing in reverse order, give the front of
     the search run in this process (``executor=None``), to the last bit: same vertices, same order, same
     policies, same outer approximation and solve count (3x3 worlds with two agents and random sensing costs)."""
-    import solver.executor as executor_mod
-    from solver.multi import pareto
+    import solver.run.executor as executor_mod
+    from solver.queries.multi import pareto
 
     rng = np.random.default_rng(seed)
     spec = CaptureSpec(rows=3, cols=3, walls=((1, 1),), robot=(0, 0), agents=((2, 2), (0, 2)),
@@ -330,7 +330,7 @@ def test_paper_front_in_parallel_rounds_is_the_sequential_front() -> None:
 def test_pareto_cancelled_while_a_round_is_priced() -> None:
     """A progress callback answering False while a round's weights are priced cancels the search there."""
     from solver import CancelledError
-    from solver.multi import pareto
+    from solver.queries.multi import pareto
 
     om = small_om()
     calls: list[str] = []

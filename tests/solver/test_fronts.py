@@ -12,10 +12,10 @@ import pytest
 import scipy.sparse as sp
 
 from solver import Planner
-from solver.compiled import AttentionMode, CompiledMDP
-from solver.multi import pareto
-from solver.presets import preset_model
-from solver.transitions import JointTransitions
+from solver.model.compiled import AttentionMode, CompiledMDP
+from solver.model.presets import preset_model
+from solver.model.transitions import JointTransitions
+from solver.queries.multi import pareto
 from tests.solver.test_multi import brute_force_vectors
 
 SIGN = {"G": 1.0, "I": 1.0, "K": -1.0}

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from solver import InvalidModelError
-from solver.gridworld import PRESETS, CaptureSpec, build_capture, capture_state_count
-from solver.spec import capture_spec_from_dict
+from solver.model.gridworld import PRESETS, CaptureSpec, build_capture, capture_state_count
+from solver.model.spec import capture_spec_from_dict
 
 
 @pytest.fixture(scope="module")

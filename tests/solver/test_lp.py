@@ -9,7 +9,7 @@ import scipy.sparse as sp
 from solver import InvalidOptionError, Planner, Status
 from solver.backends import get_backend
 from solver.backends.lp import solve_occupancy_lp
-from solver.gridworld import CaptureSpec, build_capture
+from solver.model.gridworld import CaptureSpec, build_capture
 
 SMALL = CaptureSpec(rows=3, cols=3, walls=((1, 1),), robot=(0, 0), agents=((2, 2),))
 

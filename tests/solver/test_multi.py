@@ -22,9 +22,9 @@ from hypothesis import strategies as st
 from scipy.optimize import linprog
 
 from solver import InvalidOptionError, Planner, SolverError, Status, preset_model
-from solver.compiled import AttentionMode, CompiledMDP
 from solver.export import countdown_mdp
-from solver.transitions import JointTransitions
+from solver.model.compiled import AttentionMode, CompiledMDP
+from solver.model.transitions import JointTransitions
 from tests.known_models import capture_model
 from tests.oracles import reference, storm
 
@@ -294,9 +294,9 @@ def test_a_ceiling_is_proved_only_above_the_optimum(T: int) -> None:
     weight in between (the reference occupancy LP, HiGHS); a ceiling the sweeps reach is proved without a policy,
     one below the optimum never is, and that weight is then solved to the reference optimum."""
     from solver.backends.dp import below_ceilings
-    from solver.evaluation import gif_weights
-    from solver.executor import PriceJob, price
-    from solver.multi import _Pricer
+    from solver.queries.evaluation import gif_weights
+    from solver.queries.multi import _Pricer
+    from solver.run.executor import PriceJob, price
 
     om = small_planner().option_model(T)
     pricer = _Pricer(om, dp_tol=1e-10)

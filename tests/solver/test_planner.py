@@ -9,7 +9,7 @@ import pytest
 
 from solver import InvalidOptionError, Planner, Status
 from solver.backends import BACKENDS
-from solver.gridworld import PRESETS, build_capture
+from solver.model.gridworld import PRESETS, build_capture
 from tests.helpers import assert_solved
 from tests.known_models import capture_model, find_target, flip_chain, two_state
 
@@ -168,7 +168,7 @@ def test_start_between_two_solved_weights_is_an_upper_bound_and_changes_only_the
     """Between two solved weights the start is the combination of their values that ``V*`` is sublinear
     under: an upper bound of the optimum at the weight in between (checked against a cold solve), and the answer
     from it is the cold answer."""
-    from solver.weighted import sublinear_start
+    from solver.queries.weighted import sublinear_start
 
     model = capture_model("3x3")
     p = Planner(model)
@@ -200,7 +200,7 @@ def test_the_starts_kept_are_bounded(monkeypatch: pytest.MonkeyPatch) -> None:
 def test_a_policy_returned_again_is_not_evaluated_again(monkeypatch: pytest.MonkeyPatch) -> None:
     """Weights that share their optimal policy: the second solve takes that policy's G, I, K from the planner's
     cache instead of a new occupancy pass, and reports exactly what a fresh planner computes for it."""
-    import solver.weighted as weighted_mod
+    import solver.queries.weighted as weighted_mod
 
     calls: list[int] = []
     real = weighted_mod.occupancy_objectives
@@ -260,7 +260,7 @@ def test_solve_many_reuses_cached_answers(small_planner: Planner) -> None:
 def test_a_block_of_weights_answers_each_column_as_alone(seed: int) -> None:
     """Each weight vector of a block stops by itself: its policy and values are those of solving it alone (on
     random models with terminal states, mixed-sign rewards and 1-2 modes), and optimal for its own weights."""
-    from solver.weighted import solve_weighted, solve_weighted_many
+    from solver.queries.weighted import solve_weighted, solve_weighted_many
     from tests.random_models import random_factored_model
 
     model = random_factored_model(np.random.default_rng(seed))
@@ -280,7 +280,7 @@ def test_a_block_of_weights_answers_each_column_as_alone(seed: int) -> None:
 def test_a_column_of_a_block_is_bitwise_its_lone_solve() -> None:
     """What a caller batching requests relies on: on CSR chains a weight vector's answer in a block is, to the last
     bit, the one it gets alone (objectives, values and certificate)."""
-    from solver.weighted import solve_weighted, solve_weighted_many
+    from solver.queries.weighted import solve_weighted, solve_weighted_many
 
     om = Planner(build_capture(PRESETS["paper-4x4"], transitions="joint")).option_model(3)
     ws = [(0.7, 0.3), (0.35, 0.65), (0.9, 0.1)]
@@ -298,7 +298,7 @@ def test_start_beyond_two_solved_weights_is_a_lower_bound(seed: int) -> None:
     the two nearest: a lower bound of the optimum at every state (``V*`` is convex in the weight), checked against
     the optimum by brute force over every deterministic policy of the reference ``M_T``; the answer from it is
     that optimum."""
-    from solver.weighted import extrapolated_start
+    from solver.queries.weighted import extrapolated_start
     from tests.solver.test_fronts import tied_model
     from tests.solver.test_multi import brute_force_values
 

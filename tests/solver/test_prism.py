@@ -10,9 +10,9 @@ import pytest
 
 stormpy = pytest.importorskip("stormpy")
 
-from solver.errors import InvalidModelError  # noqa: E402
-from solver.spec import compile_spec  # noqa: E402
-from solver.weighted import solve_flat_model  # noqa: E402
+from solver.common.errors import InvalidModelError  # noqa: E402
+from solver.model.spec import compile_spec  # noqa: E402
+from solver.queries.weighted import solve_flat_model  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 PROGRAM = (ROOT / "examples" / "robot-door.prism").read_text()
@@ -98,8 +98,8 @@ rewards "r" [go] true : 1; endrewards
 def test_the_declared_product_is_checked_before_storm_builds_anything(monkeypatch):
     """Three [0..1000] variables declare 1e9 states (a 1 KB program used to grow the process by gigabytes while
     the importer listed the product space): refused at /program before Storm explores a state."""
-    from solver.errors import ModelTooLargeError
-    from solver.spec import Limits
+    from solver.common.errors import ModelTooLargeError
+    from solver.model.spec import Limits
 
     def no_build(*args, **kwargs):
         raise AssertionError("stormpy.build_model must not run for a program that is too large")
@@ -114,7 +114,7 @@ def test_the_declared_product_is_checked_before_storm_builds_anything(monkeypatc
 
 
 def test_a_program_within_the_limits_still_imports():
-    from solver.spec import Limits
+    from solver.model.spec import Limits
 
     small = HUGE.replace("1000", "9")
     model = compile_spec({"kind": "prism", "program": small, "gamma": 0.9}, limits=Limits(max_states=1000))

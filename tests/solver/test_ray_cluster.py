@@ -110,7 +110,7 @@ def service_job(tmp: Path, address: str) -> dict[str, Any]:
     from service.routes.batch import BatchRequest
     from service.settings import Settings
     from solver.batch import BatchItem, run_batch
-    from solver.executor import LocalExecutor
+    from solver.run.executor import LocalExecutor
 
     settings = Settings(data_dir=tmp / "service", solver_workers=1, warm_presets=[], executor="ray",
                         ray_address=address)
@@ -152,8 +152,8 @@ def service_job(tmp: Path, address: str) -> dict[str, Any]:
 def scenario(tmp: Path) -> dict[str, Any]:
     from solver import Planner, build_capture, preset_model
     from solver.batch import run_batch, sweep_T, weight_grid
-    from solver.executor import LocalExecutor, RayExecutor, price_weights
-    from solver.gridworld import CaptureSpec
+    from solver.model.gridworld import CaptureSpec
+    from solver.run.executor import LocalExecutor, RayExecutor, price_weights
 
     out: dict[str, Any] = {}
     t0 = time.monotonic()
@@ -195,7 +195,7 @@ def scenario(tmp: Path) -> dict[str, Any]:
                                  and np.array_equal(a.V, b.V) for a, b in zip(pr, pl))
         out["price_n"] = len(pr)
         # The Pareto search with its rounds priced on the cluster: the local front, to the last bit.
-        from solver.multi import pareto
+        from solver.queries.multi import pareto
         from tests.solver.test_executor import front_signature
 
         paper = Planner(preset_model("paper-4x4")).option_model(2)

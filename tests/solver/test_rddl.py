@@ -18,8 +18,8 @@ import scipy.sparse.linalg as spla
 pytest.importorskip("pyRDDLGym")
 rddlrepository = pytest.importorskip("rddlrepository")
 
-from solver.errors import InvalidModelError  # noqa: E402
-from solver.spec import compile_spec, spec_id  # noqa: E402
+from solver.common.errors import InvalidModelError  # noqa: E402
+from solver.model.spec import compile_spec, spec_id  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 LAMPS = (ROOT / "examples" / "lamps.rddl").read_text()
@@ -295,7 +295,7 @@ def test_int_ranges_are_required_and_enforced(extra, field, words):
 
 
 def test_generated_spec_limits_are_addressed_to_the_source():
-    from solver.spec import Limits
+    from solver.model.spec import Limits
 
     with pytest.raises(InvalidModelError) as ei:
         compile_spec({"kind": "rddl", "domain": LAMPS}, limits=Limits(max_actions=2))
@@ -351,9 +351,9 @@ def test_cli_import_writes_the_spec_compile_spec_builds(tmp_path, lamps):
 
 def test_the_domains_product_is_checked_before_any_cpt(monkeypatch):
     """The groundings' domains are sized before a CPT is evaluated (the same rule as compile_spec's)."""
-    from solver.errors import ModelTooLargeError
-    from solver.importers import rddl
-    from solver.spec import Limits
+    from solver.common.errors import ModelTooLargeError
+    from solver.model.importers import rddl
+    from solver.model.spec import Limits
 
     def no_cpt(*args, **kwargs):
         raise AssertionError("no CPT may be evaluated for a model that is too large")
@@ -367,8 +367,8 @@ def test_the_domains_product_is_checked_before_any_cpt(monkeypatch):
 def test_a_cpt_is_sized_before_it_is_allocated():
     """PushYourLuck (IPPC 2018): one CPT of 8.4e7 entries (640 MiB of float64) used to be allocated unchecked;
     it is refused by its size, naming the fluent, before the array exists."""
-    from solver.errors import ModelTooLargeError
-    from solver.spec import Limits
+    from solver.common.errors import ModelTooLargeError
+    from solver.model.spec import Limits
 
     with pytest.raises(ModelTooLargeError) as ei:
         compile_spec({"kind": "rddl", "domain": "PushYourLuck_ippc2018", "instance": "1"},

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from solver import InvalidOptionError, Planner, Status
-from solver.gridworld import PRESETS, build_capture
-from solver.simulate import horizon_for
+from solver.model.gridworld import PRESETS, build_capture
+from solver.queries.simulate import horizon_for
 from tests.known_models import capture_model
 
 EPISODES = 20_000

@@ -1,4 +1,4 @@
-"""Tests of solver.spec: the model format, its compiler to CompiledMDP, validation, canonical id, export."""
+"""Tests of solver.model.spec: the model format, its compiler to CompiledMDP, validation, canonical id, export."""
 
 from __future__ import annotations
 
@@ -12,11 +12,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-import solver.dbn as dbn_mod
-from solver.compiled import CompiledMDP
-from solver.errors import InvalidModelError, InvalidOptionError, ModelTooLargeError
-from solver.gridworld import PRESETS, CaptureSpec, build_capture, capture_transition_count
-from solver.spec import Limits, canonical_spec, compile_spec, model_to_spec, spec_id
+import solver.model.dbn as dbn_mod
+from solver.common.errors import InvalidModelError, InvalidOptionError, ModelTooLargeError
+from solver.model.compiled import CompiledMDP
+from solver.model.gridworld import PRESETS, CaptureSpec, build_capture, capture_transition_count
+from solver.model.spec import Limits, canonical_spec, compile_spec, model_to_spec, spec_id
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 
@@ -497,7 +497,7 @@ ERROR_CASES: list[tuple[str, str, dict[str, Any], str]] = [
     ("missing-cost", "F", {"/sensing_costs": {"light": 1}}, "/sensing_costs"),
     ("short-costs", "E", {"/sensing_costs": [1]}, "/sensing_costs"),
     ("costs-number", "E", {"/sensing_costs": 1}, "/sensing_costs"),
-    # -- capture kind (errors from solver.spec.capture_spec_from_dict)
+    # -- capture kind (errors from solver.model.spec.capture_spec_from_dict)
     ("capture-rows-string", "C", {"/rows": "4"}, "/rows"),
     ("capture-gamma", "C", {"/gamma": 1.0}, "/gamma"),
     ("capture-unknown-field", "C", {"/variables": []}, "/variables"),

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from solver import InvalidOptionError, Planner, Status
-from solver.presets import preset_model
+from solver.model.presets import preset_model
 from tests.known_models import capture_model
 
 

@@ -12,11 +12,11 @@ import pytest
 import scipy.sparse as sp
 
 from solver import Planner
-from solver.abstraction import attentional_mdp
-from solver.dbn import DBNTransitions
-from solver.errors import InvalidModelError
-from solver.gridworld import PRESETS, CaptureSpec, build_capture, capture_transition_count
-from solver.transitions import JointTransitions
+from solver.attention.abstraction import attentional_mdp
+from solver.common.errors import InvalidModelError
+from solver.model.dbn import DBNTransitions
+from solver.model.gridworld import PRESETS, CaptureSpec, build_capture, capture_transition_count
+from solver.model.transitions import JointTransitions
 from tests.oracles.capture import brute_capture, brute_model
 
 SPECS = {

@@ -1,10 +1,10 @@
 """Models written in the field's own languages, turned into ordinary attnplan specs.
 
-- ``solver.importers.rddl``: RDDL (the IPPC language; parsed by ``pyRDDLGym``) -> a ``"factored"`` spec (a DBN whose
+- ``solver.model.importers.rddl``: RDDL (the IPPC language; parsed by ``pyRDDLGym``) -> a ``"factored"`` spec (a DBN whose
   CPTs are computed exactly from the CPF expressions).
-- ``solver.importers.prism``: PRISM programs (built by ``stormpy`` with state valuations) -> an ``"explicit"`` spec.
+- ``solver.model.importers.prism``: PRISM programs (built by ``stormpy`` with state valuations) -> an ``"explicit"`` spec.
 
-Both produce a plain spec dict, so the one compile pipeline of ``solver.spec.compile_spec`` serves them (it
+Both produce a plain spec dict, so the one compile pipeline of ``solver.model.spec.compile_spec`` serves them (it
 dispatches ``{"kind": "rddl"}`` and ``{"kind": "prism"}`` sources through ``import_source``).
 """
 
@@ -13,7 +13,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-from ..errors import InvalidModelError
+from ...common.errors import InvalidModelError
 from ..limits import Limits
 from .sizing import check_domains, check_table
 
@@ -25,7 +25,7 @@ IMPORT_KINDS: tuple[str, ...] = ("rddl", "prism")
 def import_source(d: Mapping[str, Any], limits: Any = None) -> dict[str, Any]:
     """The ordinary (``factored`` or ``explicit``) spec of an ``rddl`` or ``prism`` model source.
 
-    ``limits`` (a ``solver.limits.Limits``; its defaults when None) are checked by the importers *before* they
+    ``limits`` (a ``solver.model.limits.Limits``; its defaults when None) are checked by the importers *before* they
     build anything state-sized: the product of the declared domains (before Storm builds a PRISM program or the
     product space is listed), and each RDDL CPT's and reward table's size (before it is allocated)."""
     if limits is None:

@@ -28,7 +28,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, NoReturn
 
-from ..errors import InvalidModelError
+from ...common.errors import InvalidModelError
 from ..limits import Limits
 from .sizing import check_domains
 
@@ -140,7 +140,7 @@ def _build(prog: Any) -> Any:
 def prism_to_spec(d: Mapping[str, Any], limits: Any = None) -> dict[str, Any]:
     """The ordinary ``"explicit"`` spec of a ``{"kind": "prism", ...}`` source (see the module docstring).
 
-    ``limits`` (``solver.limits.Limits``, its defaults when None): the declared domains' product and count are
+    ``limits`` (``solver.model.limits.Limits``, its defaults when None): the declared domains' product and count are
     checked against them before Storm builds the program (``ModelTooLargeError`` at ``/program``)."""
     if limits is None:
         limits = Limits()

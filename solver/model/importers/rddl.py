@@ -47,7 +47,7 @@ from typing import Any, NoReturn
 
 import numpy as np
 
-from ..errors import InvalidModelError, ModelTooLargeError
+from ...common.errors import InvalidModelError, ModelTooLargeError
 from ..limits import Limits
 from .sizing import check_domains, check_table
 
@@ -763,7 +763,7 @@ def _cost_and_modes(d: Mapping[str, Any], m: RDDLModel, variables: list[Key]) ->
 def rddl_to_spec(d: Mapping[str, Any], limits: Any = None) -> dict[str, Any]:
     """The ordinary ``"factored"`` spec of an ``{"kind": "rddl", ...}`` source (see the module docstring).
 
-    ``limits`` (``solver.limits.Limits``, its defaults when None) are checked before anything state-sized is
+    ``limits`` (``solver.model.limits.Limits``, its defaults when None) are checked before anything state-sized is
     built: the groundings' count and the product of their domains, the actions, and the size of every CPT and
     reward table before it is allocated (``ModelTooLargeError``).
 

@@ -7,7 +7,7 @@ import math
 from collections.abc import Iterable
 from typing import Any
 
-from ..errors import ModelTooLargeError
+from ...common.errors import ModelTooLargeError
 
 __all__ = ["check_domains", "check_table"]
 
