@@ -6,7 +6,8 @@
 - ``weight_grid(om, w_G, executor)``: the paper's weight sweep, one task per weight, the option model shared once.
 - ``sweep_T(om, T_max, executor)``: the weighted value for every ``T = 1..T_max`` (one task per ``T``) and the
   sustaining bound read off the curve.
-(``solver.run.executor.price_weights``, below ``solver.queries.multi`` in the pipeline, is the Pareto search's parallel step.)
+(``solver.run.executor.price_weights``, below ``solver.queries.multi`` in the pipeline, is the Pareto search's
+parallel step.)
 
 Every function here gives the same answer on every executor (the same deterministic function runs on the same
 input); only where it runs differs.

@@ -140,10 +140,10 @@ class OptionModel:
 
     @property
     def exact_block_columns(self) -> bool:
-        """Whether a column of a block solve on this option model (``solver.queries.weighted.solve_weighted_many``) is bit
-        for bit the lone solve of its weights with the same start (objectives, values, certificate): true when every
-        chain is a sparse matrix, whose product with a block sums each column's terms in the order of the product
-        with that column alone, or a chain that computes a block column by column (``columns_exact``: the DBN
+        """Whether a column of a block solve on this option model (``solver.queries.weighted.solve_weighted_many``)
+        is bit for bit the lone solve of its weights with the same start (objectives, values, certificate): true
+        when every chain is a sparse matrix, whose product with a block sums each column's terms in the order of the
+        product with that column alone, or a chain that computes a block column by column (``columns_exact``: the DBN
         operator's ``DBNChain``).  The one rule a caller that gathers requests into blocks and promises each its
         lone answer reads."""
         return all(sp.issparse(c) or getattr(c, "columns_exact", False) for c in self.chains)

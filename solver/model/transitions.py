@@ -4,8 +4,8 @@ Everything downstream of the compiled form — dynamic programming, the option c
 MDPs ``M_k``, exact evaluation, the simulator, the LP and the exporters — reaches the transitions only through
 ``TransitionOperator``.  A model keeps whichever implementation suits its structure: ``JointTransitions`` (one CSR
 matrix per action, for explicit models and small factored ones) or the matrix-free operator of a two-slice DBN
-(``solver.model.dbn.DBNTransitions``; the capture world is compiled as one, ``solver.model.gridworld.capture_dbn``).  No generic
-step knows which.
+(``solver.model.dbn.DBNTransitions``; the capture world is compiled as one,
+``solver.model.gridworld.capture_dbn``).  No generic step knows which.
 
 Index convention: a state is the tuple ``(x_0, ..., x_{n-1})`` of value indices; its flat index is
 ``numpy.ravel_multi_index(x, shape)`` (``X_0`` most significant).  Terminal states are part of the operator: their

@@ -1,22 +1,52 @@
-"""The shape of the pipeline: no import circle in ``solver/`` (function-level imports included), and ``solver/``
-never imports the web stack."""
+"""The shape of the house: no import circle anywhere (``solver/`` and ``service/``, function-level imports
+included), ``solver/``'s rooms import only downward along the pipeline, ``solver/`` never imports the web stack
+and the CLI never imports the service."""
 
 from __future__ import annotations
 
 import ast
 from pathlib import Path
 
-SOLVER = Path(__file__).resolve().parents[2] / "solver"
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+PACKAGES = ("solver", "service")
+
+# solver/'s rooms from the ground up: a module imports only from its own floor or the floors below it (a room's
+# files may import each other; the circle test keeps that a tree). Each entry is a module or a package prefix.
+FLOORS: tuple[tuple[str, ...], ...] = (
+    ("solver.common",),  # errors, results, checks
+    ("solver.model",),  # spec -> compiled form, transitions, DBNs, importers
+    ("solver.attention",),  # M_k, sub-policies, the option model M_T
+    ("solver.backends",),  # DP and LP behind the registry
+    ("solver.run",),  # executors
+    ("solver.queries",),  # weighted, evaluation, constrained / Pareto / grid, sustain, simulate, controller
+    ("solver.planner", "solver.export"),  # the caching facade; Storm/PRISM files of M_0 / M_T
+    ("solver.batch", "solver.reproduce", "solver.cli", "solver"),  # front ends and the public API
+    ("service",),  # the web service, on top of everything
+)
+# upward imports still to be removed, each with the step that removes it (an entry that no longer occurs fails
+# the test too, so the list cannot go stale)
+PENDING_UPWARD = {
+    # Pareto pricing still lives in the executor module; it moves into the queries
+    ("solver.run.executor", "solver.queries.evaluation"): "Pareto pricing moves to solver/queries",
+    ("solver.cli", "service.main"): "the CLI serves by uvicorn's import string and talks HTTP through httpx",
+}
 
 
 def _module_name(path: Path) -> str:
-    parts = path.relative_to(SOLVER.parent).with_suffix("").parts
+    parts = path.relative_to(ROOT).with_suffix("").parts
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
+def _files() -> dict[str, Path]:
+    return {_module_name(p): p for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py")}
+
+
 def import_graph() -> dict[str, set[str]]:
-    """Every ``import``/``from ... import`` anywhere in each module (inside functions too), resolved to modules."""
-    files = {_module_name(p): p for p in SOLVER.rglob("*.py")}
+    """Every ``import``/``from ... import`` anywhere in each module of ``solver/`` and ``service/`` (inside
+    functions too), resolved to modules of the two packages."""
+    files = _files()
     graph: dict[str, set[str]] = {}
     for name, path in files.items():
         package = name if path.name == "__init__.py" else name.rpartition(".")[0]
@@ -59,19 +89,67 @@ def find_cycle(graph: dict[str, set[str]], ignore: set[str]) -> list[str] | None
     return None
 
 
+def floor_of(module: str) -> int:
+    """The floor of a module: the entry of ``FLOORS`` that names it or its longest enclosing package."""
+    best: tuple[int, int] | None = None
+    for i, entries in enumerate(FLOORS):
+        for e in entries:
+            if module == e or module.startswith(e + "."):
+                if best is None or len(e) > best[1]:
+                    best = (i, len(e))
+    assert best is not None, f"{module} stands on no floor: add it to FLOORS"
+    return best[0]
+
+
+def upward_imports(graph: dict[str, set[str]]) -> set[tuple[str, str]]:
+    return {(m, d) for m, deps in graph.items() for d in deps if floor_of(d) > floor_of(m)}
+
+
 def test_cycle_finder_finds_a_cycle() -> None:
     assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}, set()) == ["a", "b", "c", "a"]
     assert find_cycle({"a": {"b"}, "b": set()}, set()) is None
 
 
+def test_floor_finder() -> None:
+    assert floor_of("solver.model.importers.rddl") == 1
+    assert floor_of("solver.planner") == 6 and floor_of("solver") == 7 and floor_of("service.routes.ui") == 8
+    graph = {"solver.common.errors": {"solver.queries.weighted"}, "solver.queries.weighted": {"solver.common.errors"}}
+    assert upward_imports(graph) == {("solver.common.errors", "solver.queries.weighted")}
+
+
 def test_no_import_circle_in_solver() -> None:
     graph = import_graph()
-    assert "solver.planner" in graph and "solver.multi" in graph  # the parser sees the package
+    assert "solver.planner" in graph and "solver.queries.multi" in graph  # the parser sees the package
+    assert "service.worker" in graph
     # the package __init__ re-exports the public API: importing it from a submodule would be a circle too, so it
-    # is checked as an ordinary module except that nothing may import it
-    importers = sorted(m for m, deps in graph.items() if "solver" in deps)
+    # is checked as an ordinary module except that nothing in solver/ may import it
+    importers = sorted(m for m, deps in graph.items() if "solver" in deps and m.startswith("solver"))
     assert importers == [], f"submodules import the package __init__: {importers}"
-    assert find_cycle(graph, ignore={"solver"}) is None, find_cycle(graph, ignore={"solver"})
+    solver = {m: {d for d in deps if d.startswith("solver")} for m, deps in graph.items() if m.startswith("solver")}
+    assert find_cycle(solver, ignore={"solver"}) is None, find_cycle(solver, ignore={"solver"})
+
+
+@pytest.mark.xfail(strict=True, reason="service/executor.py and service/worker.py import each other (issue 22)")
+def test_no_import_circle_anywhere() -> None:
+    graph = import_graph()
+    assert find_cycle(graph, ignore=set()) is None, find_cycle(graph, ignore=set())
+
+
+def test_every_module_stands_on_a_floor() -> None:
+    for m in import_graph():
+        floor_of(m)
+
+
+def test_rooms_import_only_downward() -> None:
+    up = upward_imports(import_graph())
+    assert up - set(PENDING_UPWARD) == set(), sorted(up - set(PENDING_UPWARD))
+    assert set(PENDING_UPWARD) - up == set(), f"done: strike from PENDING_UPWARD {sorted(set(PENDING_UPWARD) - up)}"
+
+
+@pytest.mark.xfail(strict=True, reason="the CLI still serves and talks to the service through its modules (issue 22)")
+def test_the_cli_does_not_import_the_service() -> None:
+    graph = import_graph()
+    assert not {d for d in graph["solver.cli"] if d.split(".")[0] == "service"}
 
 
 def test_queries_do_not_depend_on_the_planner() -> None:
@@ -83,7 +161,7 @@ def test_queries_do_not_depend_on_the_planner() -> None:
 
 
 def test_solver_never_imports_the_web_stack() -> None:
-    for path in SOLVER.rglob("*.py"):
+    for path in (ROOT / "solver").rglob("*.py"):
         for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
             names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
                 [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else []

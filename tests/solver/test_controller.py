@@ -1,4 +1,5 @@
-"""The runtime controller (solver.queries.controller) reproduces the simulator's trace exactly and checks observations."""
+"""The runtime controller (solver.queries.controller) reproduces the simulator's trace exactly and checks
+observations."""
 
 from __future__ import annotations
 

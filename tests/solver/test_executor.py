@@ -1,8 +1,9 @@
 """The executor protocol on the local executor, and the queries written on it (solver/batch.py).
 
 References: the same queries through the Planner directly (itself checked against Storm and brute force in
-test_planner/test_multi), and ``solver.queries.multi.weight_grid`` / ``solver.queries.sustain.sustaining_bound``.  The Ray
-executor runs the same checks on a real cluster in test_ray_cluster.py.
+test_planner/test_multi), and ``solver.queries.multi.weight_grid`` /
+``solver.queries.sustain.sustaining_bound``.  The Ray executor runs the same checks on a real cluster in
+test_ray_cluster.py.
 """
 
 from __future__ import annotations

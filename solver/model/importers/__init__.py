@@ -1,8 +1,9 @@
 """Models written in the field's own languages, turned into ordinary attnplan specs.
 
-- ``solver.model.importers.rddl``: RDDL (the IPPC language; parsed by ``pyRDDLGym``) -> a ``"factored"`` spec (a DBN whose
-  CPTs are computed exactly from the CPF expressions).
-- ``solver.model.importers.prism``: PRISM programs (built by ``stormpy`` with state valuations) -> an ``"explicit"`` spec.
+- ``solver.model.importers.rddl``: RDDL (the IPPC language; parsed by ``pyRDDLGym``) -> a ``"factored"`` spec (a DBN
+  whose CPTs are computed exactly from the CPF expressions).
+- ``solver.model.importers.prism``: PRISM programs (built by ``stormpy`` with state valuations) -> an ``"explicit"``
+  spec.
 
 Both produce a plain spec dict, so the one compile pipeline of ``solver.model.spec.compile_spec`` serves them (it
 dispatches ``{"kind": "rddl"}`` and ``{"kind": "prism"}`` sources through ``import_source``).
