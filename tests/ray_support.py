@@ -58,9 +58,13 @@ def run_inside(args: list[str], timeout: float, env: dict[str, str] | None = Non
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=REPO, env=full_env)
 
 
+RESULT_MARK = "attnplan-scenario-result: "  # the line run_scenario reads among Ray's log lines
+
+
 def run_scenario(module: str, timeout: float, prefix: str) -> Any:
     """Run ``python -m module scenario TMPDIR`` inside the loopback-only namespace (``run_inside``) and return the
-    JSON its last output line holds; skipped, with the reason printed, where Ray or the namespace is missing."""
+    JSON of its last ``RESULT_MARK`` line (Ray's own processes log to the same stdout, even after it); skipped, with
+    the reason printed, where Ray or the namespace is missing."""
     import json
     import tempfile
 
@@ -73,7 +77,9 @@ def run_scenario(module: str, timeout: float, prefix: str) -> Any:
     with tempfile.TemporaryDirectory(prefix=prefix) as tmp:
         p = run_inside(["-m", module, "scenario", tmp], timeout=timeout)
     assert p.returncode == 0, f"scenario failed:\n{p.stdout[-3000:]}\n{p.stderr[-6000:]}"
-    return json.loads(p.stdout.strip().splitlines()[-1])
+    marked = [line[len(RESULT_MARK):] for line in p.stdout.splitlines() if line.startswith(RESULT_MARK)]
+    assert marked, f"the scenario printed no {RESULT_MARK!r} line:\n{p.stdout[-3000:]}"
+    return json.loads(marked[-1])
 
 
 class LocalCluster:
@@ -165,6 +171,6 @@ def scenario_main(scenario: Any, module: str) -> None:
     import json
 
     if len(sys.argv) == 3 and sys.argv[1] == "scenario":
-        print(json.dumps(scenario(Path(sys.argv[2]))))
+        print(RESULT_MARK + json.dumps(scenario(Path(sys.argv[2]))), flush=True)
     else:
         sys.exit(f"usage: python -m {module} scenario TMPDIR")
