@@ -79,8 +79,8 @@ def front_signature(res: Any) -> Any:
 def measure(label: str, ex: Any, items: list[dict[str, Any]], om: Any, C: list[Any], out: dict[str, Any],
             front_om: Any, front_tol: float) -> Any:
     from solver.batch import run_batch
-    from solver.queries.multi import pareto
-    from solver.run.executor import price_weights
+    from solver.queries.pareto import pareto
+    from solver.queries.pricing import price_weights
 
     rec: dict[str, Any] = {"load_before": load()}
     t0 = time.perf_counter()

@@ -37,6 +37,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import solver.backends.dp as dp  # noqa: E402
+import solver.queries.pricing as pricing  # noqa: E402
 import solver.run.executor as executor  # noqa: E402
 from solver import Planner  # noqa: E402
 from solver.export import countdown_mdp, to_stormpy  # noqa: E402
@@ -46,7 +47,7 @@ WEIGHTS = [round(0.05 + 0.0625 * i, 4) for i in range(15)]  # 15 distinct w_G in
 # name -> (module, attribute, value on, value off): each change measured alone
 VARIANTS: dict[str, tuple[Any, str, Any, Any]] = {
     "krylov": (dp, "KRYLOV_START", True, False),  # BiCGSTAB starts of the exact evaluations
-    "blocks": (executor, "PRICE_BLOCK", executor.PRICE_BLOCK, 1),  # a Pareto round's weights priced as blocks
+    "blocks": (pricing, "PRICE_BLOCK", pricing.PRICE_BLOCK, 1),  # a Pareto round's weights priced as blocks
 }
 
 

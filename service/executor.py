@@ -55,7 +55,7 @@ def on_cluster() -> bool:
 
 def pricing_executor() -> Any:
     """Where a Pareto search prices its rounds: on the cluster when it runs in a planner actor (a job sent there
-    by ``op_job_on_cluster``), else ``None`` (``solver.queries.multi.pareto``'s default, this process)."""
+    by ``op_job_on_cluster``), else ``None`` (``solver.queries.pareto.pareto``'s default, this process)."""
     return _in_cluster["executor"]
 
 

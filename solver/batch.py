@@ -6,7 +6,7 @@
 - ``weight_grid(om, w_G, executor)``: the paper's weight sweep, one task per weight, the option model shared once.
 - ``sweep_T(om, T_max, executor)``: the weighted value for every ``T = 1..T_max`` (one task per ``T``) and the
   sustaining bound read off the curve.
-(``solver.run.executor.price_weights``, below ``solver.queries.multi`` in the pipeline, is the Pareto search's
+(``solver.queries.pricing.price_weights``, below ``solver.queries.pareto`` in the pipeline, is the Pareto search's
 parallel step.)
 
 Every function here gives the same answer on every executor (the same deterministic function runs on the same
@@ -32,7 +32,7 @@ from .common.results import Status, jsonable
 from .model.presets import preset_spec
 from .model.spec import Limits, compile_spec, spec_id
 from .planner import Planner
-from .queries.multi import WeightGridPoint, WeightGridResult
+from .queries.grid import WeightGridPoint, WeightGridResult
 from .queries.policy import OptionPolicy
 from .queries.weighted import solve_weighted
 from .run.executor import Executor, LocalExecutor, Task, TaskFailed
@@ -314,7 +314,7 @@ def _weighted_point(om: OptionModel, T: int, backend: str, tol: float, w: tuple[
 
 def weight_grid(om: OptionModel, w_G: Sequence[float] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9),
                 executor: Executor | None = None, backend: str = "dp", tol: float = 1e-9) -> WeightGridResult:
-    """The paper's weight sweep (``solver.queries.multi.weight_grid``) with one task per weight.
+    """The paper's weight sweep (``solver.queries.grid.weight_grid``) with one task per weight.
 
     Each point is a cold solve (no warm start from the previous point, which would serialise the sweep), so
     its numbers agree with ``multi.weight_grid`` within the certified bounds, and with every executor exactly.

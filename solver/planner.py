@@ -24,8 +24,10 @@ from .common.checks import check_int, check_tol, normalise_weights
 from .common.errors import InvalidOptionError
 from .model.compiled import CompiledMDP
 from .model.transitions import Disaggregation, JointTransitions
+from .queries.constrained import ConstrainedResult, constrained
 from .queries.evaluation import evaluate_policy
-from .queries.multi import ConstrainedResult, ParetoResult, WeightGridResult, constrained, pareto, weight_grid
+from .queries.grid import WeightGridResult, weight_grid
+from .queries.pareto import ParetoResult, pareto
 from .queries.policy import OptionPolicy, RandomizedOptionPolicy
 from .queries.simulate import SimulationResult, simulate
 from .queries.sustain import SustainResult, sustaining_bound
@@ -220,14 +222,14 @@ class Planner:
     def constrained(self, T: int, maximize: str = "G", bounds: Sequence[Any] = (), method: str = "auto",
                     tol: float = 1e-6, progress: Progress | None = None) -> ConstrainedResult:
         """Best ``maximize`` objective of ``M_T`` subject to bounds like ``("K", "<=", 20.0)``; see
-        ``solver.queries.multi.constrained``."""
+        ``solver.queries.constrained.constrained``."""
         return constrained(self.option_model(T, progress), maximize=maximize, bounds=bounds, method=method, tol=tol,
                            progress=progress)
 
     def pareto(self, T: int, objectives: Sequence[str] = ("G", "I"), tol: float = 1e-6, method: str = "auto",
                progress: Progress | None = None, executor: Executor | None = None) -> ParetoResult:
         """Every vertex of the Pareto boundary of the achievable objective set of ``M_T``; see
-        ``solver.queries.multi.pareto`` (``executor``: where each round's weighted solves run, e.g. a
+        ``solver.queries.pareto.pareto`` (``executor``: where each round's weighted solves run, e.g. a
         ``solver.run.executor.RayExecutor``; the front is the same on every executor)."""
         return pareto(self.option_model(T, progress), objectives=objectives, tol=tol, method=method,
                       progress=progress, executor=executor)

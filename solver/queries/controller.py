@@ -14,7 +14,7 @@ by ``(seed, episode, time)``: reproducible, and no generator state to carry.
 Budget (constrained) answers can be run two ways (``randomization``): ``"stationary"`` samples the randomized
 stationary policy at every decision (as the simulator does), ``"mixture"`` draws one deterministic policy of the
 mixture at the start of the episode ("flip a coin at t = 0") and follows it; both achieve the answer's objective
-vector in expectation (``solver.queries.multi.mix_policies``).
+vector in expectation (``solver.queries.constrained.mix_policies``).
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ import numpy as np
 from ..attention.options import OptionModel
 from ..common.checks import check_int
 from ..common.errors import InvalidModelError, InvalidOptionError
-from .multi import ConstrainedResult
+from .constrained import ConstrainedResult
 from .policy import OptionPolicy, RandomizedOptionPolicy
 from .weighted import AttentionResult
 

@@ -27,8 +27,8 @@ from ..backends.base import Progress, check_progress
 from ..common.checks import check_int, normalise_weights
 from ..common.errors import InvalidOptionError
 from ..common.results import jsonable
+from .constrained import ConstrainedResult
 from .evaluation import evaluate_policy, evaluate_randomized
-from .multi import ConstrainedResult
 from .policy import OptionPolicy, RandomizedOptionPolicy
 from .weighted import AttentionResult
 

@@ -21,14 +21,12 @@ lost: its worker died more often than the retry budget allows, or it was cancell
 arguments must be picklable (module-level functions, ``functools.partial`` of them); the same function on the
 same input gives the same answer on every executor, which the tests check to the last bit.
 
-``price_weights`` (the last section) is the step of a Pareto search that parallelises: weighted DP solves of one
-``M_T`` for many weights at once, in blocks, each new policy's objectives evaluated exactly (``price``: what
-``solver.queries.multi._Pricer`` does for every weight it prices).
+Nothing here knows a query: the Pareto search's parallel step, ``solver.queries.pricing.price_weights``, is written
+on this protocol.
 """
 
 from __future__ import annotations
 
-import math
 import os
 import threading
 import time
@@ -38,15 +36,9 @@ from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor
 from concurrent.futures import wait as futures_wait
 from dataclasses import dataclass, field
 from functools import partial
-from typing import Any, NamedTuple, Protocol, TypeVar, runtime_checkable
+from typing import Any, Protocol, TypeVar, runtime_checkable
 
-import numpy as np
-
-from ..attention.options import OptionModel
-from ..backends.dp import below_ceilings, solve_options_many
 from ..common.errors import InvalidOptionError, PlannerError
-from ..common.results import Status
-from ..queries.evaluation import OCCUPANCY_TOL, gif_weights, occupancy_objectives
 
 _R = TypeVar("_R")
 
@@ -463,167 +455,4 @@ def make_executor(kind: str = "local", address: str | None = None, workers: int 
     raise InvalidOptionError("/executor", f"unknown executor {kind!r}; choose one of {list(EXECUTORS)}")
 
 
-# ============================================================================ the Pareto search's step
-PRICE_BLOCK = 16  # weights priced as one block at most (16 columns of paper-4x4: 1.4-1.9x less CPU than one by one)
-PRICE_BLOCK_ENTRIES = 4_000_000  # and at most this many option values (n_options x S x columns) in a block
-
-
-@dataclass(frozen=True, eq=False)
-class PricedColumn:
-    """One weighted DP solve of ``M_T`` for ``c . (G, I, K)``, with its policy's objectives evaluated exactly:
-    what ``solver.queries.multi._Pricer.solve`` computes for one weight (``ub`` certified: ``max c . z <= ub``).
-
-    ``V`` is the DP's value per state (``V*(c)`` to ``dp_bound``): the start of later solves and the ties of a
-    lexicographic step.  ``known >= 0`` when the policy is the ``known``-th of the job's known choices (the search
-    has it already): then it is not evaluated again (``z`` is NaN) and ``ub`` is the DP's bound alone."""
-
-    status: Status
-    choice: np.ndarray
-    ub: float
-    iterations: int
-    z: np.ndarray  # (3,) G, I, K at mu0
-    eval_bound: float  # error bound of each of G, I, F at mu0 (evaluation.occupancy_objectives)
-    V: np.ndarray
-    dp_bound: float
-    known: int = -1
-    bounded: bool = False  # answered by its ceiling's proof alone: ub <= ceiling, no policy (empty choice)
-    dp_s: float = 0.0
-    eval_s: float = 0.0
-
-
-class PriceJob(NamedTuple):
-    """One weight to price (``price``)."""
-
-    c: np.ndarray  # the weight over (G, I, K)
-    V0: np.ndarray | None = None  # start of value iteration (an upper bound of V*(c) when there is a ceiling)
-    known: tuple[np.ndarray, ...] = ()  # choice vectors of policies already evaluated (not evaluated again)
-    ceiling: float | None = None  # the caller only needs to know whether max c . z exceeds this
-
-
-def price_block_size(om: OptionModel, n: int, parallelism: int = 1) -> int:
-    """How many of ``n`` weights one pricing task solves as a block (the one rule): ``PRICE_BLOCK``, fewer when the
-    block's option values would pass ``PRICE_BLOCK_ENTRIES``; and where a block's columns are bit for bit their
-    lone solves (``OptionModel.exact_block_columns``), small enough that the weights make at least
-    ``parallelism`` tasks.  Elsewhere the blocks do not depend on the executor, so neither do the answers."""
-    b = max(1, min(PRICE_BLOCK, n, PRICE_BLOCK_ENTRIES // max(1, om.n_options * om.model.n_states)))
-    if om.exact_block_columns:
-        b = min(b, max(1, math.ceil(n / max(1, parallelism))))
-    return b
-
-
-def price(om: OptionModel, dp_tol: float, jobs: Sequence[PriceJob], allowed: np.ndarray | None = None,
-          occ_tol: float | None = None) -> list[PricedColumn]:
-    """Maximise ``c . z`` over deterministic policies of ``M_T`` for every job (``PriceJob``), as one block: the DP
-    solves them as the columns of one block (``solve_options_many``) and the new policies' objectives come from
-    their occupancies, again as one block.  ``allowed`` restricts the options (a lexicographic step,
-    ``solve_options_many``).
-
-    A job with a ceiling promises that its ``V0`` is an upper bound of ``V*(c)``; when a few Bellman sweeps from it
-    prove ``max c . z <= ceiling`` (``dp.below_ceilings``) the job is answered by that bound alone
-    (``bounded``: no policy, no evaluation).  The others go on to the DP from the swept values.
-
-    ``occ_tol``: the l1 accuracy of the new policies' occupancies (``price_occupancy_tol(dp_tol)`` if ``None``),
-    so each ``eval_bound`` is at most ``occ_tol`` times the largest option reward."""
-    t0 = time.perf_counter()
-    jobs = [PriceJob(*j) for j in jobs]
-    ws = [gif_weights(np.asarray(j.c, dtype=float)) for j in jobs]
-    starts = [j.V0 for j in jobs]
-    capped = [i for i, j in enumerate(jobs) if j.ceiling is not None and j.V0 is not None]
-    bounded: dict[int, float] = {}
-    sweeps = np.zeros(len(jobs), dtype=int)
-    if capped and allowed is None:
-        U = np.stack([np.asarray(jobs[i].V0, dtype=float) for i in capped], axis=1)
-        V, cap_ub, met, count = below_ceilings(om, [ws[i] for i in capped], U,
-                                               np.array([jobs[i].ceiling for i in capped], dtype=float))
-        for n, i in enumerate(capped):
-            if met[n]:
-                bounded[i] = float(cap_ub[n])
-            else:
-                starts[i] = V[:, n]
-            sweeps[i] = count[n]
-    rest = [i for i in range(len(jobs)) if i not in bounded]
-    sols: dict[int, Any] = {}
-    if rest:
-        solved = solve_options_many(om, [ws[i] for i in rest], tol=dp_tol, V0=[starts[i] for i in rest],
-                                    allowed=allowed)
-        sols = dict(zip(rest, solved, strict=True))
-    dp_s = (time.perf_counter() - t0) / max(1, len(jobs))
-    known = {i: next((k for k, ch in enumerate(jobs[i].known) if np.array_equal(sol.choice, ch)), -1)
-             for i, sol in sols.items()}
-    new = [i for i, sol in sols.items() if sol.status.ok and known[i] < 0]
-    t1 = time.perf_counter()
-    Z = np.full((len(jobs), 3), np.nan)
-    err = np.full(len(jobs), math.nan)
-    if new:
-        Z[new], err[new] = occupancy_objectives(om, np.stack([sols[i].choice for i in new], axis=1),
-                                                tol=price_occupancy_tol(dp_tol) if occ_tol is None else occ_tol)
-    eval_s = (time.perf_counter() - t1) / max(1, len(new))
-    out = []
-    for i, job in enumerate(jobs):
-        if i in bounded:
-            out.append(PricedColumn(Status.OPTIMAL, np.zeros(0, dtype=int), bounded[i], int(sweeps[i]), Z[i], math.nan,
-                                    np.zeros(0), math.nan, bounded=True, dp_s=dp_s))
-            continue
-        sol = sols[i]
-        ub = float(om.model.mu0 @ sol.V) + float(sol.bound)
-        if i in new:
-            ub = max(ub, float(np.asarray(job.c, dtype=float) @ Z[i]))
-        out.append(PricedColumn(sol.status, sol.choice, ub, int(sol.iterations) + int(sweeps[i]), Z[i],
-                                float(err[i]), sol.V, float(sol.bound), known[i], dp_s=dp_s,
-                                eval_s=eval_s if i in new else 0.0))
-    return out
-
-
-def price_occupancy_tol(dp_tol: float) -> float:
-    """The default l1 accuracy of a priced policy's occupancy: as accurate as the DP, never finer than
-    ``OCCUPANCY_TOL`` (past it the fixed point only meets rounding)."""
-    return max(OCCUPANCY_TOL, dp_tol)
-
-
-def price_weights(executor: Executor, om_handle: Any, C: Sequence[np.ndarray], dp_tol: float,
-                  starts: Sequence[np.ndarray | None] | None = None,
-                  known: Sequence[Sequence[np.ndarray]] | None = None, block: int = 1,
-                  progress: Callable[[int, int], None] | None = None,
-                  ceilings: Sequence[float | None] | None = None, occ_tol: float | None = None
-                  ) -> list[PricedColumn]:
-    """Price every weight of ``C`` at once: the parallel expansion of a Pareto search's open intervals
-    (dichotomic) or corner weights (OLS).
-
-    ``om_handle`` is ``executor.share(om)``, made once per search; ``starts[i]`` is the start of weight ``i``
-    (``None`` for cold), ``known[i]`` choice vectors not to evaluate again and ``ceilings[i]`` a ceiling
-    (``price``; its start must then be an upper bound).  The weights go to the executor in consecutive blocks of
-    ``block`` (``price_block_size``), one task each; ``occ_tol`` as in ``price``.  ``progress(done, total)`` is
-    called while the tasks run (every ``POLL_S``); an exception it raises (a cancel) cancels the tasks left and
-    propagates.  Answers come back in the order of ``C``, whatever order the tasks finish in.
-    """
-    jobs = [PriceJob(np.asarray(c, dtype=float), starts[i] if starts is not None else None,
-                     tuple(known[i]) if known is not None else (), ceilings[i] if ceilings is not None else None)
-            for i, c in enumerate(C)]
-    b = max(1, int(block))
-    chunks = [jobs[i:i + b] for i in range(0, len(jobs), b)]
-    if progress is None:
-        return [p for ps in executor.map(_price_task, [(dp_tol, ch, occ_tol) for ch in chunks], om_handle)
-                for p in ps]
-    tasks = [executor.submit(_price_task, om_handle, (dp_tol, ch, occ_tol)) for ch in chunks]
-    size = {id(t): len(ch) for t, ch in zip(tasks, chunks, strict=True)}
-    pending: list[Task] = list(tasks)
-    try:
-        while pending:
-            _, pending = executor.wait(pending, timeout=POLL_S)
-            progress(len(jobs) - sum(size[id(t)] for t in pending), len(jobs))
-        return [p for t in tasks for p in t.result()]
-    finally:
-        for t in pending:
-            executor.cancel(t)
-
-
-POLL_S = 0.2  # how often a waiting search reports progress (and sees a cancel request)
-
-
-def _price_task(om: OptionModel, args: tuple[float, Sequence[PriceJob], float | None]) -> list[PricedColumn]:
-    dp_tol, jobs, occ_tol = args
-    return price(om, dp_tol, jobs, occ_tol=occ_tol)
-
-
-__all__ = ["EXECUTORS", "Executor", "LocalExecutor", "PricedColumn", "RayExecutor", "Task", "TaskFailed",
-           "PriceJob", "make_executor", "price", "price_block_size", "price_occupancy_tol", "price_weights"]
+__all__ = ["EXECUTORS", "Executor", "LocalExecutor", "RayExecutor", "Task", "TaskFailed", "make_executor"]

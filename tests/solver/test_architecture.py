@@ -28,8 +28,6 @@ FLOORS: tuple[tuple[str, ...], ...] = (
 # upward imports still to be removed, each with the step that removes it (an entry that no longer occurs fails
 # the test too, so the list cannot go stale)
 PENDING_UPWARD = {
-    # Pareto pricing still lives in the executor module; it moves into the queries
-    ("solver.run.executor", "solver.queries.evaluation"): "Pareto pricing moves to solver/queries",
     ("solver.cli", "service.main"): "the CLI serves by uvicorn's import string and talks HTTP through httpx",
 }
 
@@ -119,7 +117,7 @@ def test_floor_finder() -> None:
 
 def test_no_import_circle_in_solver() -> None:
     graph = import_graph()
-    assert "solver.planner" in graph and "solver.queries.multi" in graph  # the parser sees the package
+    assert "solver.planner" in graph and "solver.queries.pareto" in graph  # the parser sees the package
     assert "service.worker" in graph
     # the package __init__ re-exports the public API: importing it from a submodule would be a circle too, so it
     # is checked as an ordinary module except that nothing in solver/ may import it

@@ -1,9 +1,8 @@
 """The executor protocol on the local executor, and the queries written on it (solver/batch.py).
 
 References: the same queries through the Planner directly (itself checked against Storm and brute force in
-test_planner/test_multi), and ``solver.queries.multi.weight_grid`` /
-``solver.queries.sustain.sustaining_bound``.  The Ray executor runs the same checks on a real cluster in
-test_ray_cluster.py.
+test_planner/test_multi), and ``solver.queries.grid.weight_grid`` / ``solver.queries.sustain.sustaining_bound``.
+The Ray executor runs the same checks on a real cluster in test_ray_cluster.py.
 """
 
 from __future__ import annotations
@@ -21,9 +20,10 @@ from solver import InvalidOptionError, Planner, build_capture
 from solver.batch import parse_item, run_batch, sweep_T, weight_grid
 from solver.model.gridworld import CaptureSpec
 from solver.model.presets import preset_model
-from solver.queries.multi import weight_grid as serial_weight_grid
+from solver.queries.grid import weight_grid as serial_weight_grid
+from solver.queries.pricing import price_block_size, price_weights
 from solver.queries.sustain import sustaining_bound
-from solver.run.executor import Executor, LocalExecutor, TaskFailed, make_executor, price_block_size, price_weights
+from solver.run.executor import Executor, LocalExecutor, TaskFailed, make_executor
 from tests.ray_support import strip_timings
 
 TINY = {"kind": "capture", "rows": 3, "cols": 3, "walls": [[1, 1]], "robot": [0, 0], "agents": [[2, 2]]}
@@ -288,8 +288,8 @@ def test_pareto_front_is_the_same_on_every_executor_random_models(seed: int, obj
     """Rounds priced on 2 threads, or cut into blocks of 2 weights finishing in reverse order, give the front of
     the search run in this process (``executor=None``), to the last bit: same vertices, same order, same
     policies, same outer approximation and solve count (3x3 worlds with two agents and random sensing costs)."""
-    import solver.run.executor as executor_mod
-    from solver.queries.multi import pareto
+    import solver.queries.pricing as pricing_mod
+    from solver.queries.pareto import pareto
 
     rng = np.random.default_rng(seed)
     spec = CaptureSpec(rows=3, cols=3, walls=((1, 1),), robot=(0, 0), agents=((2, 2), (0, 2)),
@@ -300,13 +300,13 @@ def test_pareto_front_is_the_same_on_every_executor_random_models(seed: int, obj
     assert ref.status.ok and len(ref.vertices) >= 5
     with LocalExecutor(workers=2) as ex:
         two = pareto(om, objectives, tol=tol, executor=ex)
-    block = executor_mod.PRICE_BLOCK
+    block = pricing_mod.PRICE_BLOCK
     try:
-        executor_mod.PRICE_BLOCK = 2
+        pricing_mod.PRICE_BLOCK = 2
         with ReversedExecutor() as rev:
             back = pareto(om, objectives, tol=tol, executor=rev)
     finally:
-        executor_mod.PRICE_BLOCK = block
+        pricing_mod.PRICE_BLOCK = block
     assert front_signature(two) == front_signature(ref)
     assert front_signature(back) == front_signature(ref)
     assert rev.submitted == sum(1 for w, _ in ref.outer if min(w) > 0.0)  # every interior weight on the executor
@@ -331,7 +331,7 @@ def test_paper_front_in_parallel_rounds_is_the_sequential_front() -> None:
 def test_pareto_cancelled_while_a_round_is_priced() -> None:
     """A progress callback answering False while a round's weights are priced cancels the search there."""
     from solver import CancelledError
-    from solver.queries.multi import pareto
+    from solver.queries.pareto import pareto
 
     om = small_om()
     calls: list[str] = []

@@ -15,7 +15,7 @@ from solver import Planner
 from solver.model.compiled import AttentionMode, CompiledMDP
 from solver.model.presets import preset_model
 from solver.model.transitions import JointTransitions
-from solver.queries.multi import pareto
+from solver.queries.pareto import pareto
 from tests.solver.test_multi import brute_force_vectors
 
 SIGN = {"G": 1.0, "I": 1.0, "K": -1.0}

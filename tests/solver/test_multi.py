@@ -295,11 +295,10 @@ def test_a_ceiling_is_proved_only_above_the_optimum(T: int) -> None:
     one below the optimum never is, and that weight is then solved to the reference optimum."""
     from solver.backends.dp import below_ceilings
     from solver.queries.evaluation import gif_weights
-    from solver.queries.multi import _Pricer
-    from solver.run.executor import PriceJob, price
+    from solver.queries.pricing import PriceJob, Pricer, price
 
     om = small_planner().option_model(T)
-    pricer = _Pricer(om, dp_tol=1e-10)
+    pricer = Pricer(om, dp_tol=1e-10)
     ia, _, _ = pricer.solve(np.array([0.9, 0.1, 0.0]))
     ib, _, _ = pricer.solve(np.array([0.2, 0.8, 0.0]))
     c = np.array([0.6, 0.4, 0.0])

@@ -153,7 +153,8 @@ def scenario(tmp: Path) -> dict[str, Any]:
     from solver import Planner, build_capture, preset_model
     from solver.batch import run_batch, sweep_T, weight_grid
     from solver.model.gridworld import CaptureSpec
-    from solver.run.executor import LocalExecutor, RayExecutor, price_weights
+    from solver.queries.pricing import price_weights
+    from solver.run.executor import LocalExecutor, RayExecutor
 
     out: dict[str, Any] = {}
     t0 = time.monotonic()
@@ -195,7 +196,7 @@ def scenario(tmp: Path) -> dict[str, Any]:
                                  and np.array_equal(a.V, b.V) for a, b in zip(pr, pl))
         out["price_n"] = len(pr)
         # The Pareto search with its rounds priced on the cluster: the local front, to the last bit.
-        from solver.queries.multi import pareto
+        from solver.queries.pareto import pareto
         from tests.solver.test_executor import front_signature
 
         paper = Planner(preset_model("paper-4x4")).option_model(2)
