@@ -17,10 +17,11 @@ import time
 import traceback
 from collections import OrderedDict
 from collections.abc import Callable
+from functools import partial
 from typing import Any
 
 from . import controller_ops
-from .executor import CLUSTER_OPS, on_cluster, op_job_on_cluster, pricing_executor
+from . import executor as cluster
 
 log = logging.getLogger("attnplan.worker")
 
@@ -174,12 +175,6 @@ def _weights(params: dict[str, Any]) -> tuple[float, float]:
     return float(w[0]), float(w[1])
 
 
-def _split_option(label: str) -> tuple[str, int]:
-    """``"f1:3"`` (the solver's option-usage key) -> ``("f1", 3)``; mode names may contain ':'."""
-    mode, t = label.rsplit(":", 1)
-    return mode, int(t)
-
-
 def op_describe(planner: Any, params: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
     return {"summary": summary_of(planner)}
 
@@ -199,9 +194,8 @@ def op_solve(planner: Any, params: dict[str, Any], progress: ProgressFn) -> dict
 def solve_view(res: Any, params: dict[str, Any]) -> dict[str, Any]:
     """The answer of a weighted solve (a ``solver.queries.weighted.AttentionResult``), solved alone or in a block."""
     out = _dict(res)
-    # Maps keyed by solver labels become lists of typed items (a generated client reads them as attributes).
-    out["option_usage"] = [{"mode": m, "t": t, "decision_states": n}
-                           for m, t, n in ((*_split_option(k), v) for k, v in out["option_usage"].items())]
+    # Lists of typed items from the solver's structured values (a generated client reads them as attributes).
+    out["option_usage"] = [u._asdict() for u in res.policy.usage_items()]
     out["policy"] = _policy_view(res.policy, params)
     return {"result": out}
 
@@ -213,21 +207,17 @@ def op_constrained(planner: Any, params: dict[str, Any], progress: ProgressFn) -
     out = _dict(res)
     for item, component in zip(out["mixture"], res.mixture):
         item["policy"] = _policy_view(component.policy, params)  # each deterministic policy, on the user's values
-    best = out.get("best_achievable")
-    if best is not None:  # {"K <=": v} -> [{"objective": "K", "op": "<=", "value": v}]
-        out["best_achievable"] = [{"objective": k.split(" ", 1)[0], "op": k.split(" ", 1)[1], "value": v}
-                                  for k, v in best.items()]
-    slack = out["info"].get("bound_slack")
-    if slack is not None:  # keyed by the solver as f"{objective} {op} {value!r}", in the order of the bounds
-        out["info"]["bound_slack"] = [{**b, "slack": slack.get(f"{b['objective']} {b['op']} {b['value']!r}")}
-                                      for b in out["bounds"]]
+    out["best_achievable"] = [_jsonable(b._asdict()) for b in res.achievable]
+    if res.slack:  # per bound, in the order of the bounds
+        out["info"]["bound_slack"] = [{**b, "slack": _jsonable(s)} for b, s in zip(out["bounds"], res.slack,
+                                                                                   strict=True)]
     out["policy"] = _policy_view(res.policy, params)
     return {"result": out}
 
 
 def op_pareto(planner: Any, params: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
     res = planner.pareto(T=params["T"], objectives=tuple(params["objectives"]), tol=params["tol"], progress=progress,
-                         executor=pricing_executor())
+                         executor=cluster.pricing_executor())
     out = _dict(res)
     for vd, v in zip(out["vertices"], res.vertices):
         vd["policy"] = _policy_view(v.policy, params)  # each vertex's deterministic policy, on the user's values
@@ -336,8 +326,8 @@ def coalesce_key(task: dict[str, Any]) -> str | None:
 
 
 def _to_cluster(task: dict[str, Any]) -> bool:
-    """A planning job that the configured executor runs on the Ray cluster (``service/executor.py``)."""
-    return bool(task.get("job")) and task["op"] in CLUSTER_OPS and on_cluster()
+    """A planning job that the configured executor runs on the Ray cluster (``op_job_on_cluster``)."""
+    return bool(task.get("job")) and task["op"] in cluster.CLUSTER_OPS and cluster.on_cluster()
 
 
 def run_task(cache: PlannerCache, task: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
@@ -348,11 +338,9 @@ def run_task(cache: PlannerCache, task: dict[str, Any], progress: ProgressFn) ->
     try:
         if op == "sleep":
             return {"ok": True, **op_sleep(params, progress), "meta": {}}
-        if op == "batch":  # many models: the items' planners live on the executor (service/executor.py)
-            from .executor import op_batch
-
+        if op == "batch":  # many models: the items' planners live on the executor (``op_batch``)
             return {"ok": True, **op_batch(params, progress, cache.limits), "meta": {}}
-        if _to_cluster(task):  # ATTNPLAN_EXECUTOR=ray (service/executor.py)
+        if _to_cluster(task):  # ATTNPLAN_EXECUTOR=ray (``op_batch``)
             answer = op_job_on_cluster(task, progress, cache.limits)
             if answer is not None:
                 return answer
@@ -490,6 +478,102 @@ def _run_on(planner: Any, task: dict[str, Any], progress: ProgressFn, meta: dict
         return {"ok": False, "error": _error(exc, "")}
 
 
+# ------------------------------------------------------------------------- jobs on the cluster
+def _actor_cache(limits: dict[str, int]) -> Any:
+    """The warm state of a model id on a planner actor: a one-model ``PlannerCache``."""
+    return PlannerCache(1, limits)
+
+
+def _run_on_actor(cache: Any, task: dict[str, Any], progress: Any = None) -> dict[str, Any]:
+    """A job's task on a planner actor: ``run_task`` as the solver process runs it, a Pareto search's rounds
+    priced on the cluster through the actor's own connection; its progress goes to ``progress`` (a ``_Reporter``
+    of the job's box)."""
+    from solver.run.executor import RayExecutor
+
+    if cluster.pricing_executor() is None:
+        cluster.price_on(RayExecutor())  # Ray is initialised in an actor: its connection is reused
+    return run_task(cache, task, progress or _keep_going)
+
+
+def op_job_on_cluster(task: dict[str, Any], progress: Any, limits: dict[str, int]) -> dict[str, Any] | None:
+    """Run a planning job on the planner actor of its model id and wait for it (bounded polls reporting
+    progress); a cancel request cancels the call and, recursively, the tasks it started (a Pareto round's).
+    ``None`` when the model cannot be named (its spec is not even hashable): the solver process then runs the
+    task and reports the client's mistake as it always does."""
+    from solver.common.errors import CancelledError
+    from solver.run.executor import TaskFailed
+
+    source = dict(task["source"])
+    try:
+        if source.get("preset") is not None:
+            from solver import preset_spec
+
+            key = spec_identity(preset_spec(source["preset"]))
+        else:
+            key = source.get("id") or spec_identity(source["spec"])
+    except Exception:  # noqa: BLE001 - a model that cannot even be named: the solver process reports why
+        return None
+    ex, _ = cluster.executor_for("ray", cluster.configured()[1])
+    box = cluster.Box(on_ray=getattr(ex, "name", "") == "ray")
+    # "job:" keeps these states (a PlannerCache, kept warm for the model's next jobs: the actors' LRU of 8) apart
+    # from a batch's (a PlannerState, dropped after the batch's last item of the model)
+    scope = cache_scope(source, key) if source.get("preset") is None else key  # a tenant's model: its own actor
+    call = ex.submit_keyed(f"job:{scope}", partial(_actor_cache, limits), _run_on_actor,
+                           {k: v for k, v in task.items() if k != "job"}, box.reporter())
+    where = f"on the Ray cluster (planner actor of model {key[:12]})"
+    try:
+        while True:
+            done, _ = ex.wait([call], timeout=cluster.POLL_S)
+            if done:
+                break
+            try:
+                fraction, said = box.latest()
+            except Exception:  # noqa: BLE001 - the box is unreachable for a moment: report what is known
+                fraction, said = 0.0, ""
+            if progress(fraction, f"{said}, {where}" if said else f"running {where}") is False:
+                box.cancel()  # the actor's progress callback stops the job at its next report ...
+                ex.cancel(call)  # ... or the call is removed from the actor's queue before it starts
+                raise CancelledError("cancelled by the caller")
+        progress(1.0, f"done {where}")
+        return dict(call.result())
+    except TaskFailed as exc:
+        if exc.cancelled:
+            raise CancelledError("cancelled by the caller") from None
+        raise
+
+
+def _keep_going(fraction: float, message: str = "") -> bool:
+    """An item's own progress is not reported (the batch reports items done); cancelling is per item."""
+    return True
+
+
+def service_runner(planner: Any, query: str, params: dict[str, Any]) -> dict[str, Any]:
+    """One batch item: the route's own solver op (``OPS``), so an item's result is what
+    ``POST /v1/<query>`` answers (without the envelope of model id, cache flag and timings)."""
+    out = OPS[query](planner, params, _keep_going)
+    return dict(out["result"])
+
+
+def op_batch(params: dict[str, Any], progress: Any, limits: dict[str, int]) -> dict[str, Any]:
+    """The ``batch`` task of a job: every item on the configured executor, per-item statuses and results;
+    ``progress`` (the job's) after each item, and its cancel request cancels the items left."""
+    from solver.batch import BatchItem, run_batch
+    from solver.model.spec import Limits
+
+    items = [BatchItem(i["query"], i["spec"], i["params"], i.get("id")) for i in params["items"]]
+    ex, close = cluster.executor_for(*cluster.configured())
+    try:
+        res = run_batch(items, ex, runner=service_runner, limits=Limits(**limits), progress=progress)
+    finally:
+        if close:
+            ex.close()
+    if res.counts["cancelled"] and progress(1.0, "batch cancelled") is False:
+        from solver.common.errors import CancelledError
+
+        raise CancelledError("the batch was cancelled")
+    return {"result": res.to_dict()}
+
+
 def _die_with_parent() -> None:
     """A solver process must not outlive its server (e.g. after ``kill -9``): watch the parent pid."""
     parent = os.getppid()
@@ -523,9 +607,7 @@ def worker_main(conn: Any, config: dict[str, Any]) -> None:
     _die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the server, which stops us in order
     cache = PlannerCache(config["cache_size"], config["limits"])
-    from .executor import configure
-
-    configure(config.get("executor", "local"), config.get("ray_address"))
+    cluster.configure(config.get("executor", "local"), config.get("ray_address"))
     for module in config.get("preload", ()):  # the LP backend's imports take seconds: pay them before the first query
         try:
             importlib.import_module(module)

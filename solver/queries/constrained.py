@@ -12,7 +12,7 @@ import time
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -96,6 +96,14 @@ class MixtureComponent:
                          "option_at_x0": self.option_at_x0})
 
 
+class BoundValue(NamedTuple):
+    """A value of one bounded objective, named by the bound's objective and operator (``best_achievable``)."""
+
+    objective: str
+    op: str
+    value: float
+
+
 @dataclass(frozen=True, eq=False)
 class ConstrainedResult:
     """Answer of a constrained query (SPEC §5).
@@ -116,9 +124,12 @@ class ConstrainedResult:
         Certified bound on the optimum: an upper bound for ``G``/``I``, a lower bound for ``K``.
     bound
         ``value_error`` = the certified gap ``|dual_bound - value|``.
-    best_achievable
-        When infeasible: per bounded objective (key ``"K <="`` etc.) the best value any policy achieves (max for
-        ``>=``, min for ``<=``).
+    achievable
+        When infeasible: per bounded objective and operator, in the order of the bounds, the best value any policy
+        achieves (max for ``>=``, min for ``<=``); ``best_achievable`` is the same keyed ``"K <="`` etc.
+    slack
+        When feasible: per bound, in its order, how far the achieved objectives are inside it (``>= 0``; the
+        dictionary ``info["bound_slack"]`` of ``to_dict`` is the same keyed by the bound).
     lp_policy
         Method ``lp`` only: the stationary policy of the LP's own occupancy measure (same optimal value; where the
         optimum is not unique its unconstrained objectives may differ from ``objectives``, which are the
@@ -135,12 +146,18 @@ class ConstrainedResult:
     policy: RandomizedOptionPolicy | None
     dual_bound: float
     bound: Bound
-    best_achievable: dict[str, float]
+    achievable: tuple[BoundValue, ...]
     method: str
     iterations: int
     solve_time: float
     info: dict[str, Any] = field(default_factory=dict)
     lp_policy: RandomizedOptionPolicy | None = None  # method "lp": the stationary policy of the LP's occupancy
+    slack: tuple[float, ...] = ()  # per bound when feasible (how far inside it)
+
+    @property
+    def best_achievable(self) -> dict[str, float]:
+        """``achievable`` keyed ``"K <="`` etc."""
+        return {f"{b.objective} {b.op}": b.value for b in self.achievable}
 
     @property
     def option_at_x0(self) -> dict[str, Any] | None:
@@ -158,9 +175,14 @@ class ConstrainedResult:
             "dual_bound": self.dual_bound, "bound": self.bound.to_dict(),
             "best_achievable": self.best_achievable, "method": self.method, "iterations": self.iterations,
             "solve_time": self.solve_time,
-            "info": {k: v for k, v in self.info.items() if k not in TIMING_KEYS},
+            "info": {**{k: v for k, v in self.info.items() if k not in TIMING_KEYS}, **self._slack_by_bound()},
             "timings": {k: v for k, v in self.info.items() if k in TIMING_KEYS},
         })
+
+    def _slack_by_bound(self) -> dict[str, Any]:
+        if not self.slack:
+            return {}
+        return {"bound_slack": {f"{o} {op} {v!r}": s for (o, op, v), s in zip(self.bounds, self.slack, strict=True)}}
 
 
 def _parse_bounds(bounds: Any) -> tuple[tuple[str, str, float], ...]:
@@ -341,9 +363,9 @@ def _basic_mixture(Z: np.ndarray, c: np.ndarray, A: np.ndarray, b: np.ndarray, s
     return lam / lam.sum()
 
 
-def _best_achievable(pricer: Pricer, bounds: Sequence[tuple[str, str, float]]) -> dict[str, float]:
-    """Per bounded objective, its best value over all policies (max for ``>=``, min for ``<=``)."""
-    out: dict[str, float] = {}
+def _best_achievable(pricer: Pricer, bounds: Sequence[tuple[str, str, float]]) -> tuple[BoundValue, ...]:
+    """Per bounded objective and operator, its best value over all policies (max for ``>=``, min for ``<=``)."""
+    out: dict[tuple[str, str], float] = {}
     for obj, op, _ in bounds:
         j = OBJECTIVES.index(obj)
         s = 1.0 if op == ">=" else -1.0
@@ -351,9 +373,8 @@ def _best_achievable(pricer: Pricer, bounds: Sequence[tuple[str, str, float]]) -
         c[j] = s
         warm = [int(np.argmax(pricer.Z() @ c))] if pricer.columns else []
         i, ub, _ = pricer.solve(c, warm)
-        key = f"{obj} {op}"
-        out[key] = float(pricer.columns[i].z[j])
-    return out
+        out[(obj, op)] = float(pricer.columns[i].z[j])
+    return tuple(BoundValue(o, op, v) for (o, op), v in out.items())
 
 
 def _infeasible(pricer: Pricer, maximize: str, bounds: Sequence[tuple[str, str, float]], method: str,
@@ -460,12 +481,11 @@ def _constrained_colgen(pricer: Pricer, maximize: str, bounds: Sequence[tuple[st
     policy = mix_policies(pricer.om, [pricer.columns[int(i)].choice for i in supp], lam[supp])
     info.update(dp_solves=pricer.solves, dp_sweeps=pricer.sweeps, columns=len(pricer.columns),
                 dp_inaccurate_solves=pricer.dp_inaccurate,
-                phase1_iterations=phase1_iters, dp_time=pricer.dp_time, evaluation_time=pricer.eval_time,
-                bound_slack={f"{o} {op} {v!r}": float(z[OBJECTIVES.index(o)] - v) * (1 if op == ">=" else -1)
-                             for o, op, v in bounds})
+                phase1_iterations=phase1_iters, dp_time=pricer.dp_time, evaluation_time=pricer.eval_time)
+    slack = tuple(float(z[OBJECTIVES.index(o)] - v) * (1 if op == ">=" else -1) for o, op, v in bounds)
     bound = Bound("lagrangian", certified, {"gap": gap, "evaluation_error": evals})
     return ConstrainedResult(status, pricer.om.T, maximize, tuple(bounds), sense * value, objective_dict(z), mixture,
-                             policy, sense * best_ub, bound, {}, method, it, 0.0, info)
+                             policy, sense * best_ub, bound, (), method, it, 0.0, info, slack=slack)
 
 
 def _constrained_lp(pricer: Pricer, maximize: str, bounds: Sequence[tuple[str, str, float]], tol: float
@@ -518,10 +538,10 @@ def _constrained_lp(pricer: Pricer, maximize: str, bounds: Sequence[tuple[str, s
                 lp_value=sense * float(sol.value), lp_objectives=objective_dict(z),
                 mixture_vs_lp=float(np.abs(np.array([cg.objectives[k] for k in OBJECTIVES]) - z).max()))
     return ConstrainedResult(status, om.T, maximize, tuple(bounds), value, dict(cg.objectives), cg.mixture,
-                             cg.policy, sense * ub, Bound("lp-gap", gap, res), {}, "lp", sol.iterations, 0.0, info,
-                             lp_policy=lp_policy)
+                             cg.policy, sense * ub, Bound("lp-gap", gap, res), (), "lp", sol.iterations, 0.0, info,
+                             lp_policy=lp_policy, slack=cg.slack)
 
 
 
 
-__all__ = ["ConstrainedResult", "MixtureComponent", "constrained", "mix_policies"]
+__all__ = ["BoundValue", "ConstrainedResult", "MixtureComponent", "constrained", "mix_policies"]

@@ -4,11 +4,19 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from ..model.compiled import CompiledMDP
+
+
+class OptionUsage(NamedTuple):
+    """How many decision states of a deterministic policy choose the option ``(mode, t)``."""
+
+    mode: str
+    t: int
+    decision_states: int
 
 
 @dataclass(frozen=True, eq=False)
@@ -57,10 +65,14 @@ class OptionPolicy(StatePolicy):
     def defined(self) -> np.ndarray:
         return np.flatnonzero(self.choice >= 0)
 
-    def usage(self) -> dict[str, int]:
-        """How many decision states choose each option."""
+    def usage_items(self) -> tuple[OptionUsage, ...]:
+        """How many decision states choose each option, in the order of the options (those chosen somewhere)."""
         counts = np.bincount(self.choice[self.choice >= 0], minlength=len(self.options))
-        return {f"{m}:{t}": int(c) for (m, t), c in zip(self.options, counts) if c}
+        return tuple(OptionUsage(m, int(t), int(c)) for (m, t), c in zip(self.options, counts) if c)
+
+    def usage(self) -> dict[str, int]:
+        """``usage_items`` keyed ``"mode:t"`` (the library's summary and the CLI's)."""
+        return {f"{u.mode}:{u.t}": u.decision_states for u in self.usage_items()}
 
 
 @dataclass(frozen=True, eq=False)

@@ -145,7 +145,7 @@ def progress_and_cancel(journal: Any) -> dict[str, Any]:
     """Three sleeps of one model key through ``op_job_on_cluster``: one watched to its end, one cancelled once it
     has reported progress, one more after it (the key's calls run in order, so the cancelled one has ended on its
     actor when the third is answered).  What was seen, for ``check_progress_and_cancel``."""
-    from service.executor import op_job_on_cluster
+    from service.worker import op_job_on_cluster
     from solver.common.errors import CancelledError
 
     def sleep(seconds: float, tag: str) -> dict[str, Any]:

@@ -127,7 +127,6 @@ def test_no_import_circle_in_solver() -> None:
     assert find_cycle(solver, ignore={"solver"}) is None, find_cycle(solver, ignore={"solver"})
 
 
-@pytest.mark.xfail(strict=True, reason="service/executor.py and service/worker.py import each other (issue 22)")
 def test_no_import_circle_anywhere() -> None:
     graph = import_graph()
     assert find_cycle(graph, ignore=set()) is None, find_cycle(graph, ignore=set())

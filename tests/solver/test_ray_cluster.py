@@ -106,7 +106,7 @@ def service_job(tmp: Path, address: str) -> dict[str, Any]:
     from fastapi.testclient import TestClient
 
     from service.app import create_app
-    from service.executor import service_runner
+    from service.worker import service_runner
     from service.routes.batch import BatchRequest
     from service.settings import Settings
     from solver.batch import BatchItem, run_batch
