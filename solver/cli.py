@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -93,10 +94,10 @@ def cmd_solve(args: argparse.Namespace) -> int:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    from service.main import serve
-
-    serve(host=args.host, port=args.port)
-    return 0
+    """The service's own entry point (``python -m service``) in place of this process: the CLI imports no
+    module of the service, it only starts it (and talks to it over HTTP, ``--url``)."""
+    os.execv(sys.executable, [sys.executable, "-m", "service", "--host", args.host, "--port", str(args.port)])
+    return 0  # not reached: execv replaces the process
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
@@ -185,30 +186,24 @@ class ProgressBar:
 
 
 def _http(url: str, method: str, path: str, body: Any = None, token: str | None = None) -> tuple[int, Any, str]:
-    """(status, JSON body, Location) of one request; a problem document becomes a ``CliError``."""
-    import urllib.error
-    import urllib.request
+    """(status, JSON body, Location) of one request (``httpx``); a problem document becomes a ``CliError``."""
+    import httpx
 
     headers = {"accept": "application/json"}
-    data = None
-    if body is not None:
-        data = json.dumps(body).encode()
-        headers["content-type"] = "application/json"
     if token:
         headers["authorization"] = f"Bearer {token}"
-    req = urllib.request.Request(url.rstrip("/") + path, data=data, method=method, headers=headers)
     try:
-        with urllib.request.urlopen(req, timeout=600) as r:  # noqa: S310 - the user's own service URL
-            return int(r.status), json.loads(r.read() or b"null"), str(r.headers.get("Location") or "")
-    except urllib.error.HTTPError as exc:
-        raw = exc.read()
+        r = httpx.request(method, url.rstrip("/") + path, json=body, headers=headers, timeout=600,
+                          follow_redirects=True)
+    except (httpx.HTTPError, httpx.InvalidURL) as exc:
+        raise CliError(f"cannot reach {url}: {exc}") from None
+    if r.is_error:
         try:
-            problem = json.loads(raw)
+            problem = r.json()
         except ValueError:
-            raise CliError(f"{exc.code} {exc.reason} from {url}{path}") from None
+            raise CliError(f"{r.status_code} {r.reason_phrase} from {url}{path}") from None
         raise CliError(_problem_text(problem), problem if isinstance(problem, dict) else None) from None
-    except urllib.error.URLError as exc:
-        raise CliError(f"cannot reach {url}: {exc.reason}") from None
+    return r.status_code, (r.json() if r.content else None), str(r.headers.get("location") or "")
 
 
 def _problem_text(problem: Any) -> str:

@@ -7,8 +7,6 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parents[2]
 PACKAGES = ("solver", "service")
 
@@ -25,11 +23,6 @@ FLOORS: tuple[tuple[str, ...], ...] = (
     ("solver.batch", "solver.reproduce", "solver.cli", "solver"),  # front ends and the public API
     ("service",),  # the web service, on top of everything
 )
-# upward imports still to be removed, each with the step that removes it (an entry that no longer occurs fails
-# the test too, so the list cannot go stale)
-PENDING_UPWARD = {
-    ("solver.cli", "service.main"): "the CLI serves by uvicorn's import string and talks HTTP through httpx",
-}
 
 
 def _module_name(path: Path) -> str:
@@ -139,11 +132,9 @@ def test_every_module_stands_on_a_floor() -> None:
 
 def test_rooms_import_only_downward() -> None:
     up = upward_imports(import_graph())
-    assert up - set(PENDING_UPWARD) == set(), sorted(up - set(PENDING_UPWARD))
-    assert set(PENDING_UPWARD) - up == set(), f"done: strike from PENDING_UPWARD {sorted(set(PENDING_UPWARD) - up)}"
+    assert up == set(), sorted(up)
 
 
-@pytest.mark.xfail(strict=True, reason="the CLI still serves and talks to the service through its modules (issue 22)")
 def test_the_cli_does_not_import_the_service() -> None:
     graph = import_graph()
     assert not {d for d in graph["solver.cli"] if d.split(".")[0] == "service"}

@@ -106,9 +106,9 @@ def service_job(tmp: Path, address: str) -> dict[str, Any]:
     from fastapi.testclient import TestClient
 
     from service.app import create_app
-    from service.worker import service_runner
     from service.routes.batch import BatchRequest
     from service.settings import Settings
+    from service.worker import service_runner
     from solver.batch import BatchItem, run_batch
     from solver.run.executor import LocalExecutor
 
