@@ -11,14 +11,15 @@ from __future__ import annotations
 
 import json
 import weakref
-from collections import OrderedDict
 from collections.abc import Callable
 from typing import Any
+
+from cachetools import LRUCache
 
 ProgressFn = Callable[[float, str], Any]
 PER_PLANNER = 16  # controllers kept per planner (a controller holds references into cached results only)
 
-_CONTROLLERS: weakref.WeakKeyDictionary[Any, OrderedDict[str, Any]] = weakref.WeakKeyDictionary()
+_CONTROLLERS: weakref.WeakKeyDictionary[Any, LRUCache[str, Any]] = weakref.WeakKeyDictionary()
 DEFINITION_KEYS = ("T", "weights", "budget", "randomization", "seed")
 
 
@@ -47,14 +48,10 @@ def _build(planner: Any, params: dict[str, Any], progress: ProgressFn) -> Any:
 def controller_of(planner: Any, params: dict[str, Any], progress: ProgressFn) -> tuple[Any, dict[str, float]]:
     """The controller of a definition and its policy's exact ``G, I, K`` (built once per planner and definition)."""
     key = json.dumps({k: params.get(k) for k in DEFINITION_KEYS}, sort_keys=True)
-    cache = _CONTROLLERS.setdefault(planner, OrderedDict())
+    cache = _CONTROLLERS.setdefault(planner, LRUCache(PER_PLANNER))
     if key in cache:
-        cache.move_to_end(key)
         return cache[key]
-    built = _build(planner, params, progress)
-    cache[key] = built
-    while len(cache) > PER_PLANNER:
-        cache.popitem(last=False)
+    built = cache[key] = _build(planner, params, progress)
     return built
 
 

@@ -10,11 +10,11 @@ import json
 import logging
 import math
 import time
-from collections import OrderedDict
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from typing import Any
 
+from cachetools import LRUCache
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ValidationError
 
@@ -92,7 +92,7 @@ class PlanningService:
             max_batch=settings.solve_batch_max, affinity=settings.solver_affinity)
         self.ready = False
         self._tasks: set[asyncio.Task[Any]] = set()
-        self._responses: OrderedDict[str, dict[str, Any]] = OrderedDict()
+        self._responses: LRUCache[str, dict[str, Any]] = LRUCache(settings.response_cache_size)
         self._inflight: dict[str, asyncio.Future[dict[str, Any]]] = {}
         self._buckets: dict[str, tuple[float, float]] = {}  # tenant -> (tokens, last refill)
         self._solving: dict[str, int] = {}  # tenant -> synchronous solves in flight in this process
@@ -318,7 +318,6 @@ class PlanningService:
         key = self._cache_key(op, task)
         if key is not None:
             if key in self._responses:
-                self._responses.move_to_end(key)
                 metrics.CACHE.labels(result="response-hit").inc()
                 return response_model.model_validate({**self._responses[key], "cache_hit": True})
             pending = self._inflight.get(key)
@@ -341,10 +340,8 @@ class PlanningService:
                 task.pop("async_threshold")
                 return self.submit_job(op, task, req.model_dump(mode="json"), tenant, claim)
             body = self.body_of(op, answer)
-            if key is not None:
+            if key is not None and self._responses.maxsize > 0:  # 0: no answer is kept
                 self._responses[key] = body
-                while len(self._responses) > self.settings.response_cache_size:
-                    self._responses.popitem(last=False)
             if own is not None:
                 own.set_result(body)
             return response_model.model_validate(body)

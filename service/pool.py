@@ -35,6 +35,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from cachetools import LRUCache
+
 from . import metrics
 from .worker import coalesce_key, model_key, worker_main
 
@@ -96,7 +98,7 @@ class _Slot:
         self.ready = False
         self.threads: int | None = None  # solver threads the process reported when ready
         self.busy = False
-        self.warm: collections.OrderedDict[str, None] = collections.OrderedDict()  # model_key -> planner held
+        self.warm: LRUCache[str, None] = LRUCache(int(pool.config.get("cache_size", 8)))  # model_key -> planner held
         self.thread = threading.Thread(target=self._loop, name=f"solver-slot-{index}", daemon=True)
 
     # ------------------------------------------------------------ process life
@@ -115,8 +117,9 @@ class _Slot:
                     msg = self.conn.recv()
                     if msg[0] == "ready":
                         self.threads = int(msg[1]["threads"])
-                        self.warm = collections.OrderedDict(
-                            (f"preset:{name}", None) for name in self.pool.config.get("warm_presets", []))
+                        self.warm = LRUCache(int(self.pool.config.get("cache_size", 8)))
+                        for name in self.pool.config.get("warm_presets", []):
+                            self.warm[f"preset:{name}"] = None
                         self.ready = True
                         return True
             except (EOFError, OSError):
@@ -273,15 +276,11 @@ class _Slot:
 
     def _learn(self, items: list[WorkItem], answers: list[Any]) -> None:
         """Which models this process now holds, and what a cold and a warm answer cost on each (affinity)."""
-        cache_size = int(self.pool.config.get("cache_size", 8))
         for item, answer in zip(items, answers):
             meta = answer.get("meta") if isinstance(answer, dict) else None
             if item.model is None or not isinstance(meta, dict) or "model_id" not in meta:
                 continue  # not a named model, or its planner was not built
             self.warm[item.model] = None
-            self.warm.move_to_end(item.model)
-            while len(self.warm) > cache_size:
-                self.warm.popitem(last=False)
             if "solve_s" in meta:
                 self.pool._observe(item.model, bool(meta.get("cache_hit")),
                                    float(meta.get("model_s", 0.0)) + float(meta["solve_s"]))

@@ -15,10 +15,11 @@ import signal
 import threading
 import time
 import traceback
-from collections import OrderedDict
 from collections.abc import Callable
 from functools import partial
 from typing import Any
+
+from cachetools import LRUCache
 
 from . import controller_ops
 from . import executor as cluster
@@ -78,7 +79,7 @@ class PlannerCache:
 
     def __init__(self, size: int, limits: dict[str, int], convention: str = "decision-full") -> None:
         self.size, self.limits, self.convention = size, limits, convention
-        self._lru: OrderedDict[str, Any] = OrderedDict()
+        self._lru: LRUCache[str, Any] = LRUCache(size)
         self._preset_ids: dict[str, str] = {}
 
     def resolve(self, source: dict[str, Any]) -> tuple[str, str, dict[str, Any] | None]:
@@ -102,15 +103,12 @@ class PlannerCache:
         try:
             mid, key, spec = self.resolve(source)
             if spec is None:
-                self._lru.move_to_end(key)
                 return mid, self._lru[key], True
             model = _load_model(spec, self.limits)
             planner = _solver().Planner(model, convention=self.convention)
         except Exception as exc:  # noqa: BLE001 - every failure to read the client's model is the client's
             raise _Where(where, exc) from exc
         self._lru[key] = planner
-        while len(self._lru) > self.size:
-            self._lru.popitem(last=False)
         return mid, planner, False
 
 

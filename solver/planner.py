@@ -9,12 +9,12 @@ imports this module except the package's ``__init__``.
 from __future__ import annotations
 
 import time
-from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import replace
 from typing import Any
 
 import numpy as np
+from cachetools import LRUCache
 
 from .attention.abstraction import SubPolicy, attentional_mdp
 from .attention.options import CONVENTIONS, OptionModel, option_model
@@ -48,29 +48,6 @@ OBJECTIVES_CACHE_BYTES = 16 << 20  # policies whose G, I, K at mu0 are kept (eac
 SUBPOLICY_TOL = 1e-11  # relative accuracy of the sub-policies' values (their ties follow SPEC §7)
 
 
-class _LRU(OrderedDict[Any, Any]):
-    """A dictionary that keeps its ``size`` most recently read or written entries."""
-
-    def __init__(self, size: int) -> None:
-        super().__init__()
-        self.size = size
-
-    def __reduce__(self) -> Any:  # copy and pickle: rebuilt with its size, then its entries in order
-        return type(self), (self.size,), None, None, iter(list(self.items()))
-
-    def get(self, key: Any, default: Any = None) -> Any:
-        if key in self:
-            self.move_to_end(key)
-            return self[key]
-        return default
-
-    def __setitem__(self, key: Any, value: Any) -> None:
-        super().__setitem__(key, value)
-        self.move_to_end(key)
-        while len(self) > self.size:
-            self.popitem(last=False)
-
-
 class Planner:
     """Attention-based planning on one model (build once, query many).
 
@@ -101,10 +78,12 @@ class Planner:
         self._subpolicies: tuple[SubPolicy, ...] | None = None
         self._options: OptionModel | None = None
         self._m0: dict[tuple[str, float], FlatResult] = {}
-        self._last_value: _LRU = _LRU(START_CACHE_SIZE)  # weights -> (T, Vhat), the starts of later solves
-        self._results: OrderedDict[tuple[int, tuple[float, float], str, float, bool], AttentionResult] = OrderedDict()
-        # weighted.policy_key -> (choice, Z, error), LRU, at most OBJECTIVES_CACHE_BYTES of choices
-        self._objectives: _LRU = _LRU(max(1, OBJECTIVES_CACHE_BYTES // (2 * max(1, model.n_states))))
+        # weights -> (T, Vhat), the starts of later solves
+        self._last_value: LRUCache[tuple[float, float], tuple[int, np.ndarray]] = LRUCache(START_CACHE_SIZE)
+        self._results: LRUCache[tuple[int, tuple[float, float], str, float, bool], AttentionResult] = \
+            LRUCache(RESULT_CACHE_SIZE)
+        # weighted.policy_key -> (choice, Z, error), at most OBJECTIVES_CACHE_BYTES of choices
+        self._objectives: LRUCache[Any, Any] = LRUCache(max(1, OBJECTIVES_CACHE_BYTES // (2 * max(1, model.n_states))))
         self.cache_hits = 0
         self.timings: dict[str, float] = {}
 
@@ -177,6 +156,8 @@ class Planner:
         keys = [(om.T, w, name, tol, bool(warm_start)) for w in ws]  # a cold solve is asked for its sweep count too
         missing = list(dict.fromkeys(k for k in keys if k not in self._results))
         self.cache_hits += len(keys) - sum(1 for k in keys if k in missing)
+        found = {k: self._results[k] for k in keys if k not in missing}  # each read counts as a use (LRU)
+        solved: Sequence[AttentionResult] = ()
         if missing:
             takes_start = warm_start and get_backend(name).capabilities.warm_start
             starts = [self._warm_start(om.T, k[1]) if takes_start else None for k in missing]
@@ -184,18 +165,13 @@ class Planner:
             solved = solve_weighted_many(om, [k[1] for k in missing], backend=name, tol=tol, V0=starts,
                                          m0=m0.objectives if m0.status.ok else None, progress=progress,
                                          objectives=self._objectives)
-            for k, res in zip(missing, solved, strict=True):
-                if res.status.ok:
-                    self._last_value[k[1]] = (om.T, res.weighted_values.copy())  # bounded: a new weight a request
-                self._results[k] = replace(res, timings={**self.timings, **res.timings,
-                                                         "total": time.perf_counter() - t_start})
-        out = []
-        for k in keys:  # results are deterministic and frozen: a repeated query is answered from memory
-            self._results.move_to_end(k)
-            out.append(self._results[k])
-        while len(self._results) > RESULT_CACHE_SIZE:
-            self._results.popitem(last=False)
-        return tuple(out)
+        for k, res in zip(missing, solved, strict=True):
+            if res.status.ok:
+                self._last_value[k[1]] = (om.T, res.weighted_values.copy())  # bounded: a new weight a request
+            found[k] = self._results[k] = replace(res, timings={**self.timings, **res.timings,
+                                                               "total": time.perf_counter() - t_start})
+        # results are deterministic and frozen: a repeated query is answered from memory
+        return tuple(found[k] for k in keys)
 
     def _warm_start(self, T: int, w: tuple[float, float]) -> np.ndarray | None:
         """A start for value iteration: ``Vhat`` of the same weights at a ``T' <= T`` (a lower bound, SPEC §4),

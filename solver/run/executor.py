@@ -30,13 +30,14 @@ from __future__ import annotations
 import os
 import threading
 import time
-from collections import OrderedDict
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor
 from concurrent.futures import wait as futures_wait
 from dataclasses import dataclass, field
 from functools import partial
 from typing import Any, Protocol, TypeVar, runtime_checkable
+
+from cachetools import LRUCache
 
 from ..common.errors import InvalidOptionError, PlannerError
 
@@ -123,7 +124,7 @@ class LocalExecutor:
             raise InvalidOptionError("/workers", f"must be an integer >= 1, got {workers!r}")
         self.workers = workers
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="attnplan-local")
-        self._states: OrderedDict[str, Any] = OrderedDict()
+        self._states: LRUCache[str, Any] = LRUCache(KEYED_STATE_CACHE)
         self._last_of_key: dict[str, Future[Any]] = {}
         self._lock = threading.Lock()
         self._tasks_lock = threading.Lock()
@@ -160,14 +161,10 @@ class LocalExecutor:
             futures_wait([previous])
         with self._lock:
             state = self._states.get(key)
-            if state is not None:
-                self._states.move_to_end(key)
         if state is None:
             state = init()
             with self._lock:
                 self._states[key] = state
-                while len(self._states) > KEYED_STATE_CACHE:
-                    self._states.popitem(last=False)
         return fn(state, *args)
 
     def release(self, key: str) -> None:
@@ -285,16 +282,12 @@ class _PlannerHost:
 
     def __init__(self, capacity: int) -> None:
         self.capacity = capacity
-        self.states: OrderedDict[str, Any] = OrderedDict()
+        self.states: LRUCache[str, Any] = LRUCache(capacity)
 
     def call(self, key: str, init: Callable[[], Any], fn: Callable[..., Any], *args: Any) -> Any:
         state = self.states.get(key)
         if state is None:
             state = self.states[key] = init()
-            while len(self.states) > self.capacity:
-                self.states.popitem(last=False)
-        else:
-            self.states.move_to_end(key)
         return fn(state, *args)
 
     def drop(self, key: str) -> None:
