@@ -41,21 +41,6 @@ from .schemas import (
 )
 from .store import Store
 
-TABLE = """
-CREATE TABLE IF NOT EXISTS controllers (
-    id TEXT PRIMARY KEY,
-    tenant TEXT NOT NULL,              -- who created it (the bearer token's tenant; '' when anonymous)
-    source TEXT NOT NULL,              -- JSON of the solver task's model source
-    definition TEXT NOT NULL,          -- JSON: T, weights | budget, randomization, seed
-    info TEXT NOT NULL,                -- JSON of the controller's description (answered by GET)
-    model_id TEXT NOT NULL,
-    state TEXT NOT NULL,               -- JSON of the option state of the stateful episode
-    version INTEGER NOT NULL,          -- bumped by every stateful write (conditional update)
-    created DOUBLE PRECISION NOT NULL,
-    updated DOUBLE PRECISION NOT NULL
-)
-"""
-
 
 # ------------------------------------------------------------------------------------------ the boundary
 class BudgetQuery(_Request):
@@ -226,9 +211,7 @@ class ControllerTable:
     created on first use.  A tenant sees only its own controllers."""
 
     def __init__(self, store: Store) -> None:
-        self.store = store
-        with store._tx() as c:
-            c.execute(TABLE)
+        self.store = store  # its table is the store's (``service.store.MIGRATIONS``)
 
     def put(self, cid: str, tenant: str, source: dict[str, Any], definition: dict[str, Any], info: dict[str, Any],
             model_id: str, state: dict[str, Any]) -> float:

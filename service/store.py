@@ -29,9 +29,36 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-MIGRATIONS: list[str] = [
-    # 1: the first schema
-    """
+
+@dataclass(frozen=True)
+class Migration:
+    """One step of the schema, written once for each store's dialect: the one list both stores apply in order
+    (SQLite counts them in ``PRAGMA user_version``, PostgreSQL in its ``schema_version`` table), so both always
+    stand at the same version.  PostgreSQL's types: DOUBLE PRECISION for Unix times (its REAL is 4 bytes)."""
+
+    why: str
+    sqlite: str
+    postgres: str
+
+
+_CONTROLLERS = """
+CREATE TABLE IF NOT EXISTS controllers (
+    id TEXT PRIMARY KEY,
+    tenant TEXT NOT NULL,              -- who created it (the bearer token's tenant; '' when anonymous)
+    source TEXT NOT NULL,              -- JSON of the solver task's model source
+    definition TEXT NOT NULL,          -- JSON: T, weights | budget, randomization, seed
+    info TEXT NOT NULL,                -- JSON of the controller's description (answered by GET)
+    model_id TEXT NOT NULL,
+    state TEXT NOT NULL,               -- JSON of the option state of the stateful episode
+    version INTEGER NOT NULL,          -- bumped by every stateful write (conditional update)
+    created DOUBLE PRECISION NOT NULL,
+    updated DOUBLE PRECISION NOT NULL
+)
+"""
+
+MIGRATIONS: tuple[Migration, ...] = (
+    Migration("the first schema",
+              sqlite="""
 CREATE TABLE IF NOT EXISTS jobs (
     id TEXT PRIMARY KEY,
     kind TEXT NOT NULL,
@@ -62,8 +89,9 @@ CREATE TABLE IF NOT EXISTS models (
     created REAL NOT NULL
 );
 """,
-    # 2: durable jobs (the solver task, attempts, a nullable owner), tenants, idempotency keys
-    """
+              postgres="SELECT 1"),
+    Migration("durable jobs (the solver task, attempts, a nullable owner), tenants, idempotency keys",
+              sqlite="""
 CREATE TABLE jobs_v2 (
     id TEXT PRIMARY KEY,
     kind TEXT NOT NULL,
@@ -103,8 +131,55 @@ CREATE TABLE idempotency (
     PRIMARY KEY (tenant, key)
 );
 """,
-    # 3: every stored object has an owner; idempotency keys per tenant *and route*, claimed by their unique index
-    """
+              postgres="""
+CREATE TABLE jobs (
+    id TEXT PRIMARY KEY,
+    kind TEXT NOT NULL,
+    status TEXT NOT NULL,
+    progress DOUBLE PRECISION NOT NULL DEFAULT 0,
+    message TEXT NOT NULL DEFAULT '',
+    request TEXT NOT NULL,
+    task TEXT,
+    result TEXT,
+    error TEXT,
+    reason TEXT,
+    cancel_requested INTEGER NOT NULL DEFAULT 0,
+    owner TEXT,
+    tenant TEXT NOT NULL DEFAULT '',
+    attempts INTEGER NOT NULL DEFAULT 0,
+    max_attempts INTEGER NOT NULL DEFAULT 3,
+    created DOUBLE PRECISION NOT NULL,
+    started DOUBLE PRECISION,
+    finished DOUBLE PRECISION
+);
+CREATE INDEX jobs_status ON jobs(status, owner);
+CREATE TABLE instances (
+    id TEXT PRIMARY KEY,
+    host TEXT NOT NULL,
+    pid INTEGER NOT NULL,
+    heartbeat DOUBLE PRECISION NOT NULL
+);
+CREATE TABLE models (
+    id TEXT PRIMARY KEY,
+    spec TEXT NOT NULL,
+    summary TEXT NOT NULL,
+    created DOUBLE PRECISION NOT NULL
+);
+CREATE TABLE idempotency (
+    tenant TEXT NOT NULL,
+    key TEXT NOT NULL,
+    route TEXT NOT NULL,
+    body_hash TEXT NOT NULL,
+    job_id TEXT,
+    status_code INTEGER,
+    response TEXT,
+    created DOUBLE PRECISION NOT NULL,
+    PRIMARY KEY (tenant, key)
+);
+"""),
+    Migration("every stored object has an owner; idempotency keys per tenant *and route*, claimed by their "
+              "unique index",
+              sqlite="""
 CREATE TABLE idempotency_v3 (
     tenant TEXT NOT NULL,
     route TEXT NOT NULL,
@@ -139,7 +214,23 @@ CREATE TABLE service_keys (
     created REAL NOT NULL
 );
 """,
-]
+              postgres="""
+ALTER TABLE idempotency ADD COLUMN state TEXT NOT NULL DEFAULT 'done';
+ALTER TABLE idempotency ADD COLUMN owner TEXT;
+ALTER TABLE idempotency DROP CONSTRAINT idempotency_pkey;
+ALTER TABLE idempotency ADD PRIMARY KEY (tenant, route, key);
+ALTER TABLE models ADD COLUMN tenant TEXT NOT NULL DEFAULT '';
+ALTER TABLE models DROP CONSTRAINT models_pkey;
+ALTER TABLE models ADD PRIMARY KEY (tenant, id);
+CREATE TABLE service_keys (
+    name TEXT PRIMARY KEY,
+    value TEXT NOT NULL,
+    created DOUBLE PRECISION NOT NULL
+);
+"""),
+    Migration("the controllers table (created on first use before it had a migration: IF NOT EXISTS)",
+              sqlite=_CONTROLLERS, postgres=_CONTROLLERS),
+)
 
 ACTIVE = ("queued", "running")
 
@@ -222,7 +313,7 @@ class Store:
         with self._tx() as c:
             version = int(c.execute("PRAGMA user_version").fetchone()[0])
             for i, script in enumerate(MIGRATIONS[version:], start=version + 1):
-                for statement in [x for x in script.split(";\n") if x.strip()]:
+                for statement in [x for x in script.sqlite.split(";\n") if x.strip()]:
                     c.execute(statement)
                 c.execute(f"PRAGMA user_version = {i}")
         return len(MIGRATIONS)

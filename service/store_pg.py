@@ -19,73 +19,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
-from .store import Store
+from .store import MIGRATIONS, Store
 
-# The current schema in PostgreSQL types (DOUBLE PRECISION for Unix times; PostgreSQL's REAL is 4 bytes).
-PG_MIGRATIONS: list[str] = [
-    "SELECT 1",  # 1: the first SQLite schema never ran on PostgreSQL
-    """
-CREATE TABLE jobs (
-    id TEXT PRIMARY KEY,
-    kind TEXT NOT NULL,
-    status TEXT NOT NULL,
-    progress DOUBLE PRECISION NOT NULL DEFAULT 0,
-    message TEXT NOT NULL DEFAULT '',
-    request TEXT NOT NULL,
-    task TEXT,
-    result TEXT,
-    error TEXT,
-    reason TEXT,
-    cancel_requested INTEGER NOT NULL DEFAULT 0,
-    owner TEXT,
-    tenant TEXT NOT NULL DEFAULT '',
-    attempts INTEGER NOT NULL DEFAULT 0,
-    max_attempts INTEGER NOT NULL DEFAULT 3,
-    created DOUBLE PRECISION NOT NULL,
-    started DOUBLE PRECISION,
-    finished DOUBLE PRECISION
-);
-CREATE INDEX jobs_status ON jobs(status, owner);
-CREATE TABLE instances (
-    id TEXT PRIMARY KEY,
-    host TEXT NOT NULL,
-    pid INTEGER NOT NULL,
-    heartbeat DOUBLE PRECISION NOT NULL
-);
-CREATE TABLE models (
-    id TEXT PRIMARY KEY,
-    spec TEXT NOT NULL,
-    summary TEXT NOT NULL,
-    created DOUBLE PRECISION NOT NULL
-);
-CREATE TABLE idempotency (
-    tenant TEXT NOT NULL,
-    key TEXT NOT NULL,
-    route TEXT NOT NULL,
-    body_hash TEXT NOT NULL,
-    job_id TEXT,
-    status_code INTEGER,
-    response TEXT,
-    created DOUBLE PRECISION NOT NULL,
-    PRIMARY KEY (tenant, key)
-);
-""",
-    # 3: as SQLite's: owners for models, idempotency keys per tenant and route (claimed by the unique index)
-    """
-ALTER TABLE idempotency ADD COLUMN state TEXT NOT NULL DEFAULT 'done';
-ALTER TABLE idempotency ADD COLUMN owner TEXT;
-ALTER TABLE idempotency DROP CONSTRAINT idempotency_pkey;
-ALTER TABLE idempotency ADD PRIMARY KEY (tenant, route, key);
-ALTER TABLE models ADD COLUMN tenant TEXT NOT NULL DEFAULT '';
-ALTER TABLE models DROP CONSTRAINT models_pkey;
-ALTER TABLE models ADD PRIMARY KEY (tenant, id);
-CREATE TABLE service_keys (
-    name TEXT PRIMARY KEY,
-    value TEXT NOT NULL,
-    created DOUBLE PRECISION NOT NULL
-);
-""",
-]
 _MIGRATION_LOCK = 0x617474_6E706C  # pg_advisory_xact_lock key ("attnpl")
 
 
@@ -146,11 +81,11 @@ class PostgresStore(Store):
             c.execute("CREATE TABLE IF NOT EXISTS schema_version (version INTEGER NOT NULL)")
             row = c.execute("SELECT MAX(version) AS v FROM schema_version").fetchone()
             version = int(row["v"] or 0)
-            for i, script in enumerate(PG_MIGRATIONS[version:], start=version + 1):
-                for statement in [x for x in script.split(";\n") if x.strip()]:
+            for i, script in enumerate(MIGRATIONS[version:], start=version + 1):
+                for statement in [x for x in script.postgres.split(";\n") if x.strip()]:
                     c.execute(statement)
                 c.execute("INSERT INTO schema_version(version) VALUES (?)", (i,))
-        return len(PG_MIGRATIONS)
+        return len(MIGRATIONS)
 
     def schema_version(self) -> int:
         return int(self._conn().execute("SELECT MAX(version) AS v FROM schema_version").fetchone()["v"] or 0)

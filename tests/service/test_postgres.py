@@ -15,7 +15,7 @@ import httpx
 import pytest
 
 from service.store import MIGRATIONS, IdempotencyKey, Store
-from service.store_pg import PG_MIGRATIONS, PostgresStore, open_store
+from service.store_pg import PostgresStore, open_store
 
 from . import pg
 from .support import TINY, free_port, start_uvicorn, wait_job, wait_ready
@@ -33,8 +33,8 @@ def server() -> Iterator[str]:
 def test_same_schema_version_and_columns(server, tmp_path) -> None:
     url = pg.fresh_database(server, "schema")
     s = PostgresStore(url)
-    assert s.schema_version() == len(PG_MIGRATIONS) == len(MIGRATIONS)
-    assert PostgresStore(url).schema_version() == len(PG_MIGRATIONS)  # a second replica: no-op
+    assert s.schema_version() == len(MIGRATIONS)  # the one list, in PostgreSQL's dialect
+    assert PostgresStore(url).schema_version() == len(MIGRATIONS)  # a second replica: no-op
     lite = Store(tmp_path / "s.sqlite3")
     pg_cols = {r["column_name"] for r in s._conn().execute(
         "SELECT column_name FROM information_schema.columns WHERE table_name = 'jobs'").fetchall()}

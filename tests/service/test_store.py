@@ -11,18 +11,19 @@ from service.store import MIGRATIONS, Store
 def test_a_first_schema_file_is_migrated_and_keeps_its_jobs(tmp_path) -> None:
     path = tmp_path / "old.sqlite3"
     c = sqlite3.connect(path)
-    c.executescript(MIGRATIONS[0])  # as the first version of the service wrote it (user_version 0)
+    c.executescript(MIGRATIONS[0].sqlite)  # as the first version of the service wrote it (user_version 0)
     c.execute("INSERT INTO jobs(id, kind, status, request, result, owner, created, finished) "
               "VALUES ('j1', 'solve', 'succeeded', '{}', ?, 'old', 1.0, 2.0)", (json.dumps({"status": "optimal"}),))
     c.execute("INSERT INTO models(id, spec, summary, created) VALUES ('m1', '{}', '{}', 1.0)")
     c.commit()
     c.close()
     store = Store(path)
-    assert store.schema_version() == len(MIGRATIONS) == 3
+    assert store.schema_version() == len(MIGRATIONS) == 4
+    assert store._conn().execute("SELECT COUNT(*) FROM controllers").fetchone()[0] == 0  # migration 4
     job = store.get_job("j1")
     assert job is not None and job["status"] == "succeeded" and job["result"] == {"status": "optimal"}
     assert job["attempts"] == 0 and job["task"] is None
-    assert Store(path).schema_version() == 3  # opening again is a no-op
+    assert Store(path).schema_version() == 4  # opening again is a no-op
     assert store.get_model("", "m1") is not None  # a model stored before tenants: the anonymous tenant's
     assert store.get_model("alice", "m1") is None
 
