@@ -28,8 +28,6 @@ from pydantic import Field
 from .planning import PlanningService
 from .problems import FieldError, ProblemError
 from .schemas import (
-    TOL_DOC,
-    TOL_MIN,
     BoundConstraint,
     ModelSource,
     ObjectiveName,
@@ -38,6 +36,7 @@ from .schemas import (
     Weight,
     _Closed,
     _Request,
+    query_field,
 )
 from .store import Store
 
@@ -46,16 +45,16 @@ from .store import Store
 class BudgetQuery(_Request):
     """A budget (constrained) query whose randomized policy the controller runs (SPEC §5)."""
 
-    maximize: ObjectiveName = "G"
+    maximize: ObjectiveName = query_field("constrained", "maximize")
     bounds: list[BoundConstraint] = Field(min_length=1, max_length=16)
-    method: str = Field(default="auto", min_length=1, max_length=32)
-    tol: float = Field(default=1e-6, ge=TOL_MIN, lt=1, description=TOL_DOC)
+    method: Literal["auto", "lp", "colgen"] = query_field("constrained", "method")
+    tol: float = query_field("constrained", "tol")
 
 
 class ControllerCreateRequest(ModelSource):
     """A controller of the weighted optimum (``weights``) or of a budget answer (``budget``) of ``M_T``."""
 
-    T: int = Field(default=4, ge=1, le=1000)
+    T: int = query_field("solve", "T")
     weights: Omittable[Annotated[list[Weight], Field(min_length=2, max_length=2)]] = Field(
         default=None, description="(w_G, w_I); default (0.7, 0.3) when no budget.")
     budget: Omittable[BudgetQuery] = Field(default=None, description="Run a budget answer instead.")

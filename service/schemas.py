@@ -25,18 +25,29 @@ from pydantic import (
 from pydantic.json_schema import JsonSchemaValue, SkipJsonSchema
 from pydantic_core import CoreSchema
 
+from solver.common.params import TOL_MIN as TOL_MIN  # the service's floor of a tolerance, read here by tests
+from solver.common.params import param
+
 from .problems import FieldError, Problem, ProblemError
 
 TINY_CAPTURE: dict[str, Any] = {"kind": "capture", "rows": 3, "cols": 3, "walls": [[1, 1]], "robot": [0, 0],
                                 "agents": [[2, 2]]}
 PAPER_X0: dict[str, Any] = {"robot": "(1,0)", "agent1": "(3,2)", "agent2": "(0,3)"}
 
-# Work a request may ask for is bounded by its fields, checked before any work: a relative tolerance below
-# TOL_MIN cannot be certified in double precision (a solve would only run into its time limit), and a weight is
-# 0 or within [WEIGHT_MIN, WEIGHT_MAX] (a subnormal weight slows every product it enters; two huge ones overflow
-# their normalisation).  The schema says the same (``not`` the open interval (0, WEIGHT_MIN)).
-TOL_MIN = 1e-12
+# Work a request may ask for is bounded by its fields, checked before any work: every query parameter's default,
+# range and meaning come from the solver's one table (``solver.common.params``: a relative tolerance below
+# TOL_MIN cannot be certified in double precision, so a solve would only run into its time limit), and a weight
+# is 0 or within [WEIGHT_MIN, WEIGHT_MAX] (a subnormal weight slows every product it enters; two huge ones
+# overflow their normalisation).  The schema says the same (``not`` the open interval (0, WEIGHT_MIN)).
 WEIGHT_MIN, WEIGHT_MAX = 1e-12, 1e12
+
+
+def query_field(query: str, name: str, **extra: Any) -> Any:
+    """The request field of a query parameter: default, bounds (the library's and the service's) and meaning
+    from ``solver.common.params``."""
+    p = param(query, name)
+    default = list(p.default) if isinstance(p.default, tuple) else p.default
+    return Field(default=default, description=p.meaning, **p.bounds(service=True), **extra)
 
 
 def _weight_floor(w: float) -> float:
@@ -48,7 +59,6 @@ def _weight_floor(w: float) -> float:
 Weight = Annotated[float, Field(ge=0, le=WEIGHT_MAX, allow_inf_nan=False,
                                 json_schema_extra={"not": {"exclusiveMinimum": 0, "exclusiveMaximum": WEIGHT_MIN}}),
                    AfterValidator(_weight_floor)]
-TOL_DOC = f"Relative accuracy asked for, at least {TOL_MIN:g}."
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 ObjectiveName = Literal["G", "I", "K"]
 StateValues = dict[str, str | int]
@@ -159,11 +169,10 @@ class SolveRequest(ModelSource, PolicyQuery):
         {"preset": "paper-4x4", "T": 4, "weights": [0.7, 0.3], "lookups": [PAPER_X0]},
         {"model": TINY_CAPTURE, "T": 2, "weights": [0.5, 0.5], "table_limit": 5}]})
 
-    T: int = Field(default=4, ge=1, le=1000, description="Sustaining bound: options (k, t) with t = 1..T.")
-    weights: list[Weight] = Field(default=[0.7, 0.3], min_length=2, max_length=2, description="(w_G, w_I), normalised.")
-    backend: Literal["auto", "dp", "lp"] = "auto"
-    tol: float = Field(default=1e-8, ge=TOL_MIN, lt=1, description="Relative accuracy asked for the weighted "
-                       f"value, at least {TOL_MIN:g}.")
+    T: int = query_field("solve", "T")
+    weights: list[Weight] = query_field("solve", "weights", min_length=2, max_length=2)
+    backend: Literal["auto", "dp", "lp"] = query_field("solve", "backend")
+    tol: float = query_field("solve", "tol")
 
 
 class BoundConstraint(_Request):
@@ -180,11 +189,11 @@ class ConstrainedRequest(ModelSource, PolicyQuery):
     model_config = ConfigDict(json_schema_extra={"examples": [
         {"preset": "paper-4x4", "T": 4, "maximize": "G", "bounds": [{"objective": "K", "op": "<=", "value": 70}]}]})
 
-    T: int = Field(default=4, ge=1, le=1000)
-    maximize: ObjectiveName = "G"
+    T: int = query_field("constrained", "T")
+    maximize: ObjectiveName = query_field("constrained", "maximize")
     bounds: list[BoundConstraint] = Field(default_factory=list, max_length=16)
-    method: str = Field(default="auto", min_length=1, max_length=32, description="Solver method (see the solver docs).")
-    tol: float = Field(default=1e-6, ge=TOL_MIN, lt=1, description=TOL_DOC)
+    method: Literal["auto", "lp", "colgen"] = query_field("constrained", "method")
+    tol: float = query_field("constrained", "tol")
 
 
 class ParetoRequest(ModelSource, PolicyQuery):
@@ -193,9 +202,9 @@ class ParetoRequest(ModelSource, PolicyQuery):
     model_config = ConfigDict(json_schema_extra={"examples": [{"preset": "paper-4x4", "T": 2,
                                                                "objectives": ["G", "I"]}]})
 
-    T: int = Field(default=4, ge=1, le=1000)
-    objectives: list[ObjectiveName] = Field(default=["G", "I"], min_length=2, max_length=3)
-    tol: float = Field(default=1e-6, ge=TOL_MIN, lt=1, description=TOL_DOC)
+    T: int = query_field("pareto", "T")
+    objectives: list[ObjectiveName] = query_field("pareto", "objectives", min_length=2, max_length=3)
+    tol: float = query_field("pareto", "tol")
 
 
 class SustainingBoundRequest(ModelSource):
@@ -203,9 +212,9 @@ class SustainingBoundRequest(ModelSource):
 
     model_config = ConfigDict(json_schema_extra={"examples": [{"preset": "paper-4x4", "T_max": 8}]})
 
-    T_max: int = Field(default=20, ge=1, le=1000)
-    tol: float = Field(default=1e-6, ge=TOL_MIN, lt=1, description=TOL_DOC)
-    weights: list[Weight] = Field(default=[0.7, 0.3], min_length=2, max_length=2)
+    T_max: int = query_field("sustaining_bound", "T_max")
+    tol: float = query_field("sustaining_bound", "tol")
+    weights: list[Weight] = query_field("sustaining_bound", "weights", min_length=2, max_length=2)
 
 
 class SimulateRequest(ModelSource):
@@ -213,10 +222,10 @@ class SimulateRequest(ModelSource):
 
     model_config = ConfigDict(json_schema_extra={"examples": [{"preset": "paper-4x4", "T": 4, "episodes": 200}]})
 
-    T: int = Field(default=4, ge=1, le=1000)
-    weights: list[Weight] = Field(default=[0.7, 0.3], min_length=2, max_length=2)
-    episodes: int = Field(default=1000, ge=1, le=10_000_000)
-    seed: int = Field(default=0, ge=0, le=2**32 - 1)
+    T: int = query_field("simulate", "T")
+    weights: list[Weight] = query_field("simulate", "weights", min_length=2, max_length=2)
+    episodes: int = query_field("simulate", "episodes")
+    seed: int = query_field("simulate", "seed")
 
 
 class ModelCreateRequest(_Body):

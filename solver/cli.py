@@ -19,6 +19,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from .common.errors import InvalidModelError, InvalidOptionError, PlannerError
+from .common.params import param
 from .model.presets import preset_model
 from .model.spec import compile_spec
 from .planner import Planner
@@ -529,34 +530,43 @@ def _add_service(p: argparse.ArgumentParser) -> None:
                    help="progress bar on stderr (auto: only on a terminal)")
 
 
+def _param(p: argparse.ArgumentParser, query: str, name: str, flag: str | None = None, seq: Any = None,
+           **kw: Any) -> None:
+    """An option whose default, choices and help come from the one parameter table (``solver.common.params``);
+    ``seq`` turns a sequence default into what the option's ``type`` returns (a list or a tuple)."""
+    e = param(query, name)
+    p.add_argument(flag or f"--{name}", default=seq(e.default) if seq is not None else e.default,
+                   choices=list(e.choices) if e.choices else None, help=e.meaning.replace("%", "%%"), **kw)
+
+
 def _add_queries(sub: Any) -> None:
     c = sub.add_parser("constrained", help="budget query: maximise one objective subject to bounds")
     _add_source(c)
-    c.add_argument("--T", type=int, default=4)
-    c.add_argument("--maximize", default="G", choices=["G", "I", "K"], help="objective to optimise (K: minimised)")
+    _param(c, "constrained", "T", type=int)
+    _param(c, "constrained", "maximize")
     c.add_argument("--bound", type=parse_bound, action="append", default=[], help="e.g. 'K<=68' (repeatable)")
-    c.add_argument("--method", default="auto", choices=["auto", "lp", "colgen"])
-    c.add_argument("--tol", type=float, default=1e-6)
+    _param(c, "constrained", "method")
+    _param(c, "constrained", "tol", type=float)
     c.set_defaults(func=cmd_query)
     pa = sub.add_parser("pareto", help="every vertex of the exact Pareto front")
     _add_source(pa)
-    pa.add_argument("--T", type=int, default=4)
-    pa.add_argument("--objectives", type=_objectives_list, default=["G", "I"], help="two or three of G,I,K")
-    pa.add_argument("--tol", type=float, default=1e-6)
+    _param(pa, "pareto", "T", type=int)
+    _param(pa, "pareto", "objectives", type=_objectives_list, seq=list)
+    _param(pa, "pareto", "tol", type=float)
     _add_executor(pa)  # where each round's weighted solves run (the front is the same on every executor)
     pa.set_defaults(func=cmd_query)
     si = sub.add_parser("simulate", help="Monte-Carlo run of the weighted policy, with its attention trace")
     _add_source(si)
-    si.add_argument("--T", type=int, default=4)
-    si.add_argument("--weights", type=parse_weights, default=(0.7, 0.3))
-    si.add_argument("--episodes", type=int, default=1000)
-    si.add_argument("--seed", type=int, default=0)
+    _param(si, "simulate", "T", type=int)
+    _param(si, "simulate", "weights", type=parse_weights, seq=tuple)
+    _param(si, "simulate", "episodes", type=int)
+    _param(si, "simulate", "seed", type=int)
     si.set_defaults(func=cmd_query)
     su = sub.add_parser("sustain", help="sustaining bound: increase T until the value stops improving")
     _add_source(su)
-    su.add_argument("--T-max", dest="T_max", type=int, default=20)
-    su.add_argument("--tol", type=float, default=1e-6)
-    su.add_argument("--weights", type=parse_weights, default=(0.7, 0.3))
+    _param(su, "sustaining_bound", "T_max", "--T-max", dest="T_max", type=int)
+    _param(su, "sustaining_bound", "tol", type=float)
+    _param(su, "sustaining_bound", "weights", type=parse_weights, seq=tuple)
     su.set_defaults(func=cmd_query)
     ex = sub.add_parser("export", help="M_0, M_T or M_k as Storm/PRISM explicit files")
     _add_source(ex)
@@ -625,12 +635,12 @@ def build_parser() -> argparse.ArgumentParser:
     src = s.add_mutually_exclusive_group()
     src.add_argument("--preset", default="paper-4x4", help="built-in model (default paper-4x4)")
     src.add_argument("--model", help="model spec JSON file (docs/model-format.md)")
-    s.add_argument("--T", type=parse_T, default=[1, 2, 3, 4], help="N, A..B or list (default 1..4)")
-    s.add_argument("--weights", type=parse_weights, default=(0.7, 0.3), help="w_G,w_I (default 0.7,0.3)")
-    s.add_argument("--backend", default="dp", choices=["auto", "dp", "lp"])
+    _param(s, "sweep", "T", type=parse_T, seq=list)
+    _param(s, "sweep", "weights", type=parse_weights, seq=tuple)
+    _param(s, "sweep", "backend")
     s.add_argument("--convention", default="decision-full", choices=["decision-full", "paper-formula"])
     s.add_argument("--include-null", action="store_true", help="also offer the null mode (sense everything)")
-    s.add_argument("--tol", type=float, default=1e-8)
+    _param(s, "sweep", "tol", type=float)
     s.add_argument("--json", action="store_true", help="machine-readable output")
     s.set_defaults(func=cmd_solve)
     v = sub.add_parser("serve", help="start the REST service")
