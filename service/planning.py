@@ -44,9 +44,10 @@ def _dropped(raw: Any, kept: Any, path: str = "") -> list[str]:
 
 
 def conform(model: type[BaseModel], body: dict[str, Any], op: str) -> dict[str, Any]:
-    """``body`` validated against its closed response model.  A key the solver added that the model does not
-    declare is dropped here (never a 500 for the client), logged and counted: the service tests fail on it, so
-    the response model is extended where the solver grew (the one place where solver output meets the schema)."""
+    """A *stored* result (a job's row, possibly of an older version) validated against its closed response model:
+    a key the model does not declare is dropped here, logged and counted, so an old row is still served.  A fresh
+    answer never comes here: ``body_of`` validates it strictly, and a key the model does not declare is the
+    solver's error, answered as one (500 ``solver-error``, a failed job), never dropped."""
     kept = model.model_validate(body, extra="ignore").model_dump(mode="json", exclude_unset=True)
     dropped = _dropped(body, kept)
     if dropped:
@@ -339,7 +340,12 @@ class PlanningService:
             if not answer["ok"] and answer["error"]["kind"] == "deferred":
                 task.pop("async_threshold")
                 return self.submit_job(op, task, req.model_dump(mode="json"), tenant, claim)
-            body = self.body_of(op, answer)
+            try:
+                body = self.body_of(op, answer)
+            except ValidationError as exc:  # the solver's answer does not fit its model: its error, said loudly
+                log.error("the %s answer does not fit its response model: %s", op, exc)
+                raise ProblemError(500, "solver-error", "Solver failed", f"the solver's answer does not fit the {op} "
+                                   f"response model ({exc.error_count()} errors)") from exc
             if key is not None and self._responses.maxsize > 0:  # 0: no answer is kept
                 self._responses[key] = body
             if own is not None:
@@ -598,7 +604,9 @@ class PlanningService:
         body = {**result, "model_id": meta.get("model_id", ""), "cache_hit": bool(meta.get("cache_hit", False)),
                 "timings": timings}
         model = RESPONSE_MODELS.get(op)
-        return body if model is None else conform(model, body, op)
+        if model is None:
+            return body
+        return model.model_validate(body).model_dump(mode="json", exclude_unset=True)  # closed: extra keys fail
 
     @staticmethod
     def problem_of(error: dict[str, Any]) -> ProblemError:

@@ -229,3 +229,22 @@ def test_a_job_whose_answer_does_not_fit_its_model_fails(client, monkeypatch) ->
     assert job["status"] == "failed" and job["reason"] == "solver-error", job
     assert job["error"]["status"] == 500 and "response model" in job["error"]["detail"], job["error"]
     assert job["result"] is None
+
+
+def test_a_fresh_answer_with_an_undeclared_key_is_the_solvers_error() -> None:
+    """A fresh answer is validated strictly (only a stored row of an older version is conformed): the library's
+    own answer fits its response model, the same answer with a key the model does not declare is refused."""
+    from pydantic import ValidationError
+
+    from service.planning import PlanningService
+    from solver import Planner, build_capture
+    from solver.common.results import jsonable
+    from solver.model.gridworld import CaptureSpec
+
+    planner = Planner(build_capture(CaptureSpec(rows=3, cols=3, walls=((1, 1),), robot=(0, 0), agents=((2, 2),))))
+    result = dict(jsonable(planner.sustaining_bound(T_max=2).to_dict()))
+    body = PlanningService.body_of("sustaining_bound", {"result": result, "meta": {"model_id": "m"}})
+    assert body["model_id"] == "m" and body["T_max"] == 2
+    with pytest.raises(ValidationError) as e:
+        PlanningService.body_of("sustaining_bound", {"result": {**result, "surprise": 1}, "meta": {}})
+    assert [err["type"] for err in e.value.errors()] == ["extra_forbidden"]
