@@ -2,8 +2,9 @@
 
 Every algorithm is a function of what it needs (``solve_weighted(om, ...)``, ``constrained(om, ...)``,
 ``pareto(om, ...)``, ``sustaining_bound(om, ...)``, ``simulate(om, policy, ...)``, in the spirit of POMDPs.jl's
-``solve(solver, m)``); the planner only builds each step once and remembers answers.  Nothing in ``solver/``
-imports this module except the package's ``__init__``.
+``solve(solver, m)``); the planner only builds each step once and remembers answers.  It is for front ends only:
+the package's ``__init__``, the CLI, the paper reproduction and batches of (spec, query) items import it, never a
+step of the pipeline (``tests/solver/test_architecture.py``).
 """
 
 from __future__ import annotations
@@ -25,7 +26,6 @@ from .common.errors import InvalidOptionError
 from .model.compiled import CompiledMDP
 from .model.transitions import Disaggregation, JointTransitions
 from .queries.constrained import ConstrainedResult, constrained
-from .queries.evaluation import evaluate_policy
 from .queries.grid import WeightGridResult, weight_grid
 from .queries.pareto import ParetoResult, pareto
 from .queries.policy import OptionPolicy, RandomizedOptionPolicy
@@ -189,10 +189,6 @@ class Planner:
         near = [below[-1], above[0]] if below and above else below[-2:] or above[:2]
         start = extrapolated_start if len(near) == 2 and not (below and above) else sublinear_start
         return start([v for v, _ in near], [vals for _, vals in near], np.array(w))
-
-    def evaluate_choice(self, om: OptionModel, choice: np.ndarray) -> tuple[np.ndarray, float]:
-        """Per-state ``G, I, K`` of a deterministic ``M_T`` policy, and the evaluation error bound."""
-        return evaluate_policy(om, choice)
 
     # ------------------------------------------------------------------ multi-objective (SPEC §5)
     def constrained(self, T: int, maximize: str = "G", bounds: Sequence[Any] = (), method: str = "auto",

@@ -17,11 +17,16 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-import attrs
 import httpx
 import pytest
 
-from .support import PAPER_X0, ROOT, TINY, TINY_EXPLICIT, free_port, start_uvicorn, wait_ready
+DEV_EXTRA = "needs the dev extra (pip install -e '.[dev]'): openapi-python-client generates the client, with attrs"
+pytest.importorskip("openapi_python_client", reason=DEV_EXTRA)
+pytest.importorskip("attrs", reason=DEV_EXTRA)
+
+import attrs  # noqa: E402
+
+from .support import PAPER_X0, ROOT, TINY, TINY_EXPLICIT, free_port, start_uvicorn, wait_ready  # noqa: E402
 
 SPEC_FILE = ROOT / "openapi" / "openapi.json"
 PACKAGE = "attnplan_generated_client"

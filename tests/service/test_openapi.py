@@ -10,11 +10,16 @@ import sys
 
 import httpx
 import pytest
-import schemathesis
-from hypothesis import HealthCheck, Phase, settings
-from schemathesis.config import SchemathesisConfig
 
-from .support import ROOT, free_port, start_uvicorn, wait_ready
+DEV_EXTRA = "needs the dev extra (pip install -e '.[dev]'): schemathesis and hypothesis fuzz the API"
+pytest.importorskip("schemathesis", reason=DEV_EXTRA)
+pytest.importorskip("hypothesis", reason=DEV_EXTRA)
+
+import schemathesis  # noqa: E402
+from hypothesis import HealthCheck, Phase, settings  # noqa: E402
+from schemathesis.config import SchemathesisConfig  # noqa: E402
+
+from .support import ROOT, free_port, start_uvicorn, wait_ready  # noqa: E402
 
 SPEC_FILE = ROOT / "openapi" / "openapi.json"
 TOKEN = "fuzz-token-0123456789"
