@@ -47,7 +47,8 @@ def query_field(query: str, name: str, **extra: Any) -> Any:
     from ``solver.common.params``."""
     p = param(query, name)
     default = list(p.default) if isinstance(p.default, tuple) else p.default
-    return Field(default=default, description=p.meaning, **p.bounds(service=True), **extra)
+    kwargs: dict[str, Any] = {"default": default, "description": p.meaning, **p.bounds(service=True), **extra}
+    return Field(**kwargs)
 
 
 def _weight_floor(w: float) -> float:
