@@ -5,7 +5,7 @@ One node (one CPU) that the test starts itself, inside a network namespace with 
 Ray's token authentication on).  The scenario runs there (this file re-executes itself with ``scenario``) and prints
 its findings as JSON; the test asserts on them:
 
-- ``service.executor.op_job_on_cluster`` with ``ATTNPLAN_EXECUTOR=ray``: a job's progress, put by the planner actor
+- ``service.worker.op_job_on_cluster`` with ``ATTNPLAN_EXECUTOR=ray``: a job's progress, put by the planner actor
   in the job's progress box (a tiny Ray actor), reaches the solver process while the job runs; a cancel request
   stops the running job at its next report (the checks of ``tests/service/test_batch.py``'s local stand-in);
 - through the REST service with ``ATTNPLAN_EXECUTOR=ray``: a Pareto job's stored progress moves strictly between
