@@ -39,6 +39,7 @@ from .schemas import (
     query_field,
 )
 from .store import Store
+from .tasks import Task
 
 
 # ------------------------------------------------------------------------------------------ the boundary
@@ -251,9 +252,8 @@ def table_of(planning: PlanningService) -> ControllerTable:
 # ------------------------------------------------------------------------------------------ the calls
 async def _run(planning: PlanningService, source: dict[str, Any], definition: dict[str, Any],
                call: dict[str, Any]) -> dict[str, Any]:
-    task = {"op": "controller", "source": source,
-            "params": {**definition, "action": "step", "episode": None, "state": None, "observation": None,
-                       "u": None, **call}}
+    task = Task("controller", source, {**definition, "action": "step", "episode": None, "state": None,
+                                       "observation": None, "u": None, **call})
     answer = await planning._run_now(task, planning.settings.solve_timeout_s)
     return dict(answer["result"], model_id=answer.get("meta", {}).get("model_id", ""))
 

@@ -11,7 +11,7 @@ import logging
 import math
 import time
 from collections.abc import Awaitable, Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from cachetools import LRUCache
@@ -25,6 +25,7 @@ from .schemas import RESPONSE_MODELS, TINY_CAPTURE, JobStatus, ModelSource, Othe
 from .settings import Settings
 from .store import ClaimLost, IdempotencyKey, body_hash
 from .store_pg import open_store
+from .tasks import Task, cache_scope
 
 log = logging.getLogger("attnplan.service")
 
@@ -137,8 +138,8 @@ class PlanningService:
 
     async def _become_ready(self) -> None:
         """Ready once a tiny model has been solved end to end in a solver process."""
-        task = {"op": "solve", "source": {"spec": TINY_CAPTURE, "where": "/model"},
-                "params": {"T": 1, "weights": [0.5, 0.5], "backend": "dp", "tol": 1e-8}}
+        task = Task("solve", {"spec": TINY_CAPTURE, "where": "/model"},
+                    {"T": 1, "weights": [0.5, 0.5], "backend": "dp", "tol": 1e-8})
         while not self.ready:
             try:
                 answer = await self.pool.run(task, timeout=max(60.0, self.settings.solve_timeout_s))
@@ -154,7 +155,7 @@ class PlanningService:
     def source_of(self, req: ModelSource, tenant: str = "") -> dict[str, Any]:
         """The task's model source, or a 422 naming the field.  A stored model is the tenant's own (another
         tenant's id is unknown here, answered exactly as an id that was never stored); a source that is not a
-        preset carries its tenant, which keys every cache it warms (``service.worker.cache_scope``)."""
+        preset carries its tenant, which keys every cache it warms (``service.tasks.cache_scope``)."""
         if req.preset is not None:
             from solver import preset_names
 
@@ -313,7 +314,7 @@ class PlanningService:
                      tenant: str, claim: Claim | None = None) -> Any:
         params = req.model_dump(exclude=SOURCE_FIELDS)
         self._check_limits(params)
-        task: dict[str, Any] = {"op": op, "source": self.source_of(req, tenant), "params": params}
+        task = Task(op, self.source_of(req, tenant), params)
         if mode == "async":
             return self.submit_job(op, task, req.model_dump(mode="json"), tenant, claim)
         key = self._cache_key(op, task)
@@ -335,10 +336,9 @@ class PlanningService:
             own.add_done_callback(lambda f: f.exception())  # waiters may be none: mark the outcome as seen
             self._inflight[key] = own
         try:
-            task["async_threshold"] = self.settings.async_threshold
-            answer = await self._run_now(task, self.settings.solve_timeout_s)
+            answer = await self._run_now(replace(task, async_threshold=self.settings.async_threshold),
+                                         self.settings.solve_timeout_s)
             if not answer["ok"] and answer["error"]["kind"] == "deferred":
-                task.pop("async_threshold")
                 return self.submit_job(op, task, req.model_dump(mode="json"), tenant, claim)
             try:
                 body = self.body_of(op, answer)
@@ -358,23 +358,21 @@ class PlanningService:
                 self._inflight.pop(key, None)
 
     @staticmethod
-    def _cache_key(op: str, task: dict[str, Any]) -> str | None:
+    def _cache_key(op: str, task: Task) -> str | None:
         """Responses are deterministic functions of (content-addressed model, query): cache those whose model
         is named by preset or id (an inline spec would need hashing in the request path), per tenant for a
-        stored model (``service.worker.cache_scope``: one tenant's answers never serve another)."""
-        from .worker import cache_scope
-
-        scope = cache_scope(task["source"])
+        stored model (``service.tasks.cache_scope``: one tenant's answers never serve another)."""
+        scope = cache_scope(task.source or {})
         if op not in CACHEABLE_OPS or scope is None:
             return None
-        return json.dumps([op, scope, task["params"]], sort_keys=True, default=str)
+        return json.dumps([op, scope, task.params], sort_keys=True, default=str)
 
     async def sleep(self, seconds: float, ignore_cancel: bool, mode: str, caller: Caller | None = None,
                     extra: dict[str, Any] | None = None) -> Any:
         """Test hook: a solver-independent task of known length (sync, or as a job), once per idempotency key."""
         caller = caller or Caller()
         params: dict[str, Any] = {"seconds": seconds, "ignore_cancel": ignore_cancel, **(extra or {})}
-        task: dict[str, Any] = {"op": "sleep", "source": None, "params": params}
+        task = Task("sleep", None, params)
 
         async def run(claim: Claim | None) -> Any:
             if mode == "async":
@@ -385,18 +383,17 @@ class PlanningService:
 
     async def describe(self, spec: dict[str, Any]) -> tuple[str, dict[str, Any], dict[str, Any]]:
         """Validate a model in a solver process; (id, summary, canonical spec)."""
-        answer = await self._run_now({"op": "describe", "source": {"spec": spec, "where": "/model"},
-                                      "params": {}}, self.settings.solve_timeout_s)
+        answer = await self._run_now(Task("describe", {"spec": spec, "where": "/model"}), self.settings.solve_timeout_s)
         return answer["meta"]["model_id"], answer["summary"], answer.get("spec") or spec
 
-    async def _run_now(self, task: dict[str, Any], timeout: float) -> dict[str, Any]:
+    async def _run_now(self, task: Task, timeout: float) -> dict[str, Any]:
         t0 = time.perf_counter()
         try:
             answer = await self._run_retrying(task, timeout)
         except QueueFull as exc:
             raise self._busy(exc) from exc
         except WorkTimeout as exc:
-            metrics.SOLVES.labels(kind=task["op"], backend="", outcome="timeout").inc()
+            metrics.SOLVES.labels(kind=task.op, backend="", outcome="timeout").inc()
             raise ProblemError(504, "timeout", "Solve timed out",
                                f"{exc}. Ask with ?mode=async for a job") from exc
         except WorkerCrashed as exc:
@@ -408,22 +405,22 @@ class PlanningService:
         except WorkCancelled as exc:
             raise ProblemError(409, "cancelled", "Cancelled", "the request was cancelled") from exc
         answer.setdefault("meta", {})["total_s"] = time.perf_counter() - t0
-        self._count(task["op"], answer)
+        self._count(task.op, answer)
         if not answer["ok"] and answer["error"]["kind"] != "deferred":
             raise self.problem_of(answer["error"])
         return answer
 
-    async def _run_retrying(self, task: dict[str, Any], timeout: float) -> dict[str, Any]:
+    async def _run_retrying(self, task: Task, timeout: float) -> dict[str, Any]:
         """``pool.run``, again (``sync_retries`` times) when the solver process died under the task: solves are
         deterministic, so a transparent retry gives the answer the first attempt would have given."""
         for attempt in range(self.settings.sync_retries + 1):
             try:
                 return await self.pool.run(task, timeout)
             except WorkerCrashed:
-                metrics.SOLVES.labels(kind=task["op"], backend="", outcome="crash").inc()
+                metrics.SOLVES.labels(kind=task.op, backend="", outcome="crash").inc()
                 if attempt == self.settings.sync_retries:
                     raise
-                log.warning("solver process died under a %s request; retrying (attempt %d)", task["op"],
+                log.warning("solver process died under a %s request; retrying (attempt %d)", task.op,
                             attempt + 2)
         raise AssertionError("unreachable")
 
@@ -450,7 +447,7 @@ class PlanningService:
         idle = max(0, len(self.pool.slots) - self.pool.running())
         return self.settings.queue_size + idle - self.pool.depth()
 
-    def submit_job(self, op: str, task: dict[str, Any], request: dict[str, Any], tenant: str = "",
+    def submit_job(self, op: str, task: Task, request: dict[str, Any], tenant: str = "",
                    claim: Claim | None = None) -> JSONResponse:
         """Store a job (with its idempotency key, in one transaction) and hand it to a solver process (429 if the
         queue is full); answer 202 with its Location.  A key another request claimed first answers that
@@ -461,9 +458,9 @@ class PlanningService:
                 return self.replay(claim.key, seen)
         if self._room() <= 0:
             raise self._busy(QueueFull("no room for a job"))
-        task = {**task, "job": True}  # a job (not a synchronous query) may run on a cluster (service/executor.py)
+        task = replace(task, job=True)  # a job (not a synchronous query) may run on a cluster (op_job_on_cluster)
         try:
-            jid, seen = self.store.submit_job(op, request, task, tenant, self.settings.job_max_attempts,
+            jid, seen = self.store.submit_job(op, request, task.to_dict(), tenant, self.settings.job_max_attempts,
                                               claim.key if claim else None, bool(claim and claim.held))
         except ClaimLost as exc:
             raise ProblemError(503, "idempotency-claim-lost", "Retry", f"{exc}; retry with the same key",
@@ -481,7 +478,7 @@ class PlanningService:
         body = self.job_status(job).model_dump(mode="json")
         return JSONResponse(body, status_code=202, headers={"Location": f"/v1/jobs/{jid}"})
 
-    def _run_job(self, jid: str, op: str, task: dict[str, Any]) -> None:
+    def _run_job(self, jid: str, op: str, task: Task) -> None:
         item = self.pool.submit(task, self.settings.job_timeout_s,
                                 on_start=lambda: self.store.mark_running(jid),
                                 on_progress=lambda f, m: self.store.set_progress(jid, f, m),
@@ -506,7 +503,13 @@ class PlanningService:
                     await asyncio.to_thread(self.store.finish, job["id"], "failed", None, None, "not-resumable")
                     continue
                 try:
-                    self._run_job(job["id"], job["kind"], job["task"])
+                    task = Task.from_dict(job["task"])
+                except (TypeError, ValueError) as exc:  # a row this version cannot read: said, never dropped
+                    log.error("job %s: its stored task cannot be read: %s", job["id"], exc)
+                    await asyncio.to_thread(self.store.finish, job["id"], "failed", None, None, "not-resumable")
+                    continue
+                try:
+                    self._run_job(job["id"], job["kind"], task)
                 except (QueueFull, PoolClosed):
                     await asyncio.to_thread(self.store.release_job, job["id"])
 

@@ -7,7 +7,7 @@ the pipe (a ``("cancel", id)`` message that the solver's progress callback polls
 stop within a grace period is killed and replaced too.  Results are handed back to the event loop through
 ``call_soon_threadsafe``.
 
-**Batches.** Work items whose tasks have the same ``service.worker.coalesce_key`` (weighted solves on one option
+**Batches.** Work items whose tasks have the same ``service.tasks.coalesce_key`` (weighted solves on one option
 model) that are waiting when a slot takes one are taken with it, up to ``max_batch``, and sent as one ``("tasks",
 ...)`` message: the process solves them as one block where that answers each as alone (``worker.run_tasks``) and
 sends each answer as soon as it is ready.  Nothing waits for a batch to fill: a batch is what queued up while every
@@ -38,7 +38,8 @@ from typing import Any
 from cachetools import LRUCache
 
 from . import metrics
-from .worker import coalesce_key, model_key, worker_main
+from .tasks import Task, coalesce_key, model_key
+from .worker import worker_main
 
 log = logging.getLogger("attnplan.service.pool")
 
@@ -70,7 +71,7 @@ class PoolClosed(Exception):
 
 @dataclass(eq=False)
 class WorkItem:
-    task: dict[str, Any]
+    task: Task
     timeout: float
     loop: asyncio.AbstractEventLoop
     future: asyncio.Future[dict[str, Any]]
@@ -332,7 +333,7 @@ class SolverPool:
         return self._running
 
     # ----------------------------------------------------------------- submit
-    def submit(self, task: dict[str, Any], timeout: float, *, on_start: Callable[[], bool] | None = None,
+    def submit(self, task: Task, timeout: float, *, on_start: Callable[[], bool] | None = None,
                on_progress: Callable[[float, str], None] | None = None,
                should_cancel: Callable[[], bool] | None = None) -> WorkItem:
         """Queue a task; raise ``QueueFull`` if no process is free and the queue is full."""
@@ -351,7 +352,7 @@ class SolverPool:
         metrics.QUEUE_DEPTH.set(len(self._pending))
         return item
 
-    async def run(self, task: dict[str, Any], timeout: float) -> dict[str, Any]:
+    async def run(self, task: Task, timeout: float) -> dict[str, Any]:
         """Run a task and wait for its answer: at most ``timeout`` in the queue and ``timeout`` running.
 
         The caller's cancellation, or a wait that exceeds the bound, cancels the task.

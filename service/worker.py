@@ -1,14 +1,13 @@
 """Code that runs inside a solver process: resolve the model, keep Planner objects in an LRU, call one solver
 function per task, and return JSON-safe dicts.  No numerics here: every number comes from ``solver``.
 
-A task is a dict ``{"op": ..., "source": {...}, "params": {...}}``; the answer is ``{"ok": True, "result": ...,
+A task is a ``service.tasks.Task`` (op, model source, params); the answer is ``{"ok": True, "result": ...,
 "meta": {...}}`` or ``{"ok": False, "error": {...}}`` where the error names its kind and JSON pointer.
 """
 
 from __future__ import annotations
 
 import importlib
-import json
 import logging
 import os
 import signal
@@ -16,6 +15,7 @@ import threading
 import time
 import traceback
 from collections.abc import Callable
+from dataclasses import replace
 from functools import partial
 from typing import Any
 
@@ -23,6 +23,7 @@ from cachetools import LRUCache
 
 from . import controller_ops
 from . import executor as cluster
+from .tasks import Task, cache_scope
 
 log = logging.getLogger("attnplan.worker")
 
@@ -279,60 +280,16 @@ def _error(exc: BaseException, where: str) -> dict[str, Any]:
             "traceback": traceback.format_exception(exc)[-3:]}
 
 
-def cache_scope(source: dict[str, Any], mid: str | None = None) -> str | None:
-    """The key of everything a model source warms (planners, option models, answers, affinity, coalescing, a
-    cluster's planner actor): a preset is public and shared (``preset:<name>``); any other model is its tenant's
-    (``model:<tenant>/<id>``), so two tenants that send the same spec share no cache and neither can see, from a
-    ``cache_hit`` or a warm answer's speed, that the other used it.  ``mid``: the model id when known (an inline
-    spec has none until hashed in the solver process); None without either."""
-    if source.get("preset") is not None:
-        return f"preset:{source['preset']}"
-    mid = mid or source.get("id")
-    if mid is None:
-        return None
-    return f"model:{source.get('tenant', '')}/{mid}"
-
-
-def model_key(task: dict[str, Any]) -> str | None:
-    """The named model a task's planner is built from (a preset or a stored model's id, in its tenant's scope);
-    None for an inline spec (naming it would mean hashing it in the server's request path) or a task without a
-    model."""
-    return cache_scope(task.get("source") or {})
-
-
-SHARED_SOLVE_PARAMS = ("T", "backend", "tol")
-
-
-def coalesce_key(task: dict[str, Any]) -> str | None:
-    """The one rule of which tasks may share one solver task: weighted solves of the same named model with the same
-    ``T``, backend and tolerance ask one option model ``M_T`` for different weights (``run_tasks``).  Tasks with
-    equal keys may be handed to a solver process as one batch; None: the task runs alone.  Everything else in a
-    task (weights, lookups, table, time limit) stays its own.
-
-    The test hook's sleep (``ATTNPLAN_TEST_HOOKS``) stands in for a solve of known length: sleeps with the same
-    ``batch`` tag coalesce too (run one after the other), so the pool's per-item rules are tested without
-    depending on the solver's speed."""
-    params = task.get("params") or {}
-    if task.get("op") == "sleep":
-        return None if params.get("batch") is None else json.dumps(["sleep", params["batch"]])
-    if task.get("op") != "solve":
-        return None
-    model = model_key(task)
-    if model is None:
-        return None
-    return json.dumps([model, *(params.get(k) for k in SHARED_SOLVE_PARAMS)], default=str)
-
-
-def _to_cluster(task: dict[str, Any]) -> bool:
+def _to_cluster(task: Task) -> bool:
     """A planning job that the configured executor runs on the Ray cluster (``op_job_on_cluster``)."""
-    return bool(task.get("job")) and task["op"] in cluster.CLUSTER_OPS and cluster.on_cluster()
+    return task.job and task.op in cluster.CLUSTER_OPS and cluster.on_cluster()
 
 
-def run_task(cache: PlannerCache, task: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
+def run_task(cache: PlannerCache, task: Task, progress: ProgressFn) -> dict[str, Any]:
     """Run one task; never raises (errors come back as data)."""
     t0 = time.perf_counter()
-    op = task["op"]
-    params = task.get("params", {})
+    op = task.op
+    params = task.params
     try:
         if op == "sleep":
             return {"ok": True, **op_sleep(params, progress), "meta": {}}
@@ -347,7 +304,7 @@ def run_task(cache: PlannerCache, task: dict[str, Any], progress: ProgressFn) ->
     return run_tasks(cache, [task], progress, t0)[0]
 
 
-def run_tasks(cache: PlannerCache, tasks: list[dict[str, Any]], progress: ProgressFn,
+def run_tasks(cache: PlannerCache, tasks: list[Task], progress: ProgressFn,
               t0: float | None = None, on_answer: Callable[[int, dict[str, Any]], None] | None = None
               ) -> list[dict[str, Any]]:
     """Tasks on one model (one ``coalesce_key`` when more than one), answer ``i`` for ``tasks[i]`` exactly as it
@@ -363,13 +320,13 @@ def run_tasks(cache: PlannerCache, tasks: list[dict[str, Any]], progress: Progre
             on_answer(i, answer)
         return answer
 
-    if tasks[0]["op"] == "sleep" or (len(tasks) > 1 and any(_to_cluster(t) for t in tasks)):
+    if tasks[0].op == "sleep" or (len(tasks) > 1 and any(_to_cluster(t) for t in tasks)):
         # each on its own path (the test hook's sleeps, jobs for the cluster), one after the other
         return [emit(i, run_task(cache, task, progress)) for i, task in enumerate(tasks)]
     t0 = time.perf_counter() if t0 is None else t0
-    where = (tasks[0].get("source") or {}).get("where", "/model")
+    where = (tasks[0].source or {}).get("where", "/model")
     try:
-        mid, planner, hit = cache.get(tasks[0]["source"])
+        mid, planner, hit = cache.get(tasks[0].source or {})
     except _Where as w:
         err = _error(w.exc, w.where)
         if err["kind"] == "internal":
@@ -396,7 +353,7 @@ def run_tasks(cache: PlannerCache, tasks: list[dict[str, Any]], progress: Progre
     return out
 
 
-def _solve_block(planner: Any, tasks: list[dict[str, Any]], progress: ProgressFn) -> dict[int, Any]:
+def _solve_block(planner: Any, tasks: list[Task], progress: ProgressFn) -> dict[int, Any]:
     """The weighted solves of a batch (one ``coalesce_key``: one ``M_T``, backend and tolerance) solved by one
     ``Planner.solve_many`` call, each sparse product serving every column: task index -> its result (or the
     ``CancelledError`` that stopped the block).  Only where the option model answers a block's columns bit for
@@ -406,23 +363,23 @@ def _solve_block(planner: Any, tasks: list[dict[str, Any]], progress: ProgressFn
     from solver.common.checks import normalise_weights
     from solver.common.errors import CancelledError
 
-    if len(tasks) < 2 or any(t.get("op") != "solve" for t in tasks):
+    if len(tasks) < 2 or any(t.op != "solve" for t in tasks):
         return {}
-    params = tasks[0]["params"]
+    params = tasks[0].params
     members: list[int] = []
     try:
         if not planner.option_model(params["T"], progress).exact_block_columns:
             return {}
         for i, task in enumerate(tasks):
             try:
-                normalise_weights(_weights(task["params"]))
+                normalise_weights(_weights(task.params))
             except Exception:  # noqa: BLE001 - answered alone, with its own error
                 continue
             if _deferred(planner, task, {}) is None:
                 members.append(i)
         if len(members) < 2:
             return {}
-        results = planner.solve_many(params["T"], [_weights(tasks[i]["params"]) for i in members],
+        results = planner.solve_many(params["T"], [_weights(tasks[i].params) for i in members],
                                      backend=params["backend"], tol=params["tol"], progress=progress)
     except CancelledError as exc:  # the pool cancels a batch's work only when none of its tasks waits any more
         return {i: exc for i in (members or range(len(tasks)))}
@@ -431,23 +388,23 @@ def _solve_block(planner: Any, tasks: list[dict[str, Any]], progress: ProgressFn
     return dict(zip(members, results, strict=True))
 
 
-def _deferred(planner: Any, task: dict[str, Any], meta: dict[str, Any]) -> float | None:
+def _deferred(planner: Any, task: Task, meta: dict[str, Any]) -> float | None:
     """The work estimate if it exceeds the task's ``async_threshold`` (the route then makes it a job), else None."""
-    threshold = task.get("async_threshold")
+    threshold = task.async_threshold
     if threshold is None:
         return None
-    est = estimate_work(summary_of(planner), task["op"], task.get("params", {}))
+    est = estimate_work(summary_of(planner), task.op, task.params)
     meta["estimate"] = est
     return est if est > threshold else None
 
 
-def _run_on(planner: Any, task: dict[str, Any], progress: ProgressFn, meta: dict[str, Any],
+def _run_on(planner: Any, task: Task, progress: ProgressFn, meta: dict[str, Any],
             t_start: float, solved: Any = None, solved_s: float = 0.0) -> dict[str, Any]:
     """One task's op on its loaded planner (``run_tasks``); ``solved``: its weighted solve's result from a block
     (``_solve_block``, which took ``solved_s`` of its time), else the op runs here.  Never raises."""
-    op = task["op"]
-    params = task.get("params", {})
-    where = (task.get("source") or {}).get("where", "/model")
+    op = task.op
+    params = task.params
+    where = (task.source or {}).get("where", "/model")
     try:
         _check_lookups(planner, params)  # every field is checked before the work starts (or becomes a job)
         est = _deferred(planner, task, meta)
@@ -458,7 +415,7 @@ def _run_on(planner: Any, task: dict[str, Any], progress: ProgressFn, meta: dict
                 raise solved
             out = OPS[op](planner, params, progress) if solved is None else solve_view(solved, params)
             if op == "describe":
-                out["spec"] = _canonical(task["source"].get("spec"))
+                out["spec"] = _canonical((task.source or {}).get("spec"))
         except _Where:
             raise
         except Exception as exc:  # noqa: BLE001
@@ -482,7 +439,7 @@ def _actor_cache(limits: dict[str, int]) -> Any:
     return PlannerCache(1, limits)
 
 
-def _run_on_actor(cache: Any, task: dict[str, Any], progress: Any = None) -> dict[str, Any]:
+def _run_on_actor(cache: Any, task: Task, progress: Any = None) -> dict[str, Any]:
     """A job's task on a planner actor: ``run_task`` as the solver process runs it, a Pareto search's rounds
     priced on the cluster through the actor's own connection; its progress goes to ``progress`` (a ``_Reporter``
     of the job's box)."""
@@ -493,7 +450,7 @@ def _run_on_actor(cache: Any, task: dict[str, Any], progress: Any = None) -> dic
     return run_task(cache, task, progress or _keep_going)
 
 
-def op_job_on_cluster(task: dict[str, Any], progress: Any, limits: dict[str, int]) -> dict[str, Any] | None:
+def op_job_on_cluster(task: Task, progress: Any, limits: dict[str, int]) -> dict[str, Any] | None:
     """Run a planning job on the planner actor of its model id and wait for it (bounded polls reporting
     progress); a cancel request cancels the call and, recursively, the tasks it started (a Pareto round's).
     ``None`` when the model cannot be named (its spec is not even hashable): the solver process then runs the
@@ -501,7 +458,7 @@ def op_job_on_cluster(task: dict[str, Any], progress: Any, limits: dict[str, int
     from solver.common.errors import CancelledError
     from solver.run.executor import TaskFailed
 
-    source = dict(task["source"])
+    source = dict(task.source or {})
     try:
         if source.get("preset") is not None:
             from solver import preset_spec
@@ -517,7 +474,7 @@ def op_job_on_cluster(task: dict[str, Any], progress: Any, limits: dict[str, int
     # from a batch's (a PlannerState, dropped after the batch's last item of the model)
     scope = cache_scope(source, key) if source.get("preset") is None else key  # a tenant's model: its own actor
     call = ex.submit_keyed(f"job:{scope}", partial(_actor_cache, limits), _run_on_actor,
-                           {k: v for k, v in task.items() if k != "job"}, box.reporter())
+                           replace(task, job=False), box.reporter())
     where = f"on the Ray cluster (planner actor of model {key[:12]})"
     try:
         while True:

@@ -6,9 +6,12 @@ solver and Storm elsewhere): the batch must give the same numbers.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Any
 
 import pytest
+
+from service.tasks import Task
 
 from .support import SLOW, SLOW_T, TINY, assert_problem, wait_job
 
@@ -101,12 +104,12 @@ def test_a_job_sent_to_the_cluster_answers_as_the_solver_process(monkeypatch) ->
     monkeypatch.setitem(service_executor._in_cluster, "executor", None)
     two_agents = {"kind": "capture", "rows": 3, "cols": 3, "walls": [[1, 1]], "robot": [0, 0],
                   "agents": [[2, 2], [0, 2]]}
-    task = {"op": "pareto", "source": {"spec": two_agents, "where": "/model"}, "job": True,
-            "params": {"T": 2, "objectives": ["G", "I"], "tol": 1e-4}}
+    task = Task("pareto", {"spec": two_agents, "where": "/model"}, {"T": 2, "objectives": ["G", "I"], "tol": 1e-4},
+                job=True)
     messages: list[str] = []
     try:
         sent = run_task(PlannerCache(2, {}), task, lambda f, m: messages.append(m) is None)
-        here = run_task(PlannerCache(2, {}), {k: v for k, v in task.items() if k != "job"}, lambda f, m: True)
+        here = run_task(PlannerCache(2, {}), replace(task, job=False), lambda f, m: True)
         assert sent["ok"] and here["ok"], (sent, here)
         assert _stable(sent["result"]) == _stable(here["result"]) and len(sent["result"]["vertices"]) >= 5
         assert sent["meta"]["model_id"] == here["meta"]["model_id"]
@@ -114,8 +117,8 @@ def test_a_job_sent_to_the_cluster_answers_as_the_solver_process(monkeypatch) ->
         assert list(keyed._states) == [f"job:model:/{sent['meta']['model_id']}"]
         assert service_executor._in_cluster["executor"] is pricing  # the search found the pricing executor
         assert any("Ray cluster" in m for m in messages)
-        bad = run_task(PlannerCache(2, {}), {**task, "source": {"spec": {**two_agents, "gamma": 7},
-                                                                 "where": "/model"}}, lambda f, m: True)
+        bad_source = {"spec": {**two_agents, "gamma": 7}, "where": "/model"}
+        bad = run_task(PlannerCache(2, {}), replace(task, source=bad_source), lambda f, m: True)
         assert not bad["ok"] and bad["error"]["kind"] == "invalid" and bad["error"]["where"] == "/model"
     finally:
         keyed.close()
@@ -148,9 +151,8 @@ def progress_and_cancel(journal: Any) -> dict[str, Any]:
     from service.worker import op_job_on_cluster
     from solver.common.errors import CancelledError
 
-    def sleep(seconds: float, tag: str) -> dict[str, Any]:
-        return {"op": "sleep", "source": {"preset": "paper-4x4"},
-                "params": {"seconds": seconds, "journal": str(journal), "tag": tag}}
+    def sleep(seconds: float, tag: str) -> Task:
+        return Task("sleep", {"preset": "paper-4x4"}, {"seconds": seconds, "journal": str(journal), "tag": tag})
 
     seen: list[tuple[float, str]] = []
     answer = op_job_on_cluster(sleep(1.0, "watched"), lambda f, m: seen.append((f, m)) is None, {})

@@ -6,6 +6,7 @@ from __future__ import annotations
 import pytest
 
 from service.schemas import TOL_MIN, WEIGHT_MIN
+from service.tasks import Task
 from service.worker import PlannerCache, run_task
 
 from .support import PAPER_X0, TINY, assert_problem
@@ -55,9 +56,9 @@ def test_pareto_lookups_are_checked_before_the_solve(monkeypatch) -> None:
 
     monkeypatch.setattr(solver.Planner, "pareto", no_solve)
     cache = PlannerCache(2, {"max_states": 200_000, "max_transitions": 50_000_000, "max_objectives": 8})
-    task = {"op": "pareto", "source": {"preset": "paper-4x4", "where": "/preset"},
-            "params": {"T": 2, "objectives": ["G", "I"], "tol": 1e-6, "table_limit": 0,
-                       "lookups": [PAPER_X0, {**PAPER_X0, "robot": "(9,9)"}]}}
+    task = Task("pareto", {"preset": "paper-4x4", "where": "/preset"},
+                {"T": 2, "objectives": ["G", "I"], "tol": 1e-6, "table_limit": 0,
+                 "lookups": [PAPER_X0, {**PAPER_X0, "robot": "(9,9)"}]})
     answer = run_task(cache, task, lambda f, m="": None)
     assert not answer["ok"]
     assert answer["error"]["kind"] == "invalid" and answer["error"]["where"] == "/lookups/1/robot", answer

@@ -1,6 +1,6 @@
 """Coalesced weighted solves (issue 12, item 3): concurrent solves on one option model answered by one solver task.
 
-The rule of what may share a task is ``service.worker.coalesce_key``; a batch's answers must be the bodies each
+The rule of what may share a task is ``service.tasks.coalesce_key``; a batch's answers must be the bodies each
 request gets alone, and time limits and cancellation stay per request (the test hook's sleeps coalesce like solves
 when they carry a ``batch`` tag, so those tests do not depend on the solver's speed).
 """
@@ -11,6 +11,7 @@ import copy
 import json
 import re
 import threading
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +20,8 @@ from fastapi.testclient import TestClient
 
 from service.planning import PlanningService
 from service.pool import SolverPool, WorkItem
-from service.worker import PlannerCache, coalesce_key, model_key, run_task, run_tasks
+from service.tasks import Task, coalesce_key, model_key
+from service.worker import PlannerCache, run_task, run_tasks
 
 from .support import PAPER_X0, TINY, service_client, wait_job
 
@@ -28,10 +30,9 @@ LIMITS = {"max_states": 200_000, "max_transitions": 50_000_000, "max_objectives"
 VOLATILE = ("timings", "solve_time")
 
 
-def _solve(weights: list[float], T: int = 4, **params: Any) -> dict[str, Any]:
-    return {"op": "solve", "source": {"preset": "paper-4x4", "where": "/preset"},
-            "params": {"T": T, "weights": weights, "backend": "auto", "tol": 1e-8, "lookups": [],
-                       "table_limit": 0, **params}}
+def _solve(weights: list[float], T: int = 4, **params: Any) -> Task:
+    return Task("solve", {"preset": "paper-4x4", "where": "/preset"},
+                {"T": T, "weights": weights, "backend": "auto", "tol": 1e-8, "lookups": [], "table_limit": 0, **params})
 
 
 def _stable(body: dict[str, Any]) -> str:
@@ -71,16 +72,16 @@ def test_coalesce_key_is_the_option_model() -> None:
     assert coalesce_key(_solve([0.2, 0.8], T=3)) != a
     assert coalesce_key(_solve([0.2, 0.8], tol=1e-6)) != a
     assert coalesce_key(_solve([0.2, 0.8], backend="lp")) != a
-    by_id = {**_solve([0.2, 0.8]), "source": {"spec": {}, "id": "abc", "where": "/model_id"}}
+    by_id = replace(_solve([0.2, 0.8]), source={"spec": {}, "id": "abc", "where": "/model_id"})
     assert coalesce_key(by_id) not in (None, a)
-    inline = {**_solve([0.2, 0.8]), "source": {"spec": TINY, "where": "/model"}}
+    inline = replace(_solve([0.2, 0.8]), source={"spec": TINY, "where": "/model"})
     assert coalesce_key(inline) is None  # an inline spec is not named: it runs alone
-    assert coalesce_key({**_solve([0.2, 0.8]), "op": "pareto"}) is None
-    assert coalesce_key({"op": "sleep", "source": None, "params": {"seconds": 1}}) is None
-    assert coalesce_key({"op": "sleep", "source": None, "params": {"batch": "x"}}) is not None
+    assert coalesce_key(replace(_solve([0.2, 0.8]), op="pareto")) is None
+    assert coalesce_key(Task("sleep", None, {"seconds": 1})) is None
+    assert coalesce_key(Task("sleep", None, {"batch": "x"})) is not None
 
 
-def _alone_and_together(cache: PlannerCache, tasks: list[dict[str, Any]], in_turn: bool = False
+def _alone_and_together(cache: PlannerCache, tasks: list[Task], in_turn: bool = False
                         ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """Each task run alone on a copy of ``cache`` (the solver process as the batch finds it; ``in_turn``: one copy
     for all, the tasks alone one after the other, as a batch without a block runs them), and the tasks run as one
@@ -109,7 +110,7 @@ def test_a_batch_answers_each_task_as_alone() -> None:
     tasks = [_solve([0.21, 0.79]), _solve([0.55, 0.45], lookups=[PAPER_X0], table_limit=3), _solve([0.0, 0.0]),
              _solve([0.93, 0.07]), _solve([0.21, 0.79])]
     cache = _fresh_cache()
-    _, planner, _ = cache.get(tasks[0]["source"])
+    _, planner, _ = cache.get(tasks[0].source or {})
     assert planner.option_model(4).exact_block_columns
     alone, together = _alone_and_together(cache, tasks)
     assert [b["ok"] for b in together] == [True, True, False, True, True]
@@ -169,12 +170,12 @@ def test_a_batch_on_a_matrix_free_model_is_one_block_with_the_lone_bodies() -> N
     from solver.model.dbn import DBNTransitions
 
     spec = ring_spec()
-    tasks = [{"op": "solve", "source": {"spec": spec, "id": "ring", "where": "/model_id"},
-              "params": {"T": 3, "weights": [w, 1 - w], "backend": "dp", "tol": 1e-8, "lookups": [],
-                         "table_limit": 0}} for w in (0.21, 0.55, 0.93, 0.4)]
+    tasks = [Task("solve", {"spec": spec, "id": "ring", "where": "/model_id"},
+                  {"T": 3, "weights": [w, 1 - w], "backend": "dp", "tol": 1e-8, "lookups": [], "table_limit": 0})
+             for w in (0.21, 0.55, 0.93, 0.4)]
     cache = PlannerCache(8, RING_LIMITS)
-    assert run_task(cache, {**tasks[0], "params": {**tasks[0]["params"], "weights": [0.7, 0.3]}}, _no_progress)["ok"]
-    _, planner, _ = cache.get(tasks[0]["source"])
+    assert run_task(cache, replace(tasks[0], params={**tasks[0].params, "weights": [0.7, 0.3]}), _no_progress)["ok"]
+    _, planner, _ = cache.get(tasks[0].source or {})
     assert type(planner.model.transitions) is DBNTransitions
     assert planner.option_model(3).exact_block_columns
     alone, together = _alone_and_together(cache, tasks)
@@ -307,7 +308,7 @@ def _pool_with_items(*models: str | None, affinity: bool = True) -> tuple[Solver
         slot.ready = True
     items = []
     for m in models:
-        task = {"op": "solve", "source": {"id": m} if m else {"spec": TINY}, "params": {}}
+        task = Task("solve", {"id": m} if m else {"spec": TINY})
         items.append(WorkItem(task=task, timeout=60.0, loop=None, future=None,  # type: ignore[arg-type]
                               model=model_key(task)))
     pool._pending.extend(items)
@@ -392,8 +393,8 @@ def test_each_answer_of_a_batch_leaves_as_soon_as_it_is_ready(tmp_path: Path) ->
 def test_a_slot_takes_at_most_its_share_of_a_batch() -> None:
     """Four waiting solves of one option model and two processes: a slot takes two, so the other keeps work."""
     pool = SolverPool(2, 8, {"cache_size": 8, "warm_presets": []}, max_batch=16)
-    tasks = [{"op": "solve", "source": {"id": "X"}, "params": {"T": 4, "backend": "auto", "tol": 1e-8,
-                                                               "weights": [w, 1 - w]}} for w in (0.1, 0.2, 0.3, 0.4)]
+    tasks = [Task("solve", {"id": "X"}, {"T": 4, "backend": "auto", "tol": 1e-8, "weights": [w, 1 - w]})
+             for w in (0.1, 0.2, 0.3, 0.4)]
     items = [WorkItem(task=t, timeout=60.0, loop=None, future=None,  # type: ignore[arg-type]
                       key=coalesce_key(t), model=model_key(t)) for t in tasks]
     pool._pending.extend(items)
