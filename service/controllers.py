@@ -28,8 +28,6 @@ from pydantic import Field
 from .planning import PlanningService
 from .problems import FieldError, ProblemError
 from .schemas import (
-    TOL_DOC,
-    TOL_MIN,
     BoundConstraint,
     ModelSource,
     ObjectiveName,
@@ -38,39 +36,26 @@ from .schemas import (
     Weight,
     _Closed,
     _Request,
+    query_field,
 )
 from .store import Store
-
-TABLE = """
-CREATE TABLE IF NOT EXISTS controllers (
-    id TEXT PRIMARY KEY,
-    tenant TEXT NOT NULL,              -- who created it (the bearer token's tenant; '' when anonymous)
-    source TEXT NOT NULL,              -- JSON of the solver task's model source
-    definition TEXT NOT NULL,          -- JSON: T, weights | budget, randomization, seed
-    info TEXT NOT NULL,                -- JSON of the controller's description (answered by GET)
-    model_id TEXT NOT NULL,
-    state TEXT NOT NULL,               -- JSON of the option state of the stateful episode
-    version INTEGER NOT NULL,          -- bumped by every stateful write (conditional update)
-    created DOUBLE PRECISION NOT NULL,
-    updated DOUBLE PRECISION NOT NULL
-)
-"""
+from .tasks import Task
 
 
 # ------------------------------------------------------------------------------------------ the boundary
 class BudgetQuery(_Request):
     """A budget (constrained) query whose randomized policy the controller runs (SPEC §5)."""
 
-    maximize: ObjectiveName = "G"
+    maximize: ObjectiveName = query_field("constrained", "maximize")
     bounds: list[BoundConstraint] = Field(min_length=1, max_length=16)
-    method: str = Field(default="auto", min_length=1, max_length=32)
-    tol: float = Field(default=1e-6, ge=TOL_MIN, lt=1, description=TOL_DOC)
+    method: Literal["auto", "lp", "colgen"] = query_field("constrained", "method")
+    tol: float = query_field("constrained", "tol")
 
 
 class ControllerCreateRequest(ModelSource):
     """A controller of the weighted optimum (``weights``) or of a budget answer (``budget``) of ``M_T``."""
 
-    T: int = Field(default=4, ge=1, le=1000)
+    T: int = query_field("solve", "T")
     weights: Omittable[Annotated[list[Weight], Field(min_length=2, max_length=2)]] = Field(
         default=None, description="(w_G, w_I); default (0.7, 0.3) when no budget.")
     budget: Omittable[BudgetQuery] = Field(default=None, description="Run a budget answer instead.")
@@ -226,9 +211,7 @@ class ControllerTable:
     created on first use.  A tenant sees only its own controllers."""
 
     def __init__(self, store: Store) -> None:
-        self.store = store
-        with store._tx() as c:
-            c.execute(TABLE)
+        self.store = store  # its table is the store's (``service.store.MIGRATIONS``)
 
     def put(self, cid: str, tenant: str, source: dict[str, Any], definition: dict[str, Any], info: dict[str, Any],
             model_id: str, state: dict[str, Any]) -> float:
@@ -269,9 +252,8 @@ def table_of(planning: PlanningService) -> ControllerTable:
 # ------------------------------------------------------------------------------------------ the calls
 async def _run(planning: PlanningService, source: dict[str, Any], definition: dict[str, Any],
                call: dict[str, Any]) -> dict[str, Any]:
-    task = {"op": "controller", "source": source,
-            "params": {**definition, "action": "step", "episode": None, "state": None, "observation": None,
-                       "u": None, **call}}
+    task = Task("controller", source, {**definition, "action": "step", "episode": None, "state": None,
+                                       "observation": None, "u": None, **call})
     answer = await planning._run_now(task, planning.settings.solve_timeout_s)
     return dict(answer["result"], model_id=answer.get("meta", {}).get("model_id", ""))
 

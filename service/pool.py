@@ -7,7 +7,7 @@ the pipe (a ``("cancel", id)`` message that the solver's progress callback polls
 stop within a grace period is killed and replaced too.  Results are handed back to the event loop through
 ``call_soon_threadsafe``.
 
-**Batches.** Work items whose tasks have the same ``service.worker.coalesce_key`` (weighted solves on one option
+**Batches.** Work items whose tasks have the same ``service.tasks.coalesce_key`` (weighted solves on one option
 model) that are waiting when a slot takes one are taken with it, up to ``max_batch``, and sent as one ``("tasks",
 ...)`` message: the process solves them as one block where that answers each as alone (``worker.run_tasks``) and
 sends each answer as soon as it is ready.  Nothing waits for a batch to fill: a batch is what queued up while every
@@ -35,8 +35,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from cachetools import LRUCache
+
 from . import metrics
-from .worker import coalesce_key, model_key, worker_main
+from .tasks import Task, coalesce_key, model_key
+from .worker import worker_main
 
 log = logging.getLogger("attnplan.service.pool")
 
@@ -68,7 +71,7 @@ class PoolClosed(Exception):
 
 @dataclass(eq=False)
 class WorkItem:
-    task: dict[str, Any]
+    task: Task
     timeout: float
     loop: asyncio.AbstractEventLoop
     future: asyncio.Future[dict[str, Any]]
@@ -96,7 +99,7 @@ class _Slot:
         self.ready = False
         self.threads: int | None = None  # solver threads the process reported when ready
         self.busy = False
-        self.warm: collections.OrderedDict[str, None] = collections.OrderedDict()  # model_key -> planner held
+        self.warm: LRUCache[str, None] = LRUCache(int(pool.config.get("cache_size", 8)))  # model_key -> planner held
         self.thread = threading.Thread(target=self._loop, name=f"solver-slot-{index}", daemon=True)
 
     # ------------------------------------------------------------ process life
@@ -115,8 +118,9 @@ class _Slot:
                     msg = self.conn.recv()
                     if msg[0] == "ready":
                         self.threads = int(msg[1]["threads"])
-                        self.warm = collections.OrderedDict(
-                            (f"preset:{name}", None) for name in self.pool.config.get("warm_presets", []))
+                        self.warm = LRUCache(int(self.pool.config.get("cache_size", 8)))
+                        for name in self.pool.config.get("warm_presets", []):
+                            self.warm[f"preset:{name}"] = None
                         self.ready = True
                         return True
             except (EOFError, OSError):
@@ -273,15 +277,11 @@ class _Slot:
 
     def _learn(self, items: list[WorkItem], answers: list[Any]) -> None:
         """Which models this process now holds, and what a cold and a warm answer cost on each (affinity)."""
-        cache_size = int(self.pool.config.get("cache_size", 8))
         for item, answer in zip(items, answers):
             meta = answer.get("meta") if isinstance(answer, dict) else None
             if item.model is None or not isinstance(meta, dict) or "model_id" not in meta:
                 continue  # not a named model, or its planner was not built
             self.warm[item.model] = None
-            self.warm.move_to_end(item.model)
-            while len(self.warm) > cache_size:
-                self.warm.popitem(last=False)
             if "solve_s" in meta:
                 self.pool._observe(item.model, bool(meta.get("cache_hit")),
                                    float(meta.get("model_s", 0.0)) + float(meta["solve_s"]))
@@ -333,7 +333,7 @@ class SolverPool:
         return self._running
 
     # ----------------------------------------------------------------- submit
-    def submit(self, task: dict[str, Any], timeout: float, *, on_start: Callable[[], bool] | None = None,
+    def submit(self, task: Task, timeout: float, *, on_start: Callable[[], bool] | None = None,
                on_progress: Callable[[float, str], None] | None = None,
                should_cancel: Callable[[], bool] | None = None) -> WorkItem:
         """Queue a task; raise ``QueueFull`` if no process is free and the queue is full."""
@@ -352,7 +352,7 @@ class SolverPool:
         metrics.QUEUE_DEPTH.set(len(self._pending))
         return item
 
-    async def run(self, task: dict[str, Any], timeout: float) -> dict[str, Any]:
+    async def run(self, task: Task, timeout: float) -> dict[str, Any]:
         """Run a task and wait for its answer: at most ``timeout`` in the queue and ``timeout`` running.
 
         The caller's cancellation, or a wait that exceeds the bound, cancels the task.

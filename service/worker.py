@@ -1,26 +1,29 @@
 """Code that runs inside a solver process: resolve the model, keep Planner objects in an LRU, call one solver
 function per task, and return JSON-safe dicts.  No numerics here: every number comes from ``solver``.
 
-A task is a dict ``{"op": ..., "source": {...}, "params": {...}}``; the answer is ``{"ok": True, "result": ...,
+A task is a ``service.tasks.Task`` (op, model source, params); the answer is ``{"ok": True, "result": ...,
 "meta": {...}}`` or ``{"ok": False, "error": {...}}`` where the error names its kind and JSON pointer.
 """
 
 from __future__ import annotations
 
 import importlib
-import json
 import logging
 import os
 import signal
 import threading
 import time
 import traceback
-from collections import OrderedDict
 from collections.abc import Callable
+from dataclasses import replace
+from functools import partial
 from typing import Any
 
+from cachetools import LRUCache
+
 from . import controller_ops
-from .executor import CLUSTER_OPS, on_cluster, op_job_on_cluster, pricing_executor
+from . import executor as cluster
+from .tasks import Task, cache_scope
 
 log = logging.getLogger("attnplan.worker")
 
@@ -77,7 +80,7 @@ class PlannerCache:
 
     def __init__(self, size: int, limits: dict[str, int], convention: str = "decision-full") -> None:
         self.size, self.limits, self.convention = size, limits, convention
-        self._lru: OrderedDict[str, Any] = OrderedDict()
+        self._lru: LRUCache[str, Any] = LRUCache(size)
         self._preset_ids: dict[str, str] = {}
 
     def resolve(self, source: dict[str, Any]) -> tuple[str, str, dict[str, Any] | None]:
@@ -101,15 +104,12 @@ class PlannerCache:
         try:
             mid, key, spec = self.resolve(source)
             if spec is None:
-                self._lru.move_to_end(key)
                 return mid, self._lru[key], True
             model = _load_model(spec, self.limits)
             planner = _solver().Planner(model, convention=self.convention)
         except Exception as exc:  # noqa: BLE001 - every failure to read the client's model is the client's
             raise _Where(where, exc) from exc
         self._lru[key] = planner
-        while len(self._lru) > self.size:
-            self._lru.popitem(last=False)
         return mid, planner, False
 
 
@@ -174,12 +174,6 @@ def _weights(params: dict[str, Any]) -> tuple[float, float]:
     return float(w[0]), float(w[1])
 
 
-def _split_option(label: str) -> tuple[str, int]:
-    """``"f1:3"`` (the solver's option-usage key) -> ``("f1", 3)``; mode names may contain ':'."""
-    mode, t = label.rsplit(":", 1)
-    return mode, int(t)
-
-
 def op_describe(planner: Any, params: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
     return {"summary": summary_of(planner)}
 
@@ -199,9 +193,8 @@ def op_solve(planner: Any, params: dict[str, Any], progress: ProgressFn) -> dict
 def solve_view(res: Any, params: dict[str, Any]) -> dict[str, Any]:
     """The answer of a weighted solve (a ``solver.queries.weighted.AttentionResult``), solved alone or in a block."""
     out = _dict(res)
-    # Maps keyed by solver labels become lists of typed items (a generated client reads them as attributes).
-    out["option_usage"] = [{"mode": m, "t": t, "decision_states": n}
-                           for m, t, n in ((*_split_option(k), v) for k, v in out["option_usage"].items())]
+    # Lists of typed items from the solver's structured values (a generated client reads them as attributes).
+    out["option_usage"] = [u._asdict() for u in res.policy.usage_items()]
     out["policy"] = _policy_view(res.policy, params)
     return {"result": out}
 
@@ -213,21 +206,17 @@ def op_constrained(planner: Any, params: dict[str, Any], progress: ProgressFn) -
     out = _dict(res)
     for item, component in zip(out["mixture"], res.mixture):
         item["policy"] = _policy_view(component.policy, params)  # each deterministic policy, on the user's values
-    best = out.get("best_achievable")
-    if best is not None:  # {"K <=": v} -> [{"objective": "K", "op": "<=", "value": v}]
-        out["best_achievable"] = [{"objective": k.split(" ", 1)[0], "op": k.split(" ", 1)[1], "value": v}
-                                  for k, v in best.items()]
-    slack = out["info"].get("bound_slack")
-    if slack is not None:  # keyed by the solver as f"{objective} {op} {value!r}", in the order of the bounds
-        out["info"]["bound_slack"] = [{**b, "slack": slack.get(f"{b['objective']} {b['op']} {b['value']!r}")}
-                                      for b in out["bounds"]]
+    out["best_achievable"] = [_jsonable(b._asdict()) for b in res.achievable]
+    if res.slack:  # per bound, in the order of the bounds
+        out["info"]["bound_slack"] = [{**b, "slack": _jsonable(s)} for b, s in zip(out["bounds"], res.slack,
+                                                                                   strict=True)]
     out["policy"] = _policy_view(res.policy, params)
     return {"result": out}
 
 
 def op_pareto(planner: Any, params: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
     res = planner.pareto(T=params["T"], objectives=tuple(params["objectives"]), tol=params["tol"], progress=progress,
-                         executor=pricing_executor())
+                         executor=cluster.pricing_executor())
     out = _dict(res)
     for vd, v in zip(out["vertices"], res.vertices):
         vd["policy"] = _policy_view(v.policy, params)  # each vertex's deterministic policy, on the user's values
@@ -291,68 +280,22 @@ def _error(exc: BaseException, where: str) -> dict[str, Any]:
             "traceback": traceback.format_exception(exc)[-3:]}
 
 
-def cache_scope(source: dict[str, Any], mid: str | None = None) -> str | None:
-    """The key of everything a model source warms (planners, option models, answers, affinity, coalescing, a
-    cluster's planner actor): a preset is public and shared (``preset:<name>``); any other model is its tenant's
-    (``model:<tenant>/<id>``), so two tenants that send the same spec share no cache and neither can see, from a
-    ``cache_hit`` or a warm answer's speed, that the other used it.  ``mid``: the model id when known (an inline
-    spec has none until hashed in the solver process); None without either."""
-    if source.get("preset") is not None:
-        return f"preset:{source['preset']}"
-    mid = mid or source.get("id")
-    if mid is None:
-        return None
-    return f"model:{source.get('tenant', '')}/{mid}"
+def _to_cluster(task: Task) -> bool:
+    """A planning job that the configured executor runs on the Ray cluster (``op_job_on_cluster``)."""
+    return task.job and task.op in cluster.CLUSTER_OPS and cluster.on_cluster()
 
 
-def model_key(task: dict[str, Any]) -> str | None:
-    """The named model a task's planner is built from (a preset or a stored model's id, in its tenant's scope);
-    None for an inline spec (naming it would mean hashing it in the server's request path) or a task without a
-    model."""
-    return cache_scope(task.get("source") or {})
-
-
-SHARED_SOLVE_PARAMS = ("T", "backend", "tol")
-
-
-def coalesce_key(task: dict[str, Any]) -> str | None:
-    """The one rule of which tasks may share one solver task: weighted solves of the same named model with the same
-    ``T``, backend and tolerance ask one option model ``M_T`` for different weights (``run_tasks``).  Tasks with
-    equal keys may be handed to a solver process as one batch; None: the task runs alone.  Everything else in a
-    task (weights, lookups, table, time limit) stays its own.
-
-    The test hook's sleep (``ATTNPLAN_TEST_HOOKS``) stands in for a solve of known length: sleeps with the same
-    ``batch`` tag coalesce too (run one after the other), so the pool's per-item rules are tested without
-    depending on the solver's speed."""
-    params = task.get("params") or {}
-    if task.get("op") == "sleep":
-        return None if params.get("batch") is None else json.dumps(["sleep", params["batch"]])
-    if task.get("op") != "solve":
-        return None
-    model = model_key(task)
-    if model is None:
-        return None
-    return json.dumps([model, *(params.get(k) for k in SHARED_SOLVE_PARAMS)], default=str)
-
-
-def _to_cluster(task: dict[str, Any]) -> bool:
-    """A planning job that the configured executor runs on the Ray cluster (``service/executor.py``)."""
-    return bool(task.get("job")) and task["op"] in CLUSTER_OPS and on_cluster()
-
-
-def run_task(cache: PlannerCache, task: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
+def run_task(cache: PlannerCache, task: Task, progress: ProgressFn) -> dict[str, Any]:
     """Run one task; never raises (errors come back as data)."""
     t0 = time.perf_counter()
-    op = task["op"]
-    params = task.get("params", {})
+    op = task.op
+    params = task.params
     try:
         if op == "sleep":
             return {"ok": True, **op_sleep(params, progress), "meta": {}}
-        if op == "batch":  # many models: the items' planners live on the executor (service/executor.py)
-            from .executor import op_batch
-
+        if op == "batch":  # many models: the items' planners live on the executor (``op_batch``)
             return {"ok": True, **op_batch(params, progress, cache.limits), "meta": {}}
-        if _to_cluster(task):  # ATTNPLAN_EXECUTOR=ray (service/executor.py)
+        if _to_cluster(task):  # ATTNPLAN_EXECUTOR=ray (``op_batch``)
             answer = op_job_on_cluster(task, progress, cache.limits)
             if answer is not None:
                 return answer
@@ -361,7 +304,7 @@ def run_task(cache: PlannerCache, task: dict[str, Any], progress: ProgressFn) ->
     return run_tasks(cache, [task], progress, t0)[0]
 
 
-def run_tasks(cache: PlannerCache, tasks: list[dict[str, Any]], progress: ProgressFn,
+def run_tasks(cache: PlannerCache, tasks: list[Task], progress: ProgressFn,
               t0: float | None = None, on_answer: Callable[[int, dict[str, Any]], None] | None = None
               ) -> list[dict[str, Any]]:
     """Tasks on one model (one ``coalesce_key`` when more than one), answer ``i`` for ``tasks[i]`` exactly as it
@@ -377,13 +320,13 @@ def run_tasks(cache: PlannerCache, tasks: list[dict[str, Any]], progress: Progre
             on_answer(i, answer)
         return answer
 
-    if tasks[0]["op"] == "sleep" or (len(tasks) > 1 and any(_to_cluster(t) for t in tasks)):
+    if tasks[0].op == "sleep" or (len(tasks) > 1 and any(_to_cluster(t) for t in tasks)):
         # each on its own path (the test hook's sleeps, jobs for the cluster), one after the other
         return [emit(i, run_task(cache, task, progress)) for i, task in enumerate(tasks)]
     t0 = time.perf_counter() if t0 is None else t0
-    where = (tasks[0].get("source") or {}).get("where", "/model")
+    where = (tasks[0].source or {}).get("where", "/model")
     try:
-        mid, planner, hit = cache.get(tasks[0]["source"])
+        mid, planner, hit = cache.get(tasks[0].source or {})
     except _Where as w:
         err = _error(w.exc, w.where)
         if err["kind"] == "internal":
@@ -410,7 +353,7 @@ def run_tasks(cache: PlannerCache, tasks: list[dict[str, Any]], progress: Progre
     return out
 
 
-def _solve_block(planner: Any, tasks: list[dict[str, Any]], progress: ProgressFn) -> dict[int, Any]:
+def _solve_block(planner: Any, tasks: list[Task], progress: ProgressFn) -> dict[int, Any]:
     """The weighted solves of a batch (one ``coalesce_key``: one ``M_T``, backend and tolerance) solved by one
     ``Planner.solve_many`` call, each sparse product serving every column: task index -> its result (or the
     ``CancelledError`` that stopped the block).  Only where the option model answers a block's columns bit for
@@ -420,23 +363,23 @@ def _solve_block(planner: Any, tasks: list[dict[str, Any]], progress: ProgressFn
     from solver.common.checks import normalise_weights
     from solver.common.errors import CancelledError
 
-    if len(tasks) < 2 or any(t.get("op") != "solve" for t in tasks):
+    if len(tasks) < 2 or any(t.op != "solve" for t in tasks):
         return {}
-    params = tasks[0]["params"]
+    params = tasks[0].params
     members: list[int] = []
     try:
         if not planner.option_model(params["T"], progress).exact_block_columns:
             return {}
         for i, task in enumerate(tasks):
             try:
-                normalise_weights(_weights(task["params"]))
+                normalise_weights(_weights(task.params))
             except Exception:  # noqa: BLE001 - answered alone, with its own error
                 continue
             if _deferred(planner, task, {}) is None:
                 members.append(i)
         if len(members) < 2:
             return {}
-        results = planner.solve_many(params["T"], [_weights(tasks[i]["params"]) for i in members],
+        results = planner.solve_many(params["T"], [_weights(tasks[i].params) for i in members],
                                      backend=params["backend"], tol=params["tol"], progress=progress)
     except CancelledError as exc:  # the pool cancels a batch's work only when none of its tasks waits any more
         return {i: exc for i in (members or range(len(tasks)))}
@@ -445,23 +388,23 @@ def _solve_block(planner: Any, tasks: list[dict[str, Any]], progress: ProgressFn
     return dict(zip(members, results, strict=True))
 
 
-def _deferred(planner: Any, task: dict[str, Any], meta: dict[str, Any]) -> float | None:
+def _deferred(planner: Any, task: Task, meta: dict[str, Any]) -> float | None:
     """The work estimate if it exceeds the task's ``async_threshold`` (the route then makes it a job), else None."""
-    threshold = task.get("async_threshold")
+    threshold = task.async_threshold
     if threshold is None:
         return None
-    est = estimate_work(summary_of(planner), task["op"], task.get("params", {}))
+    est = estimate_work(summary_of(planner), task.op, task.params)
     meta["estimate"] = est
     return est if est > threshold else None
 
 
-def _run_on(planner: Any, task: dict[str, Any], progress: ProgressFn, meta: dict[str, Any],
+def _run_on(planner: Any, task: Task, progress: ProgressFn, meta: dict[str, Any],
             t_start: float, solved: Any = None, solved_s: float = 0.0) -> dict[str, Any]:
     """One task's op on its loaded planner (``run_tasks``); ``solved``: its weighted solve's result from a block
     (``_solve_block``, which took ``solved_s`` of its time), else the op runs here.  Never raises."""
-    op = task["op"]
-    params = task.get("params", {})
-    where = (task.get("source") or {}).get("where", "/model")
+    op = task.op
+    params = task.params
+    where = (task.source or {}).get("where", "/model")
     try:
         _check_lookups(planner, params)  # every field is checked before the work starts (or becomes a job)
         est = _deferred(planner, task, meta)
@@ -472,7 +415,7 @@ def _run_on(planner: Any, task: dict[str, Any], progress: ProgressFn, meta: dict
                 raise solved
             out = OPS[op](planner, params, progress) if solved is None else solve_view(solved, params)
             if op == "describe":
-                out["spec"] = _canonical(task["source"].get("spec"))
+                out["spec"] = _canonical((task.source or {}).get("spec"))
         except _Where:
             raise
         except Exception as exc:  # noqa: BLE001
@@ -488,6 +431,102 @@ def _run_on(planner: Any, task: dict[str, Any], progress: ProgressFn, meta: dict
         return {"ok": False, "error": _error(w.exc, w.where)}
     except Exception as exc:  # noqa: BLE001
         return {"ok": False, "error": _error(exc, "")}
+
+
+# ------------------------------------------------------------------------- jobs on the cluster
+def _actor_cache(limits: dict[str, int]) -> Any:
+    """The warm state of a model id on a planner actor: a one-model ``PlannerCache``."""
+    return PlannerCache(1, limits)
+
+
+def _run_on_actor(cache: Any, task: Task, progress: Any = None) -> dict[str, Any]:
+    """A job's task on a planner actor: ``run_task`` as the solver process runs it, a Pareto search's rounds
+    priced on the cluster through the actor's own connection; its progress goes to ``progress`` (a ``_Reporter``
+    of the job's box)."""
+    from solver.run.executor import RayExecutor
+
+    if cluster.pricing_executor() is None:
+        cluster.price_on(RayExecutor())  # Ray is initialised in an actor: its connection is reused
+    return run_task(cache, task, progress or _keep_going)
+
+
+def op_job_on_cluster(task: Task, progress: Any, limits: dict[str, int]) -> dict[str, Any] | None:
+    """Run a planning job on the planner actor of its model id and wait for it (bounded polls reporting
+    progress); a cancel request cancels the call and, recursively, the tasks it started (a Pareto round's).
+    ``None`` when the model cannot be named (its spec is not even hashable): the solver process then runs the
+    task and reports the client's mistake as it always does."""
+    from solver.common.errors import CancelledError
+    from solver.run.executor import TaskFailed
+
+    source = dict(task.source or {})
+    try:
+        if source.get("preset") is not None:
+            from solver import preset_spec
+
+            key = spec_identity(preset_spec(source["preset"]))
+        else:
+            key = source.get("id") or spec_identity(source["spec"])
+    except Exception:  # noqa: BLE001 - a model that cannot even be named: the solver process reports why
+        return None
+    ex, _ = cluster.executor_for("ray", cluster.configured()[1])
+    box = cluster.Box(on_ray=getattr(ex, "name", "") == "ray")
+    # "job:" keeps these states (a PlannerCache, kept warm for the model's next jobs: the actors' LRU of 8) apart
+    # from a batch's (a PlannerState, dropped after the batch's last item of the model)
+    scope = cache_scope(source, key) if source.get("preset") is None else key  # a tenant's model: its own actor
+    call = ex.submit_keyed(f"job:{scope}", partial(_actor_cache, limits), _run_on_actor,
+                           replace(task, job=False), box.reporter())
+    where = f"on the Ray cluster (planner actor of model {key[:12]})"
+    try:
+        while True:
+            done, _ = ex.wait([call], timeout=cluster.POLL_S)
+            if done:
+                break
+            try:
+                fraction, said = box.latest()
+            except Exception:  # noqa: BLE001 - the box is unreachable for a moment: report what is known
+                fraction, said = 0.0, ""
+            if progress(fraction, f"{said}, {where}" if said else f"running {where}") is False:
+                box.cancel()  # the actor's progress callback stops the job at its next report ...
+                ex.cancel(call)  # ... or the call is removed from the actor's queue before it starts
+                raise CancelledError("cancelled by the caller")
+        progress(1.0, f"done {where}")
+        return dict(call.result())
+    except TaskFailed as exc:
+        if exc.cancelled:
+            raise CancelledError("cancelled by the caller") from None
+        raise
+
+
+def _keep_going(fraction: float, message: str = "") -> bool:
+    """An item's own progress is not reported (the batch reports items done); cancelling is per item."""
+    return True
+
+
+def service_runner(planner: Any, query: str, params: dict[str, Any]) -> dict[str, Any]:
+    """One batch item: the route's own solver op (``OPS``), so an item's result is what
+    ``POST /v1/<query>`` answers (without the envelope of model id, cache flag and timings)."""
+    out = OPS[query](planner, params, _keep_going)
+    return dict(out["result"])
+
+
+def op_batch(params: dict[str, Any], progress: Any, limits: dict[str, int]) -> dict[str, Any]:
+    """The ``batch`` task of a job: every item on the configured executor, per-item statuses and results;
+    ``progress`` (the job's) after each item, and its cancel request cancels the items left."""
+    from solver.batch import BatchItem, run_batch
+    from solver.model.spec import Limits
+
+    items = [BatchItem(i["query"], i["spec"], i["params"], i.get("id")) for i in params["items"]]
+    ex, close = cluster.executor_for(*cluster.configured())
+    try:
+        res = run_batch(items, ex, runner=service_runner, limits=Limits(**limits), progress=progress)
+    finally:
+        if close:
+            ex.close()
+    if res.counts["cancelled"] and progress(1.0, "batch cancelled") is False:
+        from solver.common.errors import CancelledError
+
+        raise CancelledError("the batch was cancelled")
+    return {"result": res.to_dict()}
 
 
 def _die_with_parent() -> None:
@@ -523,9 +562,7 @@ def worker_main(conn: Any, config: dict[str, Any]) -> None:
     _die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the server, which stops us in order
     cache = PlannerCache(config["cache_size"], config["limits"])
-    from .executor import configure
-
-    configure(config.get("executor", "local"), config.get("ray_address"))
+    cluster.configure(config.get("executor", "local"), config.get("ray_address"))
     for module in config.get("preload", ()):  # the LP backend's imports take seconds: pay them before the first query
         try:
             importlib.import_module(module)

@@ -2,19 +2,20 @@
 
 Every algorithm is a function of what it needs (``solve_weighted(om, ...)``, ``constrained(om, ...)``,
 ``pareto(om, ...)``, ``sustaining_bound(om, ...)``, ``simulate(om, policy, ...)``, in the spirit of POMDPs.jl's
-``solve(solver, m)``); the planner only builds each step once and remembers answers.  Nothing in ``solver/``
-imports this module except the package's ``__init__``.
+``solve(solver, m)``); the planner only builds each step once and remembers answers.  It is for front ends only:
+the package's ``__init__``, the CLI, the paper reproduction and batches of (spec, query) items import it, never a
+step of the pipeline (``tests/solver/test_architecture.py``).
 """
 
 from __future__ import annotations
 
 import time
-from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import replace
 from typing import Any
 
 import numpy as np
+from cachetools import LRUCache
 
 from .attention.abstraction import SubPolicy, attentional_mdp
 from .attention.options import CONVENTIONS, OptionModel, option_model
@@ -24,8 +25,9 @@ from .common.checks import check_int, check_tol, normalise_weights
 from .common.errors import InvalidOptionError
 from .model.compiled import CompiledMDP
 from .model.transitions import Disaggregation, JointTransitions
-from .queries.evaluation import evaluate_policy
-from .queries.multi import ConstrainedResult, ParetoResult, WeightGridResult, constrained, pareto, weight_grid
+from .queries.constrained import ConstrainedResult, constrained
+from .queries.grid import WeightGridResult, weight_grid
+from .queries.pareto import ParetoResult, pareto
 from .queries.policy import OptionPolicy, RandomizedOptionPolicy
 from .queries.simulate import SimulationResult, simulate
 from .queries.sustain import SustainResult, sustaining_bound
@@ -44,29 +46,6 @@ RESULT_CACHE_SIZE = 128  # weighted results kept per planner (a result holds a f
 START_CACHE_SIZE = 256  # solved weights whose values are kept as starts (one per-state vector each), LRU
 OBJECTIVES_CACHE_BYTES = 16 << 20  # policies whose G, I, K at mu0 are kept (each with its choice: 2 bytes a state)
 SUBPOLICY_TOL = 1e-11  # relative accuracy of the sub-policies' values (their ties follow SPEC §7)
-
-
-class _LRU(OrderedDict[Any, Any]):
-    """A dictionary that keeps its ``size`` most recently read or written entries."""
-
-    def __init__(self, size: int) -> None:
-        super().__init__()
-        self.size = size
-
-    def __reduce__(self) -> Any:  # copy and pickle: rebuilt with its size, then its entries in order
-        return type(self), (self.size,), None, None, iter(list(self.items()))
-
-    def get(self, key: Any, default: Any = None) -> Any:
-        if key in self:
-            self.move_to_end(key)
-            return self[key]
-        return default
-
-    def __setitem__(self, key: Any, value: Any) -> None:
-        super().__setitem__(key, value)
-        self.move_to_end(key)
-        while len(self) > self.size:
-            self.popitem(last=False)
 
 
 class Planner:
@@ -99,10 +78,12 @@ class Planner:
         self._subpolicies: tuple[SubPolicy, ...] | None = None
         self._options: OptionModel | None = None
         self._m0: dict[tuple[str, float], FlatResult] = {}
-        self._last_value: _LRU = _LRU(START_CACHE_SIZE)  # weights -> (T, Vhat), the starts of later solves
-        self._results: OrderedDict[tuple[int, tuple[float, float], str, float, bool], AttentionResult] = OrderedDict()
-        # weighted.policy_key -> (choice, Z, error), LRU, at most OBJECTIVES_CACHE_BYTES of choices
-        self._objectives: _LRU = _LRU(max(1, OBJECTIVES_CACHE_BYTES // (2 * max(1, model.n_states))))
+        # weights -> (T, Vhat), the starts of later solves
+        self._last_value: LRUCache[tuple[float, float], tuple[int, np.ndarray]] = LRUCache(START_CACHE_SIZE)
+        self._results: LRUCache[tuple[int, tuple[float, float], str, float, bool], AttentionResult] = \
+            LRUCache(RESULT_CACHE_SIZE)
+        # weighted.policy_key -> (choice, Z, error), at most OBJECTIVES_CACHE_BYTES of choices
+        self._objectives: LRUCache[Any, Any] = LRUCache(max(1, OBJECTIVES_CACHE_BYTES // (2 * max(1, model.n_states))))
         self.cache_hits = 0
         self.timings: dict[str, float] = {}
 
@@ -175,6 +156,8 @@ class Planner:
         keys = [(om.T, w, name, tol, bool(warm_start)) for w in ws]  # a cold solve is asked for its sweep count too
         missing = list(dict.fromkeys(k for k in keys if k not in self._results))
         self.cache_hits += len(keys) - sum(1 for k in keys if k in missing)
+        found = {k: self._results[k] for k in keys if k not in missing}  # each read counts as a use (LRU)
+        solved: Sequence[AttentionResult] = ()
         if missing:
             takes_start = warm_start and get_backend(name).capabilities.warm_start
             starts = [self._warm_start(om.T, k[1]) if takes_start else None for k in missing]
@@ -182,18 +165,13 @@ class Planner:
             solved = solve_weighted_many(om, [k[1] for k in missing], backend=name, tol=tol, V0=starts,
                                          m0=m0.objectives if m0.status.ok else None, progress=progress,
                                          objectives=self._objectives)
-            for k, res in zip(missing, solved, strict=True):
-                if res.status.ok:
-                    self._last_value[k[1]] = (om.T, res.weighted_values.copy())  # bounded: a new weight a request
-                self._results[k] = replace(res, timings={**self.timings, **res.timings,
-                                                         "total": time.perf_counter() - t_start})
-        out = []
-        for k in keys:  # results are deterministic and frozen: a repeated query is answered from memory
-            self._results.move_to_end(k)
-            out.append(self._results[k])
-        while len(self._results) > RESULT_CACHE_SIZE:
-            self._results.popitem(last=False)
-        return tuple(out)
+        for k, res in zip(missing, solved, strict=True):
+            if res.status.ok:
+                self._last_value[k[1]] = (om.T, res.weighted_values.copy())  # bounded: a new weight a request
+            found[k] = self._results[k] = replace(res, timings={**self.timings, **res.timings,
+                                                               "total": time.perf_counter() - t_start})
+        # results are deterministic and frozen: a repeated query is answered from memory
+        return tuple(found[k] for k in keys)
 
     def _warm_start(self, T: int, w: tuple[float, float]) -> np.ndarray | None:
         """A start for value iteration: ``Vhat`` of the same weights at a ``T' <= T`` (a lower bound, SPEC §4),
@@ -212,22 +190,18 @@ class Planner:
         start = extrapolated_start if len(near) == 2 and not (below and above) else sublinear_start
         return start([v for v, _ in near], [vals for _, vals in near], np.array(w))
 
-    def evaluate_choice(self, om: OptionModel, choice: np.ndarray) -> tuple[np.ndarray, float]:
-        """Per-state ``G, I, K`` of a deterministic ``M_T`` policy, and the evaluation error bound."""
-        return evaluate_policy(om, choice)
-
     # ------------------------------------------------------------------ multi-objective (SPEC §5)
     def constrained(self, T: int, maximize: str = "G", bounds: Sequence[Any] = (), method: str = "auto",
                     tol: float = 1e-6, progress: Progress | None = None) -> ConstrainedResult:
         """Best ``maximize`` objective of ``M_T`` subject to bounds like ``("K", "<=", 20.0)``; see
-        ``solver.queries.multi.constrained``."""
+        ``solver.queries.constrained.constrained``."""
         return constrained(self.option_model(T, progress), maximize=maximize, bounds=bounds, method=method, tol=tol,
                            progress=progress)
 
     def pareto(self, T: int, objectives: Sequence[str] = ("G", "I"), tol: float = 1e-6, method: str = "auto",
                progress: Progress | None = None, executor: Executor | None = None) -> ParetoResult:
         """Every vertex of the Pareto boundary of the achievable objective set of ``M_T``; see
-        ``solver.queries.multi.pareto`` (``executor``: where each round's weighted solves run, e.g. a
+        ``solver.queries.pareto.pareto`` (``executor``: where each round's weighted solves run, e.g. a
         ``solver.run.executor.RayExecutor``; the front is the same on every executor)."""
         return pareto(self.option_model(T, progress), objectives=objectives, tol=tol, method=method,
                       progress=progress, executor=executor)

@@ -7,8 +7,6 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parents[2]
 PACKAGES = ("solver", "service")
 
@@ -25,13 +23,6 @@ FLOORS: tuple[tuple[str, ...], ...] = (
     ("solver.batch", "solver.reproduce", "solver.cli", "solver"),  # front ends and the public API
     ("service",),  # the web service, on top of everything
 )
-# upward imports still to be removed, each with the step that removes it (an entry that no longer occurs fails
-# the test too, so the list cannot go stale)
-PENDING_UPWARD = {
-    # Pareto pricing still lives in the executor module; it moves into the queries
-    ("solver.run.executor", "solver.queries.evaluation"): "Pareto pricing moves to solver/queries",
-    ("solver.cli", "service.main"): "the CLI serves by uvicorn's import string and talks HTTP through httpx",
-}
 
 
 def _module_name(path: Path) -> str:
@@ -119,7 +110,7 @@ def test_floor_finder() -> None:
 
 def test_no_import_circle_in_solver() -> None:
     graph = import_graph()
-    assert "solver.planner" in graph and "solver.queries.multi" in graph  # the parser sees the package
+    assert "solver.planner" in graph and "solver.queries.pareto" in graph  # the parser sees the package
     assert "service.worker" in graph
     # the package __init__ re-exports the public API: importing it from a submodule would be a circle too, so it
     # is checked as an ordinary module except that nothing in solver/ may import it
@@ -129,7 +120,6 @@ def test_no_import_circle_in_solver() -> None:
     assert find_cycle(solver, ignore={"solver"}) is None, find_cycle(solver, ignore={"solver"})
 
 
-@pytest.mark.xfail(strict=True, reason="service/executor.py and service/worker.py import each other (issue 22)")
 def test_no_import_circle_anywhere() -> None:
     graph = import_graph()
     assert find_cycle(graph, ignore=set()) is None, find_cycle(graph, ignore=set())
@@ -142,11 +132,9 @@ def test_every_module_stands_on_a_floor() -> None:
 
 def test_rooms_import_only_downward() -> None:
     up = upward_imports(import_graph())
-    assert up - set(PENDING_UPWARD) == set(), sorted(up - set(PENDING_UPWARD))
-    assert set(PENDING_UPWARD) - up == set(), f"done: strike from PENDING_UPWARD {sorted(set(PENDING_UPWARD) - up)}"
+    assert up == set(), sorted(up)
 
 
-@pytest.mark.xfail(strict=True, reason="the CLI still serves and talks to the service through its modules (issue 22)")
 def test_the_cli_does_not_import_the_service() -> None:
     graph = import_graph()
     assert not {d for d in graph["solver.cli"] if d.split(".")[0] == "service"}
