@@ -46,6 +46,12 @@ OBJECTIVES_CACHE_BYTES = 16 << 20  # policies whose G, I, K at mu0 are kept (eac
 SUBPOLICY_TOL = 1e-11  # relative accuracy of the sub-policies' values (their ties follow SPEC §7)
 
 
+# What an attention query on a model without modes says (the full-observation baseline M_0 is still answered).
+NO_MODES = ("the model declares no attention mode, so only M_0 (full observation) can be solved; attention queries "
+            "need modes: add \"modes\": [{\"name\": ..., \"attended\": [variables]}] to the spec, or import with "
+            "\"modes\": \"by-variable\" (PRISM) or \"by-object\" (RDDL)")
+
+
 class _LRU(OrderedDict[Any, Any]):
     """A dictionary that keeps its ``size`` most recently read or written entries."""
 
@@ -75,7 +81,9 @@ class Planner:
     Parameters
     ----------
     model
-        A validated ``CompiledMDP`` with at least one attention mode.
+        A validated ``CompiledMDP``.  Without attention modes only the full-observation baseline (``m0``) is
+        answered; attention queries raise ``InvalidOptionError`` at ``/modes`` with a hint how to declare modes
+        (unless ``include_null`` offers the null mode).
     convention
         Sensing convention of SPEC §4: ``"decision-full"`` (default) or ``"paper-formula"``.
     include_null
@@ -90,8 +98,6 @@ class Planner:
         if convention not in CONVENTIONS:
             raise InvalidOptionError("/convention", f"unknown sensing convention {convention!r}; "
                                                     f"choose one of {list(CONVENTIONS)}")
-        if not model.modes:
-            raise InvalidOptionError("/modes", "the model declares no attention mode")
         self.model = model
         self.convention = convention
         self.include_null = bool(include_null)
@@ -112,6 +118,8 @@ class Planner:
         if self._subpolicies is None:
             t0 = time.perf_counter()
             modes = list(range(len(self.model.modes))) + ([-1] if self.include_null else [])
+            if not modes:
+                raise InvalidOptionError("/modes", NO_MODES)
             subs = []
             for i, k in enumerate(modes):
                 check_progress(progress, i / len(modes), f"sub-policy of mode {k}")

@@ -36,6 +36,7 @@ the construct and where it is.
 from __future__ import annotations
 
 import contextlib
+import difflib
 import io
 import itertools
 import math
@@ -50,8 +51,9 @@ import numpy as np
 from ..errors import InvalidModelError, ModelTooLargeError
 from ..limits import Limits
 from .sizing import check_domains, check_table
+from .text import read_model_text
 
-__all__ = ["RDDLModel", "load_rddl", "rddl_to_spec"]
+__all__ = ["RDDLModel", "load_rddl", "rddl_to_spec", "repository_problems"]
 
 _SOURCE_FIELDS = ("kind", "domain", "instance", "gamma", "sensing_costs", "modes", "int_ranges", "name")
 # Largest number of outcomes one expression may branch into (a guard against exponential blow-up).
@@ -89,25 +91,47 @@ def _read_texts(d: Mapping[str, Any]) -> tuple[str, str, str]:
             _fail("/instance", "the domain is RDDL text, so the instance must be RDDL text too (non-fluents and "
                                "instance blocks)")
         return dom, inst, "text"
+    info = _repository_problem(dom)
+    try:
+        dpath, ipath = info.get_domain(), info.get_instance(inst)
+    except Exception:
+        _fail("/instance", f"no instance {inst!r} of rddlrepository problem {dom!r}; its instances: "
+                           f"{', '.join(info.list_instances())}")
+    dtext, itext = read_model_text(dpath), read_model_text(ipath)
+    return dtext, itext, f"{dom} instance {inst}"
+
+
+def _repository() -> Any:
     try:
         from rddlrepository.core.manager import RDDLRepoManager
     except ImportError:
-        _fail("/domain", f"{dom!r} is not RDDL text and rddlrepository is not installed "
-                         "(pip install 'attnplan[rddl]')")
-    try:
+        _fail("/domain", "rddlrepository is not installed (pip install 'attnplan[rddl]'); give the RDDL text instead")
+    return RDDLRepoManager()
+
+
+def _repository_problem(name: str) -> Any:
+    """rddlrepository's problem ``name``, or an error that names the close ones (rddlrepository's own error lists
+    every problem over many lines)."""
+    manager = _repository()
+    names = manager.list_problems()
+    if name not in names:
+        lower = {n.lower(): n for n in names}
+        close = [lower[c] for c in difflib.get_close_matches(name.lower(), list(lower), n=3, cutoff=0.6)]
+        _fail("/domain", f"{name!r} is neither RDDL text nor an rddlrepository problem"
+                         + (f"; close: {', '.join(close)}" if close else "")
+                         + " (the problems: attnplan import rddl --list)")
+    with contextlib.redirect_stdout(io.StringIO()):  # rddlrepository prints as it loads
+        return manager.get_problem(name)
+
+
+def repository_problems() -> dict[str, list[str]]:
+    """Every rddlrepository problem, by name, with its instance ids (the names a ``"domain"`` may give)."""
+    manager = _repository()
+    out = {}
+    for name in sorted(manager.list_problems(), key=str.lower):
         with contextlib.redirect_stdout(io.StringIO()):
-            info = RDDLRepoManager().get_problem(dom)
-    except Exception as exc:  # rddlrepository raises plain exceptions for unknown names
-        _fail("/domain", f"no rddlrepository problem {dom!r}: {exc}")
-    try:
-        dpath, ipath = info.get_domain(), info.get_instance(inst)
-    except Exception as exc:
-        _fail("/instance", f"no instance {inst!r} of rddlrepository problem {dom!r}: {exc}")
-    with open(dpath, encoding="utf-8") as fh:
-        dtext = fh.read()
-    with open(ipath, encoding="utf-8") as fh:
-        itext = fh.read()
-    return dtext, itext, f"{dom} instance {inst}"
+            out[name] = list(manager.get_problem(name).list_instances())
+    return out
 
 
 def _parse(domain_text: str, instance_text: str) -> Any:

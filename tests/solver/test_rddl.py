@@ -115,6 +115,15 @@ def test_unknown_repository_problem():
     with pytest.raises(InvalidModelError) as ei:
         compile_spec({"kind": "rddl", "domain": "NoSuchDomain_MDP", "instance": "1"})
     assert ei.value.field == "/domain"
+    # one line, with the names closest to a misspelt one and where to find the rest (rddlrepository's own error
+    # lists all 90 problems over 40 lines)
+    with pytest.raises(InvalidModelError) as ei:
+        compile_spec({"kind": "rddl", "domain": "sysadmin_mdp_ippc2012", "instance": "1"})
+    assert "\n" not in ei.value.reason and "close: SysAdmin_MDP_ippc2011" in ei.value.reason
+    assert "attnplan import rddl --list" in ei.value.reason
+    with pytest.raises(InvalidModelError) as ei:
+        compile_spec({"kind": "rddl", "domain": "SysAdmin_MDP_ippc2011", "instance": "11"})
+    assert ei.value.field == "/instance" and "its instances: 1, 2, 3" in ei.value.reason
 
 
 # ============================================================================ against pyRDDLGym's simulator
@@ -164,17 +173,37 @@ def imported(request):
     return problem, inst, model
 
 
+# IPPC 2014 files written in Latin-1 (an accented name, a Windows dash in their comments): read as pyRDDLGym reads
+# them (they used to end in a UnicodeDecodeError)
+LATIN1 = [("TriangleTireworld_MDP_ippc2014", "1"), ("Tamarisk_MDP_ippc2014", "1")]
+
+
+@pytest.fixture(scope="module", params=LATIN1, ids=["triangletireworld1", "tamarisk1"])
+def latin1(request):
+    problem, inst = request.param
+    return problem, inst, compile_spec({"kind": "rddl", "domain": problem, "instance": inst, "gamma": 0.9})
+
+
 def test_next_state_frequencies_match_pyrddlgym(imported):
+    _check_frequencies(*imported)
+
+
+def test_latin1_files_import_and_match_pyrddlgym(latin1):
+    problem, inst, model = latin1
+    assert model.n_states == 2 ** len(model.variables) and model.modes
+    _check_frequencies(problem, inst, model)
+
+
+def _check_frequencies(problem, inst, model):
+    """Three random (state, action) pairs: pyRDDLGym's sampled successors against attnplan's row (chi-square)."""
     from scipy.stats import chisquare
 
-    problem, inst, model = imported
     env = _env(problem, inst)
     sampler = env.sampler
     sampler.seed(20261216)
     sampler.reset()
     rng = np.random.default_rng(7)
     N = 2500
-    P = model.joint()
     for _ in range(3):
         s = int(rng.integers(model.n_states))
         a = int(rng.integers(model.n_actions))
@@ -184,13 +213,20 @@ def test_next_state_frequencies_match_pyrddlgym(imported):
             _set_state(sampler, model, s)
             obs, _, _ = sampler.step(act)
             counts[_state_of_obs(model, obs)] += 1
-        p = np.asarray(P[a][s].todense()).ravel()
+        e = np.zeros(model.n_states)
+        e[s] = 1.0
+        # row s of P_a, as P_a^T e_s: the joint matrices of a large DBN (Tamarisk's: 50M entries) are not built
+        p = np.asarray(model.chain(np.full(model.n_states, a, dtype=np.int64)).T @ e).ravel()
+        p[np.abs(p) < 1e-15] = 0.0
         assert counts[p == 0].sum() == 0, "pyRDDLGym reached a successor attnplan gives probability 0"
         exp = N * p
         big = exp >= 5
         obs_b = np.append(counts[big], counts[~big].sum())
         exp_b = np.append(exp[big], exp[~big].sum())
         keep = exp_b > 0
+        if keep.sum() == 1:  # one successor (a deterministic step, as most of TriangleTireworld's): all draws
+            assert obs_b[keep][0] == N
+            continue
         pval = chisquare(obs_b[keep], exp_b[keep]).pvalue
         assert pval > 1e-4, (model.state_values(s), model.actions[a], pval)
 
@@ -375,3 +411,18 @@ def test_a_cpt_is_sized_before_it_is_allocated():
                      limits=Limits(max_states=10**12, max_variables=64, max_transitions=50_000_000))
     assert ei.value.field == "/domain"
     assert "the CPT of die-value-seen(1)" in ei.value.reason and "8.39e+07 entries" in ei.value.reason
+
+
+def test_push_your_luck_is_refused_before_its_tables_are_allocated():
+    """PushYourLuck (IPPC 2018) used to end in a 640 MiB allocation traceback: its declared domains exceed the
+    state limit, and with that limit raised, its largest CPT (8.4e7 entries) is refused before it is built."""
+    from solver.errors import ModelTooLargeError
+    from solver.spec import Limits
+
+    src = {"kind": "rddl", "domain": "PushYourLuck_ippc2018", "instance": "1", "gamma": 0.9}
+    with pytest.raises(ModelTooLargeError) as ei:
+        compile_spec(src)
+    assert ei.value.field == "/instance" and "2.1e+07 states > limit" in ei.value.reason
+    with pytest.raises(ModelTooLargeError) as ei:
+        compile_spec(src, limits=Limits(max_states=10**8))
+    assert ei.value.field == "/domain" and "8.39e+07 entries" in ei.value.reason
