@@ -12,13 +12,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from collections.abc import Sequence
-from typing import Any
+from pathlib import Path
+from typing import Any, NoReturn
 
 from .errors import InvalidModelError, InvalidOptionError, PlannerError
-from .planner import Planner
+from .planner import NO_MODES, Planner
 from .presets import preset_model
 from .spec import compile_spec
 
@@ -27,14 +29,17 @@ def parse_T(text: str) -> list[int]:
     """``"4"`` -> [4]; ``"1..4"`` -> [1, 2, 3, 4]; ``"1,3,8"`` -> [1, 3, 8]."""
     try:
         if ".." in text:
-            lo, hi = text.split("..", 1)
-            values = list(range(int(lo), int(hi) + 1))
+            lo, hi = (int(x) for x in text.split("..", 1))
+            if hi < lo:
+                raise argparse.ArgumentTypeError(f"the range {text!r} is empty: write the smaller end first "
+                                                 f"({hi}..{lo})")
+            values = list(range(lo, hi + 1))
         else:
             values = [int(x) for x in text.split(",") if x.strip()]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--T: expected N, A..B or a comma list, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected N, A..B or a comma list of integers, got {text!r}") from None
     if not values or min(values) < 1:
-        raise argparse.ArgumentTypeError(f"--T: values must be integers >= 1, got {text!r}")
+        raise argparse.ArgumentTypeError(f"values must be integers >= 1, got {text!r}")
     return values
 
 
@@ -42,53 +47,70 @@ def parse_weights(text: str) -> tuple[float, float]:
     try:
         parts = [float(x) for x in text.split(",")]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--weights: expected w_G,w_I, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected two numbers w_G,w_I, got {text!r}") from None
     if len(parts) != 2:
-        raise argparse.ArgumentTypeError(f"--weights: expected two numbers w_G,w_I, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected two numbers w_G,w_I, got {text!r}")
     return parts[0], parts[1]
 
 
-def _load(args: argparse.Namespace) -> Any:
-    if args.model:
-        with open(args.model, encoding="utf-8") as fh:
-            return compile_spec(json.load(fh))
-    return preset_model(args.preset)
-
-
 def cmd_solve(args: argparse.Namespace) -> int:
+    """Weighted solves for each ``T``: the library's ``Planner.solve``, or ``POST /v1/solve`` per ``T`` (--url)."""
     t0 = time.perf_counter()
-    model = _load(args)
-    build = time.perf_counter() - t0
-    planner = Planner(model, convention=args.convention, include_null=args.include_null)
-    m0 = planner.m0()
-    rows = []
-    for T in args.T:
-        r = planner.solve(T, weights=args.weights, backend=args.backend, tol=args.tol)
-        rows.append(r)
-    total = time.perf_counter() - t0
+    source = _source(args)
+    if args.url:
+        if args.convention != "decision-full" or args.include_null:
+            raise InvalidOptionError("/convention" if args.convention != "decision-full" else "/include_null",
+                                     "a service (--url) plans with the decision-full convention and without the "
+                                     "null mode: drop --convention/--include-null, or solve here")
+        with ProgressBar(args.progress, "solve") as bar:
+            rows = [_service_query(args, "solve", {**source, "T": T, "weights": list(args.weights),
+                                                   "backend": args.backend, "tol": args.tol}, bar)
+                    for T in args.T]
+        head = f"model {rows[0]['model_id'][:16]} at {args.url}" if rows else f"model at {args.url}"
+        m0 = {"objectives": rows[0]["m0"]} if rows else {}
+        out: dict[str, Any] = {"model_id": rows[0]["model_id"] if rows else None, "m0": m0, "results": rows}
+    else:
+        model = _local_model(source)
+        build = time.perf_counter() - t0
+        planner = Planner(model, convention=args.convention, include_null=args.include_null)
+        m0 = planner.m0().to_dict()
+        rows = []
+        attention = bool(model.modes) or args.include_null
+        with ProgressBar(args.progress, "solve") as bar:
+            for T in args.T if attention else []:
+                rows.append(planner.solve(T, weights=args.weights, backend=args.backend, tol=args.tol,
+                                          progress=bar.callback).to_dict())
+        s = model.summary()
+        head = (f"model {s['name'] or '(unnamed)'}: {s['n_states']} states, {s['n_actions']} actions, "
+                f"{s['n_transitions']} transitions, modes "
+                f"{[m['name'] + '=' + '+'.join(m['attended']) for m in s['modes']]}")
+        out = {"model": s, "m0": m0, "results": rows,
+               "timings": {"build": build, "total": time.perf_counter() - t0}}
+        if not attention:
+            out["attention"] = NO_MODES
     if args.json:
-        out = {"model": model.summary(), "m0": m0.to_dict(), "results": [r.to_dict() for r in rows],
-               "timings": {"build": build, "total": total}}
         json.dump(out, sys.stdout, indent=2)
         print()
         return 0
-    s = model.summary()
-    print(f"model {s['name'] or '(unnamed)'}: {s['n_states']} states, {s['n_actions']} actions, "
-          f"{s['n_transitions']} transitions, modes {[m['name'] + '=' + '+'.join(m['attended']) for m in s['modes']]}")
-    print(f"weights (w_G, w_I) = {rows[0].weights if rows else args.weights}, convention {args.convention}")
-    print(f"M_0 (full observation) task value G = {m0.objectives['G']:.6f}  [bound {m0.bound.value_error:.1e}]")
+    print(head)
+    print(f"weights (w_G, w_I) = {tuple(rows[0]['weights']) if rows else args.weights}, convention {args.convention}")
+    g0 = (out["m0"].get("objectives") or {}).get("G")
+    e0 = (out["m0"].get("bound") or {}).get("value_error")
+    print(f"M_0 (full observation) task value G = {g0:.6f}" + (f"  [bound {e0:.1e}]" if e0 is not None else ""))
+    if "attention" in out:
+        print(f"no T rows: {out['attention']}")
+        return 0
     hdr = (f"{'T':>3} {'G':>12} {'I':>12} {'K':>12} {'weighted':>12} {'G/M_0':>8}  {'option at x0':<14} "
            f"{'backend':<7} {'bound':>8} status")
     print(hdr)
     print("-" * len(hdr))
     for r in rows:
-        o = r.objectives
-        x0 = r.option_at_x0
-        opt = "terminal" if x0.get("terminal") else f"({x0['mode']}, {x0['t']})"
-        ratio = o["G"] / m0.objectives["G"] if m0.objectives["G"] else float("nan")
-        print(f"{r.T:>3} {o['G']:>12.6f} {o['I']:>12.6f} {o['K']:>12.6f} {o['weighted']:>12.6f} {ratio:>8.4f}  "
-              f"{opt:<14} {r.backend:<7} {r.bound.value_error:>8.1e} {r.status.value}")
-    print(f"build {build:.3f} s, total {total:.3f} s")
+        o = r["objectives"]
+        ratio = o["G"] / g0 if g0 else float("nan")
+        print(f"{r['T']:>3} {o['G']:>12.6f} {o['I']:>12.6f} {o['K']:>12.6f} {o['weighted']:>12.6f} {ratio:>8.4f}  "
+              f"{_opt(r['option_at_x0']):<14} {r['backend']:<7} {r['bound']['value_error']:>8.1e} {r['status']}")
+    if not args.url:
+        print(f"build {out['timings']['build']:.3f} s, total {out['timings']['total']:.3f} s")
     return 0
 
 
@@ -102,31 +124,61 @@ def cmd_serve(args: argparse.Namespace) -> int:
 def cmd_reproduce(args: argparse.Namespace) -> int:
     from .reproduce import reproduce
 
-    reproduce(args.preset, args.out)
+    with ProgressBar(args.progress, "reproduce") as bar:
+        res = reproduce(args.preset, args.out, progress=bar.callback)
+    print(f"{len(res.files)} files in {res.out_dir}: {', '.join(Path(f).name for f in res.files)}")
     return 0
 
 
 def cmd_import(args: argparse.Namespace) -> int:
-    """``attnplan import rddl|prism``: write the ordinary attnplan spec of an RDDL or PRISM model as JSON."""
+    """``attnplan import rddl|prism``: write the ordinary attnplan spec of an RDDL or PRISM model as JSON.
+
+    An RDDL domain is a file, or the name of an rddlrepository problem (``--list`` lists them) whose ``--instance``
+    is then an instance id.  Each source field remembers the flag or file it came from, so an error names that."""
     from .importers import import_source
     from .spec import canonical_spec
 
-    with open(args.file, encoding="utf-8") as fh:
-        text = fh.read()
+    if args.list:
+        return _list_rddl(args)
+    if not args.file:
+        raise CliError(f"attnplan import {args.language}: give the model file"
+                       + (" or an rddlrepository problem name (--list shows them)" if args.language == "rddl" else ""))
     src: dict[str, Any] = {"kind": args.language}
+    origins: dict[str, str] = {"kind": ""}
     if args.language == "rddl":
-        src["domain"] = text
+        src["domain"] = _model_text(args.file) if _is_file(args.file) or not _is_name(args.file) else args.file
+        origins["domain"] = args.file
         if args.instance:
-            with open(args.instance, encoding="utf-8") as fh:
-                src["instance"] = fh.read()
+            src["instance"] = _model_text(args.instance) if _is_file(args.instance) or not _is_name(args.instance) \
+                else args.instance
+            origins["instance"] = "--instance"
     else:
-        src["program"] = text
-        src["constants"] = dict(json.loads(args.constants)) if args.constants else {}
-    if args.gamma is not None:
-        src["gamma"] = args.gamma
+        if args.instance:
+            raise InvalidOptionError("/instance", "--instance is for RDDL; a PRISM program sets its constants with "
+                                                  "--constants")
+        src["program"] = _model_text(args.file)
+        origins["program"] = args.file
+        if args.constants:
+            try:
+                consts = json.loads(args.constants)
+            except json.JSONDecodeError as exc:
+                raise InvalidOptionError("/constants", f"not JSON ({exc.msg} at column {exc.colno}); write e.g. "
+                                                       "'{\"p\": 0.8}'") from None
+            if not isinstance(consts, dict):
+                raise InvalidOptionError("/constants", "must be a JSON object, e.g. '{\"p\": 0.8}'")
+            src["constants"] = consts
+            origins["constants"] = "--constants"
     if args.sidecar:
-        with open(args.sidecar, encoding="utf-8") as fh:
-            src.update(json.load(fh))
+        side = _read_json(args.sidecar)
+        if not isinstance(side, dict):
+            raise CliError(f"{args.sidecar}: must be a JSON object of source fields (sensing_costs, modes, ...)")
+        src.update(side)
+        origins.update(dict.fromkeys(side, args.sidecar + ":json"))
+    for flag, key in (("gamma", "gamma"), ("modes", "modes")):
+        if getattr(args, flag) is not None:
+            src[key] = getattr(args, flag)
+            origins[key] = f"--{flag}"
+    args.origins = origins
     spec = canonical_spec(import_source(src))
     compile_spec(spec)  # the written spec is checked before it is written
     out = json.dumps(spec, indent=1)
@@ -138,6 +190,49 @@ def cmd_import(args: argparse.Namespace) -> int:
     return 0
 
 
+def _list_rddl(args: argparse.Namespace) -> int:
+    """``attnplan import rddl --list``: rddlrepository's problems and their instance ids."""
+    from .importers.rddl import repository_problems
+
+    if args.language != "rddl" or args.file:
+        raise CliError("--list lists rddlrepository's problems: attnplan import rddl --list")
+    problems = repository_problems()
+    print(f"{len(problems)} rddlrepository problems (attnplan import rddl NAME --instance ID; POMDP and continuous "
+          "ones are refused with the reason):")
+    width = max(map(len, problems))
+    for name, ids in problems.items():
+        print(f"  {name:<{width}}  instances {_id_list(ids)}")
+    return 0
+
+
+def _id_list(ids: list[str]) -> str:
+    """``1..10`` for a run of consecutive integers, else the ids separated by commas."""
+    if len(ids) > 2 and all(i.isdigit() for i in ids):
+        n = sorted(int(i) for i in ids)
+        if n == list(range(n[0], n[-1] + 1)):
+            return f"{n[0]}..{n[-1]}"
+    return ", ".join(ids)
+
+
+def _is_file(path: str) -> bool:
+    return os.path.isfile(path)
+
+
+def _is_name(text: str) -> bool:
+    """An rddlrepository problem name looks like one (no path separator, no extension): it is looked up."""
+    return os.sep not in text and "." not in os.path.basename(text)
+
+
+def _model_text(path: str) -> str:
+    """A model file's text (UTF-8, else Latin-1: ``solver.importers.text``); a missing file is a ``CliError``."""
+    from .importers.text import read_model_text
+
+    try:
+        return read_model_text(path)
+    except OSError as exc:
+        raise CliError(f"{path}: {exc.strerror or exc}") from None
+
+
 # ================================================================ queries: the library, or a service (--url)
 class CliError(PlannerError):
     """A failure to report on stderr (exit status 2): a service's problem document, an unreachable URL."""
@@ -145,6 +240,10 @@ class CliError(PlannerError):
     def __init__(self, message: str, problem: dict[str, Any] | None = None) -> None:
         super().__init__(message)
         self.problem = problem
+
+
+class NotJSONError(CliError):
+    """A file given as JSON is not JSON (``validate`` reports it as that file's error)."""
 
 
 class ProgressBar:
@@ -239,7 +338,7 @@ def _source(args: argparse.Namespace) -> dict[str, Any]:
     """The request's model source (exactly one of preset, model, model_id)."""
     if args.model_id:
         if not args.url:
-            raise InvalidModelError("/model_id", "--model-id names a model stored in a service: give --url too")
+            raise InvalidModelError("/model_id", "names a model stored in a service: give --url too")
         return {"model_id": args.model_id}
     if args.model:
         return {"model": _read_json(args.model)}
@@ -251,9 +350,11 @@ def _read_json(path: str) -> Any:
         with open(path, encoding="utf-8") as fh:
             return json.load(fh)
     except json.JSONDecodeError as exc:
-        raise InvalidModelError("", f"{path}: not JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
+        raise NotJSONError(f"{path}: not JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
+    except UnicodeDecodeError as exc:
+        raise NotJSONError(f"{path}: not JSON (not UTF-8 text: {exc.reason} at byte {exc.start})") from None
     except OSError as exc:
-        raise CliError(f"{path}: {exc.strerror}") from None
+        raise CliError(f"{path}: {exc.strerror or exc}") from None
 
 
 def _local_model(source: dict[str, Any]) -> Any:
@@ -269,7 +370,7 @@ def parse_bound(text: str) -> dict[str, Any]:
                 return {"objective": obj.strip(), "op": op, "value": float(val)}
             except ValueError:
                 break
-    raise argparse.ArgumentTypeError(f"--bound: expected OBJECTIVE<=VALUE or OBJECTIVE>=VALUE, got {text!r}")
+    raise argparse.ArgumentTypeError(f"expected OBJECTIVE<=VALUE or OBJECTIVE>=VALUE, got {text!r}")
 
 
 def _objectives_list(text: str) -> list[str]:
@@ -311,7 +412,7 @@ def cmd_query(args: argparse.Namespace) -> int:
     body = {**_source(args), **body_of(args)}
     placed = hasattr(args, "executor") and (args.executor != "local" or args.workers != 1 or args.address)
     if args.url and placed:
-        raise InvalidOptionError("/executor", "--executor, --address and --workers place a local run; a service "
+        raise InvalidOptionError("/executor", "places a local run (as --address and --workers do); a service "
                                  "(--url) runs its jobs where ATTNPLAN_EXECUTOR says")
     with ProgressBar(args.progress, args.command) as bar:
         if args.url:
@@ -404,9 +505,13 @@ def print_simulate(d: dict[str, Any]) -> None:
 
 
 def print_sustain(d: dict[str, Any]) -> None:
-    print(f"sustaining bound T = {d['T']} ({'converged' if d['converged'] else 'stopped at T_max'}, tol "
-          f"{d['tol']:g}, T_max {d['T_max']}), weights {tuple(d['weights'])}, sweeps warm {d['sweeps_warm']} "
-          f"vs cold {d['sweeps_cold']}")
+    if d["converged"]:
+        head = f"sustaining bound T = {d['T']} (converged: a larger T raises no value by more than {d['tol']:g})"
+    else:
+        incs = [v.get("max_increment") for v in d["values"] if v.get("max_increment") is not None]
+        head = (f"not converged: no sustaining bound up to T_max = {d['T_max']} (at T = {d['T']} the value still "
+                f"rose by up to {incs[-1] if incs else float('nan'):.3e} > tol {d['tol']:g}; raise --T-max)")
+    print(f"{head}, weights {tuple(d['weights'])}, sweeps warm {d['sweeps_warm']} vs cold {d['sweeps_cold']}")
     print(f"{'T':>3}  {'G':>12}  {'I':>12}  {'K':>12}  {'max increment':>14}  option at x0")
     for v in d["values"]:
         inc = v.get("max_increment")
@@ -443,7 +548,7 @@ def cmd_export(args: argparse.Namespace) -> int:
         else:
             names = [m.name for m in model.modes]
             if args.mode not in names:
-                raise InvalidModelError("/mode", f"--mode: unknown mode {args.mode!r}; one of {names}")
+                raise InvalidModelError("/mode", f"unknown mode {args.mode!r}; one of {names}")
             obj = attentional_mdp(model, names.index(args.mode))
         out = to_prism_explicit(obj, args.out, name, gamma=model.gamma if args.sink else None, dialect=args.dialect)
     out = {"what": args.what, "directory": str(args.out), "name": name, "dialect": args.dialect,
@@ -469,6 +574,9 @@ def _plain(x: Any) -> Any:
 def _validate_local(path: str) -> dict[str, Any]:
     try:
         spec = _read_json(path)
+    except NotJSONError as exc:
+        return {"file": path, "ok": False, "errors": [{"pointer": "", "detail": str(exc).split(": ", 1)[1]}]}
+    try:
         model = compile_spec(spec)
     except InvalidModelError as exc:
         return {"file": path, "ok": False, "errors": [{"pointer": exc.field or "/", "detail": exc.reason}]}
@@ -481,8 +589,8 @@ def _validate_url(args: argparse.Namespace, path: str) -> dict[str, Any]:
     """POST /v1/models: the service validates (and stores) the model; its 422 lists the errors' pointers."""
     try:
         spec = _read_json(path)
-    except InvalidModelError as exc:
-        return {"file": path, "ok": False, "errors": [{"pointer": "/", "detail": exc.reason}]}
+    except NotJSONError as exc:
+        return {"file": path, "ok": False, "errors": [{"pointer": "", "detail": str(exc).split(": ", 1)[1]}]}
     try:
         _, doc, _ = _http(args.url, "POST", "/v1/models", {"model": spec}, args.token)
     except CliError as exc:
@@ -514,7 +622,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
                       f"{s['variables']}, modes {[m['name'] for m in s['modes']]})" +
                       (f", stored as {r['id']}" if r.get("id") else ""))
             for e in r["errors"]:
-                print(f"{r['file']}: {e['pointer'] or '/'}: {e['detail']}")
+                print(f"{r['file']}: " + (f"{e['pointer']}: " if e["pointer"] else "") + e["detail"])
     return 0 if all(r["ok"] for r in results) else 1
 
 
@@ -590,9 +698,9 @@ def _executor(args: argparse.Namespace) -> Any:
     from .executor import make_executor
 
     if args.executor == "local" and args.address:
-        raise InvalidOptionError("/address", "--address is the Ray cluster of --executor ray")
+        raise InvalidOptionError("/address", "the Ray cluster of --executor ray (not of the local executor)")
     if args.executor == "ray" and args.workers != 1:
-        raise InvalidOptionError("/workers", "--workers is the local executor's; a Ray cluster has its own CPUs")
+        raise InvalidOptionError("/workers", "the local executor's threads; a Ray cluster has its own CPUs")
     return make_executor(args.executor, address=args.address, workers=args.workers)
 
 
@@ -623,20 +731,25 @@ def cmd_batch(args: argparse.Namespace) -> int:
     return 0 if res.counts["succeeded"] == len(res.items) else 1
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors: ``attnplan solve: error: argument --T: ... (attnplan solve --help)``,
+    exit status 2 (argparse's own prints the whole usage first)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} ({self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="attnplan", description="Attention-based probabilistic planning.")
+    p = _Parser(prog="attnplan", description="Attention-based probabilistic planning.")
     sub = p.add_subparsers(dest="command", required=True)
     s = sub.add_parser("solve", help="weighted attention-shift solve for one or more T")
-    src = s.add_mutually_exclusive_group()
-    src.add_argument("--preset", default="paper-4x4", help="built-in model (default paper-4x4)")
-    src.add_argument("--model", help="model spec JSON file (docs/model-format.md)")
+    _add_source(s)
     s.add_argument("--T", type=parse_T, default=[1, 2, 3, 4], help="N, A..B or list (default 1..4)")
     s.add_argument("--weights", type=parse_weights, default=(0.7, 0.3), help="w_G,w_I (default 0.7,0.3)")
     s.add_argument("--backend", default="dp", choices=["auto", "dp", "lp"])
     s.add_argument("--convention", default="decision-full", choices=["decision-full", "paper-formula"])
     s.add_argument("--include-null", action="store_true", help="also offer the null mode (sense everything)")
     s.add_argument("--tol", type=float, default=1e-8)
-    s.add_argument("--json", action="store_true", help="machine-readable output")
     s.set_defaults(func=cmd_solve)
     v = sub.add_parser("serve", help="start the REST service")
     v.add_argument("--host", default="127.0.0.1")
@@ -645,11 +758,17 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("reproduce", help="the paper's figures and tables on a preset")
     r.add_argument("preset", nargs="?", default="paper-4x4")
     r.add_argument("--out", default="out/paper-4x4")
+    r.add_argument("--progress", choices=["auto", "always", "never"], default="auto",
+                   help="progress bar on stderr (auto: only on a terminal)")
     r.set_defaults(func=cmd_reproduce)
     im = sub.add_parser("import", help="an RDDL or PRISM model as an attnplan spec (JSON)")
     im.add_argument("language", choices=["rddl", "prism"])
-    im.add_argument("file", help="RDDL domain (may hold the instance too) or PRISM program")
-    im.add_argument("--instance", help="RDDL instance file")
+    im.add_argument("file", nargs="?", help="RDDL domain file (may hold the instance too) or rddlrepository "
+                                            "problem name; PRISM program file")
+    im.add_argument("--instance", help="RDDL instance file, or the instance id of an rddlrepository problem")
+    im.add_argument("--list", action="store_true", help="list rddlrepository's problems and their instances")
+    im.add_argument("--modes", help="attention modes: RDDL by-object (default), by-fluent, none; PRISM by-module "
+                                    "(default), by-variable, none")
     im.add_argument("--constants", help='PRISM constants as JSON, e.g. \'{"p": 0.8}\'')
     im.add_argument("--gamma", type=float, help="discount (required for PRISM, and for RDDL discount 1)")
     im.add_argument("--sidecar", help="JSON object of further source fields (sensing_costs, modes, int_ranges)")
@@ -661,16 +780,67 @@ def build_parser() -> argparse.ArgumentParser:
     _add_executor(b)
     b.add_argument("--out", help="write the outcomes (JSONL) here instead of stdout")
     b.set_defaults(func=cmd_batch)
+    for name, parser in sub.choices.items():  # what each request field was typed as (an error names the flag)
+        parser.set_defaults(flags={a.dest: a.option_strings[-1] for a in parser._actions if a.option_strings},
+                            command=name, parser=parser)
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args, extra = build_parser().parse_known_args(argv)
+    if extra:  # said by the subcommand's parser, so that its --help is the one named
+        args.parser.error(f"unrecognized arguments: {' '.join(extra)}")
     try:
         return int(args.func(args))
     except PlannerError as exc:
-        print(f"attnplan: error: {exc}", file=sys.stderr)
-        return 2
+        print(f"attnplan: error: {_message(exc, args)}", file=sys.stderr)
+    except BrokenPipeError:  # the reader went away (``| head``): nothing more to say (Python's documented recipe)
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
+    except OSError as exc:  # an output file or directory that cannot be written
+        print(f"attnplan: error: {exc.filename + ': ' if exc.filename else ''}{exc.strerror or exc}", file=sys.stderr)
+    except KeyboardInterrupt:
+        print("attnplan: interrupted", file=sys.stderr)
+        return 130
+    return 2
+
+
+# A request field whose flag has another name (the body's "bounds" are the repeated --bound).
+_FIELD_DEST = {"bounds": "bound"}
+
+
+def _where(pointer: str, args: argparse.Namespace) -> str:
+    """What the user typed that a JSON pointer into the request (or an import source) addresses: the flag
+    (``--T: ``), the file and the pointer into it when the user wrote that JSON (``m.json: /gamma: ``), else
+    nothing (no pointer where no JSON was given)."""
+    parts = pointer.split("/")
+    top = parts[1] if len(parts) > 1 else ""
+    if top == "model" and getattr(args, "model", None):  # a service addresses the spec inside the request
+        return f"{args.model}: {'/' + '/'.join(parts[2:]) if len(parts) > 2 else '/'}: "
+    origins: dict[str, str] = getattr(args, "origins", {})
+    if top in origins:
+        origin = origins[top]
+        if origin.endswith(":json"):
+            return f"{origin[:-5]}: {pointer}: "
+        return f"{origin}: " if origin else ""
+    flags: dict[str, str] = getattr(args, "flags", {})
+    dest = _FIELD_DEST.get(top, top)
+    if dest in flags:
+        return f"{flags[dest]}: "
+    if getattr(args, "model", None) and pointer:
+        return f"{args.model}: {pointer}: "
+    return ""
+
+
+def _message(exc: PlannerError, args: argparse.Namespace) -> str:
+    """One line for an error, in the words of the command line (``_where``)."""
+    if isinstance(exc, InvalidModelError):
+        return _where(exc.field, args) + exc.reason
+    if isinstance(exc, CliError) and exc.problem is not None:
+        errs = exc.problem.get("errors") or []
+        if errs:
+            return "; ".join(_where(str(e.get("pointer") or ""), args) + str(e.get("detail")) for e in errs)
+    return " ".join(str(exc).split())
 
 
 if __name__ == "__main__":

@@ -3,20 +3,20 @@
 Figures (PNG and SVG, matplotlib's Agg backend): task reward vs ``T`` with the ``M_0`` line; sensor-deactivating
 reward vs ``T``; the Pareto front at the largest ``T`` (our exact vertices, and the paper's weight-grid points
 labelled ``w_G``); the attention-shift trace of one episode at ``T = 1`` and at the largest ``T`` on the same
-seed.  Numbers go to ``results.md`` and ``results.csv``.  A text progress bar runs on stderr.
+seed.  Numbers go to ``results.md`` and ``results.csv``; progress goes to the caller's callback.
 """
 
 from __future__ import annotations
 
 import csv
 import math
-import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any
 
+from .backends.base import Progress
 from .errors import PlannerError
 from .planner import Planner
 from .presets import preset_model, preset_query
@@ -25,32 +25,18 @@ from .results import jsonable
 FIGURES = ("task_reward_vs_T", "sensor_reward_vs_T", "pareto_front", "attention_trace")
 
 
-class ProgressBar:
-    """A one-line text progress bar (``[#####-----]  50%  message``) on a stream, stderr by default."""
+class _Stages:
+    """The caller's progress callback (or nothing), fed stage by stage and never run backwards (stages estimate
+    their work)."""
 
-    def __init__(self, stream: TextIO | None = None, width: int = 30, enabled: bool = True) -> None:
-        self.stream = stream if stream is not None else sys.stderr
-        self.width = width
-        self.enabled = enabled
-        self._last = ""
+    def __init__(self, progress: Progress | None) -> None:
+        self.progress = progress
         self._frac = 0.0
 
     def __call__(self, frac: float, msg: str = "") -> None:
-        if not self.enabled:
-            return
-        frac = min(1.0, max(self._frac, float(frac)))  # never runs backwards (stages estimate their work)
-        self._frac = frac
-        n = int(round(frac * self.width))
-        line = f"[{'#' * n}{'-' * (self.width - n)}] {100 * frac:3.0f}%  {msg}"
-        pad = max(0, len(self._last) - len(line))
-        self.stream.write("\r" + line + " " * pad)
-        self.stream.flush()
-        self._last = line
-
-    def close(self) -> None:
-        if self.enabled:
-            self.stream.write("\n")
-            self.stream.flush()
+        self._frac = min(1.0, max(self._frac, float(frac)))
+        if self.progress is not None:
+            self.progress(self._frac, msg)
 
 
 @dataclass(frozen=True)
@@ -69,7 +55,7 @@ class ReproduceResult:
                          "numbers": self.numbers, "solve_time": self.solve_time, "timings": self.timings})
 
 
-def _stage(bar: ProgressBar, lo: float, hi: float) -> Any:
+def _stage(bar: _Stages, lo: float, hi: float) -> Any:
     """A progress callback mapping a stage's ``[0, 1]`` onto ``[lo, hi]`` of the bar."""
     def cb(frac: float, msg: str) -> None:
         bar(lo + (hi - lo) * min(1.0, max(0.0, frac)), msg)
@@ -77,7 +63,7 @@ def _stage(bar: ProgressBar, lo: float, hi: float) -> Any:
 
 
 def reproduce(preset: str = "paper-4x4", out_dir: str | Path = "out/paper-4x4", seed: int = 0,
-              pareto_tol: float = 1e-6, episodes: int = 2000, show_progress: bool = True,
+              pareto_tol: float = 1e-6, episodes: int = 2000, progress: Progress | None = None,
               w_G: Sequence[float] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)) -> ReproduceResult:
     """Recompute the paper's experiment on a preset and write its figures, ``results.md`` and ``results.csv``.
 
@@ -93,8 +79,9 @@ def reproduce(preset: str = "paper-4x4", out_dir: str | Path = "out/paper-4x4", 
         Relative tolerance of the exact Pareto front.
     episodes
         Monte-Carlo episodes per ``T`` (estimates with 95% intervals next to the exact values).
-    show_progress
-        Draw the text progress bar on stderr.
+    progress
+        ``progress(fraction, message)`` as the work goes (fractions never decrease); the command line passes its
+        progress bar, drawn only on a terminal.
     w_G
         The paper's weight grid (``w_I = 1 - w_G``).
 
@@ -106,7 +93,7 @@ def reproduce(preset: str = "paper-4x4", out_dir: str | Path = "out/paper-4x4", 
     plt = _pyplot()
 
     t_start = time.perf_counter()
-    bar = ProgressBar(enabled=show_progress)
+    bar = _Stages(progress)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
@@ -242,7 +229,6 @@ def reproduce(preset: str = "paper-4x4", out_dir: str | Path = "out/paper-4x4", 
     files.append(_write_md(out / "results.md", preset, weights, m0.objectives["G"], rows, grid, front, con, sus,
                            episodes, seed, timings))
     bar(1.0, f"done: {len(files)} files in {out}")
-    bar.close()
     return ReproduceResult(preset, str(out), tuple(files), numbers, time.perf_counter() - t_start, timings)
 
 
@@ -350,4 +336,4 @@ def _write_md(path: Path, preset: str, weights: tuple[float, ...], m0G: float, r
     return str(path)
 
 
-__all__ = ["FIGURES", "ProgressBar", "ReproduceResult", "reproduce"]
+__all__ = ["FIGURES", "ReproduceResult", "reproduce"]

@@ -109,9 +109,9 @@ def test_bad_arguments_exit_non_zero_with_a_message(argv: list[str], message: st
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["solve", "--preset", "paper-5x5"], "/preset: unknown preset 'paper-5x5'"),
-    (["solve", "--preset", "paper-4x4", "--T", "1", "--weights", "0,0"], "/weights"),
-    (["solve", "--preset", "paper-4x4", "--T", "1", "--tol", "2"], "/tol"),
+    (["solve", "--preset", "paper-5x5"], "--preset: unknown preset 'paper-5x5'"),
+    (["solve", "--preset", "paper-4x4", "--T", "1", "--weights", "0,0"], "--weights: "),
+    (["solve", "--preset", "paper-4x4", "--T", "1", "--tol", "2"], "--tol: "),
 ])
 def test_planner_errors_exit_2_with_the_field(argv: list[str], message: str,
                                               capsys: pytest.CaptureFixture[str]) -> None:
@@ -127,7 +127,7 @@ def test_invalid_model_file_names_the_field(tmp_path: Path, capsys: pytest.Captu
     path.write_text(json.dumps(spec))
     assert main(["solve", "--model", str(path)]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("attnplan: error: /gamma")
+    assert err.startswith(f"attnplan: error: {path}: /gamma: ")  # a pointer into the JSON the user wrote
 
 
 def test_subprocess_solve_and_failure() -> None:
@@ -141,3 +141,80 @@ def test_subprocess_solve_and_failure() -> None:
     bad = subprocess.run([sys.executable, "-m", "solver.cli", "solve", "--T", "0..2"], cwd=ROOT,
                          capture_output=True, text=True, timeout=600)
     assert bad.returncode == 2 and "--T: values must be integers >= 1" in bad.stderr and not bad.stdout
+
+
+# ------------------------------------------------------------------ every user mistake: exit 2 and one line (#23)
+def _subcommands() -> list[str]:
+    from solver.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, __import__("argparse")._SubParsersAction))
+    return sorted(sub.choices)
+
+
+def _mistakes(tmp: Path) -> list[tuple[str, list[str]]]:
+    """(what, argv) for every subcommand: a missing file, a file or flag that is not JSON, a reversed range, a flag
+    that does not exist."""
+    missing, bad = str(tmp / "missing.json"), tmp / "bad.json"
+    bad.write_text('{"kind": "explicit",')
+    cases: list[tuple[str, list[str]]] = []
+    for q in ("solve", "constrained", "pareto", "simulate", "sustain", "export"):
+        out = ["--out", str(tmp / "x")] if q == "export" else []
+        cases += [("missing file", [q, "--model", missing, *out]), ("bad JSON", [q, "--model", str(bad), *out])]
+        cases.append(("reversed range", [q, "--T-max", "4..1"] if q == "sustain" else [q, "--T", "4..1", *out]))
+    cases += [
+        ("missing file", ["validate", missing]),
+        ("missing file", ["import", "prism", str(tmp / "missing.pm"), "--gamma", "0.9"]),
+        ("missing file", ["import", "rddl", str(tmp / "missing.rddl")]),
+        ("missing file", ["import", "rddl", "SysAdmin_MDP_ippc2011", "--instance", str(tmp / "missing.rddl")]),
+        ("missing file", ["batch", str(tmp / "missing.jsonl")]),
+        ("missing file", ["reproduce", "no-such-preset", "--out", str(tmp / "r")]),
+        ("bad JSON", ["import", "prism", str(ROOT / "examples" / "robot-door.prism"), "--constants", "{p: 0.8}",
+                      "--gamma", "0.9"]),
+        ("bad JSON", ["import", "rddl", str(ROOT / "examples" / "lamps.rddl"), "--sidecar", str(bad)]),
+        ("bad JSON", ["batch", str(bad)]),
+        ("reversed range", ["serve", "--port", "80..8"]),
+    ]
+    positional = {"batch": ["items.jsonl"], "validate": ["m.json"], "import": ["rddl"], "export": ["--out", "x"]}
+    cases += [("bad flag", [c, *positional.get(c, []), "--frobnicate"]) for c in _subcommands()]
+    return cases
+
+
+def test_every_subcommand_answers_a_mistake_with_exit_2_and_one_line(tmp_path: Path,
+                                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    cases = _mistakes(tmp_path)
+    assert {argv[0] for _, argv in cases} == set(_subcommands())  # every subcommand is driven
+    for what, argv in cases:
+        try:
+            rc = main(argv)
+        except SystemExit as exc:  # argparse's usage errors
+            rc = exc.code
+        out, err = capsys.readouterr()
+        lines = err.strip().splitlines()
+        assert rc == 2, (what, argv, rc, err)
+        assert len(lines) == 1 and "Traceback" not in err and not out, (what, argv, err)
+        assert "error" in lines[0], (what, argv, err)
+        if what == "bad flag":
+            assert "--frobnicate" in lines[0] and "--help" in lines[0]
+
+
+def test_mistakes_say_what_the_user_typed(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The flag or file a mistake is in, never a JSON pointer where no JSON was given."""
+    def err_of(*argv: str) -> str:
+        try:
+            main(list(argv))
+        except SystemExit:
+            pass
+        return capsys.readouterr().err.strip()
+
+    assert err_of("solve", "--T", "4..1") == ("attnplan solve: error: argument --T: the range '4..1' is empty: write "
+                                             "the smaller end first (1..4) (attnplan solve --help)")
+    assert err_of("solve", "--model", str(tmp_path / "m.json")).endswith("m.json: No such file or directory")
+    e = err_of("import", "prism", str(ROOT / "examples" / "robot-door.prism"), "--constants", "{p: 0.8}")
+    assert e.startswith("attnplan: error: --constants: not JSON") and "/constants" not in e
+    e = err_of("import", "prism", str(ROOT / "examples" / "robot-door.prism"), "--gamma", "0.9",
+               "--constants", '{"q": 1}')
+    assert e.startswith("attnplan: error: --constants: not a constant of the program") and "/" not in e.split(":")[2]
+    e = err_of("import", "prism", str(ROOT / "examples" / "robot-door.prism"), "--constants", '{"p": 0.8}')
+    assert e.startswith("attnplan: error: --gamma: required")
+    e = err_of("import", "rddl", "SysAdmin_MDP_ippc2012", "--instance", "1")
+    assert e.startswith("attnplan: error: SysAdmin_MDP_ippc2012: ") and "close: SysAdmin_MDP_ippc2011" in e

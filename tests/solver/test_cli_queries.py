@@ -73,9 +73,9 @@ def test_pareto_on_two_local_workers_is_the_same_front(capsys) -> None:
     assert [v["objectives"] for v in two["vertices"]] == [v["objectives"] for v in one["vertices"]]
     assert two["outer"] == one["outer"] and two["n_solves"] == one["n_solves"]
     rc, _, err = run(capsys, "pareto", "--T", "2", "--workers", "2", "--url", "http://127.0.0.1:9")
-    assert rc == 2 and "/executor" in err and "ATTNPLAN_EXECUTOR" in err
+    assert rc == 2 and "--executor: " in err and "ATTNPLAN_EXECUTOR" in err
     rc, _, err = run(capsys, "pareto", "--T", "2", "--address", "127.0.0.1:6379")
-    assert rc == 2 and "/address" in err
+    assert rc == 2 and "--address: " in err
 
 
 def test_simulate(capsys) -> None:
@@ -93,7 +93,7 @@ def test_sustain(capsys) -> None:
     assert d["T"] == lib.T == 4 and not d["converged"]
     assert [v["objectives"]["G"] for v in d["values"]] == pytest.approx([s.objectives["G"] for s in lib.steps])
     rc, out, _ = run(capsys, "sustain", "--T-max", "4")
-    assert rc == 0 and "stopped at T_max" in out
+    assert rc == 0 and out.startswith("not converged: no sustaining bound up to T_max = 4")
 
 
 def test_export_files(capsys, tmp_path: Path) -> None:
@@ -107,7 +107,7 @@ def test_export_files(capsys, tmp_path: Path) -> None:
     d = run_json(capsys, "export", "--what", "mk", "--mode", "f1", "--out", str(tmp_path / "mk"))
     assert Path(d["lab"]).exists()
     rc, _, err = run(capsys, "export", "--what", "mk", "--mode", "f9", "--out", str(tmp_path / "x"))
-    assert rc == 2 and "/mode" in err
+    assert rc == 2 and "--mode: unknown mode 'f9'" in err
 
 
 def test_validate(capsys, tmp_path: Path) -> None:
@@ -119,7 +119,7 @@ def test_validate(capsys, tmp_path: Path) -> None:
     assert rc == 0 and "ok (72 states" in out
     rc, out, _ = run(capsys, "validate", str(good), str(bad), str(broken))
     assert rc == 1
-    assert f"{bad}: /gamma: must be in (0, 1)" in out and f"{broken}: /: " in out and "line 1" in out
+    assert f"{bad}: /gamma: must be in (0, 1)" in out and f"{broken}: not JSON (line 1" in out
     rows = run_json_rc(capsys, 1, "validate", str(bad))
     assert rows == [{"file": str(bad), "ok": False, "errors": [{"pointer": "/gamma", "detail": rows[0]["errors"][0]
                                                                 ["detail"]}]}]
@@ -145,7 +145,7 @@ def test_usage_errors(capsys) -> None:
     rc, _, err = run(capsys, "pareto", "--model-id", "abc")
     assert rc == 2 and "--url" in err
     rc, _, err = run(capsys, "constrained", "--T", "0")
-    assert rc == 2 and "/T" in err
+    assert rc == 2 and "--T: must be an integer >= 1" in err
 
 
 # ------------------------------------------------------------------------------------------- --url
@@ -172,6 +172,23 @@ def url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
 
         os.killpg(proc.pid, signal.SIGTERM)
         proc.wait(30)
+
+
+def test_url_solve_gives_the_library_answer(capsys, url: str) -> None:
+    """``solve --url``: one POST /v1/solve per T, the same objectives as the library's, printed the same way."""
+    local = run_json(capsys, "solve", "--T", "1..3")
+    remote = run_json(capsys, "solve", "--T", "1..3", "--url", url)
+    assert [r["T"] for r in remote["results"]] == [1, 2, 3]
+    for a, b in zip(remote["results"], local["results"], strict=True):
+        for k in ("G", "I", "K", "weighted"):
+            assert a["objectives"][k] == pytest.approx(b["objectives"][k], rel=1e-8)
+        assert a["option_at_x0"] == b["option_at_x0"]
+    assert remote["m0"]["objectives"]["G"] == pytest.approx(local["m0"]["objectives"]["G"], rel=1e-9)
+    rc, out, _ = run(capsys, "solve", "--T", "2", "--url", url)
+    rows = [ln.split() for ln in out.splitlines() if ln[:3].strip() == "2"]
+    assert rc == 0 and len(rows) == 1 and float(rows[0][1]) == pytest.approx(local["results"][1]["objectives"]["G"])
+    rc, _, err = run(capsys, "solve", "--include-null", "--url", url)
+    assert rc == 2 and "--include-null: " in err
 
 
 @pytest.mark.parametrize("argv", [
@@ -212,6 +229,6 @@ def test_url_validate_export_and_errors(capsys, url: str, tmp_path: Path) -> Non
     local = run_json(capsys, "export", "--what", "m0", "--model", str(good), "--out", str(tmp_path / "f"))
     assert Path(d["tra"]).read_text() == Path(local["tra"]).read_text()
     rc, _, err = run(capsys, "pareto", "--T", "0", "--url", url)
-    assert rc == 2 and "422" in err and "/T" in err
+    assert rc == 2 and "--T: " in err and "greater than or equal to 1" in err  # the 422's pointer, as the flag
     rc, _, err = run(capsys, "pareto", "--url", "http://127.0.0.1:9")  # nothing listens on the discard port
     assert rc == 2 and "cannot reach" in err

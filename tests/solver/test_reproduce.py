@@ -3,28 +3,18 @@
 from __future__ import annotations
 
 import csv
-import io
 from pathlib import Path
 
 import pytest
 
 from solver import PlannerError
-from solver.reproduce import FIGURES, ProgressBar, reproduce
-
-
-def test_progress_bar_draws_on_its_stream() -> None:
-    buf = io.StringIO()
-    bar = ProgressBar(stream=buf, width=10)
-    bar(0.5, "half")
-    bar(0.2, "stage estimate went down")  # never runs backwards
-    bar.close()
-    out = buf.getvalue()
-    assert "[#####-----]  50%  half" in out and "[#####-----]  50%  stage" in out and out.endswith("\n")
+from solver.reproduce import FIGURES, reproduce
 
 
 @pytest.mark.slow
-def test_reproduce_paper(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    res = reproduce("paper-4x4", tmp_path / "out", episodes=500)
+def test_reproduce_paper(tmp_path: Path) -> None:
+    seen: list[tuple[float, str]] = []
+    res = reproduce("paper-4x4", tmp_path / "out", episodes=500, progress=lambda f, m: seen.append((f, m)))
     out = tmp_path / "out"
     for stem in FIGURES:
         for ext in ("png", "svg"):
@@ -40,7 +30,8 @@ def test_reproduce_paper(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> 
     G = [float(r["G"]) for r in per_T]
     I = [float(r["I"]) for r in per_T]
     assert G[-1] < G[0] <= res.numbers["M0_G"] + 1e-9 and I[0] == 0.0 and I[-1] > I[0]
-    assert "100%" in capsys.readouterr().err  # the progress bar ran on stderr
+    fractions = [f for f, _ in seen]  # the progress callback: never backwards, ending at 1
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0 and seen[-1][1].startswith("done: ")
 
 
 def test_missing_matplotlib_names_the_plot_extra(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
