@@ -19,10 +19,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
-from .errors import InvalidModelError, InvalidOptionError, PlannerError
+from .common.errors import InvalidModelError, InvalidOptionError, PlannerError
+from .model.presets import preset_model
+from .model.spec import compile_spec
 from .planner import NO_MODES, Planner
-from .presets import preset_model
-from .spec import compile_spec
 
 
 def parse_T(text: str) -> list[int]:
@@ -135,8 +135,8 @@ def cmd_import(args: argparse.Namespace) -> int:
 
     An RDDL domain is a file, or the name of an rddlrepository problem (``--list`` lists them) whose ``--instance``
     is then an instance id.  Each source field remembers the flag or file it came from, so an error names that."""
-    from .importers import import_source
-    from .spec import canonical_spec
+    from .model.importers import import_source
+    from .model.spec import canonical_spec
 
     if args.list:
         return _list_rddl(args)
@@ -192,7 +192,7 @@ def cmd_import(args: argparse.Namespace) -> int:
 
 def _list_rddl(args: argparse.Namespace) -> int:
     """``attnplan import rddl --list``: rddlrepository's problems and their instance ids."""
-    from .importers.rddl import repository_problems
+    from .model.importers.rddl import repository_problems
 
     if args.language != "rddl" or args.file:
         raise CliError("--list lists rddlrepository's problems: attnplan import rddl --list")
@@ -225,7 +225,7 @@ def _is_name(text: str) -> bool:
 
 def _model_text(path: str) -> str:
     """A model file's text (UTF-8, else Latin-1: ``solver.importers.text``); a missing file is a ``CliError``."""
-    from .importers.text import read_model_text
+    from .model.importers.text import read_model_text
 
     try:
         return read_model_text(path)
@@ -527,7 +527,7 @@ PRINTERS: dict[str, Any] = {"constrained": print_constrained, "pareto": print_pa
 # ================================================================ export and validate
 def cmd_export(args: argparse.Namespace) -> int:
     """``M_0``, ``M_T`` (its countdown MDP) or ``M_k`` as Storm/PRISM explicit files (``solver.export``)."""
-    from .abstraction import attentional_mdp
+    from .attention.abstraction import attentional_mdp
     from .export import to_prism_explicit
 
     source = _source(args)
@@ -688,14 +688,14 @@ def _add_queries(sub: Any) -> None:
 
 
 def _add_executor(p: argparse.ArgumentParser) -> None:
-    """Where a local run's parallel work goes (``solver.executor.make_executor``): batch items, Pareto rounds."""
+    """Where a local run's parallel work goes (``solver.run.executor.make_executor``): batch items, Pareto rounds."""
     p.add_argument("--executor", default="local", choices=["local", "ray"])
     p.add_argument("--address", help="Ray cluster address host:port (default: RAY_ADDRESS)")
     p.add_argument("--workers", type=int, default=1, help="local executor threads (default 1)")
 
 
 def _executor(args: argparse.Namespace) -> Any:
-    from .executor import make_executor
+    from .run.executor import make_executor
 
     if args.executor == "local" and args.address:
         raise InvalidOptionError("/address", "the Ray cluster of --executor ray (not of the local executor)")

@@ -10,9 +10,9 @@ import pytest
 
 stormpy = pytest.importorskip("stormpy")
 
-from solver.errors import InvalidModelError  # noqa: E402
-from solver.spec import compile_spec  # noqa: E402
-from solver.weighted import solve_flat_model  # noqa: E402
+from solver.common.errors import InvalidModelError  # noqa: E402
+from solver.model.spec import compile_spec  # noqa: E402
+from solver.queries.weighted import solve_flat_model  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 PROGRAM = (ROOT / "examples" / "robot-door.prism").read_text()
@@ -99,9 +99,9 @@ def test_the_declared_product_is_checked_before_storm_builds_anything(monkeypatc
     """Three [0..1000] variables declare 1e9 states (a 1 KB program used to grow the process by gigabytes while
     the importer listed the product space): refused at /program before Storm explores a state.  The ordering is
     checked on ``extract`` (what the child process runs) in this process, where ``build_model`` can be replaced."""
-    from solver.errors import ModelTooLargeError
-    from solver.importers.storm import extract
-    from solver.spec import Limits
+    from solver.common.errors import ModelTooLargeError
+    from solver.model.importers.storm import extract
+    from solver.model.spec import Limits
 
     def no_build(*args, **kwargs):
         raise AssertionError("stormpy.build_model must not run for a program that is too large")
@@ -120,7 +120,7 @@ def test_the_declared_product_is_checked_before_storm_builds_anything(monkeypatc
 
 
 def test_a_program_within_the_limits_still_imports():
-    from solver.spec import Limits
+    from solver.model.spec import Limits
 
     small = HUGE.replace("1000", "9")
     model = compile_spec({"kind": "prism", "program": small, "gamma": 0.9}, limits=Limits(max_states=1000))
@@ -197,9 +197,9 @@ def test_coin2_2_is_refused_with_a_reason_not_a_crash():
 @pytest.mark.parametrize("name, states", [("dtmc/brp-16-2.pm", "3.95e+08"), ("dtmc/leader-3-5.pm", "1.6e+07")])
 def test_large_examples_are_refused_before_storm_builds_them(monkeypatch, name, states):
     """brp-16-2 and leader-3-5 used to be built (and their product space listed: 6.5 GB) before the size check."""
-    from solver.errors import ModelTooLargeError
-    from solver.importers.storm import extract
-    from solver.spec import Limits
+    from solver.common.errors import ModelTooLargeError
+    from solver.model.importers.storm import extract
+    from solver.model.spec import Limits
 
     text = (EXAMPLES / name).read_text()
     with pytest.raises(ModelTooLargeError) as ei:
@@ -233,7 +233,7 @@ def test_programs_storm_cannot_take_are_named_errors(name, constants, field, wor
 def test_a_crashed_storm_child_becomes_an_error(monkeypatch, tmp_path):
     """The child process that runs Storm dies by a signal: the importer reports it at /program (this process
     lives on).  The child is replaced by one that kills itself with SIGSEGV, as Storm did on coin2-2."""
-    import solver.importers.storm as storm
+    import solver.model.importers.storm as storm
 
     crash = tmp_path / "crash"
     crash.write_text("#!/bin/sh\nkill -SEGV $$\n")
@@ -247,7 +247,7 @@ def test_a_crashed_storm_child_becomes_an_error(monkeypatch, tmp_path):
 def test_a_one_module_program_solves_m0_and_says_attention_needs_modes(tmp_path):
     """stormpy's mdp/slipgrid.nm (one module): M_0 equals Storm's discounted value; attention queries name
     /modes with the hint; ``"modes": "by-variable"`` gives one mode per variable, and then they run."""
-    from solver.errors import InvalidOptionError
+    from solver.common.errors import InvalidOptionError
     from solver.planner import Planner
 
     text = (EXAMPLES / "mdp" / "slipgrid.nm").read_text()

@@ -1,4 +1,4 @@
-"""Storm's side of the PRISM import, run in a child process of its own (``python -m solver.importers.storm``).
+"""Storm's side of the PRISM import, run in a child process of its own (``python -m solver.model.importers.storm``).
 
 ``extract(program, constants, limits)`` parses the program with stormpy, checks it before anything state-sized is
 built (undefined constants, bounds that evaluate to integers once the constants are substituted, the declared
@@ -25,7 +25,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, NoReturn
 
-from ..errors import InvalidModelError, ModelTooLargeError
+from ...common.errors import InvalidModelError, ModelTooLargeError
 from ..limits import Limits
 from .sizing import check_domains
 
@@ -220,7 +220,8 @@ def run_storm(text: str, consts: Mapping[str, Any], limits: Limits) -> dict[str,
     """``extract`` in a child process: its answer, its error re-raised here, or its death as an
     ``InvalidModelError`` at ``/program`` (a signal, or an exit without an answer)."""
     request = pickle.dumps({"program": text, "constants": dict(consts), "limits": limits})
-    root = str(Path(__file__).resolve().parents[2])  # the directory that holds this ``solver`` package
+    package = sys.modules[__name__.partition(".")[0]]
+    root = str(Path(str(package.__file__)).resolve().parents[1])  # the directory that holds this ``solver``
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)}
     proc = subprocess.run([sys.executable, "-m", __name__], input=request, capture_output=True, env=env,
                           check=False)

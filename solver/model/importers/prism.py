@@ -16,7 +16,7 @@ The source object (``docs/model-format.md``, "PRISM")::
 - sensing costs 1 per variable unless named; ``modes``: ``"by-module"`` (default, one mode per module when there
   are several), ``"by-variable"`` (one mode per variable), ``"none"`` or a list of ``{"name", "attended":
   [variables]}``;
-- Storm runs in a child process (``solver.importers.storm``): a program it cannot take, even one that would crash
+- Storm runs in a child process (``solver.model.importers.storm``): a program it cannot take, even one that would crash
   it, is an ``InvalidModelError`` at ``/program``.
 """
 
@@ -27,7 +27,7 @@ import math
 from collections.abc import Mapping
 from typing import Any, NoReturn
 
-from ..errors import InvalidModelError
+from ...common.errors import InvalidModelError
 from ..limits import Limits
 from .storm import run_storm
 
@@ -55,10 +55,10 @@ def _source_constants(d: Mapping[str, Any]) -> dict[str, Any]:
 def prism_to_spec(d: Mapping[str, Any], limits: Any = None) -> dict[str, Any]:
     """The ordinary ``"explicit"`` spec of a ``{"kind": "prism", ...}`` source (see the module docstring).
 
-    Storm runs in a child process (``solver.importers.storm.run_storm``): a program Storm cannot take is an
-    ``InvalidModelError`` at ``/program``, never the end of this process.  ``limits`` (``solver.limits.Limits``,
-    its defaults when None): the declared domains' product and count are checked against them before Storm builds
-    the program (``ModelTooLargeError`` at ``/program``)."""
+    Storm runs in a child process (``solver.model.importers.storm.run_storm``): a program Storm cannot take is an
+    ``InvalidModelError`` at ``/program``, never the end of this process.  ``limits``
+    (``solver.model.limits.Limits``, its defaults when None): the declared domains' product and count are checked
+    against them before Storm builds the program (``ModelTooLargeError`` at ``/program``)."""
     if limits is None:
         limits = Limits()
     for k in d:
