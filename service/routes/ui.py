@@ -26,6 +26,12 @@ async def ui_page() -> FileResponse:
     return FileResponse(STATIC / "ui" / "index.html", media_type="text/html")
 
 
+@router.get("/favicon.ico")
+async def favicon() -> FileResponse:
+    """The page's icon (an SVG, which browsers take at the address they ask for)."""
+    return FileResponse(STATIC / "ui" / "favicon.svg", media_type="image/svg+xml")
+
+
 @router.get("/")
 async def root() -> RedirectResponse:
     return RedirectResponse("/ui")

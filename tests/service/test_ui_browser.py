@@ -116,6 +116,12 @@ def test_page_solve_front_budget_and_episode(page: Any, base: str, shots: Path) 
                                                   "tol": 1e-3}).json()
     circles = page.locator("#plot circle.vertex")
     assert circles.count() == len(front["vertices"]) > 2
+    # the tolerance and the certified error in the same words: the error in reward units and relative
+    text = page.inner_text("#vertex")
+    js_exp = lambda x, d: f"{x:.{d}e}".replace("e-0", "e-").replace("e+0", "e+")  # noqa: E731 - toExponential
+    assert f"certified error {js_exp(front['error'], 2)} in reward units = {js_exp(front['relative_error'], 1)} " \
+           "relative" in text
+    assert "relative tolerance asked: 0.001" in text
     circles.nth(1).hover()
     tip = page.inner_text("#tip")
     v1 = front["vertices"][1]
@@ -124,9 +130,16 @@ def test_page_solve_front_budget_and_episode(page: Any, base: str, shots: Path) 
     circles.nth(1).click()
     chosen = v1["policy"]["option_at_x0"]
     assert f"option at x0 ({chosen['mode']}, {chosen['t']})" in page.inner_text("#vertex")
-    # a budget query at T = 4 and its mixture
+    # the plot's axes: labelled, with round ticks and their numbers
+    assert page.text_content("#plot .label-x") == "G (task reward)"
+    assert page.text_content("#plot .label-y") == "I (sensor-deactivating reward)"
+    for axis, key in (("x", "G"), ("y", "I")):
+        labels = [float(t) for t in page.locator(f"#plot text.tick-{axis}").all_text_contents()]
+        lo, hi = min(v["objectives"][key] for v in front["vertices"]), max(v["objectives"][key]
+                                                                          for v in front["vertices"])
+        assert len(labels) >= 3 and labels == sorted(labels) and labels[0] <= hi and labels[-1] >= lo, (axis, labels)
+    # a budget query at T = 4 and its mixture (the default bound row: K <= 68)
     page.fill("#T", "4")
-    page.fill("#budget-K", "68")
     page.click("#constrained")
     page.wait_for_selector("#mixture tr >> nth=1")
     budget = httpx.post(base + "/v1/constrained", json={"preset": "paper-4x4", "T": 4, "maximize": "G", "bounds": [
@@ -142,9 +155,21 @@ def test_page_solve_front_budget_and_episode(page: Any, base: str, shots: Path) 
                                                   "episodes": 1, "seed": 3}).json()
     trace = sim["trace"]
     assert page.locator("#grid rect").count() == 16
+    # "Play" drives a real controller (/v1/controllers): the same policy, told only what it asks to sense
+    ctl = httpx.post(base + "/v1/controllers", json={"preset": "paper-4x4", "T": 4, "weights": [0.1, 0.9]}).json()
+    ask = ctl["sense_now"]
     for i, s in enumerate(trace[:6]):
+        page.wait_for_function(f"document.getElementById('sense-text').dataset.step === '{i}'")
         assert page.inner_text("#step-text").startswith(f"step {s['time']}: option ({s['mode']}, {s['t']}) "
                                                        f"step {s['step']}, action {s['action']}")
+        obs = {v: s["state"][v] for v in ask}
+        answer = httpx.post(base + f"/v1/controllers/{ctl['id']}/step", json={"observation": obs}).json()
+        seen = ", ".join(f"{k}={v}" for k, v in obs.items())
+        assert page.inner_text("#sense-text").startswith(
+            f"controller senses {'+'.join(ask)} ({seen}) -> action {answer['action']}, option "
+            f"({answer['mode']}, {answer['t']}) step {answer['step']}"), page.inner_text("#sense-text")
+        assert answer["action"] == s["action"] and "the simulator took" not in page.inner_text("#sense-text")
+        ask = answer["sense_next"]
         alive = [v for v in ("agent1", "agent2") if s["state"][v] != "captured"]
         sensed = page.locator("#grid circle.sensed")
         if s["full_sensing"]:
@@ -155,6 +180,114 @@ def test_page_solve_front_budget_and_episode(page: Any, base: str, shots: Path) 
             page.screenshot(path=str(shots / "ui.png"), full_page=True)
         page.click("#next")
     assert page.outside == []  # nothing was loaded from anywhere but the service
+
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _stored(page: Any) -> None:
+    """Wait until the page says the model it was given is stored (or fail with what it says instead)."""
+    page.wait_for_function("(t => t.startsWith('stored as') || t.includes('error') || "
+                           "document.querySelector('#own-out .err'))(document.getElementById('own-out').textContent)")
+    assert page.inner_text("#own-out").startswith("stored as"), page.inner_text("#own-out")
+
+
+def _fresh(page: Any, base: str) -> None:
+    page.goto(base + "/ui")
+    page.wait_for_selector("body[data-ready='1']")
+
+
+def test_own_models_pasted_uploaded_or_stored(page: Any, base: str, tmp_path: Path) -> None:
+    """A JSON spec pasted, an RDDL domain and a PRISM program uploaded as files, a stored model by its id: each
+    becomes the page's model, and a solve on it is the API's answer for it."""
+    _fresh(page, base)
+    page.click("#own summary")
+    spec = (ROOT / "examples" / "light-door-explicit.json").read_text()
+    page.fill("#own-text", spec)
+    page.click("#own-use")
+    _stored(page)
+    model_id = page.inner_text("#own-out").split()[2].rstrip(":")
+    assert page.input_value("#source") == f"id:{model_id}" and "4 states" in page.inner_text("#model-info")
+    page.fill("#T", "2")
+    page.click("#solve")
+    page.wait_for_function("document.getElementById('solve-out').textContent.startsWith('G ')")
+    api = httpx.post(base + "/v1/solve", json={"model_id": model_id, "T": 2, "weights": [0.7, 0.3]}).json()
+    assert f"G {_fmt(api['objectives']['G'])}" in page.inner_text("#solve-out")
+    # an RDDL domain (it holds its instance) and a PRISM program, chosen as files
+    page.set_input_files("#own-file", str(ROOT / "examples" / "lamps.rddl"))
+    page.wait_for_function("document.getElementById('own-kind').value === 'rddl'")
+    page.click("#own-use")
+    _stored(page)
+    lamps = httpx.post(base + "/v1/models", json={"model": {"kind": "rddl", "domain": (
+        ROOT / "examples" / "lamps.rddl").read_text(), "gamma": 0.9}}).json()
+    assert f"{lamps['summary']['n_states']} states" in page.inner_text("#model-info")
+    page.set_input_files("#own-file", str(ROOT / "examples" / "robot-door.prism"))
+    page.wait_for_function("document.getElementById('own-kind').value === 'prism'")
+    page.fill("#own-constants", '{"p": 0.8}')
+    page.click("#own-use")
+    _stored(page)
+    assert "6 states" in page.inner_text("#model-info") and "robot=x" in page.inner_text("#model-info")
+    # a mistake is one line naming the field
+    page.fill("#own-constants", "")
+    page.click("#own-use")
+    page.wait_for_selector("#own-out .err")
+    assert "/model/constants" in page.inner_text("#own-out") and "\n" not in page.inner_text("#own-out")
+    page.select_option("#own-kind", "json")
+    page.fill("#own-text", '{"kind": ')
+    page.click("#own-use")
+    page.wait_for_function("document.getElementById('own-out').textContent.startsWith('not JSON')")
+    # a model stored earlier, by its id
+    page.fill("#stored-id", model_id)
+    page.click("#stored-use")
+    page.wait_for_function(f"document.getElementById('own-out').textContent === 'using stored model {model_id}'")
+    assert page.input_value("#source") == f"id:{model_id}"
+
+
+def test_bounds_on_any_objective(page: Any, base: str) -> None:
+    _fresh(page, base)
+    page.fill("#T", "2")
+    page.select_option("#max", "G")
+    page.locator("#bounds .bound").nth(0).locator(".val").fill("76")
+    page.click("#add-bound")
+    row = page.locator("#bounds .bound").nth(1)
+    row.locator(".obj").select_option("I")
+    row.locator(".op").select_option(">=")
+    row.locator(".val").fill("10")
+    page.click("#constrained")
+    page.wait_for_function("document.getElementById('budget-out').textContent.startsWith('optimal')")
+    api = httpx.post(base + "/v1/constrained", json={"preset": "paper-4x4", "T": 2, "maximize": "G", "bounds": [
+        {"objective": "K", "op": "<=", "value": 76}, {"objective": "I", "op": ">=", "value": 10}]}).json()
+    assert f"G = {_fmt(api['value'])}" in page.inner_text("#budget-out")
+    assert api["status"] == "optimal" and api["objectives"]["I"] >= 10 - 1e-6  # the I bound binds: K alone gives 9.5
+
+
+@pytest.mark.parametrize("width, name", [(1400, "ui-1400.png"), (390, "ui-phone.png")])
+def test_layout_holds_at_desktop_and_phone_width(page: Any, base: str, shots: Path, width: int, name: str) -> None:
+    """Nothing wider than the window, no section over another, the episode's text above its grid (not around
+    it); the favicon is served."""
+    page.set_viewport_size({"width": width, "height": 900})
+    failed: list[str] = []
+    page.on("response", lambda r: failed.append(r.url) if r.status >= 400 else None)
+    _fresh(page, base)
+    page.click("#play")
+    page.wait_for_selector("#grid circle.robot")
+    page.wait_for_function("document.getElementById('sense-text').dataset.step === '0'")
+    assert page.evaluate("document.documentElement.scrollWidth <= document.documentElement.clientWidth")
+    boxes = [page.locator(f"#{s}").bounding_box() for s in ("query", "front", "budget", "episode")]
+    for i, a in enumerate(boxes):
+        assert a["x"] >= 0 and a["x"] + a["width"] <= width + 0.5
+        for b in boxes[i + 1:]:
+            apart = a["x"] + a["width"] <= b["x"] or b["x"] + b["width"] <= a["x"] or \
+                a["y"] + a["height"] <= b["y"] or b["y"] + b["height"] <= a["y"]
+            assert apart, (a, b)
+    text, grid = page.locator("#sense-text").bounding_box(), page.locator("#grid").bounding_box()
+    assert text["y"] + text["height"] <= grid["y"] + 0.5
+    if width >= 1400:
+        assert boxes[0]["y"] == boxes[1]["y"]  # two columns side by side
+    page.screenshot(path=str(shots / name), full_page=True)
+    icon = httpx.get(base + "/favicon.ico")
+    assert icon.status_code == 200 and icon.headers["content-type"].startswith("image/svg+xml")
+    assert failed == []
 
 
 def test_docs_render_offline(page: Any, base: str, shots: Path) -> None:

@@ -2,7 +2,7 @@
 "use strict";
 const $ = (id) => document.getElementById(id);
 const SVGNS = "http://www.w3.org/2000/svg";
-const state = { spec: null, summary: null, trace: [], at: 0 };
+const state = { spec: null, summary: null, trace: [], at: 0, controller: null, answers: [] };
 
 async function api(method, path, body) {
   const r = await fetch(path, { method, headers: body ? { "content-type": "application/json" } : {},
@@ -30,7 +30,10 @@ async function waitJob(location) {  // a long query runs as a job: show its live
   } finally { $("job").style.display = "none"; }
 }
 
-function source() { return { preset: $("source").value }; }
+function source() {  // the selected model: a preset by name, or a stored model by id
+  const [kind, name] = $("source").value.split(/:(.*)/s);
+  return kind === "id" ? { model_id: name } : { preset: name };
+}
 function weights() { const w = Number($("wg").value); return [w, Number((1 - w).toFixed(6))]; }
 function fmt(x, d = 4) { return x === null || x === undefined ? "-" : Number(x).toFixed(d); }
 function opt(o) {
@@ -42,20 +45,75 @@ function opt(o) {
 function fail(el, e) { el.innerHTML = ""; const s = document.createElement("span"); s.className = "err";
   s.textContent = String(e.message || e); el.appendChild(s); }
 
+function addSource(value, label) {
+  let o = [...$("source").options].find((x) => x.value === value);
+  if (!o) { o = document.createElement("option"); o.value = value; o.textContent = label; $("source").appendChild(o); }
+  $("source").value = value;
+}
+
 async function loadModels() {
   const list = await api("GET", "/v1/presets");
-  for (const p of list.presets) {
-    const o = document.createElement("option"); o.value = p.name; o.textContent = `preset ${p.name}`;
-    $("source").appendChild(o);
-  }
+  for (const p of list.presets) addSource(`preset:${p.name}`, `preset ${p.name}`);
+  $("source").value = `preset:${list.presets[0].name}`;
   await pickModel();
 }
 
-async function pickModel() {
-  const p = await api("GET", `/v1/presets/${$("source").value}`);
-  state.spec = p.spec;
-  const m = await api("POST", "/v1/models", { model: p.spec });  // validated and stored: its summary names the modes
-  state.summary = m.summary;
+async function pickModel() {  // the selected model's spec and summary (the grid and the sensed variables need them)
+  const src = source();
+  if (src.preset) {
+    const p = await api("GET", `/v1/presets/${src.preset}`);
+    const m = await api("POST", "/v1/models", { model: p.spec });  // validated and stored: its summary names the modes
+    state.spec = p.spec; state.summary = m.summary;
+  } else {
+    const m = await api("GET", `/v1/models/${src.model_id}`);
+    state.spec = m.spec; state.summary = m.summary;
+  }
+  const s = state.summary;
+  $("model-info").textContent = `${s.n_states} states, ${s.n_actions} actions, modes ` +
+    (s.modes.length ? s.modes.map((m) => `${m.name}=${m.attended.join("+")}`).join(", ") : "none (only M_0)");
+}
+
+function ownSource() {  // the model written in the panel, as a model source of the API
+  const kind = $("own-kind").value, text = $("own-text").value;
+  if (!text.trim()) throw new Error("paste a model or choose a file first");
+  if (kind === "json") {
+    try { return JSON.parse(text); } catch (e) { throw new Error(`not JSON: ${e.message}`); }
+  }
+  const gamma = $("own-gamma").value === "" ? undefined : Number($("own-gamma").value);
+  if (kind === "rddl") {
+    const inst = $("own-instance").value;
+    return { kind: "rddl", domain: text, ...(inst.trim() ? { instance: inst } : {}), ...(gamma ? { gamma } : {}) };
+  }
+  let constants = {};
+  const c = $("own-constants").value.trim();
+  if (c) { try { constants = JSON.parse(c); } catch (e) { throw new Error(`constants: not JSON: ${e.message}`); } }
+  return { kind: "prism", program: text, constants, gamma };
+}
+
+async function useOwn() {
+  const out = $("own-out"); out.textContent = "validating...";
+  try {
+    const m = await api("POST", "/v1/models", { model: ownSource() });
+    addSource(`id:${m.id}`, `yours: ${m.summary.name || "(unnamed)"} ${m.id.slice(0, 10)}`);
+    await pickModel();
+    out.textContent = `stored as ${m.id}: ${m.summary.n_states} states; the queries below now use it`;
+  } catch (e) { fail(out, e); }
+}
+
+async function useStored() {
+  const out = $("own-out"), id = $("stored-id").value.trim();
+  try {
+    if (!id) throw new Error("give a model id (POST /v1/models answers one)");
+    const m = await api("GET", `/v1/models/${encodeURIComponent(id)}`);
+    addSource(`id:${m.id}`, `stored: ${m.summary.name || "(unnamed)"} ${m.id.slice(0, 10)}`);
+    await pickModel();
+    out.textContent = `using stored model ${m.id}`;
+  } catch (e) { fail(out, e); }
+}
+
+function ownKind() {
+  const k = $("own-kind").value;
+  $("own-rddl").hidden = k !== "rddl"; $("own-prism").hidden = k !== "prism"; $("own-gamma-row").hidden = k === "json";
 }
 
 async function solve() {
@@ -64,16 +122,47 @@ async function solve() {
     const r = await api("POST", "/v1/solve", { ...source(), T: Number($("T").value), weights: weights() });
     const o = r.objectives;
     out.textContent = `G ${fmt(o.G)}   I ${fmt(o.I)}   K ${fmt(o.K)}   weighted ${fmt(o.weighted)}\n` +
-      `option at x0 ${opt(r.policy.option_at_x0)}   M_0 G ${fmt(r.m0.G)}   ${r.status}, bound ` +
-      `${Number(r.bound.value_error).toExponential(1)}`;
+      `option at x0 ${opt(r.policy.option_at_x0)}   M_0 G ${fmt(r.m0.G)}   ${r.status}, certified error ` +
+      `${Number(r.bound.value_error).toExponential(1)} (absolute, in reward units)`;
   } catch (e) { fail(out, e); }
 }
 
-function scale(vals, lo, hi) {
+function scale(vals, lo, hi) {  // a linear map of the values' range (padded) onto [lo, hi], with its domain
   let a = Math.min(...vals), b = Math.max(...vals);
   if (b - a < 1e-9) { a -= 1; b += 1; }
   const pad = (b - a) * 0.06; a -= pad; b += pad;
-  return (v) => lo + ((v - a) / (b - a)) * (hi - lo);
+  const f = (v) => lo + ((v - a) / (b - a)) * (hi - lo);
+  f.domain = [a, b];
+  return f;
+}
+
+function ticks(a, b, n = 5) {  // round tick values in [a, b]: steps of 1, 2 or 5 times a power of ten
+  const raw = (b - a) / n, p = 10 ** Math.floor(Math.log10(raw));
+  const step = [1, 2, 5, 10].map((m) => m * p).find((s) => s >= raw);
+  const out = [];
+  for (let v = Math.ceil(a / step) * step; v <= b + 1e-12; v += step) out.push(Number(v.toPrecision(12)));
+  return { values: out, digits: Math.max(0, -Math.floor(Math.log10(step))) };
+}
+
+function axes(svg, sx, sy, W, H, L, B) {
+  const g = el("g", { class: "axis" }, svg);
+  el("line", { x1: L, y1: H - B, x2: W - 10, y2: H - B }, g);
+  el("line", { x1: L, y1: 10, x2: L, y2: H - B }, g);
+  const tx = ticks(...sx.domain), ty = ticks(...sy.domain);
+  for (const v of tx.values) {
+    el("line", { x1: sx(v), y1: H - B, x2: sx(v), y2: H - B + 5, class: "tick-x" }, g);
+    el("text", { x: sx(v), y: H - B + 17, "text-anchor": "middle", class: "tick-x" }, g).textContent =
+      v.toFixed(tx.digits);
+  }
+  for (const v of ty.values) {
+    el("line", { x1: L - 5, y1: sy(v), x2: L, y2: sy(v), class: "tick-y" }, g);
+    el("text", { x: L - 8, y: sy(v) + 4, "text-anchor": "end", class: "tick-y" }, g).textContent =
+      v.toFixed(ty.digits);
+  }
+  el("text", { x: (L + W) / 2, y: H - 4, "text-anchor": "middle", class: "label-x" }, g).textContent =
+    "G (task reward)";
+  el("text", { x: 12, y: (H - B) / 2, transform: `rotate(-90 12 ${(H - B) / 2})`, "text-anchor": "middle",
+               class: "label-y" }, g).textContent = "I (sensor-deactivating reward)";
 }
 
 function el(name, attrs, parent) {
@@ -88,14 +177,10 @@ async function pareto() {
   try {
     const r = await api("POST", "/v1/pareto?mode=async",
                         { ...source(), T: Number($("T").value), objectives: ["G", "I"], tol: Number($("tol").value) });
-    const W = 560, H = 360, L = 60, B = 40;
+    const W = 560, H = 360, L = 70, B = 44;
     const vs = r.vertices;
     const sx = scale(vs.map((v) => v.objectives.G), L, W - 10), sy = scale(vs.map((v) => v.objectives.I), H - B, 10);
-    el("line", { x1: L, y1: H - B, x2: W - 10, y2: H - B, stroke: "#555" }, svg);
-    el("line", { x1: L, y1: 10, x2: L, y2: H - B, stroke: "#555" }, svg);
-    el("text", { x: W / 2, y: H - 8, "text-anchor": "middle" }, svg).textContent = "G (task reward)";
-    el("text", { x: 14, y: H / 2, transform: `rotate(-90 14 ${H / 2})`, "text-anchor": "middle" }, svg)
-      .textContent = "I (sensor-deactivating reward)";
+    axes(svg, sx, sy, W, H, L, B);
     const pts = vs.map((v) => `${sx(v.objectives.G)},${sy(v.objectives.I)}`).join(" ");
     el("polyline", { points: pts, fill: "none", stroke: "#9ab" }, svg);
     const info = $("plot").parentElement;
@@ -106,8 +191,9 @@ async function pareto() {
         `w_G in [${fmt(v.weight_interval[0])}, ${fmt(v.weight_interval[1])}]`;
       c.addEventListener("mouseenter", () => {
         const tip = $("tip"); tip.textContent = text; tip.hidden = false;
-        tip.style.left = `${Number(c.getAttribute("cx")) + 20}px`;
-        tip.style.top = `${Number(c.getAttribute("cy")) + 60}px`;
+        const box = c.getBoundingClientRect(), home = info.getBoundingClientRect();
+        tip.style.left = `${Math.min(box.right - home.left + 8, home.width - 170)}px`;
+        tip.style.top = `${box.bottom - home.top + 8}px`;
       });
       c.addEventListener("mouseleave", () => { $("tip").hidden = true; });
       c.addEventListener("click", () => {
@@ -119,16 +205,36 @@ async function pareto() {
       });
     });
     info.dataset.vertices = String(vs.length);
-    $("vertex").textContent = `${vs.length} vertices, certified error ${Number(r.error).toExponential(2)}; ` +
-      "hover a vertex for its values, click it for its policy";
+    $("vertex").textContent = `${vs.length} vertices; certified error ${Number(r.error).toExponential(2)} in ` +
+      `reward units = ${Number(r.relative_error).toExponential(1)} relative to the front's range (the relative ` +
+      `tolerance asked: ${Number($("tol").value)}); hover a vertex for its values, click it for its policy`;
   } catch (e) { fail($("vertex"), e); }
+}
+
+function addBound(objective = "K", op = "<=", value = "") {
+  const row = document.createElement("div"); row.className = "row bound";
+  row.innerHTML = '<select class="obj"><option>G</option><option>I</option><option>K</option></select>' +
+    '<select class="op"><option>&lt;=</option><option>&gt;=</option></select>' +
+    '<input class="val" type="number" step="any"><button class="del" title="remove this bound">&times;</button>';
+  row.querySelector(".obj").value = objective; row.querySelector(".op").value = op;
+  row.querySelector(".val").value = value;
+  row.querySelector(".del").addEventListener("click", () => row.remove());
+  $("bounds").appendChild(row);
+}
+
+function bounds() {
+  return [...document.querySelectorAll("#bounds .bound")].map((row) => {
+    const v = row.querySelector(".val").value;
+    if (v === "") throw new Error("every bound needs a value (or remove it with ×)");
+    return { objective: row.querySelector(".obj").value, op: row.querySelector(".op").value, value: Number(v) };
+  });
 }
 
 async function constrained() {
   const out = $("budget-out"); out.textContent = "solving...";
   try {
     const r = await api("POST", "/v1/constrained", { ...source(), T: Number($("T").value), maximize: $("max").value,
-      bounds: [{ objective: "K", op: "<=", value: Number($("budget-K").value) }] });
+      bounds: bounds() });
     out.innerHTML = "";
     const head = document.createElement("div");
     if (r.status === "infeasible") {
@@ -184,11 +290,39 @@ function drawGrid() {
     (state.at === state.trace.length - 1 && state.terminal ? " (then every agent is captured)" : "");
 }
 
+// The controller is told, at each step, only the variables it asked to sense (sense_now, then each answer's
+// sense_next), read from the simulator's state; its answers are kept so that stepping back shows them again.
+async function controllerStep() {
+  const i = state.at, s = state.trace[i];
+  if (!state.controller || state.answers[i]) return;
+  const ask = i === 0 ? state.controller.sense_now : state.answers[i - 1].sense_next;
+  const observation = Object.fromEntries(ask.map((v) => [v, s.state[v]]));
+  state.answers[i] = { ask, observation, ...(await api("POST", `/v1/controllers/${state.controller.id}/step`,
+                                                      { observation })) };
+}
+
+function showSensing() {
+  const a = state.answers[state.at], s = state.trace[state.at];
+  if (!a) { $("sense-text").textContent = ""; return; }
+  const seen = Object.entries(a.observation).map(([k, v]) => `${k}=${v}`).join(", ");
+  $("sense-text").textContent = `controller senses ${a.ask.join("+")} (${seen}) -> action ${a.action}, ` +
+    `option (${a.mode}, ${a.t}) step ${a.step}, ${a.steps_left} left; next it senses ${a.sense_next.join("+") || "-"}` +
+    (a.action !== s.action ? `  [the simulator took ${s.action}]` : "");
+  $("sense-text").dataset.step = String(state.at);
+}
+
+async function show() {
+  drawGrid();
+  try { await controllerStep(); showSensing(); } catch (e) { fail($("sense-text"), e); }
+}
+
 async function play() {
   try {
-    const r = await api("POST", "/v1/simulate", { ...source(), T: Number($("T").value), weights: weights(),
-                                                  episodes: 1, seed: Number($("seed").value) });
-    state.trace = r.trace; state.terminal = r.trace_terminal; state.at = 0; drawGrid();
+    const body = { ...source(), T: Number($("T").value), weights: weights() };
+    const r = await api("POST", "/v1/simulate", { ...body, episodes: 1, seed: Number($("seed").value) });
+    state.controller = await api("POST", "/v1/controllers", body);
+    state.answers = []; state.trace = r.trace; state.terminal = r.trace_terminal; state.at = 0;
+    await show();
   } catch (e) { fail($("step-text"), e); }
 }
 
@@ -198,6 +332,20 @@ $("solve").addEventListener("click", solve);
 $("pareto").addEventListener("click", pareto);
 $("constrained").addEventListener("click", constrained);
 $("play").addEventListener("click", play);
-$("next").addEventListener("click", () => { if (state.at < state.trace.length - 1) { state.at++; drawGrid(); } });
-$("prev").addEventListener("click", () => { if (state.at > 0) { state.at--; drawGrid(); } });
+$("next").addEventListener("click", () => { if (state.at < state.trace.length - 1) { state.at++; show(); } });
+$("prev").addEventListener("click", () => { if (state.at > 0) { state.at--; show(); } });
+$("own-kind").addEventListener("change", ownKind);
+$("own-file").addEventListener("change", async () => {
+  const f = $("own-file").files[0];
+  if (!f) return;
+  $("own-text").value = await f.text();
+  if (/\.(nm|pm|prism)$/i.test(f.name)) $("own-kind").value = "prism";
+  else if (/\.rddl$/i.test(f.name)) $("own-kind").value = "rddl";
+  else $("own-kind").value = "json";
+  ownKind();
+});
+$("own-use").addEventListener("click", useOwn);
+$("stored-use").addEventListener("click", useStored);
+$("add-bound").addEventListener("click", () => addBound());
+addBound("K", "<=", 68);
 loadModels().then(() => { document.body.dataset.ready = "1"; }).catch((e) => fail($("solve-out"), e));
