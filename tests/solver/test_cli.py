@@ -218,3 +218,47 @@ def test_mistakes_say_what_the_user_typed(tmp_path: Path, capsys: pytest.Capture
     assert e.startswith("attnplan: error: --gamma: required")
     e = err_of("import", "rddl", "SysAdmin_MDP_ippc2012", "--instance", "1")
     assert e.startswith("attnplan: error: SysAdmin_MDP_ippc2012: ") and "close: SysAdmin_MDP_ippc2011" in e
+
+
+def test_import_rddl_by_repository_name_and_list(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``attnplan import rddl NAME --instance N`` takes rddlrepository's names (it used to look for a file of that
+    name), and ``--list`` shows them with their instance ids."""
+    pytest.importorskip("pyRDDLGym")
+    pytest.importorskip("rddlrepository")
+    from rddlrepository.core.manager import RDDLRepoManager
+
+    from solver.model.spec import compile_spec
+
+    assert main(["import", "rddl", "--list"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    names = RDDLRepoManager().list_problems()
+    assert out[0].startswith(f"{len(names)} rddlrepository problems")
+    assert any(ln.split() == ["SysAdmin_MDP_ippc2011", "instances", "1..10"] for ln in out[1:])
+    assert len(out) == 1 + len(names)
+    path = tmp_path / "sysadmin.json"
+    assert main(["import", "rddl", "SysAdmin_MDP_ippc2011", "--instance", "1", "--gamma", "0.9", "--out",
+                 str(path)]) == 0
+    a = compile_spec(json.loads(path.read_text()))
+    b = compile_spec({"kind": "rddl", "domain": "SysAdmin_MDP_ippc2011", "instance": "1", "gamma": 0.9})
+    assert a.variables == b.variables and a.actions == b.actions and a.n_states == b.n_states
+    np.testing.assert_array_equal(a.R, b.R)
+
+
+def test_solve_on_a_model_without_modes_answers_m0_and_the_hint(tmp_path: Path,
+                                                                capsys: pytest.CaptureFixture[str]) -> None:
+    """A one-module PRISM program imports without modes: ``solve`` prints M_0 (it used to refuse the model) and
+    says how to declare modes; ``--modes by-variable`` on import gives the attention rows."""
+    stormpy = pytest.importorskip("stormpy")
+    program = Path(stormpy.__file__).parent / "examples" / "files" / "mdp" / "slipgrid.nm"
+    plain, modal = tmp_path / "plain.json", tmp_path / "modal.json"
+    assert main(["import", "prism", str(program), "--gamma", "0.9", "--out", str(plain)]) == 0
+    assert main(["import", "prism", str(program), "--gamma", "0.9", "--modes", "by-variable", "--out",
+                 str(modal)]) == 0
+    capsys.readouterr()
+    assert main(["solve", "--model", str(plain), "--T", "1..2"]) == 0
+    out = capsys.readouterr().out
+    assert "M_0 (full observation) task value G = " in out and "no T rows: the model declares no attention mode" in out
+    assert '"modes": "by-variable"' in out
+    doc = run_json(capsys, "--model", str(modal), "--T", "1..2")
+    assert [r["T"] for r in doc["results"]] == [1, 2] and doc["results"][0]["status"] == "optimal"
+    assert doc["results"][1]["objectives"]["G"] <= doc["m0"]["objectives"]["G"] + 1e-9
