@@ -1,4 +1,5 @@
-"""Sparse dynamic programming backend: policy iteration on flat MDPs, value iteration + policy iteration on ``M_T``.
+"""Sparse dynamic programming backend: a short value iteration, then inexact policy iteration (a policy that still
+changes is evaluated to a share of its Bellman gap, a stable one exactly), on flat MDPs and on ``M_T``.
 
 Every answer carries a certified bound from the Bellman residual: for any ``V``,
 ``||V* - V||_inf <= ||T V - V||_inf / (1 - gamma)`` (``T`` contracts with modulus ``gamma`` in the sup norm;
@@ -23,7 +24,7 @@ from .base import BackendSolution, Capabilities, Progress, check_progress
 
 TIE_REL = 1e-9  # SPEC §7: ties within 1e-9 * max(1, |best|) go to the first choice
 DIRECT_MAX_STATES = 60_000  # sparse LU fallback for policy evaluation up to this size
-VI_FIRST_STATES = 5_000  # flat solves above this size start with value iteration (measured 3x faster at 4e4)
+VI_FIRST_STATES = 5_000  # flat solves above this size start with value iteration (a sweep is cheaper than a solve)
 VI_TOL = 1e-2  # value iteration stops here and hands over to (inexact) policy iteration (relative)
 FORCING = 0.1  # inexact policy iteration: a policy that still changes is evaluated to this share of its Bellman gap
 PI_MAX_STEPS = 49  # policy-iteration steps on M_T (each an evaluation and an improvement)
