@@ -12,7 +12,7 @@ machine), with Ray's token authentication on.  Usage (as root, from the reposito
 
 The batch: ``models`` capture worlds (paper-4x4 with different sensing costs), each asked ``budgets`` budget
 questions (max G subject to K <= B at T = 3): ``models x budgets`` scenarios, one warm planner (actor) per model.
-The front: ``solver.multi.pareto`` of (G, I) on paper-4x4's ``M_{front_T}`` at ``front_tol`` (the default, 1e-9
+The front: ``solver.queries.pareto.pareto`` of (G, I) on paper-4x4's ``M_{front_T}`` at ``front_tol`` (the default, 1e-9
 at T = 4, has about 1,600 vertices), its rounds priced on the executor (the extremes and the search's bookkeeping
 in the driver).  The Pareto-style map: ``price_weights`` of 32 weights on paper-4x4's M_4 (the step a Pareto
 search repeats for its open intervals), the option model put into the object store once.  Speedups are ratios of

@@ -21,7 +21,7 @@ Cases (``--list`` prints them):
   depends on ``X_0``; ``neighbour_dbn_spec(n, ring=True)``).
 - ``grid2x3`` (7 values, 117,649 states), ``grid3x3`` (4 values, 262,144 states), T=1..2: variables on a 2-D
   torus, each depending on itself and its (distinct) grid neighbours (``grid_dbn_spec``).
-- IPPC instances through ``solver.importers.rddl`` (``rddlrepository``; gamma 0.9, modes by object, the
+- IPPC instances through ``solver.model.importers.rddl`` (``rddlrepository``; gamma 0.9, modes by object, the
   importer's defaults): ``sysadmin1`` (SysAdmin 2011 inst. 1, 1,024 states, M_0 + T=1..4), ``sysadmin3`` (inst.
   3, 20 computers, 1,048,576 states, M_0 + T=1..2), ``gameoflife1`` / ``gameoflife4`` (Game of Life 2011 inst. 1,
   3x3, and inst. 4, 4x4 = 65,536 states, M_0 + T=1..4), and two more domains: ``wildfire1`` (Wildfire 2014

@@ -134,7 +134,7 @@ def solve_naive(model: Any, subpolicies: Sequence[Any], T: int, weights: Sequenc
 def sampled_power_nnz(chain: Any, n_states: int, T: int, n_rows: int = 64, seed: int = 0) -> np.ndarray:
     """Mean nnz per row of ``P^t``, ``t = 1..T``, over ``n_rows`` uniformly sampled rows (without forming ``P^t``).
 
-    Row ``x`` of ``P^t`` is ``(P^T)^t e_x``: the transposed chain operator (a ``solver.dbn.DBNChain`` or a
+    Row ``x`` of ``P^t`` is ``(P^T)^t e_x``: the transposed chain operator (a ``solver.model.dbn.DBNChain`` or a
     CSR matrix) is applied to a dense block of unit vectors.  All entries are sums of products of
     probabilities, so a structural zero stays exactly 0 and ``> 0`` counts the stored entries.  The sample mean
     times ``n_states`` estimates ``nnz(P^t)`` without bias.

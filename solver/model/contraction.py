@@ -1,6 +1,6 @@
 """Planned tensor contractions of one variable operand with constant factors, executed at BLAS speed.
 
-Every product of the matrix-free DBN operator (``solver.dbn``) is one contraction
+Every product of the matrix-free DBN operator (``solver.model.dbn``) is one contraction
 ``out[o...] = sum_{rest} X[l_X...] * F_1[l_1...] * ... * F_n[l_n...]`` of a state-sized operand ``X`` (a value
 vector, a block of columns, a measure) with the model's small constant factors (CPTs, folded policies).  This
 module does it in two stages:

@@ -7,11 +7,12 @@ the current slice (``x``) and in the next slice (``x'``, intra-slice arcs), per 
 
 as long as the next-slice graph (``j -> i`` when ``X_j'`` is a parent of ``X_i'``) is acyclic.
 
-``DBNTransitions`` serves the ``TransitionOperator`` protocol of ``solver.transitions`` from the CPT factors
+``DBNTransitions`` serves the ``TransitionOperator`` protocol of ``solver.model.transitions`` from the CPT factors
 alone: ``P_a V``, ``P_pi V``, ``P_pi^T mu`` and the attentional MDPs ``Agg_k P_a Proj_k`` are contractions of one
 state-sized operand with the factors, never the joint matrix.  Each is planned once per network by
-``solver.contraction`` (the order by ``opt_einsum``'s optimisers on the actual sizes, consecutive steps fused where
-a time model of flops, memory writes and per-step cost says so) and executed as batched matrix products on views.
+``solver.model.contraction`` (the order by ``opt_einsum``'s optimisers on the actual sizes, consecutive steps fused
+where a time model of flops, memory writes and per-step cost says so) and executed as batched matrix products on
+views.
 
 Work common to the actions is shared (``_SharedActions``): when each action changes one or a few CPTs (the IPPC
 domains' ``reboot(c)``, ``set(cell)``), ``P_a V`` for all actions costs about ``log2(units)`` passes over the
@@ -227,7 +228,7 @@ class _Operand:
 
 def _plan(acc: Sequence[Label], ops: Sequence[_Operand], out: Sequence[Label], size: dict[Label, int],
           any_order: bool = False) -> ContractionPlan:
-    """The contraction of ``acc`` with every operand, planned by ``solver.contraction`` on the actual sizes; a
+    """The contraction of ``acc`` with every operand, planned by ``solver.model.contraction`` on the actual sizes; a
     block's column label is planned at size 1, so that a block is computed column by column exactly as a vector
     block of one column (the bit-for-bit column independence the Pareto pricing relies on)."""
     decide = size
@@ -579,7 +580,7 @@ class _SharedActions:
     (action axis over its actions).  The ``L_u`` of all units are computed by halving (each half's factors
     applied to the other half's intermediate): ``log2(units)`` passes over the factors instead of one per action.
     The transposed products run the same tree backwards (its adjoint), at the same cost.  Every contraction of the
-    tree is planned by ``solver.contraction``; ``flops`` is their sum, compared with the single contraction over
+    tree is planned by ``solver.model.contraction``; ``flops`` is their sum, compared with the single contraction over
     an action axis by ``DBNTransitions`` (the cheaper one runs).
     """
 
