@@ -342,6 +342,12 @@ def occupancy_options(om: OptionModel, choice: np.ndarray, mu0: np.ndarray, tol:
     return d, float(bound.max(initial=0.0)), int(its.max(initial=0))
 
 
+def _residuals(Q: np.ndarray, V: np.ndarray, act: np.ndarray) -> np.ndarray:
+    """Each column's Bellman residual ``max_x |max_o Q(o, x) - V(x)|`` over the decision states (``act``, ``(S, 1)``;
+    0 elsewhere), from option values ``Q`` (``(n_options, S, c)``) and values ``V`` (``(S, c)``)."""
+    return np.abs(np.where(act, Q.max(axis=0), 0.0) - V).max(axis=0, initial=0.0)
+
+
 def weighted_block(om: OptionModel, weights: Sequence[Sequence[float]]) -> np.ndarray:
     """The weighted option rewards of several weight vectors, ``(n_options, S, c)``."""
     return np.stack([om.weighted_rewards(w) for w in weights], axis=-1)
@@ -433,7 +439,7 @@ def solve_options_many(om: OptionModel, weights: Sequence[Sequence[float]], tol:
     cols = np.arange(n)
     if total == 0:
         Q = q_of(V, cols)
-        gap[:] = np.abs(np.where(act, Q.max(axis=0), 0.0) - V).max(axis=0) / np.maximum(1.0, np.abs(V).max(axis=0))
+        gap[:] = _residuals(Q, V, act) / np.maximum(1.0, np.abs(V).max(axis=0, initial=0.0))
     choice = greedy_cols(Q)
     pi_steps = np.zeros(n, dtype=int)
     loose = np.maximum(ev_tol, FORCING * gap)
@@ -452,7 +458,7 @@ def solve_options_many(om: OptionModel, weights: Sequence[Sequence[float]], tol:
         new = greedy_cols(Ql, prefer=np.maximum(ch, 0))
         same = (new == ch).all(axis=0)
         exact = loose[live] <= ev_tol
-        g_l = np.abs(np.where(act, Ql.max(axis=0), 0.0) - Vl).max(axis=0) / np.maximum(1.0, np.abs(Vl).max(axis=0))
+        g_l = _residuals(Ql, Vl, act) / np.maximum(1.0, np.abs(Vl).max(axis=0, initial=0.0))
         loose[live] = np.where(same, ev_tol, np.maximum(ev_tol, FORCING * g_l))  # stable: evaluate it exactly
         choice[:, live] = new
         live = live[~(same & exact)]
@@ -467,8 +473,7 @@ def solve_options_many(om: OptionModel, weights: Sequence[Sequence[float]], tol:
         V[:, moved] = Vm
         sweeps[moved] += n_eval
         Q[:, :, moved] = q_of(Vm, moved)
-    best = np.where(act, Q.max(axis=0), 0.0)
-    residual = np.abs(best - V).max(axis=0) if S else np.zeros(n)
+    residual = _residuals(Q, V, act)
     elapsed = time.perf_counter() - t0
     out = []
     for j in range(n):
