@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from ..common.threads import blas_limited
 from ..model.compiled import CompiledMDP
 from ..model.transitions import Disaggregation, aggregation_matrix
 
@@ -44,6 +45,7 @@ class AttentionalMDP:
         return int(np.prod(self.shape, dtype=np.int64))
 
 
+@blas_limited
 def attentional_mdp(model: CompiledMDP, mode: int, weights: Disaggregation | None = None) -> AttentionalMDP:
     """Build ``M_k`` by aggregation (SPEC §3).
 

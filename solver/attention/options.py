@@ -6,9 +6,7 @@ Nothing here forms ``P_k^t``: option rewards are accumulated by the backward rec
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Any, TypeVar
@@ -18,6 +16,8 @@ import scipy.sparse as sp
 
 from ..common.checks import check_int
 from ..common.errors import InvalidOptionError
+from ..common.threads import blas_limited, engine_threads, parallel_map
+from ..common.threads import set_threads as _set_threads
 from ..model.compiled import CompiledMDP, reward_of_policy
 from .abstraction import SubPolicy
 
@@ -33,43 +33,15 @@ THREAD_MIN_ENTRIES = 200_000
 CHAIN_CACHES = ("chains_T", "_discounted", "_discounted_T")  # built on first use, shared by truncations
 
 
-class _ModeThreads:
-    """Modes' chains are independent within a sweep; scipy's sparse products and BLAS release the GIL, so a small
-    thread pool uses every core on large products (measured 1.7x on two 400k-state products).  ``set_threads(1)``
-    turns it off; products of fewer than ``THREAD_MIN_ENTRIES`` entries never use it."""
-
-    def __init__(self) -> None:
-        self.n = max(1, os.cpu_count() or 1)
-        self.pool: ThreadPoolExecutor | None = None
-
-    def set(self, n: int) -> None:
-        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-            raise InvalidOptionError("/threads", f"must be an integer >= 1, got {n!r}")
-        if n != self.n and self.pool is not None:
-            self.pool.shutdown(wait=True)
-            self.pool = None
-        self.n = n
-
-    def map(self, fn: Callable[[_A], _R], items: Iterable[_A]) -> list[_R]:
-        xs = list(items)
-        if self.n == 1 or len(xs) < 2:
-            return [fn(x) for x in xs]
-        if self.pool is None:
-            self.pool = ThreadPoolExecutor(max_workers=self.n, thread_name_prefix="attnplan-mode")
-        return list(self.pool.map(fn, xs))
-
-
-_THREADS = _ModeThreads()
-
-
 def set_threads(n: int) -> None:
-    """How many threads apply the modes' chains in parallel (default: one per core; 1 turns threading off)."""
-    _THREADS.set(n)
+    """How many threads apply the modes' chains in parallel (default: one per core; 1 turns threading off): the
+    engine's pool, ``solver.common.threads.set_threads``."""
+    _set_threads(n)
 
 
 def mode_threads() -> int:
     """How many threads apply the modes' chains (``set_threads``)."""
-    return _THREADS.n
+    return engine_threads()
 
 
 def per_mode(fn: Callable[[_A], _R], items: Iterable[_A], entries: int) -> list[_R]:
@@ -77,7 +49,7 @@ def per_mode(fn: Callable[[_A], _R], items: Iterable[_A], entries: int) -> list[
     over at least ``THREAD_MIN_ENTRIES`` entries (``entries``: the size of the vector or block each one moves)."""
     if entries < THREAD_MIN_ENTRIES:
         return [fn(x) for x in items]
-    return _THREADS.map(fn, items)
+    return parallel_map(fn, items)
 
 
 def product(P: Any, X: np.ndarray) -> np.ndarray:
@@ -379,6 +351,7 @@ def _sensing_rewards(model: CompiledMDP, saving: np.ndarray, H: np.ndarray, nt: 
     return RI, model.full_cost * H
 
 
+@blas_limited
 def option_model(model: CompiledMDP, subpolicies: Sequence[SubPolicy], T: int,
                  convention: str = "decision-full") -> OptionModel:
     """Build ``M_T`` from the sub-policies (SPEC §4).

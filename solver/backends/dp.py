@@ -19,6 +19,7 @@ import scipy.sparse.linalg as spla
 from ..attention.options import OptionModel
 from ..common.checks import certify, value_scale
 from ..common.results import Status
+from ..common.threads import blas_limited
 from ..model.transitions import TransitionOperator
 from .base import BackendSolution, Capabilities, Progress, check_progress
 
@@ -54,6 +55,7 @@ def greedy(Q: np.ndarray, prefer: np.ndarray | None = None) -> tuple[np.ndarray,
 
 
 # ---------------------------------------------------------------------------------------------- flat MDPs
+@blas_limited
 def evaluate_chain(P_pi: Any, r: np.ndarray, gamma: float, V0: np.ndarray | None = None,
                    rtol: float = 1e-14) -> np.ndarray:
     """Solve ``(I - gamma P_pi) V = r`` (``r`` may be ``(S,)`` or ``(S, c)``; ``P_pi`` a CSR matrix or operator).
@@ -79,6 +81,7 @@ def evaluate_chain(P_pi: Any, r: np.ndarray, gamma: float, V0: np.ndarray | None
     return out.reshape(r.shape)
 
 
+@blas_limited
 def solve_flat(trans: TransitionOperator, R: np.ndarray, gamma: float, tol: float = 1e-9,
                terminal: np.ndarray | None = None, max_iter: int = 1000, progress: Progress | None = None
                ) -> BackendSolution:
@@ -242,6 +245,7 @@ def _columns(choice: np.ndarray, cols: np.ndarray) -> np.ndarray:
     return choice if choice.ndim == 1 else _take(choice, cols)
 
 
+@blas_limited
 def evaluate_columns(om: OptionModel, choice: np.ndarray, rewards: np.ndarray, X0: np.ndarray | None = None,
                      tol: float | np.ndarray = 1e-11, max_iter: int = 5000, krylov: bool | None = None
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -295,6 +299,7 @@ def evaluate_options(om: OptionModel, choice: np.ndarray, rewards: np.ndarray,
     return X, float(bound.max(initial=0.0)), int(its.max(initial=0))
 
 
+@blas_limited
 def occupancy_columns(om: OptionModel, choice: np.ndarray, mu0: np.ndarray, tol: float = 1e-11,
                       max_iter: int = 5000, krylov: bool | None = None
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -368,6 +373,7 @@ def solve_options(om: OptionModel, weights: Sequence[float], tol: float = 1e-9, 
                               progress=progress, allowed=allowed)[0]
 
 
+@blas_limited
 def solve_options_many(om: OptionModel, weights: Sequence[Sequence[float]], tol: float = 1e-9,
                        V0: Sequence[np.ndarray | None] | None = None, max_iter: int = 100_000,
                        progress: Progress | None = None, allowed: np.ndarray | None = None
@@ -485,6 +491,7 @@ def solve_options_many(om: OptionModel, weights: Sequence[Sequence[float]], tol:
     return out
 
 
+@blas_limited
 def below_ceilings(om: OptionModel, weights: Sequence[Sequence[float]], U: np.ndarray, ceilings: np.ndarray,
                    max_sweeps: int = CEILING_SWEEPS) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Whether each weight's optimum at ``mu0`` is at most its ceiling, from an upper start ``U[:, j] >= V*``.
@@ -519,6 +526,7 @@ def below_ceilings(om: OptionModel, weights: Sequence[Sequence[float]], U: np.nd
     return V, ub, met, count
 
 
+@blas_limited
 def optimal_options(om: OptionModel, weights: Sequence[float], V: np.ndarray, bound: float,
                     allowed: np.ndarray | None = None) -> np.ndarray:
     """The options within ties of optimal for ``weights`` in every decision state, given the optimal value ``V``

@@ -30,6 +30,8 @@ import numpy as np
 import opt_einsum as oe
 import scipy.sparse as sp
 
+from ..common.threads import engine_threads, ensure_blas, parallel_map
+
 __all__ = ["BoundContraction", "ContractionPlan", "plan_contraction"]
 
 Label = Hashable
@@ -72,7 +74,10 @@ class _Arrange:
     def __call__(self, A: np.ndarray) -> np.ndarray:
         if self.pre_sum:
             A = A.sum(axis=self.pre_sum)
-        return A.reshape(self.pre).transpose(self.perm).reshape(self.post)
+        view = A.reshape(self.pre).transpose(self.perm)
+        if self.copy and view.size >= SPLIT_MIN_ELEMENTS and engine_threads() > 1:
+            return _parallel_copy(view).reshape(self.post)
+        return view.reshape(self.post)
 
 
 def _arrange(labels: list[Label], drop: set[Label], groups: Sequence[list[Label]], size: dict[Label, int],
@@ -270,6 +275,9 @@ WRITE_FLOPS = 24.0
 # time model and the fused constant has at most this many entries: binary variables otherwise cost one pass
 # over the whole intermediate each for a 2 x 2 product.
 FUSE_MAX_ENTRIES = 1 << 18
+# A step whose result has this many elements is split into one piece per engine thread (``_matmul``): numpy's
+# batched ``matmul`` runs its batch on one thread, and BLAS itself is held to one (``solver.common.threads``).
+SPLIT_MIN_ELEMENTS = 1 << 16
 
 
 def plan_contraction(var_labels: Sequence[Label], const_labels: Sequence[Sequence[Label]],
@@ -501,22 +509,27 @@ class BoundContraction:
         for rs in plan.run_steps:  # each constant X meets, arranged once in the layout its step reads
             B = node[rs.const]
             if rs.sparse_source >= 0:
-                prepared: Any = _block_matrix(B, list(plan.const_labels[rs.sparse_source - 1]),
-                                                 rs.step.sparse_groups, plan.size)  # type: ignore[arg-type]
+                prepared: Any = _row_blocks(_block_matrix(B, list(plan.const_labels[rs.sparse_source - 1]),
+                                                          rs.step.sparse_groups, plan.size),  # type: ignore[arg-type]
+                                            float(np.prod(rs.step.out_shape, dtype=np.float64)))
             else:
                 prepared = np.ascontiguousarray(rs.step.arr_j(B))
             self._ops.append((rs.step, prepared))
 
     def __call__(self, X: np.ndarray) -> np.ndarray:
+        ensure_blas()
+        return self._run(X)
+
+    def _run(self, X: np.ndarray) -> np.ndarray:
         plan = self.plan
         A = X if self._ops else np.array(X)  # (never hand back the caller's array itself)
         for st, prepared in self._ops:
             Ai = st.arr_i(A)
             if st.sparse_groups is not None:
                 nb, nc, nka = Ai.shape
-                A = np.asarray(prepared @ Ai.reshape(nb * nc, nka)).reshape(st.out_shape)
+                A = _sparse_product(prepared, Ai.reshape(nb * nc, nka)).reshape(st.out_shape)
                 continue
-            C = np.matmul(Ai, prepared) if st.i_is_left else np.matmul(prepared, Ai)
+            C = _matmul(Ai, prepared) if st.i_is_left else _matmul(prepared, Ai)
             A = C.reshape(st.out_shape)
         if plan.final_sum:
             A = A.sum(axis=plan.final_sum)
@@ -526,6 +539,76 @@ class BoundContraction:
             return A if A.flags.c_contiguous else A.copy()  # (ascontiguousarray would make a 0-d result 1-d)
         A = A.reshape(plan.broadcast)
         return np.array(np.broadcast_to(A, tuple(plan.size[lab] for lab in plan.out_labels)))
+
+
+def _parallel_copy(view: np.ndarray) -> np.ndarray:
+    """A C-contiguous copy of a (transposed) view, its pieces along the first axis longer than one copied at
+    once on the engine's threads: a transposing copy is bound by memory, which one core does not saturate."""
+    out = np.empty(view.shape)
+    n = engine_threads()
+    axis = next((k for k, d in enumerate(view.shape) if d >= n), None)
+    if axis is None:
+        out[...] = view
+        return out
+    lead = (slice(None),) * axis
+
+    def one(cut: tuple[int, int]) -> None:
+        piece = lead + (slice(*cut),)
+        out[piece] = view[piece]
+    parallel_map(one, _cuts(view.shape[axis], n))
+    return out
+
+
+def _cuts(n: int, parts: int) -> list[tuple[int, int]]:
+    return [(n * i // parts, n * (i + 1) // parts) for i in range(parts)]
+
+
+def _matmul(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """``np.matmul(A, B)`` of two 3-D arrays (batch axes of length 1 broadcast), split over the engine's threads
+    when the result is large: by batch where there are enough, else by the rows (or columns) of the result.  The
+    split depends only on the shapes and the thread count, and each piece sums over the same inner axis."""
+    shape = (max(A.shape[0], B.shape[0]), A.shape[1], B.shape[2])
+    n = engine_threads()
+    if n == 1 or shape[0] * shape[1] * shape[2] < SPLIT_MIN_ELEMENTS:
+        return np.matmul(A, B)
+    out = np.empty(shape)
+    if shape[0] >= n:
+        def one(cut: tuple[int, int]) -> None:
+            lo, hi = cut
+            np.matmul(A[lo:hi] if A.shape[0] > 1 else A, B[lo:hi] if B.shape[0] > 1 else B, out=out[lo:hi])
+        parallel_map(one, _cuts(shape[0], n))
+    elif shape[1] >= n:
+        def one(cut: tuple[int, int]) -> None:
+            lo, hi = cut
+            np.matmul(A[:, lo:hi], B, out=out[:, lo:hi])
+        parallel_map(one, _cuts(shape[1], n))
+    else:
+        def one(cut: tuple[int, int]) -> None:
+            lo, hi = cut
+            out[:, :, lo:hi] = np.matmul(A, B[:, :, lo:hi])
+        parallel_map(one, _cuts(shape[2], n))
+    return out
+
+
+def _row_blocks(M: sp.csr_matrix, out_elements: float) -> sp.csr_matrix | list[tuple[int, int, sp.csr_matrix]]:
+    """A sparse constant as it is applied: whole, or (for a large result) in one block of rows per engine thread."""
+    n = engine_threads()
+    if n == 1 or out_elements < SPLIT_MIN_ELEMENTS or M.shape[0] < n:
+        return M
+    return [(lo, hi, M[lo:hi]) for lo, hi in _cuts(M.shape[0], n)]
+
+
+def _sparse_product(M: sp.csr_matrix | list[tuple[int, int, sp.csr_matrix]], X: np.ndarray) -> np.ndarray:
+    """``M @ X`` (``M`` from ``_row_blocks``: its row blocks multiplied at once on the engine's threads)."""
+    if not isinstance(M, list):
+        return np.asarray(M @ X)
+    out = np.empty((M[-1][1], X.shape[1]))
+
+    def one(block: tuple[int, int, sp.csr_matrix]) -> None:
+        lo, hi, Mb = block
+        out[lo:hi] = Mb @ X
+    parallel_map(one, M)
+    return out
 
 
 def _run_dense(st: _Step, A: np.ndarray, B: np.ndarray) -> np.ndarray:
