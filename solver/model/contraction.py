@@ -263,6 +263,12 @@ class ContractionPlan:
         """The time model the planner minimises, in flops: flops, writes and a fixed cost per step."""
         return self.flops + WRITE_FLOPS * self.writes + STEP_OVERHEAD_FLOPS * self.n_steps
 
+    def first_steps(self, k: int) -> tuple[float, float]:
+        """Flops and time-model cost of the first ``k`` steps on ``X`` alone (a caller that stops there)."""
+        steps = self.run_steps[:k]
+        return (sum(rs.step.flops for rs in steps),  # (a sparse step's count: its dense one, an upper bound)
+                sum(_step_cost(rs.step) for rs in steps))
+
     def bind(self, consts: Sequence[np.ndarray]) -> BoundContraction:
         """The plan with its constant arrays (``consts`` in the order of ``const_labels``)."""
         return BoundContraction(self, consts)
@@ -520,17 +526,23 @@ class BoundContraction:
         ensure_blas()
         return self._run(X)
 
+    def step(self, k: int, A: np.ndarray) -> np.ndarray:
+        """Step ``k`` alone, on the intermediate the steps before it leave (``X`` itself for ``k = 0``): the
+        result, laid out as ``plan.run_steps[k].step.out_labels``."""
+        ensure_blas()
+        st, prepared = self._ops[k]
+        Ai = st.arr_i(A)
+        if st.sparse_groups is not None:
+            nb, nc, nka = Ai.shape
+            return _sparse_product(prepared, Ai.reshape(nb * nc, nka)).reshape(st.out_shape)
+        C = _matmul(Ai, prepared) if st.i_is_left else _matmul(prepared, Ai)
+        return C.reshape(st.out_shape)
+
     def _run(self, X: np.ndarray) -> np.ndarray:
         plan = self.plan
         A = X if self._ops else np.array(X)  # (never hand back the caller's array itself)
-        for st, prepared in self._ops:
-            Ai = st.arr_i(A)
-            if st.sparse_groups is not None:
-                nb, nc, nka = Ai.shape
-                A = _sparse_product(prepared, Ai.reshape(nb * nc, nka)).reshape(st.out_shape)
-                continue
-            C = _matmul(Ai, prepared) if st.i_is_left else _matmul(prepared, Ai)
-            A = C.reshape(st.out_shape)
+        for k in range(len(self._ops)):
+            A = self.step(k, A)
         if plan.final_sum:
             A = A.sum(axis=plan.final_sum)
         if plan.final_perm is not None:

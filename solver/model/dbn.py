@@ -269,7 +269,8 @@ class DBNTransitions:
         self._joint: tuple[sp.csr_matrix, ...] | None = None
         self._plans: dict[Hashable, ContractionPlan] = {}
         self._bound: dict[Hashable, BoundContraction] = {}
-        self._use_tree: dict[int, bool] = {}
+        self._use_tree: dict[int, bool] = {}  # the action-sharing tree for sum_a P_a^T (and as a forward candidate)
+        self._use_forward: dict[int, str] = {}  # how every action's product is computed ("plain", "tree", "prefix")
         n = dbn.n_vars
         self._size: dict[Label, int] = {_ACTION: dbn.n_actions}
         for i, d in enumerate(dbn.shape):
@@ -337,17 +338,46 @@ class DBNTransitions:
             self._use_tree[kind] = use
         return self._sharing.tree(width) if use else None
 
+    def _forward(self, width: int) -> _Tree | _Prefix | None:
+        """What computes every action's product for this block width (``apply_actions``): the cheapest in the
+        planner's time model of one contraction over the action axis (``None``), the action-sharing tree and prefix
+        sharing (``_Prefix``); decided once for vectors and once for blocks."""
+        kind = min(width, 1)
+        how = self._use_forward.get(kind)
+        if how is None:
+            sh = self._sharing
+            how = "tree" if self._shared_tree(width) is not None else "plain"
+            if sh.units:
+                tree_or_plain = self.cost_of(how, kind)
+                if sh.prefix(kind).cost < tree_or_plain:
+                    how = "prefix"
+            self._use_forward[kind] = how
+        if how == "prefix":
+            return self._sharing.prefix(width)
+        return self._sharing.tree(width) if how == "tree" else None
+
+    def cost_of(self, how: str, kind: int) -> float:
+        """The planned cost of computing every action's product one way (``"plain"``, ``"tree"``, ``"prefix"``)."""
+        if how == "tree":
+            return self._sharing.tree(kind).cost
+        if how == "prefix":
+            return self._sharing.prefix(kind).cost
+        size = dict(self._size)
+        size[_COLUMN] = 1
+        col = [_COLUMN] if kind else []
+        return _plan(self._next_labels + col, self._ops, [_ACTION] + self._cur_labels + col, size).cost
+
     @property
     def work_per_sweep(self) -> float:
         """Flops of ``apply_actions`` on one vector: those of the contractions it executes."""
-        tree = self._shared_tree(0)
-        return tree.flops if tree is not None else self._sweep_plan.flops
+        fwd = self._forward(0)
+        return fwd.flops if fwd is not None else self._sweep_plan.flops
 
     @property
     def cost_per_sweep(self) -> float:
         """``apply_actions`` on one vector in the planner's time model (flops, writes, steps: all in flops)."""
-        tree = self._shared_tree(0)
-        return tree.cost if tree is not None else self._sweep_plan.cost
+        fwd = self._forward(0)
+        return fwd.cost if fwd is not None else self._sweep_plan.cost
 
     @property
     def largest_intermediate(self) -> int:
@@ -368,10 +398,10 @@ class DBNTransitions:
         if np.ndim(V) == 2:
             return _by_column(self.apply_actions, V, axis=-1)
         X, col, block = self._block(V)
-        tree = self._shared_tree(V.shape[1] if block else 0)
-        if tree is not None:
+        fwd = self._forward(V.shape[1] if block else 0)
+        if fwd is not None:
             out = np.empty((self.n_actions,) + X.shape)
-            tree.forward(X, out)
+            fwd.forward(X, out)
         else:
             out = self._contract("fwd", X, self._next_labels + col, [_ACTION] + self._cur_labels + col)
         out = out.reshape((self.n_actions,) + np.shape(V))
@@ -632,12 +662,20 @@ class _SharedActions:
         self.common = [j for j in range(dbn.n_vars) if j not in in_unit]
         self.useful = len(self.units) >= 2
         self._trees: dict[int, _Tree] = {}
+        self._prefixes: dict[int, _Prefix] = {}
 
     def tree(self, width: int) -> _Tree:
         """The planned and bound tree for blocks of ``width`` columns (0: vectors)."""
         t = self._trees.get(width)
         if t is None:
             t = self._trees[width] = _Tree(self, width)
+        return t
+
+    def prefix(self, width: int) -> _Prefix:
+        """The planned and bound prefix sharing for blocks of ``width`` columns (0: vectors)."""
+        t = self._prefixes.get(width)
+        if t is None:
+            t = self._prefixes[width] = _Prefix(self, width)
         return t
 
 
@@ -738,6 +776,69 @@ class _Tree:
             return out
         Z = run(self.root)
         return self.common_adj(Z) if self.common_adj is not None else Z
+
+
+class _Prefix:
+    """``P_a V`` for every action by sharing the prefixes of one contraction order (``_SharedActions``' units).
+
+    The contraction of ``V`` with every factor at its default is planned once (``solver.model.contraction``: its
+    steps meet the factors in the order the optimiser chose).  A unit's actions differ from the default only in the
+    unit's factors, so up to the step that first meets one of them their product *is* the default's: from the
+    intermediate after the steps before it, each unit finishes by its own contraction (its factors with the action
+    axis over its actions, and the factors the default had not met yet).  On a model whose interaction graph has no
+    good halving (SysAdmin's random network), this costs about half of the contraction over the action axis, where
+    the halving tree (``_Tree``) costs more than it.  Forward products only: the transposed ones run the tree or the
+    single contraction (``DBNTransitions._shared_tree``).
+    """
+
+    def __init__(self, sh: _SharedActions, width: int) -> None:
+        op = sh.op
+        self.sh = sh
+        col = [_COLUMN] if width else []
+        size = dict(op._size)
+        size[_COLUMN] = max(1, width)
+        for u, acts in enumerate(sh.actions):
+            size[(_ACTION, u)] = len(acts)
+        ylabels = op._next_labels + col
+        out = op._cur_labels + col
+        plan = _plan(ylabels, sh.default, out, size)
+        n = 1 + len(sh.default)
+        holds: dict[int, frozenset[int]] = {k: frozenset([k]) for k in range(n)}
+        for cs in plan.const_steps:
+            holds[cs.new] = holds[cs.a] | holds[cs.b]
+        met = [sorted(t - 1 for t in holds[rs.const]) for rs in plan.run_steps]  # the factors each step meets
+        unit_of = {j: u for u, unit in enumerate(sh.units) for j in unit}
+        first: dict[int, int] = {}
+        for k, factors in enumerate(met):
+            for j in factors:
+                if j in unit_of:
+                    first.setdefault(unit_of[j], k)
+        self.steps = max(first.values())  # default steps run: those before the last unit's first one
+        self.default = plan.bind([o.table for o in sh.default])
+        labels_before = [list(ylabels)] + [list(rs.step.out_labels) for rs in plan.run_steps]
+        self.finish: dict[int, list[tuple[int, BoundContraction]]] = {}
+        self.flops, self.cost = plan.first_steps(self.steps)
+        leaf_ops = [[_Operand(np.stack([op.dbn.factors[j].tables[a] for a in sh.actions[u]]),
+                              [(_ACTION, u)] + sh.default[j].labels) for j in unit]
+                    for u, unit in enumerate(sh.units)]
+        for u in sorted(first, key=lambda u: (first[u], u)):
+            k = first[u]
+            done = {j for factors in met[:k] for j in factors}
+            rest = [sh.default[j] for j in range(len(sh.default)) if j not in done and j not in sh.units[u]]
+            ops = leaf_ops[u] + rest
+            fin = _plan(labels_before[k], ops, [(_ACTION, u)] + out, size)
+            self.flops += fin.flops
+            self.cost += fin.cost
+            self.finish.setdefault(k, []).append((u, fin.bind([o.table for o in ops])))
+
+    def forward(self, X: np.ndarray, out: np.ndarray) -> None:
+        """``out[a] = P_a X`` for every action (``out`` shaped ``(A,) + X.shape``, terminal rows not fixed)."""
+        Z = X
+        for k in range(self.steps + 1):
+            for u, fin in self.finish.get(k, ()):
+                out[list(self.sh.actions[u])] = fin(Z).reshape((-1,) + out.shape[1:])
+            if k < self.steps:
+                Z = self.default.step(k, Z)
 
 
 class _PolicyFactors:
@@ -941,9 +1042,10 @@ class DBNChain:
                                          size).flops}
                 if f.fits:
                     costs["fold"] = _plan(op._cur_labels + col, f.estimate(), op._next_labels + col, size).flops
-            else:
-                costs = {"select": _plan(op._next_labels + col, op._ops, [_ACTION] + op._cur_labels + col,
-                                         size).flops}
+            else:  # every action's product as apply_actions computes it, then the policy's rows
+                fwd = op._forward(1 if block else 0)
+                costs = {"select": fwd.flops if fwd is not None else _plan(
+                    op._next_labels + col, op._ops, [_ACTION] + op._cur_labels + col, size).flops}
                 if f.fits:
                     costs["fold"] = _plan(op._next_labels + col, f.estimate(), op._cur_labels + col, size).flops
             g = self.gather

@@ -580,9 +580,12 @@ def test_planner_m0_and_subpolicy_values_equal_brute_force(seed: int) -> None:
 #                          SPARSE_DENSITY / SPARSE_MIN_ENTRIES (a constant is applied as a block-diagonal sparse
 #                          matrix when big and sparse enough), FUSE_MAX_ENTRIES (consecutive steps on X fused, their
 #                          constants multiplied first: 0 fuses none) and STEP_OVERHEAD_FLOPS (a huge per-step cost
-#                          fuses every pair that fits); and the action-sharing tree of DBNTransitions
-#                          (``_use_tree[width]``, decided once per block width: "tree" forces it where the model
-#                          has an action-dependent factor, "no-tree" forbids it).
+#                          fuses every pair that fits); and how DBNTransitions computes every action's product
+#                          (``_use_forward[width]``: "plain" one contraction over the action axis, "tree" the
+#                          action-sharing halving tree, "prefix" the units finished from the shared prefixes of one
+#                          contraction order) and the transposed sum (``_use_tree[width]``: the tree or not), each
+#                          decided once per block width: "tree" forces the tree both ways where the model has an
+#                          action-dependent factor, "prefix" forces prefix sharing forward, "no-tree" forbids both.
 #
 # When the rewrite renames or drops these, the helpers raise HookMissing and the tests below SKIP with that
 # message (the public tests above still run): adapt these two helpers to the new engine's internal choices.
@@ -597,20 +600,27 @@ FACTOR_FORMS = {
     "no-fuse": {"FUSE_MAX_ENTRIES": 0},
     "fuse-all": {"STEP_OVERHEAD_FLOPS": 1e30},
     "tree": {},
+    "prefix": {},
     "no-tree": {},
 }
-TREE_FORMS = {"tree": True, "no-tree": False}
+TREE_FORMS = {"tree": ("tree", True), "prefix": ("prefix", False), "no-tree": ("plain", False)}
 
 
 def force_tree(op: DBNTransitions, form: str) -> None:
-    """For the "tree"/"no-tree" forms: pre-decide the action-sharing tree for every block width the checks use."""
+    """For the "tree"/"prefix"/"no-tree" forms: pre-decide how every action's product and the transposed sum are
+    computed, for every block width the checks use."""
     if form not in TREE_FORMS:
         return
-    if not hasattr(op, "_use_tree") or not hasattr(op, "_sharing"):
-        raise HookMissing("DBNTransitions._use_tree / _sharing no longer exist")
-    use = TREE_FORMS[form] and bool(op._sharing.units)
+    if not all(hasattr(op, a) for a in ("_use_tree", "_use_forward", "_sharing")):
+        raise HookMissing("DBNTransitions._use_tree / _use_forward / _sharing no longer exist")
+    forward, tree = TREE_FORMS[form]
+    shared = bool(op._sharing.units)
     for kind in (0, 1):  # vectors, blocks
-        op._use_tree[kind] = use
+        op._use_tree[kind] = tree and shared
+        op._use_forward[kind] = forward if shared else "plain"
+    engine = type(op._forward(0)).__name__
+    assert engine == {"tree": "_Tree", "prefix": "_Prefix", "plain": "NoneType"}[forward if shared else "plain"], \
+        f"the forcing did not take: {engine}"
 
 
 def forced_chains(op: DBNTransitions, pi: np.ndarray) -> dict[str, Any]:
