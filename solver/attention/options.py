@@ -30,7 +30,7 @@ _A = TypeVar("_A")
 # more than it saves (measured: SysAdmin-1, 1,024 states and 10 modes, T=1 took 3.8 s with two threads against
 # 2.1 s with one on a busy 2-core machine).
 THREAD_MIN_ENTRIES = 200_000
-CHAIN_CACHES = ("chains_T", "_discounted", "_discounted_T")  # built on first use, shared by truncations
+CHAIN_CACHES = ("chains_T", "_discounted", "_discounted_T", "_shared")  # built on first use, shared by truncations
 
 
 def set_threads(n: int) -> None:
@@ -162,16 +162,40 @@ class OptionModel:
                                                 np.concatenate([self.RF, RF], axis=1), self.saving))
 
     # ------------------------------------------------------------------ operators
+    @cached_property
+    def _shared(self) -> Any:
+        """The modes' chains applied to one vector at once (``DBNTransitions.shared_chains``), where the chains are
+        matrix-free chains of one DBN that differ from its default in a few factors each and that is planned
+        cheaper; else ``None``."""
+        op = getattr(self.chains[0], "op", None) if self.chains else None
+        if op is None or not hasattr(op, "shared_chains") or not all(
+                getattr(c, "op", None) is op and not c.transpose for c in self.chains):
+            return None
+        return op.shared_chains([c.action_of_state for c in self.chains])
+
+    def first_steps(self, V: np.ndarray) -> list[np.ndarray] | None:
+        """``[gamma P_k V for every mode k]`` computed at once where ``_shared`` allows (a block column by
+        column, each as a vector), else ``None`` (the caller steps each mode)."""
+        shared = self._shared
+        if shared is None:
+            return None
+        g = self.gamma
+        if V.ndim == 1:
+            return [g * x for x in shared(V)]
+        cols = [shared(np.ascontiguousarray(V[:, j])) for j in range(V.shape[1])]
+        return [g * np.stack([cols[j][k] for j in range(V.shape[1])], axis=-1) for k in range(self.n_modes)]
+
     def continuations(self, V: np.ndarray) -> np.ndarray:
         """``gamma^t (P_k^t V)(x)`` for every option, shape ``(m, T, S)`` (or ``(m, T, S, c)`` for a block ``V``)."""
         if V.ndim == 2 and V.shape[1] == 1:  # one column: the chains' vector products are the cheaper ones
             return self.continuations(V[:, 0])[..., None]
         out = np.empty((self.n_modes, self.T) + V.shape)
+        first = self.first_steps(V)
 
         def one(k: int) -> None:
             c = V
             for t in range(self.T):
-                c = self.step(k, c)
+                c = first[k] if first is not None and t == 0 else self.step(k, c)
                 out[k, t] = c
 
         per_mode(one, range(self.n_modes), V.size)
@@ -185,11 +209,13 @@ class OptionModel:
         if V.ndim == 2 and V.shape[1] == 1:  # one column: the chains' vector products are the cheaper ones
             return self.best_values(V[:, 0], Rw[..., 0])[:, None]
 
+        first = self.first_steps(V)
+
         def one(k: int) -> np.ndarray:
             c = V
             best: np.ndarray | None = None
             for t in range(self.T):
-                c = self.step(k, c)
+                c = first[k] if first is not None and t == 0 else self.step(k, c)
                 q = c + Rw[k * self.T + t]
                 best = q if best is None else np.maximum(best, q, out=best)
             assert best is not None
@@ -262,16 +288,18 @@ class OptionModel:
         if V.ndim == 2 and V.shape[1] == 1:  # one column: as a vector (see ``continuations``)
             return self.apply_policy(choice, V[:, 0])[:, None]
         out = np.zeros_like(V)
+        selection = self._selection(choice)
+        first = self.first_steps(V) if len(selection) == self.n_modes else None
 
         def one(sel: tuple[int, int, np.ndarray]) -> None:
             k, tmax, masks = sel
             c = V
             for t in range(tmax):
-                c = self.step(k, c)
+                c = first[k] if first is not None and t == 0 else self.step(k, c)
                 # modes write disjoint entries (each state takes one option), so threads never collide
                 np.copyto(out, c, where=self._where(masks[t], V))
 
-        per_mode(one, self._selection(choice), V.size)
+        per_mode(one, selection, V.size)
         return out
 
     def apply_policy_transpose(self, choice: np.ndarray, y: np.ndarray) -> np.ndarray:

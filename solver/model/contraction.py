@@ -539,10 +539,14 @@ class BoundContraction:
         return C.reshape(st.out_shape)
 
     def _run(self, X: np.ndarray) -> np.ndarray:
-        plan = self.plan
         A = X if self._ops else np.array(X)  # (never hand back the caller's array itself)
         for k in range(len(self._ops)):
             A = self.step(k, A)
+        return self.finish(A)
+
+    def finish(self, A: np.ndarray) -> np.ndarray:
+        """The result from the intermediate every step leaves (its final sums, order and broadcast)."""
+        plan = self.plan
         if plan.final_sum:
             A = A.sum(axis=plan.final_sum)
         if plan.final_perm is not None:

@@ -38,7 +38,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..common.errors import InvalidModelError, ModelTooLargeError
-from .contraction import BoundContraction, ContractionPlan, plan_contraction
+from .contraction import STEP_OVERHEAD_FLOPS, BoundContraction, ContractionPlan, plan_contraction
 from .transitions import PROB_TOL, DescribeState, Disaggregation, JointTransitions, TransitionOperator
 
 __all__ = ["DBN", "DBNChain", "DBNTransitions", "Factor", "dbn_transitions", "topological_order"]
@@ -430,6 +430,19 @@ class DBNTransitions:
             out[self.terminal] += mu[self.terminal]
         return out
 
+    def shared_chains(self, policies: Sequence[np.ndarray]) -> _SharedChains | None:
+        """``P_pi V`` for several policies and one ``V`` at once (``_SharedChains``), or ``None`` where that is not
+        planned cheaper (in flops) than the policies' own chains, each by its own method."""
+        if len(policies) < 2 or not self._sharing.units:
+            return None
+        chains = [self.chain(pi) for pi in policies]
+        if not all(c.folded.fits for c in chains):
+            return None  # a policy reading most variables: its folded factors would outgrow the state space
+        shared = _SharedChains(self, [c.action_of_state for c in chains], [c.folded for c in chains], 0)
+        # flops plus the fixed cost of each executed step (own chains: about the default's steps each)
+        own = sum(c.planned_flops(False) for c in chains) + STEP_OVERHEAD_FLOPS * len(chains) * shared.default_steps
+        return shared if shared.flops + STEP_OVERHEAD_FLOPS * shared.calls < own else None
+
     def chain(self, action_of_state: np.ndarray) -> DBNChain:
         """``P_pi`` of a deterministic policy (one action index per flat state)."""
         act = np.asarray(action_of_state, dtype=np.int64)
@@ -636,6 +649,7 @@ class _SharedActions:
             self.default.append(_Operand(table, labels))
             for a in sorted(set(range(A)) - set(users)):
                 changed[a].add(j)
+        self.changed = [frozenset(ch) for ch in changed]  # per action: the factors whose table is not the default
         # units: factors changed together by one action (union-find), in model order
         parent = list(range(dbn.n_vars))
 
@@ -841,6 +855,89 @@ class _Prefix:
                 Z = self.default.step(k, Z)
 
 
+class _SharedChains:
+    """``P_pi X`` of several deterministic policies for one ``X`` at once, sharing prefixes as ``_Prefix`` does.
+
+    Every sweep of ``M_T`` starts each mode's chain from the same vector.  Policy ``k``'s chain differs from the
+    default one (every factor at its default table, ``_SharedActions``) only in the factors the actions it uses
+    change; so up to the step of the default contraction that first meets one of those, its product is the
+    default's, and from the intermediate before that step it finishes with its own (policy-folded) factors and the
+    default ones not met yet.  ``DBNTransitions.shared_chains`` builds it only where it is planned cheaper than the
+    chains' own products.
+    """
+
+    def __init__(self, op: DBNTransitions, policies: Sequence[np.ndarray], folds: Sequence[_PolicyFactors],
+                 width: int) -> None:
+        sh = op._sharing
+        self.op = op
+        col = [_COLUMN] if width else []
+        size = dict(op._size)
+        size[_COLUMN] = max(1, width)
+        ylabels = op._next_labels + col
+        out = op._cur_labels + col
+        plan = _plan(ylabels, sh.default, out, size)
+        n = 1 + len(sh.default)
+        holds: dict[int, frozenset[int]] = {k: frozenset([k]) for k in range(n)}
+        for cs in plan.const_steps:
+            holds[cs.new] = holds[cs.a] | holds[cs.b]
+        met = [set(t - 1 for t in holds[rs.const]) for rs in plan.run_steps]
+        labels_before = [list(ylabels)] + [list(rs.step.out_labels) for rs in plan.run_steps]
+        first: list[int] = []
+        self.finish: list[BoundContraction | None] = []
+        finish_flops = finish_cost = 0.0
+        finish_steps = 0
+        for pi, folded in zip(policies, folds, strict=True):
+            ch = frozenset().union(*(sh.changed[a] for a in np.unique(pi)))
+            k = next((s for s, m in enumerate(met) if m & ch), len(met))
+            first.append(k)
+            if not ch:
+                self.finish.append(None)  # the default chain's own product
+                continue
+            done = set().union(*met[:k])
+            ops = [folded.ops()[j] for j in sorted(ch)] + [sh.default[j] for j in range(len(sh.default))
+                                                      if j not in done and j not in ch]
+            fin = _plan(labels_before[k], ops, out, size)
+            finish_flops += fin.flops
+            finish_cost += fin.cost
+            finish_steps += fin.n_steps
+            self.finish.append(fin.bind([o.table for o in ops]))
+        self.first = first
+        full = any(f is None for f in self.finish)
+        self.steps = len(met) if full else max(first)
+        prefix_flops, prefix_cost = plan.first_steps(self.steps)
+        self.default = plan.bind([o.table for o in sh.default])
+        self.full_result = full
+        self.final = plan  # a default-only chain ends as the default plan does (its final sum / order)
+        self.flops = prefix_flops + finish_flops
+        self.cost = prefix_cost + finish_cost
+        self.calls = self.steps + finish_steps  # contraction steps executed (each a numpy call or two)
+        self.default_steps = len(met)
+
+    def __call__(self, V: np.ndarray) -> list[np.ndarray]:
+        """``[P_pi V for pi in policies]`` (``V`` a vector; terminal rows are self-loops)."""
+        op = self.op
+        X, _, _ = op._block(V)
+        outs: list[np.ndarray | None] = [None] * len(self.finish)
+        Z = X
+        by_step: dict[int, list[int]] = {}
+        for i, k in enumerate(self.first):
+            if self.finish[i] is not None:
+                by_step.setdefault(k, []).append(i)
+        for k in range(self.steps + 1):
+            for i in by_step.get(k, ()):
+                outs[i] = self.finish[i](Z).reshape(V.shape)  # type: ignore[misc]
+            if k < self.steps:
+                Z = self.default.step(k, Z)
+        if self.full_result:
+            D = self.default.finish(Z).reshape(V.shape)
+            outs = [D.copy() if o is None else o for o in outs]
+        result = [o for o in outs if o is not None]
+        if op._has_terminal:
+            for o in result:
+                o[op.terminal] = V[op.terminal]
+        return result
+
+
 class _PolicyFactors:
     """A deterministic policy folded into the factors: ``G_i = F_i[pi(x_D), ...]`` for the variables ``D`` pi reads.
 
@@ -871,6 +968,7 @@ class _PolicyFactors:
         self._ops: list[_Operand] | None = None
         self._op = op
         self.use: dict[tuple[bool, bool], str] = {}  # (transpose, block) -> chain method (DBNChain decides once)
+        self.flops: dict[tuple[bool, bool], float] = {}  # ... and its planned flops
         self.bound: dict[Hashable, BoundContraction] = {}  # the contractions bound to these folded factors
 
     def ops(self) -> list[_Operand]:
@@ -1052,7 +1150,13 @@ class DBNChain:
             if g is not None:
                 costs["gather"] = g.cost(self.transpose, block)
             f.use[key] = min(costs, key=lambda k: costs[k])
+            f.flops[key] = costs[f.use[key]]
         return f.use[key]
+
+    def planned_flops(self, block: bool) -> float:
+        """Flops of one product in this direction by the method ``method`` picks (per column for a block)."""
+        self.method(block)
+        return self.folded.flops[(self.transpose, block)]
 
     def __matmul__(self, V: np.ndarray) -> np.ndarray:
         op = self.op

@@ -713,3 +713,28 @@ def test_factor_forms_equal_brute_force(form: str, m: RandomDBN, seed: int) -> N
                 want = ref_aggregate(P, m.shape, att, w)
                 for a, got in enumerate(op.aggregate(att, w)):
                     close(got, want[a], f"operator[{form}]: aggregate {att} {wname}", m)
+
+
+@relaxed
+@given(m=dbns(), seed=st.integers(0, 2**32 - 1))
+def test_shared_chains_equal_brute_force(m: RandomDBN, seed: int) -> None:
+    """Several policies' chains applied to one vector at once (the first step of every mode in a sweep of M_T),
+    built whatever the cost model would choose, equal the brute force: constant policies and sub-policies reading
+    a few variables, terminal states included."""
+    P = ref_joint(m)
+    rng = np.random.default_rng(seed)
+    op = DBNTransitions(m.dbn(), m.terminal)
+    if not op._sharing.units:
+        return  # no action-dependent factor: every chain is the one default chain
+    pols = [pi for label, pi in random_policies(m, rng) if label != "reads everything"]
+    chains = [op.chain(pi) for pi in pols]
+    try:
+        from solver.model.dbn import _SharedChains
+    except ImportError as e:  # pragma: no cover - the internal hook is gone
+        pytest.skip(f"internal hook gone: {e}")
+    shared = _SharedChains(op, [c.action_of_state for c in chains], [c.folded for c in chains], 0)
+    V = rng.normal(size=m.n_states)
+    got = shared(V)
+    assert len(got) == len(pols)
+    for pi, g in zip(pols, got, strict=True):
+        close(g, P[pi, np.arange(m.n_states)] @ V, "shared chains: P_pi V", m)
