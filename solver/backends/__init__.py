@@ -2,14 +2,20 @@
 
 ``choose_backend`` is the one rule for ``backend="auto"``: the first backend, in registry order, whose
 ``auto_max_variables`` admits the problem and that has every capability the query needs.
+
+This package is the only door to the backends from above: a query uses the registry (``get_backend``,
+``choose_backend``), the protocol (``base``), the DP kernel (``kernel``) and, for budget-constrained queries, the
+LP backend's occupancy program (``solve_occupancy_lp``, ``option_transitions``), never ``dp.py`` or ``lp.py`` by
+name (``tests/solver/test_architecture.py``).
 """
 
 from __future__ import annotations
 
 from ..common.errors import InvalidOptionError
+from . import kernel
 from .base import Backend, BackendSolution, Capabilities
 from .dp import DPBackend
-from .lp import LPBackend
+from .lp import LPBackend, LPSolution, option_transitions, solve_occupancy_lp
 
 # Preference order for "auto": the exact LP while it is cheap, dynamic programming for everything else.
 BACKENDS: dict[str, Backend] = {"lp": LPBackend(), "dp": DPBackend()}
@@ -44,4 +50,5 @@ def choose_backend(requested: str, n_variables: int, constraints: bool = False) 
     return None
 
 
-__all__ = ["BACKENDS", "Backend", "BackendSolution", "Capabilities", "choose_backend", "get_backend"]
+__all__ = ["BACKENDS", "Backend", "BackendSolution", "Capabilities", "LPSolution", "choose_backend", "get_backend",
+           "kernel", "option_transitions", "solve_occupancy_lp"]

@@ -29,7 +29,7 @@ from ..common.errors import InvalidOptionError, SolverError
 from ..common.results import Status
 from ..model.transitions import JointTransitions, TransitionOperator
 from .base import BackendSolution, Capabilities, Progress, check_progress
-from .dp import greedy
+from .kernel import greedy
 
 # cvxpy status -> Status: the one table (STYLE.md).
 _STATUS = {

@@ -17,10 +17,9 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from ..attention.options import OptionModel
-from ..backends import choose_backend
+from ..backends import choose_backend, option_transitions, solve_occupancy_lp
 from ..backends.base import Progress, check_progress
-from ..backends.dp import occupancy_options
-from ..backends.lp import option_transitions, solve_occupancy_lp
+from ..backends.kernel import occupancy_options
 from ..common.checks import certify, check_tol
 from ..common.errors import InvalidOptionError, SolverError
 from ..common.results import Bound, Status, jsonable

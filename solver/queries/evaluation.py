@@ -12,7 +12,7 @@ import math
 import numpy as np
 
 from ..attention.options import OptionModel
-from ..backends.dp import EVAL_TOL, evaluate_options, occupancy_columns
+from ..backends.kernel import EVAL_TOL, evaluate_options, occupancy_columns
 from ..common.errors import InvalidOptionError
 
 OBJECTIVES: tuple[str, ...] = ("G", "I", "K")

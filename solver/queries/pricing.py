@@ -26,7 +26,7 @@ import numpy as np
 
 from ..attention.options import OptionModel
 from ..backends.base import Progress
-from ..backends.dp import below_ceilings, optimal_options, solve_options_many
+from ..backends.kernel import below_ceilings, optimal_options, solve_options_many
 from ..common.errors import SolverError
 from ..common.results import Status
 from ..run.executor import Executor, Task
@@ -99,7 +99,7 @@ def price(om: OptionModel, dp_tol: float, jobs: Sequence[PriceJob], allowed: np.
     ``solve_options_many``).
 
     A job with a ceiling promises that its ``V0`` is an upper bound of ``V*(c)``; when a few Bellman sweeps from it
-    prove ``max c . z <= ceiling`` (``dp.below_ceilings``) the job is answered by that bound alone
+    prove ``max c . z <= ceiling`` (``kernel.below_ceilings``) the job is answered by that bound alone
     (``bounded``: no policy, no evaluation).  The others go on to the DP from the swept values.
 
     ``occ_tol``: the l1 accuracy of the new policies' occupancies (``price_occupancy_tol(dp_tol)`` if ``None``),

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..attention.options import OptionModel
 from ..backends.base import Progress, check_progress
-from ..backends.dp import solve_options
+from ..backends.kernel import solve_options
 from ..common.checks import check_int, check_tol, normalise_weights
 from ..common.results import Status, jsonable
 from .weighted import solve_weighted

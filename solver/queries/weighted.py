@@ -21,7 +21,7 @@ from scipy.optimize import nnls
 from ..attention.options import OptionModel
 from ..backends import choose_backend, get_backend
 from ..backends.base import BackendSolution, Progress, check_progress
-from ..backends.dp import evaluate_chain, evaluate_columns, evaluation_tol, weighted_block
+from ..backends.kernel import evaluate_chain, evaluate_columns, evaluation_tol, weighted_block
 from ..common.checks import certify, check_tol, normalise_weights, value_scale
 from ..common.errors import InvalidOptionError
 from ..common.results import Bound, Status, jsonable

@@ -148,6 +148,36 @@ def test_queries_do_not_depend_on_the_planner() -> None:
     assert users == ["solver", "solver.batch", "solver.cli", "solver.reproduce"], users
 
 
+# The backends' own modules: above solver/backends/ they are reached only through the registry (the package),
+# its protocol (base) and the DP kernel (kernel); inside it, only the registry and the kernel name dp.py.
+BACKEND_DOORS = {"solver.backends", "solver.backends.base", "solver.backends.kernel"}
+BACKEND_IMPLEMENTATIONS = {"solver.backends.dp", "solver.backends.lp"}
+
+
+def past_the_registry(graph: dict[str, set[str]]) -> set[tuple[str, str]]:
+    """``(module, backend module)`` for every import of a backend's implementation past the registry: from outside
+    ``solver/backends/``, or of ``dp.py`` from a module of the room other than the registry and the kernel."""
+    out = set()
+    for m, deps in graph.items():
+        for d in deps & BACKEND_IMPLEMENTATIONS:
+            inside = m == "solver.backends" or m.startswith("solver.backends.")
+            if not inside or (d == "solver.backends.dp" and m not in {"solver.backends", "solver.backends.kernel"}):
+                out.add((m, d))
+    return out
+
+
+def test_backends_are_reached_only_through_the_registry() -> None:
+    graph = import_graph()
+    assert "solver.backends.kernel" in graph and graph["solver.backends.kernel"] == {"solver.backends.dp"}
+    bad = past_the_registry(graph)
+    assert bad == set(), sorted(bad)
+    # the rule itself: a query importing dp.py, and lp.py importing dp.py, are caught; the doors are not
+    assert past_the_registry({"solver.queries.sustain": {"solver.backends.dp", "solver.backends.kernel"},
+                              "solver.backends.lp": {"solver.backends.dp"},
+                              "solver.queries.constrained": {"solver.backends", "solver.backends.base"}}) == {
+        ("solver.queries.sustain", "solver.backends.dp"), ("solver.backends.lp", "solver.backends.dp")}
+
+
 def test_solver_never_imports_the_web_stack() -> None:
     for path in (ROOT / "solver").rglob("*.py"):
         for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
