@@ -2,9 +2,9 @@
 definition and run one of its calls.  No numerics here: the policy comes from the planner, the step from the
 library controller; this module only maps the task's parameters onto them.
 
-Task parameters (flat, so that an error's pointer lands on the request field it names): the definition ``T``,
-``weights`` or ``budget``, ``randomization``, ``seed``; the call ``action`` (``"create"``, ``"start"``,
-``"step"``) with ``episode``, ``state``, ``observation``, ``u``.
+Task parameters (``service.tasks.ControllerParams``, flat, so that an error's pointer lands on the request field it
+names): the definition ``T``, ``weights`` or ``budget``, ``randomization``, ``seed``; the call ``action``
+(``"create"``, ``"start"``, ``"step"``) with ``episode``, ``state``, ``observation``, ``u``.
 """
 
 from __future__ import annotations
@@ -16,6 +16,8 @@ from typing import Any
 
 from cachetools import LRUCache
 
+from .tasks import ControllerParams
+
 ProgressFn = Callable[[float, str], Any]
 PER_PLANNER = 16  # controllers kept per planner (a controller holds references into cached results only)
 
@@ -23,14 +25,16 @@ _CONTROLLERS: weakref.WeakKeyDictionary[Any, LRUCache[str, Any]] = weakref.WeakK
 DEFINITION_KEYS = ("T", "weights", "budget", "randomization", "seed")
 
 
-def _build(planner: Any, params: dict[str, Any], progress: ProgressFn) -> Any:
+def _build(planner: Any, params: ControllerParams, progress: ProgressFn) -> Any:
     from solver.common.errors import InvalidOptionError
     from solver.queries.controller import Controller
 
-    T = params["T"]
-    budget = params.get("budget")
+    T = params.T
+    budget = params.budget
     if budget is None:
-        w = params["weights"]
+        w = params.weights
+        if w is None:  # the definition always carries one of the two (controllers.create)
+            raise InvalidOptionError("/weights", "a controller needs weights or a budget")
         policy: Any = planner.solve(T=T, weights=(float(w[0]), float(w[1])), backend="dp", progress=progress)
         if not policy.status.ok:
             raise InvalidOptionError("/weights", f"the weighted solve ended {policy.status.value}")
@@ -41,13 +45,13 @@ def _build(planner: Any, params: dict[str, Any], progress: ProgressFn) -> Any:
         if policy.policy is None:
             raise InvalidOptionError("/budget", f"the budget query has no policy: status {policy.status.value}"
                                                 f" (best achievable {policy.best_achievable})")
-    ctl = Controller(planner.option_model(T), policy, randomization=params["randomization"], seed=params["seed"])
+    ctl = Controller(planner.option_model(T), policy, randomization=params.randomization, seed=params.seed)
     return ctl, {k: float(policy.objectives[k]) for k in ("G", "I", "K")}
 
 
-def controller_of(planner: Any, params: dict[str, Any], progress: ProgressFn) -> tuple[Any, dict[str, float]]:
+def controller_of(planner: Any, params: ControllerParams, progress: ProgressFn) -> tuple[Any, dict[str, float]]:
     """The controller of a definition and its policy's exact ``G, I, K`` (built once per planner and definition)."""
-    key = json.dumps({k: params.get(k) for k in DEFINITION_KEYS}, sort_keys=True)
+    key = json.dumps({k: getattr(params, k) for k in DEFINITION_KEYS}, sort_keys=True)
     cache = _CONTROLLERS.setdefault(planner, LRUCache(PER_PLANNER))
     if key in cache:
         return cache[key]
@@ -55,26 +59,25 @@ def controller_of(planner: Any, params: dict[str, Any], progress: ProgressFn) ->
     return built
 
 
-def op_controller(planner: Any, params: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
+def op_controller(planner: Any, params: ControllerParams, progress: ProgressFn) -> dict[str, Any]:
     from solver.common.results import jsonable
     from solver.queries.controller import ControllerState
 
     ctl, objectives = controller_of(planner, params, progress)
-    action = params["action"]
+    action = params.action
     if action == "create":
         st = ctl.start(0)
-        return {"result": jsonable({"controller": {**ctl.describe(), "objectives": objectives}, "state": st.to_dict(),
-                                    "sense_now": list(ctl.expected_variables(st)),
-                                    "needs_draw": ctl.needs_draw(st)})}
+        return dict(jsonable({"controller": {**ctl.describe(), "objectives": objectives}, "state": st.to_dict(),
+                              "sense_now": list(ctl.expected_variables(st)), "needs_draw": ctl.needs_draw(st)}))
     if action == "start":
-        st = ctl.start(params["episode"], params.get("u"))
-        return {"result": jsonable({"state": st.to_dict(), "sense_now": list(ctl.expected_variables(st)),
-                                    "needs_draw": ctl.needs_draw(st)})}
-    state = ControllerState.from_dict(params["state"])
-    out, nxt = ctl.step(state, params["observation"], params.get("u"))
-    return {"result": jsonable({"step": out.to_dict(), "state": nxt.to_dict(),
-                                "sense_now": [] if nxt.done else list(ctl.expected_variables(nxt)),
-                                "needs_draw": bool(not nxt.done and ctl.needs_draw(nxt))})}
+        st = ctl.start(params.episode, params.u)
+        return dict(jsonable({"state": st.to_dict(), "sense_now": list(ctl.expected_variables(st)),
+                              "needs_draw": ctl.needs_draw(st)}))
+    state = ControllerState.from_dict(params.state or {})
+    out, nxt = ctl.step(state, params.observation, params.u)
+    return dict(jsonable({"step": out.to_dict(), "state": nxt.to_dict(),
+                          "sense_now": [] if nxt.done else list(ctl.expected_variables(nxt)),
+                          "needs_draw": bool(not nxt.done and ctl.needs_draw(nxt))}))
 
 
-OPS: dict[str, Callable[[Any, dict[str, Any], ProgressFn], dict[str, Any]]] = {"controller": op_controller}
+OPS: dict[str, Callable[[Any, ControllerParams, ProgressFn], dict[str, Any]]] = {"controller": op_controller}

@@ -39,7 +39,7 @@ from .schemas import (
     query_field,
 )
 from .store import Store
-from .tasks import Task
+from .tasks import ControllerParams, Task
 
 
 # ------------------------------------------------------------------------------------------ the boundary
@@ -252,10 +252,9 @@ def table_of(planning: PlanningService) -> ControllerTable:
 # ------------------------------------------------------------------------------------------ the calls
 async def _run(planning: PlanningService, source: dict[str, Any], definition: dict[str, Any],
                call: dict[str, Any]) -> dict[str, Any]:
-    task = Task("controller", source, {**definition, "action": "step", "episode": None, "state": None,
-                                       "observation": None, "u": None, **call})
-    answer = await planning._run_now(task, planning.settings.solve_timeout_s)
-    return dict(answer["result"], model_id=answer.get("meta", {}).get("model_id", ""))
+    task = Task("controller", source, ControllerParams.of({**definition, **call}))
+    answer = await planning.run_solved(task, planning.settings.solve_timeout_s)
+    return dict(answer.result, model_id=answer.meta.model_id)
 
 
 def _not_found(cid: str) -> ProblemError:

@@ -19,13 +19,14 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ValidationError
 
 from . import metrics
+from .answers import Answer, Deferred, Failed, Solved, TaskError
 from .pool import PoolClosed, QueueFull, SolverPool, WorkCancelled, WorkerCrashed, WorkTimeout
 from .problems import TYPE_BASE, FieldError, ProblemError
 from .schemas import RESPONSE_MODELS, TINY_CAPTURE, JobStatus, ModelSource, OtherJob
 from .settings import Settings
 from .store import ClaimLost, IdempotencyKey, body_hash
 from .store_pg import open_store
-from .tasks import Task, cache_scope
+from .tasks import SleepParams, SolveParams, Task, cache_scope, params_of
 
 log = logging.getLogger("attnplan.service")
 
@@ -139,14 +140,14 @@ class PlanningService:
     async def _become_ready(self) -> None:
         """Ready once a tiny model has been solved end to end in a solver process."""
         task = Task("solve", {"spec": TINY_CAPTURE, "where": "/model"},
-                    {"T": 1, "weights": [0.5, 0.5], "backend": "dp", "tol": 1e-8})
+                    SolveParams(T=1, weights=[0.5, 0.5], backend="dp", tol=1e-8))
         while not self.ready:
             try:
                 answer = await self.pool.run(task, timeout=max(60.0, self.settings.solve_timeout_s))
-                if answer.get("ok"):
+                if answer.ok:
                     self.ready = True
                     return
-                log.error("start-up solve failed: %s", answer.get("error"))
+                log.error("start-up solve failed: %s", answer)
             except (QueueFull, WorkTimeout, WorkerCrashed, WorkCancelled) as exc:
                 log.warning("start-up solve: %r; retrying", exc)
             await asyncio.sleep(1.0)
@@ -314,7 +315,7 @@ class PlanningService:
                      tenant: str, claim: Claim | None = None) -> Any:
         params = req.model_dump(exclude=SOURCE_FIELDS)
         self._check_limits(params)
-        task = Task(op, self.source_of(req, tenant), params)
+        task = Task(op, self.source_of(req, tenant), params_of(op, params))
         if mode == "async":
             return self.submit_job(op, task, req.model_dump(mode="json"), tenant, claim)
         key = self._cache_key(op, task)
@@ -338,7 +339,7 @@ class PlanningService:
         try:
             answer = await self._run_now(replace(task, async_threshold=self.settings.async_threshold),
                                          self.settings.solve_timeout_s)
-            if not answer["ok"] and answer["error"]["kind"] == "deferred":
+            if isinstance(answer, Deferred):
                 return self.submit_job(op, task, req.model_dump(mode="json"), tenant, claim)
             try:
                 body = self.body_of(op, answer)
@@ -365,28 +366,36 @@ class PlanningService:
         scope = cache_scope(task.source or {})
         if op not in CACHEABLE_OPS or scope is None:
             return None
-        return json.dumps([op, scope, task.params], sort_keys=True, default=str)
+        return json.dumps([op, scope, task.params.to_dict()], sort_keys=True, default=str)
 
     async def sleep(self, seconds: float, ignore_cancel: bool, mode: str, caller: Caller | None = None,
                     extra: dict[str, Any] | None = None) -> Any:
         """Test hook: a solver-independent task of known length (sync, or as a job), once per idempotency key."""
         caller = caller or Caller()
         params: dict[str, Any] = {"seconds": seconds, "ignore_cancel": ignore_cancel, **(extra or {})}
-        task = Task("sleep", None, params)
+        task = Task("sleep", None, SleepParams.of(params))
 
         async def run(claim: Claim | None) -> Any:
             if mode == "async":
                 return self.submit_job("sleep", task, params, caller.tenant, claim)
-            return JSONResponse(self.body_of("sleep", await self._run_now(task, self.settings.solve_timeout_s)))
+            return JSONResponse(self.body_of("sleep", await self.run_solved(task, self.settings.solve_timeout_s)))
 
         return await self.idempotent(caller, "/v1/_test/sleep", params, run, job=mode == "async")
 
     async def describe(self, spec: dict[str, Any]) -> tuple[str, dict[str, Any], dict[str, Any]]:
         """Validate a model in a solver process; (id, summary, canonical spec)."""
-        answer = await self._run_now(Task("describe", {"spec": spec, "where": "/model"}), self.settings.solve_timeout_s)
-        return answer["meta"]["model_id"], answer["summary"], answer.get("spec") or spec
+        answer = await self.run_solved(Task("describe", {"spec": spec, "where": "/model"}),
+                                       self.settings.solve_timeout_s)
+        return answer.meta.model_id, dict(answer.meta.summary or {}), answer.spec or spec
 
-    async def _run_now(self, task: Task, timeout: float) -> dict[str, Any]:
+    async def run_solved(self, task: Task, timeout: float) -> Solved:
+        """``_run_now`` of a task without an ``async_threshold`` (never deferred): its result."""
+        answer = await self._run_now(task, timeout)
+        if not isinstance(answer, Solved):
+            raise ProblemError(500, "solver-error", "Solver failed", f"a {task.op} task was deferred")
+        return answer
+
+    async def _run_now(self, task: Task, timeout: float) -> Solved | Deferred:
         t0 = time.perf_counter()
         try:
             answer = await self._run_retrying(task, timeout)
@@ -404,13 +413,13 @@ class PlanningService:
             raise ProblemError(503, "shutting-down", "Shutting down", str(exc)) from exc
         except WorkCancelled as exc:
             raise ProblemError(409, "cancelled", "Cancelled", "the request was cancelled") from exc
-        answer.setdefault("meta", {})["total_s"] = time.perf_counter() - t0
+        answer = replace(answer, meta=replace(answer.meta, total_s=time.perf_counter() - t0))
         self._count(task.op, answer)
-        if not answer["ok"] and answer["error"]["kind"] != "deferred":
-            raise self.problem_of(answer["error"])
+        if isinstance(answer, Failed):
+            raise self.problem_of(answer.error)
         return answer
 
-    async def _run_retrying(self, task: Task, timeout: float) -> dict[str, Any]:
+    async def _run_retrying(self, task: Task, timeout: float) -> Answer:
         """``pool.run``, again (``sync_retries`` times) when the solver process died under the task: solves are
         deterministic, so a transparent retry gives the answer the first attempt would have given."""
         for attempt in range(self.settings.sync_retries + 1):
@@ -429,17 +438,18 @@ class PlanningService:
                             headers={"Retry-After": str(self.settings.retry_after_s)})
 
     @staticmethod
-    def _count(op: str, answer: dict[str, Any]) -> None:
-        meta = answer.get("meta", {})
-        if "cache_hit" in meta:
-            metrics.CACHE.labels(result="hit" if meta["cache_hit"] else "miss").inc()
+    def _count(op: str, answer: Answer) -> None:
+        meta = answer.meta
+        if meta.model_id:  # the planner was built or fetched
+            metrics.CACHE.labels(result="hit" if meta.cache_hit else "miss").inc()
         if op == "describe":
             return
-        backend = str((answer.get("result") or {}).get("backend", "")) if answer.get("ok") else ""
-        outcome = "ok" if answer.get("ok") else str(answer.get("error", {}).get("kind", "error"))
+        backend = str(answer.result.get("backend", "")) if isinstance(answer, Solved) else ""
+        outcome = ("ok" if isinstance(answer, Solved) else answer.error.kind if isinstance(answer, Failed)
+                   else "deferred")
         metrics.SOLVES.labels(kind=op, backend=backend, outcome=outcome).inc()
-        if "run_s" in meta:
-            metrics.SOLVE_TIME.labels(kind=op).observe(float(meta["run_s"]))
+        if meta.run_s is not None:
+            metrics.SOLVE_TIME.labels(kind=op).observe(float(meta.run_s))
 
     # --------------------------------------------------------------------------------- the jobs
     def _room(self) -> int:
@@ -513,26 +523,27 @@ class PlanningService:
                 except (QueueFull, PoolClosed):
                     await asyncio.to_thread(self.store.release_job, job["id"])
 
-    async def _finish_job(self, jid: str, op: str, future: asyncio.Future[dict[str, Any]]) -> None:
+    async def _finish_job(self, jid: str, op: str, future: asyncio.Future[Answer]) -> None:
         """Record a job's outcome: succeeded, rejected (the client's input), failed{reason}, cancelled, timed_out;
         a crashed solver process re-queues the job while it has attempts left."""
         try:
             answer = await asyncio.shield(future)
             self._count(op, answer)
             body = None
-            if answer.get("ok"):
+            error = answer.error if isinstance(answer, Failed) else TaskError("internal", "a job was deferred")
+            if isinstance(answer, Solved):
                 try:
                     body = self.body_of(op, answer)
                 except ValidationError as exc:  # a solver answer its response model rejects: the job fails, loudly
                     log.error("job %s: the %s answer does not fit its response model: %s", jid, op, exc)
-                    answer = {"ok": False, "error": {"kind": "solver_error", "reason": "the solver's answer does not "
-                                                     f"fit the {op} response model ({exc.error_count()} errors)"}}
+                    error = TaskError("solver_error", "the solver's answer does not fit the "
+                                      f"{op} response model ({exc.error_count()} errors)")
             if body is not None:
                 await asyncio.to_thread(self.store.finish, jid, "succeeded", body)
                 status = "succeeded"
             else:
-                p = self.problem_of(answer["error"])
-                kind = answer["error"]["kind"]
+                p = self.problem_of(error)
+                kind = error.kind
                 status, reason = {"cancelled": ("cancelled", "cancelled"), "invalid": ("rejected", "invalid"),
                                   "too_large": ("rejected", "too-large")}.get(kind, ("failed", "solver-error"))
                 await asyncio.to_thread(self.store.finish, jid, status, None, self.problem_dict(p, jid), reason)
@@ -598,35 +609,34 @@ class PlanningService:
 
     # ------------------------------------------------------------------------------ conversions
     @staticmethod
-    def body_of(op: str, answer: dict[str, Any]) -> dict[str, Any]:
+    def body_of(op: str, answer: Solved) -> dict[str, Any]:
         """The response body of a successful task: the solver's result plus the service's model id and timings."""
-        result = dict(answer.get("result") or {})
-        meta = answer.get("meta", {})
+        result = dict(answer.result)
+        meta = answer.meta
         timings = dict(result.get("timings") or {})
-        timings.update({k: float(meta[k]) for k in ("model_s", "queue_s", "run_s", "total_s") if k in meta})
-        body = {**result, "model_id": meta.get("model_id", ""), "cache_hit": bool(meta.get("cache_hit", False)),
-                "timings": timings}
+        timings.update(meta.timings())
+        body = {**result, "model_id": meta.model_id, "cache_hit": meta.cache_hit, "timings": timings}
         model = RESPONSE_MODELS.get(op)
         if model is None:
             return body
         return model.model_validate(body).model_dump(mode="json", exclude_unset=True)  # closed: extra keys fail
 
     @staticmethod
-    def problem_of(error: dict[str, Any]) -> ProblemError:
+    def problem_of(error: TaskError) -> ProblemError:
         """A worker's error as a problem: the client's mistakes are 4xx with a pointer, the solver's 5xx."""
-        kind = error.get("kind")
-        if kind in ("invalid", "too_large"):
-            where = str(error.get("where") or "")
-            field = str(error.get("field") or "")
+        kind = error.kind
+        if error.client_error:
+            where = error.where
+            field = error.field
             if where.startswith("/lookups") or where == "":
                 pointer = where or field or ""
             else:
                 pointer = where + ("" if field in ("", "/") else field)
             title = "Model too large" if kind == "too_large" else "Invalid model or query"
-            reason = str(error.get("reason", ""))
+            reason = error.reason
             return ProblemError(422, "model-too-large" if kind == "too_large" else "invalid-model", title,
                                 f"{pointer or '/'}: {reason}", [FieldError(pointer=pointer, detail=reason)])
         if kind == "cancelled":
-            return ProblemError(409, "cancelled", "Cancelled", str(error.get("reason", "")))
+            return ProblemError(409, "cancelled", "Cancelled", error.reason)
         log.error("solver task failed: %s", error)
-        return ProblemError(500, "solver-error", "Solver failed", str(error.get("reason", "")))
+        return ProblemError(500, "solver-error", "Solver failed", error.reason)

@@ -38,6 +38,7 @@ from typing import Any
 from cachetools import LRUCache
 
 from . import metrics
+from .answers import Answer, with_meta
 from .tasks import Task, coalesce_key, model_key
 from .worker import worker_main
 
@@ -74,7 +75,7 @@ class WorkItem:
     task: Task
     timeout: float
     loop: asyncio.AbstractEventLoop
-    future: asyncio.Future[dict[str, Any]]
+    future: asyncio.Future[Answer]
     on_start: Callable[[], bool] | None = None
     on_progress: Callable[[float, str], None] | None = None
     should_cancel: Callable[[], bool] | None = None
@@ -218,7 +219,7 @@ class _Slot:
                     elif kind == "part":  # one answer of a batch, sent as soon as it was ready
                         item, answer = sent[payload[1]], payload[2]
                         self._learn([item], [answer])
-                        if isinstance(answer, dict) and (answer.get("meta") or {}).get("block_size"):
+                        if answer.meta.block_size:
                             metrics.BLOCK_SOLVED.inc()
                         if item in live:  # else answered already (timed out or cancelled, detached)
                             live.remove(item)
@@ -275,16 +276,15 @@ class _Slot:
                 self._replace("cancel")
                 return
 
-    def _learn(self, items: list[WorkItem], answers: list[Any]) -> None:
+    def _learn(self, items: list[WorkItem], answers: list[Answer | None]) -> None:
         """Which models this process now holds, and what a cold and a warm answer cost on each (affinity)."""
         for item, answer in zip(items, answers):
-            meta = answer.get("meta") if isinstance(answer, dict) else None
-            if item.model is None or not isinstance(meta, dict) or "model_id" not in meta:
+            meta = answer.meta if answer is not None else None
+            if item.model is None or meta is None or not meta.model_id:
                 continue  # not a named model, or its planner was not built
             self.warm[item.model] = None
-            if "solve_s" in meta:
-                self.pool._observe(item.model, bool(meta.get("cache_hit")),
-                                   float(meta.get("model_s", 0.0)) + float(meta["solve_s"]))
+            if meta.solve_s is not None:
+                self.pool._observe(item.model, meta.cache_hit, float(meta.model_s or 0.0) + float(meta.solve_s))
 
 
 class SolverPool:
@@ -352,7 +352,7 @@ class SolverPool:
         metrics.QUEUE_DEPTH.set(len(self._pending))
         return item
 
-    async def run(self, task: Task, timeout: float) -> dict[str, Any]:
+    async def run(self, task: Task, timeout: float) -> Answer:
         """Run a task and wait for its answer: at most ``timeout`` in the queue and ``timeout`` running.
 
         The caller's cancellation, or a wait that exceeds the bound, cancels the task.
@@ -436,20 +436,20 @@ class SolverPool:
             self._running -= 1
 
     @staticmethod
-    def _resolve(item: WorkItem, value: dict[str, Any] | None = None, exc: BaseException | None = None) -> None:
+    def _resolve(item: WorkItem, value: Answer | None = None, exc: BaseException | None = None) -> None:
         now = time.monotonic()
-        if value is not None:
-            meta = value.setdefault("meta", {})
-            meta["queue_s"] = (item.started or now) - item.enqueued
-            meta["run_s"] = now - (item.started or now)
+        answer = None if value is None else with_meta(value, queue_s=(item.started or now) - item.enqueued,
+                                                      run_s=now - (item.started or now))
+        if answer is None and exc is None:
+            exc = WorkerCrashed("the solver process sent no answer")
 
         def settle() -> None:
             if item.future.done():
                 return
             if exc is not None:
                 item.future.set_exception(exc)
-            else:
-                item.future.set_result(value if value is not None else {})
+            elif answer is not None:
+                item.future.set_result(answer)
 
         try:
             item.loop.call_soon_threadsafe(settle)

@@ -1,8 +1,9 @@
 """Code that runs inside a solver process: resolve the model, keep Planner objects in an LRU, call one solver
 function per task, and return JSON-safe dicts.  No numerics here: every number comes from ``solver``.
 
-A task is a ``service.tasks.Task`` (op, model source, params); the answer is ``{"ok": True, "result": ...,
-"meta": {...}}`` or ``{"ok": False, "error": {...}}`` where the error names its kind and JSON pointer.
+A task is a ``service.tasks.Task`` (op, model source, the op's typed params); the answer a
+``service.answers.Answer``: ``Solved`` (the op's JSON result and its ``Meta``), ``Failed`` (a ``TaskError`` naming
+its kind and JSON pointer) or ``Deferred``.
 """
 
 from __future__ import annotations
@@ -23,7 +24,22 @@ from cachetools import LRUCache
 
 from . import controller_ops
 from . import executor as cluster
-from .tasks import Task, cache_scope
+from .answers import Answer, Deferred, Failed, Meta, Solved, TaskError
+from .tasks import (
+    PARAMS,
+    BatchParams,
+    ConstrainedParams,
+    DescribeParams,
+    Params,
+    ParetoParams,
+    PolicyParams,
+    SimulateParams,
+    SleepParams,
+    SolveParams,
+    SustainParams,
+    Task,
+    cache_scope,
+)
 
 log = logging.getLogger("attnplan.worker")
 
@@ -117,25 +133,25 @@ def summary_of(planner: Any) -> dict[str, Any]:
     return dict(planner.model.summary())
 
 
-def estimate_work(summary: dict[str, Any], op: str, params: dict[str, Any]) -> float:
+def estimate_work(summary: dict[str, Any], op: str, params: Params) -> float:
     """Work estimate ``states x T x modes`` (times the extra factor of the query kind)."""
     states = float(summary.get("n_states", 1))
     modes = float(max(1, len(summary.get("modes", [])) or 1))
-    T = float(params.get("T") or params.get("T_max") or 1)
+    T = float(getattr(params, "T", None) or getattr(params, "T_max", None) or 1)
     factor = {"pareto": 4.0, "constrained": 4.0, "sustaining_bound": 1.0,
-              "simulate": 1.0 + float(params.get("episodes", 0)) / 1000.0}.get(op, 1.0)
+              "simulate": 1.0 + float(getattr(params, "episodes", 0)) / 1000.0}.get(op, 1.0)
     return states * T * modes * factor
 
 
 # ------------------------------------------------------------------------------------- the ops
-def _policy_view(policy: Any, params: dict[str, Any]) -> dict[str, Any]:
+def _policy_view(policy: Any, params: PolicyParams) -> dict[str, Any]:
     """Option at x0, lookups of the listed states, and an optional table, on the user's values."""
     out: dict[str, Any] = {"option_at_x0": None, "lookups": [], "table": None, "table_truncated": False}
     if policy is None:
         return out
     out["option_at_x0"] = _jsonable(policy.at_initial())
     lookups = []
-    for i, state in enumerate(params.get("lookups") or []):
+    for i, state in enumerate(params.lookups or []):
         try:
             lookups.append({"state": state, "option": _jsonable(policy.lookup(state))})
         except Exception as exc:  # noqa: BLE001
@@ -143,7 +159,7 @@ def _policy_view(policy: Any, params: dict[str, Any]) -> dict[str, Any]:
             field = field[len("/state"):] if field.startswith("/state") else ""
             raise _Where(f"/lookups/{i}" + field, exc) from exc
     out["lookups"] = lookups
-    limit = params.get("table_limit")
+    limit = params.table_limit
     if limit:
         rows = policy.table(limit=limit + 1)
         out["table_truncated"] = len(rows) > limit
@@ -151,10 +167,10 @@ def _policy_view(policy: Any, params: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _check_lookups(planner: Any, params: dict[str, Any]) -> None:
+def _check_lookups(planner: Any, params: Params) -> None:
     """Each listed state names a state of the model (``CompiledMDP.state_index``, the rule ``policy.lookup``
     applies), checked before the query runs: a bad lookup is a 422 before any solve, not after it."""
-    for i, state in enumerate(params.get("lookups") or []):
+    for i, state in enumerate(getattr(params, "lookups", None) or []):
         try:
             planner.model.state_index(state)
         except Exception as exc:  # noqa: BLE001
@@ -169,13 +185,13 @@ def _jsonable(x: Any) -> Any:
     return jsonable(x)
 
 
-def _weights(params: dict[str, Any]) -> tuple[float, float]:
-    w = params["weights"]
+def _weights(params: SolveParams | SustainParams | SimulateParams) -> tuple[float, float]:
+    w = params.weights
     return float(w[0]), float(w[1])
 
 
-def op_describe(planner: Any, params: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
-    return {"summary": summary_of(planner)}
+def op_describe(planner: Any, params: DescribeParams, progress: ProgressFn) -> dict[str, Any]:
+    return {}  # the model's summary is in every answer's meta; its canonical spec is added by _run_on
 
 
 def _canonical(spec: Any) -> Any:
@@ -185,24 +201,24 @@ def _canonical(spec: Any) -> Any:
     return canonical_spec(spec) if spec is not None else None
 
 
-def op_solve(planner: Any, params: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
-    return solve_view(planner.solve(T=params["T"], weights=_weights(params), backend=params["backend"],
-                                    tol=params["tol"], progress=progress), params)
+def op_solve(planner: Any, params: SolveParams, progress: ProgressFn) -> dict[str, Any]:
+    return solve_view(planner.solve(T=params.T, weights=_weights(params), backend=params.backend,
+                                    tol=params.tol, progress=progress), params)
 
 
-def solve_view(res: Any, params: dict[str, Any]) -> dict[str, Any]:
+def solve_view(res: Any, params: SolveParams) -> dict[str, Any]:
     """The answer of a weighted solve (a ``solver.queries.weighted.AttentionResult``), solved alone or in a block."""
     out = _dict(res)
     # Lists of typed items from the solver's structured values (a generated client reads them as attributes).
     out["option_usage"] = [u._asdict() for u in res.policy.usage_items()]
     out["policy"] = _policy_view(res.policy, params)
-    return {"result": out}
+    return out
 
 
-def op_constrained(planner: Any, params: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
-    res = planner.constrained(T=params["T"], maximize=params["maximize"],
-                              bounds=[(b["objective"], b["op"], b["value"]) for b in params["bounds"]],
-                              method=params["method"], tol=params["tol"], progress=progress)
+def op_constrained(planner: Any, params: ConstrainedParams, progress: ProgressFn) -> dict[str, Any]:
+    res = planner.constrained(T=params.T, maximize=params.maximize,
+                              bounds=[(b["objective"], b["op"], b["value"]) for b in params.bounds],
+                              method=params.method, tol=params.tol, progress=progress)
     out = _dict(res)
     for item, component in zip(out["mixture"], res.mixture):
         item["policy"] = _policy_view(component.policy, params)  # each deterministic policy, on the user's values
@@ -211,54 +227,55 @@ def op_constrained(planner: Any, params: dict[str, Any], progress: ProgressFn) -
         out["info"]["bound_slack"] = [{**b, "slack": _jsonable(s)} for b, s in zip(out["bounds"], res.slack,
                                                                                    strict=True)]
     out["policy"] = _policy_view(res.policy, params)
-    return {"result": out}
+    return out
 
 
-def op_pareto(planner: Any, params: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
-    res = planner.pareto(T=params["T"], objectives=tuple(params["objectives"]), tol=params["tol"], progress=progress,
+def op_pareto(planner: Any, params: ParetoParams, progress: ProgressFn) -> dict[str, Any]:
+    res = planner.pareto(T=params.T, objectives=tuple(params.objectives), tol=params.tol, progress=progress,
                          executor=cluster.pricing_executor())
     out = _dict(res)
     for vd, v in zip(out["vertices"], res.vertices):
         vd["policy"] = _policy_view(v.policy, params)  # each vertex's deterministic policy, on the user's values
-    return {"result": out}
+    return out
 
 
-def op_sustaining_bound(planner: Any, params: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
-    res = planner.sustaining_bound(T_max=params["T_max"], tol=params["tol"], weights=_weights(params),
+def op_sustaining_bound(planner: Any, params: SustainParams, progress: ProgressFn) -> dict[str, Any]:
+    res = planner.sustaining_bound(T_max=params.T_max, tol=params.tol, weights=_weights(params),
                                    progress=progress)
-    return {"result": _dict(res)}
+    return _dict(res)
 
 
-def op_simulate(planner: Any, params: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
-    res = planner.simulate(T=params["T"], weights=_weights(params), episodes=params["episodes"], seed=params["seed"],
+def op_simulate(planner: Any, params: SimulateParams, progress: ProgressFn) -> dict[str, Any]:
+    res = planner.simulate(T=params.T, weights=_weights(params), episodes=params.episodes, seed=params.seed,
                            progress=progress)
-    return {"result": {"kind": "estimate", **_dict(res)}}
+    return {"kind": "estimate", **_dict(res)}
 
 
-def op_sleep(params: dict[str, Any], progress: ProgressFn) -> dict[str, Any]:
+def op_sleep(params: SleepParams, progress: ProgressFn) -> dict[str, Any]:
     """Test hook (``ATTNPLAN_TEST_HOOKS``): sleep, reporting progress every 50 ms; ``ignore_cancel`` never stops;
     ``crash_marker``: the process dies at once (``"always"``, or the first time, when the marker file is absent);
     ``journal``: append ``tag`` to that file on completion (benchmarks/fault_service.py counts executions)."""
     from solver.common.errors import CancelledError
 
-    seconds = float(params.get("seconds", 1.0))
-    crash = params.get("crash_marker")
+    seconds = float(params.seconds)
+    crash = params.crash_marker
     if crash == "always" or (crash and not os.path.exists(crash)):  # die like a segfault (kill -9 of a solver)
         if crash != "always":
             open(crash, "w").close()  # the next attempt finds the marker and sleeps
         os._exit(137)
     t0 = time.monotonic()
     while (elapsed := time.monotonic() - t0) < seconds:
-        if progress(elapsed / seconds, "sleeping") is False and not params.get("ignore_cancel"):
+        if progress(elapsed / seconds, "sleeping") is False and not params.ignore_cancel:
             raise CancelledError("cancelled by the caller")
         time.sleep(0.05)
-    if params.get("journal"):  # the fault script counts completed executions per tag
-        with open(params["journal"], "a") as f:
-            f.write(f"{params.get('tag', '')}\n")
-    return {"result": {"slept": seconds}}
+    if params.journal:  # the fault script counts completed executions per tag
+        with open(params.journal, "a") as f:
+            f.write(f"{params.tag}\n")
+    return {"slept": seconds}
 
 
-OPS: dict[str, Callable[[Any, dict[str, Any], ProgressFn], dict[str, Any]]] = {
+# op -> the function answering it on a planner: (planner, the op's params, progress) -> the op's JSON result
+OPS: dict[str, Callable[[Any, Any, ProgressFn], dict[str, Any]]] = {
     "describe": op_describe, "solve": op_solve, "constrained": op_constrained, "pareto": op_pareto,
     "sustaining_bound": op_sustaining_bound, "simulate": op_simulate,
     **controller_ops.OPS,  # the runtime controller's calls (service/controller_ops.py)
@@ -266,18 +283,18 @@ OPS: dict[str, Callable[[Any, dict[str, Any], ProgressFn], dict[str, Any]]] = {
 
 
 # --------------------------------------------------------------------------------- task runner
-def _error(exc: BaseException, where: str) -> dict[str, Any]:
+def _error(exc: BaseException, where: str) -> TaskError:
     from solver.common.errors import CancelledError, InvalidModelError, ModelTooLargeError, PlannerError
 
     if isinstance(exc, InvalidModelError):
-        return {"kind": "too_large" if isinstance(exc, ModelTooLargeError) else "invalid",
-                "where": where, "field": exc.field, "reason": exc.reason}
+        return TaskError("too_large" if isinstance(exc, ModelTooLargeError) else "invalid", exc.reason, where,
+                         exc.field)
     if isinstance(exc, CancelledError):
-        return {"kind": "cancelled", "reason": str(exc)}
+        return TaskError("cancelled", str(exc))
     if isinstance(exc, PlannerError):
-        return {"kind": "solver", "reason": f"{type(exc).__name__}: {exc}"}
-    return {"kind": "internal", "reason": f"{type(exc).__name__}: {exc}",
-            "traceback": traceback.format_exception(exc)[-3:]}
+        return TaskError("solver", f"{type(exc).__name__}: {exc}")
+    return TaskError("internal", f"{type(exc).__name__}: {exc}",
+                     traceback=tuple(traceback.format_exception(exc)[-3:]))
 
 
 def _to_cluster(task: Task) -> bool:
@@ -285,28 +302,27 @@ def _to_cluster(task: Task) -> bool:
     return task.job and task.op in cluster.CLUSTER_OPS and cluster.on_cluster()
 
 
-def run_task(cache: PlannerCache, task: Task, progress: ProgressFn) -> dict[str, Any]:
+def run_task(cache: PlannerCache, task: Task, progress: ProgressFn) -> Answer:
     """Run one task; never raises (errors come back as data)."""
     t0 = time.perf_counter()
-    op = task.op
     params = task.params
     try:
-        if op == "sleep":
-            return {"ok": True, **op_sleep(params, progress), "meta": {}}
-        if op == "batch":  # many models: the items' planners live on the executor (``op_batch``)
-            return {"ok": True, **op_batch(params, progress, cache.limits), "meta": {}}
+        if isinstance(params, SleepParams):
+            return Solved(op_sleep(params, progress))
+        if isinstance(params, BatchParams):  # many models: the items' planners live on the executor (``op_batch``)
+            return Solved(op_batch(params, progress, cache.limits))
         if _to_cluster(task):  # ATTNPLAN_EXECUTOR=ray (``op_batch``)
             answer = op_job_on_cluster(task, progress, cache.limits)
             if answer is not None:
                 return answer
     except Exception as exc:  # noqa: BLE001
-        return {"ok": False, "error": _error(exc, "")}
+        return Failed(_error(exc, ""))
     return run_tasks(cache, [task], progress, t0)[0]
 
 
 def run_tasks(cache: PlannerCache, tasks: list[Task], progress: ProgressFn,
-              t0: float | None = None, on_answer: Callable[[int, dict[str, Any]], None] | None = None
-              ) -> list[dict[str, Any]]:
+              t0: float | None = None, on_answer: Callable[[int, Answer], None] | None = None
+              ) -> list[Answer]:
     """Tasks on one model (one ``coalesce_key`` when more than one), answer ``i`` for ``tasks[i]`` exactly as it
     would be alone: the model is loaded once, the batch's weighted solves are solved as the columns of one block
     where that answers each column bit for bit as alone (``_solve_block``), then each task's answer is shaped
@@ -315,7 +331,7 @@ def run_tasks(cache: PlannerCache, tasks: list[Task], progress: ProgressFn,
     from the weights solved before the block).  ``on_answer(i, answer)`` is called as each answer is ready (the
     solver process sends it at once, so a request does not wait for batch-mates that run after it).  Never
     raises."""
-    def emit(i: int, answer: dict[str, Any]) -> dict[str, Any]:
+    def emit(i: int, answer: Answer) -> Answer:
         if on_answer is not None:
             on_answer(i, answer)
         return answer
@@ -329,25 +345,21 @@ def run_tasks(cache: PlannerCache, tasks: list[Task], progress: ProgressFn,
         mid, planner, hit = cache.get(tasks[0].source or {})
     except _Where as w:
         err = _error(w.exc, w.where)
-        if err["kind"] == "internal":
+        if err.kind == "internal":
             # The loader choked on the client's document without a clean InvalidModelError: still the
             # client's mistake (422), never a 500; the message says what the loader tripped over.
-            err = {"kind": "invalid", "where": where, "field": "", "reason": err["reason"]}
-        return [emit(i, {"ok": False, "error": err}) for i in range(len(tasks))]
+            err = TaskError("invalid", err.reason, where)
+        return [emit(i, Failed(err)) for i in range(len(tasks))]
     except Exception as exc:  # noqa: BLE001
-        return [emit(i, {"ok": False, "error": _error(exc, "")}) for i in range(len(tasks))]
+        return [emit(i, Failed(_error(exc, ""))) for i in range(len(tasks))]
     t_model = time.perf_counter() - t0
-    shared: dict[str, Any] = {"model_id": mid, "cache_hit": hit, "model_s": t_model}
-    if len(tasks) > 1:
-        shared["batch_size"] = len(tasks)
+    shared = Meta(model_id=mid, cache_hit=hit, model_s=t_model, batch_size=len(tasks) if len(tasks) > 1 else None)
     t_block = time.perf_counter()
     solved = _solve_block(planner, tasks, progress)
     share = (time.perf_counter() - t_block) / max(1, len(solved))  # each column's part of the block's time
     out = []
     for i, task in enumerate(tasks):
-        meta = dict(shared)
-        if i in solved:
-            meta["block_size"] = len(solved)
+        meta = replace(shared, block_size=len(solved)) if i in solved else shared
         out.append(emit(i, _run_on(planner, task, progress, meta, time.perf_counter(), solved.get(i),
                                    share if i in solved else 0.0)))
     return out
@@ -358,29 +370,31 @@ def _solve_block(planner: Any, tasks: list[Task], progress: ProgressFn) -> dict[
     ``Planner.solve_many`` call, each sparse product serving every column: task index -> its result (or the
     ``CancelledError`` that stopped the block).  Only where the option model answers a block's columns bit for
     bit as alone (``OptionModel.exact_block_columns``, the solver's rule); tasks with invalid weights, or that
-    become jobs (``_deferred``), stay out, and if the block fails otherwise every task runs alone (and gets its
+    become jobs (``_estimate``), stay out, and if the block fails otherwise every task runs alone (and gets its
     own error): what is not returned here runs alone in ``_run_on``."""
     from solver.common.checks import normalise_weights
     from solver.common.errors import CancelledError
 
-    if len(tasks) < 2 or any(t.op != "solve" for t in tasks):
+    solves = [t.params for t in tasks if isinstance(t.params, SolveParams)]
+    if len(tasks) < 2 or len(solves) < len(tasks):
         return {}
-    params = tasks[0].params
+    params = solves[0]
     members: list[int] = []
     try:
-        if not planner.option_model(params["T"], progress).exact_block_columns:
+        if not planner.option_model(params.T, progress).exact_block_columns:
             return {}
-        for i, task in enumerate(tasks):
+        for i, one in enumerate(solves):
             try:
-                normalise_weights(_weights(task.params))
+                normalise_weights(_weights(one))
             except Exception:  # noqa: BLE001 - answered alone, with its own error
                 continue
-            if _deferred(planner, task, {}) is None:
+            est = _estimate(planner, tasks[i])
+            if est is None or est <= float(tasks[i].async_threshold or 0.0):  # not one to become a job
                 members.append(i)
         if len(members) < 2:
             return {}
-        results = planner.solve_many(params["T"], [_weights(tasks[i].params) for i in members],
-                                     backend=params["backend"], tol=params["tol"], progress=progress)
+        results = planner.solve_many(params.T, [_weights(solves[i]) for i in members],
+                                     backend=params.backend, tol=params.tol, progress=progress)
     except CancelledError as exc:  # the pool cancels a batch's work only when none of its tasks waits any more
         return {i: exc for i in (members or range(len(tasks)))}
     except Exception:  # noqa: BLE001 - each task alone then says what is wrong with it
@@ -388,18 +402,16 @@ def _solve_block(planner: Any, tasks: list[Task], progress: ProgressFn) -> dict[
     return dict(zip(members, results, strict=True))
 
 
-def _deferred(planner: Any, task: Task, meta: dict[str, Any]) -> float | None:
-    """The work estimate if it exceeds the task's ``async_threshold`` (the route then makes it a job), else None."""
-    threshold = task.async_threshold
-    if threshold is None:
+def _estimate(planner: Any, task: Task) -> float | None:
+    """The task's work estimate if it has an ``async_threshold`` (else None); above the threshold the task is
+    answered ``Deferred`` (the route then makes it a job)."""
+    if task.async_threshold is None:
         return None
-    est = estimate_work(summary_of(planner), task.op, task.params)
-    meta["estimate"] = est
-    return est if est > threshold else None
+    return estimate_work(summary_of(planner), task.op, task.params)
 
 
-def _run_on(planner: Any, task: Task, progress: ProgressFn, meta: dict[str, Any],
-            t_start: float, solved: Any = None, solved_s: float = 0.0) -> dict[str, Any]:
+def _run_on(planner: Any, task: Task, progress: ProgressFn, meta: Meta,
+            t_start: float, solved: Any = None, solved_s: float = 0.0) -> Answer:
     """One task's op on its loaded planner (``run_tasks``); ``solved``: its weighted solve's result from a block
     (``_solve_block``, which took ``solved_s`` of its time), else the op runs here.  Never raises."""
     op = task.op
@@ -407,15 +419,22 @@ def _run_on(planner: Any, task: Task, progress: ProgressFn, meta: dict[str, Any]
     where = (task.source or {}).get("where", "/model")
     try:
         _check_lookups(planner, params)  # every field is checked before the work starts (or becomes a job)
-        est = _deferred(planner, task, meta)
+        est = _estimate(planner, task)
         if est is not None:
-            return {"ok": False, "error": {"kind": "deferred", "estimate": est}, "meta": meta}
+            meta = replace(meta, estimate=est)
+            if est > float(task.async_threshold or 0.0):
+                return Deferred(est, meta)
+        spec = None
         try:
             if isinstance(solved, BaseException):
                 raise solved
-            out = OPS[op](planner, params, progress) if solved is None else solve_view(solved, params)
+            if solved is None:
+                out = OPS[op](planner, params, progress)
+            else:  # a column of _solve_block's, which takes weighted solves only
+                assert isinstance(params, SolveParams)
+                out = solve_view(solved, params)
             if op == "describe":
-                out["spec"] = _canonical((task.source or {}).get("spec"))
+                spec = _canonical((task.source or {}).get("spec"))
         except _Where:
             raise
         except Exception as exc:  # noqa: BLE001
@@ -423,14 +442,13 @@ def _run_on(planner: Any, task: Task, progress: ProgressFn, meta: dict[str, Any]
             # is a part of the model, so it is prefixed by where the model sat in the request.
             field = str(getattr(exc, "field", "") or "")
             head = field.lstrip("/").split("/", 1)[0]
-            raise _Where("" if (not field or head in params) else where, exc) from exc
-        meta["summary"] = summary_of(planner)
-        meta["solve_s"] = time.perf_counter() - t_start + solved_s
-        return {"ok": True, **out, "meta": meta}
+            raise _Where("" if (not field or head in type(params).names()) else where, exc) from exc
+        meta = replace(meta, summary=summary_of(planner), solve_s=time.perf_counter() - t_start + solved_s)
+        return Solved(out, meta, spec)
     except _Where as w:
-        return {"ok": False, "error": _error(w.exc, w.where)}
+        return Failed(_error(w.exc, w.where))
     except Exception as exc:  # noqa: BLE001
-        return {"ok": False, "error": _error(exc, "")}
+        return Failed(_error(exc, ""))
 
 
 # ------------------------------------------------------------------------- jobs on the cluster
@@ -439,7 +457,7 @@ def _actor_cache(limits: dict[str, int]) -> Any:
     return PlannerCache(1, limits)
 
 
-def _run_on_actor(cache: Any, task: Task, progress: Any = None) -> dict[str, Any]:
+def _run_on_actor(cache: Any, task: Task, progress: Any = None) -> Answer:
     """A job's task on a planner actor: ``run_task`` as the solver process runs it, a Pareto search's rounds
     priced on the cluster through the actor's own connection; its progress goes to ``progress`` (a ``_Reporter``
     of the job's box)."""
@@ -450,7 +468,7 @@ def _run_on_actor(cache: Any, task: Task, progress: Any = None) -> dict[str, Any
     return run_task(cache, task, progress or _keep_going)
 
 
-def op_job_on_cluster(task: Task, progress: Any, limits: dict[str, int]) -> dict[str, Any] | None:
+def op_job_on_cluster(task: Task, progress: Any, limits: dict[str, int]) -> Answer | None:
     """Run a planning job on the planner actor of its model id and wait for it (bounded polls reporting
     progress); a cancel request cancels the call and, recursively, the tasks it started (a Pareto round's).
     ``None`` when the model cannot be named (its spec is not even hashable): the solver process then runs the
@@ -490,7 +508,8 @@ def op_job_on_cluster(task: Task, progress: Any, limits: dict[str, int]) -> dict
                 ex.cancel(call)  # ... or the call is removed from the actor's queue before it starts
                 raise CancelledError("cancelled by the caller")
         progress(1.0, f"done {where}")
-        return dict(call.result())
+        answer: Answer = call.result()
+        return answer
     except TaskFailed as exc:
         if exc.cancelled:
             raise CancelledError("cancelled by the caller") from None
@@ -503,19 +522,18 @@ def _keep_going(fraction: float, message: str = "") -> bool:
 
 
 def service_runner(planner: Any, query: str, params: dict[str, Any]) -> dict[str, Any]:
-    """One batch item: the route's own solver op (``OPS``), so an item's result is what
-    ``POST /v1/<query>`` answers (without the envelope of model id, cache flag and timings)."""
-    out = OPS[query](planner, params, _keep_going)
-    return dict(out["result"])
+    """One batch item: the route's own solver op (``OPS``) on the query's typed params, so an item's result is
+    what ``POST /v1/<query>`` answers (without the envelope of model id, cache flag and timings)."""
+    return dict(OPS[query](planner, PARAMS[query].of(params), _keep_going))
 
 
-def op_batch(params: dict[str, Any], progress: Any, limits: dict[str, int]) -> dict[str, Any]:
+def op_batch(params: BatchParams, progress: Any, limits: dict[str, int]) -> dict[str, Any]:
     """The ``batch`` task of a job: every item on the configured executor, per-item statuses and results;
     ``progress`` (the job's) after each item, and its cancel request cancels the items left."""
     from solver.batch import BatchItem, run_batch
     from solver.model.spec import Limits
 
-    items = [BatchItem(i["query"], i["spec"], i["params"], i.get("id")) for i in params["items"]]
+    items = [BatchItem(i["query"], i["spec"], i["params"], i.get("id")) for i in params.items]
     ex, close = cluster.executor_for(*cluster.configured())
     try:
         res = run_batch(items, ex, runner=service_runner, limits=Limits(**limits), progress=progress)
@@ -526,7 +544,7 @@ def op_batch(params: dict[str, Any], progress: Any, limits: dict[str, int]) -> d
         from solver.common.errors import CancelledError
 
         raise CancelledError("the batch was cancelled")
-    return {"result": res.to_dict()}
+    return dict(res.to_dict())
 
 
 def _die_with_parent() -> None:
@@ -594,7 +612,7 @@ def worker_main(conn: Any, config: dict[str, Any]) -> None:
             if kind == "task":
                 answer = run_task(cache, task, progress)
             else:  # each answer goes out as soon as it is ready; "done" then closes the batch
-                def send_part(i: int, one: dict[str, Any], tid: str = task_id) -> None:
+                def send_part(i: int, one: Answer, tid: str = task_id) -> None:
                     conn.send(("part", (tid, i, one)))
 
                 run_tasks(cache, task, progress, on_answer=send_part)

@@ -19,7 +19,7 @@ from ..schemas import (
     SustainingBoundRequest,
     _Body,
 )
-from ..tasks import Task
+from ..tasks import BatchParams, Task
 
 router = APIRouter(route_class=StrictRoute, prefix="/v1", tags=["batch"])
 
@@ -93,7 +93,7 @@ async def batch(body: BatchRequest, planning: Planning, caller: CallerDep) -> An
     async def run(claim: Claim | None) -> Any:
         planning._check_concurrency(caller.tenant)
         items = [_item_task(planning, i, item, caller.tenant) for i, item in enumerate(body.items)]
-        task = Task("batch", None, {"items": items})
+        task = Task("batch", None, BatchParams(items=items))
         return planning.submit_job("batch", task, body.model_dump(mode="json", exclude_unset=True), caller.tenant,
                                    claim)
 

@@ -110,16 +110,16 @@ def test_a_job_sent_to_the_cluster_answers_as_the_solver_process(monkeypatch) ->
     try:
         sent = run_task(PlannerCache(2, {}), task, lambda f, m: messages.append(m) is None)
         here = run_task(PlannerCache(2, {}), replace(task, job=False), lambda f, m: True)
-        assert sent["ok"] and here["ok"], (sent, here)
-        assert _stable(sent["result"]) == _stable(here["result"]) and len(sent["result"]["vertices"]) >= 5
-        assert sent["meta"]["model_id"] == here["meta"]["model_id"]
+        assert sent.ok and here.ok, (sent, here)
+        assert _stable(sent.result) == _stable(here.result) and len(sent.result["vertices"]) >= 5
+        assert sent.meta.model_id == here.meta.model_id
         # one keyed state: the model's, in its tenant's scope (here the anonymous tenant '')
-        assert list(keyed._states) == [f"job:model:/{sent['meta']['model_id']}"]
+        assert list(keyed._states) == [f"job:model:/{sent.meta.model_id}"]
         assert service_executor._in_cluster["executor"] is pricing  # the search found the pricing executor
         assert any("Ray cluster" in m for m in messages)
         bad_source = {"spec": {**two_agents, "gamma": 7}, "where": "/model"}
         bad = run_task(PlannerCache(2, {}), replace(task, source=bad_source), lambda f, m: True)
-        assert not bad["ok"] and bad["error"]["kind"] == "invalid" and bad["error"]["where"] == "/model"
+        assert not bad.ok and bad.error.kind == "invalid" and bad.error.where == "/model"
     finally:
         keyed.close()
         pricing.close()
@@ -168,7 +168,10 @@ def progress_and_cancel(journal: Any) -> dict[str, Any]:
     except CancelledError:
         cancelled = True
     after = op_job_on_cluster(sleep(0.1, "after"), lambda f, m: True, {})
-    return {"answer": answer, "seen": seen, "cancelled": cancelled, "asked": asked, "after": after,
+    def plain(a: Any) -> dict[str, Any]:  # JSON (the Ray scenario prints what it found)
+        return {"ok": a.ok, "result": getattr(a, "result", None)}
+
+    return {"answer": plain(answer), "seen": seen, "cancelled": cancelled, "asked": asked, "after": plain(after),
             "journal": journal.read_text().split() if journal.exists() else []}
 
 

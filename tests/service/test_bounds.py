@@ -60,8 +60,8 @@ def test_pareto_lookups_are_checked_before_the_solve(monkeypatch) -> None:
                 {"T": 2, "objectives": ["G", "I"], "tol": 1e-6, "table_limit": 0,
                  "lookups": [PAPER_X0, {**PAPER_X0, "robot": "(9,9)"}]})
     answer = run_task(cache, task, lambda f, m="": None)
-    assert not answer["ok"]
-    assert answer["error"]["kind"] == "invalid" and answer["error"]["where"] == "/lookups/1/robot", answer
+    assert not answer.ok
+    assert answer.error.kind == "invalid" and answer.error.where == "/lookups/1/robot", answer
 
 
 def test_pareto_bad_lookup_over_http(client) -> None:

@@ -20,7 +20,8 @@ from fastapi.testclient import TestClient
 
 from service.planning import PlanningService
 from service.pool import SolverPool, WorkItem
-from service.tasks import Task, coalesce_key, model_key
+from service.tasks import SolveParams, Task, coalesce_key, model_key
+from service.answers import Answer
 from service.worker import PlannerCache, run_task, run_tasks
 
 from .support import PAPER_X0, TINY, service_client, wait_job
@@ -28,6 +29,9 @@ from .support import PAPER_X0, TINY, service_client, wait_job
 LIMITS = {"max_states": 200_000, "max_transitions": 50_000_000, "max_objectives": 8}
 # What legitimately differs between two answers to one query: wall-clock figures.
 VOLATILE = ("timings", "solve_time")
+
+
+SOLVE = SolveParams(T=1, weights=[0.5, 0.5], backend="dp", tol=1e-8)
 
 
 def _solve(weights: list[float], T: int = 4, **params: Any) -> Task:
@@ -46,7 +50,7 @@ def _no_progress(fraction: float, message: str = "") -> bool:
 def _fresh_cache() -> PlannerCache:
     """A solver process's cache just after start-up: paper-4x4 warmed with its preset query (as worker_main)."""
     cache = PlannerCache(8, LIMITS)
-    assert run_task(cache, _solve([0.7, 0.3]), _no_progress)["ok"]
+    assert run_task(cache, _solve([0.7, 0.3]), _no_progress).ok
     return cache
 
 
@@ -82,7 +86,7 @@ def test_coalesce_key_is_the_option_model() -> None:
 
 
 def _alone_and_together(cache: PlannerCache, tasks: list[Task], in_turn: bool = False
-                        ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+                        ) -> tuple[list[Answer], list[Answer]]:
     """Each task run alone on a copy of ``cache`` (the solver process as the batch finds it; ``in_turn``: one copy
     for all, the tasks alone one after the other, as a batch without a block runs them), and the tasks run as one
     batch on ``cache``.  A lone solve's warm start is the nearest weights solved before it, so which solves came
@@ -92,13 +96,13 @@ def _alone_and_together(cache: PlannerCache, tasks: list[Task], in_turn: bool = 
     return alone, run_tasks(cache, tasks, _no_progress)
 
 
-def _assert_same_bodies(alone: list[dict[str, Any]], together: list[dict[str, Any]]) -> None:
+def _assert_same_bodies(alone: list[Answer], together: list[Answer]) -> None:
     for a, b in zip(alone, together, strict=True):
-        assert a["ok"] == b["ok"]
-        if not a["ok"]:
+        assert a.ok == b.ok
+        if not a.ok:
             assert b == a
             continue
-        assert b["meta"]["batch_size"] == len(together) and "batch_size" not in a["meta"]
+        assert b.meta.batch_size == len(together) and a.meta.batch_size is None
         assert _stable(PlanningService.body_of("solve", a)) == _stable(PlanningService.body_of("solve", b))
 
 
@@ -113,12 +117,12 @@ def test_a_batch_answers_each_task_as_alone() -> None:
     _, planner, _ = cache.get(tasks[0].source or {})
     assert planner.option_model(4).exact_block_columns
     alone, together = _alone_and_together(cache, tasks)
-    assert [b["ok"] for b in together] == [True, True, False, True, True]
-    assert alone[2]["error"]["kind"] == "invalid" and alone[2]["error"]["field"] == "/weights"
+    assert [b.ok for b in together] == [True, True, False, True, True]
+    assert alone[2].error.kind == "invalid" and alone[2].error.field == "/weights"
     _assert_same_bodies(alone, together)
-    assert [b.get("meta", {}).get("block_size") for b in together] == [4, 4, None, 4, 4]  # a repeat shares its column
-    assert together[1]["result"]["policy"]["lookups"][0]["state"] == PAPER_X0
-    assert len(together[1]["result"]["policy"]["table"]) == 3 and together[0]["result"]["policy"]["table"] is None
+    assert [b.meta.block_size for b in together] == [4, 4, None, 4, 4]  # a repeat shares its column
+    assert together[1].result["policy"]["lookups"][0]["state"] == PAPER_X0
+    assert len(together[1].result["policy"]["table"]) == 3 and together[0].result["policy"]["table"] is None
 
 
 def test_a_cancelled_block_answers_each_of_its_tasks_cancelled() -> None:
@@ -131,9 +135,9 @@ def test_a_cancelled_block_answers_each_of_its_tasks_cancelled() -> None:
     cache = _fresh_cache()
     alone = [run_task(copy.deepcopy(cache), t, cancel) for t in tasks]
     together = run_tasks(cache, tasks, cancel)
-    assert [a["error"]["kind"] for a in alone] == ["cancelled", "cancelled", "invalid"]
-    assert [b["error"] for b in together] == [a["error"] for a in alone]
-    assert run_tasks(cache, tasks[:2], _no_progress)[1]["meta"]["block_size"] == 2  # the planner is still usable
+    assert [a.error.kind for a in alone] == ["cancelled", "cancelled", "invalid"]
+    assert [b.error for b in together] == [a.error for a in alone]
+    assert run_tasks(cache, tasks[:2], _no_progress)[1].meta.block_size == 2  # the planner is still usable
 
 
 def ring_spec(d: int = 4, seed: int = 0) -> dict[str, Any]:
@@ -174,14 +178,14 @@ def test_a_batch_on_a_matrix_free_model_is_one_block_with_the_lone_bodies() -> N
                   {"T": 3, "weights": [w, 1 - w], "backend": "dp", "tol": 1e-8, "lookups": [], "table_limit": 0})
              for w in (0.21, 0.55, 0.93, 0.4)]
     cache = PlannerCache(8, RING_LIMITS)
-    assert run_task(cache, replace(tasks[0], params={**tasks[0].params, "weights": [0.7, 0.3]}), _no_progress)["ok"]
+    assert run_task(cache, replace(tasks[0], params=replace(tasks[0].params, weights=[0.7, 0.3])), _no_progress).ok
     _, planner, _ = cache.get(tasks[0].source or {})
     assert type(planner.model.transitions) is DBNTransitions
     assert planner.option_model(3).exact_block_columns
     alone, together = _alone_and_together(cache, tasks)
-    assert all(b["ok"] for b in together)
+    assert all(b.ok for b in together)
     _assert_same_bodies(alone, together)
-    assert all(b["meta"].get("block_size") == len(tasks) for b in together)
+    assert all(b.meta.block_size == len(tasks) for b in together)
 
 
 def test_block_columns_are_exact_on_sparse_chains() -> None:
@@ -308,7 +312,7 @@ def _pool_with_items(*models: str | None, affinity: bool = True) -> tuple[Solver
         slot.ready = True
     items = []
     for m in models:
-        task = Task("solve", {"id": m} if m else {"spec": TINY})
+        task = Task("solve", {"id": m} if m else {"spec": TINY}, SOLVE)
         items.append(WorkItem(task=task, timeout=60.0, loop=None, future=None,  # type: ignore[arg-type]
                               model=model_key(task)))
     pool._pending.extend(items)

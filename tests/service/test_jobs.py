@@ -218,7 +218,7 @@ def test_a_job_whose_answer_does_not_fit_its_model_fails(client, monkeypatch) ->
     from service.planning import PlanningService, conform
     from service.schemas import SolveResponse
 
-    def broken(op: str, answer: dict[str, Any]) -> dict[str, Any]:
+    def broken(op: str, answer: Any) -> dict[str, Any]:
         body = PlanningService.body_of(op, answer)
         return conform(SolveResponse, {k: v for k, v in body.items() if k != "objectives"}, op)
 
@@ -236,6 +236,7 @@ def test_a_fresh_answer_with_an_undeclared_key_is_the_solvers_error() -> None:
     own answer fits its response model, the same answer with a key the model does not declare is refused."""
     from pydantic import ValidationError
 
+    from service.answers import Meta, Solved
     from service.planning import PlanningService
     from solver import Planner, build_capture
     from solver.common.results import jsonable
@@ -243,8 +244,8 @@ def test_a_fresh_answer_with_an_undeclared_key_is_the_solvers_error() -> None:
 
     planner = Planner(build_capture(CaptureSpec(rows=3, cols=3, walls=((1, 1),), robot=(0, 0), agents=((2, 2),))))
     result = dict(jsonable(planner.sustaining_bound(T_max=2).to_dict()))
-    body = PlanningService.body_of("sustaining_bound", {"result": result, "meta": {"model_id": "m"}})
+    body = PlanningService.body_of("sustaining_bound", Solved(result, Meta(model_id="m")))
     assert body["model_id"] == "m" and body["T_max"] == 2
     with pytest.raises(ValidationError) as e:
-        PlanningService.body_of("sustaining_bound", {"result": {**result, "surprise": 1}, "meta": {}})
+        PlanningService.body_of("sustaining_bound", Solved({**result, "surprise": 1}))
     assert [err["type"] for err in e.value.errors()] == ["extra_forbidden"]
