@@ -16,6 +16,9 @@ from typing import Any
 
 from cachetools import LRUCache
 from fastapi.responses import JSONResponse
+from limits import RateLimitItem, parse_many
+from limits.storage import MemoryStorage
+from limits.strategies import MovingWindowRateLimiter
 from pydantic import BaseModel, ValidationError
 
 from . import metrics
@@ -91,13 +94,16 @@ class PlanningService:
             "limits": {"max_states": settings.max_states, "max_transitions": settings.max_transitions,
                        "max_objectives": settings.max_objectives},
             "warm_presets": list(settings.warm_presets), "preload": ["cvxpy", "clarabel"],
-            "threads": settings.threads, "executor": settings.executor, "ray_address": settings.ray_address},
+            "threads": settings.threads, "executor": settings.executor, "ray_address": settings.ray_address,
+            "hold": settings.test_hold if settings.test_hooks else None},
             max_batch=settings.solve_batch_max, affinity=settings.solver_affinity)
         self.ready = False
         self._tasks: set[asyncio.Task[Any]] = set()
         self._responses: LRUCache[str, dict[str, Any]] = LRUCache(settings.response_cache_size)
         self._inflight: dict[str, asyncio.Future[dict[str, Any]]] = {}
-        self._buckets: dict[str, tuple[float, float]] = {}  # tenant -> (tokens, last refill)
+        # per-tenant request rates (settings.tenant_rate), counted by the limits library in moving windows
+        self._rates: list[RateLimitItem] = parse_many(settings.tenant_rate) if settings.tenant_rate else []
+        self._limiter = MovingWindowRateLimiter(MemoryStorage())
         self._solving: dict[str, int] = {}  # tenant -> synchronous solves in flight in this process
 
     # ---------------------------------------------------------------------------------- life cycle
@@ -192,22 +198,19 @@ class PlanningService:
 
     # ------------------------------------------------------------------------- tenants and keys
     def admit(self, caller: Caller) -> None:
-        """Per-tenant limits: request rate (token bucket) and concurrent solves (synchronous ones in flight here
+        """Per-tenant limits: request rate (``settings.tenant_rate``: every rate holds in its moving window, counted
+        by ``limits``; a refused request is not counted) and concurrent solves (synchronous ones in flight here
         plus the tenant's queued or running jobs in the store); beyond either, 429 with Retry-After."""
-        s = self.settings
-        if s.tenant_rate_per_s is not None:
-            burst = float(s.tenant_burst or max(1.0, s.tenant_rate_per_s))
-            now = time.monotonic()
-            tokens, last = self._buckets.get(caller.tenant, (burst, now))
-            tokens = min(burst, tokens + (now - last) * s.tenant_rate_per_s)
-            if tokens < 1.0:
-                self._buckets[caller.tenant] = (tokens, now)
-                wait = math.ceil((1.0 - tokens) / s.tenant_rate_per_s)
-                metrics.TENANT_REJECTED.labels(tenant=caller.tenant, limit="rate").inc()
-                raise ProblemError(429, "rate-limited", "Too many requests",
-                                   f"tenant {caller.tenant or 'anonymous'!r} exceeds {s.tenant_rate_per_s:g} "
-                                   "requests/s", headers={"Retry-After": str(max(1, wait))})
-            self._buckets[caller.tenant] = (tokens - 1.0, now)
+        full = [r for r in self._rates if not self._limiter.test(r, "tenant", caller.tenant)]
+        if full:
+            now = time.time()
+            wait = max(self._limiter.get_window_stats(r, "tenant", caller.tenant).reset_time - now for r in full)
+            metrics.TENANT_REJECTED.labels(tenant=caller.tenant, limit="rate").inc()
+            raise ProblemError(429, "rate-limited", "Too many requests",
+                               f"tenant {caller.tenant or 'anonymous'!r} exceeds {self.settings.tenant_rate}",
+                               headers={"Retry-After": str(max(1, math.ceil(wait)))})
+        for r in self._rates:
+            self._limiter.hit(r, "tenant", caller.tenant)
 
     def _check_concurrency(self, tenant: str) -> None:
         limit = self.settings.tenant_max_solves

@@ -42,10 +42,10 @@ class Settings(BaseSettings):
     allow_anonymous: bool = Field(default=False, description="Serve without a token on a non-loopback address "
                                   "(otherwise the server refuses to start there).")
     public_docs: bool = Field(default=False, description="/docs and /openapi.json stay open when tokens are set.")
-    tenant_rate_per_s: float | None = Field(default=None, gt=0, description="Requests per second a tenant may "
-                                            "send to the planning routes (token bucket; unset: no limit).")
-    tenant_burst: int | None = Field(default=None, ge=1, description="Burst of the per-tenant rate limit "
-                                     "(unset: max(1, rate)).")
+    tenant_rate: str | None = Field(default=None, description="Requests a tenant may send to the planning routes, "
+                                    "as rates of the `limits` library, each counted in a moving window: "
+                                    "'30/minute', '2 per 4 seconds' (a burst of 2, 0.5/s sustained), or several "
+                                    "separated by ';', all of which must hold (unset: no limit).")
     tenant_max_solves: int | None = Field(default=None, ge=1, description="Concurrent solves (synchronous ones in "
                                           "flight plus queued or running jobs) per tenant (unset: no limit).")
 
@@ -114,6 +114,10 @@ class Settings(BaseSettings):
     # --- tests
     test_hooks: bool = Field(default=False, description="Enable POST /v1/_test/sleep (a solver-independent slow "
                                                         "task for the service's own tests). Never in production.")
+    test_hold: str | None = Field(default=None, description="With test_hooks: a file path.  A job's solver task "
+                                  "waits at its first progress report until this file exists or the job is "
+                                  "cancelled (at most 120 s), so a test cancels a running job at a point it "
+                                  "controls. Never in production.")
 
     # --- start-up
     warm_presets: list[str] = Field(default=["paper-4x4"], description="Presets whose planner is built at start-up.")
@@ -128,6 +132,20 @@ class Settings(BaseSettings):
             raise ValueError(f"unknown environment variable(s) {', '.join(unknown)}: no such setting "
                              f"(see service/README.md); known: {', '.join(ENV_PREFIX + k for k in sorted(known))}")
         return data
+
+    @field_validator("tenant_rate")
+    @classmethod
+    def _a_rate_of_limits(cls, v: str | None) -> str | None:
+        if v is not None:
+            from limits import parse_many
+
+            try:
+                rates = parse_many(v)
+            except ValueError as exc:
+                raise ValueError(f"ATTNPLAN_TENANT_RATE: {exc}; write e.g. '30/minute' or '2 per 4 seconds'") from None
+            if not rates or any(r.amount < 1 for r in rates):
+                raise ValueError(f"ATTNPLAN_TENANT_RATE: {v!r} allows no request; write e.g. '30/minute'")
+        return v
 
     @field_validator("api_token")
     @classmethod

@@ -606,7 +606,8 @@ def worker_main(conn: Any, config: dict[str, Any]) -> None:
         if msg[0] not in ("task", "tasks"):  # a late cancel of a task that already finished
             continue
         kind, task_id, task = msg
-        progress = _Progress(conn, task_id)
+        held = kind == "task" and task.job and config.get("hold")  # the test hook (settings.test_hold)
+        progress = _Progress(conn, task_id, hold=str(held) if held else None)
         answer: Any = None
         try:
             if kind == "task":
@@ -624,15 +625,19 @@ def worker_main(conn: Any, config: dict[str, Any]) -> None:
             return
 
 
+HOLD_MAX_S = 120.0  # the test hook's longest hold (settings.test_hold)
+
+
 class _Progress:
     """The solver's progress callback: forwards progress (at most every 0.2 s) and reports a cancel request."""
 
-    def __init__(self, conn: Any, task_id: str) -> None:
+    def __init__(self, conn: Any, task_id: str, hold: str | None = None) -> None:
         self.conn, self.task_id = conn, task_id
         self.cancelled = False
         self.last = 0.0
+        self.hold = hold  # the test hook: wait at the first report until this file exists (or a cancel comes)
 
-    def __call__(self, fraction: float, message: str = "") -> bool:
+    def _poll(self) -> None:
         try:
             while not self.cancelled and self.conn.poll(0):
                 msg = self.conn.recv()
@@ -640,6 +645,21 @@ class _Progress:
                     self.cancelled = True
         except (EOFError, OSError):
             self.cancelled = True
+
+    def _held(self) -> None:
+        """Wait (at most ``HOLD_MAX_S``) until the hold file exists or the task is cancelled; once per task."""
+        hold, self.hold = self.hold, None
+        deadline = time.monotonic() + HOLD_MAX_S
+        while hold and not os.path.exists(hold) and time.monotonic() < deadline:
+            self._poll()
+            if self.cancelled:
+                return
+            time.sleep(0.02)
+
+    def __call__(self, fraction: float, message: str = "") -> bool:
+        if self.hold is not None:
+            self._held()
+        self._poll()
         if self.cancelled:
             return False
         now = time.monotonic()

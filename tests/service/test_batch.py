@@ -13,7 +13,7 @@ import pytest
 
 from service.tasks import Task
 
-from .support import SLOW, SLOW_T, TINY, assert_problem, wait_job
+from .support import SLOW, SLOW_T, TINY, assert_problem, service_client, wait_job
 
 VOLATILE = ("timings", "solve_time", "model_id", "cache_hit", "iterations", "sweeps_warm", "sweeps_cold",
             "sweeps_saved", "values")
@@ -71,7 +71,15 @@ def test_unknown_query_and_empty_batch_are_422(client) -> None:
     assert_problem(client.post("/v1/batch", json={"items": []}), 422, "/items")
 
 
-def test_delete_cancels_the_items_left(client) -> None:
+def test_delete_cancels_the_items_left(tmp_path) -> None:
+    """A batch job cancelled while its items run: the batch's first progress poll is held by the test hook
+    (``ATTNPLAN_TEST_HOLD``, never released here) until the cancel arrives, so the items the first poll left
+    running or queued are always there to cancel, however fast the solver."""
+    with service_client(tmp_path, solver_workers=1, test_hold=str(tmp_path / "never")) as client:
+        _cancel_a_running_batch(client)
+
+
+def _cancel_a_running_batch(client: Any) -> None:
     items = [{"query": "solve", "model": {**SLOW, "sensing_costs": [float(c)] * 3}, "T": SLOW_T}
              for c in range(1, 5)]
     r = client.post("/v1/batch", json={"items": items})
@@ -79,8 +87,6 @@ def test_delete_cancels_the_items_left(client) -> None:
     loc = r.headers["location"]
     wait_job(client, loc, until=("running",))
     d = client.delete(loc)
-    if d.status_code == 409:
-        pytest.skip("the batch finished before it could be cancelled")
     assert d.status_code == 202, d.text
     job = wait_job(client, loc, timeout=60)
     assert job["status"] == "cancelled" and job["reason"] == "cancelled"

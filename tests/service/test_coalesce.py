@@ -18,10 +18,10 @@ from typing import Any
 import numpy as np
 from fastapi.testclient import TestClient
 
+from service.answers import Answer
 from service.planning import PlanningService
 from service.pool import SolverPool, WorkItem
 from service.tasks import SolveParams, Task, coalesce_key, model_key
-from service.answers import Answer
 from service.worker import PlannerCache, run_task, run_tasks
 
 from .support import PAPER_X0, TINY, service_client, wait_job
@@ -80,7 +80,8 @@ def test_coalesce_key_is_the_option_model() -> None:
     assert coalesce_key(by_id) not in (None, a)
     inline = replace(_solve([0.2, 0.8]), source={"spec": TINY, "where": "/model"})
     assert coalesce_key(inline) is None  # an inline spec is not named: it runs alone
-    assert coalesce_key(replace(_solve([0.2, 0.8]), op="pareto")) is None
+    assert coalesce_key(Task("pareto", {"preset": "paper-4x4", "where": "/preset"},
+                             {"T": 4, "objectives": ["G", "I"], "tol": 1e-8})) is None
     assert coalesce_key(Task("sleep", None, {"seconds": 1})) is None
     assert coalesce_key(Task("sleep", None, {"batch": "x"})) is not None
 

@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 import re
 import time
+from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -56,19 +58,47 @@ def test_rejected_job_carries_the_problem(client) -> None:
     assert job["error"]["errors"][0]["pointer"] == "/model/gamma"
 
 
-def test_cancel_running_solve(client) -> None:
+@pytest.fixture(scope="module")
+def held(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Any, Path]]:
+    """An app whose jobs wait at their first progress report until the test creates the hold file (or cancels
+    them): ``ATTNPLAN_TEST_HOLD``, so a job is still running when the test cancels it, however fast the solver."""
+    tmp = tmp_path_factory.mktemp("held")
+    with service_client(tmp, solver_workers=1, test_hold=str(tmp / "release")) as c:
+        yield c, tmp / "release"
+
+
+def test_cancel_running_solve(held) -> None:
+    """A solve job cancelled while it runs: it stops at its progress callback (held there by the test hook, so the
+    cancel always finds it running) and ends ``cancelled``; the process then answers the next request."""
+    client, release = held
     r = client.post("/v1/solve?mode=async", json={"model": SLOW, "T": SLOW_T})
     assert r.status_code == 202
     loc = r.headers["location"]
     wait_job(client, loc, until=("running",))
     d = client.delete(loc)
-    if d.status_code == 409:
-        pytest.skip("the solve finished before it could be cancelled (a faster solver: use a larger SLOW)")
     assert d.status_code == 202, d.text
     assert d.json()["cancel_requested"] is True
     job = wait_job(client, loc, timeout=20)
     assert job["status"] == "cancelled" and job["reason"] == "cancelled"
     assert client.post("/v1/solve", json={"model": TINY, "T": 1}).status_code == 200
+
+
+def test_a_held_job_runs_once_released(held) -> None:
+    """The hook holds a job until the test releases it, then the job runs to its answer (the hold decides when,
+    never what)."""
+    client, release = held
+    r = client.post("/v1/solve?mode=async", json={"model": TINY, "T": 2})
+    loc = r.headers["location"]
+    wait_job(client, loc, until=("running",))
+    time.sleep(0.3)  # held: still running (a bound on nothing; the assertion below is the check)
+    assert client.get(loc).json()["status"] == "running"
+    release.touch()
+    try:
+        job = wait_job(client, loc, timeout=30)
+    finally:
+        release.unlink()
+    assert job["status"] == "succeeded", job
+    assert job["result"]["objectives"] == client.post("/v1/solve", json={"model": TINY, "T": 2}).json()["objectives"]
 
 
 @pytest.mark.parametrize("ignore_cancel", [False, True], ids=["cooperative", "killed-after-grace"])

@@ -24,6 +24,20 @@ def test_variables_are_read(monkeypatch) -> None:
     assert s.max_states == 123 and s.threads == 3
 
 
+def test_the_tenant_rate_is_a_rate_of_limits(monkeypatch) -> None:
+    """``ATTNPLAN_TENANT_RATE`` takes the limits library's rate strings; anything else is refused naming the
+    variable, and the settings it replaced (a per-second rate and a burst) are unknown variables now, refused too
+    (a deployment that still sets them is told, never left without its limit)."""
+    assert Settings(tenant_rate="2 per 4 seconds").tenant_rate == "2 per 4 seconds"
+    assert Settings(tenant_rate="30/minute; 1000/day").tenant_rate == "30/minute; 1000/day"
+    for bad in ("0.5/s", "lots", "0/minute", ""):
+        with pytest.raises(ValidationError, match="ATTNPLAN_TENANT_RATE"):
+            Settings(tenant_rate=bad)
+    monkeypatch.setenv("ATTNPLAN_TENANT_RATE_PER_S", "0.5")
+    with pytest.raises(ValidationError, match="ATTNPLAN_TENANT_RATE_PER_S"):
+        Settings()
+
+
 def test_unknown_keyword_is_an_error() -> None:
     with pytest.raises(ValidationError, match="colour"):
         Settings(colour="red")  # type: ignore[call-arg]

@@ -73,7 +73,7 @@ def test_idempotent_submit(tenants) -> None:
 def test_per_tenant_rate_and_solve_limits(tmp_path) -> None:
     with service_client(tmp_path, solver_workers=1,
                         api_tokens={"alice": "alice-token-0123456789", "bob": "bob-token-0123456789ab"},
-                        tenant_rate_per_s=0.5, tenant_burst=2, tenant_max_solves=1) as c:
+                        tenant_rate="2 per 4 seconds", tenant_max_solves=1) as c:
         codes = [c.post("/v1/solve", json={"model": TINY, "T": 1}, headers=ALICE).status_code for _ in range(3)]
         assert codes == [200, 200, 429]
         r = c.post("/v1/solve", json={"model": TINY, "T": 1}, headers=ALICE)
