@@ -8,8 +8,11 @@ import numpy as np
 import scipy.sparse as sp
 
 from solver import AttentionMode, CompiledMDP
+from solver.attention.abstraction import SubPolicy, attentional_mdp
+from solver.attention.options import OptionModel, option_model
 from solver.model.dbn import DBN, Factor
 from solver.model.transitions import JointTransitions
+from tests.oracles.reference import SemiMDP, semi_mdp
 
 
 def random_factored_model(rng: np.random.Generator, *, zero_costs: bool = False,
@@ -63,6 +66,23 @@ def random_factored_model(rng: np.random.Generator, *, zero_costs: bool = False,
         objectives=("task",) + tuple(f"obj{j}" for j in range(1, n_obj)), mu0=mu0, terminal=terminal,
         gamma=float(np.round(rng.uniform(0.5, 0.95), 3)), sensing_costs=costs, modes=tuple(modes),
         name="random").validate()
+
+
+def random_options(seed: int, T: int, convention: str, null: bool = True
+                   ) -> tuple[CompiledMDP, OptionModel, SemiMDP, np.random.Generator]:
+    """A random factored model (``random_factored_model`` of the seed), random sub-policies of its modes (and of
+    the null mode), the library's ``M_T`` of them and the reference's (``tests.oracles.reference.semi_mdp``), and
+    the generator for more draws."""
+    rng = np.random.default_rng(seed)
+    model = random_factored_model(rng)
+    subs, modes = [], []
+    for k in list(range(len(model.modes))) + ([-1] if null else []):
+        ab = attentional_mdp(model, k)
+        act_y = rng.integers(model.n_actions, size=ab.n_states)
+        sub = SubPolicy(ab, act_y, np.zeros(ab.n_states), 0.0)
+        subs.append(sub)
+        modes.append((ab.name, ab.attended, sub.action_of_x))
+    return model, option_model(model, subs, T, convention), semi_mdp(model, modes, T, convention), rng
 
 
 # ---------------------------------------------------------------------------- structured random DBNs

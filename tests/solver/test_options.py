@@ -13,29 +13,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from solver.attention.abstraction import SubPolicy, attentional_mdp
-from solver.attention.options import OptionModel, option_model
+from solver.attention.options import option_model
 from solver.common.errors import InvalidOptionError
-from solver.model.compiled import CompiledMDP
-from tests.oracles import reference
-from tests.random_models import random_factored_model
+from tests.random_models import random_options
 
 SEEDS = range(8)
 ATOL = 1e-11
-
-
-def _random_options(seed: int, T: int, convention: str, null: bool = True
-                    ) -> tuple[CompiledMDP, OptionModel, reference.SemiMDP, np.random.Generator]:
-    rng = np.random.default_rng(seed)
-    model = random_factored_model(rng)
-    subs, modes = [], []
-    for k in list(range(len(model.modes))) + ([-1] if null else []):
-        ab = attentional_mdp(model, k)
-        act_y = rng.integers(model.n_actions, size=ab.n_states)
-        sub = SubPolicy(ab, act_y, np.zeros(ab.n_states), 0.0)
-        subs.append(sub)
-        modes.append((ab.name, ab.attended, sub.action_of_x))
-    return model, option_model(model, subs, T, convention), reference.semi_mdp(model, modes, T, convention), rng
 
 
 def _scale(*arrays: np.ndarray) -> float:
@@ -46,7 +29,7 @@ def _scale(*arrays: np.ndarray) -> float:
 @pytest.mark.parametrize("T", [1, 2, 4])
 @pytest.mark.parametrize("seed", SEEDS)
 def test_option_rewards_are_the_forward_sums_of_spec_4(seed: int, T: int, convention: str) -> None:
-    model, om, sm, _ = _random_options(seed, T, convention)
+    model, om, sm, _ = random_options(seed, T, convention)
     assert (om.T, om.convention, om.n_modes, om.n_options) == (T, convention, len(model.modes) + 1, len(sm.labels))
     assert [tuple(lab) for lab in om.option_labels()] == list(sm.labels)
     assert [om.option(o) for o in range(om.n_options)] == [(o // T, o % T + 1) for o in range(om.n_options)]
@@ -59,13 +42,13 @@ def test_option_rewards_are_the_forward_sums_of_spec_4(seed: int, T: int, conven
 
 @pytest.mark.parametrize("seed", SEEDS)
 def test_extending_and_truncating_T_is_building_at_that_T(seed: int) -> None:
-    _, om1, _, _ = _random_options(seed, 1, "decision-full")
-    _, om4, sm4, _ = _random_options(seed, 4, "decision-full")
+    _, om1, _, _ = random_options(seed, 1, "decision-full")
+    _, om4, sm4, _ = random_options(seed, 4, "decision-full")
     longer = om1.with_T(4)  # continued from t = 1
     s = _scale(sm4.RG, sm4.RF)
     for a, b in ((longer.RG, om4.RG), (longer.RI, om4.RI), (longer.RF, om4.RF)):
         np.testing.assert_allclose(a, b, rtol=0, atol=ATOL * s)
-    _, om2, sm2, _ = _random_options(seed, 2, "decision-full")
+    _, om2, sm2, _ = random_options(seed, 2, "decision-full")
     short = om4.truncated(2)
     np.testing.assert_array_equal(short.RG, om4.RG[:, :2])
     np.testing.assert_allclose(short.RG.reshape(short.n_options, -1), sm2.RG, rtol=0, atol=ATOL * s)
@@ -76,7 +59,7 @@ def test_extending_and_truncating_T_is_building_at_that_T(seed: int) -> None:
 
 @pytest.mark.parametrize("seed", SEEDS)
 def test_operators_are_the_dense_option_matrices(seed: int) -> None:
-    model, om, sm, rng = _random_options(seed, 3, "decision-full")
+    model, om, sm, rng = random_options(seed, 3, "decision-full")
     S, n = model.n_states, om.n_options
     D = np.stack(sm.D)  # (n_options, S, S)
     V = rng.normal(size=S) * 5
@@ -113,7 +96,7 @@ def test_operators_are_the_dense_option_matrices(seed: int) -> None:
 
 
 def test_an_unknown_convention_is_refused_naming_the_field() -> None:
-    model, om, _, _ = _random_options(0, 1, "decision-full")
+    model, om, _, _ = random_options(0, 1, "decision-full")
     with pytest.raises(InvalidOptionError, match="/convention"):
         option_model(model, om.subpolicies, 2, "sometimes")
     with pytest.raises(InvalidOptionError, match="/T"):
