@@ -172,6 +172,30 @@ def semi_mdp(model: CompiledMDP, modes: Sequence[tuple[str, Sequence[int], np.nd
                    np.asarray(model.mu0, dtype=float), g)
 
 
+def semi_mdp_optimum(sm: SemiMDP, w: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """``V*`` per state of the weighted reward ``w_G R^G + w_I R^I`` of ``M_T`` (and an optimal choice), by Howard
+    policy iteration with dense solves; terminal states have value 0."""
+    S = sm.mu0.size
+    act = np.flatnonzero(sm.active)
+    D = np.stack(sm.D)
+    Rw = w[0] * sm.RG + w[1] * sm.RI
+    choice = np.zeros(S, dtype=int)
+    V = np.zeros(S)
+    for _ in range(500):
+        M = np.zeros((S, S))
+        r = np.zeros(S)
+        M[act] = D[choice[act], act]
+        r[act] = Rw[choice[act], act]
+        V = np.linalg.solve(np.eye(S) - M, r)
+        Q = Rw + D @ V
+        new = choice.copy()
+        new[act] = tie_greedy(Q[:, act], keep=choice[act])
+        if np.array_equal(new, choice):
+            return V, choice
+        choice = new
+    raise AssertionError("reference policy iteration did not stop")
+
+
 def evaluate_option_policy(sm: SemiMDP, choice: np.ndarray) -> np.ndarray:
     """Per-state ``(G, I, K)`` of a deterministic ``M_T`` policy (``choice[x]`` an option index, ignored on
     terminal states), by one dense linear solve."""

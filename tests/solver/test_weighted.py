@@ -28,34 +28,10 @@ from solver.queries.weighted import (
     sublinear_weights,
 )
 from tests.oracles import reference
-from tests.oracles.reference import SemiMDP
+from tests.oracles.reference import SemiMDP, semi_mdp_optimum
 from tests.random_models import random_factored_model, random_options
 
 SEEDS = range(8)
-
-
-def optimum(sm: SemiMDP, w: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
-    """``V*`` per state of the weighted reward ``w_G R^G + w_I R^I`` of ``M_T`` (and an optimal choice), by Howard
-    policy iteration with dense solves; terminal states have value 0."""
-    S = sm.mu0.size
-    act = np.flatnonzero(sm.active)
-    D = np.stack(sm.D)
-    Rw = w[0] * sm.RG + w[1] * sm.RI
-    choice = np.zeros(S, dtype=int)
-    V = np.zeros(S)
-    for _ in range(500):
-        M = np.zeros((S, S))
-        r = np.zeros(S)
-        M[act] = D[choice[act], act]
-        r[act] = Rw[choice[act], act]
-        V = np.linalg.solve(np.eye(S) - M, r)
-        Q = Rw + D @ V
-        new = choice.copy()
-        new[act] = reference.tie_greedy(Q[:, act], keep=choice[act])
-        if np.array_equal(new, choice):
-            return V, choice
-        choice = new
-    raise AssertionError("reference policy iteration did not stop")
 
 
 def _weighted_of(sm: SemiMDP, choice: np.ndarray, w: tuple[float, float]) -> np.ndarray:
@@ -70,7 +46,7 @@ def test_a_weighted_solve_is_the_optimum_of_m_t(seed: int, backend: str) -> None
     raw = (float(rng.uniform(0.1, 3.0)), float(rng.uniform(0.0, 3.0)))
     w = (raw[0] / sum(raw), raw[1] / sum(raw))  # the weights are normalised (SPEC §4)
     res = solve_weighted(om, raw, backend=backend, tol=1e-8)
-    V_star, _ = optimum(sm, w)
+    V_star, _ = semi_mdp_optimum(sm, w)
     scale = max(1.0, float(np.abs(V_star).max()))
     assert res.status is Status.OPTIMAL, res.bound
     assert res.weights == pytest.approx(w, rel=1e-15) and res.T == 2 and res.backend == backend
@@ -97,7 +73,7 @@ def test_many_weights_in_one_block_answer_each_as_alone(seed: int) -> None:
     assert len(many) == len(ws)
     for w, res in zip(ws, many, strict=True):
         alone = solve_weighted(om, w, backend="dp", tol=1e-9)
-        V_star, _ = optimum(sm, w)
+        V_star, _ = semi_mdp_optimum(sm, w)
         scale = max(1.0, float(np.abs(V_star).max()))
         assert res.objectives["weighted"] == pytest.approx(float(sm.mu0 @ V_star), abs=res.bound.value_error
                                                             + 1e-10 * scale)
@@ -144,7 +120,7 @@ def test_m0_is_the_optimal_task_policy_of_the_model(seed: int, backend: str) -> 
 def test_warm_starts_bound_the_optimum_from_the_side_they_promise(seed: int) -> None:
     _, _, sm, rng = random_options(seed, 2, "decision-full")
     c1, c2 = np.array([1.0, 0.2]), np.array([0.3, 1.0])
-    V1, V2 = optimum(sm, tuple(c1))[0], optimum(sm, tuple(c2))[0]
+    V1, V2 = semi_mdp_optimum(sm, tuple(c1))[0], semi_mdp_optimum(sm, tuple(c2))[0]
     a, b = rng.uniform(0.1, 2.0, size=2)
     inside = a * c1 + b * c2
     lam = sublinear_weights([c1, c2], inside)
@@ -152,12 +128,12 @@ def test_warm_starts_bound_the_optimum_from_the_side_they_promise(seed: int) -> 
     np.testing.assert_allclose(lam, [a, b], rtol=1e-9)  # c is in their cone: the combination is exact
     up = sublinear_start([c1, c2], [V1, V2], inside)
     assert up is not None
-    V_in = optimum(sm, tuple(inside))[0]
+    V_in = semi_mdp_optimum(sm, tuple(inside))[0]
     scale = max(1.0, float(np.abs(V_in).max()))
     assert (up >= V_in - 1e-9 * scale).all()  # V* is sublinear: an upper start between the weights
     outside = c2 + 0.5 * (c2 - c1)  # on the line, beyond c2
     low = extrapolated_start([c1, c2], [V1, V2], outside)
-    V_out = optimum(sm, tuple(outside))[0]
+    V_out = semi_mdp_optimum(sm, tuple(outside))[0]
     assert (low <= V_out + 1e-9 * max(1.0, float(np.abs(V_out).max()))).all()  # convex: below beyond the segment
     assert sublinear_weights([], inside) is None and sublinear_start([], [], inside) is None
 
