@@ -1,8 +1,9 @@
 """The answer of a solver task: one typed message from a solver process (or a cluster's planner actor) back through
 the pool to the routes, one class per kind of answer.
 
-``Solved``: the op's result (the JSON body its response model validates strictly, ``PlanningService.body_of``) and
-its ``Meta``; ``Failed``: a ``TaskError`` naming its kind and, for the client's mistakes, the request field;
+``Solved``: the op's result -- for the five planning queries their response model, made and validated strictly
+where the answer is made, in the solver process (``typed_result``); for the other ops their JSON map -- and its
+``Meta``; ``Failed``: a ``TaskError`` naming its kind and, for the client's mistakes, the request field;
 ``Deferred``: the work estimate of a synchronous request that is to become a job.  ``service.worker`` makes them,
 ``service.pool`` adds the queue and run times, ``service.planning`` and ``service.controllers`` read them.  They
 travel pickled over the solver processes' pipes and Ray; nothing stores them (a job's row keeps the response body).
@@ -12,6 +13,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from typing import Any, ClassVar
+
+from pydantic import BaseModel
+
+from .schemas import RESPONSE_MODELS
 
 
 @dataclass(frozen=True)
@@ -62,10 +67,12 @@ class TaskError:
 
 @dataclass(frozen=True)
 class Solved:
-    """A task's result: ``result`` is the op's JSON body without the service's model id, cache flag and timings
-    (``PlanningService.body_of`` adds them); ``spec``: a ``describe`` task's canonical spec."""
+    """A task's result: ``result`` is the op's response model (``typed_result``: a planning query's answer, its
+    model id, planner-cache flag and the solver's timings) or, for an op without one (a controller call, a
+    batch, ``describe``, the test hook), its JSON map; ``PlanningService.body_of`` adds the service's timings.
+    ``spec``: a ``describe`` task's canonical spec."""
 
-    result: dict[str, Any]
+    result: BaseModel | dict[str, Any]
     meta: Meta = field(default_factory=Meta)
     spec: Any = None
     ok: ClassVar[bool] = True
@@ -92,9 +99,22 @@ class Deferred:
 Answer = Solved | Failed | Deferred
 
 
+def typed_result(op: str, result: dict[str, Any], meta: Meta) -> BaseModel | dict[str, Any]:
+    """The one rule of how an op's fresh JSON result becomes its answer: validated strictly against the op's closed
+    response model (``schemas.RESPONSE_MODELS``) with the meta's model id, cache flag and timings (a key the
+    model does not declare raises ``pydantic.ValidationError``: the solver's error, never dropped); an op without
+    a response model keeps its map."""
+    model = RESPONSE_MODELS.get(op)
+    if model is None:
+        return result
+    timings = {**dict(result.get("timings") or {}), **meta.timings()}
+    return model.model_validate({**result, "model_id": meta.model_id, "cache_hit": meta.cache_hit,
+                                 "timings": timings})
+
+
 def with_meta(answer: Answer, **changes: Any) -> Answer:
     """``answer`` with some fields of its ``Meta`` changed."""
     return replace(answer, meta=replace(answer.meta, **changes))
 
 
-__all__ = ["Answer", "Deferred", "Failed", "Meta", "Solved", "TaskError", "with_meta"]
+__all__ = ["Answer", "Deferred", "Failed", "Meta", "Solved", "TaskError", "typed_result", "with_meta"]

@@ -22,10 +22,10 @@ from limits.strategies import MovingWindowRateLimiter
 from pydantic import BaseModel, ValidationError
 
 from . import metrics
-from .answers import Answer, Deferred, Failed, Solved, TaskError
+from .answers import Answer, Deferred, Failed, Solved, TaskError, typed_result
 from .pool import PoolClosed, QueueFull, SolverPool, WorkCancelled, WorkerCrashed, WorkTimeout
 from .problems import TYPE_BASE, FieldError, ProblemError
-from .schemas import RESPONSE_MODELS, TINY_CAPTURE, JobStatus, ModelSource, OtherJob
+from .schemas import RESPONSE_MODELS, TINY_CAPTURE, JobStatus, ModelSource, OtherJob, Timings
 from .settings import Settings
 from .store import ClaimLost, IdempotencyKey, body_hash
 from .store_pg import open_store
@@ -447,7 +447,8 @@ class PlanningService:
             metrics.CACHE.labels(result="hit" if meta.cache_hit else "miss").inc()
         if op == "describe":
             return
-        backend = str(answer.result.get("backend", "")) if isinstance(answer, Solved) else ""
+        result = answer.result if isinstance(answer, Solved) else {}
+        backend = str(result.get("backend", "") if isinstance(result, dict) else getattr(result, "backend", ""))
         outcome = ("ok" if isinstance(answer, Solved) else answer.error.kind if isinstance(answer, Failed)
                    else "deferred")
         metrics.SOLVES.labels(kind=op, backend=backend, outcome=outcome).inc()
@@ -613,16 +614,18 @@ class PlanningService:
     # ------------------------------------------------------------------------------ conversions
     @staticmethod
     def body_of(op: str, answer: Solved) -> dict[str, Any]:
-        """The response body of a successful task: the solver's result plus the service's model id and timings."""
-        result = dict(answer.result)
-        meta = answer.meta
-        timings = dict(result.get("timings") or {})
-        timings.update(meta.timings())
-        body = {**result, "model_id": meta.model_id, "cache_hit": meta.cache_hit, "timings": timings}
-        model = RESPONSE_MODELS.get(op)
-        if model is None:
-            return body
-        return model.model_validate(body).model_dump(mode="json", exclude_unset=True)  # closed: extra keys fail
+        """The response body of a successful task: its typed result (``answers.typed_result``, made in the solver
+        process) with the service's timings (queue, run, total) added, as JSON; an op without a response model
+        (the test hook) as its map plus the model id and timings."""
+        result, meta = answer.result, answer.meta
+        if isinstance(result, dict):
+            result = typed_result(op, result, meta)  # an op's map (strict for a planning query, as in the worker)
+        if isinstance(result, BaseModel):
+            timings = {**result.timings.model_dump(exclude_unset=True), **meta.timings()}  # type: ignore[attr-defined]
+            return result.model_copy(update={"timings": Timings.model_validate(timings)}).model_dump(
+                mode="json", exclude_unset=True)
+        timings = {**dict(result.get("timings") or {}), **meta.timings()}
+        return {**result, "model_id": meta.model_id, "cache_hit": meta.cache_hit, "timings": timings}
 
     @staticmethod
     def problem_of(error: TaskError) -> ProblemError:

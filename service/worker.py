@@ -21,10 +21,11 @@ from functools import partial
 from typing import Any
 
 from cachetools import LRUCache
+from pydantic import ValidationError
 
 from . import controller_ops
 from . import executor as cluster
-from .answers import Answer, Deferred, Failed, Meta, Solved, TaskError
+from .answers import Answer, Deferred, Failed, Meta, Solved, TaskError, typed_result
 from .tasks import (
     PARAMS,
     BatchParams,
@@ -444,7 +445,12 @@ def _run_on(planner: Any, task: Task, progress: ProgressFn, meta: Meta,
             head = field.lstrip("/").split("/", 1)[0]
             raise _Where("" if (not field or head in type(params).names()) else where, exc) from exc
         meta = replace(meta, summary=summary_of(planner), solve_s=time.perf_counter() - t_start + solved_s)
-        return Solved(out, meta, spec)
+        try:
+            return Solved(typed_result(op, out, meta), meta, spec)
+        except ValidationError as exc:  # the solver's answer does not fit its response model: its error, said
+            log.error("the %s answer does not fit its response model: %s", op, exc)
+            return Failed(TaskError("solver_error", f"the solver's answer does not fit the {op} response model "
+                                    f"({exc.error_count()} errors)"), meta)
     except _Where as w:
         return Failed(_error(w.exc, w.where))
     except Exception as exc:  # noqa: BLE001

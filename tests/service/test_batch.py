@@ -11,6 +11,7 @@ from typing import Any
 
 import pytest
 
+from service.schemas import ParetoResponse
 from service.tasks import Task
 
 from .support import SLOW, SLOW_T, TINY, assert_problem, service_client, wait_job
@@ -117,7 +118,8 @@ def test_a_job_sent_to_the_cluster_answers_as_the_solver_process(monkeypatch) ->
         sent = run_task(PlannerCache(2, {}), task, lambda f, m: messages.append(m) is None)
         here = run_task(PlannerCache(2, {}), replace(task, job=False), lambda f, m: True)
         assert sent.ok and here.ok, (sent, here)
-        assert _stable(sent.result) == _stable(here.result) and len(sent.result["vertices"]) >= 5
+        assert isinstance(sent.result, ParetoResponse) and isinstance(here.result, ParetoResponse)
+        assert _stable(sent.result.model_dump()) == _stable(here.result.model_dump()) and len(sent.result.vertices) >= 5
         assert sent.meta.model_id == here.meta.model_id
         # one keyed state: the model's, in its tenant's scope (here the anonymous tenant '')
         assert list(keyed._states) == [f"job:model:/{sent.meta.model_id}"]
@@ -175,7 +177,8 @@ def progress_and_cancel(journal: Any) -> dict[str, Any]:
         cancelled = True
     after = op_job_on_cluster(sleep(0.1, "after"), lambda f, m: True, {})
     def plain(a: Any) -> dict[str, Any]:  # JSON (the Ray scenario prints what it found)
-        return {"ok": a.ok, "result": getattr(a, "result", None)}
+        result = getattr(a, "result", None)
+        return {"ok": a.ok, "result": result.model_dump(mode="json") if hasattr(result, "model_dump") else result}
 
     return {"answer": plain(answer), "seen": seen, "cancelled": cancelled, "asked": asked, "after": plain(after),
             "journal": journal.read_text().split() if journal.exists() else []}

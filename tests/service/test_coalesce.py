@@ -122,8 +122,8 @@ def test_a_batch_answers_each_task_as_alone() -> None:
     assert alone[2].error.kind == "invalid" and alone[2].error.field == "/weights"
     _assert_same_bodies(alone, together)
     assert [b.meta.block_size for b in together] == [4, 4, None, 4, 4]  # a repeat shares its column
-    assert together[1].result["policy"]["lookups"][0]["state"] == PAPER_X0
-    assert len(together[1].result["policy"]["table"]) == 3 and together[0].result["policy"]["table"] is None
+    assert together[1].result.policy.lookups[0].state == PAPER_X0
+    assert len(together[1].result.policy.table) == 3 and together[0].result.policy.table is None
 
 
 def test_a_cancelled_block_answers_each_of_its_tasks_cancelled() -> None:

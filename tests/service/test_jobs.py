@@ -266,7 +266,7 @@ def test_a_fresh_answer_with_an_undeclared_key_is_the_solvers_error() -> None:
     own answer fits its response model, the same answer with a key the model does not declare is refused."""
     from pydantic import ValidationError
 
-    from service.answers import Meta, Solved
+    from service.answers import Meta, Solved, typed_result
     from service.planning import PlanningService
     from solver import Planner, build_capture
     from solver.common.results import jsonable
@@ -279,3 +279,10 @@ def test_a_fresh_answer_with_an_undeclared_key_is_the_solvers_error() -> None:
     with pytest.raises(ValidationError) as e:
         PlanningService.body_of("sustaining_bound", Solved({**result, "surprise": 1}))
     assert [err["type"] for err in e.value.errors()] == ["extra_forbidden"]
+    # the same rule where a solver process makes the answer: the typed result, or the error
+    typed = typed_result("sustaining_bound", result, Meta(model_id="m", model_s=0.5))
+    assert typed.model_id == "m" and typed.timings.model_s == 0.5
+    assert PlanningService.body_of("sustaining_bound", Solved(typed, Meta(model_id="m", model_s=0.5))) == body \
+        | {"timings": {**body["timings"], "model_s": 0.5}}
+    with pytest.raises(ValidationError):
+        typed_result("sustaining_bound", {**result, "surprise": 1}, Meta())
