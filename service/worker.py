@@ -1,9 +1,9 @@
 """Code that runs inside a solver process: resolve the model, keep Planner objects in an LRU, call one solver
-function per task, and return JSON-safe dicts.  No numerics here: every number comes from ``solver``.
+function per task, and return its typed answer.  No numerics here: every number comes from ``solver``.
 
 A task is a ``service.tasks.Task`` (op, model source, the op's typed params); the answer a
-``service.answers.Answer``: ``Solved`` (the op's JSON result and its ``Meta``), ``Failed`` (a ``TaskError`` naming
-its kind and JSON pointer) or ``Deferred``.
+``service.answers.Answer``: ``Solved`` (the op's result, a planning query's as its response model, and its
+``Meta``), ``Failed`` (a ``TaskError`` naming its kind and JSON pointer) or ``Deferred``.
 """
 
 from __future__ import annotations
