@@ -11,9 +11,10 @@ from typing import Any
 
 import pytest
 
+from service.schemas import ParetoResponse
 from service.tasks import Task
 
-from .support import SLOW, SLOW_T, TINY, assert_problem, wait_job
+from .support import SLOW, SLOW_T, TINY, assert_problem, service_client, wait_job
 
 VOLATILE = ("timings", "solve_time", "model_id", "cache_hit", "iterations", "sweeps_warm", "sweeps_cold",
             "sweeps_saved", "values")
@@ -71,7 +72,15 @@ def test_unknown_query_and_empty_batch_are_422(client) -> None:
     assert_problem(client.post("/v1/batch", json={"items": []}), 422, "/items")
 
 
-def test_delete_cancels_the_items_left(client) -> None:
+def test_delete_cancels_the_items_left(tmp_path) -> None:
+    """A batch job cancelled while its items run: the batch's first progress poll is held by the test hook
+    (``ATTNPLAN_TEST_HOLD``, never released here) until the cancel arrives, so the items the first poll left
+    running or queued are always there to cancel, however fast the solver."""
+    with service_client(tmp_path, solver_workers=1, test_hold=str(tmp_path / "never")) as client:
+        _cancel_a_running_batch(client)
+
+
+def _cancel_a_running_batch(client: Any) -> None:
     items = [{"query": "solve", "model": {**SLOW, "sensing_costs": [float(c)] * 3}, "T": SLOW_T}
              for c in range(1, 5)]
     r = client.post("/v1/batch", json={"items": items})
@@ -79,8 +88,6 @@ def test_delete_cancels_the_items_left(client) -> None:
     loc = r.headers["location"]
     wait_job(client, loc, until=("running",))
     d = client.delete(loc)
-    if d.status_code == 409:
-        pytest.skip("the batch finished before it could be cancelled")
     assert d.status_code == 202, d.text
     job = wait_job(client, loc, timeout=60)
     assert job["status"] == "cancelled" and job["reason"] == "cancelled"
@@ -110,16 +117,17 @@ def test_a_job_sent_to_the_cluster_answers_as_the_solver_process(monkeypatch) ->
     try:
         sent = run_task(PlannerCache(2, {}), task, lambda f, m: messages.append(m) is None)
         here = run_task(PlannerCache(2, {}), replace(task, job=False), lambda f, m: True)
-        assert sent["ok"] and here["ok"], (sent, here)
-        assert _stable(sent["result"]) == _stable(here["result"]) and len(sent["result"]["vertices"]) >= 5
-        assert sent["meta"]["model_id"] == here["meta"]["model_id"]
+        assert sent.ok and here.ok, (sent, here)
+        assert isinstance(sent.result, ParetoResponse) and isinstance(here.result, ParetoResponse)
+        assert _stable(sent.result.model_dump()) == _stable(here.result.model_dump()) and len(sent.result.vertices) >= 5
+        assert sent.meta.model_id == here.meta.model_id
         # one keyed state: the model's, in its tenant's scope (here the anonymous tenant '')
-        assert list(keyed._states) == [f"job:model:/{sent['meta']['model_id']}"]
+        assert list(keyed._states) == [f"job:model:/{sent.meta.model_id}"]
         assert service_executor._in_cluster["executor"] is pricing  # the search found the pricing executor
         assert any("Ray cluster" in m for m in messages)
         bad_source = {"spec": {**two_agents, "gamma": 7}, "where": "/model"}
         bad = run_task(PlannerCache(2, {}), replace(task, source=bad_source), lambda f, m: True)
-        assert not bad["ok"] and bad["error"]["kind"] == "invalid" and bad["error"]["where"] == "/model"
+        assert not bad.ok and bad.error.kind == "invalid" and bad.error.where == "/model"
     finally:
         keyed.close()
         pricing.close()
@@ -168,7 +176,11 @@ def progress_and_cancel(journal: Any) -> dict[str, Any]:
     except CancelledError:
         cancelled = True
     after = op_job_on_cluster(sleep(0.1, "after"), lambda f, m: True, {})
-    return {"answer": answer, "seen": seen, "cancelled": cancelled, "asked": asked, "after": after,
+    def plain(a: Any) -> dict[str, Any]:  # JSON (the Ray scenario prints what it found)
+        result = getattr(a, "result", None)
+        return {"ok": a.ok, "result": result.model_dump(mode="json") if hasattr(result, "model_dump") else result}
+
+    return {"answer": plain(answer), "seen": seen, "cancelled": cancelled, "asked": asked, "after": plain(after),
             "journal": journal.read_text().split() if journal.exists() else []}
 
 

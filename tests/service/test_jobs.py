@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 import re
 import time
+from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -56,19 +58,47 @@ def test_rejected_job_carries_the_problem(client) -> None:
     assert job["error"]["errors"][0]["pointer"] == "/model/gamma"
 
 
-def test_cancel_running_solve(client) -> None:
+@pytest.fixture(scope="module")
+def held(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Any, Path]]:
+    """An app whose jobs wait at their first progress report until the test creates the hold file (or cancels
+    them): ``ATTNPLAN_TEST_HOLD``, so a job is still running when the test cancels it, however fast the solver."""
+    tmp = tmp_path_factory.mktemp("held")
+    with service_client(tmp, solver_workers=1, test_hold=str(tmp / "release")) as c:
+        yield c, tmp / "release"
+
+
+def test_cancel_running_solve(held) -> None:
+    """A solve job cancelled while it runs: it stops at its progress callback (held there by the test hook, so the
+    cancel always finds it running) and ends ``cancelled``; the process then answers the next request."""
+    client, release = held
     r = client.post("/v1/solve?mode=async", json={"model": SLOW, "T": SLOW_T})
     assert r.status_code == 202
     loc = r.headers["location"]
     wait_job(client, loc, until=("running",))
     d = client.delete(loc)
-    if d.status_code == 409:
-        pytest.skip("the solve finished before it could be cancelled (a faster solver: use a larger SLOW)")
     assert d.status_code == 202, d.text
     assert d.json()["cancel_requested"] is True
     job = wait_job(client, loc, timeout=20)
     assert job["status"] == "cancelled" and job["reason"] == "cancelled"
     assert client.post("/v1/solve", json={"model": TINY, "T": 1}).status_code == 200
+
+
+def test_a_held_job_runs_once_released(held) -> None:
+    """The hook holds a job until the test releases it, then the job runs to its answer (the hold decides when,
+    never what)."""
+    client, release = held
+    r = client.post("/v1/solve?mode=async", json={"model": TINY, "T": 2})
+    loc = r.headers["location"]
+    wait_job(client, loc, until=("running",))
+    time.sleep(0.3)  # held: still running (a bound on nothing; the assertion below is the check)
+    assert client.get(loc).json()["status"] == "running"
+    release.touch()
+    try:
+        job = wait_job(client, loc, timeout=30)
+    finally:
+        release.unlink()
+    assert job["status"] == "succeeded", job
+    assert job["result"]["objectives"] == client.post("/v1/solve", json={"model": TINY, "T": 2}).json()["objectives"]
 
 
 @pytest.mark.parametrize("ignore_cancel", [False, True], ids=["cooperative", "killed-after-grace"])
@@ -218,7 +248,7 @@ def test_a_job_whose_answer_does_not_fit_its_model_fails(client, monkeypatch) ->
     from service.planning import PlanningService, conform
     from service.schemas import SolveResponse
 
-    def broken(op: str, answer: dict[str, Any]) -> dict[str, Any]:
+    def broken(op: str, answer: Any) -> dict[str, Any]:
         body = PlanningService.body_of(op, answer)
         return conform(SolveResponse, {k: v for k, v in body.items() if k != "objectives"}, op)
 
@@ -236,6 +266,7 @@ def test_a_fresh_answer_with_an_undeclared_key_is_the_solvers_error() -> None:
     own answer fits its response model, the same answer with a key the model does not declare is refused."""
     from pydantic import ValidationError
 
+    from service.answers import Meta, Solved, typed_result
     from service.planning import PlanningService
     from solver import Planner, build_capture
     from solver.common.results import jsonable
@@ -243,8 +274,15 @@ def test_a_fresh_answer_with_an_undeclared_key_is_the_solvers_error() -> None:
 
     planner = Planner(build_capture(CaptureSpec(rows=3, cols=3, walls=((1, 1),), robot=(0, 0), agents=((2, 2),))))
     result = dict(jsonable(planner.sustaining_bound(T_max=2).to_dict()))
-    body = PlanningService.body_of("sustaining_bound", {"result": result, "meta": {"model_id": "m"}})
+    body = PlanningService.body_of("sustaining_bound", Solved(result, Meta(model_id="m")))
     assert body["model_id"] == "m" and body["T_max"] == 2
     with pytest.raises(ValidationError) as e:
-        PlanningService.body_of("sustaining_bound", {"result": {**result, "surprise": 1}, "meta": {}})
+        PlanningService.body_of("sustaining_bound", Solved({**result, "surprise": 1}))
     assert [err["type"] for err in e.value.errors()] == ["extra_forbidden"]
+    # the same rule where a solver process makes the answer: the typed result, or the error
+    typed = typed_result("sustaining_bound", result, Meta(model_id="m", model_s=0.5))
+    assert typed.model_id == "m" and typed.timings.model_s == 0.5
+    assert PlanningService.body_of("sustaining_bound", Solved(typed, Meta(model_id="m", model_s=0.5))) == body \
+        | {"timings": {**body["timings"], "model_s": 0.5}}
+    with pytest.raises(ValidationError):
+        typed_result("sustaining_bound", {**result, "surprise": 1}, Meta())
