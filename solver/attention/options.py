@@ -312,16 +312,27 @@ class OptionModel:
         if y.ndim == 2 and y.shape[1] == 1:  # one column: as a vector (see ``continuations``)
             return self.apply_policy_transpose(choice, y[:, 0])[:, None]
 
+        selection = self._selection(choice)
+        shared = self._shared if len(selection) == self.n_modes else None
+
         def one(sel: tuple[int, int, np.ndarray]) -> np.ndarray:
             k, tmax, masks = sel
             z = np.zeros_like(y)
             for t in range(tmax, 0, -1):
                 np.add(z, y, out=z, where=self._where(masks[t - 1], y))
-                z = self.step(k, z, transpose=True)
-            return z
+                if t > 1 or shared is None:
+                    z = self.step(k, z, transpose=True)
+            return z  # with ``shared``: before its last step, which the modes then take together
 
         out = np.zeros_like(y)
-        for z in per_mode(one, self._selection(choice), y.size):
+        parts = per_mode(one, selection, y.size)
+        if shared is not None:  # sum_k gamma P_k^T z_k at once (a block column by column, each as a vector)
+            if y.ndim == 1:
+                return self.gamma * shared.transpose_sum(parts)
+            for j in range(y.shape[1]):
+                out[:, j] = self.gamma * shared.transpose_sum([np.ascontiguousarray(z[:, j]) for z in parts])
+            return out
+        for z in parts:
             out += z
         return out
 

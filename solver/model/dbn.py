@@ -886,22 +886,28 @@ class _SharedChains:
         self.finish: list[BoundContraction | None] = []
         finish_flops = finish_cost = 0.0
         finish_steps = 0
+        finish_ops: list[list[_Operand]] = []
         for pi, folded in zip(policies, folds, strict=True):
             ch = frozenset().union(*(sh.changed[a] for a in np.unique(pi)))
             k = next((s for s, m in enumerate(met) if m & ch), len(met))
             first.append(k)
             if not ch:
                 self.finish.append(None)  # the default chain's own product
+                finish_ops.append([])
                 continue
             done = set().union(*met[:k])
             ops = [folded.ops()[j] for j in sorted(ch)] + [sh.default[j] for j in range(len(sh.default))
                                                       if j not in done and j not in ch]
+            finish_ops.append(ops)
             fin = _plan(labels_before[k], ops, out, size)
             finish_flops += fin.flops
             finish_cost += fin.cost
             finish_steps += fin.n_steps
             self.finish.append(fin.bind([o.table for o in ops]))
         self.first = first
+        self._adjoint_parts = (plan, met, labels_before, size, out, [list(o) for o in finish_ops])
+        self._adjoint: tuple[list[BoundContraction | None], list[BoundContraction], BoundContraction | None] | None \
+            = None
         full = any(f is None for f in self.finish)
         self.steps = len(met) if full else max(first)
         prefix_flops, prefix_cost = plan.first_steps(self.steps)
@@ -936,6 +942,53 @@ class _SharedChains:
             for o in result:
                 o[op.terminal] = V[op.terminal]
         return result
+
+    def _adjoint_plans(self) -> tuple[list[BoundContraction | None], list[BoundContraction], BoundContraction | None]:
+        """The transposed contractions (planned on first use): each finish backwards, each default step
+        backwards, and the whole default chain backwards for the policies that change no factor."""
+        if self._adjoint is None:
+            plan, met, labels_before, size, out, finish_ops = self._adjoint_parts
+            sh = self.op._sharing
+            fins: list[BoundContraction | None] = []
+            for k, ops in zip(self.first, finish_ops, strict=True):
+                fins.append(_plan(out, ops, labels_before[k], size).bind([o.table for o in ops]) if ops else None)
+            steps = []
+            for s in range(self.steps if not self.full_result else len(met)):
+                ops = [sh.default[j] for j in sorted(met[s])]
+                steps.append(_plan(labels_before[s + 1], ops, labels_before[s], size).bind([o.table for o in ops]))
+            whole = None
+            if self.full_result:  # from the result back to the last intermediate: the default plan's final step
+                whole = _plan(out, [], labels_before[len(met)], size).bind([])
+            self._adjoint = (fins, steps, whole)
+        return self._adjoint
+
+    def transpose_sum(self, Ys: Sequence[np.ndarray]) -> np.ndarray:
+        """``sum_i P_{pi_i}^T Y_i`` (vectors; terminal states are self-loops, as ``DBNChain.T`` has them)."""
+        op = self.op
+        fins, steps, whole = self._adjoint_plans()
+        n_levels = len(steps) + 1
+        acc: list[np.ndarray | None] = [None] * n_levels
+
+        def add(level: int, Z: np.ndarray) -> None:
+            acc[level] = Z if acc[level] is None else acc[level] + Z  # type: ignore[operator]
+
+        live = [np.where(op.terminal, 0.0, Y) if op._has_terminal else Y for Y in Ys]
+        shape = op.shape
+        for i, (Y, fin) in enumerate(zip(live, fins, strict=True)):
+            if fin is None:
+                assert whole is not None
+                add(n_levels - 1, whole(Y.reshape(shape)))
+            else:
+                add(self.first[i], fin(Y.reshape(shape)))
+        for s in range(n_levels - 2, -1, -1):
+            if acc[s + 1] is not None:
+                add(s, steps[s](acc[s + 1]))
+        X = acc[0]
+        res = np.zeros(op.n_states) if X is None else np.asarray(X).reshape(op.n_states).copy()
+        if op._has_terminal:
+            for Y in Ys:
+                res[op.terminal] += Y[op.terminal]
+        return res
 
 
 class _PolicyFactors:

@@ -738,3 +738,16 @@ def test_shared_chains_equal_brute_force(m: RandomDBN, seed: int) -> None:
     assert len(got) == len(pols)
     for pi, g in zip(pols, got, strict=True):
         close(g, P[pi, np.arange(m.n_states)] @ V, "shared chains: P_pi V", m)
+    # the transposed sum sum_i P_pi_i^T Y_i (the last step of every mode's Horner recursion in an occupancy)
+    Ys = [rng.normal(size=m.n_states) for _ in pols]
+    want = sum(P[pi, np.arange(m.n_states)].T @ Y for pi, Y in zip(pols, Ys, strict=True))
+    close(shared.transpose_sum(Ys), want, "shared chains: sum P_pi^T Y", m)
+    # a policy that changes no factor (the default chain) among them: the whole default chain backwards
+    default = np.zeros(m.n_states, dtype=np.int64)
+    default[:] = next((a for a in range(m.n_actions) if not op._sharing.changed[a]), 0)
+    if not op._sharing.changed[int(default[0])]:
+        both = _SharedChains(op, [default, pols[-1]], [op.chain(default).folded, chains[-1].folded], 0)
+        got = both(V)
+        close(got[0], P[default, np.arange(m.n_states)] @ V, "shared chains: the default chain", m)
+        close(both.transpose_sum(Ys[:2]), P[default, np.arange(m.n_states)].T @ Ys[0]
+              + P[pols[-1], np.arange(m.n_states)].T @ Ys[1], "shared chains: sum with the default chain", m)
