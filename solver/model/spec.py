@@ -27,6 +27,7 @@ import scipy.sparse as sp
 from ..common.errors import InvalidModelError, InvalidOptionError, ModelTooLargeError
 from .compiled import AttentionMode, CompiledMDP
 from .dbn import DBN, DBNTransitions, Factor, dbn_transitions
+from .factored import FactoredMDP, RewardTerm
 from .gridworld import (
     CaptureSpec,
     build_capture,
@@ -34,11 +35,12 @@ from .gridworld import (
     capture_transition_count,
     check_capture,
 )
-from .importers import IMPORT_KINDS, import_source, remap_error
+from .importers import IMPORT_KINDS, check_table, import_source, remap_error
 from .limits import Limits
 from .transitions import PROB_TOL, JointTransitions, TransitionOperator
 
-__all__ = ["KINDS", "Limits", "canonical_spec", "capture_spec_from_dict", "compile_spec", "model_to_spec", "spec_id"]
+__all__ = ["FACTORED_LIMITS", "KINDS", "Limits", "canonical_spec", "capture_spec_from_dict", "compile_spec",
+           "factored_model", "model_to_spec", "spec_id"]
 
 KINDS: tuple[str, ...] = ("explicit", "factored", "capture", *IMPORT_KINDS)
 
@@ -1058,3 +1060,176 @@ def model_to_spec(model: CompiledMDP) -> dict[str, Any]:
         "modes": [{"name": m.name, "attended": [model.variables[i] for i in m.attended]}
                   for m in model.modes],
     }
+
+
+# ============================================================================ the joint-free form
+# Size limits of the joint-free form: nothing state-sized is built, so the product of the domains is not a limit
+# (it is still an exact integer), and a DBN of many variables (IPPC's SysAdmin 10: 50) is ordinary.  CPTs and reward
+# tables stay held to ``max_transitions`` entries each, actions and modes to their limits.
+FACTORED_LIMITS = Limits(max_states=2**62, max_variables=4096)
+
+
+def factored_model(spec: Mapping[str, Any], limits: Limits | None = None) -> FactoredMDP:
+    """A model spec as a ``FactoredMDP`` (``solver.model.factored``): its DBN, reward terms, terminal table and
+    initial states, without any state-sized array, for models too large to enumerate.
+
+    Every kind with a DBN is accepted: ``factored``, ``capture`` (its ``CaptureSpec.to_factored`` spec) and
+    ``rddl`` (the imported spec); ``explicit`` and ``prism`` models list their states and are refused at ``/kind``
+    (compile them with ``compile_spec``).  Objectives must be written as ``{"terms": [...]}``; a terminal set as
+    ``{"any_of": [...]}`` (or a list of states, over every variable: held to ``limits.max_states``).  ``limits``
+    default to ``FACTORED_LIMITS``.  Errors are those of ``compile_spec``, naming the same fields.
+    """
+    if limits is None:
+        limits = FACTORED_LIMITS
+    elif not isinstance(limits, Limits):
+        raise InvalidOptionError("/limits", f"must be a Limits instance, got {type(limits).__name__}")
+    d = _obj(spec, "", "a model spec (a JSON object)")
+    kind = _kind(d)
+    if kind == "capture":
+        return _factored_general(capture_spec_from_dict(dict(d)).to_factored(), limits)
+    if kind == "rddl":
+        gen = import_source(d, limits)
+        try:
+            return _factored_general(gen, limits)
+        except InvalidModelError as exc:
+            raise remap_error(exc, kind) from exc
+    if kind != "factored":
+        _fail("/kind", f"a {kind!r} model lists its states: online planning needs a DBN (kind \"factored\", "
+                       f"\"capture\" or \"rddl\"); compile it with compile_spec instead")
+    return _factored_general(d, limits)
+
+
+def _factored_general(d: Mapping[str, Any], limits: Limits) -> FactoredMDP:
+    if "limits" in d:
+        _fail("/limits", "limits are not part of the spec; pass solver.model.spec.Limits")
+    _fields(d, "", _REQUIRED_TOP, _OPTIONAL_TOP)
+    name = _str(d["name"], "/name") if "name" in d and d["name"] != "" else ""
+    gamma = _num(d["gamma"], "/gamma")
+    if not 0.0 < gamma < 1.0:
+        _fail("/gamma", f"must be in (0, 1), got {gamma}")
+    space = _variables(d["variables"], limits)
+    actions = _actions(d["actions"], limits)
+    objectives = _obj(d["objectives"], "/objectives", "an object {name: objective}")
+    if not objectives:
+        _fail("/objectives", "at least one objective")
+    if len(objectives) > limits.max_objectives:
+        _too_large("/objectives", f"{len(objectives)} objectives > limit {limits.max_objectives}")
+    obj_names = tuple(objectives)
+    task = 0
+    if "task" in d:
+        t = d["task"]
+        if not isinstance(t, str) or t not in objectives:
+            _fail("/task", f"must name an objective, one of {list(obj_names)}; got {_describe(t)}")
+        task = obj_names.index(t)
+    modes = _modes(d.get("modes", []), space, limits)
+    costs = _sensing_costs(d["sensing_costs"], space)
+    tvars, ttable = _terminal_table(d.get("terminal"), space, limits)
+    states, probs = _initial_states(d, space)
+    dbn = _parse_dbn(d["transitions"], space, actions)
+    for i, f in enumerate(dbn.factors):
+        check_table(_at("/transitions", space.variables[i]), f"the CPT of {space.variables[i]}",
+                    (len(actions),) + f.tables[0].shape, limits)
+    rewards = tuple(_reward_terms(objectives[o], _at("/objectives", o), space, actions, limits) for o in obj_names)
+    return FactoredMDP(variables=space.variables, domains=space.domains, actions=actions, dbn=dbn, rewards=rewards,
+                       objectives=obj_names, terminal_vars=tvars, terminal_table=ttable, initial_states=states,
+                       initial_probs=probs, gamma=gamma, sensing_costs=costs, modes=modes, task=task,
+                       name=name).validate()
+
+
+def _digits(space: _Space, x: Any, where: str) -> list[int]:
+    """Value indices of a full state (``{variable: value}`` or values in model order), without a flat index."""
+    if isinstance(x, Mapping):
+        for k in x:
+            if k not in space.var_index:
+                _fail(_at(where, str(k)), f"unknown variable {k!r}; known: {list(space.variables)}")
+        missing = [v for v in space.variables if v not in x]
+        if missing:
+            _fail(where, f"missing variable(s) {missing}: a state gives a value to every variable")
+        return [space.value(i, x[v], _at(where, v)) for i, v in enumerate(space.variables)]
+    if _is_seq(x):
+        if len(x) != len(space.variables):
+            _fail(where, f"a state as an array has one value per variable in model order; got {len(x)} values")
+        return [space.value(i, v, _at(where, i)) for i, v in enumerate(x)]
+    _fail(where, f"a state is an object {{variable: value}} or an array of values in model order, got {_describe(x)}")
+
+
+def _terminal_table(v: Any, space: _Space, limits: Limits) -> tuple[tuple[int, ...], np.ndarray]:
+    """``(variables, table)``: ``x`` is terminal iff ``table[x_vars]`` (over the variables the set mentions)."""
+    w = "/terminal"
+    if v is None:
+        return (), np.array(False)
+    if isinstance(v, Mapping):
+        _fields(v, w, ("any_of",))
+        conjs = [space.partial(c, _at(w, "any_of", j)) for j, c in enumerate(_list(v["any_of"], _at(w, "any_of")))]
+        tvars = tuple(sorted({i for c in conjs for i in c}))
+        tshape = tuple(space.shape[i] for i in tvars)
+        check_table(w, "the terminal set's table", tshape, limits)
+        table = np.zeros(tshape, dtype=bool)
+        for c in conjs:
+            table[tuple(c.get(i, slice(None)) for i in tvars)] = True
+        return tvars, table
+    if _is_seq(v):
+        tvars = tuple(range(len(space.variables)))
+        if math.prod(space.shape) > Limits().max_states:
+            _too_large(w, "a terminal set listed state by state spans every variable; write it as {\"any_of\": "
+                          "[...]} for a large model")
+        table = np.zeros(space.shape, dtype=bool)
+        for k, x in enumerate(v):
+            table[tuple(_digits(space, x, _at(w, k)))] = True
+        return tvars, table
+    _fail(w, f"must be an array of states or an object {{\"any_of\": [...]}}, got {_describe(v)}")
+
+
+def _initial_states(d: Mapping[str, Any], space: _Space) -> tuple[np.ndarray, np.ndarray]:
+    if "mu0" in d and "x0" in d:
+        _fail("/x0", "give exactly one of 'mu0' and 'x0'")
+    if "x0" in d:
+        return np.array([_digits(space, d["x0"], "/x0")], dtype=np.int64), np.ones(1)
+    if "mu0" not in d:
+        _fail("/mu0", "missing: give the initial distribution 'mu0' or the initial state 'x0'")
+    rows: list[list[int]] = []
+    ps: list[float] = []
+    for k, e in enumerate(_list(d["mu0"], "/mu0", nonempty=True)):
+        w = _at("/mu0", k)
+        e = _obj(e, w, "an object {\"state\": ..., \"p\": ...}")
+        _fields(e, w, ("state", "p"))
+        x = _digits(space, e["state"], _at(w, "state"))
+        if x in rows:
+            _fail(_at(w, "state"), "duplicate initial state")
+        rows.append(x)
+        ps.append(_prob(e["p"], _at(w, "p")))
+    total = math.fsum(ps)
+    if abs(total - 1.0) > PROB_TOL:
+        _fail("/mu0", f"probabilities sum to {total:.12g}, not 1 (tolerance {PROB_TOL})")
+    return np.array(rows, dtype=np.int64), np.array(ps) / total
+
+
+def _reward_terms(v: Any, where: str, space: _Space, actions: tuple[str, ...], limits: Limits
+                  ) -> tuple[RewardTerm, ...]:
+    """An objective's terms, merged by variable set: ``table[a, x_vars]`` with ``vars`` in model order."""
+    if _is_seq(v):
+        _fail(where, "an objective listed state by state enumerates the states; the joint-free form needs "
+                     "{\"terms\": [...]}")
+    e0 = _obj(v, where, "an object {\"terms\": [...]}")
+    _fields(e0, where, ("terms",))
+    na = len(actions)
+    merged: dict[tuple[int, ...], np.ndarray] = {}
+    for t, item in enumerate(_list(e0["terms"], _at(where, "terms"))):
+        w = _at(where, "terms", t)
+        e = _obj(item, w, "an object {\"vars\": [...], \"action\": ..., \"table\": ...}")
+        _fields(e, w, ("vars", "table"), ("action",))
+        tv: list[int] = []
+        for j, x in enumerate(_list(e["vars"], _at(w, "vars"))):
+            i = space.var(x, _at(w, "vars", j))
+            if i in tv:
+                _fail(_at(w, "vars", j), f"variable {x!r} is listed twice")
+            tv.append(i)
+        acts = [_action(e["action"], _at(w, "action"), actions)] if "action" in e else list(range(na))
+        shape = tuple(space.shape[i] for i in tv)
+        check_table(_at(w, "table"), "a reward term", (na,) + shape, limits)
+        tab = _table(e["table"], _at(w, "table"), shape, ", ".join(space.variables[i] for i in tv) or "a scalar")
+        order = tuple(int(k) for k in np.argsort(tv))
+        key = tuple(tv[k] for k in order)
+        acc = merged.setdefault(key, np.zeros((na,) + tuple(space.shape[i] for i in key)))
+        acc[acts] += np.transpose(tab, order)[None]
+    return tuple(RewardTerm(k, tab) for k, tab in merged.items())
