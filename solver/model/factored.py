@@ -166,24 +166,34 @@ class FactoredMDP:
     # ------------------------------------------------------------------ the ancestral sampler
     @cached_property
     def _sampling_tables(self) -> tuple[tuple[np.ndarray, tuple[int, ...], tuple[int, ...]], ...]:
-        """Per variable, in topological order: the CPTs' cumulative rows ``(A, parents..., d_i)`` (last entry forced
-        to 1, so a uniform draw below 1 always lands in the domain), its current and next-slice parents."""
+        """Per variable, in topological order: the CPTs' cumulative rows ``(A, parents..., d_i)`` (1 from the last
+        value of positive probability on, so a uniform draw below 1 lands on a possible value), its current and
+        next-slice parents."""
         out = []
         for i in self.dbn.order:
             f = self.dbn.factors[i]
-            cdf = np.cumsum(f.stacked, axis=-1)
-            cdf[..., -1] = 1.0
+            p = f.stacked
+            cdf = np.cumsum(p, axis=-1)
+            d = p.shape[-1]
+            last = d - 1 - np.argmax((p > 0)[..., ::-1], axis=-1)  # the last value of positive probability
+            cdf[np.arange(d) >= last[..., None]] = 1.0  # rounding can never select a value of probability 0
             out.append((cdf, f.cur_parents, f.next_parents))
         return tuple(out)
 
-    def sample(self, X: np.ndarray, a: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    def sample(self, X: np.ndarray, a: np.ndarray, rng: np.random.Generator | None = None,
+               U: np.ndarray | None = None) -> np.ndarray:
         """One next state per row of ``X`` (``(E, n)``) under actions ``a`` (``(E,)``): ancestral sampling through
-        the CPTs, one uniform draw per variable and row (in topological order); terminal rows stay."""
+        the CPTs in topological order, one uniform draw per variable and row -- ``U[j, e]`` for the ``j``-th
+        variable of ``dbn.order`` (``(n, E)``; given by a caller that shares draws between batches, else drawn from
+        ``rng``).  Terminal rows stay."""
         X = np.asarray(X, dtype=np.int64)
         a = np.asarray(a, dtype=np.int64)
         E = X.shape[0]
+        if U is None:
+            if rng is None:
+                raise ValueError("give rng or U")
+            U = rng.random((self.n_vars, E))
         out = np.empty_like(X)
-        U = rng.random((self.n_vars, E))
         for j, (i, (cdf, cur, nxt)) in enumerate(zip(self.dbn.order, self._sampling_tables, strict=True)):
             rows = cdf[(a,) + tuple(X[:, p] for p in cur) + tuple(out[:, p] for p in nxt)]  # (E, d_i)
             out[:, i] = (U[j][:, None] >= rows).sum(axis=1)

@@ -32,8 +32,8 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -41,12 +41,16 @@ import numpy as np
 from ..attention.factored import FactoredSubPolicy, ProductWeights, factored_attentional_mdp
 from ..attention.options import CONVENTIONS
 from ..backends import get_backend
+from ..backends.base import Progress, check_progress
 from ..common.checks import check_int, normalise_weights
-from ..common.errors import InvalidOptionError
+from ..common.errors import InvalidModelError, InvalidOptionError
 from ..model.factored import FactoredMDP
 from ..model.transitions import JointTransitions
+from .controller import ControllerState, ControlStep, Episode
+from .simulate import MAX_EPISODES, TRUNCATION, Z95, Estimate, SimulationResult, TraceStep
 
-__all__ = ["SUBPOLICY_TOL", "factored_subpolicies"]
+__all__ = ["SUBPOLICY_TOL", "OnlineController", "OnlineDecision", "OnlinePlanner", "default_depth", "episode_horizon",
+           "factored_subpolicies", "simulate_online"]
 
 # The sub-policies' accuracy (SPEC §3: policy iteration to a Bellman-residual bound of 1e-11; the offline planner's
 # ``solver.planner.SUBPOLICY_TOL`` is the same number, on a floor this module cannot import).
@@ -64,3 +68,479 @@ def factored_subpolicies(fm: FactoredMDP, weights: ProductWeights | None = None)
         sol = get_backend("dp").solve_flat(JointTransitions(ab.shape, ab.P), ab.r, ab.gamma, tol=SUBPOLICY_TOL)
         subs.append(FactoredSubPolicy(ab, np.asarray(sol.choice, dtype=np.int64), np.asarray(sol.V), float(sol.bound)))
     return tuple(subs)
+
+
+def default_depth(gamma: float) -> int:
+    """Steps a rollout looks ahead when ``depth`` is not given: the smallest ``D`` with ``gamma^D <= 0.01`` (the leaf
+    value carries what is left)."""
+    return max(1, math.ceil(math.log(0.01) / math.log(gamma)))
+
+
+@dataclass(frozen=True)
+class OnlineDecision:
+    """The planner's answer at one decision state.
+
+    ``option``: index into ``OnlinePlanner.options`` (``(mode, t)``, ``k`` major) or, with ``full_observation``, an
+    action index; ``q``/``std_err``: each candidate's estimated value and standard error (of the last round it
+    ran in); ``simulations``: particles run in all; ``rounds``; ``left``: candidates still in the race at the end.
+    """
+
+    option: int
+    q: np.ndarray
+    std_err: np.ndarray
+    simulations: int
+    rounds: int
+    left: int
+    seconds: float
+
+
+class OnlinePlanner:
+    """Chooses options ``(k, t)`` online by rollouts through the DBN (see the module docstring).
+
+    Parameters
+    ----------
+    model
+        The factored model (``solver.model.spec.factored_model``).
+    T
+        Sustaining bound: candidates ``(k, t)``, ``t = 1..T``.
+    weights
+        ``(w_G, w_I)``, normalised (SPEC §4).
+    convention
+        ``"decision-full"`` or ``"paper-formula"`` (SPEC §4): which steps' savings are credited.
+    simulations
+        Particles per decision, summed over the candidates (the budget; at least one round always runs).
+    time_limit
+        Seconds per decision (checked between rounds), or None.
+    depth
+        Steps from the decision to the leaf (default ``default_depth(gamma)``; at least ``T``).
+    batch
+        Particles per candidate per round.
+    race
+        A candidate leaves the race when its mean is below the best's by more than ``race`` standard errors of
+        their paired difference.
+    seed
+        Seed of every draw (with the decision's key: ``(episode, time)`` in the episode runners).
+    full_observation
+        Plan over primitive actions at every step instead (every variable sensed at no cost, no saving): the
+        baseline of the price of attention; the same rollouts, base policy and leaf.
+    levels, width
+        Sparse sampling over options below the root: with ``levels = L > 0`` a root sample runs its candidate once
+        and values the state it reaches by ``max_c`` of ``width`` samples per candidate, recursively, the rollouts
+        of ``batch`` particles per candidate at the bottom (``levels = 0``: the rollouts alone).  The error of the
+        rollouts' estimate is discounted by at least ``gamma^L``: with ``L`` and the widths large the choice is
+        the optimal ``M_T`` option (tested on small models against the offline solver); the cost grows as
+        ``(candidates x width)^L``.
+    subpolicies
+        The sub-policies (default: ``factored_subpolicies(model, disaggregation)``).
+    """
+
+    def __init__(self, model: FactoredMDP, T: int = 4, weights: Sequence[float] = (0.7, 0.3),
+                 convention: str = "decision-full", simulations: int = 4096, time_limit: float | None = None,
+                 depth: int | None = None, batch: int = 32, race: float = 3.0, seed: int = 0,
+                 full_observation: bool = False, levels: int = 0, width: int = 4,
+                 subpolicies: Sequence[FactoredSubPolicy] | None = None,
+                 disaggregation: ProductWeights | None = None) -> None:
+        if convention not in CONVENTIONS:
+            raise InvalidOptionError("/convention", f"unknown sensing convention {convention!r}; choose one of "
+                                                    f"{list(CONVENTIONS)}")
+        self.model = fm = model
+        self.T = check_int(T, "/T", 1)
+        self.weights = normalise_weights(weights)
+        self.convention = convention
+        self.simulations = check_int(simulations, "/simulations", 1)
+        if time_limit is not None and (isinstance(time_limit, bool) or not isinstance(time_limit, int | float)
+                                       or not math.isfinite(time_limit) or time_limit <= 0):
+            raise InvalidOptionError("/time_limit", f"must be a number of seconds > 0, got {time_limit!r}")
+        self.time_limit = None if time_limit is None else float(time_limit)
+        self.depth = max(self.T, default_depth(fm.gamma) if depth is None else check_int(depth, "/depth", 1))
+        self.batch = check_int(batch, "/batch", 1)
+        if isinstance(race, bool) or not isinstance(race, int | float) or not math.isfinite(race) or race < 0:
+            raise InvalidOptionError("/race", f"must be a number >= 0, got {race!r}")
+        self.race = float(race)
+        self.seed = check_int(seed, "/seed", 0)
+        self.full_observation = bool(full_observation)
+        self.levels = check_int(levels, "/levels", 0)
+        self.width = check_int(width, "/width", 1)
+        self.subpolicies = tuple(subpolicies) if subpolicies is not None else factored_subpolicies(fm, disaggregation)
+        if len(self.subpolicies) != len(fm.modes):
+            raise InvalidOptionError("/subpolicies", f"one sub-policy per mode ({len(fm.modes)})")
+        m = len(self.subpolicies)
+        self.mode_names = tuple(s.abstraction.name for s in self.subpolicies)
+        self.options: tuple[tuple[str, int], ...] = tuple((self.mode_names[k], t) for k in range(m)
+                                                          for t in range(1, self.T + 1))
+        # Sensing: every step of the full-observation planner senses all at no cost (nothing to save).
+        self.saving = np.zeros(m) if self.full_observation else np.array([fm.mode_saving(k) for k in range(m)])
+        g = fm.gamma
+        # Ibar_k: the saving of repeating (k, T) for ever (decision-full: steps 2..T of each option; paper: 1..T)
+        first = 1 if self.convention == "decision-full" else 0
+        per_option = sum(g ** j for j in range(first, self.T))
+        self.base_saving = self.saving * per_option / (1.0 - g ** self.T)
+        self._base_t = 1 if self.full_observation else self.T
+        # Vectorised sub-policy lookup: attended variables padded to L with a column of zeros (index n)
+        L = max(len(s.abstraction.attended) for s in self.subpolicies)
+        n = fm.n_vars
+        self._att = np.full((m, L), n, dtype=np.int64)
+        self._stride = np.zeros((m, L), dtype=np.int64)
+        sizes = [s.abstraction.n_states for s in self.subpolicies]
+        self._offset = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        for k, s in enumerate(self.subpolicies):
+            att = s.abstraction.attended
+            st = np.cumprod((1,) + tuple(s.abstraction.shape[::-1]))[:-1][::-1]
+            self._att[k, :len(att)] = att
+            self._stride[k, :len(att)] = st
+        self._act = np.concatenate([s.action_of_y for s in self.subpolicies]).astype(np.int64)
+        self._val = np.concatenate([s.value_of_y for s in self.subpolicies])
+
+    # ------------------------------------------------------------------ candidates
+    @property
+    def n_candidates(self) -> int:
+        return self.model.n_actions if self.full_observation else len(self.options)
+
+    def option(self, o: int) -> tuple[int, int]:
+        """Option index -> ``(mode index, t)``."""
+        return o // self.T, o % self.T + 1
+
+    # ------------------------------------------------------------------ vectorised pieces
+    def _pad(self, X: np.ndarray) -> np.ndarray:
+        return np.concatenate([X, np.zeros((X.shape[0], 1), dtype=X.dtype)], axis=1)
+
+    def _abstract(self, Xp: np.ndarray, modes: np.ndarray) -> np.ndarray:
+        """Flat index into the concatenated ``Y_k`` tables of each particle's own mode."""
+        rows = np.arange(Xp.shape[0])[:, None]
+        return self._offset[modes] + (Xp[rows, self._att[modes]] * self._stride[modes]).sum(axis=1)
+
+    def heuristic(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``max_k w_G V_k(f_k(x)) + w_I Ibar_k`` and its argmax (ties: the first mode) for a batch of states."""
+        Xp = self._pad(X)
+        m = len(self.subpolicies)
+        Y = self._offset[None, :] + (Xp[:, self._att] * self._stride[None]).sum(axis=2)  # (E, m)
+        H = self.weights[0] * self._val[Y] + self.weights[1] * self.base_saving[None, :]
+        k = np.argmax(H, axis=1) if m else np.zeros(X.shape[0], dtype=np.int64)
+        return H[np.arange(X.shape[0]), k], k
+
+    def rollout(self, X0: np.ndarray, first: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """Weighted discounted returns of particles starting at ``X0`` (``(E, n)``) with candidates ``first``
+        (``(E,)``) and uniforms ``U`` (``(depth, n, E)``): the candidate, then the base policy, then the leaf."""
+        fm, g = self.model, self.model.gamma
+        w_G, w_I = self.weights
+        E = X0.shape[0]
+        X = X0
+        ret = np.zeros(E)
+        disc = 1.0
+        if self.full_observation:
+            mode = np.zeros(E, dtype=np.int64)
+            length = np.ones(E, dtype=np.int64)
+            fixed = first.astype(np.int64)
+        else:
+            mode, length = first // self.T, first % self.T + 1
+            fixed = None
+        step = np.zeros(E, dtype=np.int64)
+        dec_saves = self.convention == "paper-formula"
+        for j in range(self.depth):
+            alive = ~fm.is_terminal(X)
+            if not alive.any():
+                break
+            if j > 0:
+                due = step >= length
+                if due.any():
+                    _, k = self.heuristic(X[due])
+                    mode[due], length[due], step[due] = k, self._base_t, 0
+            a = self._act[self._abstract(self._pad(X), mode)]
+            if fixed is not None and j == 0:
+                a = fixed
+            r = fm.reward(X, a)
+            save = np.where((step == 0) & (not dec_saves), 0.0, self.saving[mode])
+            ret += disc * np.where(alive, w_G * r + w_I * save, 0.0)
+            X = fm.sample(X, a, U=U[j])
+            step += 1
+            disc *= g
+        leaf, _ = self.heuristic(X)
+        ret += disc * np.where(fm.is_terminal(X), 0.0, leaf)
+        return ret
+
+    def segment(self, X: np.ndarray, first: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Run each particle's candidate to its end (an option's ``t`` steps, or one step of an action): its
+        weighted discounted return, ``gamma^t`` and the state reached (``U``: ``(t_max, n, E)``)."""
+        fm, g = self.model, self.model.gamma
+        w_G, w_I = self.weights
+        E = X.shape[0]
+        if self.full_observation:
+            mode, length, fixed = np.zeros(E, dtype=np.int64), np.ones(E, dtype=np.int64), first
+        else:
+            mode, length, fixed = first // self.T, first % self.T + 1, None
+        X = X.copy()
+        ret = np.zeros(E)
+        dec_saves = self.convention == "paper-formula"
+        for j in range(int(length.max())):
+            run = (j < length) & ~fm.is_terminal(X)
+            if not run.any():
+                break
+            Xr = X[run]
+            a = fixed[run] if fixed is not None else self._act[self._abstract(self._pad(Xr), mode[run])]
+            save = self.saving[mode[run]] if (j > 0 or dec_saves) else 0.0
+            ret[run] += g ** j * (w_G * fm.reward(Xr, a) + w_I * save)
+            X[run] = fm.sample(Xr, a, U=U[j][:, run])
+        return ret, g ** length.astype(float), X
+
+    def _t_max(self) -> int:
+        return 1 if self.full_observation else self.T
+
+    def estimate(self, X: np.ndarray, levels: int, rng: np.random.Generator) -> tuple[np.ndarray, int]:
+        """``Q_levels(x, c)`` for every state of ``X`` and candidate, shape ``(E, C)``, and the particles run."""
+        fm = self.model
+        E, C, n = X.shape[0], self.n_candidates, fm.n_vars
+        first = np.tile(np.arange(C), E)
+        if levels == 0:
+            W = self.batch
+            U = np.tile(rng.random((self.depth, n, 1, 1, W)), (1, 1, E, C, 1)).reshape(self.depth, n, -1)
+            ret = self.rollout(np.repeat(X, C * W, axis=0), np.repeat(first, W), U)
+            return ret.reshape(E, C, W).mean(axis=2), E * C * W
+        W = self.width
+        U = np.tile(rng.random((self._t_max(), n, 1, 1, W)), (1, 1, E, C, 1)).reshape(self._t_max(), n, -1)
+        ret, disc, Xn = self.segment(np.repeat(X, C * W, axis=0), np.repeat(first, W), U)
+        V, used = self.value(Xn, levels - 1, rng)
+        return (ret + disc * V).reshape(E, C, W).mean(axis=2), used
+
+    def value(self, X: np.ndarray, levels: int, rng: np.random.Generator) -> tuple[np.ndarray, int]:
+        """``max_c Q_levels(x, c)`` (0 on terminal states) and the particles run."""
+        term = self.model.is_terminal(X)
+        V = np.zeros(X.shape[0])
+        if term.all():
+            return V, 0
+        Q, used = self.estimate(X[~term], levels, rng)
+        V[~term] = Q.max(axis=1)
+        return V, used
+
+    # ------------------------------------------------------------------ the decision
+    def decide(self, x: np.ndarray, key: Sequence[int] = ()) -> OnlineDecision:
+        """Choose the candidate at full state ``x`` (value indices, model order); ``key`` makes the draws of this
+        decision distinct from another's (the episode runners pass ``(episode, time)``).  A single candidate is
+        chosen without a simulation."""
+        t0 = time.perf_counter()
+        fm = self.model
+        x = np.asarray(x, dtype=np.int64).reshape(1, -1)
+        C, n, b = self.n_candidates, fm.n_vars, self.batch
+        if C == 1:  # the choice is forced: nothing to estimate
+            return OnlineDecision(0, np.full(1, np.nan), np.full(1, np.nan), 0, 0, 1, time.perf_counter() - t0)
+        live = np.arange(C)
+        returns: list[list[np.ndarray]] = [[] for _ in range(C)]
+        q = np.full(C, np.nan)
+        se = np.full(C, np.nan)
+        used = rounds = 0
+        while True:
+            rng = np.random.default_rng([self.seed, *[int(v) for v in key], rounds])
+            first = np.repeat(live, b)
+            if self.levels == 0:
+                U = np.tile(rng.random((self.depth, n, 1, b)), (1, 1, live.size, 1)).reshape(self.depth, n, -1)
+                ret = self.rollout(np.repeat(x, live.size * b, axis=0), first, U)  # common random numbers
+                step_used = live.size * b
+            else:
+                U = np.tile(rng.random((self._t_max(), n, 1, b)), (1, 1, live.size, 1)).reshape(self._t_max(), n, -1)
+                r0, disc, Xn = self.segment(np.repeat(x, live.size * b, axis=0), first, U)
+                V, step_used = self.value(Xn, self.levels - 1, rng)
+                ret = r0 + disc * V
+            ret = ret.reshape(live.size, b)
+            per_candidate = step_used / live.size
+            for j, c in enumerate(live):
+                returns[c].append(ret[j])
+            used += step_used
+            rounds += 1
+            R = np.stack([np.concatenate(returns[c]) for c in live])  # (live, particles), paired by draw
+            means = R.mean(axis=1)
+            q[live] = means
+            se[live] = R.std(axis=1, ddof=1) / math.sqrt(R.shape[1]) if R.shape[1] > 1 else np.inf
+            best = int(np.argmax(means))
+            if R.shape[1] > 1 and self.race > 0:
+                dse = (R - R[best]).std(axis=1, ddof=1) / math.sqrt(R.shape[1])
+                live = live[(means >= means[best]) | (means - means[best] + self.race * dse >= 0)]
+            if live.size <= 1 or used + per_candidate * live.size > self.simulations:
+                break
+            if self.time_limit is not None and time.perf_counter() - t0 >= self.time_limit:
+                break
+        final = live[np.flatnonzero(q[live] == q[live].max())]
+        return OnlineDecision(int(final.min()), q, se, used, rounds, int(live.size), time.perf_counter() - t0)
+
+
+# ============================================================================ running it: controller and episodes
+class OnlineController:
+    """The runtime controller of an ``OnlinePlanner``: the same calls and answers as ``solver.queries.controller.
+    Controller`` (``start``, ``step(state, observation)``, ``expected_variables``, ``describe``), so a robot steps
+    an online controller exactly as an offline one.  At a decision epoch (every variable observed) the planner
+    chooses the option from that state, with the draws of key ``(episode, time)``: the answer is a function of the
+    seed, the state and the key.  While the option runs only the attended variables are read.  With a
+    full-observation planner every step is a decision over actions (mode ``"full-observation"``, ``t = 1``).
+    """
+
+    kind = "online"
+    FULL = "full-observation"
+
+    def __init__(self, planner: OnlinePlanner) -> None:
+        self.planner = planner
+        self.model = planner.model
+        self._var_index = {v: i for i, v in enumerate(self.model.variables)}
+        self._values = [{name: j for j, name in enumerate(dom)} for dom in self.model.domains]
+        self.last_decision: OnlineDecision | None = None
+
+    def start(self, episode: int = 0, u: float | None = None) -> ControllerState:
+        episode = check_int(episode, "/episode", 0)
+        if u is not None:
+            raise InvalidOptionError("/u", "this controller draws nothing at the start of an episode")
+        return ControllerState(episode=episode)
+
+    def episode(self, episode: int = 0, u: float | None = None) -> Episode:
+        return Episode(self, self.start(episode, u))  # type: ignore[arg-type]  # the same calls as a Controller
+
+    def needs_draw(self, state: ControllerState) -> bool:
+        return False
+
+    def _length(self, option: int) -> int:
+        return 1 if self.planner.full_observation else self.planner.option(option)[1]
+
+    def decision_due(self, state: ControllerState) -> bool:
+        return state.option < 0 or state.step >= self._length(state.option)
+
+    def expected_variables(self, state: ControllerState) -> tuple[str, ...]:
+        if self.decision_due(state):
+            return tuple(self.model.variables)
+        k = self.planner.option(state.option)[0]
+        return tuple(self.model.variables[i] for i in self.planner.subpolicies[k].abstraction.attended)
+
+    def _parse(self, observation: Mapping[str, Any], expected: tuple[str, ...], field: str) -> dict[int, int]:
+        if not isinstance(observation, Mapping):
+            raise InvalidModelError(field, "must be an object {variable: value}")
+        for name in observation:
+            if name not in self._var_index:
+                raise InvalidModelError(f"{field}/{name}", f"unknown variable {name!r}")
+            if name not in expected:
+                raise InvalidModelError(f"{field}/{name}", f"variable {name!r} is not sensed now (sense only "
+                                                           f"{list(expected)})")
+        missing = [v for v in expected if v not in observation]
+        if missing:
+            raise InvalidModelError(field, f"missing variable(s) {missing} (sense {list(expected)} now)")
+        out = {}
+        for name in expected:
+            i = self._var_index[name]
+            val = observation[name]
+            j = self._values[i].get(val) if isinstance(val, str) else None
+            if j is None:
+                raise InvalidModelError(f"{field}/{name}", f"unknown value {val!r} of variable {name!r}")
+            out[i] = j
+        return out
+
+    def step(self, state: ControllerState, observation: Mapping[str, Any], u: float | None = None,
+             field: str = "/observation") -> tuple[ControlStep, ControllerState]:
+        """One step: the action for what was observed, and the next option state (see ``Controller.step``)."""
+        pl, fm = self.planner, self.model
+        if state.done:
+            raise InvalidOptionError("/state", "the episode has ended (a terminal state was observed)")
+        if state.option >= pl.n_candidates:
+            raise InvalidOptionError("/state/option", f"no option {state.option} (there are {pl.n_candidates})")
+        if u is not None:
+            raise InvalidOptionError("/u", "no draw is made at this step")
+        decision = self.decision_due(state)
+        values = self._parse(observation, self.expected_variables(state), field)
+        if decision:
+            x = np.array([values[i] for i in range(fm.n_vars)], dtype=np.int64)
+            if fm.is_terminal(x[None])[0]:
+                nxt = ControllerState(state.episode, state.time, -1, 0, state.component, True)
+                return ControlStep(state.time, True, True, None, None, None, None, None, (), (), None, None), nxt
+            self.last_decision = pl.decide(x, key=(state.episode, state.time))
+            o, steps = self.last_decision.option, 0
+        else:
+            o, steps = state.option, state.step
+        steps += 1
+        if pl.full_observation:
+            a, t, mode, attended = o, 1, self.FULL, tuple(fm.variables)
+        else:
+            k, t = pl.option(o)
+            sub = pl.subpolicies[k]
+            att = sub.abstraction.attended
+            y = int(np.ravel_multi_index([values[i] for i in att], sub.abstraction.shape))
+            a, mode, attended = int(sub.action_of_y[y]), pl.mode_names[k], tuple(fm.variables[i] for i in att)
+        sense = tuple(fm.variables) if steps >= t else attended
+        out = ControlStep(state.time, False, decision, mode, t, steps, t - steps, fm.actions[a], sense, attended,
+                          None, None)
+        return out, ControllerState(state.episode, state.time + 1, o, steps, state.component, False)
+
+    def describe(self) -> dict[str, Any]:
+        pl = self.planner
+        return {"T": pl.T, "kind": self.kind, "randomization": "stationary", "seed": pl.seed,
+                "variables": list(self.model.variables),
+                "modes": [{"name": s.abstraction.name, "attended": [self.model.variables[i]
+                                                                    for i in s.abstraction.attended]}
+                          for s in pl.subpolicies],
+                "online": {"simulations": pl.simulations, "time_limit": pl.time_limit, "depth": pl.depth,
+                           "batch": pl.batch, "levels": pl.levels, "width": pl.width, "race": pl.race,
+                           "full_observation": pl.full_observation, "weights": list(pl.weights),
+                           "convention": pl.convention}}
+
+
+def episode_horizon(model: FactoredMDP, threshold: float = TRUNCATION) -> int:
+    """Smallest ``h`` with ``gamma^h max|r| / (1 - gamma) < threshold`` (``simulate``'s rule, on the reward terms'
+    bound and the full sensing cost)."""
+    g = model.gamma
+    rmax = max(model.reward_bound, model.full_cost, 1e-300)
+    return max(1, int(math.floor(math.log(threshold * (1.0 - g) / rmax) / math.log(g))) + 1)
+
+
+def simulate_online(planner: OnlinePlanner, episodes: int = 100, seed: int = 0, horizon: int | None = None,
+                    progress: Progress | None = None) -> SimulationResult:
+    """Monte-Carlo episodes of the online controller in the DBN (its ancestral sampler), with ``simulate``'s
+    accounting (SPEC §4): ``G`` the discounted task reward, ``I`` the savings credited, ``K = F - I`` the sensing
+    paid, the weighted value ``w_G G + w_I I``, each with a 95% interval.  ``seed`` seeds the episodes' draws
+    (the planner's own draws follow its seed and the decisions' keys); ``horizon`` defaults to
+    ``episode_horizon``.  ``info`` reports the decisions, their mean time and particles."""
+    t0 = time.perf_counter()
+    episodes = check_int(episodes, "/episodes", 1, MAX_EPISODES)
+    seed = check_int(seed, "/seed", 0)
+    fm, pl = planner.model, planner
+    h = episode_horizon(fm) if horizon is None else check_int(horizon, "/horizon")
+    ctrl = OnlineController(pl)
+    g, full = fm.gamma, (0.0 if pl.full_observation else fm.full_cost)
+    dec_saves = pl.convention == "paper-formula"
+    rng = np.random.default_rng(seed)
+    G, I, K = np.zeros(episodes), np.zeros(episodes), np.zeros(episodes)
+    trace: list[TraceStep] = []
+    trace_terminal = False
+    decisions, dec_time, dec_sims = 0, 0.0, 0
+    names = fm.variables
+    for e in range(episodes):
+        x = fm.initial(1, rng)[0]
+        state = ctrl.start(e)
+        disc = 1.0
+        for tau in range(h):
+            obs = {names[i]: fm.domains[i][int(x[i])] for i in range(fm.n_vars)}
+            want = ctrl.expected_variables(state)
+            out, state = ctrl.step(state, {v: obs[v] for v in want})
+            if out.terminal:
+                break
+            if out.decision and ctrl.last_decision is not None:
+                decisions += 1
+                dec_time += ctrl.last_decision.seconds
+                dec_sims += ctrl.last_decision.simulations
+            a = fm.actions.index(out.action)  # type: ignore[arg-type]
+            k = pl.mode_names.index(out.mode) if out.mode in pl.mode_names else -1
+            save = 0.0 if (k < 0 or (out.step == 1 and not dec_saves)) else float(pl.saving[k])
+            G[e] += disc * float(fm.reward(x[None], np.array([a]))[0])
+            I[e] += disc * save
+            K[e] += disc * (full - save)
+            if e == 0:
+                trace.append(TraceStep(tau, str(out.mode), int(out.t or 0), int(out.step or 0), bool(out.decision),
+                                       fm.state_values(x), str(out.action)))
+            x = fm.sample(x[None], np.array([a]), rng)[0]
+            disc *= g
+        if e == 0:
+            trace_terminal = bool(fm.is_terminal(x[None])[0])
+        check_progress(progress, (e + 1) / episodes, f"episode {e + 1}/{episodes}")
+    w = pl.weights
+    est = {}
+    for name, arr in (("G", G), ("I", I), ("K", K), ("weighted", w[0] * G + w[1] * I)):
+        mean = float(arr.mean())
+        se = float(arr.std(ddof=1) / math.sqrt(episodes)) if episodes > 1 else math.inf
+        est[name] = Estimate(mean, se, (mean - Z95 * se, mean + Z95 * se))
+    trunc = g ** h * max(fm.reward_bound, fm.full_cost) / (1.0 - g)
+    info = {"decisions": decisions, "mean_decision_seconds": dec_time / max(1, decisions),
+            "mean_decision_simulations": dec_sims / max(1, decisions), "sampler": "FactoredMDP.sample",
+            "planner": ctrl.describe()["online"]}
+    return SimulationResult(pl.T, w, episodes, seed, h, trunc, est, {}, tuple(trace), trace_terminal, "online",
+                            pl.convention, time.perf_counter() - t0, info)

@@ -21,60 +21,7 @@ from solver.model.presets import preset_spec
 from solver.model.spec import compile_spec, factored_model
 from solver.model.transitions import JointTransitions
 from solver.queries.online import SUBPOLICY_TOL, factored_subpolicies
-
-
-def random_factored_spec(seed: int) -> dict:
-    """A random factored spec: 3-5 variables of 2-3 values, 2-3 actions, random current and next-slice parents
-    (acyclic: a next-slice parent has a smaller index), action-dependent CPTs, reward terms over 0-2 variables,
-    a terminal set (``any_of`` of one or two partial assignments, some seeds none) and 2-3 random modes."""
-    rng = np.random.default_rng(seed)
-    n = int(rng.integers(3, 6))
-    dims = [int(d) for d in rng.integers(2, 4, size=n)]
-    names = [f"v{i}" for i in range(n)]
-    acts = [f"a{j}" for j in range(int(rng.integers(2, 4)))]
-    trans = {}
-    for i in range(n):
-        cur = sorted(int(p) for p in rng.choice(n, size=int(rng.integers(0, 3)), replace=False))
-        nxt = sorted(int(p) for p in rng.choice(i, size=min(i, int(rng.integers(0, 2))), replace=False)) if i else []
-        shape = tuple(dims[p] for p in cur) + tuple(dims[p] for p in nxt) + (dims[i],)
-        cpt = {}
-        for a in acts[: int(rng.integers(1, len(acts) + 1))]:
-            t = rng.random(shape) ** 3 * (rng.random(shape) < 0.7) + 1e-3 * (rng.random(shape) < 0.2)
-            t[..., 0] += 1e-9
-            cpt[a] = t / t.sum(axis=-1, keepdims=True)
-        cpt["default"] = cpt.pop(acts[0])
-        trans[names[i]] = {"parents": [names[p] for p in cur] + [names[p] + "'" for p in nxt], "cpt": cpt}
-    terminal = None
-    if rng.random() < 0.7:
-        conj = []
-        for _ in range(int(rng.integers(1, 3))):
-            vs = rng.choice(n, size=int(rng.integers(1, 3)), replace=False)
-            conj.append({names[v]: str(int(rng.integers(dims[v]))) for v in vs})
-        terminal = {"any_of": conj}
-    x0 = [str(int(rng.integers(d))) for d in dims]
-    tvars = sorted({names.index(v) for c in (terminal or {"any_of": []})["any_of"] for v in c})
-    terms = []
-    for _ in range(int(rng.integers(1, 5))):
-        vs = [int(v) for v in rng.choice(n, size=int(rng.integers(0, 3)), replace=False)]
-        vs += [v for v in tvars if v not in vs]  # every reward is 0 on terminal states (SPEC §1): zeroed below
-        table = rng.normal(0, 3, size=tuple(dims[v] for v in vs))
-        for c in (terminal or {"any_of": []})["any_of"]:
-            table[tuple(int(c[names[v]]) if names[v] in c else slice(None) for v in vs)] = 0.0
-        term = {"vars": [names[v] for v in vs], "table": table}
-        if rng.random() < 0.5:
-            term["action"] = acts[int(rng.integers(len(acts)))]
-        terms.append(term)
-    modes = []
-    for k in range(int(rng.integers(2, 4))):
-        att = sorted(int(v) for v in rng.choice(n, size=int(rng.integers(1, n)), replace=False))
-        modes.append({"name": f"m{k}", "attended": [names[v] for v in att]})
-    spec = {"kind": "factored", "gamma": float(rng.uniform(0.6, 0.95)),
-            "variables": [{"name": nm, "values": [str(v) for v in range(d)]} for nm, d in zip(names, dims)],
-            "actions": acts, "transitions": trans, "objectives": {"task": {"terms": terms}}, "x0": x0,
-            "sensing_costs": [float(c) for c in rng.uniform(0, 2, size=n)], "modes": modes}
-    if terminal is not None:
-        spec["terminal"] = terminal
-    return spec
+from tests.random_models import random_factored_spec
 
 
 def _both(spec: dict):

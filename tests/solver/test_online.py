@@ -1,0 +1,198 @@
+"""The online planner (``solver.queries.online``) and the joint-free model it samples (``solver.model.factored``).
+
+Oracles: the compiled model of the same spec (``compile_spec``: the DBN expanded to joint CSR rows by
+``solver.model.dbn``, rewards broadcast over the state grid) for the sampler and the reward terms; the offline
+solver's exact ``M_T`` (DP, certified) for the option the online planner converges to and for the values a
+one-option controller must reproduce in expectation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.stats import chisquare
+
+from solver import Planner
+from solver.common.errors import InvalidModelError, InvalidOptionError
+from solver.model.presets import preset_spec
+from solver.model.spec import compile_spec, factored_model
+from solver.queries.online import OnlineController, OnlinePlanner, simulate_online
+from tests.random_models import random_factored_spec
+
+
+def _models(seed: int, **changes):
+    spec = {**random_factored_spec(seed), **changes}
+    return compile_spec(spec), factored_model(spec)
+
+
+# ---------------------------------------------------------------------------------------------- the sampler
+@pytest.mark.parametrize("seed", [0, 3, 4, 7])
+def test_sampler_matches_the_cpt_product(seed):
+    """Next-state frequencies of the ancestral sampler against the joint row of the compiled DBN (chi-square,
+    fixed seeds), from states drawn at random, terminal ones included (they must stay put)."""
+    cm, fm = _models(seed)
+    rng = np.random.default_rng(seed)
+    N = 20000
+    P = cm.joint()
+    for _ in range(3):
+        s = int(rng.integers(cm.n_states))
+        a = int(rng.integers(cm.n_actions))
+        x = np.array(np.unravel_index(s, cm.shape))
+        nxt = fm.sample(np.repeat(x[None], N, axis=0), np.full(N, a), np.random.default_rng(1000 + s))
+        flat = np.ravel_multi_index(nxt.T, cm.shape)
+        counts = np.bincount(flat, minlength=cm.n_states)
+        p = np.asarray(P[a][s].todense()).ravel()
+        assert counts[p == 0].sum() == 0, "a successor of probability 0 was drawn"
+        if cm.terminal[s]:
+            assert counts[s] == N
+            continue
+        big = N * p >= 5
+        obs = np.append(counts[big], counts[~big].sum())
+        exp = np.append(N * p[big], N * p[~big].sum())
+        keep = exp > 0
+        if keep.sum() > 1:
+            assert chisquare(obs[keep], exp[keep]).pvalue > 1e-4
+
+
+def test_sampler_catches_a_wrong_parent_order():
+    """The chi-square above can fail: sampling with the CPT rows of the wrong action is rejected."""
+    cm, fm = _models(3)
+    s, a, N = 5, 0, 20000
+    x = np.array(np.unravel_index(s, cm.shape))
+    nxt = fm.sample(np.repeat(x[None], N, axis=0), np.full(N, 1), np.random.default_rng(0))
+    counts = np.bincount(np.ravel_multi_index(nxt.T, cm.shape), minlength=cm.n_states)
+    p = np.asarray(cm.joint()[a][s].todense()).ravel()
+    bad = counts[p == 0].sum() > 0
+    if not bad:
+        big = N * p >= 5
+        obs = np.append(counts[big], counts[~big].sum())
+        exp = np.append(N * p[big], N * p[~big].sum())
+        bad = chisquare(obs[exp > 0], exp[exp > 0]).pvalue < 1e-4
+    assert bad
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_reward_terms_and_terminal_table_match_the_compiled_model(seed):
+    cm, fm = _models(seed)
+    X = cm.state_matrix().astype(np.int64)
+    for a in range(cm.n_actions):
+        np.testing.assert_allclose(fm.reward(X, np.full(cm.n_states, a)), cm.r_task[a], atol=1e-12)
+    np.testing.assert_array_equal(fm.is_terminal(X), cm.terminal)
+
+
+def test_large_models_are_never_enumerated():
+    pytest.importorskip("pyRDDLGym")
+    pytest.importorskip("rddlrepository")
+    fm = factored_model({"kind": "rddl", "domain": "SysAdmin_MDP_ippc2011", "instance": "10", "gamma": 0.9})
+    pl = OnlinePlanner(fm, T=2, simulations=256, batch=8, depth=5)
+    d = pl.decide(fm.initial_states[0])
+    assert 0 <= d.option < len(pl.options) and d.simulations >= 8
+
+
+def test_explicit_models_are_refused_by_kind():
+    spec = {"kind": "explicit", "gamma": 0.9, "variables": [{"name": "x", "values": ["0"]}], "actions": ["a"],
+            "transitions": [], "objectives": {"r": []}, "sensing_costs": [1]}
+    with pytest.raises(InvalidModelError) as ei:
+        factored_model(spec)
+    assert ei.value.field == "/kind"
+
+
+# ---------------------------------------------------------------------------------------------- the planner
+def test_a_decision_is_deterministic_given_the_seed():
+    fm = factored_model(preset_spec("paper-4x4"))
+    x = fm.initial_states[0]
+    a = OnlinePlanner(fm, T=3, simulations=3000, seed=5).decide(x, key=(2, 7))
+    b = OnlinePlanner(fm, T=3, simulations=3000, seed=5).decide(x, key=(2, 7))
+    assert a.option == b.option and a.simulations == b.simulations
+    np.testing.assert_array_equal(a.q, b.q)
+    c = OnlinePlanner(fm, T=3, simulations=3000, seed=6).decide(x, key=(2, 7))
+    assert not np.array_equal(a.q, c.q, equal_nan=True)  # the seed is used
+
+
+def test_episodes_are_deterministic_given_the_seeds():
+    fm = factored_model(preset_spec("paper-4x4"))
+    runs = [simulate_online(OnlinePlanner(fm, T=2, simulations=400, seed=1), episodes=3, seed=9, horizon=12)
+            for _ in range(2)]
+    assert [s.to_dict() for s in runs[0].trace] == [s.to_dict() for s in runs[1].trace]
+    assert runs[0].estimates["weighted"].mean == runs[1].estimates["weighted"].mean
+
+
+@pytest.mark.parametrize("seed", [2, 3, 6, 9])
+def test_with_a_large_budget_the_choice_is_the_exact_M_T_option(seed):
+    """Random models whose exact option values at x0 (the offline DP solve of M_T, certified) separate the best
+    option from the others by >= 2.5% (chosen by the exact values, not by the planner): one level of sparse
+    sampling over the rollouts picks the exact best option."""
+    spec = {**random_factored_spec(seed), "gamma": 0.6}
+    cm, fm = compile_spec(spec), factored_model(spec)
+    T, w = 2, (0.7, 0.3)
+    pl = Planner(cm)
+    res = pl.solve(T, w, backend="dp")
+    s0 = int(np.argmax(cm.mu0))
+    Q = pl.option_model(T).q_values(res.weighted_values, w)[:, s0]
+    order = np.sort(Q)[::-1]
+    assert order[0] - order[1] >= 0.025 * max(1.0, abs(order[0]))
+    online = OnlinePlanner(fm, T=T, weights=w, levels=1, width=8, batch=32, simulations=300_000, race=0, seed=0)
+    d = online.decide(fm.initial_states[0])
+    assert d.option == int(np.argmax(Q)) == int(res.policy.choice[s0]), (np.round(d.q, 3), np.round(Q, 3))
+
+
+@pytest.mark.parametrize("convention", ["decision-full", "paper-formula"])
+def test_a_single_option_controller_estimates_the_exact_values(convention):
+    """One mode and T = 1: the online planner has one option, so its episodes run the offline M_1 policy; their
+    G, I, K must match the exact evaluation of that policy (within 4 standard errors plus the truncation)."""
+    spec = {**random_factored_spec(6), "gamma": 0.7}
+    spec["modes"] = spec["modes"][:1]
+    cm, fm = compile_spec(spec), factored_model(spec)
+    exact = Planner(cm, convention=convention).solve(1, (0.5, 0.5), backend="dp").objectives
+    assert exact["K"] > 1 and cm.mode_saving(0) > 1  # not vacuous: sensing is paid and a saving is possible
+    online = OnlinePlanner(fm, T=1, weights=(0.5, 0.5), convention=convention, simulations=32, seed=0)
+    sim = simulate_online(online, episodes=2000, seed=2)
+    for k in ("G", "I", "K"):
+        e = sim.estimates[k]
+        assert abs(e.mean - exact[k]) <= 4 * e.std_err + sim.truncation_bound + 1e-9, (k, e.mean, exact[k])
+    if convention == "decision-full":
+        assert sim.estimates["I"].mean == 0.0
+
+
+def test_options_budget_and_argument_errors_name_the_field():
+    fm = factored_model(preset_spec("paper-4x4"))
+    for kw, field in [({"T": 0}, "/T"), ({"simulations": 0}, "/simulations"), ({"time_limit": -1}, "/time_limit"),
+                      ({"convention": "x"}, "/convention"), ({"weights": (0, 0)}, "/weights"),
+                      ({"race": -1}, "/race"), ({"levels": -1}, "/levels")]:
+        with pytest.raises(InvalidOptionError) as ei:
+            OnlinePlanner(fm, **kw)
+        assert ei.value.field == field, kw
+
+
+def test_the_budget_is_respected():
+    fm = factored_model(preset_spec("paper-4x4"))
+    pl = OnlinePlanner(fm, T=4, simulations=1000, batch=16, race=0)
+    d = pl.decide(fm.initial_states[0])
+    assert d.simulations <= 1000 and d.rounds == 1000 // (16 * 8)
+
+
+# ---------------------------------------------------------------------------------------------- the controller
+def test_the_controller_reads_only_what_it_may_sense():
+    fm = factored_model(preset_spec("paper-4x4"))
+    ctrl = OnlineController(OnlinePlanner(fm, T=4, simulations=512, seed=0))
+    ep = ctrl.episode(0)
+    x0 = fm.state_values(fm.initial_states[0])
+    assert ep.sense_now == fm.variables
+    out = ep.step(x0)
+    assert out.decision and out.step == 1 and out.action in fm.actions
+    if out.steps_left:
+        assert set(ep.sense_now) == set(out.attended) and len(ep.sense_now) < len(fm.variables)
+        with pytest.raises(InvalidModelError) as ei:
+            ep.step(x0)  # an unattended variable sent while the option runs
+        assert ei.value.field.startswith("/observation/")
+    with pytest.raises(InvalidModelError) as ei:
+        ctrl.step(ctrl.start(1), {**x0, "robot": "nowhere"})
+    assert ei.value.field == "/observation/robot"
+
+
+def test_full_observation_planner_decides_every_step():
+    fm = factored_model(preset_spec("paper-4x4"))
+    pl = OnlinePlanner(fm, T=4, simulations=256, full_observation=True, seed=0)
+    sim = simulate_online(pl, episodes=2, seed=0, horizon=6)
+    assert all(s.full_sensing and s.t == 1 for s in sim.trace)
+    assert sim.estimates["I"].mean == 0.0 and sim.estimates["K"].mean == 0.0
