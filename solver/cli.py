@@ -1,4 +1,4 @@
-"""Command line: ``attnplan solve | constrained | pareto | simulate | sustain | export | validate | serve |
+"""Command line: ``attnplan solve | constrained | pareto | simulate | online | sustain | export | validate | serve |
 reproduce | import | batch``.
 
 Every query subcommand builds one request body (the JSON the REST service takes, ``service/schemas.py``): run here
@@ -21,8 +21,8 @@ from typing import Any, NoReturn
 
 from .common.errors import InvalidModelError, InvalidOptionError, PlannerError
 from .common.params import param
-from .model.presets import preset_model
-from .model.spec import compile_spec
+from .model.presets import preset_model, preset_spec
+from .model.spec import compile_spec, factored_model
 from .planner import NO_MODES, Planner
 
 
@@ -499,6 +499,32 @@ def print_simulate(d: dict[str, Any]) -> None:
         print(f"  ... {len(trace) - 30} more steps (--json for all)")
 
 
+def cmd_online(args: argparse.Namespace) -> int:
+    """Episodes of the online attention planner (``solver.queries.online``) in the model's own DBN sampler: the
+    model is kept factored (no state is listed), so it may be far beyond what ``solve`` can enumerate."""
+    from .queries.online import OnlinePlanner, simulate_online
+
+    spec = _read_json(args.model) if args.model else preset_spec(args.preset)
+    fm = factored_model(spec)
+    planner = OnlinePlanner(fm, T=args.T, weights=args.weights, convention=args.convention,
+                            simulations=args.simulations, time_limit=args.time_limit, depth=args.depth,
+                            batch=args.batch, race=args.race, seed=args.seed, levels=args.levels, width=args.width,
+                            full_observation=args.full_observation)
+    with ProgressBar(args.progress, "online") as bar:
+        res = simulate_online(planner, episodes=args.episodes, seed=args.seed, horizon=args.horizon,
+                              progress=bar.callback)
+    d = res.to_dict()
+    if args.json:
+        print(json.dumps(d, indent=2))
+        return 0
+    info = d["info"]
+    print(f"online planner on {fm.name or 'the model'} ({fm.n_vars} variables, {float(fm.n_states):.3g} states, "
+          f"{fm.n_actions} actions, {len(fm.modes)} modes): {info['decisions']} decisions, "
+          f"{info['mean_decision_seconds']:.4f} s and {info['mean_decision_simulations']:.0f} particles each")
+    print_simulate(d)
+    return 0
+
+
 def print_sustain(d: dict[str, Any]) -> None:
     if d["converged"]:
         head = f"sustaining bound T = {d['T']} (converged: a larger T raises no value by more than {d['tol']:g})"
@@ -669,6 +695,29 @@ def _add_queries(sub: Any) -> None:
     _param(si, "simulate", "episodes", type=int)
     _param(si, "simulate", "seed", type=int)
     si.set_defaults(func=cmd_query)
+    on = sub.add_parser("online", help="online attention planning (rollouts over options) for large factored models")
+    src = on.add_mutually_exclusive_group()
+    src.add_argument("--preset", default="paper-4x4", help="built-in model (default paper-4x4)")
+    src.add_argument("--model", help="model spec JSON file: factored, capture or rddl (docs/model-format.md)")
+    _param(on, "online", "T", type=int)
+    _param(on, "online", "weights", type=parse_weights, seq=tuple)
+    _param(on, "online", "convention")
+    _param(on, "online", "simulations", type=int)
+    _param(on, "online", "time_limit", flag="--time-limit", type=float)
+    _param(on, "online", "depth", type=int)
+    _param(on, "online", "batch", type=int)
+    _param(on, "online", "race", type=float)
+    _param(on, "online", "levels", type=int)
+    _param(on, "online", "width", type=int)
+    _param(on, "online", "seed", type=int)
+    _param(on, "online", "episodes", type=int)
+    on.add_argument("--horizon", type=int, default=None, help="steps per episode (default: the truncation rule)")
+    on.add_argument("--full-observation", action="store_true",
+                    help="plan over actions at every step, every variable sensed at no cost (the baseline)")
+    on.add_argument("--json", action="store_true", help="print the answer as JSON")
+    on.add_argument("--progress", choices=["auto", "always", "never"], default="auto",
+                    help="progress bar on stderr (auto: only on a terminal)")
+    on.set_defaults(func=cmd_online)
     su = sub.add_parser("sustain", help="sustaining bound: increase T until the value stops improving")
     _add_source(su)
     _param(su, "sustaining_bound", "T_max", "--T-max", dest="T_max", type=int)

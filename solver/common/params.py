@@ -91,6 +91,28 @@ QUERY_PARAMS: dict[str, dict[str, Param]] = {
         "episodes": Param(1000, "Monte-Carlo episodes.", ge=1, service_le=10_000_000),
         "seed": Param(0, "Seed of the random generator (a query is deterministic).", ge=0, service_le=2**32 - 1),
     },
+    # the online planner (solver.queries.online.OnlinePlanner, `attnplan online`): options chosen at each full
+    # observation by rollouts through the DBN, for models too large to enumerate
+    "online": {
+        "T": _T(), "weights": WEIGHTS,
+        "convention": Param("decision-full", "Sensing convention of SPEC §4.",
+                            choices=("decision-full", "paper-formula")),
+        "simulations": Param(4096, "Particles per decision, summed over the candidate options (the budget; one "
+                             "round always runs).", ge=1, service_le=10_000_000),
+        "time_limit": Param(None, "Seconds per decision, checked between rounds (None: the simulations alone).",
+                            gt=0, service_le=60),
+        "depth": Param(None, "Steps from a decision to the rollouts' leaf (None: the smallest D with gamma^D <= "
+                       "0.01; at least T).", ge=1, service_le=10_000),
+        "batch": Param(32, "Particles per candidate option per round.", ge=1, service_le=100_000),
+        "race": Param(3.0, "A candidate leaves the race when its mean is below the best's by more than race "
+                      "standard errors of their paired difference (0: no racing).", ge=0),
+        "levels": Param(0, "Levels of sparse sampling over options above the rollouts (0: rollouts alone).",
+                        ge=0, service_le=3),
+        "width": Param(4, "Samples per candidate option at each sparse-sampling level.", ge=1, service_le=1000),
+        "seed": Param(0, "Seed of the planner's draws (with the decision's key, a decision is deterministic).",
+                      ge=0, service_le=2**32 - 1),
+        "episodes": Param(100, "Monte-Carlo episodes of the online controller.", ge=1, service_le=100_000),
+    },
     # the CLI's `attnplan solve`: the paper's table, a weighted solve for each of several T
     "sweep": {
         "T": Param((1, 2, 3, 4), "The T values of the table (N, A..B or a list).", ge=1),

@@ -148,12 +148,27 @@ class FactoredMDP:
             return np.full(X.shape[0], bool(self.terminal_table))
         return self.terminal_table[tuple(X[:, i] for i in self.terminal_vars)]
 
+    @cached_property
+    def _reward_groups(self) -> tuple[tuple[tuple[np.ndarray, np.ndarray], ...], ...]:
+        """Per objective, its terms stacked by table shape: ``(tables (G, A, dims...), vars (G, k))``, so that
+        the many one-variable terms of an IPPC reward are one gather."""
+        out = []
+        for terms in self.rewards:
+            groups: dict[tuple[int, ...], list[RewardTerm]] = {}
+            for t in terms:
+                groups.setdefault(t.table.shape, []).append(t)
+            out.append(tuple((np.stack([t.table for t in g]), np.array([t.vars for g_t in [g] for t in g_t],
+                                                                       dtype=np.int64).reshape(len(g), -1))
+                             for g in groups.values()))
+        return tuple(out)
+
     def reward(self, X: np.ndarray, a: np.ndarray, objective: int | None = None) -> np.ndarray:
         """``r_j(x, a)`` for a batch of states ``(E, n)`` and actions ``(E,)`` (task objective by default)."""
-        terms = self.rewards[self.task if objective is None else objective]
         out = np.zeros(X.shape[0])
-        for t in terms:
-            out += t.table[(a,) + tuple(X[:, i] for i in t.vars)]
+        for tables, tvars in self._reward_groups[self.task if objective is None else objective]:
+            g = np.arange(tables.shape[0])[None, :]
+            idx = (g, a[:, None]) + tuple(X[:, tvars[:, j]] for j in range(tvars.shape[1]))
+            out += tables[idx].sum(axis=1)
         return out
 
     def initial(self, E: int, rng: np.random.Generator) -> np.ndarray:
@@ -165,10 +180,11 @@ class FactoredMDP:
 
     # ------------------------------------------------------------------ the ancestral sampler
     @cached_property
-    def _sampling_tables(self) -> tuple[tuple[np.ndarray, tuple[int, ...], tuple[int, ...]], ...]:
-        """Per variable, in topological order: the CPTs' cumulative rows ``(A, parents..., d_i)`` (1 from the last
-        value of positive probability on, so a uniform draw below 1 lands on a possible value), its current and
-        next-slice parents."""
+    def _sampling_tables(self) -> tuple[tuple[np.ndarray, tuple[int, ...], tuple[int, ...], np.ndarray], ...]:
+        """Per variable, in topological order: the CPTs' cumulative rows flattened to ``(A * parent rows, d_i)``
+        (1 from the last value of positive probability on, so a uniform draw below 1 lands on a possible value;
+        a binary variable keeps only its first column), its current and next-slice parents and their strides
+        in the flat row index ``a * rows + sum_p x_p stride_p``."""
         out = []
         for i in self.dbn.order:
             f = self.dbn.factors[i]
@@ -177,7 +193,10 @@ class FactoredMDP:
             d = p.shape[-1]
             last = d - 1 - np.argmax((p > 0)[..., ::-1], axis=-1)  # the last value of positive probability
             cdf[np.arange(d) >= last[..., None]] = 1.0  # rounding can never select a value of probability 0
-            out.append((cdf, f.cur_parents, f.next_parents))
+            dims = p.shape[:-1]  # (A, parents...)
+            strides = np.array([int(np.prod(dims[j + 1:], dtype=np.int64)) for j in range(len(dims))], dtype=np.int64)
+            flat = cdf.reshape(-1, d)
+            out.append((flat[:, 0].copy() if d == 2 else flat, f.cur_parents, f.next_parents, strides))
         return tuple(out)
 
     def sample(self, X: np.ndarray, a: np.ndarray, rng: np.random.Generator | None = None,
@@ -194,9 +213,16 @@ class FactoredMDP:
                 raise ValueError("give rng or U")
             U = rng.random((self.n_vars, E))
         out = np.empty_like(X)
-        for j, (i, (cdf, cur, nxt)) in enumerate(zip(self.dbn.order, self._sampling_tables, strict=True)):
-            rows = cdf[(a,) + tuple(X[:, p] for p in cur) + tuple(out[:, p] for p in nxt)]  # (E, d_i)
-            out[:, i] = (U[j][:, None] >= rows).sum(axis=1)
+        for j, (i, (cdf, cur, nxt, strides)) in enumerate(zip(self.dbn.order, self._sampling_tables, strict=True)):
+            row = a * strides[0]
+            for p, st in zip(cur, strides[1:], strict=False):
+                row = row + X[:, p] * st
+            for p, st in zip(nxt, strides[1 + len(cur):], strict=True):
+                row = row + out[:, p] * st
+            if cdf.ndim == 1:  # binary: the value is 1 exactly when the draw passes P(value 0)
+                out[:, i] = U[j] >= cdf[row]
+            else:
+                out[:, i] = (U[j][:, None] >= cdf[row]).sum(axis=1)
         term = self.is_terminal(X)
         if term.any():
             out[term] = X[term]

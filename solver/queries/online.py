@@ -18,8 +18,10 @@ current state alone, by Monte-Carlo rollouts through the DBN's ancestral sampler
 - **Anytime, with a budget**: rounds of ``batch`` particles per candidate still in the race, with *common random
   numbers* (every candidate's particles use the same draws in a round, so differences are estimated with less
   noise); after each round a candidate whose mean is below the best's by more than ``race`` times the combined
-  standard error of the two leaves the race.  The rounds stop at ``simulations`` particles in all, or at
-  ``time_limit`` seconds (checked between rounds), or when one candidate is left.  The choice is the best mean,
+  standard error of the two leaves the race.  The rounds stop at ``simulations`` particles in all, or before
+  a round that would pass ``time_limit`` seconds (each round's batch is cut to the time left at the last round's
+  measured cost; a first decision starts with a pilot round of one particle per candidate), or when one candidate
+  is left.  The choice is the best mean,
   ties by option order (SPEC §7).  Given a seed and a simulation budget the choice is deterministic (a time limit
   makes it depend on the machine's speed: the number of rounds is reported).
 
@@ -44,6 +46,7 @@ from ..backends import get_backend
 from ..backends.base import Progress, check_progress
 from ..common.checks import check_int, normalise_weights
 from ..common.errors import InvalidModelError, InvalidOptionError
+from ..common.params import QUERY_PARAMS
 from ..model.factored import FactoredMDP
 from ..model.transitions import JointTransitions
 from .controller import ControllerState, ControlStep, Episode
@@ -51,6 +54,8 @@ from .simulate import MAX_EPISODES, TRUNCATION, Z95, Estimate, SimulationResult,
 
 __all__ = ["SUBPOLICY_TOL", "OnlineController", "OnlineDecision", "OnlinePlanner", "default_depth", "episode_horizon",
            "factored_subpolicies", "simulate_online"]
+
+_P = QUERY_PARAMS["online"]  # defaults, ranges and meanings of the parameters (solver/common/params.py)
 
 # The sub-policies' accuracy (SPEC §3: policy iteration to a Bellman-residual bound of 1e-11; the offline planner's
 # ``solver.planner.SUBPOLICY_TOL`` is the same number, on a floor this module cannot import).
@@ -134,10 +139,11 @@ class OnlinePlanner:
         The sub-policies (default: ``factored_subpolicies(model, disaggregation)``).
     """
 
-    def __init__(self, model: FactoredMDP, T: int = 4, weights: Sequence[float] = (0.7, 0.3),
-                 convention: str = "decision-full", simulations: int = 4096, time_limit: float | None = None,
-                 depth: int | None = None, batch: int = 32, race: float = 3.0, seed: int = 0,
-                 full_observation: bool = False, levels: int = 0, width: int = 4,
+    def __init__(self, model: FactoredMDP, T: int = _P["T"].default, weights: Sequence[float] = _P["weights"].default,
+                 convention: str = _P["convention"].default, simulations: int = _P["simulations"].default,
+                 time_limit: float | None = _P["time_limit"].default, depth: int | None = _P["depth"].default,
+                 batch: int = _P["batch"].default, race: float = _P["race"].default, seed: int = _P["seed"].default,
+                 full_observation: bool = False, levels: int = _P["levels"].default, width: int = _P["width"].default,
                  subpolicies: Sequence[FactoredSubPolicy] | None = None,
                  disaggregation: ProductWeights | None = None) -> None:
         if convention not in CONVENTIONS:
@@ -176,10 +182,9 @@ class OnlinePlanner:
         per_option = sum(g ** j for j in range(first, self.T))
         self.base_saving = self.saving * per_option / (1.0 - g ** self.T)
         self._base_t = 1 if self.full_observation else self.T
-        # Vectorised sub-policy lookup: attended variables padded to L with a column of zeros (index n)
+        # Vectorised sub-policy lookup: attended variables padded to L (padding reads column 0 with stride 0)
         L = max(len(s.abstraction.attended) for s in self.subpolicies)
-        n = fm.n_vars
-        self._att = np.full((m, L), n, dtype=np.int64)
+        self._att = np.zeros((m, L), dtype=np.int64)
         self._stride = np.zeros((m, L), dtype=np.int64)
         sizes = [s.abstraction.n_states for s in self.subpolicies]
         self._offset = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
@@ -189,6 +194,7 @@ class OnlinePlanner:
             self._att[k, :len(att)] = att
             self._stride[k, :len(att)] = st
         self._act = np.concatenate([s.action_of_y for s in self.subpolicies]).astype(np.int64)
+        self._root_cost: float | None = None  # seconds of one root particle of one candidate (the last round's)
         self._val = np.concatenate([s.value_of_y for s in self.subpolicies])
 
     # ------------------------------------------------------------------ candidates
@@ -201,9 +207,6 @@ class OnlinePlanner:
         return o // self.T, o % self.T + 1
 
     # ------------------------------------------------------------------ vectorised pieces
-    def _pad(self, X: np.ndarray) -> np.ndarray:
-        return np.concatenate([X, np.zeros((X.shape[0], 1), dtype=X.dtype)], axis=1)
-
     def _abstract(self, Xp: np.ndarray, modes: np.ndarray) -> np.ndarray:
         """Flat index into the concatenated ``Y_k`` tables of each particle's own mode."""
         rows = np.arange(Xp.shape[0])[:, None]
@@ -211,7 +214,7 @@ class OnlinePlanner:
 
     def heuristic(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``max_k w_G V_k(f_k(x)) + w_I Ibar_k`` and its argmax (ties: the first mode) for a batch of states."""
-        Xp = self._pad(X)
+        Xp = X
         m = len(self.subpolicies)
         Y = self._offset[None, :] + (Xp[:, self._att] * self._stride[None]).sum(axis=2)  # (E, m)
         H = self.weights[0] * self._val[Y] + self.weights[1] * self.base_saving[None, :]
@@ -245,7 +248,7 @@ class OnlinePlanner:
                 if due.any():
                     _, k = self.heuristic(X[due])
                     mode[due], length[due], step[due] = k, self._base_t, 0
-            a = self._act[self._abstract(self._pad(X), mode)]
+            a = self._act[self._abstract(X, mode)]
             if fixed is not None and j == 0:
                 a = fixed
             r = fm.reward(X, a)
@@ -276,7 +279,7 @@ class OnlinePlanner:
             if not run.any():
                 break
             Xr = X[run]
-            a = fixed[run] if fixed is not None else self._act[self._abstract(self._pad(Xr), mode[run])]
+            a = fixed[run] if fixed is not None else self._act[self._abstract(Xr, mode[run])]
             save = self.saving[mode[run]] if (j > 0 or dec_saves) else 0.0
             ret[run] += g ** j * (w_G * fm.reward(Xr, a) + w_I * save)
             X[run] = fm.sample(Xr, a, U=U[j][:, run])
@@ -328,6 +331,13 @@ class OnlinePlanner:
         se = np.full(C, np.nan)
         used = rounds = 0
         while True:
+            if self.time_limit is not None:
+                # the round's batch fits the time left, at the measured cost of a root particle (a pilot round of
+                # one particle per candidate when nothing is measured yet); at least one particle
+                left = self.time_limit - (time.perf_counter() - t0)
+                cost = self._root_cost
+                b = 1 if cost is None else int(min(self.batch, max(1, left // (cost * live.size))))
+            t_round = time.perf_counter()
             rng = np.random.default_rng([self.seed, *[int(v) for v in key], rounds])
             first = np.repeat(live, b)
             if self.levels == 0:
@@ -339,6 +349,7 @@ class OnlinePlanner:
                 r0, disc, Xn = self.segment(np.repeat(x, live.size * b, axis=0), first, U)
                 V, step_used = self.value(Xn, self.levels - 1, rng)
                 ret = r0 + disc * V
+            self._root_cost = (time.perf_counter() - t_round) / (live.size * b)
             ret = ret.reshape(live.size, b)
             per_candidate = step_used / live.size
             for j, c in enumerate(live):
@@ -355,7 +366,8 @@ class OnlinePlanner:
                 live = live[(means >= means[best]) | (means - means[best] + self.race * dse >= 0)]
             if live.size <= 1 or used + per_candidate * live.size > self.simulations:
                 break
-            if self.time_limit is not None and time.perf_counter() - t0 >= self.time_limit:
+            if self.time_limit is not None and \
+                    time.perf_counter() - t0 + self._root_cost * live.size > self.time_limit:
                 break
         final = live[np.flatnonzero(q[live] == q[live].max())]
         return OnlineDecision(int(final.min()), q, se, used, rounds, int(live.size), time.perf_counter() - t0)
@@ -483,7 +495,7 @@ def episode_horizon(model: FactoredMDP, threshold: float = TRUNCATION) -> int:
     return max(1, int(math.floor(math.log(threshold * (1.0 - g) / rmax) / math.log(g))) + 1)
 
 
-def simulate_online(planner: OnlinePlanner, episodes: int = 100, seed: int = 0, horizon: int | None = None,
+def simulate_online(planner: OnlinePlanner, episodes: int = _P["episodes"].default, seed: int = _P["seed"].default, horizon: int | None = None,
                     progress: Progress | None = None) -> SimulationResult:
     """Monte-Carlo episodes of the online controller in the DBN (its ancestral sampler), with ``simulate``'s
     accounting (SPEC §4): ``G`` the discounted task reward, ``I`` the savings credited, ``K = F - I`` the sensing
