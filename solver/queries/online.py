@@ -495,7 +495,8 @@ def episode_horizon(model: FactoredMDP, threshold: float = TRUNCATION) -> int:
     return max(1, int(math.floor(math.log(threshold * (1.0 - g) / rmax) / math.log(g))) + 1)
 
 
-def simulate_online(planner: OnlinePlanner, episodes: int = _P["episodes"].default, seed: int = _P["seed"].default, horizon: int | None = None,
+def simulate_online(planner: OnlinePlanner, episodes: int = _P["episodes"].default, seed: int = _P["seed"].default,
+                    horizon: int | None = None,
                     progress: Progress | None = None) -> SimulationResult:
     """Monte-Carlo episodes of the online controller in the DBN (its ancestral sampler), with ``simulate``'s
     accounting (SPEC §4): ``G`` the discounted task reward, ``I`` the savings credited, ``K = F - I`` the sensing

@@ -16,7 +16,10 @@ from solver.cli import build_parser
 from solver.common.errors import InvalidOptionError
 from solver.common.params import QUERY_PARAMS, TOL_MIN
 from solver.model.gridworld import CaptureSpec
+from solver.model.presets import preset_spec
+from solver.model.spec import factored_model
 from solver.queries.constrained import constrained
+from solver.queries.online import OnlinePlanner, simulate_online
 from solver.queries.pareto import pareto
 from solver.queries.simulate import simulate
 from solver.queries.sustain import sustaining_bound
@@ -28,9 +31,10 @@ LIBRARY: dict[str, list[Any]] = {
     "pareto": [pareto, Planner.pareto],
     "sustaining_bound": [sustaining_bound, Planner.sustaining_bound],
     "simulate": [simulate, Planner.simulate],
+    "online": [OnlinePlanner.__init__, simulate_online],
 }
 CLI = {"solve": None, "constrained": "constrained", "pareto": "pareto", "sustaining_bound": "sustain",
-       "simulate": "simulate", "sweep": "solve"}  # the service's solve has no subcommand: `solve` is the sweep
+       "simulate": "simulate", "sweep": "solve", "online": "online"}  # the service's solve has no subcommand: `solve` is the sweep
 
 
 def _same(a: Any, b: Any) -> bool:
@@ -138,7 +142,17 @@ CALLS = {  # each query on the small model with one parameter replaced
     "pareto": lambda pl, kw: pl.pareto(**{"T": 1, **kw}),
     "sustaining_bound": lambda pl, kw: pl.sustaining_bound(**{"T_max": 1, **kw}),
     "simulate": lambda pl, kw: pl.simulate(**{"T": 1, "episodes": 2, **kw}),
+    "online": lambda pl, kw: _online(kw),
 }
+
+
+def _online(kw: dict[str, Any]) -> Any:
+    """The online planner on paper-4x4 (kept factored), one short episode, with one parameter replaced."""
+    kw = dict(kw)
+    episodes = kw.pop("episodes", 1)
+    planner = OnlinePlanner(factored_model(preset_spec("paper-4x4")), **{"T": 1, "simulations": 8, "batch": 2,
+                                                                         "depth": 2, **kw})
+    return simulate_online(planner, episodes=episodes, horizon=1)
 
 
 @pytest.mark.parametrize("query", sorted(CALLS))
