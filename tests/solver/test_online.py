@@ -196,3 +196,51 @@ def test_full_observation_planner_decides_every_step():
     sim = simulate_online(pl, episodes=2, seed=0, horizon=6)
     assert all(s.full_sensing and s.t == 1 for s in sim.trace)
     assert sim.estimates["I"].mean == 0.0 and sim.estimates["K"].mean == 0.0
+
+
+# ---------------------------------------------------------------------------------------------- the CLI
+def test_cli_online_runs_episodes_and_prints_the_estimates(capsys):
+    from solver.cli import main
+
+    assert main(["online", "--episodes", "2", "--simulations", "64", "--horizon", "4", "--seed", "3"]) == 0
+    out = capsys.readouterr().out
+    assert "online planner on paper-4x4" in out and "online policy" in out and "weighted" in out
+
+
+def test_cli_online_json_is_deterministic(capsys):
+    import json
+
+    from solver.cli import main
+
+    runs = []
+    for _ in range(2):
+        assert main(["online", "--episodes", "2", "--simulations", "64", "--horizon", "4", "--json"]) == 0
+        d = json.loads(capsys.readouterr().out)
+        runs.append((d["estimates"], d["trace"]))
+    assert runs[0] == runs[1]
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["online", "--T", "0"], "--T: "),
+    (["online", "--simulations", "0"], "--simulations: "),
+    (["online", "--time-limit", "0"], "--time-limit: "),
+])
+def test_cli_online_bad_input_is_one_line_and_exit_2(capsys, argv, words):
+    from solver.cli import main
+
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and err.startswith("attnplan: error: ") and words in err
+
+
+def test_cli_online_refuses_an_explicit_model_by_kind(tmp_path, capsys):
+    import json
+
+    from solver.cli import main
+
+    spec = tmp_path / "m.json"
+    spec.write_text(json.dumps({"kind": "explicit", "gamma": 0.9, "variables": [{"name": "x", "values": ["0"]}],
+                                "actions": ["a"], "transitions": [], "objectives": {"r": []}, "sensing_costs": [1]}))
+    assert main(["online", "--model", str(spec)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "online planning needs a DBN" in err
