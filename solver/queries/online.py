@@ -75,6 +75,19 @@ def factored_subpolicies(fm: FactoredMDP, weights: ProductWeights | None = None)
     return tuple(subs)
 
 
+class _Draws:
+    """The uniform draws of a batch, step by step: ``base[j]`` (``(n, 1.., W)``) repeated over the candidates
+    (``reps``) only when step ``j`` is taken, so every candidate's particles see the same draws (common random
+    numbers) without holding ``steps x candidates`` copies."""
+
+    def __init__(self, base: np.ndarray, reps: tuple[int, ...]) -> None:
+        self.base, self.reps = base, reps
+
+    def __getitem__(self, j: int) -> np.ndarray:
+        b = self.base[j]
+        return np.tile(b, (1,) + self.reps).reshape(b.shape[0], -1)
+
+
 def default_depth(gamma: float) -> int:
     """Steps a rollout looks ahead when ``depth`` is not given: the smallest ``D`` with ``gamma^D <= 0.01`` (the leaf
     value carries what is left)."""
@@ -221,7 +234,7 @@ class OnlinePlanner:
         k = np.argmax(H, axis=1) if m else np.zeros(X.shape[0], dtype=np.int64)
         return H[np.arange(X.shape[0]), k], k
 
-    def rollout(self, X0: np.ndarray, first: np.ndarray, U: np.ndarray) -> np.ndarray:
+    def rollout(self, X0: np.ndarray, first: np.ndarray, U: _Draws) -> np.ndarray:
         """Weighted discounted returns of particles starting at ``X0`` (``(E, n)``) with candidates ``first``
         (``(E,)``) and uniforms ``U`` (``(depth, n, E)``): the candidate, then the base policy, then the leaf."""
         fm, g = self.model, self.model.gamma
@@ -261,7 +274,7 @@ class OnlinePlanner:
         ret += disc * np.where(fm.is_terminal(X), 0.0, leaf)
         return ret
 
-    def segment(self, X: np.ndarray, first: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def segment(self, X: np.ndarray, first: np.ndarray, U: _Draws) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Run each particle's candidate to its end (an option's ``t`` steps, or one step of an action): its
         weighted discounted return, ``gamma^t`` and the state reached (``U``: ``(t_max, n, E)``)."""
         fm, g = self.model, self.model.gamma
@@ -295,11 +308,11 @@ class OnlinePlanner:
         first = np.tile(np.arange(C), E)
         if levels == 0:
             W = self.batch
-            U = np.tile(rng.random((self.depth, n, 1, 1, W)), (1, 1, E, C, 1)).reshape(self.depth, n, -1)
+            U = _Draws(rng.random((self.depth, n, 1, 1, W)), (1, E, C, 1))
             ret = self.rollout(np.repeat(X, C * W, axis=0), np.repeat(first, W), U)
             return ret.reshape(E, C, W).mean(axis=2), E * C * W
         W = self.width
-        U = np.tile(rng.random((self._t_max(), n, 1, 1, W)), (1, 1, E, C, 1)).reshape(self._t_max(), n, -1)
+        U = _Draws(rng.random((self._t_max(), n, 1, 1, W)), (1, E, C, 1))
         ret, disc, Xn = self.segment(np.repeat(X, C * W, axis=0), np.repeat(first, W), U)
         V, used = self.value(Xn, levels - 1, rng)
         return (ret + disc * V).reshape(E, C, W).mean(axis=2), used
@@ -341,11 +354,11 @@ class OnlinePlanner:
             rng = np.random.default_rng([self.seed, *[int(v) for v in key], rounds])
             first = np.repeat(live, b)
             if self.levels == 0:
-                U = np.tile(rng.random((self.depth, n, 1, b)), (1, 1, live.size, 1)).reshape(self.depth, n, -1)
+                U = _Draws(rng.random((self.depth, n, 1, b)), (1, live.size, 1))
                 ret = self.rollout(np.repeat(x, live.size * b, axis=0), first, U)  # common random numbers
                 step_used = live.size * b
             else:
-                U = np.tile(rng.random((self._t_max(), n, 1, b)), (1, 1, live.size, 1)).reshape(self._t_max(), n, -1)
+                U = _Draws(rng.random((self._t_max(), n, 1, b)), (1, live.size, 1))
                 r0, disc, Xn = self.segment(np.repeat(x, live.size * b, axis=0), first, U)
                 V, step_used = self.value(Xn, self.levels - 1, rng)
                 ret = r0 + disc * V
