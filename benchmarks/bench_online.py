@@ -84,17 +84,23 @@ def part_exact(args: argparse.Namespace, out: list[str]) -> None:
         GIK, _ = evaluate_policy(om, choice)
         ev = {k: float(cm.mu0 @ GIK[:, j]) for j, k in enumerate("GIK")}
         ev_w = args.weights[0] * ev["G"] + args.weights[1] * ev["I"]
-        sim = simulate_online(online, episodes=args.episodes, seed=2)
-        e = sim.estimates
-        m, h = e["weighted"].mean, Z95 * e["weighted"].std_err
+        if args.episodes > 0:
+            sim = simulate_online(online, episodes=args.episodes, seed=2)
+            e = sim.estimates
+            m, h = e["weighted"].mean, Z95 * e["weighted"].std_err
+            episodes = f"{m:.3f} ± {h:.3f} | {m / exact['weighted']:.3f}"
+        else:
+            episodes = "- | -"
         line = (f"| {name} | {cm.n_states} | {exact['weighted']:.4f} | {ev_w:.4f} | {ev_w / exact['weighted']:.4f} | "
-                f"{m:.3f} ± {h:.3f} | {m / exact['weighted']:.3f} | "
+                f"{episodes} | "
                 f"{exact['G']:.2f} / {exact['I']:.2f} / {exact['K']:.2f} | "
                 f"{ev['G']:.2f} / {ev['I']:.2f} / {ev['K']:.2f} | {per_decision:.4f} |")
         print(line, flush=True)
         out.append(line)
-    out.append(f"\nTruncation of each episode: gamma^h max|r| / (1 - gamma) < 1e-4 (attnplan's sampler; "
-               f"gamma {args.gamma} for the RDDL instances, 0.85 for paper-4x4).\n")
+    out.append(("\nEpisodes (attnplan's sampler) truncated where gamma^h max|r| / (1 - gamma) < 1e-4. " if args.episodes
+                else "\nNo episodes run (--episodes 0): the exact evaluation is the measure. ")
+               + f"gamma {args.gamma} for the RDDL instances, 0.85 for paper-4x4; s / decision is the mean time of "
+               "the decisions of the exact evaluation.\n")
 
 
 # ============================================================================ field (pyRDDLGym)
@@ -210,9 +216,12 @@ def part_field(args: argparse.Namespace, out: list[str]) -> None:
 def part_scaling(args: argparse.Namespace, out: list[str]) -> None:
     out.append(f"## scaling: per-decision time and memory vs variables (SysAdmin 1..10, {args.scale_sims} "
                f"simulations a decision, T = {args.T}, 5 decisions)\n")
-    out.append("| instance | variables | actions | options | sub-policies build s | s / decision | "
-               "peak traced MiB (decisions) |")
-    out.append("|---|---|---|---|---|---|---|")
+    out.append("One round always runs: from 20 variables on the budget is below one round (32 particles per "
+               "option, 4n options), so a decision is one round of 128 n particles of depth 44 (gamma 0.9): time "
+               "and memory then grow as n^2 (particles x variables).\n")
+    out.append("| instance | variables | actions | options | sub-policies build s | s / decision | particles / "
+               "decision | s per particle-step (us) | peak traced MiB (decisions) |")
+    out.append("|---|---|---|---|---|---|---|---|---|")
     for inst in [str(i) for i in range(1, 11)]:
         fm = factored_model(rddl_source("SysAdmin_MDP_ippc2011", inst, args.gamma))
         t0 = time.perf_counter()
@@ -220,14 +229,16 @@ def part_scaling(args: argparse.Namespace, out: list[str]) -> None:
         build = time.perf_counter() - t0
         x = fm.initial_states[0]
         tracemalloc.start()
-        times = []
+        times, sims = [], []
         for j in range(5):
             d = pl.decide(x, key=(j,))
             times.append(d.seconds)
+            sims.append(d.simulations)
         peak = tracemalloc.get_traced_memory()[1] / 2**20
         tracemalloc.stop()
+        per_step = 1e6 * float(np.sum(times)) / (float(np.sum(sims)) * pl.depth)
         line = (f"| SysAdmin {inst} | {fm.n_vars} | {fm.n_actions} | {len(pl.options)} | {build:.3f} | "
-                f"{np.mean(times):.4f} | {peak:.1f} |")
+                f"{np.mean(times):.4f} | {np.mean(sims):.0f} | {per_step:.2f} | {peak:.1f} |")
         print(line, flush=True)
         out.append(line)
     out.append("")

@@ -544,7 +544,7 @@ def simulate_online(planner: OnlinePlanner, episodes: int = _P["episodes"].defau
                 decisions += 1
                 dec_time += ctrl.last_decision.seconds
                 dec_sims += ctrl.last_decision.simulations
-            a = fm.actions.index(out.action)  # type: ignore[arg-type]
+            a = fm.actions.index(out.action)
             k = pl.mode_names.index(out.mode) if out.mode in pl.mode_names else -1
             save = 0.0 if (k < 0 or (out.step == 1 and not dec_saves)) else float(pl.saving[k])
             G[e] += disc * float(fm.reward(x[None], np.array([a]))[0])

@@ -33,8 +33,9 @@ LIBRARY: dict[str, list[Any]] = {
     "simulate": [simulate, Planner.simulate],
     "online": [OnlinePlanner.__init__, simulate_online],
 }
+# the service's solve has no subcommand: `solve` is the sweep
 CLI = {"solve": None, "constrained": "constrained", "pareto": "pareto", "sustaining_bound": "sustain",
-       "simulate": "simulate", "sweep": "solve", "online": "online"}  # the service's solve has no subcommand: `solve` is the sweep
+       "simulate": "simulate", "sweep": "solve", "online": "online"}
 
 
 def _same(a: Any, b: Any) -> bool:
