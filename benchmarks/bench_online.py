@@ -58,6 +58,8 @@ def part_exact(args: argparse.Namespace, out: list[str]) -> None:
     cases = [("paper-4x4", preset_spec("paper-4x4")),
              ("SysAdmin 1", rddl_source("SysAdmin_MDP_ippc2011", "1", args.gamma)),
              ("GameOfLife 1", rddl_source("GameOfLife_MDP_ippc2011", "1", args.gamma))]
+    if args.exact_cases:
+        cases = [c for c in cases if c[0] in args.exact_cases]
     out.append(f"## exact: online vs the exact M_T optimum (T = {args.T}, weights {tuple(args.weights)}, "
                f"{args.episodes} episodes, {args.simulations} simulations a decision)\n")
     out.append("Two measures of the online policy: **exactly evaluated** -- the planner deciding at every decision "
@@ -257,6 +259,7 @@ def main() -> None:
     ap.add_argument("--budgets", type=float, nargs="*", default=[0.1, 1.0])
     ap.add_argument("--full-budgets", type=float, nargs="*", default=[0.1])
     ap.add_argument("--cases", nargs="*", default=None, help="problem:instance pairs for --part field")
+    ap.add_argument("--exact-cases", nargs="*", default=None, help="names of the exact part's cases to run")
     ap.add_argument("--scale-sims", type=int, default=2048)
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results-online.md"))
     args = ap.parse_args()
