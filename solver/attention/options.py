@@ -289,7 +289,8 @@ class OptionModel:
             return self.apply_policy(choice, V[:, 0])[:, None]
         out = np.zeros_like(V)
         selection = self._selection(choice)
-        first = self.first_steps(V) if len(selection) == self.n_modes else None
+        # (shared or not never depends on which modes the policies use: a column's numbers are those it gets alone)
+        first = self.first_steps(V)
 
         def one(sel: tuple[int, int, np.ndarray]) -> None:
             k, tmax, masks = sel
@@ -313,7 +314,7 @@ class OptionModel:
             return self.apply_policy_transpose(choice, y[:, 0])[:, None]
 
         selection = self._selection(choice)
-        shared = self._shared if len(selection) == self.n_modes else None
+        shared = self._shared  # (as in apply_policy: never dependent on the modes the policies use)
 
         def one(sel: tuple[int, int, np.ndarray]) -> np.ndarray:
             k, tmax, masks = sel
@@ -327,10 +328,13 @@ class OptionModel:
         out = np.zeros_like(y)
         parts = per_mode(one, selection, y.size)
         if shared is not None:  # sum_k gamma P_k^T z_k at once (a block column by column, each as a vector)
+            zs = [np.zeros_like(y) for _ in range(self.n_modes)]  # a mode no state chose: nothing to push
+            for sel, z in zip(selection, parts, strict=True):
+                zs[sel[0]] = z
             if y.ndim == 1:
-                return self.gamma * shared.transpose_sum(parts)
+                return self.gamma * shared.transpose_sum(zs)
             for j in range(y.shape[1]):
-                out[:, j] = self.gamma * shared.transpose_sum([np.ascontiguousarray(z[:, j]) for z in parts])
+                out[:, j] = self.gamma * shared.transpose_sum([np.ascontiguousarray(z[:, j]) for z in zs])
             return out
         for z in parts:
             out += z
