@@ -28,6 +28,9 @@ ENV PATH=/opt/venv/bin:$PATH \
     WEB_CONCURRENCY=1 \
     PORT=8000 \
     ATTNPLAN_DATA_DIR=/var/lib/attnplan
+# Debian's MONA translates temporal task formulas to automata (solver/model/temporal.py).
+RUN apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends mona \
+    && rm -rf /var/lib/apt/lists/*
 RUN groupadd --system --gid 10001 attnplan \
     && useradd --system --uid 10001 --gid attnplan --home-dir /var/lib/attnplan --shell /usr/sbin/nologin attnplan \
     && mkdir -p /var/lib/attnplan && chown attnplan:attnplan /var/lib/attnplan

@@ -18,7 +18,7 @@ import itertools
 import json
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, NoReturn
 
 import numpy as np
@@ -35,12 +35,13 @@ from .gridworld import (
     check_capture,
 )
 from .importers import IMPORT_KINDS, import_source, remap_error
+from . import temporal
 from .limits import Limits
 from .transitions import PROB_TOL, JointTransitions, TransitionOperator
 
 __all__ = ["KINDS", "Limits", "canonical_spec", "capture_spec_from_dict", "compile_spec", "model_to_spec", "spec_id"]
 
-KINDS: tuple[str, ...] = ("explicit", "factored", "capture", *IMPORT_KINDS)
+KINDS: tuple[str, ...] = ("explicit", "factored", "capture", *IMPORT_KINDS, "temporal")
 
 # Top-level fields of the explicit and factored kinds; ``None`` marks optional ones.
 _REQUIRED_TOP = ("kind", "gamma", "variables", "actions", "transitions", "objectives", "sensing_costs")
@@ -289,6 +290,8 @@ def compile_spec(spec: Mapping[str, Any], limits: Limits | None = None) -> Compi
         raise InvalidOptionError("/limits", f"must be a Limits instance, got {type(limits).__name__}")
     d = _obj(spec, "", "a model spec (a JSON object)")
     kind = _kind(d)
+    if kind == "temporal":
+        return _compile_temporal(d, limits)
     if kind == "capture":
         return _compile_capture(d, limits)
     if kind in IMPORT_KINDS:  # RDDL / PRISM sources become an ordinary spec, compiled by the one pipeline
@@ -368,6 +371,53 @@ def _compile_capture(d: Mapping[str, Any], limits: Limits) -> CompiledMDP:
     if nnz > limits.max_transitions:
         _too_large("/agents", f"{n} states need {nnz} transitions > limit {limits.max_transitions}")
     return build_capture(cs, max_joint_entries=limits.max_transitions).validate()
+
+
+# ============================================================================ temporal tasks (SPEC §8)
+_TEMPORAL_FIELDS = ("kind", "model", "props", "formula", "dfa", "monitor", "monitor_cost", "name")
+
+
+def _compile_temporal(d: Mapping[str, Any], limits: Limits) -> CompiledMDP:
+    """``{"kind": "temporal", "model": <any spec>, "props": {name: {"any_of": [...]}}, "formula": "..." or
+    "dfa": {...}, "monitor": "always" | "variable", "monitor_cost": 0}``: the product model (``temporal``)."""
+    _fields(d, "", ("kind", "model", "props"), _TEMPORAL_FIELDS[3:])
+    if ("formula" in d) == ("dfa" in d):
+        _fail("/formula", "give exactly one of \"formula\" (co-safe LTL) and \"dfa\" (an automaton)")
+    inner = _obj(d["model"], "/model", "a model spec (a JSON object)")
+    if inner.get("kind") == "temporal":
+        _fail("/model/kind", "a temporal task is over a plain model, not another temporal task")
+    try:
+        base = compile_spec(inner, limits)
+    except InvalidModelError as exc:
+        raise type(exc)("/model" + exc.field, exc.reason) from exc
+    space = _Space(base.variables, base.domains)
+    props_d = _obj(d["props"], "/props", "an object {proposition: {\"any_of\": [{variable: value}, ...]}}")
+    props = tuple(props_d)
+    temporal.check_props(props, "/props")
+    labels = []
+    for p in props:
+        w = _at("/props", p)
+        over = _condition_vars(props_d[p], w, space)
+        labels.append((over, _condition(props_d[p], w, space, over)))
+    monitor = d.get("monitor", "always")
+    if not isinstance(monitor, str) or monitor not in temporal.MONITORS:
+        _fail("/monitor", f"must be one of {list(temporal.MONITORS)}, got {_describe(monitor)}")
+    cost = _num(d.get("monitor_cost", 0.0), "/monitor_cost")
+    if cost < 0:
+        _fail("/monitor_cost", f"a sensing cost must be >= 0, got {cost}")
+    if "formula" in d:
+        dfa = temporal.formula_dfa(d["formula"], props, "/formula")
+    else:
+        dfa = temporal.dfa_from_dict(d["dfa"], props, "/dfa")
+    if base.n_states * dfa.n_states > limits.max_states:
+        _too_large("/formula" if "formula" in d else "/dfa",
+                   f"{base.n_states} states x {dfa.n_states} automaton states = {base.n_states * dfa.n_states} "
+                   f"> limit {limits.max_states}")
+    model = temporal.product_model(base, dfa, labels, monitor=monitor, monitor_cost=cost,
+                                   max_joint_entries=limits.max_transitions)
+    if "name" in d:
+        model = replace(model, name=_str(d["name"], "/name"))
+    return model
 
 
 # ============================================================================ explicit and factored
@@ -533,18 +583,37 @@ def _terminal(v: Any, space: _Space) -> np.ndarray:
     if v is None:
         return mask
     if isinstance(v, Mapping):
-        _obj(v, w)
-        _fields(v, w, ("any_of",))
-        grid = mask.reshape(space.shape)  # a view: writing into it sets the flat mask
-        for c, conj in enumerate(_list(v["any_of"], _at(w, "any_of"))):
-            fixed = space.partial(conj, _at(w, "any_of", c))
-            grid[tuple(fixed.get(i, slice(None)) for i in range(len(space.shape)))] = True
+        return _condition(v, w, space, tuple(range(len(space.shape)))).reshape(-1)
     elif _is_seq(v):
         for k, x in enumerate(v):
             mask[space.state(x, _at(w, k))] = True
     else:
         _fail(w, f"must be an array of states or an object {{\"any_of\": [...]}}, got {_describe(v)}")
     return mask
+
+
+def _condition(v: Any, w: str, space: _Space, over: tuple[int, ...]) -> np.ndarray:
+    """``{"any_of": [{variable: value, ...}, ...]}`` (a disjunction of partial assignments) as a boolean array over
+    the joint values of the variables ``over`` (model order; every variable a conjunction names must be in it)."""
+    _obj(v, w)
+    _fields(v, w, ("any_of",))
+    grid = np.zeros(tuple(space.shape[i] for i in over), dtype=bool)
+    pos = {i: k for k, i in enumerate(over)}
+    for c, conj in enumerate(_list(v["any_of"], _at(w, "any_of"))):
+        fixed = space.partial(conj, _at(w, "any_of", c))
+        grid[tuple(fixed.get(i, slice(None)) for i in over)] = True
+        assert all(i in pos for i in fixed)
+    return grid
+
+
+def _condition_vars(v: Any, w: str, space: _Space) -> tuple[int, ...]:
+    """The variables (model order) a condition ``{"any_of": [...]}`` names."""
+    _obj(v, w)
+    _fields(v, w, ("any_of",))
+    names: set[int] = set()
+    for c, conj in enumerate(_list(v["any_of"], _at(w, "any_of"))):
+        names |= set(space.partial(conj, _at(w, "any_of", c)))
+    return tuple(sorted(names))
 
 
 def _initial(d: Mapping[str, Any], space: _Space) -> np.ndarray:
@@ -970,6 +1039,13 @@ def canonical_spec(spec: Mapping[str, Any]) -> dict[str, Any]:
         return _jsonable(out, "")
     if kind in IMPORT_KINDS:  # a source: its own fields are its identity (its defaults are the importer's)
         return _jsonable(d, "")
+    if kind == "temporal":  # the task's fields, its defaults written out, and the inner model's canonical form
+        out = _jsonable(d, "")
+        if isinstance(out.get("model"), dict):
+            out["model"] = canonical_spec(out["model"])
+        out.setdefault("monitor", "always")
+        out.setdefault("monitor_cost", 0.0)
+        return out
     out = _jsonable(d, "")
     out.setdefault("name", "")
     out.setdefault("modes", [])
