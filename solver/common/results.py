@@ -25,7 +25,7 @@ class Status(str, enum.Enum):  # noqa: UP042 (str mix-in: JSON-friendly on Pytho
         return self in (Status.OPTIMAL, Status.INACCURATE)
 
 
-BOUND_KINDS: tuple[str, ...] = ("bellman-residual", "lp-gap", "lagrangian", "none")
+BOUND_KINDS: tuple[str, ...] = ("bellman-residual", "lp-gap", "lagrangian", "interval", "none")
 
 
 @dataclass(frozen=True)

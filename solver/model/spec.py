@@ -18,7 +18,7 @@ import itertools
 import json
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any, NoReturn
 
 import numpy as np
@@ -413,11 +413,9 @@ def _compile_temporal(d: Mapping[str, Any], limits: Limits) -> CompiledMDP:
         _too_large("/formula" if "formula" in d else "/dfa",
                    f"{base.n_states} states x {dfa.n_states} automaton states = {base.n_states * dfa.n_states} "
                    f"> limit {limits.max_states}")
-    model = temporal.product_model(base, dfa, labels, monitor=monitor, monitor_cost=cost,
-                                   max_joint_entries=limits.max_transitions)
-    if "name" in d:
-        model = replace(model, name=_str(d["name"], "/name"))
-    return model
+    name = _str(d["name"], "/name") if "name" in d else None
+    return temporal.product_model(base, dfa, labels, monitor=monitor, monitor_cost=cost,
+                                  max_joint_entries=limits.max_transitions, name=name)
 
 
 # ============================================================================ explicit and factored

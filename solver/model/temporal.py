@@ -33,7 +33,8 @@ from .compiled import AttentionMode, CompiledMDP
 from .dbn import DBN, DBNTransitions, Factor, dbn_transitions
 from .transitions import JointTransitions, TransitionOperator
 
-__all__ = ["DFA", "MONITORS", "TASK_VARIABLE", "dfa_from_dict", "formula_dfa", "minimise", "product_model"]
+__all__ = ["DFA", "MONITORS", "TASK_VARIABLE", "accepting_states", "dfa_from_dict", "formula_dfa", "minimise",
+           "product_model", "task_dfa"]
 
 MONITORS = ("always", "variable")  # what the robot knows of the DFA state under attention (SPEC §8)
 TASK_VARIABLE = "task"  # the product's DFA-state variable
@@ -379,8 +380,8 @@ def _letter(letter: int, props: Sequence[str]) -> str:
 
 # ============================================================================ the product
 def product_model(base: CompiledMDP, dfa: DFA, labels: Sequence[tuple[tuple[int, ...], np.ndarray]],
-                  monitor: str = "always", monitor_cost: float = 0.0, max_joint_entries: int = 50_000_000
-                  ) -> CompiledMDP:
+                  monitor: str = "always", monitor_cost: float = 0.0, max_joint_entries: int = 50_000_000,
+                  name: str | None = None) -> CompiledMDP:
     """``base x dfa`` as a plain model with one more variable, ``task`` (the DFA state, least significant).
 
     Parameters
@@ -402,9 +403,11 @@ def product_model(base: CompiledMDP, dfa: DFA, labels: Sequence[tuple[tuple[int,
     -------
     CompiledMDP
         ``task'`` = ``delta(task, L(x'))`` (``L(x')`` read on the next state), ``mu0`` puts ``mu0(x)`` on
-        ``(x, delta(q_init, L(x)))``.  Terminal: the base model's terminal states, every accepting DFA state
-        (task done), every rejecting trap, and every product state from which no policy reaches acceptance
-        (probability 0, found by backward reachability over every action).  Objectives ``accept`` (the task:
+        ``(x, delta(q_init, L(x)))``.  Accepting (``accepting_states``): an accepting DFA state, or a terminal
+        base state whose letter, read for ever, leads the DFA to acceptance (the base state repeats).  Terminal:
+        the base model's terminal states, every accepting DFA state (task done), every rejecting trap, and every
+        product state from which no policy reaches acceptance (probability 0, by backward reachability over
+        every action).  Objectives ``accept`` (the task:
         the probability that the next state accepts), ``steps`` (1 per non-terminal step), then the base
         model's objectives (0 on the new terminal states).
     """
@@ -422,8 +425,11 @@ def product_model(base: CompiledMDP, dfa: DFA, labels: Sequence[tuple[tuple[int,
     letter = _full_letters(base.shape, labels)  # L(x) over the base's flat states
     q0 = dfa.delta[dfa.initial, letter]  # the DFA has read x_0
     acc_q, trap_q = dfa.accepting, dfa.trap()
-    grid_term = base.terminal[:, None] | (acc_q | trap_q)[None, :]
-    terminal = grid_term.reshape(-1)
+    # A terminal base state repeats for ever, so the automaton goes on reading its letter: (x, q) with x terminal
+    # is accepting iff delta(., L(x)) iterated from q meets an accepting state.
+    later = _eventually(dfa)  # (nq, letters)
+    accept = (acc_q[None, :] | (base.terminal[:, None] & later[:, letter].T)).reshape(-1)
+    terminal = (base.terminal[:, None] | (acc_q | trap_q)[None, :]).reshape(-1)
     mu0 = np.zeros((n, nq))
     mu0[np.arange(n), q0] = base.mu0
     mu0 = mu0.reshape(-1)
@@ -439,8 +445,7 @@ def product_model(base: CompiledMDP, dfa: DFA, labels: Sequence[tuple[tuple[int,
 
     trans = operator(terminal)
     # Product states from which acceptance is impossible under every policy: terminal too (backward reachability).
-    acc = np.broadcast_to(acc_q[None, :], (n, nq)).reshape(-1) & ~np.broadcast_to(base.terminal[:, None],
-                                                                                  (n, nq)).reshape(-1)
+    acc = accept
     can = acc.copy()
     while True:
         step = (trans.apply_actions(can.astype(float)) > 0).any(axis=0) & ~terminal
@@ -462,12 +467,45 @@ def product_model(base: CompiledMDP, dfa: DFA, labels: Sequence[tuple[tuple[int,
     qi = len(base.variables)
     modes = tuple(AttentionMode(m.name, m.attended + ((qi,) if monitor == "always" else ()))
                   for m in base.modes)
-    return CompiledMDP(
+    model = CompiledMDP(
         variables=base.variables + (TASK_VARIABLE,), domains=base.domains + (dfa.states,), actions=base.actions,
         transitions=trans, R=R, objectives=(ACCEPT, STEPS) + base.objectives, mu0=mu0, terminal=terminal,
         gamma=base.gamma, sensing_costs=costs, modes=modes, task=0,
-        name=(base.name + " x task") if base.name else "task", kind="temporal",
+        name=name if name is not None else (base.name + " x task") if base.name else "task", kind="temporal",
     ).validate()
+    # The accepting product states (terminal): what 'accept' rewards entering, and where mu0 may already be.
+    object.__setattr__(model, "_accepting", accept)
+    object.__setattr__(model, "_dfa", dfa)
+    return model
+
+
+def accepting_states(model: CompiledMDP) -> np.ndarray:
+    """The accepting states of a temporal product (boolean over its states; all of them terminal)."""
+    acc = getattr(model, "_accepting", None)
+    if acc is None:
+        raise InvalidModelError("/kind", "not a temporal task: the model has no automaton (give a spec of kind "
+                                         "\"temporal\")")
+    return np.asarray(acc)
+
+
+def task_dfa(model: CompiledMDP) -> DFA:
+    """The automaton of a temporal product."""
+    accepting_states(model)
+    return getattr(model, "_dfa")  # type: ignore[no-any-return]
+
+
+def _eventually(dfa: DFA) -> np.ndarray:
+    """``[q, l]``: reading letter ``l`` for ever from ``q`` meets an accepting state (``q`` itself included)."""
+    nq, letters = dfa.delta.shape
+    out = np.zeros((nq, letters), dtype=bool)
+    for letter in range(letters):
+        q = np.arange(nq)
+        hit = dfa.accepting[q].copy()
+        for _ in range(nq):
+            q = dfa.delta[q, letter]
+            hit |= dfa.accepting[q]
+        out[:, letter] = hit
+    return out
 
 
 def _full_letters(shape: tuple[int, ...], labels: Sequence[tuple[tuple[int, ...], np.ndarray]]) -> np.ndarray:

@@ -1,0 +1,333 @@
+"""Queries on temporal tasks (SPEC §9): undiscounted objectives of the product model, on ``M_0`` and on ``M_T``.
+
+- ``task_m0``: the full-observation baseline, either the largest probability of satisfying the task or the
+  smallest expected number of steps until the task ends (accepted or failed);
+- ``task_weighted``: on ``M_T`` built with gamma = 1, maximise ``w_P P(satisfy) - w_K K`` (``K`` the information
+  cost paid until the task ends);
+- ``task_pareto``: the exact Pareto front of ``(P(satisfy), K)`` by dichotomic search over those weighted solves,
+  with the outer approximation (the upper bounds of the solves) certifying its error;
+- ``task_budget``: the largest ``P(satisfy)`` with ``K <= B``, read off the front (a mixture of the two
+  deterministic policies of the face that meets the budget; exact because the achievable set is the convex hull
+  of the deterministic policies' points);
+- ``simulate_task``: Monte-Carlo episodes of an ``M_T`` policy with the DFA state in the trace.
+
+Everything runs through ``solver.backends.undiscounted`` (interval iteration); the sub-policies are those of
+SPEC §3 (the ``Planner``'s, the model's own discount), only the semi-MDP's objectives are undiscounted.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from ..attention.abstraction import SubPolicy
+from ..attention.options import OptionModel, option_model
+from ..backends.undiscounted import Choices, UndiscountedSolution, flat_choices, option_choices, solve
+from ..common.checks import check_int, check_tol
+from ..common.errors import InvalidOptionError
+from ..common.results import Status, jsonable
+from ..model.compiled import CompiledMDP
+from ..model.temporal import TASK_VARIABLE, accepting_states
+from .policy import ActionPolicy, OptionPolicy
+
+M0_OBJECTIVES = ("probability", "time")
+TASK_PARETO_MAX_SOLVES = 200
+
+
+@dataclass(frozen=True, eq=False)
+class TaskResult:
+    """One undiscounted solve: the optimum's certified bracket and the returned policy's objectives."""
+
+    status: Status
+    where: str  # "M_0" or "M_T"
+    T: int | None
+    weights: dict[str, float]
+    value: float  # the policy's weighted value at mu0 (its certified lower end)
+    upper: float  # certified upper bound on the optimum at mu0
+    objectives: dict[str, float]  # P (satisfy), and K (M_T) or steps (M_0), midpoints of their brackets
+    brackets: dict[str, tuple[float, float]]
+    policy: OptionPolicy | ActionPolicy
+    sweeps: int
+    collapsed_end_components: int
+    solve_time: float
+
+    @property
+    def value_error(self) -> float:
+        return self.upper - self.value
+
+    def to_dict(self) -> dict[str, Any]:
+        return jsonable({"status": self.status, "where": self.where, "T": self.T, "weights": self.weights,
+                         "value": self.value, "upper": self.upper, "value_error": self.value_error,
+                         "objectives": self.objectives,
+                         "brackets": {k: list(v) for k, v in self.brackets.items()},
+                         "decision_at_x0": self.policy.at_initial(), "sweeps": self.sweeps,
+                         "collapsed_end_components": self.collapsed_end_components, "solve_time": self.solve_time})
+
+
+def _accept_at_start(model: CompiledMDP) -> float:
+    """Probability that the task is already satisfied in the initial state (its letter alone is accepted)."""
+    return float(model.mu0 @ accepting_states(model))
+
+
+def _result(model: CompiledMDP, sol: UndiscountedSolution, where: str, T: int | None, policy: Any, cost: str
+            ) -> TaskResult:
+    a0 = _accept_at_start(model)
+    ev = sol.evaluation
+    br = {"P": (a0 + ev.lo.get("P", 0.0), a0 + ev.hi.get("P", 0.0))}
+    if cost in ev.lo:
+        br[cost] = (ev.lo[cost], ev.hi[cost])
+    wP = sol.weights.get("P", 0.0)
+    return TaskResult(sol.status, where, T, dict(sol.weights), sol.lower + wP * a0, sol.upper + wP * a0,
+                      {k: 0.5 * (lo + hi) for k, (lo, hi) in br.items()}, br, policy, sol.sweeps,
+                      sol.collapsed_end_components, sol.solve_time)
+
+
+def task_m0(model: CompiledMDP, objective: str = "probability", tol: float = 1e-8) -> TaskResult:
+    """``M_0`` of a temporal product: ``"probability"`` = the largest probability of satisfying the task (ties:
+    the policy moves towards termination), ``"time"`` = the smallest expected number of steps until the task
+    ends (accepted or failed; every policy that ends with probability 1 counts, whatever its probability)."""
+    accepting_states(model)  # a temporal product
+    if objective not in M0_OBJECTIVES:
+        raise InvalidOptionError("/objective", f"must be one of {list(M0_OBJECTIVES)}, got {objective!r}")
+    tol = check_tol(tol)
+    ch = flat_choices(model)
+    weights = {"P": 1.0} if objective == "probability" else {"steps": -1.0}
+    sol = solve(ch, weights, tol=tol)
+    return _result(model, sol, "M_0", None, ActionPolicy(model, np.where(sol.choice >= 0, sol.choice, 0)), "steps")
+
+
+def undiscounted_options(model: CompiledMDP, subpolicies: Sequence[SubPolicy], T: int,
+                         convention: str = "decision-full") -> OptionModel:
+    """``M_T`` with gamma = 1: option rewards are totals over the option's steps, transitions ``P_k^t``."""
+    accepting_states(model)
+    return option_model(replace(model, gamma=1.0), subpolicies, check_int(T, "/T"), convention)
+
+
+def _weights(weights: Sequence[float]) -> dict[str, float]:
+    if isinstance(weights, (str, bytes)) or len(weights) != 2:
+        raise InvalidOptionError("/weights", "two numbers (w_P, w_K) >= 0, not both 0")
+    w = [float(x) for x in weights]
+    if any(not math.isfinite(x) or x < 0 for x in w) or sum(w) <= 0:
+        raise InvalidOptionError("/weights", f"two numbers (w_P, w_K) >= 0, not both 0; got {list(weights)}")
+    s = sum(w)
+    out = {"P": w[0] / s}
+    if w[1] > 0:
+        out["K"] = -w[1] / s
+    return out
+
+
+def task_weighted(model: CompiledMDP, om: OptionModel, weights: Sequence[float] = (1.0, 0.0), tol: float = 1e-8,
+                  choices: Choices | None = None) -> TaskResult:
+    """Maximise ``w_P P(satisfy) - w_K K`` over deterministic ``M_T`` policies (``om`` built with gamma = 1,
+    ``undiscounted_options``; ``model`` the temporal product it was built from)."""
+    tol = check_tol(tol)
+    ch = option_choices(om) if choices is None else choices
+    sol = solve(ch, _weights(weights), tol=tol)
+    policy = OptionPolicy(model, tuple(om.option_labels()), sol.choice)
+    return _result(model, sol, "M_T", om.T, policy, "K")
+
+
+# ============================================================================ Pareto front of (P, K)
+@dataclass(frozen=True, eq=False)
+class TaskFront:
+    """The Pareto front of ``(P(satisfy), K)`` over ``M_T`` policies: vertices (deterministic policies) sorted by
+    ``K`` increasing, and the certified error (largest gap between the front and the outer approximation)."""
+
+    status: Status
+    vertices: tuple[TaskResult, ...]
+    outer: tuple[tuple[float, float, float], ...]  # (w_P, w_K, bound): w_P P - w_K K <= bound for every policy
+    error: float
+    solves: int
+    solve_time: float
+    info: dict[str, float] = field(default_factory=dict)
+
+    def points(self) -> np.ndarray:
+        return np.array([[v.objectives["P"], v.objectives["K"]] for v in self.vertices])
+
+    def to_dict(self) -> dict[str, Any]:
+        return jsonable({"status": self.status, "error": self.error, "solves": self.solves,
+                         "solve_time": self.solve_time,
+                         "vertices": [{"P": v.objectives["P"], "K": v.objectives["K"], "weights": v.weights,
+                                       "decision_at_x0": v.policy.at_initial()} for v in self.vertices],
+                         "outer": [list(h) for h in self.outer]})
+
+
+def task_pareto(model: CompiledMDP, om: OptionModel, tol: float = 1e-6,
+                max_solves: int = TASK_PARETO_MAX_SOLVES) -> TaskFront:
+    """Dichotomic (Aneja–Nair) search: the two extremes (largest ``P``; smallest ``K``), then for each segment of
+    the current front the weighted solve at its normal; a segment is final when that solve's *upper bound* is
+    within the tolerance of the segment.  The certified error is the largest such gap (the extremes' own gaps
+    included); ``optimal`` when it is at most ``tol * max(1, max |objective|)``."""
+    t0 = time.perf_counter()
+    tol = check_tol(tol)
+    ch = option_choices(om)
+    solves = 0
+    outer: list[tuple[float, float, float]] = []
+
+    def run(wP: float, wK: float) -> TaskResult:
+        nonlocal solves
+        solves += 1
+        r = task_weighted(model, om, (wP, wK), tol=1e-3 * tol, choices=ch)
+        outer.append((r.weights.get("P", 0.0), -r.weights.get("K", 0.0), r.upper))  # weights sum to 1
+        return r
+
+    def pk(r: TaskResult) -> tuple[float, float]:
+        return r.brackets["P"][0], r.brackets["K"][1]  # the pessimistic corner of each objective
+
+    # extremes: P first (with a cost weight small enough not to trade probability), then K alone
+    top = run(1.0, 0.0)
+    hi_p = run(1.0 - 1e-7, 1e-7)
+    lo_k = run(0.0, 1.0)
+    pts = [r for r in (hi_p, lo_k) if r.status.ok]
+    scale = max(1.0, max((abs(x) for r in pts for x in pk(r) if math.isfinite(x)), default=1.0))
+    gap_tol = tol * scale
+    front = sorted(pts, key=lambda r: pk(r)[1])
+    todo = [(front[0], front[1])] if len(front) == 2 else []  # segments (smaller K end, larger K end)
+    gaps = [max(0.0, top.upper - pk(hi_p)[0])]
+    status = Status.OPTIMAL
+    while todo:
+        if solves >= max_solves:
+            status = Status.MAX_ITERATIONS
+            break
+        a, b = todo.pop()
+        (pa, ka), (pb, kb) = pk(a), pk(b)
+        if not (pb - pa > 0 and kb - ka > 0):
+            continue
+        wP, wK = kb - ka, pb - pa  # normal of the segment: w_P P - w_K K is equal at both ends
+        r = run(wP, wK)
+        s = wP + wK
+        seg = (wP * pa - wK * ka) / s
+        if not r.status.ok or r.upper - seg <= gap_tol or _same(r, a) or _same(r, b):
+            gaps.append(max(0.0, r.upper - seg))
+            continue
+        front.append(r)
+        todo += [(a, r), (r, b)]
+    # dominated points (the same P for a larger K, or the reverse) are dropped
+    verts: list[TaskResult] = []
+    for r in sorted(front, key=lambda r: (pk(r)[1], -pk(r)[0])):
+        if verts and pk(r)[0] <= pk(verts[-1])[0] + 1e-12:
+            continue
+        verts.append(r)
+    err = max(gaps, default=0.0)
+    if status is Status.OPTIMAL and not err <= gap_tol:
+        status = Status.INACCURATE
+    if any(not v.status.ok for v in (hi_p, lo_k)):
+        status = Status.INACCURATE
+    return TaskFront(status, tuple(verts), tuple(outer), err, solves, time.perf_counter() - t0)
+
+
+def _same(r: TaskResult, other: TaskResult) -> bool:
+    return bool(np.array_equal(r.policy.choice, other.policy.choice))  # type: ignore[union-attr]
+
+
+@dataclass(frozen=True, eq=False)
+class TaskBudget:
+    """The largest ``P(satisfy)`` with ``K <= budget``: a mixture of at most two deterministic policies."""
+
+    status: Status
+    budget: float
+    P: float
+    K: float
+    mixture: tuple[tuple[float, TaskResult], ...]  # (probability, vertex): draw one at the start
+    front: TaskFront
+
+    def to_dict(self) -> dict[str, Any]:
+        return jsonable({"status": self.status, "budget": self.budget, "P": self.P, "K": self.K,
+                         "error": self.front.error,
+                         "mixture": [{"probability": p, "P": v.objectives["P"], "K": v.objectives["K"],
+                                      "decision_at_x0": v.policy.at_initial()} for p, v in self.mixture]})
+
+
+def task_budget(model: CompiledMDP, om: OptionModel, budget: float, tol: float = 1e-6,
+                front: TaskFront | None = None) -> TaskBudget:
+    """Largest probability of satisfying the task if the information cost paid may be at most ``budget``."""
+    if isinstance(budget, bool) or not isinstance(budget, (int, float)) or not math.isfinite(budget) or budget < 0:
+        raise InvalidOptionError("/budget", f"must be a finite number >= 0, got {budget!r}")
+    f = task_pareto(model, om, tol=tol) if front is None else front
+    pts = [(v.brackets["P"][0], v.brackets["K"][1], v) for v in f.vertices]
+    if not pts or budget < pts[0][1]:
+        return TaskBudget(Status.INFEASIBLE, float(budget), float("nan"), float("nan"), (), f)
+    for (p1, k1, v1), (p2, k2, v2) in zip(pts, pts[1:], strict=False):
+        if k1 <= budget < k2:
+            lam = (budget - k1) / (k2 - k1)
+            mix = ((1.0 - lam, v1), (lam, v2)) if lam > 0 else ((1.0, v1),)
+            return TaskBudget(f.status, float(budget), p1 + lam * (p2 - p1), budget if lam > 0 else k1, mix, f)
+    p, k, v = pts[-1]
+    return TaskBudget(f.status, float(budget), p, k, ((1.0, v),), f)
+
+
+# ============================================================================ simulation
+@dataclass(frozen=True, eq=False)
+class TaskSimulation:
+    """Monte-Carlo estimates (95% confidence intervals) of an ``M_T`` policy on the temporal product, and one
+    episode's trace with the DFA state (the ``task`` variable) at every step."""
+
+    episodes: int
+    P: tuple[float, float, float]  # estimate, CI low, CI high
+    K: tuple[float, float, float]
+    steps: tuple[float, float, float]
+    unfinished: int  # episodes still running at the horizon
+    trace: tuple[dict[str, Any], ...]
+
+    def to_dict(self) -> dict[str, Any]:
+        return jsonable({"episodes": self.episodes, "P": list(self.P), "K": list(self.K), "steps": list(self.steps),
+                         "unfinished": self.unfinished, "trace": list(self.trace)})
+
+
+def simulate_task(model: CompiledMDP, om: OptionModel, policy: OptionPolicy, episodes: int = 1000, seed: int = 0,
+                  horizon: int = 10_000) -> TaskSimulation:
+    """Run the hierarchical controller (an option at each decision state, ``pi_k`` within it) until the task
+    ends (or ``horizon`` steps), paying the sensing cost of SPEC §4 (``decision-full`` / ``paper-formula``)."""
+    episodes = check_int(episodes, "/episodes")
+    horizon = check_int(horizon, "/horizon")
+    rng = np.random.default_rng(seed)
+    acc = accepting_states(model)
+    term = model.terminal
+    x = rng.choice(model.n_states, size=episodes, p=model.mu0)
+    K = np.zeros(episodes)
+    steps = np.zeros(episodes)
+    mode = np.zeros(episodes, dtype=np.int64)
+    left = np.zeros(episodes, dtype=np.int64)
+    acts = np.stack([s.action_of_x for s in om.subpolicies])
+    c_all = model.full_cost
+    trace: list[dict[str, Any]] = []
+    qi = model.variables.index(TASK_VARIABLE)
+    for step in range(horizon):
+        run = ~term[x]
+        if not run.any():
+            break
+        decide = run & (left == 0)
+        o = policy.choice[x[decide]]
+        mode[decide], left[decide] = o // om.T, o % om.T + 1
+        watched = c_all - om.saving[mode]
+        first = decide if om.convention == "decision-full" else np.zeros(episodes, dtype=bool)
+        K += np.where(run, np.where(first, c_all, watched), 0.0)
+        a = acts[mode, x]
+        if run[0]:
+            sv = model.state_values(int(x[0]))
+            trace.append({"step": step, "state": sv, "task": sv[model.variables[qi]],
+                          "option": om.option_labels()[int(mode[0]) * om.T + int(left[0]) - 1] if decide[0] else None,
+                          "action": model.actions[int(a[0])]})
+        nxt = model.transitions.sample(x[run], a[run], rng)
+        x = x.copy()
+        x[run] = nxt
+        steps += run
+        left = np.where(run, left - 1, left)
+    done = term[x]
+    sat = acc[x].astype(float)
+
+    def est(v: np.ndarray) -> tuple[float, float, float]:
+        m = float(v.mean())
+        h = 1.96 * float(v.std(ddof=1)) / math.sqrt(len(v)) if len(v) > 1 else float("inf")
+        return m, m - h, m + h
+
+    if done[0]:
+        sv = model.state_values(int(x[0]))
+        trace.append({"step": int(steps[0]), "state": sv, "task": sv[model.variables[qi]], "option": None,
+                      "action": None, "accepted": bool(acc[x[0]])})
+    return TaskSimulation(episodes, est(sat), est(K), est(steps), int((~done).sum()), tuple(trace))
