@@ -60,10 +60,12 @@ def sink_trick(mdp: Mapping[str, Any], gamma: float) -> dict[str, Any]:
             "s0": int(mdp["s0"])}
 
 
-def build(mdp: Mapping[str, Any], gamma: float | None = None) -> Any:
+def build(mdp: Mapping[str, Any], gamma: float | None = None, labels: Mapping[str, np.ndarray] | None = None
+          ) -> Any:
     """A ``stormpy`` ``SparseMdp[float]`` of MDP data, with the sink trick when ``gamma`` is given.
 
-    One reward model (state-action rewards) per entry of ``mdp["rewards"]``, and the label ``init`` on ``s0``.
+    One reward model (state-action rewards) per entry of ``mdp["rewards"]``, the label ``init`` on ``s0``, and
+    each of ``labels`` (a boolean mask over the states) under its name.
     """
     require_stormpy()
     from stormpy import datastructures as ds
@@ -85,6 +87,10 @@ def build(mdp: Mapping[str, Any], gamma: float | None = None) -> Any:
     labeling = models.StateLabeling(n)
     labeling.add_label("init")
     labeling.add_label_to_state("init", int(data["s0"]))
+    for name, mask in (labels or {}).items():
+        labeling.add_label(name)
+        for st in np.flatnonzero(np.asarray(mask, dtype=bool)).tolist():
+            labeling.add_label_to_state(name, st)
     rewards = {name: models.SparseRewardModel[float](optional_state_action_reward_vector=np.asarray(r, float).tolist())
                for name, r in data["rewards"].items()}
     comps = models.SparseModelComponents[float](transition_matrix=builder.build(), state_labeling=labeling,
