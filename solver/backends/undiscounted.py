@@ -31,6 +31,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -93,16 +94,22 @@ def flat_choices(model: CompiledMDP, joint: bool = True) -> Choices:
         out: np.ndarray = trans.apply_actions(V)
         return out
 
-    def chain_of(choice: np.ndarray) -> np.ndarray:
-        return np.where(choice >= 0, choice, 0)
+    cache: dict[bytes, object] = {}  # the last policy's chain (an evaluation applies it thousands of times)
+
+    def chain_of(choice: np.ndarray) -> Any:
+        key = np.asarray(choice, dtype=np.int64).tobytes()
+        if key not in cache:
+            cache.clear()
+            cache[key] = model.chain(np.where(choice >= 0, choice, 0))
+        return cache[key]
 
     def apply_policy(choice: np.ndarray, V: np.ndarray) -> np.ndarray:
-        out = model.chain(chain_of(choice)) @ V
+        out = chain_of(choice) @ V
         return np.where(live if V.ndim == 1 else live[:, None], out, 0.0)
 
     def push(choice: np.ndarray, y: np.ndarray) -> np.ndarray:
         y = np.where(live, y, 0.0)
-        out: np.ndarray = model.chain(chain_of(choice)).T @ y
+        out: np.ndarray = chain_of(choice).T @ y
         return out
 
     steps = np.broadcast_to(live.astype(float), (model.n_actions, model.n_states))
