@@ -691,6 +691,68 @@ def _add_queries(sub: Any) -> None:
     va.set_defaults(func=cmd_validate)
 
 
+def _add_task(sub: Any) -> None:
+    t = sub.add_parser("task", help="a temporal task (kind 'temporal'): undiscounted M_0 / M_T queries (SPEC §9)")
+    src = t.add_mutually_exclusive_group()
+    src.add_argument("--preset", default="paper-4x4-task", help="built-in model (default paper-4x4-task)")
+    src.add_argument("--model", help="temporal model spec JSON file (docs/SPEC.md §8)")
+    t.add_argument("--json", action="store_true", help="print the answer as JSON")
+    _param(t, "task", "query")
+    _param(t, "task", "objective")
+    _param(t, "task", "T", type=int)
+    _param(t, "task", "weights", type=parse_weights, seq=tuple)
+    _param(t, "task", "budget", type=float)
+    _param(t, "task", "tol", type=float)
+    _param(t, "task", "episodes", type=int)
+    _param(t, "task", "seed", type=int)
+    t.add_argument("--convention", default="decision-full", choices=["decision-full", "paper-formula"])
+    t.set_defaults(func=cmd_task)
+
+
+def cmd_task(args: argparse.Namespace) -> int:
+    """The undiscounted queries of ``solver.queries.temporal`` on a temporal model, locally."""
+    from .queries import temporal as tq
+
+    model = compile_spec(_read_json(args.model)) if args.model else preset_model(args.preset)
+    tq.accepting_states(model)  # a temporal product, or an error at /kind
+    if args.query == "m0":
+        res: Any = tq.task_m0(model, args.objective, tol=args.tol)
+    else:
+        if args.budget is not None and args.query != "budget":
+            raise InvalidOptionError("/budget", "only the budget query takes a budget")
+        om = tq.undiscounted_options(model, Planner(model, convention=args.convention).subpolicies(), args.T,
+                                     args.convention)
+        if args.query == "weighted":
+            res = tq.task_weighted(model, om, args.weights, tol=args.tol)
+        elif args.query == "pareto":
+            res = tq.task_pareto(model, om, tol=args.tol)
+        elif args.query == "budget":
+            if args.budget is None:
+                raise InvalidOptionError("/budget", "the budget query needs --budget B (the largest K allowed)")
+            res = tq.task_budget(model, om, args.budget, tol=args.tol)
+        else:
+            policy = tq.task_weighted(model, om, args.weights, tol=args.tol).policy
+            res = tq.simulate_task(model, om, policy, episodes=args.episodes, seed=args.seed)
+    d = res.to_dict()
+    if args.json:
+        print(json.dumps(d, indent=2))
+        return 0
+    print(f"{model.name}: {model.n_states} product states, {len(model.domains[-1])} automaton states")
+    if args.query in ("m0", "weighted"):
+        print(f"{d['where']} {d['status']}: value {d['value']:.9g} (optimum <= {d['upper']:.9g}), "
+              + ", ".join(f"{k} = {v:.9g}" for k, v in d["objectives"].items()))
+    elif args.query == "pareto":
+        print(f"front {d['status']} (error {d['error']:.3g}, {d['solves']} solves): {len(d['vertices'])} vertices")
+        for v in d["vertices"]:
+            print(f"  P = {v['P']:.9f}  K = {v['K']:.6f}")
+    elif args.query == "budget":
+        print(f"budget K <= {d['budget']:g}: {d['status']}, P = {d['P']}, K = {d['K']}")
+    else:
+        print(f"{d['episodes']} episodes: P = {d['P'][0]:.4f} [{d['P'][1]:.4f}, {d['P'][2]:.4f}], "
+              f"K = {d['K'][0]:.3f} [{d['K'][1]:.3f}, {d['K'][2]:.3f}], steps = {d['steps'][0]:.2f}")
+    return 0
+
+
 def _add_executor(p: argparse.ArgumentParser) -> None:
     """Where a local run's parallel work goes (``solver.run.executor.make_executor``): batch items, Pareto rounds."""
     p.add_argument("--executor", default="local", choices=["local", "ray"])
@@ -779,6 +841,7 @@ def build_parser() -> argparse.ArgumentParser:
     im.add_argument("--out", help="write here instead of stdout")
     im.set_defaults(func=cmd_import)
     _add_queries(sub)
+    _add_task(sub)
     b = sub.add_parser("batch", help="run a JSONL file of (model, query) items (docs/scale-out.md)")
     b.add_argument("file", help='one item per line: {"query": "solve", "preset": "paper-4x4", "T": 4, ...}')
     _add_executor(b)

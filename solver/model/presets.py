@@ -7,14 +7,31 @@ from typing import Any
 from ..common.errors import InvalidModelError
 from .compiled import CompiledMDP
 from .gridworld import PRESET_QUERIES, PRESETS, build_capture
+from .spec import compile_spec
+
+# Temporal tasks on the capture presets (SPEC §8): the base preset, the propositions and the formula.
+TASK_PRESETS: dict[str, dict[str, Any]] = {
+    # capture agent 1, then agent 2, never entering the penalty cell (2,3) before both are caught
+    "paper-4x4-task": {
+        "base": "paper-4x4",
+        "props": {"one": {"any_of": [{"agent1": "captured"}]}, "two": {"any_of": [{"agent2": "captured"}]},
+                  "bad": {"any_of": [{"robot": "(2,3)"}]}},
+        "formula": "(!bad & !two) U (one & (!bad U two))",
+    },
+}
 
 
 def preset_names() -> list[str]:
-    return sorted(PRESETS)
+    return sorted([*PRESETS, *TASK_PRESETS])
 
 
 def preset_spec(name: str) -> dict[str, Any]:
-    """The full spec (``{"kind": "capture", ...}``) of a built-in model."""
+    """The full spec (``{"kind": "capture", ...}``, or ``{"kind": "temporal", ...}`` for a task) of a built-in
+    model."""
+    if name in TASK_PRESETS:
+        t = TASK_PRESETS[name]
+        return {"kind": "temporal", "name": name, "model": preset_spec(t["base"]), "props": t["props"],
+                "formula": t["formula"], "monitor": "always", "monitor_cost": 0.0}
     if name not in PRESETS:
         raise InvalidModelError("/preset", f"unknown preset {name!r}; known: {preset_names()}")
     spec = PRESETS[name].to_dict()
@@ -28,6 +45,8 @@ def preset_query(name: str) -> dict[str, Any]:
 
 
 def preset_model(name: str) -> CompiledMDP:
+    if name in TASK_PRESETS:
+        return compile_spec(preset_spec(name))
     if name not in PRESETS:
         raise InvalidModelError("/preset", f"unknown preset {name!r}; known: {preset_names()}")
     return build_capture(PRESETS[name])

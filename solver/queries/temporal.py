@@ -87,7 +87,7 @@ def _result(model: CompiledMDP, sol: UndiscountedSolution, where: str, T: int | 
                       sol.collapsed_end_components, sol.solve_time)
 
 
-def task_m0(model: CompiledMDP, objective: str = "probability", tol: float = 1e-8) -> TaskResult:
+def task_m0(model: CompiledMDP, objective: str = "probability", tol: float = 1e-6) -> TaskResult:
     """``M_0`` of a temporal product: ``"probability"`` = the largest probability of satisfying the task (ties:
     the policy moves towards termination), ``"time"`` = the smallest expected number of steps until the task
     ends (accepted or failed; every policy that ends with probability 1 counts, whatever its probability)."""
@@ -121,7 +121,7 @@ def _weights(weights: Sequence[float]) -> dict[str, float]:
     return out
 
 
-def task_weighted(model: CompiledMDP, om: OptionModel, weights: Sequence[float] = (1.0, 0.0), tol: float = 1e-8,
+def task_weighted(model: CompiledMDP, om: OptionModel, weights: Sequence[float] = (0.9, 0.1), tol: float = 1e-6,
                   choices: Choices | None = None) -> TaskResult:
     """Maximise ``w_P P(satisfy) - w_K K`` over deterministic ``M_T`` policies (``om`` built with gamma = 1,
     ``undiscounted_options``; ``model`` the temporal product it was built from)."""
@@ -284,6 +284,7 @@ def simulate_task(model: CompiledMDP, om: OptionModel, policy: OptionPolicy, epi
     """Run the hierarchical controller (an option at each decision state, ``pi_k`` within it) until the task
     ends (or ``horizon`` steps), paying the sensing cost of SPEC §4 (``decision-full`` / ``paper-formula``)."""
     episodes = check_int(episodes, "/episodes")
+    seed = check_int(seed, "/seed", lo=0)
     horizon = check_int(horizon, "/horizon")
     rng = np.random.default_rng(seed)
     acc = accepting_states(model)

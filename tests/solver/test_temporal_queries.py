@@ -1,0 +1,129 @@
+"""Temporal-task queries (SPEC §9) beyond the Storm checks (tests/oracles/test_temporal_storm.py): Monte-Carlo
+estimates against the certified values, the two readings of the DFA state under attention, the front's shape,
+the preset and the CLI (exit 2 with one line on bad input)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from functools import cache
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from solver.cli import main
+from solver.common.errors import InvalidModelError, InvalidOptionError
+from solver.model.presets import preset_names, preset_spec
+from solver.model.spec import compile_spec
+from solver.planner import Planner
+from solver.queries import temporal as tq
+
+pytestmark = pytest.mark.skipif(shutil.which("mona") is None, reason="MONA (Debian 'mona') is not installed")
+
+CAPTURE = {"kind": "capture", "rows": 3, "cols": 3, "walls": [[1, 1]], "penalty_cells": [[0, 2]],
+           "robot": [0, 0], "agents": [[2, 2], [2, 0]], "sensing_costs": [2, 1, 1]}
+TASK = {"kind": "temporal", "model": CAPTURE,
+        "props": {"one": {"any_of": [{"agent1": "captured"}]}, "two": {"any_of": [{"agent2": "captured"}]},
+                  "bad": {"any_of": [{"robot": "(0,2)"}, {"robot": "(2,1)"}]}},
+        "formula": "(!bad & !two) U (one & (!bad U two))"}
+
+
+@cache
+def setup(monitor: str = "always", cost: float = 0.0, T: int = 2):
+    m = compile_spec({**TASK, "monitor": monitor, "monitor_cost": cost})
+    return m, tq.undiscounted_options(m, Planner(m).subpolicies(), T)
+
+
+def test_simulation_estimates_cover_the_certified_values() -> None:
+    m, om = setup()
+    r = tq.task_weighted(m, om, (0.8, 0.2), tol=1e-9)
+    assert r.status.value == "optimal"
+    sim = tq.simulate_task(m, om, r.policy, episodes=4000, seed=7)
+    assert sim.unfinished == 0
+    for k in ("P", "K"):
+        est, lo, hi = getattr(sim, k)
+        assert lo <= r.objectives[k] <= hi, (k, r.objectives[k], getattr(sim, k))
+    # the trace carries the DFA state, and its last step says whether the task was accepted
+    assert all("task" in step and step["task"] in m.domains[-1] for step in sim.trace)
+    assert "accepted" in sim.trace[-1]
+
+
+def test_the_two_readings_of_the_dfa_state() -> None:
+    """'always': every mode watches 'task' and pays its cost; 'variable': a mode does not watch it, so a
+    sustaining step saves its cost too (C_k larger by monitor_cost), and the modes are the base model's."""
+    ma, oa = setup("always", 0.5)
+    mv, ov = setup("variable", 0.5)
+    qi = ma.variables.index("task")
+    assert all(qi in mode.attended for mode in ma.modes) and not any(qi in mode.attended for mode in mv.modes)
+    assert np.allclose(ov.saving - oa.saving, 0.5)
+    # both are valid M_T's; with the task state unwatched the sub-policies act without it, so neither reading's
+    # probability can beat full observation
+    p0 = tq.task_m0(ma, "probability", tol=1e-9).objectives["P"]
+    for m, om in ((ma, oa), (mv, ov)):
+        r = tq.task_weighted(m, om, (1.0, 0.0), tol=1e-9)
+        assert r.status.value == "optimal" and r.objectives["P"] <= p0 + 1e-9
+
+
+def test_front_extremes_and_budget() -> None:
+    m, om = setup()
+    f = tq.task_pareto(m, om, tol=1e-6)
+    assert f.status.value == "optimal" and len(f.vertices) >= 2
+    top = tq.task_weighted(m, om, (1.0, 0.0), tol=1e-9)
+    cheap = tq.task_weighted(m, om, (0.0, 1.0), tol=1e-9)
+    pts = f.points()
+    assert abs(pts[-1, 0] - top.objectives["P"]) <= 1e-6 and abs(pts[0, 1] - cheap.objectives["K"]) <= 1e-6
+    # every weighted optimum lies on or below the front's outer approximation
+    for w in (0.3, 0.7, 0.95):
+        r = tq.task_weighted(m, om, (w, 1 - w), tol=1e-9)
+        best = max(w * p - (1 - w) * k for p, k in pts)
+        assert r.value <= best + f.error + 1e-9
+    mid = float(pts[:, 1].mean())
+    b = tq.task_budget(m, om, mid, front=f)
+    assert b.K <= mid + 1e-9 and sum(p for p, _ in b.mixture) == pytest.approx(1.0)
+    assert pts[0, 0] <= b.P <= pts[-1, 0]
+    with pytest.raises(InvalidOptionError) as e:
+        tq.task_budget(m, om, -1.0, front=f)
+    assert e.value.field == "/budget"
+
+
+def test_queries_refuse_plain_models_and_bad_weights() -> None:
+    with pytest.raises(InvalidModelError) as e:
+        tq.task_m0(compile_spec(CAPTURE))
+    assert e.value.field == "/kind"
+    m, om = setup()
+    with pytest.raises(InvalidOptionError) as e:
+        tq.task_weighted(m, om, (-1.0, 1.0))
+    assert e.value.field == "/weights"
+    with pytest.raises(InvalidOptionError) as e:
+        tq.task_m0(m, "fastest")
+    assert e.value.field == "/objective"
+
+
+def test_preset_is_the_capture_world_with_its_task() -> None:
+    assert "paper-4x4-task" in preset_names()
+    spec = preset_spec("paper-4x4-task")
+    assert spec["kind"] == "temporal" and spec["model"] == preset_spec("paper-4x4")
+
+
+def test_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    f = tmp_path / "task.json"
+    f.write_text(json.dumps(TASK))
+    assert main(["task", "--model", str(f), "--query", "m0", "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    m = compile_spec(TASK)
+    assert d["status"] == "optimal"
+    assert d["objectives"]["P"] == pytest.approx(tq.task_m0(m).objectives["P"], abs=1e-6)
+    assert main(["task", "--model", str(f), "--query", "weighted", "--T", "1", "--weights", "0.5,0.5"]) == 0
+    assert "M_T optimal" in capsys.readouterr().out
+    for argv, what in ((["task", "--model", str(f), "--query", "budget"], "--budget: "),
+                       (["task", "--preset", "paper-4x4"], "not a temporal task"),
+                       (["task", "--model", str(f), "--tol", "2"], "--tol: ")):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and what in err[0], err
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({**TASK, "formula": "G one"}))
+    assert main(["task", "--model", str(bad)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "/formula" in err and "G (always)" in err and "\n" not in err
