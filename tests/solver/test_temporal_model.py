@@ -224,3 +224,21 @@ def test_temporal_spec_errors() -> None:
     with pytest.raises(InvalidModelError) as e:
         compile_spec({**_task(), "formula": "G goal"})
     assert e.value.field == "/formula" and "G (always)" in e.value.reason
+
+
+def test_dfa_given_directly_gives_the_formulas_product() -> None:
+    """The automaton of "!lit U goal" written by hand (with a redundant copy of the waiting state): the same
+    minimal DFA, so the same product, as the formula's."""
+    hand = {"states": ["wait", "wait2", "yes", "no"], "initial": "wait", "accepting": ["yes"], "transitions": [
+        {"from": "wait", "to": "yes", "guard": "goal"}, {"from": "wait", "to": "no", "guard": "!goal & lit"},
+        {"from": "wait", "to": "wait2", "guard": "!goal & !lit"},
+        {"from": "wait2", "to": "yes", "guard": "goal"}, {"from": "wait2", "to": "no", "guard": "!goal & lit"},
+        {"from": "wait2", "to": "wait", "guard": "!goal & !lit"},
+        {"from": "yes", "to": "yes", "guard": "true"}, {"from": "no", "to": "no", "guard": "true"}]}
+    spec = _task()
+    a = compile_spec(spec)
+    b = compile_spec({k: v for k, v in spec.items() if k != "formula"} | {"dfa": hand})
+    assert b.domains[-1] == ("wait", "yes", "no") and len(a.domains[-1]) == 3
+    assert (a.terminal == b.terminal).all() and np.allclose(a.R, b.R) and np.allclose(a.mu0, b.mu0)
+    for pa, pb in zip(a.joint(), b.joint(), strict=True):
+        assert abs(pa - pb).max() == 0
