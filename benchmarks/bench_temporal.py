@@ -98,7 +98,8 @@ def main() -> None:
     # ---------------------------------------------------------------- a large product, matrix-free
     for name in args.large:
         base = {**LARGE[name], "name": name}
-        bad = "(%d,%d)" % tuple(base["penalty_cells"][0])
+        r0, c0 = base["penalty_cells"][0]
+        bad = f"({r0},{c0})"
         t0 = time.perf_counter()
         big = compile_spec(task_of(base, bad))
         tb = time.perf_counter() - t0

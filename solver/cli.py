@@ -732,6 +732,7 @@ def cmd_task(args: argparse.Namespace) -> int:
             res = tq.task_budget(model, om, args.budget, tol=args.tol)
         else:
             policy = tq.task_weighted(model, om, args.weights, tol=args.tol).policy
+            assert isinstance(policy, tq.OptionPolicy)  # an M_T answer's policy
             res = tq.simulate_task(model, om, policy, episodes=args.episodes, seed=args.seed)
     d = res.to_dict()
     if args.json:

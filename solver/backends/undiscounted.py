@@ -289,7 +289,7 @@ def evaluate(ch: Choices, choice: np.ndarray, tol: float = 1e-9, max_sweeps: int
             continue
         L = np.zeros(ch.n_states)
         U = np.where(can, ub, 0.0)
-        for it in range(max_sweeps):
+        for it in range(max_sweeps):  # noqa: B007 (the count is read after the loop)
             B = ch.apply_policy(choice, np.stack([L, U], axis=1))
             L = np.where(live, r + B[:, 0], 0.0)
             U = np.where(can, np.minimum(U, r + B[:, 1]), 0.0)
@@ -307,7 +307,7 @@ def _end_components(P: Sequence[sp.csr_matrix], live: np.ndarray, zero: np.ndarr
 
     Returns ``(label, inside)``: ``label[s]`` the component of ``s`` (``-1`` outside every component) and
     ``inside[a, s]`` whether action ``a`` at ``s`` stays inside ``s``'s component (an internal action)."""
-    A, S = len(P), live.size
+    A = len(P)
     ok = zero & live[None, :]
     cand = live.copy()
     while True:
@@ -392,7 +392,7 @@ def _collapsed_solve(ch: Choices, Rw: np.ndarray, L0: float, U0: float, tol_abs:
     Lq = np.full(q.n_nodes, L0)
     Uq = np.full(q.n_nodes, U0)
     it = 0
-    for it in range(max_sweeps):
+    for it in range(max_sweeps):  # noqa: B007 (the count is read after the loop)
         B = q.C @ np.stack([Lq, Uq], axis=1) + r[:, None]
         best = np.maximum.reduceat(B, starts, axis=0)
         Lq = np.maximum(Lq, best[:, 0])
@@ -490,7 +490,7 @@ def solve(ch: Choices, weights: Mapping[str, float], tol: float = 1e-8, max_swee
         U = np.where(live, U0, 0.0)
         sweeps = 0
         region = allowed.any(axis=0)
-        for sweeps in range(1, max_sweeps + 1):
+        for sweeps in range(1, max_sweeps + 1):  # noqa: B007 (the count is read after the loop)
             B = ch.continuation(np.stack([L, U], axis=1)) + Rm[..., None]
             best = B.max(axis=0)
             L = np.where(region, np.maximum(L, best[:, 0]), 0.0)

@@ -25,6 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..common.errors import InvalidModelError, InvalidOptionError, ModelTooLargeError
+from . import temporal
 from .compiled import AttentionMode, CompiledMDP
 from .dbn import DBN, DBNTransitions, Factor, dbn_transitions
 from .gridworld import (
@@ -35,7 +36,6 @@ from .gridworld import (
     check_capture,
 )
 from .importers import IMPORT_KINDS, import_source, remap_error
-from . import temporal
 from .limits import Limits
 from .transitions import PROB_TOL, JointTransitions, TransitionOperator
 

@@ -430,9 +430,9 @@ def product_model(base: CompiledMDP, dfa: DFA, labels: Sequence[tuple[tuple[int,
     later = _eventually(dfa)  # (nq, letters)
     accept = (acc_q[None, :] | (base.terminal[:, None] & later[:, letter].T)).reshape(-1)
     terminal = (base.terminal[:, None] | (acc_q | trap_q)[None, :]).reshape(-1)
-    mu0 = np.zeros((n, nq))
-    mu0[np.arange(n), q0] = base.mu0
-    mu0 = mu0.reshape(-1)
+    grid0 = np.zeros((n, nq))
+    grid0[np.arange(n), q0] = base.mu0
+    mu0 = grid0.reshape(-1)
 
     def operator(term: np.ndarray) -> TransitionOperator:
         dbn = getattr(base.transitions, "dbn", None)
@@ -491,7 +491,8 @@ def accepting_states(model: CompiledMDP) -> np.ndarray:
 def task_dfa(model: CompiledMDP) -> DFA:
     """The automaton of a temporal product."""
     accepting_states(model)
-    return getattr(model, "_dfa")  # type: ignore[no-any-return]
+    dfa: DFA = model._dfa  # type: ignore[attr-defined]
+    return dfa
 
 
 def _eventually(dfa: DFA) -> np.ndarray:

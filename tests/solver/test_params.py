@@ -16,8 +16,8 @@ from solver.cli import build_parser
 from solver.common.errors import InvalidOptionError
 from solver.common.params import QUERY_PARAMS, TOL_MIN
 from solver.model.gridworld import CaptureSpec
-from solver.queries.constrained import constrained
 from solver.queries import temporal as tq
+from solver.queries.constrained import constrained
 from solver.queries.pareto import pareto
 from solver.queries.simulate import simulate
 from solver.queries.sustain import sustaining_bound
@@ -32,7 +32,8 @@ LIBRARY: dict[str, list[Any]] = {
     "task": [tq.task_m0, tq.task_weighted, tq.task_pareto, tq.task_budget, tq.simulate_task],
 }
 CLI = {"solve": None, "constrained": "constrained", "pareto": "pareto", "sustaining_bound": "sustain",
-       "simulate": "simulate", "sweep": "solve", "task": "task"}  # the service's solve has no subcommand: `solve` is the sweep
+       "simulate": "simulate", "sweep": "solve",  # the service's solve has no subcommand: `solve` is the sweep
+       "task": "task"}
 
 
 def _same(a: Any, b: Any) -> bool:
