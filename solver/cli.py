@@ -702,6 +702,8 @@ def _add_task(sub: Any) -> None:
     _param(t, "task", "T", type=int)
     _param(t, "task", "weights", type=parse_weights, seq=tuple)
     _param(t, "task", "budget", type=float)
+    _param(t, "task", "T_max", "--T-max", dest="T_max", type=int)
+    _param(t, "task", "increment", type=float)
     _param(t, "task", "tol", type=float)
     _param(t, "task", "episodes", type=int)
     _param(t, "task", "seed", type=int)
@@ -730,6 +732,8 @@ def cmd_task(args: argparse.Namespace) -> int:
             if args.budget is None:
                 raise InvalidOptionError("/budget", "the budget query needs --budget B (the largest K allowed)")
             res = tq.task_budget(model, om, args.budget, tol=args.tol)
+        elif args.query == "sustain":
+            res = tq.task_sustain(model, om, args.weights, T_max=args.T_max, increment=args.increment)
         else:
             policy = tq.task_weighted(model, om, args.weights, tol=args.tol).policy
             assert isinstance(policy, tq.OptionPolicy)  # an M_T answer's policy
@@ -748,6 +752,11 @@ def cmd_task(args: argparse.Namespace) -> int:
             print(f"  P = {v['P']:.9f}  K = {v['K']:.6f}")
     elif args.query == "budget":
         print(f"budget K <= {d['budget']:g}: {d['status']}, P = {d['P']}, K = {d['K']}")
+    elif args.query == "sustain":
+        print(f"sustaining bound {d['status']}: T = {d['T']} ({'converged' if d['converged'] else 'not converged'})")
+        for c in d["curve"]:
+            o = c["objectives"]
+            print(f"  T = {c['T']}: value {c['value']:.9g}  P = {o['P']:.9f}  K = {o['K']:.6f}")
     else:
         print(f"{d['episodes']} episodes: P = {d['P'][0]:.4f} [{d['P'][1]:.4f}, {d['P'][2]:.4f}], "
               f"K = {d['K'][0]:.3f} [{d['K'][1]:.3f}, {d['K'][2]:.3f}], steps = {d['steps'][0]:.2f}")

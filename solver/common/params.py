@@ -95,14 +95,19 @@ QUERY_PARAMS: dict[str, dict[str, Param]] = {
     "task": {
         "query": Param("m0", "'m0' (full observation: objective 'probability' or 'time'), 'weighted' (M_T: the "
                        "largest w_P P(satisfy) - w_K K), 'pareto' (the front of (P(satisfy), K)), 'budget' (the "
-                       "largest P(satisfy) with K <= budget) or 'simulate' (Monte-Carlo episodes of the weighted "
-                       "policy).", choices=("m0", "weighted", "pareto", "budget", "simulate")),
+                       "largest P(satisfy) with K <= budget), 'sustain' (the smallest T after which longer options "
+                       "stop paying) or 'simulate' (Monte-Carlo episodes of the "
+                       "weighted policy).", choices=("m0", "weighted", "pareto", "budget", "sustain", "simulate")),
         "objective": Param("probability", "Of the M_0 query: 'probability' (the largest P(satisfy)) or 'time' "
                            "(the smallest expected number of steps until the task ends).",
                            choices=("probability", "time")),
         "T": _T(),
         "weights": Param((0.9, 0.1), "(w_P, w_K), each >= 0 and not both 0, normalised to sum to 1."),
         "budget": Param(None, "Largest information cost K allowed (the budget query), >= 0.", ge=0),
+        "T_max": Param(20, "Largest T tried (the sustain query).", ge=1, service_le=1000),
+        "increment": Param(1e-6, "Of the sustain query: the absolute increment of the weighted optimum at mu0 "
+                           "(certified: the upper bound at T + 1 minus the value at T) at which T stops paying.",
+                           gt=0),
         "tol": _rel_tol(1e-6, "the optimum (interval iteration's certified gap), or the front"),
         "episodes": Param(1000, "Monte-Carlo episodes.", ge=1, service_le=10_000_000),
         "seed": Param(0, "Seed of the random generator (a query is deterministic).", ge=0, service_le=2**32 - 1),

@@ -132,6 +132,47 @@ def task_weighted(model: CompiledMDP, om: OptionModel, weights: Sequence[float] 
     return _result(model, sol, "M_T", om.T, policy, "K")
 
 
+# ============================================================================ sustaining bound
+@dataclass(frozen=True, eq=False)
+class TaskSustain:
+    """The smallest ``T`` at which a longer option no longer pays: ``value_{T+1} - value_T <= increment`` at ``mu0``
+    (certified: the upper bound at ``T + 1`` minus the lower value at ``T``), with the curve of values."""
+
+    status: Status
+    T: int  # the T found (or T_max when not converged)
+    converged: bool
+    curve: tuple[TaskResult, ...]
+
+    def to_dict(self) -> dict[str, Any]:
+        return jsonable({"status": self.status, "T": self.T, "converged": self.converged,
+                         "curve": [{"T": r.T, "value": r.value, "upper": r.upper, "objectives": r.objectives}
+                                   for r in self.curve]})
+
+
+def task_sustain(model: CompiledMDP, om: OptionModel, weights: Sequence[float] = (0.9, 0.1), T_max: int = 20,
+                 increment: float = 1e-6) -> TaskSustain:
+    """Solve ``M_T`` (gamma = 1) for ``T = 1, 2, ..`` (``om`` built at any ``T``, extended or truncated) until the
+    weighted optimum at ``mu0`` stops growing by more than ``increment`` (absolute) or ``T_max``.  The optimum is
+    non-decreasing in ``T`` (an ``M_T`` policy is an ``M_{T+1}`` policy)."""
+    T_max = check_int(T_max, "/T_max")
+    tol = increment
+    if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not math.isfinite(tol) or tol <= 0:
+        raise InvalidOptionError("/increment", f"must be a finite number > 0 (an absolute increment), got {tol!r}")
+    curve: list[TaskResult] = []
+    status = Status.OPTIMAL
+    for T in range(1, T_max + 1):
+        r = task_weighted(model, om.with_T(T), weights, tol=min(1e-8, 1e-3 * tol))
+        curve.append(r)
+        if not r.status.ok:
+            status = r.status
+            break
+        if r.status is not Status.OPTIMAL:
+            status = Status.INACCURATE
+        if len(curve) >= 2 and curve[-1].upper - curve[-2].value <= tol:
+            return TaskSustain(status, T - 1, True, tuple(curve))
+    return TaskSustain(status, curve[-1].T or T_max, False, tuple(curve))
+
+
 # ============================================================================ Pareto front of (P, K)
 @dataclass(frozen=True, eq=False)
 class TaskFront:

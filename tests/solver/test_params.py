@@ -29,7 +29,7 @@ LIBRARY: dict[str, list[Any]] = {
     "pareto": [pareto, Planner.pareto],
     "sustaining_bound": [sustaining_bound, Planner.sustaining_bound],
     "simulate": [simulate, Planner.simulate],
-    "task": [tq.task_m0, tq.task_weighted, tq.task_pareto, tq.task_budget, tq.simulate_task],
+    "task": [tq.task_m0, tq.task_weighted, tq.task_pareto, tq.task_budget, tq.task_sustain, tq.simulate_task],
 }
 CLI = {"solve": None, "constrained": "constrained", "pareto": "pareto", "sustaining_bound": "sustain",
        "simulate": "simulate", "sweep": "solve",  # the service's solve has no subcommand: `solve` is the sweep

@@ -127,3 +127,18 @@ def test_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["task", "--model", str(bad)]) == 2
     err = capsys.readouterr().err.strip()
     assert "/formula" in err and "G (always)" in err and "\n" not in err
+
+
+def test_sustaining_bound_is_monotone_and_stops() -> None:
+    m, om = setup()
+    s = tq.task_sustain(m, om, (0.9, 0.1), T_max=6, increment=1e-3)
+    vals = [r.value for r in s.curve]
+    ups = [r.upper for r in s.curve]
+    # an M_T policy is an M_{T+1} policy: the certified optimum never falls (up to the brackets)
+    assert all(ups[i + 1] >= vals[i] - 1e-9 for i in range(len(vals) - 1))
+    assert s.status.value == "optimal"
+    if s.converged:
+        assert s.curve[s.T].upper - s.curve[s.T - 1].value <= 1e-3
+    with pytest.raises(InvalidOptionError) as e:
+        tq.task_sustain(m, om, increment=0.0)
+    assert e.value.field == "/increment"
