@@ -499,7 +499,7 @@ def solve(ch: Choices, weights: Mapping[str, float], tol: float = 1e-8, max_swee
                 break
         V_lo, V_hi = L, U
         choice = _attractor(ch, Rm + ch.continuation(L), allowed, 1e-12 * max(1.0, float(np.abs(L).max())))
-    ev = evaluate(ch, choice, tol=1e-3 * tol)
+    ev = evaluate(ch, choice, tol=1e-3 * tol, max_sweeps=max_sweeps)
     lower = wP * ev.lo.get("P", 0.0) - sum(w * ev.hi.get(k, 0.0) for k, w in costs.items())
     upper = float(mu0 @ V_hi)
     upper = max(upper, lower)
