@@ -18,6 +18,7 @@ from solver.common.params import QUERY_PARAMS, TOL_MIN
 from solver.model.gridworld import CaptureSpec
 from solver.model.presets import preset_spec
 from solver.model.spec import factored_model
+from solver.queries import temporal as tq
 from solver.queries.constrained import constrained
 from solver.queries.online import OnlinePlanner, simulate_online
 from solver.queries.pareto import pareto
@@ -32,10 +33,11 @@ LIBRARY: dict[str, list[Any]] = {
     "sustaining_bound": [sustaining_bound, Planner.sustaining_bound],
     "simulate": [simulate, Planner.simulate],
     "online": [OnlinePlanner.__init__, simulate_online],
+    "task": [tq.task_m0, tq.task_weighted, tq.task_pareto, tq.task_budget, tq.task_sustain, tq.simulate_task],
 }
 # the service's solve has no subcommand: `solve` is the sweep
 CLI = {"solve": None, "constrained": "constrained", "pareto": "pareto", "sustaining_bound": "sustain",
-       "simulate": "simulate", "sweep": "solve", "online": "online"}
+       "simulate": "simulate", "sweep": "solve", "online": "online", "task": "task"}
 
 
 def _same(a: Any, b: Any) -> bool:
