@@ -112,6 +112,7 @@ QUERY_PARAMS: dict[str, dict[str, Param]] = {
         "seed": Param(0, "Seed of the planner's draws (with the decision's key, a decision is deterministic).",
                       ge=0, service_le=2**32 - 1),
         "episodes": Param(100, "Monte-Carlo episodes of the online controller.", ge=1, service_le=100_000),
+    },
     # temporal tasks (SPEC §9): undiscounted objectives of a temporal product, on M_0 or M_T
     "task": {
         "query": Param("m0", "'m0' (full observation: objective 'probability' or 'time'), 'weighted' (M_T: the "
