@@ -283,7 +283,9 @@ WRITE_FLOPS = 24.0
 FUSE_MAX_ENTRIES = 1 << 18
 # A step whose result has this many elements is split into one piece per engine thread (``_matmul``): numpy's
 # batched ``matmul`` runs its batch on one thread, and BLAS itself is held to one (``solver.common.threads``).
-SPLIT_MIN_ELEMENTS = 1 << 16
+# Below it the hand-over costs more than it saves (the capture world 7x6's sparse steps of 62k-250k elements ran
+# 0.86-1.11 ms a sweep split in two against 0.68-0.70 ms whole).
+SPLIT_MIN_ELEMENTS = 1 << 18
 
 
 def plan_contraction(var_labels: Sequence[Label], const_labels: Sequence[Sequence[Label]],

@@ -125,14 +125,16 @@ def test_parallel_map_inside_the_pool_runs_in_that_thread(two_threads):
 
 
 @pytest.mark.parametrize("a_shape,b_shape", [
-    ((4, 300, 10), (4, 10, 60)),     # split by batch
-    ((1, 3000, 10), (1, 10, 30)),    # one batch, split by rows
-    ((3, 3000, 10), (1, 10, 30)),    # broadcast constant
-    ((1, 1, 10), (1, 10, 100_000)),  # one row: split by columns
+    ((4, 300, 10), (4, 10, 300)),    # split by batch
+    ((1, 9000, 10), (1, 10, 30)),    # one batch, split by rows
+    ((3, 9000, 10), (1, 10, 30)),    # broadcast constant
+    ((1, 1, 10), (1, 10, 300_000)),  # one row: split by columns
 ])
 def test_split_matmul_is_numpys_matmul(two_threads, a_shape, b_shape):
     rng = np.random.default_rng(0)
     A, B = rng.random(a_shape), rng.random(b_shape)
+    assert np.prod(np.broadcast_shapes(A.shape[:1], B.shape[:1])) * A.shape[1] * B.shape[2] \
+        >= contraction.SPLIT_MIN_ELEMENTS  # (large enough to be split)
     got = contraction._matmul(A, B)
     want = np.matmul(A, B)
     assert got.shape == want.shape
@@ -141,7 +143,7 @@ def test_split_matmul_is_numpys_matmul(two_threads, a_shape, b_shape):
 
 def test_parallel_copy_is_the_transposed_array(two_threads):
     rng = np.random.default_rng(1)
-    X = rng.random((7, 40, 500))
+    X = rng.random((7, 80, 500))
     view = X.transpose(2, 0, 1)
     got = contraction._parallel_copy(view)
     assert got.flags.c_contiguous
