@@ -131,7 +131,7 @@ def test_truncations_and_extensions_share_the_chain_caches() -> None:
 
     planner = Planner(capture_model("3x3"))
     om = planner.option_model(3)
-    choice = np.where(om.active, 0, -1)
+    choice = np.where(om.active, om.T - 1, -1)  # mode 0 sustained T steps: every step after the first is its own
     x = np.linspace(0.0, 1.0, om.model.n_states)
     om.apply_policy(choice, x)  # builds the caches
     om.apply_policy_transpose(choice, x)
