@@ -678,6 +678,14 @@ class _SharedActions:
         self._trees: dict[int, _Tree] = {}
         self._prefixes: dict[int, _Prefix] = {}
 
+    @cached_property
+    def leaf_ops(self) -> list[list[_Operand]]:
+        """Per unit, its factors with an action axis over the unit's actions (label ``(_ACTION, u)``)."""
+        dbn = self.op.dbn
+        return [[_Operand(np.stack([dbn.factors[j].tables[a] for a in self.actions[u]]),
+                          [(_ACTION, u)] + self.default[j].labels) for j in unit]
+                for u, unit in enumerate(self.units)]
+
     def tree(self, width: int) -> _Tree:
         """The planned and bound tree for blocks of ``width`` columns (0: vectors)."""
         t = self._trees.get(width)
@@ -713,9 +721,7 @@ class _Tree:
         for u, acts in enumerate(sh.actions):
             size[(_ACTION, u)] = len(acts)
         self.leaf_out = [[(_ACTION, u)] + op._cur_labels + col for u in range(len(sh.units))]
-        self.leaf_ops = [[_Operand(np.stack([op.dbn.factors[j].tables[a] for a in sh.actions[u]]),
-                                   [(_ACTION, u)] + sh.default[j].labels) for j in unit]
-                         for u, unit in enumerate(sh.units)]
+        self.leaf_ops = sh.leaf_ops
         # root: the common factors first
         pending = [j for u in sh.units for j in u]
         self.common_fwd: BoundContraction | None = None
@@ -792,6 +798,28 @@ class _Tree:
         return self.common_adj(Z) if self.common_adj is not None else Z
 
 
+def _default_order(sh: _SharedActions, width: int
+                   ) -> tuple[ContractionPlan, list[set[int]], list[list[Label]], dict[Label, int], list[Label]]:
+    """The contraction of ``V`` with every factor at its default, planned once for prefix sharing (``_Prefix``,
+    ``_SharedChains``): the plan, the factors each of its steps meets, the intermediate's labels before each step
+    (the last entry: after every step), the sizes (each unit's action axis included) and the result's labels."""
+    op = sh.op
+    col = [_COLUMN] if width else []
+    size = dict(op._size)
+    size[_COLUMN] = max(1, width)
+    for u, acts in enumerate(sh.actions):
+        size[(_ACTION, u)] = len(acts)
+    ylabels = op._next_labels + col
+    out = op._cur_labels + col
+    plan = _plan(ylabels, sh.default, out, size)
+    holds: dict[int, frozenset[int]] = {k: frozenset([k]) for k in range(1 + len(sh.default))}
+    for cs in plan.const_steps:
+        holds[cs.new] = holds[cs.a] | holds[cs.b]
+    met = [{t - 1 for t in holds[rs.const]} for rs in plan.run_steps]
+    labels_before = [list(ylabels)] + [list(rs.step.out_labels) for rs in plan.run_steps]
+    return plan, met, labels_before, size, out
+
+
 class _Prefix:
     """``P_a V`` for every action by sharing the prefixes of one contraction order (``_SharedActions``' units).
 
@@ -806,21 +834,8 @@ class _Prefix:
     """
 
     def __init__(self, sh: _SharedActions, width: int) -> None:
-        op = sh.op
         self.sh = sh
-        col = [_COLUMN] if width else []
-        size = dict(op._size)
-        size[_COLUMN] = max(1, width)
-        for u, acts in enumerate(sh.actions):
-            size[(_ACTION, u)] = len(acts)
-        ylabels = op._next_labels + col
-        out = op._cur_labels + col
-        plan = _plan(ylabels, sh.default, out, size)
-        n = 1 + len(sh.default)
-        holds: dict[int, frozenset[int]] = {k: frozenset([k]) for k in range(n)}
-        for cs in plan.const_steps:
-            holds[cs.new] = holds[cs.a] | holds[cs.b]
-        met = [sorted(t - 1 for t in holds[rs.const]) for rs in plan.run_steps]  # the factors each step meets
+        plan, met, labels_before, size, out = _default_order(sh, width)
         unit_of = {j: u for u, unit in enumerate(sh.units) for j in unit}
         first: dict[int, int] = {}
         for k, factors in enumerate(met):
@@ -829,17 +844,13 @@ class _Prefix:
                     first.setdefault(unit_of[j], k)
         self.steps = max(first.values())  # default steps run: those before the last unit's first one
         self.default = plan.bind([o.table for o in sh.default])
-        labels_before = [list(ylabels)] + [list(rs.step.out_labels) for rs in plan.run_steps]
         self.finish: dict[int, list[tuple[int, BoundContraction]]] = {}
         self.flops, self.cost = plan.first_steps(self.steps)
-        leaf_ops = [[_Operand(np.stack([op.dbn.factors[j].tables[a] for a in sh.actions[u]]),
-                              [(_ACTION, u)] + sh.default[j].labels) for j in unit]
-                    for u, unit in enumerate(sh.units)]
         for u in sorted(first, key=lambda u: (first[u], u)):
             k = first[u]
             done = {j for factors in met[:k] for j in factors}
             rest = [sh.default[j] for j in range(len(sh.default)) if j not in done and j not in sh.units[u]]
-            ops = leaf_ops[u] + rest
+            ops = sh.leaf_ops[u] + rest
             fin = _plan(labels_before[k], ops, [(_ACTION, u)] + out, size)
             self.flops += fin.flops
             self.cost += fin.cost
@@ -870,18 +881,7 @@ class _SharedChains:
                  width: int) -> None:
         sh = op._sharing
         self.op = op
-        col = [_COLUMN] if width else []
-        size = dict(op._size)
-        size[_COLUMN] = max(1, width)
-        ylabels = op._next_labels + col
-        out = op._cur_labels + col
-        plan = _plan(ylabels, sh.default, out, size)
-        n = 1 + len(sh.default)
-        holds: dict[int, frozenset[int]] = {k: frozenset([k]) for k in range(n)}
-        for cs in plan.const_steps:
-            holds[cs.new] = holds[cs.a] | holds[cs.b]
-        met = [set(t - 1 for t in holds[rs.const]) for rs in plan.run_steps]
-        labels_before = [list(ylabels)] + [list(rs.step.out_labels) for rs in plan.run_steps]
+        plan, met, labels_before, size, out = _default_order(sh, width)
         first: list[int] = []
         self.finish: list[BoundContraction | None] = []
         finish_flops = finish_cost = 0.0
