@@ -20,7 +20,7 @@ vector in expectation (``solver.queries.constrained.mix_policies``).
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -119,6 +119,32 @@ class ControlStep:
         d = asdict(self)
         d["sense_next"], d["attended"] = list(self.sense_next), list(self.attended)
         return d
+
+
+def parse_observation(observation: Mapping[str, Any], expected: tuple[str, ...], var_index: Mapping[str, int],
+                      values: Sequence[Mapping[str, int]], field: str) -> dict[int, int]:
+    """An observation ``{variable: value name}`` read as ``{variable index: value index}``: exactly the ``expected``
+    variables, each error naming its field (shared by ``Controller`` and ``solver.queries.online``'s controller)."""
+    if not isinstance(observation, Mapping):
+        raise InvalidModelError(field, "must be an object {variable: value}")
+    for name in observation:
+        if name not in var_index:
+            raise InvalidModelError(f"{field}/{name}", f"unknown variable {name!r}")
+        if name not in expected:
+            raise InvalidModelError(f"{field}/{name}", f"variable {name!r} is not sensed now (sense only "
+                                                       f"{list(expected)})")
+    missing = [v for v in expected if v not in observation]
+    if missing:
+        raise InvalidModelError(field, f"missing variable(s) {missing} (sense {list(expected)} now)")
+    out = {}
+    for name in expected:
+        i = var_index[name]
+        val = observation[name]
+        j = values[i].get(val) if isinstance(val, str) else None
+        if j is None:
+            raise InvalidModelError(f"{field}/{name}", f"unknown value {val!r} of variable {name!r}")
+        out[i] = j
+    return out
 
 
 def _check_draw(u: Any, field: str) -> float:
@@ -225,26 +251,7 @@ class Controller:
         return tuple(self.model.variables[i] for i in self._attended[k])
 
     def _parse(self, observation: Mapping[str, Any], expected: tuple[str, ...], field: str) -> dict[int, int]:
-        if not isinstance(observation, Mapping):
-            raise InvalidModelError(field, "must be an object {variable: value}")
-        for name in observation:
-            if name not in self._var_index:
-                raise InvalidModelError(f"{field}/{name}", f"unknown variable {name!r}")
-            if name not in expected:
-                raise InvalidModelError(f"{field}/{name}", f"variable {name!r} is not sensed now (sense only "
-                                                           f"{list(expected)})")
-        missing = [v for v in expected if v not in observation]
-        if missing:
-            raise InvalidModelError(field, f"missing variable(s) {missing} (sense {list(expected)} now)")
-        out = {}
-        for name in expected:
-            i = self._var_index[name]
-            val = observation[name]
-            j = self._values[i].get(val) if isinstance(val, str) else None
-            if j is None:
-                raise InvalidModelError(f"{field}/{name}", f"unknown value {val!r} of variable {name!r}")
-            out[i] = j
-        return out
+        return parse_observation(observation, expected, self._var_index, self._values, field)
 
     def step(self, state: ControllerState, observation: Mapping[str, Any], u: float | None = None,
              field: str = "/observation") -> tuple[ControlStep, ControllerState]:

@@ -45,11 +45,11 @@ from ..attention.options import CONVENTIONS
 from ..backends import get_backend
 from ..backends.base import Progress, check_progress
 from ..common.checks import check_int, normalise_weights
-from ..common.errors import InvalidModelError, InvalidOptionError
+from ..common.errors import InvalidOptionError
 from ..common.params import QUERY_PARAMS
 from ..model.factored import FactoredMDP
 from ..model.transitions import JointTransitions
-from .controller import ControllerState, ControlStep, Episode
+from .controller import ControllerState, ControlStep, Episode, parse_observation
 from .simulate import MAX_EPISODES, TRUNCATION, Z95, Estimate, SimulationResult, TraceStep
 
 __all__ = ["SUBPOLICY_TOL", "OnlineController", "OnlineDecision", "OnlinePlanner", "default_depth", "episode_horizon",
@@ -431,26 +431,7 @@ class OnlineController:
         return tuple(self.model.variables[i] for i in self.planner.subpolicies[k].abstraction.attended)
 
     def _parse(self, observation: Mapping[str, Any], expected: tuple[str, ...], field: str) -> dict[int, int]:
-        if not isinstance(observation, Mapping):
-            raise InvalidModelError(field, "must be an object {variable: value}")
-        for name in observation:
-            if name not in self._var_index:
-                raise InvalidModelError(f"{field}/{name}", f"unknown variable {name!r}")
-            if name not in expected:
-                raise InvalidModelError(f"{field}/{name}", f"variable {name!r} is not sensed now (sense only "
-                                                           f"{list(expected)})")
-        missing = [v for v in expected if v not in observation]
-        if missing:
-            raise InvalidModelError(field, f"missing variable(s) {missing} (sense {list(expected)} now)")
-        out = {}
-        for name in expected:
-            i = self._var_index[name]
-            val = observation[name]
-            j = self._values[i].get(val) if isinstance(val, str) else None
-            if j is None:
-                raise InvalidModelError(f"{field}/{name}", f"unknown value {val!r} of variable {name!r}")
-            out[i] = j
-        return out
+        return parse_observation(observation, expected, self._var_index, self._values, field)
 
     def step(self, state: ControllerState, observation: Mapping[str, Any], u: float | None = None,
              field: str = "/observation") -> tuple[ControlStep, ControllerState]:
