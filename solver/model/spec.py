@@ -262,6 +262,23 @@ class _Space:
 
 
 # ============================================================================ compile: entry point
+def _objectives_and_task(d: Mapping[str, Any], limits: Limits) -> tuple[Mapping[str, Any], tuple[str, ...], int]:
+    """The spec's ``objectives`` (at least one, within the limit), their names, and the index of ``task``."""
+    objectives = _obj(d["objectives"], "/objectives", "an object {name: objective}")
+    if not objectives:
+        _fail("/objectives", "at least one objective")
+    if len(objectives) > limits.max_objectives:
+        _too_large("/objectives", f"{len(objectives)} objectives > limit {limits.max_objectives}")
+    obj_names = tuple(objectives)
+    task = 0
+    if "task" in d:
+        t = d["task"]
+        if not isinstance(t, str) or t not in objectives:
+            _fail("/task", f"must name an objective, one of {list(obj_names)}; got {_describe(t)}")
+        task = obj_names.index(t)
+    return objectives, obj_names, task
+
+
 def compile_spec(spec: Mapping[str, Any], limits: Limits | None = None) -> CompiledMDP:
     """Compile a model specification (the JSON object of ``docs/model-format.md``) to a ``CompiledMDP``.
 
@@ -438,18 +455,7 @@ def _compile_general(d: Mapping[str, Any], kind: str, limits: Limits) -> Compile
     if n * na > limits.max_transitions:  # every (state, action) row stores at least one entry
         _too_large("/actions", f"{n} states x {na} actions need at least {n * na} transitions > limit "
                                f"{limits.max_transitions}")
-    objectives = _obj(d["objectives"], "/objectives", "an object {name: objective}")
-    if not objectives:
-        _fail("/objectives", "at least one objective")
-    if len(objectives) > limits.max_objectives:
-        _too_large("/objectives", f"{len(objectives)} objectives > limit {limits.max_objectives}")
-    obj_names = tuple(objectives)
-    task = 0
-    if "task" in d:
-        t = d["task"]
-        if not isinstance(t, str) or t not in objectives:
-            _fail("/task", f"must name an objective, one of {list(obj_names)}; got {_describe(t)}")
-        task = obj_names.index(t)
+    objectives, obj_names, task = _objectives_and_task(d, limits)
     modes = _modes(d.get("modes", []), space, limits)
     costs = _sensing_costs(d["sensing_costs"], space)
     terminal = _terminal(d.get("terminal"), space)
@@ -1183,18 +1189,7 @@ def _factored_general(d: Mapping[str, Any], limits: Limits) -> FactoredMDP:
         _fail("/gamma", f"must be in (0, 1), got {gamma}")
     space = _variables(d["variables"], limits)
     actions = _actions(d["actions"], limits)
-    objectives = _obj(d["objectives"], "/objectives", "an object {name: objective}")
-    if not objectives:
-        _fail("/objectives", "at least one objective")
-    if len(objectives) > limits.max_objectives:
-        _too_large("/objectives", f"{len(objectives)} objectives > limit {limits.max_objectives}")
-    obj_names = tuple(objectives)
-    task = 0
-    if "task" in d:
-        t = d["task"]
-        if not isinstance(t, str) or t not in objectives:
-            _fail("/task", f"must name an objective, one of {list(obj_names)}; got {_describe(t)}")
-        task = obj_names.index(t)
+    objectives, obj_names, task = _objectives_and_task(d, limits)
     modes = _modes(d.get("modes", []), space, limits)
     costs = _sensing_costs(d["sensing_costs"], space)
     tvars, ttable = _terminal_table(d.get("terminal"), space, limits)
