@@ -970,7 +970,8 @@ class _SharedChains:
         acc: list[np.ndarray | None] = [None] * n_levels
 
         def add(level: int, Z: np.ndarray) -> None:
-            acc[level] = Z if acc[level] is None else acc[level] + Z  # type: ignore[operator]
+            prev = acc[level]
+            acc[level] = Z if prev is None else prev + Z
 
         live = [np.where(op.terminal, 0.0, Y) if op._has_terminal else Y for Y in Ys]
         shape = op.shape
@@ -981,8 +982,9 @@ class _SharedChains:
             else:
                 add(self.first[i], fin(Y.reshape(shape)))
         for s in range(n_levels - 2, -1, -1):
-            if acc[s + 1] is not None:
-                add(s, steps[s](acc[s + 1]))
+            above = acc[s + 1]
+            if above is not None:
+                add(s, steps[s](above))
         X = acc[0]
         res = np.zeros(op.n_states) if X is None else np.asarray(X).reshape(op.n_states).copy()
         if op._has_terminal:
