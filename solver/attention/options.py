@@ -171,7 +171,7 @@ class OptionModel:
         if op is None or not hasattr(op, "shared_chains") or not all(
                 getattr(c, "op", None) is op and not c.transpose for c in self.chains):
             return None
-        return op.shared_chains([c.action_of_state for c in self.chains])
+        return op.shared_chains(self.chains)
 
     def first_steps(self, V: np.ndarray) -> list[np.ndarray] | None:
         """``[gamma P_k V for every mode k]`` computed at once where ``_shared`` allows (a block column by

@@ -430,12 +430,14 @@ class DBNTransitions:
             out[self.terminal] += mu[self.terminal]
         return out
 
-    def shared_chains(self, policies: Sequence[np.ndarray]) -> _SharedChains | None:
-        """``P_pi V`` for several policies and one ``V`` at once (``_SharedChains``), or ``None`` where that is not
-        planned cheaper (in flops) than the policies' own chains, each by its own method."""
-        if len(policies) < 2 or not self._sharing.units:
+    def shared_chains(self, chains: Sequence[DBNChain]) -> _SharedChains | None:
+        """``P_pi V`` of several of this operator's policy chains and one ``V`` at once (``_SharedChains``, reusing
+        each chain's folded factors), or ``None`` where that is not planned cheaper (in flops) than the chains' own
+        products, each by its own method."""
+        if len(chains) < 2 or not self._sharing.units:
             return None
-        chains = [self.chain(pi) for pi in policies]
+        if any(c.op is not self or c.transpose for c in chains):
+            raise ValueError("forward chains of this operator expected")
         if not all(c.folded.fits for c in chains):
             return None  # a policy reading most variables: its folded factors would outgrow the state space
         shared = _SharedChains(self, [c.action_of_state for c in chains], [c.folded for c in chains], 0)
