@@ -32,7 +32,7 @@ import scipy.sparse as sp
 
 from ..common.threads import engine_threads, ensure_blas, parallel_map
 
-__all__ = ["BoundContraction", "ContractionPlan", "plan_contraction"]
+__all__ = ["BoundContraction", "ContractionPlan", "SlicedContraction", "plan_contraction"]
 
 Label = Hashable
 
@@ -273,6 +273,53 @@ class ContractionPlan:
         """The plan with its constant arrays (``consts`` in the order of ``const_labels``)."""
         return BoundContraction(self, consts)
 
+    def bind_sliced(self, consts: Sequence[np.ndarray]) -> BoundContraction | SlicedContraction:
+        """``bind``, run in slices where ``slice_labels`` finds labels to fix (``SlicedContraction``); callers that
+        execute a plan step by step bind it whole."""
+        labels = self.slice_labels()
+        # the longest run of the labels (in their order) whose sliced plan does no more work than the whole one
+        for k in range(len(labels), 0, -1):
+            cut = labels[:k]
+            if _numel(cut, self.size) < 2:
+                break
+            inner = plan_contraction([lab for lab in self.var_labels if lab not in cut],
+                                     [[lab for lab in c if lab not in cut] for c in self.const_labels],
+                                     [lab for lab in self.out_labels if lab not in cut], self.size)
+            if (inner.flops * _numel(cut, self.size) <= SLICE_FLOPS_SLACK * self.flops and inner.run_steps
+                    and not inner.run_steps_sparse):
+                return SlicedContraction(self, inner, cut, consts)
+        return BoundContraction(self, consts)
+
+    @property
+    def run_steps_sparse(self) -> bool:
+        """Whether a step on ``X`` applies a sparse constant."""
+        return any(rs.sparse_source >= 0 for rs in self.run_steps)
+
+    def slice_labels(self) -> tuple[Label, ...]:
+        """The labels a sliced execution fixes (``SLICE_MIN_ELEMENTS``): labels of the result, not of ``X``, that
+        every step on ``X`` carries (fixing one then divides every step's work: the flops stay the same, and the slices write
+        disjoint parts of the result), the largest first, until a slice's largest intermediate is at most
+        ``SLICE_ELEMENTS``; none for a plan with a sparse step or a broadcast result.  (Labels summed over were
+        tried too: each slice then adds a whole result, and the SysAdmin 3 chains ran slower, 1.36x.)"""
+        if self.largest <= SLICE_MIN_ELEMENTS or self.run_steps_sparse or self.broadcast is not None:
+            return ()
+        present = set(self.out_labels) - set(self.var_labels)  # (X then is the same in every slice)
+        before: tuple[Label, ...] = self.var_labels
+        for rs in self.run_steps:
+            st = rs.step
+            kept = {lab for k, lab in enumerate(before) if k not in st.arr_i.pre_sum}
+            present &= kept | set(st.out_labels)
+            before = st.out_labels
+        cut: list[Label] = []
+        per = self.largest
+        for lab in sorted(present, key=lambda lab: (-self.size[lab], repr(lab))):
+            d = self.size[lab]
+            if per <= SLICE_ELEMENTS or d < 2 or per // d < SLICE_MIN_PER_SLICE:
+                continue
+            cut.append(lab)
+            per //= d
+        return tuple(cut)
+
 
 # One element written (a step's result or a copy: memory traffic), in flops at the machine's BLAS rate here
 # (a 2e6-element transposing copy took 5.7 ms, a (1e5, 10) x (10, 10) tensordot ran 13.5 Gflop/s).
@@ -286,6 +333,18 @@ FUSE_MAX_ENTRIES = 1 << 18
 # Below it the hand-over costs more than it saves (the capture world 7x6's sparse steps of 62k-250k elements ran
 # 0.86-1.11 ms a sweep split in two against 0.68-0.70 ms whole).
 SPLIT_MIN_ELEMENTS = 1 << 18
+
+
+# A contraction whose largest intermediate has more than ``SLICE_MIN_ELEMENTS`` elements is run in slices (``bind``):
+# the labels every step carries are fixed one value at a time, so that each slice's intermediates have at most about
+# ``SLICE_ELEMENTS`` (a core's L2 cache): the steps are bound by memory, and a slice's pass stays in the cache.  Same
+# flops; measured on the ring DBN of 1e6 states (a policy chain: five steps over 1e7-element intermediates) 67-76
+# ms in 100 slices against 129-227 ms whole, and slower again in 1,000 slices (the per-step cost): hence at least
+# ``SLICE_MIN_PER_SLICE`` elements a slice.
+SLICE_MIN_ELEMENTS = 1 << 20
+SLICE_ELEMENTS = 1 << 17
+SLICE_MIN_PER_SLICE = 1 << 16
+SLICE_FLOPS_SLACK = 1.02  # a sliced plan may do this much more work than the whole one (else it is not sliced)
 
 
 def plan_contraction(var_labels: Sequence[Label], const_labels: Sequence[Sequence[Label]],
@@ -546,6 +605,19 @@ class BoundContraction:
             A = self.step(k, A)
         return self.finish(A)
 
+    def run_arranged(self, A0: np.ndarray) -> np.ndarray:
+        """The contraction from ``X`` already arranged as its first step reads it (``run_steps[0].step.arr_i(X)``:
+        a sliced execution arranges a shared ``X`` once for every slice)."""
+        st, prepared = self._ops[0]
+        if st.sparse_groups is not None:
+            nb, nc, nka = A0.shape
+            A = _sparse_product(prepared, A0.reshape(nb * nc, nka)).reshape(st.out_shape)
+        else:
+            A = (_matmul(A0, prepared) if st.i_is_left else _matmul(prepared, A0)).reshape(st.out_shape)
+        for k in range(1, len(self._ops)):
+            A = self.step(k, A)
+        return self.finish(A)
+
     def finish(self, A: np.ndarray) -> np.ndarray:
         """The result from the intermediate every step leaves (its final sums, order and broadcast)."""
         plan = self.plan
@@ -557,6 +629,45 @@ class BoundContraction:
             return A if A.flags.c_contiguous else A.copy()  # (ascontiguousarray would make a 0-d result 1-d)
         A = A.reshape(plan.broadcast)
         return np.array(np.broadcast_to(A, tuple(plan.size[lab] for lab in plan.out_labels)))
+
+
+class SlicedContraction:
+    """A contraction run one slice at a time (``ContractionPlan.bind(sliced=True)``): for each value of the ``cut``
+    labels (labels of the result), the plan without them (``inner``) on ``X`` and the constants' slices, its result
+    written to the result's slice.  ``X`` is arranged for the first step once a call (it is the same in every
+    slice); the slices run on the engine's threads (they write disjoint parts of the result), each one's sums in
+    the same order whatever the thread count."""
+
+    def __init__(self, plan: ContractionPlan, inner: ContractionPlan, cut: tuple[Label, ...],
+                 consts: Sequence[np.ndarray]) -> None:
+        if any(lab not in plan.out_labels or lab in plan.var_labels for lab in cut):
+            raise ValueError("a sliced contraction fixes labels of the result that X does not carry")
+        self.plan, self.inner, self.cut = plan, inner, cut
+        size = plan.size
+        self._shape = tuple(size[lab] for lab in plan.out_labels)
+        self._slices: list[tuple[tuple[Any, ...], BoundContraction]] = []
+        for values in itertools.product(*(range(size[lab]) for lab in cut)):
+            at = dict(zip(cut, values, strict=True))
+            sub = [np.ascontiguousarray(np.asarray(c, dtype=np.float64)[tuple(at.get(lab, slice(None))
+                                                                              for lab in labels)])
+                   for c, labels in zip(consts, plan.const_labels, strict=True)]
+            self._slices.append((tuple(at.get(lab, slice(None)) for lab in plan.out_labels),
+                                 BoundContraction(inner, sub)))
+
+    def __call__(self, X: np.ndarray) -> np.ndarray:
+        ensure_blas()
+        out = np.empty(self._shape)
+        A0 = self.inner.run_steps[0].step.arr_i(X)
+        n = engine_threads()
+
+        def run(cut: tuple[int, int]) -> None:
+            for oi, b in self._slices[cut[0]:cut[1]]:
+                out[oi] = b.run_arranged(A0)
+        if n > 1:
+            parallel_map(run, _cuts(len(self._slices), n))
+        else:
+            run((0, len(self._slices)))
+        return out
 
 
 def _parallel_copy(view: np.ndarray) -> np.ndarray:

@@ -38,7 +38,13 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..common.errors import InvalidModelError, ModelTooLargeError
-from .contraction import STEP_OVERHEAD_FLOPS, BoundContraction, ContractionPlan, plan_contraction
+from .contraction import (
+    STEP_OVERHEAD_FLOPS,
+    BoundContraction,
+    ContractionPlan,
+    SlicedContraction,
+    plan_contraction,
+)
 from .transitions import PROB_TOL, DescribeState, Disaggregation, JointTransitions, TransitionOperator
 
 __all__ = ["DBN", "DBNChain", "DBNTransitions", "Factor", "dbn_transitions", "topological_order"]
@@ -56,6 +62,7 @@ JOINT_FLOPS_PER_ENTRY = 40.0
 MAX_DENSE_AGGREGATE = 50_000_000
 
 Label = Hashable
+Contraction = BoundContraction | SlicedContraction  # what ``DBNTransitions._contract`` binds a plan to
 _ACTION: Label = "a"
 _COLUMN: Label = "c"
 
@@ -268,7 +275,7 @@ class DBNTransitions:
         self._has_terminal = bool(term.any())
         self._joint: tuple[sp.csr_matrix, ...] | None = None
         self._plans: dict[Hashable, ContractionPlan] = {}
-        self._bound: dict[Hashable, BoundContraction] = {}
+        self._bound: dict[Hashable, Contraction] = {}
         self._use_tree: dict[int, bool] = {}  # the action-sharing tree for sum_a P_a^T (and as a forward candidate)
         self._use_forward: dict[int, str] = {}  # how every action's product is computed ("plain", "tree", "prefix")
         n = dbn.n_vars
@@ -294,7 +301,7 @@ class DBNTransitions:
         return size
 
     def _contract(self, key: Hashable, acc: np.ndarray, acc_labels: list[Label], out: list[Label],
-                  ops: Sequence[_Operand] | None = None, bound: dict[Hashable, BoundContraction] | None = None
+                  ops: Sequence[_Operand] | None = None, bound: dict[Hashable, Contraction] | None = None
                   ) -> np.ndarray:
         """``acc`` contracted with ``ops`` (default: the model's factors): planned once per ``key`` and block
         width, bound to the operands' arrays once (``bound``: the cache of the operands' owner)."""
@@ -308,7 +315,8 @@ class DBNTransitions:
             if plan is None:
                 plan = _plan(acc_labels, ops, out, self._sizes(acc, acc_labels))
                 self._plans[(key, width)] = plan
-            b = bound[(key, width)] = plan.bind([o.table for o in ops])
+            tables = [o.table for o in ops]
+            b = bound[(key, width)] = plan.bind_sliced(tables) if width == 0 else plan.bind(tables)
         return b(acc)
 
     @cached_property
@@ -1026,7 +1034,7 @@ class _PolicyFactors:
         self._op = op
         self.use: dict[tuple[bool, bool], str] = {}  # (transpose, block) -> chain method (DBNChain decides once)
         self.flops: dict[tuple[bool, bool], float] = {}  # ... and its planned flops
-        self.bound: dict[Hashable, BoundContraction] = {}  # the contractions bound to these folded factors
+        self.bound: dict[Hashable, Contraction] = {}  # the contractions bound to these folded factors
 
     def ops(self) -> list[_Operand]:
         if self._ops is None:
@@ -1070,7 +1078,7 @@ class _PolicyGather:
         self.op, self.r = op, r
         f = op.dbn.factors[r]
         self.others = [o for j, o in enumerate(op._ops) if j != r]
-        self._bound: dict[Hashable, BoundContraction] = {}
+        self._bound: dict[Hashable, Contraction] = {}
         carried = {lab for o in self.others for lab in o.labels}
         self.w_labels = ([lab for lab in op._cur_labels if lab in carried]
                          + [_next(p) for p in f.next_parents] + [_next(r)])

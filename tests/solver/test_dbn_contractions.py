@@ -580,7 +580,9 @@ def test_planner_m0_and_subpolicy_values_equal_brute_force(seed: int) -> None:
 #                          SPARSE_DENSITY / SPARSE_MIN_ENTRIES (a constant is applied as a block-diagonal sparse
 #                          matrix when big and sparse enough), FUSE_MAX_ENTRIES (consecutive steps on X fused, their
 #                          constants multiplied first: 0 fuses none) and STEP_OVERHEAD_FLOPS (a huge per-step cost
-#                          fuses every pair that fits); and how DBNTransitions computes every action's product
+#                          fuses every pair that fits), SLICE_MIN_ELEMENTS / SLICE_ELEMENTS / SLICE_MIN_PER_SLICE
+#                          (a contraction is run in slices over labels of its result: "sliced" slices all it can);
+#                          and how DBNTransitions computes every action's product
 #                          (``_use_forward[width]``: "plain" one contraction over the action axis, "tree" the
 #                          action-sharing halving tree, "prefix" the units finished from the shared prefixes of one
 #                          contraction order) and the transposed sum (``_use_tree[width]``: the tree or not), each
@@ -602,6 +604,8 @@ FACTOR_FORMS = {
     "tree": {},
     "prefix": {},
     "no-tree": {},
+    # every contraction with a label to fix run in slices, each slice as small as the labels allow
+    "sliced": {"SLICE_MIN_ELEMENTS": 0, "SLICE_ELEMENTS": 1, "SLICE_MIN_PER_SLICE": 1},
 }
 TREE_FORMS = {"tree": ("tree", True), "prefix": ("prefix", False), "no-tree": ("plain", False)}
 

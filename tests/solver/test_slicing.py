@@ -1,0 +1,134 @@
+"""Sliced execution of planned contractions (``solver.model.contraction.SlicedContraction``).
+
+A contraction whose intermediates outgrow a core's cache runs one value of some result labels at a time.  Checked
+here against ``numpy.einsum`` on the same network (an independent contraction), on rings, grids and random
+networks, with one and two engine threads; the DBN operator's products under forced slicing are checked against
+the brute-force joint in ``test_dbn_contractions.py`` (the "sliced" factor form).
+"""
+
+from __future__ import annotations
+
+import string
+from unittest import mock
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import solver.model.contraction as C
+from solver.common.threads import engine_threads, set_threads
+
+FORCE = {"SLICE_MIN_ELEMENTS": 0, "SLICE_ELEMENTS": 1, "SLICE_MIN_PER_SLICE": 1}
+
+
+def _einsum(var: list, consts: list[list], out: list, X: np.ndarray, tables: list[np.ndarray]) -> np.ndarray:
+    sym = {}
+    for lab in [*var, *out, *(lab for c in consts for lab in c)]:
+        sym.setdefault(lab, string.ascii_letters[len(sym)])
+    eq = ",".join("".join(sym[lab] for lab in t) for t in [var, *consts]) + "->" + "".join(sym[lab] for lab in out)
+    return np.einsum(eq, X, *tables, optimize=False)
+
+
+def _ring(n: int, d: int, rng: np.random.Generator) -> tuple[list, list[list], list, dict, np.ndarray, list]:
+    """``out[c_0..] = sum_n X[n_0..] prod_i F_i[c_i, c_{i+1}, n_i]`` (the ring DBN's forward chain product)."""
+    consts = [[("c", i), ("c", (i + 1) % n), ("n", i)] for i in range(n)]
+    size = {("c", i): d for i in range(n)} | {("n", i): d for i in range(n)}
+    var, out = [("n", i) for i in range(n)], [("c", i) for i in range(n)]
+    return var, consts, out, size, rng.random((d,) * n), [rng.random((d, d, d)) for _ in range(n)]
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("direction", ["forward", "transposed"])
+def test_ring_sliced_equals_einsum(threads: int, direction: str) -> None:
+    rng = np.random.default_rng(5)
+    var, consts, out, size, X, tables = _ring(5, 4, rng)
+    if direction == "transposed":  # the adjoint: X over the current labels, the result over the next ones
+        var, out = out, var
+    before = engine_threads()
+    set_threads(threads)
+    try:
+        # (unfused steps: a fused pair can cost more flops a slice, and the rule would then keep it whole)
+        with mock.patch.multiple(C, FUSE_MAX_ENTRIES=0, **FORCE):
+            plan = C.plan_contraction(var, consts, out, size)
+            bound = plan.bind_sliced(tables)
+            assert isinstance(bound, C.SlicedContraction), plan.slice_labels()
+            assert bound.cut and all(lab in out for lab in bound.cut)
+            got = bound(X)
+        whole = plan.bind(tables)(X)
+    finally:
+        set_threads(before)
+    want = _einsum(var, consts, out, X, tables)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(got, whole, rtol=1e-12, atol=0)
+
+
+def test_default_thresholds_leave_small_contractions_whole() -> None:
+    rng = np.random.default_rng(1)
+    var, consts, out, size, X, tables = _ring(4, 4, rng)
+    plan = C.plan_contraction(var, consts, out, size)
+    assert plan.largest <= C.SLICE_MIN_ELEMENTS
+    assert plan.slice_labels() == ()
+    assert isinstance(plan.bind_sliced(tables), C.BoundContraction)
+
+
+def test_only_labels_every_step_carries_are_cut() -> None:
+    """A result label that appears only in the last step is not cut (fixing it would repeat the earlier steps)."""
+    rng = np.random.default_rng(2)
+    d = 6
+    # a chain: X[n0, n1, n2] F0[c0, n0] F1[c0, c1, n1] F2[c1, c2, n2]; c2 meets X only at F2
+    var = [("n", 0), ("n", 1), ("n", 2)]
+    consts = [[("c", 0), ("n", 0)], [("c", 0), ("c", 1), ("n", 1)], [("c", 1), ("c", 2), ("n", 2)]]
+    out = [("c", 0), ("c", 1), ("c", 2)]
+    size = {lab: d for c in consts for lab in c}
+    plan = C.plan_contraction(var, consts, out, size)
+    tables = [rng.random(tuple(d for _ in c)) for c in consts]
+    X = rng.random((d, d, d))
+    with mock.patch.multiple(C, **FORCE):
+        cut = plan.slice_labels()
+        carried = set(out)
+        before = plan.var_labels
+        for rs in plan.run_steps:
+            kept = {lab for k, lab in enumerate(before) if k not in rs.step.arr_i.pre_sum}
+            carried &= kept | set(rs.step.out_labels)
+            before = rs.step.out_labels
+        assert set(cut) <= carried
+        got = plan.bind_sliced(tables)(X)
+    np.testing.assert_allclose(got, _einsum(var, consts, out, X, tables), rtol=1e-12, atol=0)
+
+
+@st.composite
+def networks(draw: st.DrawFn) -> tuple[list, list[list], list, dict]:
+    """Random DBN-like networks: X over next labels, each factor over one next label and a few current ones."""
+    n = draw(st.integers(2, 5))
+    size = {}
+    for i in range(n):
+        d = draw(st.integers(2, 4))
+        size[("n", i)] = size[("c", i)] = d
+    consts = []
+    for i in range(n):
+        parents = set(draw(st.lists(st.integers(0, n - 1), min_size=0, max_size=2, unique=True))) | {i}
+        consts.append([("c", p) for p in sorted(parents)] + [("n", i)])
+    var = [("n", i) for i in range(n)]
+    out = [("c", i) for i in range(n)]
+    if draw(st.booleans()):
+        var, out = out, var
+    return var, consts, out, size
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(net=networks(), seed=st.integers(0, 2**32 - 1), threads=st.sampled_from([1, 2]))
+def test_random_networks_sliced_equal_einsum(net: tuple, seed: int, threads: int) -> None:
+    var, consts, out, size = net
+    rng = np.random.default_rng(seed)
+    tables = [rng.random(tuple(size[lab] for lab in c)) for c in consts]
+    X = rng.random(tuple(size[lab] for lab in var))
+    plan = C.plan_contraction(var, consts, out, size)
+    before = engine_threads()
+    set_threads(threads)
+    try:
+        with mock.patch.multiple(C, **FORCE):
+            got = plan.bind_sliced(tables)(X)
+    finally:
+        set_threads(before)
+    np.testing.assert_allclose(got, _einsum(var, consts, out, X, tables), rtol=1e-11, atol=1e-13)
