@@ -276,7 +276,8 @@ class ContractionPlan:
     def bind_sliced(self, consts: Sequence[np.ndarray]) -> BoundContraction | SlicedContraction:
         """``bind``, run in slices where ``slice_labels`` finds labels to fix (``SlicedContraction``); callers that
         execute a plan step by step bind it whole."""
-        labels = self.slice_labels()
+        # (a plan whose result comes in another order than ``out_labels``, ``any_order``, is kept whole)
+        labels = self.slice_labels() if self.result_labels == self.out_labels else ()
         # the longest run of the labels (in their order) whose sliced plan does no more work than the whole one
         for k in range(len(labels), 0, -1):
             cut = labels[:k]

@@ -62,7 +62,7 @@ JOINT_FLOPS_PER_ENTRY = 40.0
 MAX_DENSE_AGGREGATE = 50_000_000
 
 Label = Hashable
-Contraction = BoundContraction | SlicedContraction  # what ``DBNTransitions._contract`` binds a plan to
+Contraction = BoundContraction | SlicedContraction  # a plan bound to its tables and executed whole (``_bind``)
 _ACTION: Label = "a"
 _COLUMN: Label = "c"
 
@@ -246,6 +246,13 @@ def _plan(acc: Sequence[Label], ops: Sequence[_Operand], out: Sequence[Label], s
                             decide_size=decide)
 
 
+def _bind(plan: ContractionPlan, tables: Sequence[np.ndarray], width: int | Sequence[Label]) -> Contraction:
+    """A plan executed whole (``_contract``, the tree's, prefixes' and shared chains' own contractions) bound to its
+    tables: in slices for vectors (``ContractionPlan.bind_sliced``), whole for a block (``width`` > 0, or a
+    non-empty column label list), whose column label is planned at size 1 (``_plan``)."""
+    return plan.bind(tables) if width else plan.bind_sliced(tables)
+
+
 # ============================================================================ the operator
 class DBNTransitions:
     """``TransitionOperator`` of a DBN, matrix-free (see the module docstring).
@@ -315,8 +322,7 @@ class DBNTransitions:
             if plan is None:
                 plan = _plan(acc_labels, ops, out, self._sizes(acc, acc_labels))
                 self._plans[(key, width)] = plan
-            tables = [o.table for o in ops]
-            b = bound[(key, width)] = plan.bind_sliced(tables) if width == 0 else plan.bind(tables)
+            b = bound[(key, width)] = _bind(plan, [o.table for o in ops], width)
         return b(acc)
 
     @cached_property
@@ -734,8 +740,8 @@ class _Tree:
         self.leaf_ops = sh.leaf_ops
         # root: the common factors first
         pending = [j for u in sh.units for j in u]
-        self.common_fwd: BoundContraction | None = None
-        self.common_adj: BoundContraction | None = None
+        self.common_fwd: Contraction | None = None
+        self.common_adj: Contraction | None = None
         zlabels = ylabels
         if sh.common:
             self.common_fwd, zlabels = self._apply(ylabels, sh.common, pending, final)
@@ -743,16 +749,16 @@ class _Tree:
         self.root = self._node(list(range(len(sh.units))), zlabels, final)
 
     def _bind(self, var: Sequence[Label], ops: Sequence[_Operand], out: Sequence[Label], adjoint: bool = False,
-              any_order: bool = False) -> BoundContraction:
+              any_order: bool = False) -> Contraction:
         plan = _plan(var, ops, out, self.size, any_order)
         if not adjoint:  # ``flops``/``cost``/``steps``: the forward products (the adjoint's are about the same)
             self.flops += plan.flops
             self.cost += plan.cost
             self.steps += plan.n_steps
-        return plan.bind([o.table for o in ops])
+        return _bind(plan, [o.table for o in ops], self.col)
 
     def _apply(self, zlabels: list[Label], factors: Sequence[int], pending: Sequence[int], final: set[Label]
-               ) -> tuple[BoundContraction, list[Label]]:
+               ) -> tuple[Contraction, list[Label]]:
         """``Z`` contracted with ``factors`` at their defaults, keeping what ``pending`` factors or the output need."""
         ops = [self.sh.default[j] for j in factors]
         need = set(final).union(*(set(self.sh.default[j].labels) for j in pending))
@@ -761,7 +767,7 @@ class _Tree:
         bound = self._bind(zlabels, ops, out, any_order=True)  # an intermediate: its layout is the plan's
         return bound, list(bound.plan.result_labels)
 
-    def _adjoint(self, out_labels: list[Label], factors: Sequence[int], in_labels: list[Label]) -> BoundContraction:
+    def _adjoint(self, out_labels: list[Label], factors: Sequence[int], in_labels: list[Label]) -> Contraction:
         return self._bind(out_labels, [self.sh.default[j] for j in factors], in_labels, adjoint=True)
 
     def _node(self, units: list[int], zlabels: list[Label], final: set[Label]) -> tuple:
@@ -854,7 +860,7 @@ class _Prefix:
                     first.setdefault(unit_of[j], k)
         self.steps = max(first.values())  # default steps run: those before the last unit's first one
         self.default = plan.bind([o.table for o in sh.default])
-        self.finish: dict[int, list[tuple[int, BoundContraction]]] = {}
+        self.finish: dict[int, list[tuple[int, Contraction]]] = {}
         self.flops, self.cost = plan.first_steps(self.steps)
         for u in sorted(first, key=lambda u: (first[u], u)):
             k = first[u]
@@ -864,7 +870,7 @@ class _Prefix:
             fin = _plan(labels_before[k], ops, [(_ACTION, u)] + out, size)
             self.flops += fin.flops
             self.cost += fin.cost
-            self.finish.setdefault(k, []).append((u, fin.bind([o.table for o in ops])))
+            self.finish.setdefault(k, []).append((u, _bind(fin, [o.table for o in ops], width)))
 
     def forward(self, X: np.ndarray, out: np.ndarray) -> None:
         """``out[a] = P_a X`` for every action (``out`` shaped ``(A,) + X.shape``, terminal rows not fixed)."""
@@ -891,9 +897,10 @@ class _SharedChains:
                  width: int) -> None:
         sh = op._sharing
         self.op = op
+        self.width = width
         plan, met, labels_before, size, out = _default_order(sh, width)
         first: list[int] = []
-        self.finish: list[BoundContraction | None] = []
+        self.finish: list[Contraction | None] = []
         finish_flops = finish_cost = 0.0
         finish_steps = 0
         finish_ops: list[list[_Operand]] = []
@@ -913,10 +920,10 @@ class _SharedChains:
             finish_flops += fin.flops
             finish_cost += fin.cost
             finish_steps += fin.n_steps
-            self.finish.append(fin.bind([o.table for o in ops]))
+            self.finish.append(_bind(fin, [o.table for o in ops], width))
         self.first = first
         self._adjoint_parts = (plan, met, labels_before, size, out, [list(o) for o in finish_ops])
-        self._adjoint: tuple[list[BoundContraction | None], list[BoundContraction], BoundContraction | None] | None \
+        self._adjoint: tuple[list[Contraction | None], list[Contraction], Contraction | None] | None \
             = None
         full = any(f is None for f in self.finish)
         self.steps = len(met) if full else max(first)
@@ -953,22 +960,25 @@ class _SharedChains:
                 o[op.terminal] = V[op.terminal]
         return result
 
-    def _adjoint_plans(self) -> tuple[list[BoundContraction | None], list[BoundContraction], BoundContraction | None]:
+    def _adjoint_plans(self) -> tuple[list[Contraction | None], list[Contraction], Contraction | None]:
         """The transposed contractions (planned on first use): each finish backwards, each default step
         backwards, and the whole default chain backwards for the policies that change no factor."""
         if self._adjoint is None:
             plan, met, labels_before, size, out, finish_ops = self._adjoint_parts
             sh = self.op._sharing
-            fins: list[BoundContraction | None] = []
+            width = self.width
+            fins: list[Contraction | None] = []
             for k, ops in zip(self.first, finish_ops, strict=True):
-                fins.append(_plan(out, ops, labels_before[k], size).bind([o.table for o in ops]) if ops else None)
+                fins.append(_bind(_plan(out, ops, labels_before[k], size), [o.table for o in ops], width)
+                            if ops else None)
             steps = []
             for s in range(self.steps if not self.full_result else len(met)):
                 ops = [sh.default[j] for j in sorted(met[s])]
-                steps.append(_plan(labels_before[s + 1], ops, labels_before[s], size).bind([o.table for o in ops]))
+                steps.append(_bind(_plan(labels_before[s + 1], ops, labels_before[s], size), [o.table for o in ops],
+                                   width))
             whole = None
             if self.full_result:  # from the result back to the last intermediate: the default plan's final step
-                whole = _plan(out, [], labels_before[len(met)], size).bind([])
+                whole = _bind(_plan(out, [], labels_before[len(met)], size), [], width)
             self._adjoint = (fins, steps, whole)
         return self._adjoint
 
