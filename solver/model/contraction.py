@@ -336,10 +336,11 @@ FUSE_MAX_ENTRIES = 1 << 18
 SPLIT_MIN_ELEMENTS = 1 << 18
 
 
-# A contraction whose largest intermediate has more than ``SLICE_MIN_ELEMENTS`` elements is run in slices (``bind``):
-# the labels every step carries are fixed one value at a time, so that each slice's intermediates have at most about
-# ``SLICE_ELEMENTS`` (a core's L2 cache): the steps are bound by memory, and a slice's pass stays in the cache.  Same
-# flops; measured on the ring DBN of 1e6 states (a policy chain: five steps over 1e7-element intermediates) 67-76
+# A contraction whose largest intermediate has more than ``SLICE_MIN_ELEMENTS`` elements (8 MB: an intermediate and
+# its successor then fill half of this machine's 32 MB L3) is run in slices (``bind_sliced``): result labels every
+# step carries are fixed one value at a time, so that each slice's intermediates have at most about
+# ``SLICE_ELEMENTS`` (1 MB, a core's L2 here): the steps are bound by memory, and a slice's pass stays in the cache.
+# Same flops; measured on the ring DBN of 1e6 states (a policy chain: five steps over 1e7-element intermediates) 67-76
 # ms in 100 slices against 129-227 ms whole, and slower again in 1,000 slices (the per-step cost): hence at least
 # ``SLICE_MIN_PER_SLICE`` elements a slice.
 SLICE_MIN_ELEMENTS = 1 << 20
