@@ -37,8 +37,10 @@ sys.path.insert(0, str(ROOT))
 from solver import Planner  # noqa: E402
 from solver.model.presets import preset_spec  # noqa: E402
 from solver.model.spec import compile_spec, factored_model  # noqa: E402
+from solver.queries.controller import Controller  # noqa: E402
 from solver.queries.evaluation import evaluate_policy  # noqa: E402
-from solver.queries.online import OnlineController, OnlinePlanner, simulate_online  # noqa: E402
+from solver.queries.online import OnlinePlanner  # noqa: E402
+from solver.queries.simulate import simulate  # noqa: E402
 
 Z95 = 1.959963984540054
 
@@ -87,7 +89,7 @@ def part_exact(args: argparse.Namespace, out: list[str]) -> None:
         ev = {k: float(cm.mu0 @ GIK[:, j]) for j, k in enumerate("GIK")}
         ev_w = args.weights[0] * ev["G"] + args.weights[1] * ev["I"]
         if args.episodes > 0:
-            sim = simulate_online(online, episodes=args.episodes, seed=2)
+            sim = simulate(fm, online, weights=online.weights, episodes=args.episodes, seed=2)
             e = sim.estimates
             m, h = e["weighted"].mean, Z95 * e["weighted"].std_err
             episodes = f"{m:.3f} ± {h:.3f} | {m / exact['weighted']:.3f}"
@@ -145,7 +147,7 @@ def run_env_episodes(fm, env, policy: str, episodes: int, horizon: int, seed: in
     I = np.zeros(episodes)
     K = np.zeros(episodes)
     dec_times: list[float] = []
-    ctrl = OnlineController(planner) if planner is not None else None
+    ctrl = Controller(fm, planner) if planner is not None else None
     for e in range(episodes):
         obs, _ = sampler.reset()
         values = _observe(fm, obs)
@@ -156,8 +158,8 @@ def run_env_episodes(fm, env, policy: str, episodes: int, horizon: int, seed: in
             if ctrl is not None:
                 want = ctrl.expected_variables(state)
                 step, state = ctrl.step(state, {v: values[v] for v in want})
-                if step.decision and ctrl.last_decision is not None:
-                    dec_times.append(ctrl.last_decision.seconds)
+                if step.decision and planner.last_decisions:
+                    dec_times.append(planner.last_decisions[-1].seconds)
                 a = fm.actions.index(step.action)
                 if policy == "online" and step.step > 1:
                     k = planner.mode_names.index(step.mode)

@@ -502,7 +502,8 @@ def print_simulate(d: dict[str, Any]) -> None:
 def cmd_online(args: argparse.Namespace) -> int:
     """Episodes of the online attention planner (``solver.queries.online``) in the model's own DBN sampler: the
     model is kept factored (no state is listed), so it may be far beyond what ``solve`` can enumerate."""
-    from .queries.online import OnlinePlanner, simulate_online
+    from .queries.online import OnlinePlanner
+    from .queries.simulate import simulate
 
     spec = _read_json(args.model) if args.model else preset_spec(args.preset)
     fm = factored_model(spec)
@@ -511,8 +512,8 @@ def cmd_online(args: argparse.Namespace) -> int:
                             batch=args.batch, race=args.race, seed=args.seed, levels=args.levels, width=args.width,
                             full_observation=args.full_observation)
     with ProgressBar(args.progress, "online") as bar:
-        res = simulate_online(planner, episodes=args.episodes, seed=args.seed, horizon=args.horizon,
-                              progress=bar.callback)
+        res = simulate(fm, planner, weights=planner.weights, episodes=args.episodes, seed=args.seed,
+                       horizon=args.horizon, progress=bar.callback)
     d = res.to_dict()
     if args.json:
         print(json.dumps(d, indent=2))

@@ -29,8 +29,10 @@ import numpy as np
 from ..attention.options import OptionModel
 from ..common.checks import check_int
 from ..common.errors import InvalidModelError, InvalidOptionError
+from ..model.factored import FactoredMDP
 from .constrained import ConstrainedResult
-from .policy import OptionPolicy, RandomizedOptionPolicy
+from .policy import OptionChooser, OptionPolicy, OptionView, RandomizedOptionPolicy
+from .simulate import online_view
 from .weighted import AttentionResult
 
 ControlledPolicy = OptionPolicy | RandomizedOptionPolicy | AttentionResult | ConstrainedResult
@@ -124,7 +126,7 @@ class ControlStep:
 def parse_observation(observation: Mapping[str, Any], expected: tuple[str, ...], var_index: Mapping[str, int],
                       values: Sequence[Mapping[str, int]], field: str) -> dict[int, int]:
     """An observation ``{variable: value name}`` read as ``{variable index: value index}``: exactly the ``expected``
-    variables, each error naming its field (shared by ``Controller`` and ``solver.queries.online``'s controller)."""
+    variables, each error naming its field."""
     if not isinstance(observation, Mapping):
         raise InvalidModelError(field, "must be an object {variable: value}")
     for name in observation:
@@ -155,14 +157,19 @@ def _check_draw(u: Any, field: str) -> float:
 
 
 class Controller:
-    """Runs one policy of ``M_T`` step by step on the observations a robot makes.
+    """Runs one policy of options step by step on the observations a robot makes: an offline policy of ``M_T`` or
+    an online planner (SPEC §10), through the one interface both offer (``solver.queries.policy.OptionChooser``).
 
     Parameters
     ----------
     om
-        The option model ``M_T`` the policy belongs to.
+        The option model ``M_T`` the policy belongs to, or, for an online planner, the factored model it plans in
+        (``planner.model``).
     policy
-        An ``OptionPolicy``, ``RandomizedOptionPolicy``, ``AttentionResult`` or ``ConstrainedResult``.
+        An ``OptionPolicy``, ``RandomizedOptionPolicy``, ``AttentionResult`` or ``ConstrainedResult``; with a
+        ``FactoredMDP``, an online planner (``solver.queries.online.OnlinePlanner``: each decision is planned from
+        the observed state with the draws of key ``(episode, time)``, so any replica holding the same planner
+        answers the same).
     randomization
         For a ``ConstrainedResult``: ``"stationary"`` (default; sample its stationary randomized policy at every
         decision) or ``"mixture"`` (draw one deterministic policy of its mixture per episode).  Other policies
@@ -171,17 +178,30 @@ class Controller:
         Seed of the draws the caller does not supply (generator seeded by ``(seed, episode, time)``).
     """
 
-    def __init__(self, om: OptionModel, policy: ControlledPolicy, randomization: str = "stationary",
-                 seed: int = 0) -> None:
+    def __init__(self, om: OptionModel | FactoredMDP, policy: ControlledPolicy | OptionChooser,
+                 randomization: str = "stationary", seed: int = 0) -> None:
         if randomization not in RANDOMIZATIONS:
             raise InvalidOptionError("/randomization", f"unknown randomization {randomization!r}; choose one of "
                                                        f"{list(RANDOMIZATIONS)}")
         self.om = om
-        self.model = om.model
         self.seed = check_int(seed, "/seed", 0)
         self.randomization = randomization
         self.components: tuple[OptionPolicy, ...] = ()
         self.component_probs = np.zeros(0)
+        if isinstance(om, FactoredMDP):
+            if randomization == "mixture":
+                raise InvalidOptionError("/randomization", "\"mixture\" needs a budget (constrained) answer")
+            self.view, self.policy = online_view(om, policy)
+            self.kind = "online"
+        else:
+            self.view, self.policy = OptionView.of_option_model(om), self._offline_policy(om, policy, randomization)
+            self.kind = "mixture" if self.components else \
+                ("randomized" if isinstance(self.policy, RandomizedOptionPolicy) else "deterministic")
+        view = self.view
+        self._var_index = {v: i for i, v in enumerate(view.variables)}
+        self._values = [{name: j for j, name in enumerate(dom)} for dom in view.domains]
+
+    def _offline_policy(self, om: OptionModel, policy: Any, randomization: str) -> OptionChooser:
         labels = tuple(om.option_labels())
         if isinstance(policy, ConstrainedResult):
             if policy.policy is None:
@@ -192,27 +212,21 @@ class Controller:
                 self.component_probs = np.array([c.probability for c in policy.mixture], dtype=float)
                 policy = self.components[0]
             else:
-                policy = policy.policy  # type: ignore[assignment]  # not None: checked above
+                policy = policy.policy
         elif randomization == "mixture":
             raise InvalidOptionError("/randomization", "\"mixture\" needs a budget (constrained) answer")
         if isinstance(policy, AttentionResult):
             policy = policy.policy
         if not isinstance(policy, (OptionPolicy, RandomizedOptionPolicy)):
-            raise InvalidOptionError("/policy", f"cannot control with a {type(policy).__name__}")
+            hint = " (an online planner runs in its own FactoredMDP: planner.model)" \
+                if hasattr(policy, "option_view") else ""
+            raise InvalidOptionError("/policy", f"cannot control with a {type(policy).__name__}{hint}")
         if tuple(policy.options) != labels:
             raise InvalidOptionError("/policy", f"the policy's options do not match M_T's (T = {om.T})")
         for c in self.components:
             if tuple(c.options) != labels:
                 raise InvalidOptionError("/policy", f"a mixture policy's options do not match M_T's (T = {om.T})")
-        self.policy = policy
-        self.kind = "mixture" if self.components else \
-            ("randomized" if isinstance(policy, RandomizedOptionPolicy) else "deterministic")
-        # The per-mode view: attended variables and pi_k over Y_k (the attended variables' values only).
-        self._attended = [tuple(sub.abstraction.attended) for sub in om.subpolicies]
-        self._yshape = [tuple(sub.abstraction.shape) for sub in om.subpolicies]
-        self._acts = [np.asarray(sub.action_of_y, dtype=np.int64) for sub in om.subpolicies]
-        self._var_index = {v: i for i, v in enumerate(self.model.variables)}
-        self._values = [{name: j for j, name in enumerate(dom)} for dom in self.model.domains]
+        return policy
 
     # ------------------------------------------------------------------ episodes
     def start(self, episode: int = 0, u: float | None = None) -> ControllerState:
@@ -241,14 +255,14 @@ class Controller:
 
     def decision_due(self, state: ControllerState) -> bool:
         """Whether the next observation must be a full one (a new option starts)."""
-        return state.option < 0 or state.step >= self.om.option(state.option)[1]
+        return state.option < 0 or state.step >= self.view.option(state.option)[1]
 
     def expected_variables(self, state: ControllerState) -> tuple[str, ...]:
         """The variables the next observation must contain (exactly these)."""
         if self.decision_due(state):
-            return tuple(self.model.variables)
-        k = self.om.option(state.option)[0]
-        return tuple(self.model.variables[i] for i in self._attended[k])
+            return tuple(self.view.variables)
+        k = self.view.option(state.option)[0]
+        return tuple(self.view.variables[i] for i in self.view.attended[k])
 
     def _parse(self, observation: Mapping[str, Any], expected: tuple[str, ...], field: str) -> dict[int, int]:
         return parse_observation(observation, expected, self._var_index, self._values, field)
@@ -269,11 +283,12 @@ class Controller:
             The uniform draw in ``[0, 1)`` for a randomized decision (default: the seeded generator); only
             accepted when a draw is made (``needs_draw(state)``).
         """
-        om, model = self.om, self.model
+        view = self.view
         if state.done:
             raise InvalidOptionError("/state", "the episode has ended (a terminal state was observed)")
-        if state.option >= om.n_options:
-            raise InvalidOptionError("/state/option", f"no option {state.option} in M_T (T = {om.T})")
+        if state.option >= view.n_options:
+            raise InvalidOptionError("/state/option", f"no option {state.option} (there are {view.n_options}, "
+                                                      f"T = {view.T})")
         if self.components and not 0 <= state.component < len(self.components):
             raise InvalidOptionError("/state/component", "no mixture policy drawn: start the episode first")
         if u is not None and not self.needs_draw(state):
@@ -282,46 +297,44 @@ class Controller:
         values = self._parse(observation, self.expected_variables(state), field)
         comp = state.component if self.components else None
         draw: float | None = None
+        x = np.zeros((1, len(view.variables)), dtype=np.int64)  # the observed values (only these are read)
+        for i, j in values.items():
+            x[0, i] = j
         if decision:
-            x = int(np.ravel_multi_index([values[i] for i in range(len(model.variables))], model.shape))
-            if model.terminal[x]:
+            if view.terminal(x)[0]:
                 nxt = ControllerState(state.episode, state.time, -1, 0, state.component, True)
                 return ControlStep(state.time, True, True, None, None, None, None, None, (), (), comp, None), nxt
             policy = self.components[state.component] if self.components else self.policy
-            if isinstance(policy, RandomizedOptionPolicy):
+            if policy.needs_draw:
                 draw = self._draw(state.episode, state.time) if u is None else _check_draw(u, "/u")
-                cum = np.cumsum(policy.probs[x])  # the simulator's rule, row by row
-                o = int(min((cum <= draw * cum[-1]).sum(), om.n_options - 1))
-                if cum[-1] <= 0:
-                    o = -1
-            else:
-                o = int(policy.choice[x])
+            o = int(policy.choose(x, np.array([[state.episode, state.time]]),
+                                  None if draw is None else np.array([draw]))[0])
             if o < 0:
                 raise InvalidOptionError("/policy", "the policy has no option in this decision state")
             steps = 0
         else:
             o, steps = state.option, state.step
-        k, t = om.option(o)
-        att = self._attended[k]
-        y = int(np.ravel_multi_index([values[i] for i in att], self._yshape[k]))
-        a = int(self._acts[k][y])
+        k, t = view.option(o)
+        a = int(view.action(np.array([o]), x)[0])
         steps += 1
-        attended = tuple(model.variables[i] for i in att)
-        sense = tuple(model.variables) if steps >= t else attended
-        out = ControlStep(state.time, False, decision, om.mode_names[k], t, steps, t - steps, model.actions[a], sense,
-                          attended, comp, draw)
+        attended = tuple(view.variables[i] for i in view.attended[k])
+        sense = tuple(view.variables) if steps >= t else attended
+        out = ControlStep(state.time, False, decision, view.mode_names[k], t, steps, t - steps, view.actions[a],
+                          sense, attended, comp, draw)
         return out, ControllerState(state.episode, state.time + 1, o, steps, state.component, False)
 
     def describe(self) -> dict[str, Any]:
-        """What the controller runs (JSON-friendly)."""
-        d: dict[str, Any] = {"T": self.om.T, "kind": self.kind, "randomization": self.randomization,
-                             "seed": self.seed, "variables": list(self.model.variables),
-                             "modes": [{"name": self.om.mode_names[k],
-                                        "attended": [self.model.variables[i] for i in att]}
-                                       for k, att in enumerate(self._attended)]}
+        """What the controller runs (JSON-friendly); an online controller adds its planner's parameters."""
+        view = self.view
+        d: dict[str, Any] = {"T": view.T, "kind": self.kind, "randomization": self.randomization,
+                             "seed": self.seed, "variables": list(view.variables),
+                             "modes": [{"name": view.mode_names[k], "attended": [view.variables[i] for i in att]}
+                                       for k, att in enumerate(view.attended)]}
         if self.components:
             d["mixture"] = [{"probability": float(p), "option_at_x0": c.at_initial()}
                             for p, c in zip(self.component_probs, self.components)]
+        if self.kind == "online":
+            d["online"] = self.policy.describe()  # type: ignore[attr-defined]  # the online planner's
         return d
 
 

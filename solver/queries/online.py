@@ -25,16 +25,18 @@ current state alone, by Monte-Carlo rollouts through the DBN's ancestral sampler
   ties by option order (SPEC §7).  Given a seed and a simulation budget the choice is deterministic (a time limit
   makes it depend on the machine's speed: the number of rounds is reported).
 
-Sensing actually paid is accounted by the episode runners (``simulate_online``, ``OnlineController``), as SPEC §4
-charges it: ``c_all`` on each decision step and the watched cost on each sustaining step (``decision-full``), and
-``K = F - I``.
+The planner is a policy like an offline one (``solver.queries.policy.OptionChooser``: ``choose`` at a full
+observation, keyed ``(episode, time)``, and ``option_view``: what its options run): ``simulate(planner.model,
+planner)`` runs its episodes and ``Controller(planner.model, planner)`` steps it for a robot, with the sensing
+actually paid accounted as SPEC §4 charges it (``c_all`` on each decision step and the watched cost on each
+sustaining step under ``decision-full``; ``K = F - I``).
 """
 
 from __future__ import annotations
 
 import math
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -43,23 +45,23 @@ import numpy as np
 from ..attention.factored import FactoredSubPolicy, ProductWeights, factored_attentional_mdp
 from ..attention.options import CONVENTIONS
 from ..backends import get_backend
-from ..backends.base import Progress, check_progress
 from ..common.checks import check_int, normalise_weights
 from ..common.errors import InvalidOptionError
 from ..common.params import QUERY_PARAMS
 from ..model.factored import FactoredMDP
 from ..model.transitions import JointTransitions
-from .controller import ControllerState, ControlStep, Episode, parse_observation
-from .simulate import MAX_EPISODES, TRUNCATION, Z95, Estimate, SimulationResult, TraceStep
+from .policy import OptionView
 
-__all__ = ["SUBPOLICY_TOL", "OnlineController", "OnlineDecision", "OnlinePlanner", "default_depth", "episode_horizon",
-           "factored_subpolicies", "simulate_online"]
+__all__ = ["FULL_OBSERVATION", "SUBPOLICY_TOL", "OnlineDecision", "OnlinePlanner", "default_depth",
+           "factored_subpolicies"]
 
 _P = QUERY_PARAMS["online"]  # defaults, ranges and meanings of the parameters (solver/common/params.py)
 
 # The sub-policies' accuracy (SPEC §3: policy iteration to a Bellman-residual bound of 1e-11; the offline planner's
 # ``solver.planner.SUBPOLICY_TOL`` is the same number, on a floor this module cannot import).
 SUBPOLICY_TOL = 1e-11
+# The one pseudo mode of the full-observation planner: every variable attended, options are primitive actions.
+FULL_OBSERVATION = "full-observation"
 
 
 def factored_subpolicies(fm: FactoredMDP, weights: ProductWeights | None = None) -> tuple[FactoredSubPolicy, ...]:
@@ -209,6 +211,7 @@ class OnlinePlanner:
         self._act = np.concatenate([s.action_of_y for s in self.subpolicies]).astype(np.int64)
         self._root_cost: float | None = None  # seconds of one root particle of one candidate (the last round's)
         self._val = np.concatenate([s.value_of_y for s in self.subpolicies])
+        self.last_decisions: tuple[OnlineDecision, ...] = ()
 
     # ------------------------------------------------------------------ candidates
     @property
@@ -327,6 +330,43 @@ class OnlinePlanner:
         V[~term] = Q.max(axis=1)
         return V, used
 
+    # ------------------------------------------------------------------ as a policy (solver.queries.policy)
+    needs_draw = False
+
+    def choose(self, X: np.ndarray, keys: np.ndarray, u: np.ndarray | None = None) -> np.ndarray:
+        """``OptionChooser``: the option (or, with ``full_observation``, the action) chosen at each full state of
+        ``X`` with the draws of its key ``(episode, time)``; the decisions are kept in ``last_decisions``."""
+        X = np.asarray(X, dtype=np.int64)
+        keys = np.asarray(keys, dtype=np.int64).reshape(X.shape[0], -1)
+        self.last_decisions = tuple(self.decide(X[e], key=tuple(int(v) for v in keys[e])) for e in range(X.shape[0]))
+        return np.array([d.option for d in self.last_decisions], dtype=np.int64)
+
+    def option_view(self) -> OptionView:
+        """What the candidates run: the options ``(k, t)`` of the sub-policies, or, with ``full_observation``, one
+        option per action under the pseudo mode ``FULL_OBSERVATION`` (every variable sensed, nothing priced)."""
+        fm = self.model
+        if self.full_observation:
+            A = fm.n_actions
+            return OptionView(1, fm.variables, fm.domains, fm.actions, (FULL_OBSERVATION,),
+                              (tuple(range(fm.n_vars)),), (fm.shape,), (np.zeros(1, dtype=np.int64),), np.zeros(1),
+                              np.zeros(A, dtype=np.int64), np.ones(A, dtype=np.int64), np.arange(A, dtype=np.int64),
+                              fm.is_terminal, 0.0, self.convention)
+        n = len(self.options)
+        subs = self.subpolicies
+        return OptionView(self.T, fm.variables, fm.domains, fm.actions, self.mode_names,
+                          tuple(tuple(s.abstraction.attended) for s in subs),
+                          tuple(tuple(s.abstraction.shape) for s in subs),
+                          tuple(np.asarray(s.action_of_y, dtype=np.int64) for s in subs), np.asarray(self.saving),
+                          np.arange(n) // self.T, np.arange(n) % self.T + 1, np.full(n, -1, dtype=np.int64),
+                          fm.is_terminal, fm.full_cost, self.convention)
+
+    def describe(self) -> dict[str, Any]:
+        """The planner's parameters (JSON-friendly)."""
+        return {"simulations": self.simulations, "time_limit": self.time_limit, "depth": self.depth,
+                "batch": self.batch, "levels": self.levels, "width": self.width, "race": self.race,
+                "seed": self.seed, "full_observation": self.full_observation, "weights": list(self.weights),
+                "convention": self.convention}
+
     # ------------------------------------------------------------------ the decision
     def decide(self, x: np.ndarray, key: Sequence[int] = ()) -> OnlineDecision:
         """Choose the candidate at full state ``x`` (value indices, model order); ``key`` makes the draws of this
@@ -386,168 +426,3 @@ class OnlinePlanner:
         return OnlineDecision(int(final.min()), q, se, used, rounds, int(live.size), time.perf_counter() - t0)
 
 
-# ============================================================================ running it: controller and episodes
-class OnlineController:
-    """The runtime controller of an ``OnlinePlanner``: the same calls and answers as ``solver.queries.controller.
-    Controller`` (``start``, ``step(state, observation)``, ``expected_variables``, ``describe``), so a robot steps
-    an online controller exactly as an offline one.  At a decision epoch (every variable observed) the planner
-    chooses the option from that state, with the draws of key ``(episode, time)``: the answer is a function of the
-    seed, the state and the key.  While the option runs only the attended variables are read.  With a
-    full-observation planner every step is a decision over actions (mode ``"full-observation"``, ``t = 1``).
-    """
-
-    kind = "online"
-    FULL = "full-observation"
-
-    def __init__(self, planner: OnlinePlanner) -> None:
-        self.planner = planner
-        self.model = planner.model
-        self._var_index = {v: i for i, v in enumerate(self.model.variables)}
-        self._values = [{name: j for j, name in enumerate(dom)} for dom in self.model.domains]
-        self.last_decision: OnlineDecision | None = None
-
-    def start(self, episode: int = 0, u: float | None = None) -> ControllerState:
-        episode = check_int(episode, "/episode", 0)
-        if u is not None:
-            raise InvalidOptionError("/u", "this controller draws nothing at the start of an episode")
-        return ControllerState(episode=episode)
-
-    def episode(self, episode: int = 0, u: float | None = None) -> Episode:
-        return Episode(self, self.start(episode, u))  # type: ignore[arg-type]  # the same calls as a Controller
-
-    def needs_draw(self, state: ControllerState) -> bool:
-        return False
-
-    def _length(self, option: int) -> int:
-        return 1 if self.planner.full_observation else self.planner.option(option)[1]
-
-    def decision_due(self, state: ControllerState) -> bool:
-        return state.option < 0 or state.step >= self._length(state.option)
-
-    def expected_variables(self, state: ControllerState) -> tuple[str, ...]:
-        if self.decision_due(state):
-            return tuple(self.model.variables)
-        k = self.planner.option(state.option)[0]
-        return tuple(self.model.variables[i] for i in self.planner.subpolicies[k].abstraction.attended)
-
-    def _parse(self, observation: Mapping[str, Any], expected: tuple[str, ...], field: str) -> dict[int, int]:
-        return parse_observation(observation, expected, self._var_index, self._values, field)
-
-    def step(self, state: ControllerState, observation: Mapping[str, Any], u: float | None = None,
-             field: str = "/observation") -> tuple[ControlStep, ControllerState]:
-        """One step: the action for what was observed, and the next option state (see ``Controller.step``)."""
-        pl, fm = self.planner, self.model
-        if state.done:
-            raise InvalidOptionError("/state", "the episode has ended (a terminal state was observed)")
-        if state.option >= pl.n_candidates:
-            raise InvalidOptionError("/state/option", f"no option {state.option} (there are {pl.n_candidates})")
-        if u is not None:
-            raise InvalidOptionError("/u", "no draw is made at this step")
-        decision = self.decision_due(state)
-        values = self._parse(observation, self.expected_variables(state), field)
-        if decision:
-            x = np.array([values[i] for i in range(fm.n_vars)], dtype=np.int64)
-            if fm.is_terminal(x[None])[0]:
-                nxt = ControllerState(state.episode, state.time, -1, 0, state.component, True)
-                return ControlStep(state.time, True, True, None, None, None, None, None, (), (), None, None), nxt
-            self.last_decision = pl.decide(x, key=(state.episode, state.time))
-            o, steps = self.last_decision.option, 0
-        else:
-            o, steps = state.option, state.step
-        steps += 1
-        if pl.full_observation:
-            a, t, mode, attended = o, 1, self.FULL, tuple(fm.variables)
-        else:
-            k, t = pl.option(o)
-            sub = pl.subpolicies[k]
-            att = sub.abstraction.attended
-            y = int(np.ravel_multi_index([values[i] for i in att], sub.abstraction.shape))
-            a, mode, attended = int(sub.action_of_y[y]), pl.mode_names[k], tuple(fm.variables[i] for i in att)
-        sense = tuple(fm.variables) if steps >= t else attended
-        out = ControlStep(state.time, False, decision, mode, t, steps, t - steps, fm.actions[a], sense, attended,
-                          None, None)
-        return out, ControllerState(state.episode, state.time + 1, o, steps, state.component, False)
-
-    def describe(self) -> dict[str, Any]:
-        pl = self.planner
-        return {"T": pl.T, "kind": self.kind, "randomization": "stationary", "seed": pl.seed,
-                "variables": list(self.model.variables),
-                "modes": [{"name": s.abstraction.name, "attended": [self.model.variables[i]
-                                                                    for i in s.abstraction.attended]}
-                          for s in pl.subpolicies],
-                "online": {"simulations": pl.simulations, "time_limit": pl.time_limit, "depth": pl.depth,
-                           "batch": pl.batch, "levels": pl.levels, "width": pl.width, "race": pl.race,
-                           "full_observation": pl.full_observation, "weights": list(pl.weights),
-                           "convention": pl.convention}}
-
-
-def episode_horizon(model: FactoredMDP, threshold: float = TRUNCATION) -> int:
-    """Smallest ``h`` with ``gamma^h max|r| / (1 - gamma) < threshold`` (``simulate``'s rule, on the reward terms'
-    bound and the full sensing cost)."""
-    g = model.gamma
-    rmax = max(model.reward_bound, model.full_cost, 1e-300)
-    return max(1, int(math.floor(math.log(threshold * (1.0 - g) / rmax) / math.log(g))) + 1)
-
-
-def simulate_online(planner: OnlinePlanner, episodes: int = _P["episodes"].default, seed: int = _P["seed"].default,
-                    horizon: int | None = None,
-                    progress: Progress | None = None) -> SimulationResult:
-    """Monte-Carlo episodes of the online controller in the DBN (its ancestral sampler), with ``simulate``'s
-    accounting (SPEC §4): ``G`` the discounted task reward, ``I`` the savings credited, ``K = F - I`` the sensing
-    paid, the weighted value ``w_G G + w_I I``, each with a 95% interval.  ``seed`` seeds the episodes' draws
-    (the planner's own draws follow its seed and the decisions' keys); ``horizon`` defaults to
-    ``episode_horizon``.  ``info`` reports the decisions, their mean time and particles."""
-    t0 = time.perf_counter()
-    episodes = check_int(episodes, "/episodes", 1, MAX_EPISODES)
-    seed = check_int(seed, "/seed", 0)
-    fm, pl = planner.model, planner
-    h = episode_horizon(fm) if horizon is None else check_int(horizon, "/horizon")
-    ctrl = OnlineController(pl)
-    g, full = fm.gamma, (0.0 if pl.full_observation else fm.full_cost)
-    dec_saves = pl.convention == "paper-formula"
-    rng = np.random.default_rng(seed)
-    G, I, K = np.zeros(episodes), np.zeros(episodes), np.zeros(episodes)
-    trace: list[TraceStep] = []
-    trace_terminal = False
-    decisions, dec_time, dec_sims = 0, 0.0, 0
-    names = fm.variables
-    for e in range(episodes):
-        x = fm.initial(1, rng)[0]
-        state = ctrl.start(e)
-        disc = 1.0
-        for tau in range(h):
-            obs = {names[i]: fm.domains[i][int(x[i])] for i in range(fm.n_vars)}
-            want = ctrl.expected_variables(state)
-            out, state = ctrl.step(state, {v: obs[v] for v in want})
-            if out.terminal:
-                break
-            if out.decision and ctrl.last_decision is not None:
-                decisions += 1
-                dec_time += ctrl.last_decision.seconds
-                dec_sims += ctrl.last_decision.simulations
-            a = fm.actions.index(out.action)
-            k = pl.mode_names.index(out.mode) if out.mode in pl.mode_names else -1
-            save = 0.0 if (k < 0 or (out.step == 1 and not dec_saves)) else float(pl.saving[k])
-            G[e] += disc * float(fm.reward(x[None], np.array([a]))[0])
-            I[e] += disc * save
-            K[e] += disc * (full - save)
-            if e == 0:
-                trace.append(TraceStep(tau, str(out.mode), int(out.t or 0), int(out.step or 0), bool(out.decision),
-                                       fm.state_values(x), str(out.action)))
-            x = fm.sample(x[None], np.array([a]), rng)[0]
-            disc *= g
-        if e == 0:
-            trace_terminal = bool(fm.is_terminal(x[None])[0])
-        check_progress(progress, (e + 1) / episodes, f"episode {e + 1}/{episodes}")
-    w = pl.weights
-    est = {}
-    for name, arr in (("G", G), ("I", I), ("K", K), ("weighted", w[0] * G + w[1] * I)):
-        mean = float(arr.mean())
-        se = float(arr.std(ddof=1) / math.sqrt(episodes)) if episodes > 1 else math.inf
-        est[name] = Estimate(mean, se, (mean - Z95 * se, mean + Z95 * se))
-    trunc = g ** h * max(fm.reward_bound, fm.full_cost) / (1.0 - g)
-    info = {"decisions": decisions, "mean_decision_seconds": dec_time / max(1, decisions),
-            "mean_decision_simulations": dec_sims / max(1, decisions), "sampler": "FactoredMDP.sample",
-            "planner": ctrl.describe()["online"]}
-    return SimulationResult(pl.T, w, episodes, seed, h, trunc, est, {}, tuple(trace), trace_terminal, "online",
-                            pl.convention, time.perf_counter() - t0, info)

@@ -1,14 +1,99 @@
-"""Policies on the user's terms: variable values -> option ``(mode name, t)`` (or a distribution), or action name."""
+"""Policies on the user's terms: variable values -> option ``(mode name, t)`` (or a distribution), or action name.
+
+Also the one interface ``simulate`` and the ``Controller`` ask of a policy of options, offline or online
+(``OptionChooser.choose``: the option to start at full observations), and the one reading of what the options
+run (``OptionView``: each option's mode, length, attended variables and action), built from ``M_T`` for an offline
+policy and by the planner for an online one (``solver.queries.online.OnlinePlanner.option_view``).
+"""
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
+from ..attention.options import OptionModel
 from ..model.compiled import CompiledMDP
+
+
+@runtime_checkable
+class OptionChooser(Protocol):
+    """What ``simulate`` and the ``Controller`` call at a decision epoch (a full observation), for every policy of
+    options: ``OptionPolicy``, ``RandomizedOptionPolicy`` and the online planner.
+
+    ``choose(X, keys, u)``: ``X`` ``(E, n)`` full states (value indices, model order), ``keys`` ``(E, 2)`` the
+    decisions' ``(episode, time)``, ``u`` ``(E,)`` uniform draws in ``[0, 1)`` when ``needs_draw`` (else None);
+    returns ``(E,)`` option indices (``-1``: the policy has no option there).
+    """
+
+    needs_draw: bool
+
+    def choose(self, X: np.ndarray, keys: np.ndarray, u: np.ndarray | None) -> np.ndarray: ...
+
+
+@dataclass(frozen=True, eq=False)
+class OptionView:
+    """What the options of a policy run, read the same way offline and online (SPEC §4, §10).
+
+    ``option_mode[o]``/``option_length[o]``: option ``o``'s mode index and ``t``; per mode its name, attended
+    variables (model order), the shape of ``Y_k`` and ``pi_k`` over ``Y_k`` (``acts``), and ``saving`` ``C_k``.
+    ``fixed_action[o] >= 0`` makes option ``o`` that primitive action (the full-observation planner: one pseudo
+    mode attending every variable, nothing saved).  ``terminal(X)`` flags full states ``(E, n)``;
+    ``full_cost`` is what sensing every variable costs on a step (0 when nothing is priced).
+    """
+
+    T: int
+    variables: tuple[str, ...]
+    domains: tuple[tuple[str, ...], ...]
+    actions: tuple[str, ...]
+    mode_names: tuple[str, ...]
+    attended: tuple[tuple[int, ...], ...]
+    yshape: tuple[tuple[int, ...], ...]
+    acts: tuple[np.ndarray, ...]
+    saving: np.ndarray
+    option_mode: np.ndarray
+    option_length: np.ndarray
+    fixed_action: np.ndarray
+    terminal: Callable[[np.ndarray], np.ndarray]
+    full_cost: float
+    convention: str
+
+    @classmethod
+    def of_option_model(cls, om: OptionModel) -> OptionView:
+        """The options of ``M_T``: ``(k, t)``, ``k`` major, ``t`` minor."""
+        m = om.model
+        n = om.n_options
+        subs = om.subpolicies
+        return cls(om.T, tuple(m.variables), tuple(tuple(d) for d in m.domains), tuple(m.actions),
+                   tuple(om.mode_names), tuple(tuple(s.abstraction.attended) for s in subs),
+                   tuple(tuple(s.abstraction.shape) for s in subs),
+                   tuple(np.asarray(s.action_of_y, dtype=np.int64) for s in subs), np.asarray(om.saving, dtype=float),
+                   np.arange(n) // om.T, np.arange(n) % om.T + 1, np.full(n, -1, dtype=np.int64),
+                   lambda X: m.terminal[np.ravel_multi_index(tuple(np.asarray(X).T), m.shape)], m.full_cost,
+                   om.convention)
+
+    @property
+    def n_options(self) -> int:
+        return int(self.option_mode.size)
+
+    def option(self, o: int) -> tuple[int, int]:
+        """Option index -> ``(mode index, t)``."""
+        return int(self.option_mode[o]), int(self.option_length[o])
+
+    def action(self, O: np.ndarray, X: np.ndarray) -> np.ndarray:
+        """The action of running option ``O[e]`` in full state ``X[e]``: ``pi_k(f_k(x))``, read from the attended
+        variables alone (or the option's own primitive action)."""
+        O = np.asarray(O, dtype=np.int64)
+        a = self.fixed_action[O].copy()
+        K = self.option_mode[O]
+        for k, att in enumerate(self.attended):
+            sel = (K == k) & (a < 0)
+            if sel.any():
+                y = np.ravel_multi_index(tuple(X[sel][:, i] for i in att), self.yshape[k])
+                a[sel] = self.acts[k][y]
+        return a
 
 
 class OptionUsage(NamedTuple):
@@ -65,6 +150,13 @@ class OptionPolicy(StatePolicy):
     def defined(self) -> np.ndarray:
         return np.flatnonzero(self.choice >= 0)
 
+    needs_draw = False
+
+    def choose(self, X: np.ndarray, keys: np.ndarray, u: np.ndarray | None) -> np.ndarray:
+        """``choice`` at full states ``X`` (``OptionChooser``; the keys and draws are not needed)."""
+        return np.asarray(self.choice, dtype=np.int64)[np.ravel_multi_index(tuple(np.asarray(X).T),
+                                                                            self.model.shape)]
+
     def usage_items(self) -> tuple[OptionUsage, ...]:
         """How many decision states choose each option, in the order of the options (those chosen somewhere)."""
         counts = np.bincount(self.choice[self.choice >= 0], minlength=len(self.options))
@@ -99,6 +191,17 @@ class RandomizedOptionPolicy(StatePolicy):
     def defined(self) -> np.ndarray:
         return np.flatnonzero(self.probs.any(axis=1))
 
+    needs_draw = True
+
+    def choose(self, X: np.ndarray, keys: np.ndarray, u: np.ndarray | None) -> np.ndarray:
+        """The option of cumulative probability passing ``u * total`` in each state's row (``OptionChooser``;
+        ``-1`` where the row is empty)."""
+        if u is None:
+            raise ValueError("a randomized policy needs the decisions' draws u")
+        cum = np.cumsum(self.probs[np.ravel_multi_index(tuple(np.asarray(X).T), self.model.shape)], axis=1)
+        o = np.minimum((cum <= np.asarray(u)[:, None] * cum[:, -1:]).sum(axis=1), self.probs.shape[1] - 1)
+        return np.where(cum[:, -1] > 0, o, -1).astype(np.int64)
+
     @property
     def randomized_states(self) -> np.ndarray:
         """Flat states where more than one option has positive probability."""
@@ -118,4 +221,4 @@ class ActionPolicy(StatePolicy):
         return np.flatnonzero(~self.model.terminal)
 
 
-__all__ = ["ActionPolicy", "OptionPolicy", "RandomizedOptionPolicy", "StatePolicy"]
+__all__ = ["ActionPolicy", "OptionChooser", "OptionPolicy", "OptionView", "RandomizedOptionPolicy", "StatePolicy"]

@@ -16,7 +16,9 @@ from solver import Planner
 from solver.common.errors import InvalidModelError, InvalidOptionError
 from solver.model.presets import preset_spec
 from solver.model.spec import compile_spec, factored_model
-from solver.queries.online import OnlineController, OnlinePlanner, simulate_online
+from solver.queries.controller import Controller
+from solver.queries.online import OnlinePlanner
+from solver.queries.simulate import simulate
 from tests.random_models import random_factored_spec
 
 
@@ -111,7 +113,7 @@ def test_a_decision_is_deterministic_given_the_seed():
 
 def test_episodes_are_deterministic_given_the_seeds():
     fm = factored_model(preset_spec("paper-4x4"))
-    runs = [simulate_online(OnlinePlanner(fm, T=2, simulations=400, seed=1), episodes=3, seed=9, horizon=12)
+    runs = [simulate(fm, OnlinePlanner(fm, T=2, simulations=400, seed=1), episodes=3, seed=9, horizon=12)
             for _ in range(2)]
     assert [s.to_dict() for s in runs[0].trace] == [s.to_dict() for s in runs[1].trace]
     assert runs[0].estimates["weighted"].mean == runs[1].estimates["weighted"].mean
@@ -146,7 +148,7 @@ def test_a_single_option_controller_estimates_the_exact_values(convention):
     exact = Planner(cm, convention=convention).solve(1, (0.5, 0.5), backend="dp").objectives
     assert exact["K"] > 1 and cm.mode_saving(0) > 1  # not vacuous: sensing is paid and a saving is possible
     online = OnlinePlanner(fm, T=1, weights=(0.5, 0.5), convention=convention, simulations=32, seed=0)
-    sim = simulate_online(online, episodes=2000, seed=2)
+    sim = simulate(fm, online, weights=(0.5, 0.5), episodes=2000, seed=2)
     for k in ("G", "I", "K"):
         e = sim.estimates[k]
         assert abs(e.mean - exact[k]) <= 4 * e.std_err + sim.truncation_bound + 1e-9, (k, e.mean, exact[k])
@@ -174,7 +176,7 @@ def test_the_budget_is_respected():
 # ---------------------------------------------------------------------------------------------- the controller
 def test_the_controller_reads_only_what_it_may_sense():
     fm = factored_model(preset_spec("paper-4x4"))
-    ctrl = OnlineController(OnlinePlanner(fm, T=4, simulations=512, seed=0))
+    ctrl = Controller(fm, OnlinePlanner(fm, T=4, simulations=512, seed=0))
     ep = ctrl.episode(0)
     x0 = fm.state_values(fm.initial_states[0])
     assert ep.sense_now == fm.variables
@@ -193,7 +195,7 @@ def test_the_controller_reads_only_what_it_may_sense():
 def test_full_observation_planner_decides_every_step():
     fm = factored_model(preset_spec("paper-4x4"))
     pl = OnlinePlanner(fm, T=4, simulations=256, full_observation=True, seed=0)
-    sim = simulate_online(pl, episodes=2, seed=0, horizon=6)
+    sim = simulate(fm, pl, episodes=2, seed=0, horizon=6)
     assert all(s.full_sensing and s.t == 1 for s in sim.trace)
     assert sim.estimates["I"].mean == 0.0 and sim.estimates["K"].mean == 0.0
 
@@ -244,3 +246,71 @@ def test_cli_online_refuses_an_explicit_model_by_kind(tmp_path, capsys):
     assert main(["online", "--model", str(spec)]) == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "online planning needs a DBN" in err
+
+
+# ---------------------------------------------------------------------------------------------- one policy mechanism
+def _drive_factored(fm, ctrl, seed: int, horizon: int):
+    """The online controller stepped through the DBN with ``simulate``'s draws for a factored model (episode 0:
+    one generator seeded ``(seed, 0)``: the initial state, then ``n`` uniforms per step for the successor),
+    observing only what the controller asks to sense; the trace in ``TraceStep`` form."""
+    from solver.queries.simulate import TraceStep
+
+    rng = np.random.default_rng([seed, 0])
+    x = fm.initial(1, rng)
+    sense, state, trace = list(fm.variables), ctrl.start(0), []
+    for tau in range(horizon):
+        if fm.is_terminal(x)[0]:
+            break
+        values = fm.state_values(x[0])
+        out, state = ctrl.step(state, {v: values[v] for v in sense})
+        trace.append(TraceStep(tau, out.mode, out.t, out.step, out.decision, values, out.action))
+        x = fm.sample(x, np.array([fm.actions.index(out.action)]), U=rng.random(fm.n_vars)[:, None])
+        sense = list(out.sense_next)
+    return trace
+
+
+@pytest.mark.parametrize("full_observation", [False, True])
+def test_the_controller_and_simulate_run_one_online_policy(full_observation):
+    """``Controller(fm, planner)`` driven with the simulator's draws answers, step for step, the trace of
+    ``simulate(fm, planner)``: the two run the one policy mechanism (``OptionChooser.choose`` keyed (episode,
+    time), ``OptionView`` for what the options run)."""
+    fm = factored_model(preset_spec("paper-4x4"))
+    pl = OnlinePlanner(fm, T=3, simulations=256, seed=4, full_observation=full_observation)
+    sim = simulate(fm, pl, episodes=2, seed=11, horizon=14)
+    trace = _drive_factored(fm, Controller(fm, pl), 11, 14)
+    assert len(sim.trace) >= 5
+    assert [s.to_dict() for s in trace] == [s.to_dict() for s in sim.trace]
+    assert sim.policy_kind == "online" and sim.info["decisions"] >= 2
+
+
+def test_online_and_offline_policies_need_their_own_model():
+    """An online planner runs in its own FactoredMDP, an offline policy in its M_T: each mix-up is an error at
+    /policy, never silently run."""
+    spec = preset_spec("paper-4x4")
+    fm, other = factored_model(spec), factored_model(spec)
+    pl = OnlinePlanner(fm, T=1, simulations=8)
+    offline = Planner(compile_spec(spec))
+    om = offline.option_model(1)
+    res = offline.solve(1, (0.7, 0.3), backend="dp")
+    for call in (lambda: simulate(om, pl), lambda: Controller(om, pl), lambda: simulate(other, pl),
+                 lambda: Controller(other, pl), lambda: simulate(fm, res), lambda: Controller(fm, res.policy)):
+        with pytest.raises(InvalidOptionError) as ei:
+            call()
+        assert ei.value.field == "/policy"
+    with pytest.raises(InvalidOptionError) as ei:
+        Controller(fm, pl, randomization="mixture")
+    assert ei.value.field == "/randomization"
+
+
+def test_ranges_of_online_episodes_are_the_run_of_the_whole():
+    """In a factored model episode e draws from (seed, e) and its decisions are keyed (episode, time): the
+    returns of episodes 3..5 run alone are those of episodes 3..5 of a run of 0..5."""
+    from solver.queries.simulate import run_episodes
+
+    fm = factored_model(preset_spec("paper-4x4"))
+    pl = OnlinePlanner(fm, T=2, simulations=128, seed=3)
+    whole = run_episodes(fm, pl, 6, seed=5, horizon=10)
+    part = run_episodes(fm, pl, 3, seed=5, horizon=10, first=3)
+    for name in "GIK":
+        np.testing.assert_array_equal(getattr(whole, name)[3:], getattr(part, name))
+    assert len(set(np.round(whole.G, 9))) > 1  # the episodes differ (not one episode repeated)

@@ -20,7 +20,7 @@ from solver.model.presets import preset_spec
 from solver.model.spec import factored_model
 from solver.queries import temporal as tq
 from solver.queries.constrained import constrained
-from solver.queries.online import OnlinePlanner, simulate_online
+from solver.queries.online import OnlinePlanner
 from solver.queries.pareto import pareto
 from solver.queries.simulate import simulate
 from solver.queries.sustain import sustaining_bound
@@ -32,7 +32,7 @@ LIBRARY: dict[str, list[Any]] = {
     "pareto": [pareto, Planner.pareto],
     "sustaining_bound": [sustaining_bound, Planner.sustaining_bound],
     "simulate": [simulate, Planner.simulate],
-    "online": [OnlinePlanner.__init__, simulate_online],
+    "online": [OnlinePlanner.__init__],
     "task": [tq.task_m0, tq.task_weighted, tq.task_pareto, tq.task_budget, tq.task_sustain, tq.simulate_task],
 }
 # the service's solve has no subcommand: `solve` is the sweep
@@ -153,9 +153,9 @@ def _online(kw: dict[str, Any]) -> Any:
     """The online planner on paper-4x4 (kept factored), one short episode, with one parameter replaced."""
     kw = dict(kw)
     episodes = kw.pop("episodes", 1)
-    planner = OnlinePlanner(factored_model(preset_spec("paper-4x4")), **{"T": 1, "simulations": 8, "batch": 2,
-                                                                         "depth": 2, **kw})
-    return simulate_online(planner, episodes=episodes, horizon=1)
+    fm = factored_model(preset_spec("paper-4x4"))
+    planner = OnlinePlanner(fm, **{"T": 1, "simulations": 8, "batch": 2, "depth": 2, **kw})
+    return simulate(fm, planner, weights=planner.weights, episodes=episodes, horizon=1)
 
 
 @pytest.mark.parametrize("query", sorted(CALLS))
