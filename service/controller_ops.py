@@ -3,7 +3,8 @@ definition and run one of its calls.  No numerics here: the policy comes from th
 library controller; this module only maps the task's parameters onto them.
 
 Task parameters (``service.tasks.ControllerParams``, flat, so that an error's pointer lands on the request field it
-names): the definition ``T``, ``weights`` or ``budget``, ``randomization``, ``seed``; the call ``action``
+names): the definition ``T``, ``weights`` or ``budget``, ``randomization``, ``seed`` and ``online`` (an online
+controller: the solver process holds the model kept factored, never compiled); the call ``action``
 (``"create"``, ``"start"``, ``"step"``) with ``episode``, ``state``, ``observation``, ``u``.
 """
 
@@ -22,7 +23,7 @@ ProgressFn = Callable[[float, str], Any]
 PER_PLANNER = 16  # controllers kept per planner (a controller holds references into cached results only)
 
 _CONTROLLERS: weakref.WeakKeyDictionary[Any, LRUCache[str, Any]] = weakref.WeakKeyDictionary()
-DEFINITION_KEYS = ("T", "weights", "budget", "randomization", "seed")
+DEFINITION_KEYS = ("T", "weights", "budget", "randomization", "seed", "online")
 
 
 def _build(planner: Any, params: ControllerParams, progress: ProgressFn) -> Any:
@@ -30,6 +31,18 @@ def _build(planner: Any, params: ControllerParams, progress: ProgressFn) -> Any:
     from solver.queries.controller import Controller
 
     T = params.T
+    if params.online is not None:  # ``planner`` is the model kept factored (``worker.FactoredHost``)
+        from solver.queries.online import OnlinePlanner
+
+        w = params.weights or [0.7, 0.3]
+        try:
+            online = OnlinePlanner(planner.model, T=T, weights=(float(w[0]), float(w[1])),
+                                   convention=planner.convention, seed=params.seed, **params.online)
+        except InvalidOptionError as exc:  # a planner parameter sits under /online in the request
+            if exc.field.lstrip("/").split("/", 1)[0] in params.online:
+                raise InvalidOptionError("/online" + exc.field, exc.reason) from None
+            raise
+        return Controller(planner.model, online, seed=params.seed), None
     budget = params.budget
     if budget is None:
         w = params.weights
@@ -49,8 +62,10 @@ def _build(planner: Any, params: ControllerParams, progress: ProgressFn) -> Any:
     return ctl, {k: float(policy.objectives[k]) for k in ("G", "I", "K")}
 
 
-def controller_of(planner: Any, params: ControllerParams, progress: ProgressFn) -> tuple[Any, dict[str, float]]:
-    """The controller of a definition and its policy's exact ``G, I, K`` (built once per planner and definition)."""
+def controller_of(planner: Any, params: ControllerParams, progress: ProgressFn
+                  ) -> tuple[Any, dict[str, float] | None]:
+    """The controller of a definition and its policy's exact ``G, I, K`` (None for an online controller; built once
+    per planner and definition)."""
     key = json.dumps({k: getattr(params, k) for k in DEFINITION_KEYS}, sort_keys=True)
     cache = _CONTROLLERS.setdefault(planner, LRUCache(PER_PLANNER))
     if key in cache:

@@ -52,8 +52,24 @@ class BudgetQuery(_Request):
     tol: float = query_field("constrained", "tol")
 
 
+class OnlineQuery(_Request):
+    """The online planner's parameters (SPEC §10; ``solver.common.params``' ``online`` entries): the controller
+    then plans each decision from the observed state (``solver.queries.online.OnlinePlanner``) in the model kept
+    factored, so the model may be far beyond what the offline controllers enumerate."""
+
+    simulations: int = query_field("online", "simulations")
+    time_limit: Omittable[Annotated[float, Field(allow_inf_nan=False)]] = query_field("online", "time_limit")
+    depth: Omittable[int] = query_field("online", "depth")
+    batch: int = query_field("online", "batch")
+    race: float = query_field("online", "race", allow_inf_nan=False)
+    levels: int = query_field("online", "levels")
+    width: int = query_field("online", "width")
+    full_observation: bool = query_field("online", "full_observation")
+
+
 class ControllerCreateRequest(ModelSource):
-    """A controller of the weighted optimum (``weights``) or of a budget answer (``budget``) of ``M_T``."""
+    """A controller of the weighted optimum (``weights``) or of a budget answer (``budget``) of ``M_T``, or an
+    online controller (``online``: options planned at each decision at the weights, SPEC §10)."""
 
     T: int = query_field("solve", "T")
     weights: Omittable[Annotated[list[Weight], Field(min_length=2, max_length=2)]] = Field(
@@ -62,7 +78,10 @@ class ControllerCreateRequest(ModelSource):
     randomization: Literal["stationary", "mixture"] = Field(
         default="stationary", description="Budget answers: sample the stationary randomized policy at every "
         "decision, or draw one deterministic policy of the mixture per episode.")
-    seed: int = Field(default=0, ge=0, le=2**63 - 1, description="Seed of the draws the client does not supply.")
+    seed: int = Field(default=0, ge=0, le=2**63 - 1, description="Seed of the draws the client does not supply "
+                      "(an online controller: of its planner's draws).")
+    online: Omittable[OnlineQuery] = Field(default=None, description="Plan online instead (a model with a DBN: "
+                                           "factored, capture or rddl; any size).")
 
 
 class ControllerStepRequest(_Request):
@@ -106,6 +125,22 @@ class ControllerOption(_Closed):
     t: int
 
 
+class ControllerOnline(_Closed):
+    """The online planner an online controller runs (``OnlinePlanner.describe``)."""
+
+    simulations: int
+    time_limit: float | None
+    depth: int
+    batch: int
+    levels: int
+    width: int
+    race: float
+    seed: int
+    full_observation: bool
+    weights: list[float]
+    convention: str
+
+
 class ControllerMixtureItem(_Closed):
     probability: float
     option_at_x0: ControllerOption | None = None
@@ -124,13 +159,15 @@ class ControllerResponse(_Next):
     id: str
     model_id: str
     T: int
-    kind: Literal["deterministic", "randomized", "mixture"]
+    kind: Literal["deterministic", "randomized", "mixture", "online"]
     randomization: Literal["stationary", "mixture"]
     seed: int
     variables: list[str]
     modes: list[ControllerMode]
     mixture: list[ControllerMixtureItem] | None = None
-    objectives: Objectives = Field(description="Exact G, I, K at mu0 of the policy it runs.")
+    objectives: Objectives | None = Field(description="Exact G, I, K at mu0 of the policy it runs (null for an "
+                                          "online controller: its policy is planned as it runs).")
+    online: ControllerOnline | None = None
     created: float
 
 
@@ -274,7 +311,7 @@ def _view(planning: PlanningService, row: dict[str, Any]) -> dict[str, Any]:
     return {"id": row["id"], "model_id": row["model_id"], "T": d["T"], "kind": info["kind"],
             "randomization": d["randomization"], "seed": d["seed"], "variables": info["variables"],
             "modes": info["modes"], "mixture": info.get("mixture"), "objectives": info["objectives"],
-            "created": row["created"], **nxt}
+            "online": info.get("online"), "created": row["created"], **nxt}
 
 
 async def create(planning: PlanningService, tenant: str, req: ControllerCreateRequest) -> dict[str, Any]:
@@ -282,9 +319,17 @@ async def create(planning: PlanningService, tenant: str, req: ControllerCreateRe
     if req.budget is not None and req.weights is not None:
         raise ProblemError(422, "invalid-query", "Weights and a budget", "a controller runs one query",
                            [FieldError(pointer="/weights", detail="give weights or a budget, not both")])
+    if req.online is not None and req.budget is not None:
+        raise ProblemError(422, "invalid-query", "Online and a budget", "an online controller plans at weights",
+                           [FieldError(pointer="/online", detail="give online or a budget, not both")])
+    if req.online is not None and req.randomization != "stationary":
+        raise ProblemError(422, "invalid-query", "Online and a mixture", "an online controller draws no policy",
+                           [FieldError(pointer="/randomization", detail="an online controller is \"stationary\"")])
     definition = {"T": req.T, "weights": None if req.budget is not None else (req.weights or [0.7, 0.3]),
                   "budget": None if req.budget is None else req.budget.model_dump(mode="json"),
                   "randomization": req.randomization, "seed": req.seed}
+    if req.online is not None:  # only then, so an offline definition is stored as before
+        definition["online"] = req.online.model_dump(mode="json")
     planning._check_limits({"T": req.T})
     source = planning.source_of(req, tenant)
     res = await _run(planning, source, definition, {"action": "create"})

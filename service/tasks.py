@@ -105,8 +105,8 @@ class DescribeParams(Params):
 
 @dataclass(frozen=True, kw_only=True)
 class ControllerParams(Params):
-    """A controller's definition (``T``, ``weights`` or ``budget``, ``randomization``, ``seed``) and one call
-    (``action`` ``create`` / ``start`` / ``step`` with ``episode``, ``state``, ``observation``, ``u``)."""
+    """A controller's definition (``T``, ``weights`` or ``budget``, ``randomization``, ``seed``, ``online``) and one
+    call (``action`` ``create`` / ``start`` / ``step`` with ``episode``, ``state``, ``observation``, ``u``)."""
 
     op: ClassVar[str] = "controller"
     T: int
@@ -114,6 +114,7 @@ class ControllerParams(Params):
     budget: dict[str, Any] | None = None
     randomization: str
     seed: int
+    online: dict[str, Any] | None = None  # the online planner's parameters (controllers.OnlineQuery)
     action: str = "step"
     episode: int | None = None
     state: dict[str, Any] | None = None

@@ -30,6 +30,7 @@ from .tasks import (
     PARAMS,
     BatchParams,
     ConstrainedParams,
+    ControllerParams,
     DescribeParams,
     Params,
     ParetoParams,
@@ -115,19 +116,55 @@ class PlannerCache:
         key = str(cache_scope(source, mid))
         return mid, key, (None if key in self._lru else spec)
 
-    def get(self, source: dict[str, Any]) -> tuple[str, Any, bool]:
-        """(model id, Planner, cache hit)."""
+    def get(self, source: dict[str, Any], factored: bool = False) -> tuple[str, Any, bool]:
+        """(model id, Planner, cache hit); ``factored``: the model kept factored instead (``FactoredHost``, for
+        the online planner: nothing state-sized is built, so the state limit does not apply)."""
         where = source.get("where", "/model")
         try:
             mid, key, spec = self.resolve(source)
-            if spec is None:
+            if factored:
+                key += "#factored"
+                if key in self._lru:
+                    return mid, self._lru[key], True
+                if spec is None:  # the planner is cached: the spec is read again
+                    spec = _solver().preset_spec(source["preset"]) if source.get("preset") is not None \
+                        else source["spec"]
+                planner: Any = FactoredHost(_factored_model(spec, self.limits), self.convention)
+            elif spec is None:
                 return mid, self._lru[key], True
-            model = _load_model(spec, self.limits)
-            planner = _solver().Planner(model, convention=self.convention)
+            else:
+                planner = _solver().Planner(_load_model(spec, self.limits), convention=self.convention)
         except Exception as exc:  # noqa: BLE001 - every failure to read the client's model is the client's
             raise _Where(where, exc) from exc
         self._lru[key] = planner
         return mid, planner, False
+
+
+class FactoredHost:
+    """A model kept factored (``solver.model.spec.factored_model``) where the ops expect a planner: ``model``
+    (with ``summary()``) and the service's sensing ``convention``."""
+
+    def __init__(self, model: Any, convention: str) -> None:
+        self.model, self.convention = model, convention
+
+
+def _factored_model(spec: dict[str, Any], limits: dict[str, int]) -> Any:
+    """``solver.model.spec.factored_model`` under ``FACTORED_LIMITS`` with the service's own caps on the tables
+    (every limit but the number of states, which a factored model never lists)."""
+    from dataclasses import asdict
+
+    from solver.common.errors import InvalidModelError
+    from solver.model.spec import FACTORED_LIMITS, factored_model
+
+    if not isinstance(spec, dict):
+        raise InvalidModelError("", "a model spec is a JSON object")
+    own = {k: v for k, v in limits.items() if k != "max_states" and k in asdict(FACTORED_LIMITS)}
+    return factored_model(spec, limits=_limits({**asdict(FACTORED_LIMITS), **own}))
+
+
+def _online(task: Task) -> bool:
+    """A task of an online controller: its model is kept factored (``PlannerCache.get(factored=True)``)."""
+    return isinstance(task.params, ControllerParams) and task.params.online is not None
 
 
 def summary_of(planner: Any) -> dict[str, Any]:
@@ -343,7 +380,7 @@ def run_tasks(cache: PlannerCache, tasks: list[Task], progress: ProgressFn,
     t0 = time.perf_counter() if t0 is None else t0
     where = (tasks[0].source or {}).get("where", "/model")
     try:
-        mid, planner, hit = cache.get(tasks[0].source or {})
+        mid, planner, hit = cache.get(tasks[0].source or {}, factored=_online(tasks[0]))
     except _Where as w:
         err = _error(w.exc, w.where)
         if err.kind == "internal":

@@ -41,3 +41,24 @@ def drive(om: OptionModel, step: StepFn, seed: int, randomized: bool) -> tuple[l
         x = model.transitions.sample(x, a, rng)
         sense = list(ans["sense_next"])
     return trace, bool(model.terminal[x[0]])
+
+
+def drive_factored(fm: Any, step: StepFn, seed: int, horizon: int) -> tuple[list[TraceStep], bool]:
+    """The same for an online controller in a factored model (``solver.model.factored.FactoredMDP``), with
+    ``simulate(fm, planner, seed=s)``'s draws of episode 0: one generator seeded ``(s, 0)`` draws the initial state
+    (``fm.initial(1, rng)``), then per step ``n`` uniforms for the successor (``fm.sample(x, a, U=...)``)."""
+    rng = np.random.default_rng([seed, 0])
+    x = fm.initial(1, rng)
+    sense = list(fm.variables)
+    trace: list[TraceStep] = []
+    for tau in range(horizon):
+        if fm.is_terminal(x)[0]:
+            break
+        values = fm.state_values(x[0])
+        ans = step({v: values[v] for v in sense}, None)
+        assert not ans["terminal"]
+        assert ans["time"] == tau and ans["decision"] == (len(sense) == fm.n_vars or ans["step"] == 1)
+        trace.append(TraceStep(tau, ans["mode"], ans["t"], ans["step"], ans["decision"], values, ans["action"]))
+        x = fm.sample(x, np.array([fm.actions.index(ans["action"])]), U=rng.random(fm.n_vars)[:, None])
+        sense = list(ans["sense_next"])
+    return trace, bool(fm.is_terminal(x)[0])

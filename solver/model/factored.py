@@ -114,6 +114,15 @@ class FactoredMDP:
         """An upper bound on ``max |r_task(x, a)|`` (the sum of each term's largest magnitude)."""
         return float(sum(np.abs(t.table).max(initial=0.0) for t in self.task_terms))
 
+    def summary(self) -> dict[str, Any]:
+        """What the model is, JSON-friendly (``CompiledMDP.summary``'s keys where they exist without the joint:
+        ``n_states`` is the product of the domains, never listed)."""
+        return {"name": self.name, "n_states": self.n_states, "n_actions": self.n_actions,
+                "variables": list(self.variables), "domain_sizes": list(self.shape),
+                "objectives": list(self.objectives),
+                "modes": [{"name": m.name, "attended": [self.variables[i] for i in m.attended]} for m in self.modes],
+                "gamma": self.gamma, "kind": "factored", "transitions": "DBN"}
+
     # ------------------------------------------------------------------ states
     def state_of(self, values: Mapping[str, Any] | Sequence[Any]) -> np.ndarray:
         """Value indices of a state given by value names (a mapping, or a sequence in model order)."""

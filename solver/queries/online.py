@@ -158,7 +158,8 @@ class OnlinePlanner:
                  convention: str = _P["convention"].default, simulations: int = _P["simulations"].default,
                  time_limit: float | None = _P["time_limit"].default, depth: int | None = _P["depth"].default,
                  batch: int = _P["batch"].default, race: float = _P["race"].default, seed: int = _P["seed"].default,
-                 full_observation: bool = False, levels: int = _P["levels"].default, width: int = _P["width"].default,
+                 full_observation: bool = _P["full_observation"].default, levels: int = _P["levels"].default,
+                 width: int = _P["width"].default,
                  subpolicies: Sequence[FactoredSubPolicy] | None = None,
                  disaggregation: ProductWeights | None = None) -> None:
         if convention not in CONVENTIONS:
@@ -179,6 +180,8 @@ class OnlinePlanner:
             raise InvalidOptionError("/race", f"must be a number >= 0, got {race!r}")
         self.race = float(race)
         self.seed = check_int(seed, "/seed", 0)
+        if not isinstance(full_observation, bool | np.bool_):
+            raise InvalidOptionError("/full_observation", f"must be a boolean, got {full_observation!r}")
         self.full_observation = bool(full_observation)
         self.levels = check_int(levels, "/levels", 0)
         self.width = check_int(width, "/width", 1)

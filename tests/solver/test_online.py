@@ -19,6 +19,7 @@ from solver.model.spec import compile_spec, factored_model
 from solver.queries.controller import Controller
 from solver.queries.online import OnlinePlanner
 from solver.queries.simulate import simulate
+from tests.controller_driver import drive_factored
 from tests.random_models import random_factored_spec
 
 
@@ -249,26 +250,6 @@ def test_cli_online_refuses_an_explicit_model_by_kind(tmp_path, capsys):
 
 
 # ---------------------------------------------------------------------------------------------- one policy mechanism
-def _drive_factored(fm, ctrl, seed: int, horizon: int):
-    """The online controller stepped through the DBN with ``simulate``'s draws for a factored model (episode 0:
-    one generator seeded ``(seed, 0)``: the initial state, then ``n`` uniforms per step for the successor),
-    observing only what the controller asks to sense; the trace in ``TraceStep`` form."""
-    from solver.queries.simulate import TraceStep
-
-    rng = np.random.default_rng([seed, 0])
-    x = fm.initial(1, rng)
-    sense, state, trace = list(fm.variables), ctrl.start(0), []
-    for tau in range(horizon):
-        if fm.is_terminal(x)[0]:
-            break
-        values = fm.state_values(x[0])
-        out, state = ctrl.step(state, {v: values[v] for v in sense})
-        trace.append(TraceStep(tau, out.mode, out.t, out.step, out.decision, values, out.action))
-        x = fm.sample(x, np.array([fm.actions.index(out.action)]), U=rng.random(fm.n_vars)[:, None])
-        sense = list(out.sense_next)
-    return trace
-
-
 @pytest.mark.parametrize("full_observation", [False, True])
 def test_the_controller_and_simulate_run_one_online_policy(full_observation):
     """``Controller(fm, planner)`` driven with the simulator's draws answers, step for step, the trace of
@@ -277,9 +258,11 @@ def test_the_controller_and_simulate_run_one_online_policy(full_observation):
     fm = factored_model(preset_spec("paper-4x4"))
     pl = OnlinePlanner(fm, T=3, simulations=256, seed=4, full_observation=full_observation)
     sim = simulate(fm, pl, episodes=2, seed=11, horizon=14)
-    trace = _drive_factored(fm, Controller(fm, pl), 11, 14)
+    ctrl = Controller(fm, pl)
+    ep = ctrl.episode(0)
+    trace, terminal = drive_factored(fm, lambda obs, u: ep.step(obs, u).to_dict(), 11, 14)
     assert len(sim.trace) >= 5
-    assert [s.to_dict() for s in trace] == [s.to_dict() for s in sim.trace]
+    assert [s.to_dict() for s in trace] == [s.to_dict() for s in sim.trace] and terminal == sim.trace_terminal
     assert sim.policy_kind == "online" and sim.info["decisions"] >= 2
 
 

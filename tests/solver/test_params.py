@@ -62,6 +62,7 @@ def test_every_library_default_is_the_tables() -> None:
 
 
 def _request_models() -> dict[str, Any]:
+    from service.controllers import OnlineQuery
     from service.schemas import (
         ConstrainedRequest,
         ParetoRequest,
@@ -71,7 +72,7 @@ def _request_models() -> dict[str, Any]:
     )
 
     return {"solve": SolveRequest, "constrained": ConstrainedRequest, "pareto": ParetoRequest,
-            "sustaining_bound": SustainingBoundRequest, "simulate": SimulateRequest}
+            "sustaining_bound": SustainingBoundRequest, "simulate": SimulateRequest, "online": OnlineQuery}
 
 
 def _field_bounds(field: Any) -> dict[str, float]:

@@ -1,0 +1,150 @@
+"""/v1/controllers with ``online``: a robot creates an online controller and steps it exactly as an offline one.
+
+The reference is the library's ``simulate(fm, planner)`` of the same planner (same parameters, seed and draws):
+the service's steps, stateful or stateless, must reproduce its trace; the definition is stored, so a new server
+on the same store answers the next step as the first would have.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pytest
+
+from solver.model.presets import preset_spec
+from solver.model.spec import factored_model
+from solver.queries.online import OnlinePlanner
+from solver.queries.simulate import simulate
+from tests.controller_driver import drive_factored
+
+from .support import PAPER_X0, assert_problem, service_client
+
+ONLINE = {"simulations": 256, "batch": 16}
+SEED, WORLD, H = 4, 11, 12
+
+
+def _reference(T: int = 3, weights: tuple[float, float] = (0.6, 0.4), **online: Any):
+    fm = factored_model(preset_spec("paper-4x4"))
+    pl = OnlinePlanner(fm, T=T, weights=weights, seed=SEED, **{**ONLINE, **online})
+    return fm, simulate(fm, pl, weights=weights, episodes=1, seed=WORLD, horizon=H)
+
+
+def _create(client, **body: Any) -> dict[str, Any]:
+    r = client.post("/v1/controllers", json={"preset": "paper-4x4", "T": 3, "weights": [0.6, 0.4], "seed": SEED,
+                                             "online": ONLINE, **body})
+    assert r.status_code == 201, r.text
+    return r.json()
+
+
+def _stateful(client, cid: str):
+    def step(obs: dict[str, str], u: float | None) -> dict[str, Any]:
+        r = client.post(f"/v1/controllers/{cid}/step", json={"observation": obs})
+        assert r.status_code == 200, r.text
+        return r.json()
+    return step
+
+
+def _stateless(client, cid: str, token: str):
+    holder = {"token": token}
+
+    def step(obs: dict[str, str], u: float | None) -> dict[str, Any]:
+        r = client.post(f"/v1/controllers/{cid}/step", json={"observation": obs, "token": holder["token"]})
+        assert r.status_code == 200, r.text
+        holder["token"] = r.json()["token"]
+        return r.json()
+    return step
+
+
+def test_an_online_controller_reproduces_the_library_trace(client) -> None:
+    fm, ref = _reference()
+    c = _create(client)
+    assert c["kind"] == "online" and c["objectives"] is None and c["T"] == 3
+    assert c["online"]["simulations"] == 256 and c["online"]["weights"] == pytest.approx([0.6, 0.4])
+    assert c["sense_now"] == list(fm.variables) and not c["needs_draw"]
+    trace, terminal = drive_factored(fm, _stateful(client, c["id"]), WORLD, H)
+    assert len(trace) >= 5 and tuple(trace) == ref.trace and terminal == ref.trace_terminal
+    assert any(not s.full_sensing for s in trace)  # options longer than one step ran: attention was used
+    assert client.get(f"/v1/controllers/{c['id']}").json()["state"]["time"] == len(trace)
+    # stateless: the same episode again on tokens, the stored state untouched
+    e = client.post(f"/v1/controllers/{c['id']}/episodes", json={"episode": 0, "stateless": True}).json()
+    trace2, _ = drive_factored(fm, _stateless(client, c["id"], e["token"]), WORLD, H)
+    assert tuple(trace2) == ref.trace
+    assert client.get(f"/v1/controllers/{c['id']}").json()["state"]["time"] == len(trace)
+
+
+def test_the_full_observation_baseline_over_http(client) -> None:
+    fm, ref = _reference(full_observation=True)
+    c = _create(client, online={**ONLINE, "full_observation": True})
+    assert c["modes"] == [{"name": "full-observation", "attended": list(fm.variables)}]
+    trace, _ = drive_factored(fm, _stateful(client, c["id"]), WORLD, H)
+    assert tuple(trace) == ref.trace and all(s.full_sensing and s.t == 1 for s in trace)
+
+
+def test_bad_online_definitions_name_the_field(client) -> None:
+    budget = {"maximize": "G", "bounds": [{"objective": "K", "op": "<=", "value": 80.0}]}
+    base = {"preset": "paper-4x4", "T": 2}
+    for body, pointer in [
+        ({"online": {}, "budget": budget}, "/online"),
+        ({"online": {}, "randomization": "mixture"}, "/randomization"),
+        ({"online": {"simulations": 0}}, "/online/simulations"),
+        ({"online": {"time_limit": -1.0}}, "/online/time_limit"),
+        ({"online": {"levels": 99}}, "/online/levels"),
+        ({"online": {"frobnicate": 1}}, "/online/frobnicate"),
+        ({"online": {"full_observation": "yes"}}, "/online/full_observation"),
+        ({"online": None}, "/online"),
+    ]:
+        assert_problem(client.post("/v1/controllers", json={**base, **body}), 422, pointer)
+    explicit = {"kind": "explicit", "gamma": 0.9, "variables": [{"name": "x", "values": ["0"]}], "actions": ["a"],
+                "transitions": [], "objectives": {"r": []}, "sensing_costs": [1]}
+    assert_problem(client.post("/v1/controllers", json={"model": explicit, "T": 1, "online": {}}), 422,
+                   "/model/kind")
+    c = _create(client)
+    r = client.post(f"/v1/controllers/{c['id']}/step", json={"observation": {**PAPER_X0, "robot": "nowhere"}})
+    assert_problem(r, 422, "/observation/robot")
+
+
+def test_an_online_controller_is_durable(tmp_path) -> None:
+    """The definition is stored: a new server on the same store (its solver processes rebuild the planner from
+    it) answers the rest of a stateful episode as the library does."""
+    fm, ref = _reference()
+    steps: list[dict[str, Any]] = []
+
+    class Stop(Exception):
+        pass
+
+    with service_client(tmp_path, solver_workers=1) as client:
+        c = _create(client)
+        step = _stateful(client, c["id"])
+
+        def first_half(obs: dict[str, str], u: float | None) -> dict[str, Any]:
+            if len(steps) == 4:
+                raise Stop
+            steps.append(step(obs, u))
+            return steps[-1]
+
+        with pytest.raises(Stop):
+            drive_factored(fm, first_half, WORLD, H)
+    with service_client(tmp_path, solver_workers=1) as client:
+        assert client.get(f"/v1/controllers/{c['id']}").json()["state"]["time"] == 4
+        step = _stateful(client, c["id"])
+        recorded = iter(steps)  # the driver replays the first four answers, the new server answers the rest
+        trace, terminal = drive_factored(fm, lambda obs, u: next(recorded, None) or step(obs, u), WORLD, H)
+    assert len(trace) > 4 and tuple(trace) == ref.trace and terminal == ref.trace_terminal
+
+
+def test_an_online_controller_of_a_model_beyond_enumeration(tmp_path) -> None:
+    """SysAdmin 10 (2^50 states): the offline controller refuses the model at /model, the online one is created
+    and stepped (the model kept factored in the solver process)."""
+    pytest.importorskip("pyRDDLGym")
+    pytest.importorskip("rddlrepository")
+    spec = {"kind": "rddl", "domain": "SysAdmin_MDP_ippc2011", "instance": "10", "gamma": 0.9}
+    fm = factored_model(spec)
+    with service_client(tmp_path, solver_workers=1) as client:
+        assert client.post("/v1/controllers", json={"model": spec, "T": 2}).status_code == 422
+        r = client.post("/v1/controllers", json={"model": spec, "T": 2, "online": {"simulations": 128,
+                                                                                   "depth": 4}})
+        assert r.status_code == 201, r.text
+        c = r.json()
+        assert len(c["sense_now"]) == 50 and c["kind"] == "online"
+        trace, _ = drive_factored(fm, _stateful(client, c["id"]), 0, 3)
+    assert len(trace) == 3 and all(s.action in fm.actions for s in trace)
