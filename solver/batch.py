@@ -6,6 +6,8 @@
 - ``weight_grid(om, w_G, executor)``: the paper's weight sweep, one task per weight, the option model shared once.
 - ``sweep_T(om, T_max, executor)``: the weighted value for every ``T = 1..T_max`` (one task per ``T``) and the
   sustaining bound read off the curve.
+- ``simulate_episodes(fm, planner, episodes, executor)``: many evaluation episodes of an online planner at once,
+  ranges of ``chunk`` episodes as tasks (the planner shared once): ``simulate(fm, planner)``'s answer, to the bit.
 (``solver.queries.pricing.price_weights``, below ``solver.queries.pareto`` in the pipeline, is the Pareto search's
 parallel step.)
 
@@ -28,12 +30,15 @@ from .attention.options import OptionModel
 from .backends.base import Progress
 from .common.checks import check_int, check_task_weights, check_tol, normalise_weights
 from .common.errors import CancelledError, InvalidModelError, InvalidOptionError, PlannerError
+from .common.params import QUERY_PARAMS
 from .common.results import Status, jsonable
+from .model.factored import FactoredMDP
 from .model.presets import preset_spec
 from .model.spec import Limits, compile_spec, spec_id
 from .planner import Planner
 from .queries.grid import WeightGridPoint, WeightGridResult
 from .queries.policy import OptionPolicy
+from .queries.simulate import MAX_EPISODES, EpisodeReturns, SimulationResult, horizon_for, run_episodes, summarise
 from .queries.weighted import solve_weighted
 from .run.executor import Executor, LocalExecutor, Task, TaskFailed
 
@@ -408,6 +413,65 @@ def _sweep_task(om: OptionModel, args: tuple[int, float, tuple[float, float]]) -
     return _weighted_point(om, T, "dp", dp_tol, w)
 
 
-__all__ = ["QUERIES", "BatchItem", "BatchResult", "ItemOutcome", "TSweepResult", "WeightedPoint",
-           "build_planner", "parse_item", "run_batch", "run_query", "sweep_T",
+
+
+# ============================================================================== online evaluation episodes
+EPISODE_CHUNK = QUERY_PARAMS["online"]["chunk"].default  # episodes per task (fixed by the call, not the executor)
+
+
+def _episode_range(planner: Any, args: tuple[int, int, int, int]) -> EpisodeReturns:
+    """One task of ``simulate_episodes``: episodes ``first .. first + count - 1`` of the planner in its own model
+    (a shallow copy, so the decisions it records are this task's alone)."""
+    import copy
+
+    first, count, seed, horizon = args
+    pl = copy.copy(planner)
+    return run_episodes(pl.model, pl, count, seed=seed, horizon=horizon, first=first)
+
+
+def simulate_episodes(fm: FactoredMDP, planner: Any, episodes: int = QUERY_PARAMS["online"]["episodes"].default,
+                      seed: int = QUERY_PARAMS["online"]["seed"].default, horizon: int | None = None,
+                      executor: Executor | None = None, chunk: int = EPISODE_CHUNK,
+                      progress: Progress | None = None) -> SimulationResult:
+    """``simulate(fm, planner, ...)`` with its episodes run as tasks on an executor (SPEC §10).
+
+    In a factored model episode ``e`` draws from the generator of ``(seed, e)`` and its decisions are keyed
+    ``(e, time)``, so a range of episodes gives the same returns wherever it runs: the ranges of ``chunk``
+    episodes (the last one shorter) are concatenated in episode order and summarised once, the answer of
+    ``simulate`` at the planner's weights to the last bit (timings aside) on every executor, for every number of
+    workers and every ``chunk``.  The planner is shared once (``Executor.share``).  ``progress(fraction of ranges
+    done, message)`` returning ``False`` cancels the ranges left.
+    """
+    t0 = time.perf_counter()
+    if not isinstance(fm, FactoredMDP) or getattr(planner, "model", None) is not fm:
+        raise InvalidOptionError("/policy", "simulate_episodes runs an online planner in its own factored model "
+                                            "(planner.model)")
+    E = check_int(episodes, "/episodes", 1, MAX_EPISODES)
+    seed = check_int(seed, "/seed", 0)
+    chunk = check_int(chunk, "/chunk", 1)
+    h = horizon_for(fm) if horizon is None else check_int(horizon, "/horizon")
+    own = executor is None
+    ex: Executor = LocalExecutor() if executor is None else executor
+    ranges = [(first, min(chunk, E - first), seed, h) for first in range(0, E, chunk)]
+    try:
+        shared = ex.share(planner)
+        tasks = [ex.submit(_episode_range, shared, r) for r in ranges]
+        pending = list(tasks)
+        while pending:
+            _, pending = ex.wait(pending, timeout=POLL_S)
+            done = len(tasks) - len(pending)
+            if progress is not None and progress(done / len(tasks), f"episodes: {done} of {len(tasks)} ranges "
+                                                                    f"done") is False:
+                for t in pending:
+                    ex.cancel(t)
+                raise CancelledError("cancelled by the caller")
+        parts = [t.result() for t in tasks]
+    finally:
+        if own:
+            ex.close()
+    return summarise(fm, planner, parts, planner.weights, seed, h, time.perf_counter() - t0)
+
+
+__all__ = ["EPISODE_CHUNK", "QUERIES", "BatchItem", "BatchResult", "ItemOutcome", "TSweepResult", "WeightedPoint",
+           "build_planner", "parse_item", "run_batch", "run_query", "simulate_episodes", "sweep_T",
            "weight_grid"]

@@ -502,8 +502,8 @@ def print_simulate(d: dict[str, Any]) -> None:
 def cmd_online(args: argparse.Namespace) -> int:
     """Episodes of the online attention planner (``solver.queries.online``) in the model's own DBN sampler: the
     model is kept factored (no state is listed), so it may be far beyond what ``solve`` can enumerate."""
+    from .batch import simulate_episodes
     from .queries.online import OnlinePlanner
-    from .queries.simulate import simulate
 
     spec = _read_json(args.model) if args.model else preset_spec(args.preset)
     fm = factored_model(spec)
@@ -511,9 +511,13 @@ def cmd_online(args: argparse.Namespace) -> int:
                             simulations=args.simulations, time_limit=args.time_limit, depth=args.depth,
                             batch=args.batch, race=args.race, seed=args.seed, levels=args.levels, width=args.width,
                             full_observation=args.full_observation)
-    with ProgressBar(args.progress, "online") as bar:
-        res = simulate(fm, planner, weights=planner.weights, episodes=args.episodes, seed=args.seed,
-                       horizon=args.horizon, progress=bar.callback)
+    executor = _executor(args)  # ranges of episodes as tasks: the same answer on every executor
+    try:
+        with ProgressBar(args.progress, "online") as bar:
+            res = simulate_episodes(fm, planner, episodes=args.episodes, seed=args.seed, horizon=args.horizon,
+                                    executor=executor, chunk=args.chunk, progress=bar.callback)
+    finally:
+        executor.close()
     d = res.to_dict()
     if args.json:
         print(json.dumps(d, indent=2))
@@ -712,6 +716,8 @@ def _add_queries(sub: Any) -> None:
     _param(on, "online", "width", type=int)
     _param(on, "online", "seed", type=int)
     _param(on, "online", "episodes", type=int)
+    _param(on, "online", "chunk", type=int)
+    _add_executor(on)  # where the ranges of episodes run
     on.add_argument("--horizon", type=int, default=None, help="steps per episode (default: the truncation rule)")
     on.add_argument("--full-observation", action="store_true",
                     help="plan over actions at every step, every variable sensed at no cost (the baseline)")

@@ -112,6 +112,8 @@ QUERY_PARAMS: dict[str, dict[str, Param]] = {
         "seed": Param(0, "Seed of the planner's draws (with the decision's key, a decision is deterministic).",
                       ge=0, service_le=2**32 - 1),
         "episodes": Param(100, "Monte-Carlo episodes of the online controller.", ge=1, service_le=100_000),
+        "chunk": Param(8, "Episodes per task when the episodes run on an executor (a range of episodes gives the "
+                       "same returns wherever it runs: the answer does not depend on it).", ge=1, service_le=100_000),
         "full_observation": Param(False, "Plan over primitive actions at every step with every variable sensed "
                                   "at no cost (the baseline that prices attention)."),
     },

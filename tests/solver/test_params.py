@@ -12,6 +12,7 @@ from typing import Any
 import pytest
 
 from solver import Planner, build_capture
+from solver.batch import simulate_episodes
 from solver.cli import build_parser
 from solver.common.errors import InvalidOptionError
 from solver.common.params import QUERY_PARAMS, TOL_MIN
@@ -32,7 +33,7 @@ LIBRARY: dict[str, list[Any]] = {
     "pareto": [pareto, Planner.pareto],
     "sustaining_bound": [sustaining_bound, Planner.sustaining_bound],
     "simulate": [simulate, Planner.simulate],
-    "online": [OnlinePlanner.__init__],
+    "online": [OnlinePlanner.__init__, simulate_episodes],
     "task": [tq.task_m0, tq.task_weighted, tq.task_pareto, tq.task_budget, tq.task_sustain, tq.simulate_task],
 }
 # the service's solve has no subcommand: `solve` is the sweep
@@ -153,10 +154,10 @@ CALLS = {  # each query on the small model with one parameter replaced
 def _online(kw: dict[str, Any]) -> Any:
     """The online planner on paper-4x4 (kept factored), one short episode, with one parameter replaced."""
     kw = dict(kw)
-    episodes = kw.pop("episodes", 1)
+    runs = {k: kw.pop(k) for k in ("episodes", "chunk") if k in kw}
     fm = factored_model(preset_spec("paper-4x4"))
     planner = OnlinePlanner(fm, **{"T": 1, "simulations": 8, "batch": 2, "depth": 2, **kw})
-    return simulate(fm, planner, weights=planner.weights, episodes=episodes, horizon=1)
+    return simulate_episodes(fm, planner, **{"episodes": 1, **runs}, horizon=1)
 
 
 @pytest.mark.parametrize("query", sorted(CALLS))
