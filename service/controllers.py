@@ -33,6 +33,7 @@ from .schemas import (
     ObjectiveName,
     Objectives,
     Omittable,
+    OnlineQuery,
     Weight,
     _Closed,
     _Request,
@@ -50,21 +51,6 @@ class BudgetQuery(_Request):
     bounds: list[BoundConstraint] = Field(min_length=1, max_length=16)
     method: Literal["auto", "lp", "colgen"] = query_field("constrained", "method")
     tol: float = query_field("constrained", "tol")
-
-
-class OnlineQuery(_Request):
-    """The online planner's parameters (SPEC §10; ``solver.common.params``' ``online`` entries): the controller
-    then plans each decision from the observed state (``solver.queries.online.OnlinePlanner``) in the model kept
-    factored, so the model may be far beyond what the offline controllers enumerate."""
-
-    simulations: int = query_field("online", "simulations")
-    time_limit: Omittable[Annotated[float, Field(allow_inf_nan=False)]] = query_field("online", "time_limit")
-    depth: Omittable[int] = query_field("online", "depth")
-    batch: int = query_field("online", "batch")
-    race: float = query_field("online", "race", allow_inf_nan=False)
-    levels: int = query_field("online", "levels")
-    width: int = query_field("online", "width")
-    full_observation: bool = query_field("online", "full_observation")
 
 
 class ControllerCreateRequest(ModelSource):

@@ -218,6 +218,21 @@ class SustainingBoundRequest(ModelSource):
     weights: list[Weight] = query_field("sustaining_bound", "weights", min_length=2, max_length=2)
 
 
+class OnlineQuery(_Request):
+    """The online planner's parameters (SPEC §10; ``solver.common.params``' ``online`` entries): a controller or a
+    simulation then plans each decision from the observed state (``solver.queries.online.OnlinePlanner``) in the
+    model kept factored, so the model may be far beyond what the offline queries enumerate."""
+
+    simulations: int = query_field("online", "simulations")
+    time_limit: Omittable[Annotated[float, Field(allow_inf_nan=False)]] = query_field("online", "time_limit")
+    depth: Omittable[int] = query_field("online", "depth")
+    batch: int = query_field("online", "batch")
+    race: float = query_field("online", "race", allow_inf_nan=False)
+    levels: int = query_field("online", "levels")
+    width: int = query_field("online", "width")
+    full_observation: bool = query_field("online", "full_observation")
+
+
 class SimulateRequest(ModelSource):
     """Monte-Carlo estimates of the objectives of the weighted policy, with 95% intervals."""
 
@@ -227,6 +242,9 @@ class SimulateRequest(ModelSource):
     weights: list[Weight] = query_field("simulate", "weights", min_length=2, max_length=2)
     episodes: int = query_field("simulate", "episodes")
     seed: int = query_field("simulate", "seed")
+    online: Omittable[OnlineQuery] = Field(default=None, description="Episodes of the online planner instead of the "
+                                           "weighted optimum (a model with a DBN, any size; seed then also seeds "
+                                           "the planner's draws).")
 
 
 class ModelCreateRequest(_Body):
@@ -611,6 +629,10 @@ class TraceStep(_Closed):
 class SimulationDiagnostics(_Closed):
     steps_simulated: int | None = None
     sampler: str | None = None
+    decisions: int | None = Field(default=None, description="Online: decisions planned in all episodes.")
+    mean_decision_seconds: float | None = None
+    mean_decision_simulations: float | None = None
+    planner: dict[str, Any] | None = Field(default=None, description="Online: the planner's parameters.")
 
 
 class SimulateResponse(_Answer):

@@ -96,6 +96,7 @@ class SimulateParams(Params):
     weights: list[float]
     episodes: int
     seed: int
+    online: dict[str, Any] | None = None  # episodes of the online planner (schemas.OnlineQuery)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -114,7 +115,7 @@ class ControllerParams(Params):
     budget: dict[str, Any] | None = None
     randomization: str
     seed: int
-    online: dict[str, Any] | None = None  # the online planner's parameters (controllers.OnlineQuery)
+    online: dict[str, Any] | None = None  # the online planner's parameters (schemas.OnlineQuery)
     action: str = "step"
     episode: int | None = None
     state: dict[str, Any] | None = None

@@ -163,8 +163,9 @@ def _factored_model(spec: dict[str, Any], limits: dict[str, int]) -> Any:
 
 
 def _online(task: Task) -> bool:
-    """A task of an online controller: its model is kept factored (``PlannerCache.get(factored=True)``)."""
-    return isinstance(task.params, ControllerParams) and task.params.online is not None
+    """A task of the online planner (a controller or episodes): its model is kept factored
+    (``PlannerCache.get(factored=True)``)."""
+    return isinstance(task.params, ControllerParams | SimulateParams) and task.params.online is not None
 
 
 def summary_of(planner: Any) -> dict[str, Any]:
@@ -172,7 +173,13 @@ def summary_of(planner: Any) -> dict[str, Any]:
 
 
 def estimate_work(summary: dict[str, Any], op: str, params: Params) -> float:
-    """Work estimate ``states x T x modes`` (times the extra factor of the query kind)."""
+    """Work estimate ``states x T x modes`` (times the extra factor of the query kind); online episodes:
+    ``episodes x simulations per decision x T`` (the particles of one decision per option length's worth of
+    steps; no state is enumerated)."""
+    online = getattr(params, "online", None)
+    if online is not None:
+        sims = float(online.get("simulations") or 4096)
+        return float(getattr(params, "episodes", 1)) * sims * float(getattr(params, "T", 1))
     states = float(summary.get("n_states", 1))
     modes = float(max(1, len(summary.get("modes", [])) or 1))
     T = float(getattr(params, "T", None) or getattr(params, "T_max", None) or 1)
@@ -284,6 +291,13 @@ def op_sustaining_bound(planner: Any, params: SustainParams, progress: ProgressF
 
 
 def op_simulate(planner: Any, params: SimulateParams, progress: ProgressFn) -> dict[str, Any]:
+    if params.online is not None:  # ``planner`` is the model kept factored (``FactoredHost``)
+        from solver.queries.simulate import simulate
+
+        w = _weights(params)
+        online = controller_ops.online_planner(planner, params.T, w, params.seed, params.online)
+        return _dict(simulate(planner.model, online, weights=w, episodes=params.episodes, seed=params.seed,
+                              progress=progress))
     res = planner.simulate(T=params.T, weights=_weights(params), episodes=params.episodes, seed=params.seed,
                            progress=progress)
     return {"kind": "estimate", **_dict(res)}
@@ -337,7 +351,7 @@ def _error(exc: BaseException, where: str) -> TaskError:
 
 def _to_cluster(task: Task) -> bool:
     """A planning job that the configured executor runs on the Ray cluster (``op_job_on_cluster``)."""
-    return task.job and task.op in cluster.CLUSTER_OPS and cluster.on_cluster()
+    return task.job and task.op in cluster.CLUSTER_OPS and not _online(task) and cluster.on_cluster()
 
 
 def run_task(cache: PlannerCache, task: Task, progress: ProgressFn) -> Answer:

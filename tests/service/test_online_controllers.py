@@ -148,3 +148,19 @@ def test_an_online_controller_of_a_model_beyond_enumeration(tmp_path) -> None:
         assert len(c["sense_now"]) == 50 and c["kind"] == "online"
         trace, _ = drive_factored(fm, _stateful(client, c["id"]), 0, 3)
     assert len(trace) == 3 and all(s.action in fm.actions for s in trace)
+
+
+def test_online_episodes_over_http_are_the_library_simulation(client) -> None:
+    """``POST /v1/simulate`` with ``online``: the episodes of the same planner (its seed the request's) as the
+    library's ``simulate(fm, planner)``, estimates and trace; its bad fields are 422s naming them."""
+    fm = factored_model(preset_spec("paper-4x4"))
+    pl = OnlinePlanner(fm, T=2, weights=(0.6, 0.4), seed=7, **ONLINE)
+    ref = simulate(fm, pl, weights=(0.6, 0.4), episodes=3, seed=7).to_dict()
+    r = client.post("/v1/simulate", json={"preset": "paper-4x4", "T": 2, "weights": [0.6, 0.4], "episodes": 3,
+                                          "seed": 7, "online": ONLINE})
+    assert r.status_code == 200, r.text
+    got = r.json()
+    assert got["policy_kind"] == "online" and got["estimates"] == ref["estimates"] and got["trace"] == ref["trace"]
+    assert got["info"]["decisions"] == ref["info"]["decisions"] > 3
+    for online, pointer in [({"simulations": 0}, "/online/simulations"), ({"x": 1}, "/online/x")]:
+        assert_problem(client.post("/v1/simulate", json={"preset": "paper-4x4", "online": online}), 422, pointer)

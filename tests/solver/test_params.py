@@ -63,9 +63,9 @@ def test_every_library_default_is_the_tables() -> None:
 
 
 def _request_models() -> dict[str, Any]:
-    from service.controllers import OnlineQuery
     from service.schemas import (
         ConstrainedRequest,
+        OnlineQuery,
         ParetoRequest,
         SimulateRequest,
         SolveRequest,

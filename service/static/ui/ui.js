@@ -259,9 +259,20 @@ async function constrained() {
 
 function cellOf(v) { const m = /^\((\d+),(\d+)\)$/.exec(String(v)); return m ? [Number(m[1]), Number(m[2])] : null; }
 
+function stepText() {  // what the policy did at this step, on any model (the grid is drawn for capture worlds only)
+  const s = state.trace[state.at];
+  if (!s) return;
+  const mode = (state.summary.modes || []).find((m) => m.name === s.mode);
+  const sensed = s.full_sensing ? state.summary.variables : (mode ? mode.attended : []);
+  $("step-text").textContent = `step ${s.time}: option (${s.mode}, ${s.t}) step ${s.step}, action ${s.action}, ` +
+    `sensing ${s.full_sensing ? "everything" : sensed.join("+")}` + (s.step === 1 ? " (a decision)" : "") +
+    (state.at === state.trace.length - 1 && state.terminal ? " (then the episode ends)" : "");
+}
+
 function drawGrid() {
   const svg = $("grid"); svg.innerHTML = "";
   const spec = state.spec;
+  stepText();
   if (!spec || spec.kind !== "capture" || !state.trace.length) return;
   const n = Math.max(spec.rows, spec.cols), size = Math.floor(340 / n);
   const walls = new Set((spec.walls || []).map((w) => `${w[0]},${w[1]}`));
@@ -285,9 +296,6 @@ function drawGrid() {
   };
   state.summary.variables.slice(1).forEach((v, i) => put(v, String(i + 1), "agent", size / 6));
   put(state.summary.variables[0], "R", "robot", -size / 6);
-  $("step-text").textContent = `step ${s.time}: option (${s.mode}, ${s.t}) step ${s.step}, action ${s.action}, ` +
-    `sensing ${s.full_sensing ? "everything" : [...sensed].join("+")}` +
-    (state.at === state.trace.length - 1 && state.terminal ? " (then every agent is captured)" : "");
 }
 
 // The controller is told, at each step, only the variables it asked to sense (sense_now, then each answer's
@@ -316,12 +324,26 @@ async function show() {
   try { await controllerStep(); showSensing(); } catch (e) { fail($("sense-text"), e); }
 }
 
+// The episode's own totals (one episode: the estimates are its discounted sums): the task reward earned and the
+// sensing cost paid, which attention lowers by what the sustaining steps leave unsensed.
+function episodeSum(r) {
+  const e = r.estimates, online = r.policy_kind === "online";
+  $("episode-sum").textContent = `${online ? "online planner" : `offline policy of M_${r.T}`}, ${r.trace.length} ` +
+    `steps: task reward G = ${fmt(e.G.mean)}, sensing cost paid K = ${fmt(e.K.mean)} (saved I = ${fmt(e.I.mean)}),` +
+    ` discounted` + (online ? `; ${r.info.decisions} decisions, ` +
+    `${fmt(r.info.mean_decision_simulations, 0)} particles and ${fmt(r.info.mean_decision_seconds, 3)} s each` : "");
+}
+
 async function play() {
   try {
+    const seed = Number($("seed").value);
     const body = { ...source(), T: Number($("T").value), weights: weights() };
-    const r = await api("POST", "/v1/simulate", { ...body, episodes: 1, seed: Number($("seed").value) });
-    state.controller = await api("POST", "/v1/controllers", body);
+    // online: the planner's draws are seeded by the episode's seed, so the controller plans what the episode did
+    if ($("online").checked) Object.assign(body, { online: { simulations: Number($("sims").value) } });
+    const r = await api("POST", "/v1/simulate", { ...body, episodes: 1, seed });
+    state.controller = await api("POST", "/v1/controllers", body.online ? { ...body, seed } : body);
     state.answers = []; state.trace = r.trace; state.terminal = r.trace_terminal; state.at = 0;
+    episodeSum(r);
     await show();
   } catch (e) { fail($("step-text"), e); }
 }
