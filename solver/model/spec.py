@@ -964,21 +964,70 @@ def _objective(v: Any, where: str, space: _Space, actions: tuple[str, ...],
             full[i] = space.shape[i]
         contrib = np.broadcast_to(np.transpose(tab, order).reshape(full), space.shape).reshape(-1)
         R[list(acts)] += contrib
-    if terminal.any():
-        bad = np.argwhere(R[:, terminal] != 0)
-        if bad.size:
-            a, k = (int(x) for x in bad[0])
-            s = int(np.flatnonzero(terminal)[k])
-            idx = np.unravel_index(s, space.shape)
-            for t, term in enumerate(terms):
-                val = float(term.table[tuple(int(idx[i]) for i in term.vars)])
-                if a in term.actions and val != 0:
-                    _fail(_at(where, "terms", t, "table"),
-                          f"reward {val} in terminal state {space.values_of(s)} (action {actions[a]!r}); "
-                          f"every reward is 0 in terminal states (SPEC §1): include the variables that "
-                          f"define the terminal set in this term and give 0 on terminal combinations")
-            _fail(where, f"non-zero reward in terminal state {space.values_of(s)}")  # pragma: no cover
+    _terminal_rewards(terms, tuple(range(len(space.shape))), terminal.reshape(space.shape), space, actions, where,
+                      space.n)
     return R
+
+
+def _terminal_rewards(terms: Sequence[_Term], tvars: tuple[int, ...], ttable: np.ndarray, space: _Space,
+                      actions: tuple[str, ...], where: str, max_points: int) -> None:
+    """SPEC §1's rule on rewards, the one check of ``compile_spec`` and ``factored_model``: an objective's reward --
+    the sum of its terms, for every action -- is 0 in every terminal state (``x`` terminal iff
+    ``ttable[x_tvars]``).  Checked on the variables the terms and the terminal set mention, never the others:
+    every terminal combination of ``tvars`` with every value of the terms' other variables, when there are at most
+    ``max_points`` of them; beyond, each term must be 0 wherever the state is terminal (which implies the rule),
+    and a term that is not is refused, since the sum cannot be checked without enumerating.  The error names the
+    first term with a non-zero value at the first offending state."""
+    if not np.any(ttable):
+        return
+    pos = {v: j for j, v in enumerate(tvars)}
+    rest = sorted({i for t in terms for i in t.vars} - set(tvars))
+    term_rows = np.argwhere(ttable)  # the terminal combinations of tvars
+    n_rest = math.prod(space.shape[i] for i in rest)
+
+    def points(rows: np.ndarray, others: list[int]) -> np.ndarray:
+        """Full states (value indices; variables mentioned nowhere at 0) of every row x every value of others."""
+        grid = np.indices([space.shape[i] for i in others]).reshape(len(others), -1).T if others \
+            else np.zeros((1, 0), dtype=np.int64)
+        X = np.zeros((rows.shape[0] * grid.shape[0], len(space.shape)), dtype=np.int64)
+        X[:, list(tvars)] = np.repeat(rows, grid.shape[0], axis=0)
+        if others:
+            X[:, others] = np.tile(grid, (rows.shape[0], 1))
+        return X
+
+    def fail_at(t: int, a: int, x: np.ndarray, val: float, mentioned: list[int]) -> None:
+        state = {space.variables[i]: space.domains[i][int(x[i])] for i in sorted(mentioned)}
+        what = "terminal state" if len(mentioned) == len(space.shape) else "terminal states with"
+        _fail(_at(where, "terms", t, "table"),
+              f"reward {val} in {what} {state} (action {actions[a]!r}); every reward is 0 in terminal states "
+              f"(SPEC §1): include the variables that define the terminal set in this term and give 0 on "
+              f"terminal combinations")
+
+    if term_rows.shape[0] * n_rest <= max_points:  # the rule itself: the sum of the terms
+        X = points(term_rows, rest)
+        mentioned = sorted(set(tvars) | set(rest))
+        for a in range(len(actions)):
+            vals = [(t, term.table[tuple(X[:, i] for i in term.vars)]) for t, term in enumerate(terms)
+                    if a in term.actions]
+            total = sum((v for _, v in vals), np.zeros(X.shape[0]))
+            bad = np.flatnonzero(total != 0)
+            if bad.size:
+                k = int(bad[0])
+                t, v = next((t, v) for t, v in vals if v[k] != 0)
+                fail_at(t, a, X[k], float(v[k]), mentioned)
+        return
+    for t, term in enumerate(terms):  # too many combinations: each term alone must vanish on terminal states
+        others = [i for i in term.vars if i not in pos]
+        if term_rows.shape[0] * math.prod(space.shape[i] for i in others) > max_points:
+            _too_large(_at(where, "terms", t), f"checking that this term is 0 in every terminal state needs "
+                                               f"{term_rows.shape[0]} terminal combinations x the values of "
+                                               f"{[space.variables[i] for i in others]}: more than {max_points}")
+        X = points(term_rows, others)
+        v = term.table[tuple(X[:, i] for i in term.vars)]
+        bad = np.flatnonzero(v != 0)
+        if bad.size:
+            k = int(bad[0])
+            fail_at(t, term.actions[0], X[k], float(v[k]), sorted(set(tvars) | set(others)))
 
 
 # ============================================================================ canonical form and id
@@ -1198,7 +1247,8 @@ def _factored_general(d: Mapping[str, Any], limits: Limits) -> FactoredMDP:
     for i, f in enumerate(dbn.factors):
         check_table(_at("/transitions", space.variables[i]), f"the CPT of {space.variables[i]}",
                     (len(actions),) + f.tables[0].shape, limits)
-    rewards = tuple(_reward_terms(objectives[o], _at("/objectives", o), space, actions, limits) for o in obj_names)
+    rewards = tuple(_reward_terms(objectives[o], _at("/objectives", o), space, actions, limits, tvars, ttable)
+                    for o in obj_names)
     return FactoredMDP(variables=space.variables, domains=space.domains, actions=actions, dbn=dbn, rewards=rewards,
                        objectives=obj_names, terminal_vars=tvars, terminal_table=ttable, initial_states=states,
                        initial_probs=probs, gamma=gamma, sensing_costs=costs, modes=modes, task=task,
@@ -1273,8 +1323,8 @@ def _initial_states(d: Mapping[str, Any], space: _Space) -> tuple[np.ndarray, np
     return np.array(rows, dtype=np.int64), np.array(ps) / total
 
 
-def _reward_terms(v: Any, where: str, space: _Space, actions: tuple[str, ...], limits: Limits
-                  ) -> tuple[RewardTerm, ...]:
+def _reward_terms(v: Any, where: str, space: _Space, actions: tuple[str, ...], limits: Limits,
+                  tvars: tuple[int, ...], ttable: np.ndarray) -> tuple[RewardTerm, ...]:
     """An objective's terms, merged by variable set: ``table[a, x_vars]`` with ``vars`` in model order."""
     if _is_seq(v):
         _fail(where, "an objective listed state by state enumerates the states; the joint-free form needs "
@@ -1283,6 +1333,7 @@ def _reward_terms(v: Any, where: str, space: _Space, actions: tuple[str, ...], l
     _fields(e0, where, ("terms",))
     na = len(actions)
     merged: dict[tuple[int, ...], np.ndarray] = {}
+    raw: list[_Term] = []
     for t, item in enumerate(_list(e0["terms"], _at(where, "terms"))):
         w = _at(where, "terms", t)
         e = _obj(item, w, "an object {\"vars\": [...], \"action\": ..., \"table\": ...}")
@@ -1301,4 +1352,7 @@ def _reward_terms(v: Any, where: str, space: _Space, actions: tuple[str, ...], l
         key = tuple(tv[k] for k in order)
         acc = merged.setdefault(key, np.zeros((na,) + tuple(space.shape[i] for i in key)))
         acc[acts] += np.transpose(tab, order)[None]
+        raw.append(_Term(vars=tuple(tv), actions=tuple(acts), table=tab))
+    # SPEC §1's zero reward in terminal states, on as many points as compile_spec may list (never the joint)
+    _terminal_rewards(raw, tvars, ttable, space, actions, where, Limits().max_states)
     return tuple(RewardTerm(k, tab) for k, tab in merged.items())

@@ -297,3 +297,60 @@ def test_ranges_of_online_episodes_are_the_run_of_the_whole():
     for name in "GIK":
         np.testing.assert_array_equal(getattr(whole, name)[3:], getattr(part, name))
     assert len(set(np.round(whole.G, 9))) > 1  # the episodes differ (not one episode repeated)
+
+
+# ---------------------------------------------------------------------------------------------- terminal rewards
+def _terminal_seeds() -> list[int]:
+    return [s for s in range(12) if "terminal" in random_factored_spec(s)][:5]
+
+
+@pytest.mark.parametrize("seed", _terminal_seeds())
+def test_a_reward_in_a_terminal_state_is_refused_by_both_builders_at_the_same_field(seed):
+    """SPEC §1: every reward is 0 in terminal states.  A term given a non-zero value on a terminal combination (by
+    construction: the combination of a conjunct of the terminal set) is refused by compile_spec and by
+    factored_model alike, at that term's table; two terms that cancel there are accepted by both (the rule is on
+    the sum)."""
+    import copy
+
+    spec = random_factored_spec(seed)
+    names = [v["name"] for v in spec["variables"]]
+    conj = spec["terminal"]["any_of"][0]
+    tv = sorted(conj, key=names.index)
+    table = np.zeros(tuple(len(spec["variables"][names.index(v)]["values"]) for v in tv))
+    table[tuple(int(conj[v]) for v in tv)] = 1.5
+    bad = copy.deepcopy(spec)
+    bad["objectives"]["task"]["terms"].append({"vars": tv, "table": table})
+    k = len(bad["objectives"]["task"]["terms"]) - 1
+    for build in (compile_spec, factored_model):
+        with pytest.raises(InvalidModelError) as ei:
+            build(bad)
+        assert ei.value.field == f"/objectives/task/terms/{k}/table", (build.__name__, ei.value)
+        assert "terminal" in ei.value.reason
+    fine = copy.deepcopy(bad)
+    fine["objectives"]["task"]["terms"].append({"vars": tv, "table": -table})
+    compile_spec(fine)
+    factored_model(fine)
+
+
+def _wide_spec(term_vars: list[list[str]], table_of) -> dict:
+    """22 binary variables (2^22 states: beyond what the sum check lists), terminal when v0 = 1."""
+    names = [f"v{i}" for i in range(22)]
+    return {"kind": "factored", "gamma": 0.9, "variables": [{"name": n, "values": ["0", "1"]} for n in names],
+            "actions": ["a"], "transitions": {n: {"parents": [], "cpt": {"default": [0.5, 0.5]}} for n in names},
+            "objectives": {"task": {"terms": [{"vars": vs, "table": table_of(vs)} for vs in term_vars]}},
+            "x0": ["0"] * 22, "sensing_costs": [1.0] * 22, "terminal": {"any_of": [{"v0": "1"}]},
+            "modes": [{"name": "m", "attended": ["v0", "v1"]}]}
+
+
+def test_terminal_rewards_of_a_model_beyond_enumeration_are_checked_term_by_term():
+    """Too many terminal states to sum the terms over (2^21 with v0 = 1): each term must be 0 wherever v0 = 1 --
+    a term over (v0, vi) that is, is accepted; a term over vi alone is non-zero in terminal states and refused at
+    its table."""
+    ok = _wide_spec([["v0", f"v{i}"] for i in range(1, 22)], lambda vs: [[0.0, 1.0], [0.0, 0.0]])
+    fm = factored_model(ok)
+    assert fm.n_states == 2 ** 22
+    bad = _wide_spec([["v0", f"v{i}"] for i in range(1, 21)] + [["v21"]],
+                     lambda vs: [[0.0, 1.0], [0.0, 0.0]] if len(vs) == 2 else [0.0, 1.0])
+    with pytest.raises(InvalidModelError) as ei:
+        factored_model(bad)
+    assert ei.value.field == "/objectives/task/terms/20/table" and "terminal" in ei.value.reason
