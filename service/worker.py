@@ -173,13 +173,19 @@ def summary_of(planner: Any) -> dict[str, Any]:
 
 
 def estimate_work(summary: dict[str, Any], op: str, params: Params) -> float:
-    """Work estimate ``states x T x modes`` (times the extra factor of the query kind); online episodes:
-    ``episodes x simulations per decision x T`` (the particles of one decision per option length's worth of
-    steps; no state is enumerated)."""
+    """Work estimate ``states x T x modes`` (times the extra factor of the query kind).  Online episodes enumerate
+    no state: their particle-steps, ``episodes x decisions x simulations x depth`` with ``depth`` the rollouts'
+    (default ``solver.queries.online.default_depth``) and an episode's decisions taken as ``depth / T``, counted
+    ten units each (a particle-step costs about ten times a state of a DP sweep)."""
     online = getattr(params, "online", None)
     if online is not None:
-        sims = float(online.get("simulations") or 4096)
-        return float(getattr(params, "episodes", 1)) * sims * float(getattr(params, "T", 1))
+        from solver.common.params import QUERY_PARAMS
+        from solver.queries.online import default_depth
+
+        T = float(getattr(params, "T", 1) or 1)
+        depth = float(online.get("depth") or default_depth(float(summary["gamma"])))
+        sims = float(online.get("simulations", QUERY_PARAMS["online"]["simulations"].default))
+        return 10.0 * float(getattr(params, "episodes", 1)) * max(1.0, depth / T) * sims * depth
     states = float(summary.get("n_states", 1))
     modes = float(max(1, len(summary.get("modes", [])) or 1))
     T = float(getattr(params, "T", None) or getattr(params, "T_max", None) or 1)

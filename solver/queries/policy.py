@@ -10,12 +10,18 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from functools import partial
 from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
 from ..attention.options import OptionModel
 from ..model.compiled import CompiledMDP
+
+
+def _flat_terminal(model: CompiledMDP, X: np.ndarray) -> np.ndarray:
+    """Terminal flags of full states ``(E, n)`` of a compiled model."""
+    return model.terminal[np.ravel_multi_index(tuple(np.asarray(X).T), model.shape)]
 
 
 @runtime_checkable
@@ -71,8 +77,7 @@ class OptionView:
                    tuple(tuple(s.abstraction.shape) for s in subs),
                    tuple(np.asarray(s.action_of_y, dtype=np.int64) for s in subs), np.asarray(om.saving, dtype=float),
                    np.arange(n) // om.T, np.arange(n) % om.T + 1, np.full(n, -1, dtype=np.int64),
-                   lambda X: m.terminal[np.ravel_multi_index(tuple(np.asarray(X).T), m.shape)], m.full_cost,
-                   om.convention)
+                   partial(_flat_terminal, m), m.full_cost, om.convention)
 
     @property
     def n_options(self) -> int:

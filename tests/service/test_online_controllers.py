@@ -164,3 +164,17 @@ def test_online_episodes_over_http_are_the_library_simulation(client) -> None:
     assert got["info"]["decisions"] == ref["info"]["decisions"] > 3
     for online, pointer in [({"simulations": 0}, "/online/simulations"), ({"x": 1}, "/online/x")]:
         assert_problem(client.post("/v1/simulate", json={"preset": "paper-4x4", "online": online}), 422, pointer)
+
+
+def test_many_online_episodes_become_a_job(client) -> None:
+    """The work estimate of online episodes counts their particle-steps (no state is enumerated): 200 episodes of
+    4096 simulations a decision go to a job (202 + Location), which then succeeds with the library's answer."""
+    from .support import wait_job
+
+    body = {"preset": "paper-4x4", "T": 2, "weights": [0.6, 0.4], "episodes": 200, "seed": 1,
+            "online": {"simulations": 4096, "depth": 3}}
+    r = client.post("/v1/simulate", json=body)
+    assert r.status_code == 202, r.text
+    job = wait_job(client, r.headers["Location"], timeout=300)
+    assert job["status"] == "succeeded", job
+    assert job["result"]["policy_kind"] == "online" and job["result"]["episodes"] == 200
