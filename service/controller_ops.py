@@ -26,28 +26,14 @@ _CONTROLLERS: weakref.WeakKeyDictionary[Any, LRUCache[str, Any]] = weakref.WeakK
 DEFINITION_KEYS = ("T", "weights", "budget", "randomization", "seed", "online")
 
 
-def online_planner(host: Any, T: int, weights: tuple[float, float], seed: int, online: dict[str, Any]) -> Any:
-    """The ``OnlinePlanner`` of a request's ``online`` parameters on a model kept factored (``worker.FactoredHost``:
-    its model and the service's sensing convention); an error of a planner parameter names ``/online/<name>``."""
-    from solver.common.errors import InvalidOptionError
-    from solver.queries.online import OnlinePlanner
-
-    try:
-        return OnlinePlanner(host.model, T=T, weights=weights, convention=host.convention, seed=seed, **online)
-    except InvalidOptionError as exc:  # a planner parameter sits under /online in the request
-        if exc.field.lstrip("/").split("/", 1)[0] in online:
-            raise InvalidOptionError("/online" + exc.field, exc.reason) from None
-        raise
-
-
 def _build(planner: Any, params: ControllerParams, progress: ProgressFn) -> Any:
     from solver.common.errors import InvalidOptionError
     from solver.queries.controller import Controller
 
     T = params.T
-    if params.online is not None:  # ``planner`` is the model kept factored (``worker.FactoredHost``)
+    if params.online is not None:  # ``planner`` is the model kept factored (``solver.batch.FactoredHost``)
         w = params.weights or [0.7, 0.3]
-        online = online_planner(planner, T, (float(w[0]), float(w[1])), params.seed, params.online)
+        online = planner.online_planner(T, (float(w[0]), float(w[1])), params.seed, params.online)
         return Controller(planner.model, online, seed=params.seed), None
     budget = params.budget
     if budget is None:

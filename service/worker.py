@@ -129,7 +129,7 @@ class PlannerCache:
                 if spec is None:  # the planner is cached: the spec is read again
                     spec = _solver().preset_spec(source["preset"]) if source.get("preset") is not None \
                         else source["spec"]
-                planner: Any = FactoredHost(_factored_model(spec, self.limits), self.convention)
+                planner: Any = _factored_host(spec, self.limits, self.convention)
             elif spec is None:
                 return mid, self._lru[key], True
             else:
@@ -140,26 +140,16 @@ class PlannerCache:
         return mid, planner, False
 
 
-class FactoredHost:
-    """A model kept factored (``solver.model.spec.factored_model``) where the ops expect a planner: ``model``
-    (with ``summary()``) and the service's sensing ``convention``."""
-
-    def __init__(self, model: Any, convention: str) -> None:
-        self.model, self.convention = model, convention
-
-
-def _factored_model(spec: dict[str, Any], limits: dict[str, int]) -> Any:
-    """``solver.model.spec.factored_model`` under ``FACTORED_LIMITS`` with the service's own caps on the tables
-    (every limit but the number of states, which a factored model never lists)."""
-    from dataclasses import asdict
-
+def _factored_host(spec: dict[str, Any], limits: dict[str, int], convention: str) -> Any:
+    """``solver.batch.FactoredHost`` of a spec kept factored under the service's caps on its tables (no state
+    limit: ``solver.model.spec.factored_limits``)."""
+    from solver.batch import FactoredHost
     from solver.common.errors import InvalidModelError
-    from solver.model.spec import FACTORED_LIMITS, factored_model
+    from solver.model.spec import factored_limits, factored_model
 
     if not isinstance(spec, dict):
         raise InvalidModelError("", "a model spec is a JSON object")
-    own = {k: v for k, v in limits.items() if k != "max_states" and k in asdict(FACTORED_LIMITS)}
-    return factored_model(spec, limits=_limits({**asdict(FACTORED_LIMITS), **own}))
+    return FactoredHost(factored_model(spec, limits=factored_limits(_limits(limits))), convention)
 
 
 def _online(task: Task) -> bool:
@@ -297,13 +287,9 @@ def op_sustaining_bound(planner: Any, params: SustainParams, progress: ProgressF
 
 
 def op_simulate(planner: Any, params: SimulateParams, progress: ProgressFn) -> dict[str, Any]:
-    if params.online is not None:  # ``planner`` is the model kept factored (``FactoredHost``)
-        from solver.queries.simulate import simulate
-
-        w = _weights(params)
-        online = controller_ops.online_planner(planner, params.T, w, params.seed, params.online)
-        return _dict(simulate(planner.model, online, weights=w, episodes=params.episodes, seed=params.seed,
-                              progress=progress))
+    if params.online is not None:  # ``planner`` is the model kept factored (``solver.batch.FactoredHost``)
+        return _dict(planner.simulate(T=params.T, weights=_weights(params), episodes=params.episodes,
+                                      seed=params.seed, online=params.online, progress=progress))
     res = planner.simulate(T=params.T, weights=_weights(params), episodes=params.episodes, seed=params.seed,
                            progress=progress)
     return {"kind": "estimate", **_dict(res)}

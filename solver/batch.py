@@ -34,7 +34,7 @@ from .common.params import QUERY_PARAMS
 from .common.results import Status, jsonable
 from .model.factored import FactoredMDP
 from .model.presets import preset_spec
-from .model.spec import Limits, compile_spec, spec_id
+from .model.spec import Limits, compile_spec, factored_limits, factored_model, spec_id
 from .planner import Planner
 from .queries.grid import WeightGridPoint, WeightGridResult
 from .queries.policy import OptionPolicy
@@ -67,9 +67,11 @@ class BatchItem:
 
 def query_parameters(query: str) -> list[str]:
     """Keyword parameters accepted by a query kind (the Planner method's, without ``progress``, ``policy`` and
-    ``executor``: an item runs where the batch puts it)."""
+    ``executor``: an item runs where the batch puts it; a simulation also takes ``online``, the online planner's
+    parameters, and then runs on the model kept factored: ``FactoredHost.simulate``)."""
     method = getattr(Planner, QUERIES[query])
-    return [p for p in inspect.signature(method).parameters if p not in ("self", "progress", "policy", "executor")]
+    names = [p for p in inspect.signature(method).parameters if p not in ("self", "progress", "policy", "executor")]
+    return names + ["online"] if query == "simulate" else names
 
 
 def parse_item(raw: Any, where: str = "") -> BatchItem:
@@ -155,21 +157,86 @@ def error_of(exc: BaseException, where: str = "") -> dict[str, Any]:
 
 
 # ====================================================================================== the workers
+class FactoredHost:
+    """A model kept factored (``solver.model.spec.factored_model``: nothing state-sized) where a batch item or a
+    service op expects a planner: ``model``, the sensing ``convention``, and ``simulate`` with ``online`` (the
+    online planner's episodes, SPEC §10), so an item of the online planner runs as any other."""
+
+    def __init__(self, model: FactoredMDP, convention: str = "decision-full") -> None:
+        self.model, self.convention = model, convention
+
+    def online_planner(self, T: int, weights: Sequence[float], seed: int, online: Mapping[str, Any]) -> Any:
+        """The ``OnlinePlanner`` of a request's ``online`` parameters; an error of one of them names
+        ``/online/<name>``."""
+        from .queries.online import OnlinePlanner
+
+        if not isinstance(online, Mapping):
+            raise InvalidOptionError("/online", "the online planner's parameters are an object")
+        try:
+            return OnlinePlanner(self.model, T=T, weights=weights, convention=self.convention, seed=seed, **online)
+        except TypeError as exc:  # an unknown parameter
+            raise InvalidOptionError("/online", f"unknown parameter of the online planner ({exc})") from None
+        except InvalidOptionError as exc:  # a planner parameter sits under /online in the request
+            if exc.field.lstrip("/").split("/", 1)[0] in online:
+                raise InvalidOptionError("/online" + exc.field, exc.reason) from None
+            raise
+
+    def simulate(self, T: int, weights: Sequence[float] = (0.7, 0.3), episodes: int = 1000, seed: int = 0,
+                 horizon: int | None = None, online: Mapping[str, Any] | None = None,
+                 progress: Progress | None = None) -> SimulationResult:
+        """``simulate(fm, planner)`` of the online planner of ``online`` (its draws seeded by ``seed`` too)."""
+        from .queries.simulate import simulate
+
+        if online is None:
+            raise InvalidOptionError("/online", "a model kept factored is simulated by the online planner: give "
+                                                "its parameters (\"online\": {...})")
+        pl = self.online_planner(T, weights, seed, online)
+        return simulate(self.model, pl, weights=weights, episodes=episodes, seed=seed, horizon=horizon,
+                        progress=progress)
+
+
+def wants_factored(query: str, params: Mapping[str, Any]) -> bool:
+    """The one rule of which items keep their model factored (never compiled): simulations of the online
+    planner (``simulate`` with ``online``)."""
+    return query == "simulate" and params.get("online") is not None
+
+
 @dataclass
 class PlannerState:
-    """The warm state of one model id: its planner, or why the model could not be built."""
+    """The warm state of one model id: its planner and its model kept factored (``FactoredHost``), each built on
+    first use by the items that need it, or why it could not be."""
 
-    planner: Planner | None
-    error: dict[str, Any] | None
+    spec: Mapping[str, Any]
+    limits: Limits | None = None
+    convention: str = "decision-full"
+    built: dict[bool, tuple[Any, dict[str, Any] | None]] = field(default_factory=dict)
+
+    def get(self, factored: bool = False) -> tuple[Any, dict[str, Any] | None]:
+        """(the planner or the ``FactoredHost``, None) or (None, the error of building it) (never raises)."""
+        if factored not in self.built:
+            try:
+                obj: Any = FactoredHost(factored_model(self.spec, limits=factored_limits(self.limits)),
+                                        self.convention) if factored \
+                    else Planner(compile_spec(self.spec, limits=self.limits), convention=self.convention)
+                self.built[factored] = (obj, None)
+            except Exception as exc:  # noqa: BLE001 - reported per item
+                self.built[factored] = (None, error_of(exc, "/model"))
+        return self.built[factored]
+
+    @property
+    def planner(self) -> Planner | None:
+        return self.get(False)[0]  # type: ignore[no-any-return]
+
+    @property
+    def error(self) -> dict[str, Any] | None:
+        return self.get(False)[1]
 
 
 def build_planner(spec: Mapping[str, Any], limits: Limits | None = None, convention: str = "decision-full"
                   ) -> PlannerState:
-    """Compile a spec and wrap it in a ``Planner`` (never raises: a bad model is reported by every item)."""
-    try:
-        return PlannerState(Planner(compile_spec(spec, limits=limits), convention=convention), None)
-    except Exception as exc:  # noqa: BLE001 - reported per item
-        return PlannerState(None, error_of(exc, "/model"))
+    """The warm state of a spec (built lazily: ``PlannerState.get``; never raises: a bad model is reported by
+    every item)."""
+    return PlannerState(spec, limits, convention)
 
 
 def run_query(planner: Planner, query: str, params: dict[str, Any]) -> dict[str, Any]:
@@ -187,12 +254,14 @@ def run_query(planner: Planner, query: str, params: dict[str, Any]) -> dict[str,
 
 
 def _run_item(state: PlannerState, runner: Runner, query: str, params: dict[str, Any]) -> dict[str, Any]:
-    """Body of one batch task, on the worker holding the model's planner; errors come back as data."""
+    """Body of one batch task, on the worker holding the model's planner (or its model kept factored, for the
+    online planner's items: ``wants_factored``); errors come back as data."""
     t0 = time.perf_counter()
-    if state.planner is None:
-        return {"ok": False, "error": state.error, "run_s": 0.0}
+    target, error = state.get(wants_factored(query, params))
+    if target is None:
+        return {"ok": False, "error": error, "run_s": 0.0}
     try:
-        return {"ok": True, "result": runner(state.planner, query, dict(params)), "run_s": time.perf_counter() - t0}
+        return {"ok": True, "result": runner(target, query, dict(params)), "run_s": time.perf_counter() - t0}
     except Exception as exc:  # noqa: BLE001 - one item's failure is that item's status
         return {"ok": False, "error": error_of(exc), "run_s": time.perf_counter() - t0}
 

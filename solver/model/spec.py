@@ -18,7 +18,7 @@ import itertools
 import json
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, NoReturn
 
 import numpy as np
@@ -1196,6 +1196,16 @@ def model_to_spec(model: CompiledMDP) -> dict[str, Any]:
 # (it is still an exact integer), and a DBN of many variables (IPPC's SysAdmin 10: 50) is ordinary.  CPTs and reward
 # tables stay held to ``max_transitions`` entries each, actions and modes to their limits.
 FACTORED_LIMITS = Limits(max_states=2**62, max_variables=4096)
+
+
+def factored_limits(limits: Limits | None) -> Limits:
+    """The limits of a model kept factored under a caller's ``limits`` (a service's): its caps on the tables, the
+    objectives, actions and modes, but ``FACTORED_LIMITS``' number of states and variables (nothing state-sized is
+    built); ``None``: ``FACTORED_LIMITS``."""
+    if limits is None:
+        return FACTORED_LIMITS
+    return replace(limits, max_states=FACTORED_LIMITS.max_states,
+                   max_variables=max(limits.max_variables, FACTORED_LIMITS.max_variables))
 
 
 def factored_model(spec: Mapping[str, Any], limits: Limits | None = None) -> FactoredMDP:

@@ -178,3 +178,23 @@ def test_many_online_episodes_become_a_job(client) -> None:
     job = wait_job(client, r.headers["Location"], timeout=300)
     assert job["status"] == "succeeded", job
     assert job["result"]["policy_kind"] == "online" and job["result"]["episodes"] == 200
+
+
+def test_online_simulations_are_batch_items_over_http(client) -> None:
+    """``POST /v1/batch`` with a ``simulate`` item carrying ``online``: the job's item is what ``/v1/simulate``
+    answers for the same body (the online planner on the model kept factored), beside an offline item."""
+    from .support import wait_job
+
+    online = {"preset": "paper-4x4", "T": 2, "weights": [0.6, 0.4], "episodes": 2, "seed": 4,
+              "online": {"simulations": 128}}
+    items = [{"query": "simulate", **online}, {"query": "simulate", "preset": "paper-4x4", "T": 2, "episodes": 20}]
+    r = client.post("/v1/batch", json={"items": items})
+    assert r.status_code == 202, r.text
+    job = wait_job(client, r.headers["location"], timeout=180)
+    assert job["status"] == "succeeded", job
+    first, second = job["result"]["items"]
+    assert first["status"] == second["status"] == "succeeded", job["result"]
+    sync = client.post("/v1/simulate", json=online).json()
+    assert first["result"]["policy_kind"] == "online" and second["result"]["policy_kind"] == "deterministic"
+    for key in ("estimates", "trace", "episodes", "seed", "horizon"):
+        assert first["result"][key] == sync[key], key
