@@ -265,11 +265,15 @@ def main() -> None:
     ap.add_argument("--scale-sims", type=int, default=2048)
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results-online.md"))
     args = ap.parse_args()
-    out = [f"\n# bench_online ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {os.cpu_count()} cores)\n",
+    load = "/".join(f"{x:.1f}" for x in os.getloadavg())
+    out = [f"\n# bench_online ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {os.cpu_count()} cores, load "
+           f"average {load} (1/5/15 min) at the start)\n",
            f"Command: `PYTHONPATH=. OMP_NUM_THREADS=1 python benchmarks/bench_online.py {' '.join(sys.argv[1:])}`\n"]
     parts = ("exact", "scaling", "field") if args.part == "all" else (args.part,)
     for p in parts:
         {"exact": part_exact, "field": part_field, "scaling": part_scaling}[p](args, out)
+        out.append(f"Load average at the end of the part: {'/'.join(f'{x:.1f}' for x in os.getloadavg())} "
+                   f"({time.strftime('%H:%M UTC', time.gmtime())}).\n")
         with open(args.out, "a", encoding="utf-8") as fh:
             fh.write("\n".join(out) + "\n")
         out = []
