@@ -31,15 +31,16 @@ def _build(planner: Any, params: ControllerParams, progress: ProgressFn) -> Any:
     from solver.queries.controller import Controller
 
     T = params.T
+    budget = params.budget
+    w = params.weights
+    if budget is None and w is None:  # the definition always carries one of the two (controllers.create)
+        raise InvalidOptionError("/weights", "a controller needs weights or a budget")
     if params.online is not None:  # ``planner`` is the model kept factored (``solver.batch.FactoredHost``)
-        w = params.weights or [0.7, 0.3]
+        assert w is not None  # an online definition has weights, never a budget (controllers.create)
         online = planner.online_planner(T, (float(w[0]), float(w[1])), params.seed, params.online)
         return Controller(planner.model, online, seed=params.seed), None
-    budget = params.budget
     if budget is None:
-        w = params.weights
-        if w is None:  # the definition always carries one of the two (controllers.create)
-            raise InvalidOptionError("/weights", "a controller needs weights or a budget")
+        assert w is not None
         policy: Any = planner.solve(T=T, weights=(float(w[0]), float(w[1])), backend="dp", progress=progress)
         if not policy.status.ok:
             raise InvalidOptionError("/weights", f"the weighted solve ended {policy.status.value}")

@@ -225,7 +225,7 @@ class PlannerState:
 
     @property
     def planner(self) -> Planner | None:
-        return self.get(False)[0]  # type: ignore[no-any-return]
+        return self.get(False)[0]
 
     @property
     def error(self) -> dict[str, Any] | None:
