@@ -267,7 +267,9 @@ def run_episodes(model: OptionModel | FactoredMDP, policy: Any, episodes: int, s
     """Episodes ``first .. first + episodes - 1`` of the hierarchical controller (``simulate``'s loop, without the
     summary).  In a factored model each episode has its own draws (seeded by ``(seed, episode)``) and the
     decisions are keyed ``(episode, time)``: the returns of a range do not depend on which other ranges run, so
-    ranges run apart and concatenated are the run of the whole (``solver.batch.simulate_episodes``)."""
+    ranges run apart and concatenated are the run of the whole (``solver.batch.simulate_episodes``).  In an option
+    model a range is one vectorised batch drawn from one generator (``seed``, or ``(seed, first)`` for a range
+    that starts later): its episodes are not those of a longer run."""
     view, chooser, _, _ = _policy_of(model, policy)
     return _run(model, view, chooser, check_int(episodes, "/episodes", 1, MAX_EPISODES), check_int(seed, "/seed", 0),
                 horizon_for(model) if horizon is None else check_int(horizon, "/horizon"),
