@@ -3,7 +3,8 @@ definition and run one of its calls.  No numerics here: the policy comes from th
 library controller; this module only maps the task's parameters onto them.
 
 Task parameters (``service.tasks.ControllerParams``, flat, so that an error's pointer lands on the request field it
-names): the definition ``T``, ``weights`` or ``budget``, ``randomization``, ``seed``; the call ``action``
+names): the definition ``T``, ``weights`` or ``budget``, ``randomization``, ``seed`` and ``online`` (an online
+controller: the solver process holds the model kept factored, never compiled); the call ``action``
 (``"create"``, ``"start"``, ``"step"``) with ``episode``, ``state``, ``observation``, ``u``.
 """
 
@@ -22,7 +23,7 @@ ProgressFn = Callable[[float, str], Any]
 PER_PLANNER = 16  # controllers kept per planner (a controller holds references into cached results only)
 
 _CONTROLLERS: weakref.WeakKeyDictionary[Any, LRUCache[str, Any]] = weakref.WeakKeyDictionary()
-DEFINITION_KEYS = ("T", "weights", "budget", "randomization", "seed")
+DEFINITION_KEYS = ("T", "weights", "budget", "randomization", "seed", "online")
 
 
 def _build(planner: Any, params: ControllerParams, progress: ProgressFn) -> Any:
@@ -31,10 +32,15 @@ def _build(planner: Any, params: ControllerParams, progress: ProgressFn) -> Any:
 
     T = params.T
     budget = params.budget
+    w = params.weights
+    if budget is None and w is None:  # the definition always carries one of the two (controllers.create)
+        raise InvalidOptionError("/weights", "a controller needs weights or a budget")
+    if params.online is not None:  # ``planner`` is the model kept factored (``solver.batch.FactoredHost``)
+        assert w is not None  # an online definition has weights, never a budget (controllers.create)
+        online = planner.online_planner(T, (float(w[0]), float(w[1])), params.seed, params.online)
+        return Controller(planner.model, online, seed=params.seed), None
     if budget is None:
-        w = params.weights
-        if w is None:  # the definition always carries one of the two (controllers.create)
-            raise InvalidOptionError("/weights", "a controller needs weights or a budget")
+        assert w is not None
         policy: Any = planner.solve(T=T, weights=(float(w[0]), float(w[1])), backend="dp", progress=progress)
         if not policy.status.ok:
             raise InvalidOptionError("/weights", f"the weighted solve ended {policy.status.value}")
@@ -49,8 +55,10 @@ def _build(planner: Any, params: ControllerParams, progress: ProgressFn) -> Any:
     return ctl, {k: float(policy.objectives[k]) for k in ("G", "I", "K")}
 
 
-def controller_of(planner: Any, params: ControllerParams, progress: ProgressFn) -> tuple[Any, dict[str, float]]:
-    """The controller of a definition and its policy's exact ``G, I, K`` (built once per planner and definition)."""
+def controller_of(planner: Any, params: ControllerParams, progress: ProgressFn
+                  ) -> tuple[Any, dict[str, float] | None]:
+    """The controller of a definition and its policy's exact ``G, I, K`` (None for an online controller; built once
+    per planner and definition)."""
     key = json.dumps({k: getattr(params, k) for k in DEFINITION_KEYS}, sort_keys=True)
     cache = _CONTROLLERS.setdefault(planner, LRUCache(PER_PLANNER))
     if key in cache:

@@ -30,6 +30,7 @@ from .tasks import (
     PARAMS,
     BatchParams,
     ConstrainedParams,
+    ControllerParams,
     DescribeParams,
     Params,
     ParetoParams,
@@ -115,19 +116,46 @@ class PlannerCache:
         key = str(cache_scope(source, mid))
         return mid, key, (None if key in self._lru else spec)
 
-    def get(self, source: dict[str, Any]) -> tuple[str, Any, bool]:
-        """(model id, Planner, cache hit)."""
+    def get(self, source: dict[str, Any], factored: bool = False) -> tuple[str, Any, bool]:
+        """(model id, Planner, cache hit); ``factored``: the model kept factored instead (``FactoredHost``, for
+        the online planner: nothing state-sized is built, so the state limit does not apply)."""
         where = source.get("where", "/model")
         try:
             mid, key, spec = self.resolve(source)
-            if spec is None:
+            if factored:
+                key += "#factored"
+                if key in self._lru:
+                    return mid, self._lru[key], True
+                if spec is None:  # the planner is cached: the spec is read again
+                    spec = _solver().preset_spec(source["preset"]) if source.get("preset") is not None \
+                        else source["spec"]
+                planner: Any = _factored_host(spec, self.limits, self.convention)
+            elif spec is None:
                 return mid, self._lru[key], True
-            model = _load_model(spec, self.limits)
-            planner = _solver().Planner(model, convention=self.convention)
+            else:
+                planner = _solver().Planner(_load_model(spec, self.limits), convention=self.convention)
         except Exception as exc:  # noqa: BLE001 - every failure to read the client's model is the client's
             raise _Where(where, exc) from exc
         self._lru[key] = planner
         return mid, planner, False
+
+
+def _factored_host(spec: dict[str, Any], limits: dict[str, int], convention: str) -> Any:
+    """``solver.batch.FactoredHost`` of a spec kept factored under the service's caps on its tables (no state
+    limit: ``solver.model.spec.factored_limits``)."""
+    from solver.batch import FactoredHost
+    from solver.common.errors import InvalidModelError
+    from solver.model.spec import factored_limits, factored_model
+
+    if not isinstance(spec, dict):
+        raise InvalidModelError("", "a model spec is a JSON object")
+    return FactoredHost(factored_model(spec, limits=factored_limits(_limits(limits))), convention)
+
+
+def _online(task: Task) -> bool:
+    """A task of the online planner (a controller or episodes): its model is kept factored
+    (``PlannerCache.get(factored=True)``)."""
+    return isinstance(task.params, ControllerParams | SimulateParams) and task.params.online is not None
 
 
 def summary_of(planner: Any) -> dict[str, Any]:
@@ -135,7 +163,19 @@ def summary_of(planner: Any) -> dict[str, Any]:
 
 
 def estimate_work(summary: dict[str, Any], op: str, params: Params) -> float:
-    """Work estimate ``states x T x modes`` (times the extra factor of the query kind)."""
+    """Work estimate ``states x T x modes`` (times the extra factor of the query kind).  Online episodes enumerate
+    no state: their particle-steps, ``episodes x decisions x simulations x depth`` with ``depth`` the rollouts'
+    (default ``solver.queries.online.default_depth``) and an episode's decisions taken as ``depth / T``, counted
+    ten units each (a particle-step costs about ten times a state of a DP sweep)."""
+    online = getattr(params, "online", None)
+    if online is not None:
+        from solver.common.params import QUERY_PARAMS
+        from solver.queries.online import default_depth
+
+        T = float(getattr(params, "T", 1) or 1)
+        depth = float(online.get("depth") or default_depth(float(summary["gamma"])))
+        sims = float(online.get("simulations", QUERY_PARAMS["online"]["simulations"].default))
+        return 10.0 * float(getattr(params, "episodes", 1)) * max(1.0, depth / T) * sims * depth
     states = float(summary.get("n_states", 1))
     modes = float(max(1, len(summary.get("modes", [])) or 1))
     T = float(getattr(params, "T", None) or getattr(params, "T_max", None) or 1)
@@ -247,6 +287,9 @@ def op_sustaining_bound(planner: Any, params: SustainParams, progress: ProgressF
 
 
 def op_simulate(planner: Any, params: SimulateParams, progress: ProgressFn) -> dict[str, Any]:
+    if params.online is not None:  # ``planner`` is the model kept factored (``solver.batch.FactoredHost``)
+        return _dict(planner.simulate(T=params.T, weights=_weights(params), episodes=params.episodes,
+                                      seed=params.seed, online=params.online, progress=progress))
     res = planner.simulate(T=params.T, weights=_weights(params), episodes=params.episodes, seed=params.seed,
                            progress=progress)
     return {"kind": "estimate", **_dict(res)}
@@ -300,7 +343,7 @@ def _error(exc: BaseException, where: str) -> TaskError:
 
 def _to_cluster(task: Task) -> bool:
     """A planning job that the configured executor runs on the Ray cluster (``op_job_on_cluster``)."""
-    return task.job and task.op in cluster.CLUSTER_OPS and cluster.on_cluster()
+    return task.job and task.op in cluster.CLUSTER_OPS and not _online(task) and cluster.on_cluster()
 
 
 def run_task(cache: PlannerCache, task: Task, progress: ProgressFn) -> Answer:
@@ -343,7 +386,7 @@ def run_tasks(cache: PlannerCache, tasks: list[Task], progress: ProgressFn,
     t0 = time.perf_counter() if t0 is None else t0
     where = (tasks[0].source or {}).get("where", "/model")
     try:
-        mid, planner, hit = cache.get(tasks[0].source or {})
+        mid, planner, hit = cache.get(tasks[0].source or {}, factored=_online(tasks[0]))
     except _Where as w:
         err = _error(w.exc, w.where)
         if err.kind == "internal":

@@ -12,6 +12,7 @@ from typing import Any
 import pytest
 
 from solver import Planner, build_capture
+from solver.batch import simulate_episodes
 from solver.cli import build_parser
 from solver.common.errors import InvalidOptionError
 from solver.common.params import QUERY_PARAMS, TOL_MIN
@@ -20,7 +21,7 @@ from solver.model.presets import preset_spec
 from solver.model.spec import factored_model
 from solver.queries import temporal as tq
 from solver.queries.constrained import constrained
-from solver.queries.online import OnlinePlanner, simulate_online
+from solver.queries.online import OnlinePlanner
 from solver.queries.pareto import pareto
 from solver.queries.simulate import simulate
 from solver.queries.sustain import sustaining_bound
@@ -32,7 +33,7 @@ LIBRARY: dict[str, list[Any]] = {
     "pareto": [pareto, Planner.pareto],
     "sustaining_bound": [sustaining_bound, Planner.sustaining_bound],
     "simulate": [simulate, Planner.simulate],
-    "online": [OnlinePlanner.__init__, simulate_online],
+    "online": [OnlinePlanner.__init__, simulate_episodes],
     "task": [tq.task_m0, tq.task_weighted, tq.task_pareto, tq.task_budget, tq.task_sustain, tq.simulate_task],
 }
 # the service's solve has no subcommand: `solve` is the sweep
@@ -64,6 +65,7 @@ def test_every_library_default_is_the_tables() -> None:
 def _request_models() -> dict[str, Any]:
     from service.schemas import (
         ConstrainedRequest,
+        OnlineQuery,
         ParetoRequest,
         SimulateRequest,
         SolveRequest,
@@ -71,7 +73,7 @@ def _request_models() -> dict[str, Any]:
     )
 
     return {"solve": SolveRequest, "constrained": ConstrainedRequest, "pareto": ParetoRequest,
-            "sustaining_bound": SustainingBoundRequest, "simulate": SimulateRequest}
+            "sustaining_bound": SustainingBoundRequest, "simulate": SimulateRequest, "online": OnlineQuery}
 
 
 def _field_bounds(field: Any) -> dict[str, float]:
@@ -152,10 +154,10 @@ CALLS = {  # each query on the small model with one parameter replaced
 def _online(kw: dict[str, Any]) -> Any:
     """The online planner on paper-4x4 (kept factored), one short episode, with one parameter replaced."""
     kw = dict(kw)
-    episodes = kw.pop("episodes", 1)
-    planner = OnlinePlanner(factored_model(preset_spec("paper-4x4")), **{"T": 1, "simulations": 8, "batch": 2,
-                                                                         "depth": 2, **kw})
-    return simulate_online(planner, episodes=episodes, horizon=1)
+    runs = {k: kw.pop(k) for k in ("episodes", "chunk") if k in kw}
+    fm = factored_model(preset_spec("paper-4x4"))
+    planner = OnlinePlanner(fm, **{"T": 1, "simulations": 8, "batch": 2, "depth": 2, **kw})
+    return simulate_episodes(fm, planner, **{"episodes": 1, **runs}, horizon=1)
 
 
 @pytest.mark.parametrize("query", sorted(CALLS))
