@@ -336,14 +336,15 @@ FUSE_MAX_ENTRIES = 1 << 18
 SPLIT_MIN_ELEMENTS = 1 << 18
 
 
-# A contraction whose largest intermediate has more than ``SLICE_MIN_ELEMENTS`` elements (8 MB: an intermediate and
-# its successor then fill half of this machine's 32 MB L3) is run in slices (``bind_sliced``): result labels every
-# step carries are fixed one value at a time, so that each slice's intermediates have at most about
-# ``SLICE_ELEMENTS`` (1 MB, a core's L2 here): the steps are bound by memory, and a slice's pass stays in the cache.
-# Same flops; measured on the ring DBN of 1e6 states (a policy chain: five steps over 1e7-element intermediates) 67-76
-# ms in 100 slices against 129-227 ms whole, and slower again in 1,000 slices (the per-step cost): hence at least
-# ``SLICE_MIN_PER_SLICE`` elements a slice.
-SLICE_MIN_ELEMENTS = 1 << 20
+# A contraction whose largest intermediate has more than ``SLICE_MIN_ELEMENTS`` elements (2 MB: twice a core's L2
+# here, which has 1 MB of L2 a core and 32 MB of L3) is run in slices (``bind_sliced``): result labels every step
+# carries are fixed one value at a time, so that each slice's intermediates have at most about ``SLICE_ELEMENTS``
+# (1 MB): the steps are bound by memory, and a slice's pass stays in the core's cache.  Same flops.  Measured A/B
+# (paired, alternated; load 2.5-7): a sub-policy chain of the ring DBN of 1e6 states (five steps over 1e7-element
+# intermediates) 0.67x, of the ring of 1e5 (1e6-element intermediates, which fit L3) 0.42x forward and 0.54x
+# transposed, of Game of Life 4 (2^18-element ones) 0.52x / 0.56x; slower again in 1,000 slices of 1e4 (the
+# per-step cost): hence at least ``SLICE_MIN_PER_SLICE`` elements a slice.
+SLICE_MIN_ELEMENTS = 1 << 18
 SLICE_ELEMENTS = 1 << 17
 SLICE_MIN_PER_SLICE = 1 << 16
 SLICE_FLOPS_SLACK = 1.02  # a sliced plan may do this much more work than the whole one (else it is not sliced)
