@@ -17,7 +17,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from . import metrics, problems
 from .deps import require_token
 from .planning import PlanningService
-from .routes import batch, controllers, health, jobs, models, planning, presets, ui
+from .routes import batch, controllers, health, jobs, models, planning, presets, temporal, ui
 from .settings import Settings, get_settings
 
 VERSION = "1.0.0"
@@ -235,14 +235,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     ui.install(app, docs_dependencies=protected if protected_docs else [])
 
     app.include_router(health.router)
-    for r in (presets.router, models.router, planning.router, batch.router, jobs.router, controllers.router):
+    for r in (presets.router, models.router, planning.router, batch.router, jobs.router, controllers.router,
+              temporal.router):
         app.include_router(r, dependencies=protected)
     if settings.test_hooks:
         from .routes import testing
 
         app.include_router(testing.router, dependencies=protected)
     routers = [health.router, presets.router, models.router, planning.router, batch.router, jobs.router,
-               controllers.router]
+               controllers.router, temporal.router]
     app.state.route_methods = [(r.path_regex, r.methods) for router in routers for r in router.routes
                                if isinstance(r, APIRoute)]
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)

@@ -35,7 +35,8 @@ log = logging.getLogger("attnplan.service")
 
 SOURCE_FIELDS = {"model", "model_id", "preset"}
 # Every solver query is deterministic (simulation is seeded), so identical queries can share one answer.
-CACHEABLE_OPS = {"solve", "constrained", "pareto", "sustaining_bound", "simulate"}
+CACHEABLE_OPS = {"solve", "constrained", "pareto", "sustaining_bound", "simulate",
+                 "task_m0", "task_weighted", "task_pareto", "task_budget", "task_sustain", "task_simulate"}
 
 
 def _dropped(raw: Any, kept: Any, path: str = "") -> list[str]:

@@ -655,12 +655,255 @@ class PresetList(_Response):
     presets: list[Preset]
 
 
+# ------------------------------------------------------------------------------------- temporal tasks
+# The undiscounted queries of a temporal task (SPEC §9, ``solver.queries.temporal``): requests with the fields of
+# the parameter table's "task" entry, and closed answers.  A model of kind "temporal" (or a task preset such as
+# paper-4x4-task) is required; any other model is a 422 at its source's /kind.
+PAPER_TASK = "paper-4x4-task"
+
+
+class TaskM0Request(ModelSource):
+    """Full observation (M_0): the largest probability of satisfying the task, or the smallest expected number of
+    steps until it ends (SPEC §9)."""
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{"preset": PAPER_TASK, "objective": "probability"}]})
+
+    objective: Literal["probability", "time"] = query_field("task", "objective")
+    tol: float = query_field("task", "tol")
+
+
+class TaskWeightedRequest(ModelSource, PolicyQuery):
+    """M_T with gamma = 1: the largest w_P P(satisfy) - w_K K over deterministic policies (SPEC §9)."""
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{"preset": PAPER_TASK, "T": 2,
+                                                               "weights": [0.9, 0.1]}]})
+
+    T: int = query_field("task", "T")
+    weights: list[Weight] = query_field("task", "weights", min_length=2, max_length=2)
+    tol: float = query_field("task", "tol")
+
+
+class TaskParetoRequest(ModelSource, PolicyQuery):
+    """The exact Pareto front of (P(satisfy), K) over M_T's policies (SPEC §9)."""
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{"preset": PAPER_TASK, "T": 1, "tol": 1e-4}]})
+
+    T: int = query_field("task", "T")
+    tol: float = query_field("task", "tol")
+
+
+class TaskBudgetRequest(ModelSource, PolicyQuery):
+    """The largest P(satisfy) with K <= budget: a mixture of at most two deterministic policies (SPEC §9)."""
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{"preset": PAPER_TASK, "T": 1, "budget": 100.0,
+                                                               "tol": 1e-4}]})
+
+    T: int = query_field("task", "T")
+    budget: Finite = query_field("task", "budget", default=...)  # required (the table's None: no default)
+    tol: float = query_field("task", "tol")
+
+
+class TaskSustainRequest(ModelSource):
+    """The smallest T after which longer options stop paying, with the curve of values (SPEC §9)."""
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{"preset": PAPER_TASK, "T_max": 3}]})
+
+    weights: list[Weight] = query_field("task", "weights", min_length=2, max_length=2)
+    T_max: int = query_field("task", "T_max")
+    increment: float = query_field("task", "increment")
+
+
+class TaskSimulateRequest(ModelSource):
+    """Monte-Carlo episodes of the weighted M_T policy until the task ends, with the DFA state in the trace."""
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{"preset": PAPER_TASK, "T": 2, "episodes": 200}]})
+
+    T: int = query_field("task", "T")
+    weights: list[Weight] = query_field("task", "weights", min_length=2, max_length=2)
+    tol: float = query_field("task", "tol")
+    episodes: int = query_field("task", "episodes")
+    seed: int = query_field("task", "seed")
+
+
+class TaskWeights(_Closed):
+    """The reward weights a solve maximised, normalised (a cost's weight is negative: -w_K, or -1 on steps)."""
+
+    P: OptFloat = None
+    K: OptFloat = None
+    steps: OptFloat = None
+
+
+class TaskObjectives(_Closed):
+    """At mu0: P = P(satisfy); K (M_T) the information cost paid until the task ends, or steps (M_0) the expected
+    number of steps; each the midpoint of its certified bracket."""
+
+    P: OptFloat
+    K: OptFloat = None
+    steps: OptFloat = None
+
+
+class TaskBrackets(_Closed):
+    """[lo, hi] certified for each objective of the returned policy."""
+
+    P: list[OptFloat]
+    K: list[OptFloat] | None = None
+    steps: list[OptFloat] | None = None
+
+
+class ActionChoice(_Closed):
+    """The action of a full-observation policy."""
+
+    action: str
+
+
+class _TaskSolved(_Solved):
+    """One undiscounted solve (``solver.queries.temporal.TaskResult``)."""
+
+    where: Literal["M_0", "M_T"]
+    T: int | None
+    weights: TaskWeights
+    value: OptFloat = Field(description="The returned policy's weighted value at mu0 (its certified lower end).")
+    upper: OptFloat = Field(description="Certified upper bound on the optimum at mu0.")
+    value_error: OptFloat = Field(description="upper - value: how far from optimal the policy may be.")
+    objectives: TaskObjectives
+    brackets: TaskBrackets
+    sweeps: int
+    collapsed_end_components: int
+    solve_time: float
+
+
+class TaskM0Response(_TaskSolved):
+    """The full-observation optimum of a temporal task and its policy's action at x0."""
+
+    objective: Literal["probability", "time"]
+    decision_at_x0: ActionChoice | TerminalOption
+
+
+class TaskWeightedResponse(_TaskSolved):
+    """The weighted optimum of M_T (gamma = 1), its objectives and its policy on the user's values."""
+
+    option_at_x0: Option
+    policy: PolicyView
+
+
+class TaskVertex(_Closed):
+    """A vertex of the (P, K) front: a deterministic policy and the weights that found it."""
+
+    P: OptFloat
+    K: OptFloat
+    weights: list[float] = Field(description="[w_P, w_K] of the weighted solve that found it.")
+    option_at_x0: Option
+    policy: PolicyView
+
+
+class TaskHalfspace(_Closed):
+    """w_P P - w_K K <= bound for every policy (the outer approximation)."""
+
+    w_P: float
+    w_K: float
+    bound: OptFloat
+
+
+class TaskParetoResponse(_Solved):
+    """The vertices of the (P(satisfy), K) front, K increasing, and the certified error."""
+
+    T: int
+    tol: float
+    error: OptFloat = Field(description="Certified largest gap between this front and the outer approximation.")
+    n_vertices: int
+    vertices: list[TaskVertex]
+    outer: list[TaskHalfspace]
+    n_solves: int
+    solve_time: float
+
+
+class TaskMixtureItem(_Closed):
+    """One deterministic policy of the budget answer, drawn with ``probability`` once at the start."""
+
+    probability: float
+    P: OptFloat
+    K: OptFloat
+    option_at_x0: Option
+    policy: PolicyView
+
+
+class TaskBudgetResponse(_Solved):
+    """The largest P(satisfy) with K <= budget (null when infeasible) and the mixture that attains it."""
+
+    T: int
+    budget: float
+    P: OptFloat
+    K: OptFloat
+    error: OptFloat = Field(description="The front's certified error.")
+    mixture: list[TaskMixtureItem]
+
+
+class TaskSustainStep(_Closed):
+    T: int
+    status: SolverStatus
+    value: OptFloat
+    upper: OptFloat
+    objectives: TaskObjectives
+
+
+class TaskSustainResponse(_Solved):
+    """The T found (T_max when not converged) and the curve of weighted optima."""
+
+    T: int
+    converged: bool
+    T_max: int
+    increment: float
+    weights: list[float]
+    curve: list[TaskSustainStep]
+
+
+class TaskEstimate(_Closed):
+    mean: OptFloat
+    ci95: list[OptFloat] = Field(description="[lo, hi] of the 95% confidence interval.")
+
+
+class TaskEstimates(_Closed):
+    P: TaskEstimate
+    K: TaskEstimate
+    steps: TaskEstimate
+
+
+class TaskTraceStep(_Closed):
+    """One step of the first episode: the state (the DFA state ``task`` included), the option started there (at a
+    decision) and the action; the last entry is the state where the task ended, with ``accepted``."""
+
+    step: int
+    state: StateValues
+    task: str = Field(description="The DFA state after reading this state.")
+    option: ChosenOption | None
+    action: str | None
+    accepted: bool | None = None
+
+
+class TaskSimulateResponse(_Answer):
+    """Monte-Carlo estimates (95% intervals) beside the simulated policy's certified values: an estimate, no status."""
+
+    kind: Literal["estimate"] = Field(default="estimate", description="Always 'estimate'.")
+    T: int
+    weights: list[float]
+    episodes: int
+    seed: int
+    horizon: int
+    estimates: TaskEstimates
+    computed: TaskObjectives = Field(description="The policy's certified P and K (midpoints of their brackets).")
+    unfinished: int = Field(description="Episodes still running at the horizon.")
+    trace: list[TaskTraceStep]
+    solve_time: float
+
+
 # -------------------------------------------------------------------------------------------- jobs
 # The one rule of what a finished job holds: the response model of its kind (the route it was submitted to).  The
 # service conforms a job's result to it before storing it (service.planning.conform), and JobStatus types it so.
 RESPONSE_MODELS: dict[str, type[_Answer]] = {
     "solve": SolveResponse, "constrained": ConstrainedResponse, "pareto": ParetoResponse,
-    "sustaining_bound": SustainingBoundResponse, "simulate": SimulateResponse}
+    "sustaining_bound": SustainingBoundResponse, "simulate": SimulateResponse,
+    "task_m0": TaskM0Response, "task_weighted": TaskWeightedResponse, "task_pareto": TaskParetoResponse,
+    "task_budget": TaskBudgetResponse, "task_sustain": TaskSustainResponse, "task_simulate": TaskSimulateResponse}
 
 JobState = Literal["queued", "running", "succeeded", "failed", "cancelled", "timed_out", "rejected"]
 

@@ -99,6 +99,54 @@ class SimulateParams(Params):
 
 
 @dataclass(frozen=True, kw_only=True)
+class TaskM0Params(Params):
+    op: ClassVar[str] = "task_m0"
+    objective: str
+    tol: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class TaskWeightedParams(PolicyParams):
+    op: ClassVar[str] = "task_weighted"
+    T: int
+    weights: list[float]
+    tol: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class TaskParetoParams(PolicyParams):
+    op: ClassVar[str] = "task_pareto"
+    T: int
+    tol: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class TaskBudgetParams(PolicyParams):
+    op: ClassVar[str] = "task_budget"
+    T: int
+    budget: float
+    tol: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class TaskSustainParams(Params):
+    op: ClassVar[str] = "task_sustain"
+    weights: list[float]
+    T_max: int
+    increment: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class TaskSimulateParams(Params):
+    op: ClassVar[str] = "task_simulate"
+    T: int
+    weights: list[float]
+    tol: float
+    episodes: int
+    seed: int
+
+
+@dataclass(frozen=True, kw_only=True)
 class DescribeParams(Params):
     op: ClassVar[str] = "describe"
 
@@ -144,7 +192,8 @@ class SleepParams(Params):
 
 PARAMS: dict[str, type[Params]] = {cls.op: cls for cls in (
     SolveParams, ConstrainedParams, ParetoParams, SustainParams, SimulateParams, DescribeParams, ControllerParams,
-    BatchParams, SleepParams)}
+    BatchParams, SleepParams, TaskM0Params, TaskWeightedParams, TaskParetoParams, TaskBudgetParams, TaskSustainParams,
+    TaskSimulateParams)}
 
 
 def params_of(op: str, data: Mapping[str, Any] | Params) -> Params:
@@ -164,12 +213,12 @@ def params_of(op: str, data: Mapping[str, Any] | Params) -> Params:
 class Task:
     """One unit of solver work.
 
-    ``op``: the solver op (``solve``, ``constrained``, ``pareto``, ``sustaining_bound``, ``simulate``,
-    ``describe``, ``controller``, ``batch``; ``sleep`` is the test hook).  ``source``: the model, ``{"preset"}``
-    or ``{"spec", "id"?}``, with ``where`` (the request field it came from, the prefix of its errors' pointers)
-    and ``tenant`` (whose caches it warms); ``None`` for a task without a model.  ``params``: the query's
-    parameters, validated at the boundary, as the op's class (``PARAMS``).  ``job``: run as a job (it may go to a
-    cluster).
+    ``op``: the solver op (``solve``, ``constrained``, ``pareto``, ``sustaining_bound``, ``simulate``, the
+    temporal task's ``task_*``, ``describe``, ``controller``, ``batch``; ``sleep`` is the test hook).
+    ``source``: the model, ``{"preset"}`` or ``{"spec", "id"?}``, with ``where`` (the request field it came from,
+    the prefix of its errors' pointers) and ``tenant`` (whose caches it warms); ``None`` for a task without a
+    model.  ``params``: the query's parameters, validated at the boundary, as the op's class (``PARAMS``).
+    ``job``: run as a job (it may go to a cluster).
     ``async_threshold``: a synchronous request's work estimate above which the solver process answers
     ``deferred`` (the route then makes it a job)."""
 
@@ -244,4 +293,5 @@ def coalesce_key(task: Task) -> str | None:
 
 __all__ = ["PARAMS", "SHARED_SOLVE_PARAMS", "BatchParams", "ConstrainedParams", "ControllerParams", "DescribeParams",
            "ParetoParams", "Params", "PolicyParams", "SimulateParams", "SleepParams", "SolveParams", "SustainParams",
-           "Task", "cache_scope", "coalesce_key", "model_key"]
+           "Task", "TaskBudgetParams", "TaskM0Params", "TaskParetoParams", "TaskSimulateParams", "TaskSustainParams",
+           "TaskWeightedParams", "cache_scope", "coalesce_key", "model_key"]

@@ -39,6 +39,12 @@ from .tasks import (
     SolveParams,
     SustainParams,
     Task,
+    TaskBudgetParams,
+    TaskM0Params,
+    TaskParetoParams,
+    TaskSimulateParams,
+    TaskSustainParams,
+    TaskWeightedParams,
     cache_scope,
 )
 
@@ -139,7 +145,7 @@ def estimate_work(summary: dict[str, Any], op: str, params: Params) -> float:
     states = float(summary.get("n_states", 1))
     modes = float(max(1, len(summary.get("modes", [])) or 1))
     T = float(getattr(params, "T", None) or getattr(params, "T_max", None) or 1)
-    factor = {"pareto": 4.0, "constrained": 4.0, "sustaining_bound": 1.0,
+    factor = {"pareto": 4.0, "constrained": 4.0, "sustaining_bound": 1.0, "task_pareto": 4.0, "task_budget": 4.0,
               "simulate": 1.0 + float(getattr(params, "episodes", 0)) / 1000.0}.get(op, 1.0)
     return states * T * modes * factor
 
@@ -186,7 +192,8 @@ def _jsonable(x: Any) -> Any:
     return jsonable(x)
 
 
-def _weights(params: SolveParams | SustainParams | SimulateParams) -> tuple[float, float]:
+def _weights(params: SolveParams | SustainParams | SimulateParams | TaskWeightedParams | TaskSustainParams
+             | TaskSimulateParams) -> tuple[float, float]:
     w = params.weights
     return float(w[0]), float(w[1])
 
@@ -252,6 +259,80 @@ def op_simulate(planner: Any, params: SimulateParams, progress: ProgressFn) -> d
     return {"kind": "estimate", **_dict(res)}
 
 
+# --------------------------------------------------------------------- temporal tasks (SPEC §9)
+def _task_weights(weights: list[float]) -> list[float]:
+    """A task query's (w_P, w_K) as the answer states them (normalised: the library's rule, ``_weights``)."""
+    s = float(weights[0]) + float(weights[1])
+    return [float(weights[0]) / s, float(weights[1]) / s] if s > 0 else [float(w) for w in weights]
+
+
+def _task_solved(res: Any) -> dict[str, Any]:
+    """A ``TaskResult``'s answer fields (``schemas._TaskSolved``), its decision at x0 apart."""
+    out = _dict(res)
+    out.pop("decision_at_x0")
+    out["timings"] = {"solve_time": res.solve_time}
+    return out
+
+
+def op_task_m0(planner: Any, params: TaskM0Params, progress: ProgressFn) -> dict[str, Any]:
+    res = planner.task_m0(params.objective, tol=params.tol, progress=progress)
+    return {**_task_solved(res), "objective": params.objective, "decision_at_x0": _jsonable(res.policy.at_initial())}
+
+
+def op_task_weighted(planner: Any, params: TaskWeightedParams, progress: ProgressFn) -> dict[str, Any]:
+    res = planner.task_weighted(params.T, _weights(params), tol=params.tol, progress=progress)
+    return {**_task_solved(res), "option_at_x0": _jsonable(res.policy.at_initial()),
+            "policy": _policy_view(res.policy, params)}
+
+
+def _vertex_weights(r: Any) -> list[float]:
+    return [float(r.weights.get("P", 0.0)), -float(r.weights.get("K", 0.0))]
+
+
+def op_task_pareto(planner: Any, params: TaskParetoParams, progress: ProgressFn) -> dict[str, Any]:
+    f = planner.task_pareto(params.T, tol=params.tol, progress=progress)
+    vertices = [{"P": v.objectives["P"], "K": v.objectives["K"], "weights": _vertex_weights(v),
+                 "option_at_x0": v.policy.at_initial(), "policy": _policy_view(v.policy, params)} for v in f.vertices]
+    return dict(_jsonable({"status": f.status, "T": params.T, "tol": params.tol, "error": f.error,
+                           "n_vertices": len(vertices), "vertices": vertices,
+                           "outer": [{"w_P": wp, "w_K": wk, "bound": b} for wp, wk, b in f.outer],
+                           "n_solves": f.solves, "solve_time": f.solve_time,
+                           "timings": {"solve_time": f.solve_time}}))
+
+
+def op_task_budget(planner: Any, params: TaskBudgetParams, progress: ProgressFn) -> dict[str, Any]:
+    b = planner.task_budget(params.T, params.budget, tol=params.tol, progress=progress)
+    mixture = [{"probability": p, "P": v.objectives["P"], "K": v.objectives["K"],
+                "option_at_x0": v.policy.at_initial(), "policy": _policy_view(v.policy, params)} for p, v in b.mixture]
+    return dict(_jsonable({"status": b.status, "T": params.T, "budget": b.budget, "P": b.P, "K": b.K,
+                           "error": b.front.error, "mixture": mixture,
+                           "timings": {"solve_time": b.front.solve_time}}))
+
+
+def op_task_sustain(planner: Any, params: TaskSustainParams, progress: ProgressFn) -> dict[str, Any]:
+    res = planner.task_sustain(_weights(params), T_max=params.T_max, increment=params.increment, progress=progress)
+    curve = [{"T": r.T, "status": r.status, "value": r.value, "upper": r.upper, "objectives": r.objectives}
+             for r in res.curve]
+    return dict(_jsonable({"status": res.status, "T": res.T, "converged": res.converged, "T_max": params.T_max,
+                           "increment": params.increment, "weights": _task_weights(params.weights),
+                           "curve": curve}))
+
+
+def op_task_simulate(planner: Any, params: TaskSimulateParams, progress: ProgressFn) -> dict[str, Any]:
+    res, sim = planner.simulate_task(params.T, _weights(params), episodes=params.episodes, seed=params.seed,
+                                     tol=params.tol, progress=progress)
+    d = _dict(sim)
+    trace = [{**step, "option": None if step["option"] is None else {"mode": step["option"][0],
+                                                                       "t": step["option"][1]}}
+             for step in d["trace"]]
+    estimates = {k: {"mean": d[k][0], "ci95": d[k][1:]} for k in ("P", "K", "steps")}
+    return {"kind": "estimate", "T": params.T, "weights": _task_weights(params.weights), "episodes": sim.episodes,
+            "seed": params.seed, "horizon": d["horizon"], "estimates": estimates,
+            "computed": {"P": _jsonable(res.objectives["P"]), "K": _jsonable(res.objectives["K"])},
+            "unfinished": d["unfinished"], "trace": trace, "solve_time": res.solve_time,
+            "timings": {"solve_time": res.solve_time}}
+
+
 def op_sleep(params: SleepParams, progress: ProgressFn) -> dict[str, Any]:
     """Test hook (``ATTNPLAN_TEST_HOOKS``): sleep, reporting progress every 50 ms; ``ignore_cancel`` never stops;
     ``crash_marker``: the process dies at once (``"always"``, or the first time, when the marker file is absent);
@@ -279,6 +360,8 @@ def op_sleep(params: SleepParams, progress: ProgressFn) -> dict[str, Any]:
 OPS: dict[str, Callable[[Any, Any, ProgressFn], dict[str, Any]]] = {
     "describe": op_describe, "solve": op_solve, "constrained": op_constrained, "pareto": op_pareto,
     "sustaining_bound": op_sustaining_bound, "simulate": op_simulate,
+    "task_m0": op_task_m0, "task_weighted": op_task_weighted, "task_pareto": op_task_pareto,
+    "task_budget": op_task_budget, "task_sustain": op_task_sustain, "task_simulate": op_task_simulate,
     **controller_ops.OPS,  # the runtime controller's calls (service/controller_ops.py)
 }
 

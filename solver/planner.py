@@ -31,6 +31,20 @@ from .queries.pareto import ParetoResult, pareto
 from .queries.policy import OptionPolicy, RandomizedOptionPolicy
 from .queries.simulate import SimulationResult, simulate
 from .queries.sustain import SustainResult, sustaining_bound
+from .queries.temporal import (
+    TaskBudget,
+    TaskFront,
+    TaskResult,
+    TaskSimulation,
+    TaskSustain,
+    simulate_task,
+    task_budget,
+    task_m0,
+    task_pareto,
+    task_sustain,
+    task_weighted,
+    undiscounted_options,
+)
 from .queries.weighted import (
     AttentionResult,
     FlatResult,
@@ -83,6 +97,7 @@ class Planner:
         self.disaggregation = disaggregation
         self._subpolicies: tuple[SubPolicy, ...] | None = None
         self._options: OptionModel | None = None
+        self._task_options: OptionModel | None = None  # M_T with gamma = 1 of a temporal product (SPEC §9)
         self._m0: dict[tuple[str, float], FlatResult] = {}
         # weights -> (T, Vhat), the starts of later solves
         self._last_value: LRUCache[tuple[float, float], tuple[int, np.ndarray]] = LRUCache(START_CACHE_SIZE)
@@ -235,6 +250,53 @@ class Planner:
         if policy is None:
             policy = self.solve(om.T, weights=weights, backend="dp")
         return simulate(om, policy, weights=weights, episodes=episodes, seed=seed, horizon=horizon, progress=progress)
+
+    # ------------------------------------------------------------------ temporal tasks (SPEC §9)
+    def task_options(self, T: int, progress: Progress | None = None) -> OptionModel:
+        """``M_T`` with gamma = 1 of a temporal product (``solver.queries.temporal.undiscounted_options``, on the
+        planner's sub-policies and convention), cached as ``option_model`` is (extended or truncated)."""
+        T = check_int(T, "/T")
+        if self._task_options is None or self._task_options.T < T:
+            subs = self.subpolicies(progress)
+            self._task_options = undiscounted_options(self.model, subs, T, self.convention) \
+                if self._task_options is None else self._task_options.with_T(T)
+        return self._task_options.with_T(T)
+
+    def task_m0(self, objective: str = "probability", tol: float = 1e-6,
+                progress: Progress | None = None) -> TaskResult:
+        """Full observation: the largest ``P(satisfy)`` or the smallest expected steps; see
+        ``solver.queries.temporal.task_m0``."""
+        return task_m0(self.model, objective, tol=tol, progress=progress)
+
+    def task_weighted(self, T: int, weights: Sequence[float] = (0.9, 0.1), tol: float = 1e-6,
+                      progress: Progress | None = None) -> TaskResult:
+        """The largest ``w_P P(satisfy) - w_K K`` over ``M_T``; see ``solver.queries.temporal.task_weighted``."""
+        return task_weighted(self.model, self.task_options(T, progress), weights, tol=tol, progress=progress)
+
+    def task_pareto(self, T: int, tol: float = 1e-6, progress: Progress | None = None) -> TaskFront:
+        """The Pareto front of ``(P(satisfy), K)``; see ``solver.queries.temporal.task_pareto``."""
+        return task_pareto(self.model, self.task_options(T, progress), tol=tol, progress=progress)
+
+    def task_budget(self, T: int, budget: float, tol: float = 1e-6, progress: Progress | None = None) -> TaskBudget:
+        """The largest ``P(satisfy)`` with ``K <= budget``; see ``solver.queries.temporal.task_budget``."""
+        return task_budget(self.model, self.task_options(T, progress), budget, tol=tol, progress=progress)
+
+    def task_sustain(self, weights: Sequence[float] = (0.9, 0.1), T_max: int = 20, increment: float = 1e-6,
+                     progress: Progress | None = None) -> TaskSustain:
+        """The smallest ``T`` after which longer options stop paying; see
+        ``solver.queries.temporal.task_sustain``."""
+        return task_sustain(self.model, self.task_options(1, progress), weights, T_max=T_max, increment=increment,
+                            progress=progress)
+
+    def simulate_task(self, T: int, weights: Sequence[float] = (0.9, 0.1), episodes: int = 1000, seed: int = 0,
+                      tol: float = 1e-6, progress: Progress | None = None) -> tuple[TaskResult, TaskSimulation]:
+        """Monte-Carlo episodes of the weighted optimum of ``M_T`` (returned beside the estimates); see
+        ``solver.queries.temporal.simulate_task``."""
+        om = self.task_options(T, progress)
+        res = task_weighted(self.model, om, weights, tol=tol, progress=progress)
+        if not isinstance(res.policy, OptionPolicy) or not res.status.ok:
+            raise InvalidOptionError("/weights", f"the weighted solve ended {res.status.value}: no policy to simulate")
+        return res, simulate_task(self.model, om, res.policy, episodes=episodes, seed=seed, progress=progress)
 
 
 __all__ = ["AttentionResult", "FlatResult", "Planner"]

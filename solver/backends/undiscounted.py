@@ -41,10 +41,12 @@ from ..attention.options import OptionModel
 from ..common.checks import certify
 from ..common.results import Status
 from ..model.compiled import CompiledMDP
+from .base import Progress, check_progress
 
 __all__ = ["Choices", "Evaluation", "UndiscountedSolution", "evaluate", "flat_choices", "option_choices", "solve"]
 
 MAX_SWEEPS = 100_000  # interval-iteration sweeps before giving up (the status then says max_iterations)
+PROGRESS_SWEEPS = 256  # sweeps between two progress reports (a report may cancel the solve)
 TERMINATION_SWEEPS = 1 << 14  # most steps looked ahead for a policy's termination bound
 
 
@@ -256,7 +258,8 @@ def policy_rewards(ch: Choices, choice: np.ndarray) -> dict[str, np.ndarray]:
     return out
 
 
-def evaluate(ch: Choices, choice: np.ndarray, tol: float = 1e-9, max_sweeps: int = MAX_SWEEPS) -> Evaluation:
+def evaluate(ch: Choices, choice: np.ndarray, tol: float = 1e-9, max_sweeps: int = MAX_SWEEPS,
+             progress: Progress | None = None) -> Evaluation:
     """Every reward's total under a deterministic policy at ``mu0``, certified: interval iteration on its chain
     from 0 (below: every reward is >= 0) and from an upper start (a probability is at most 1; a cost at most its
     largest step times the termination bound), both restricted to the states that can reach the reward."""
@@ -290,6 +293,8 @@ def evaluate(ch: Choices, choice: np.ndarray, tol: float = 1e-9, max_sweeps: int
         L = np.zeros(ch.n_states)
         U = np.where(can, ub, 0.0)
         for it in range(max_sweeps):  # noqa: B007 (the count is read after the loop)
+            if it % PROGRESS_SWEEPS == PROGRESS_SWEEPS - 1:
+                check_progress(progress, 0.9, f"evaluating the policy's {k}: sweep {it + 1}")
             B = ch.apply_policy(choice, np.stack([L, U], axis=1))
             L = np.where(live, r + B[:, 0], 0.0)
             U = np.where(can, np.minimum(U, r + B[:, 1]), 0.0)
@@ -380,8 +385,8 @@ def _quotient(P: Sequence[sp.csr_matrix], live: np.ndarray, label: np.ndarray, i
     return _Quotient(node, n_nodes, owner[order], C[order], state[order], action[order], members, inside)
 
 
-def _collapsed_solve(ch: Choices, Rw: np.ndarray, L0: float, U0: float, tol_abs: float, max_sweeps: int
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int]:
+def _collapsed_solve(ch: Choices, Rw: np.ndarray, L0: float, U0: float, tol_abs: float, max_sweeps: int,
+                     progress: Progress | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int]:
     """Interval iteration on the quotient by the zero-reward end components; the policy lifted back."""
     assert ch.joint is not None
     P, live = ch.joint, ch.live
@@ -393,6 +398,8 @@ def _collapsed_solve(ch: Choices, Rw: np.ndarray, L0: float, U0: float, tol_abs:
     Uq = np.full(q.n_nodes, U0)
     it = 0
     for it in range(max_sweeps):  # noqa: B007 (the count is read after the loop)
+        if it % PROGRESS_SWEEPS == PROGRESS_SWEEPS - 1:
+            check_progress(progress, 0.5, f"interval iteration: sweep {it + 1}")
         B = q.C @ np.stack([Lq, Uq], axis=1) + r[:, None]
         best = np.maximum.reduceat(B, starts, axis=0)
         Lq = np.maximum(Lq, best[:, 0])
@@ -438,15 +445,16 @@ def _collapsed_solve(ch: Choices, Rw: np.ndarray, L0: float, U0: float, tol_abs:
 
 
 # ============================================================================ the optimum
-def solve(ch: Choices, weights: Mapping[str, float], tol: float = 1e-8, max_sweeps: int = MAX_SWEEPS
-          ) -> UndiscountedSolution:
+def solve(ch: Choices, weights: Mapping[str, float], tol: float = 1e-8, max_sweeps: int = MAX_SWEEPS,
+          progress: Progress | None = None) -> UndiscountedSolution:
     """Maximise ``sum_j weights[j] * total_j`` at every state (``P`` with a weight >= 0 is a probability; every
     other reward is a cost, counted with a weight <= 0 to be minimised).
 
     Returns an ``UndiscountedSolution``: ``status`` ``optimal`` when ``upper - lower <= tol * max(1, |value|)``
     at ``mu0``, ``optimal_inaccurate`` when the gap did not close (end components that could not be collapsed,
     or the sweep cap), ``unbounded`` when no policy terminates with probability 1 from ``mu0`` while a cost
-    weighs (the value is ``-inf``).
+    weighs (the value is ``-inf``).  ``progress(fraction, message)`` is called every ``PROGRESS_SWEEPS`` sweeps;
+    returning ``False`` cancels (``CancelledError``).
     """
     t0 = time.perf_counter()
     live, mu0, S = ch.live, ch.model.mu0, ch.n_states
@@ -484,13 +492,15 @@ def solve(ch: Choices, weights: Mapping[str, float], tol: float = 1e-8, max_swee
     tol_abs = 1e-3 * tol * scale0
     Rm = np.where(allowed, Rw, -np.inf)
     if not costs and ch.joint is not None:
-        V_lo, V_hi, choice, sweeps, collapsed = _collapsed_solve(ch, Rw, L0, U0, tol_abs, max_sweeps)
+        V_lo, V_hi, choice, sweeps, collapsed = _collapsed_solve(ch, Rw, L0, U0, tol_abs, max_sweeps, progress)
     else:
         L = np.where(live, L0, 0.0)
         U = np.where(live, U0, 0.0)
         sweeps = 0
         region = allowed.any(axis=0)
         for sweeps in range(1, max_sweeps + 1):  # noqa: B007 (the count is read after the loop)
+            if sweeps % PROGRESS_SWEEPS == 0:
+                check_progress(progress, 0.5, f"interval iteration: sweep {sweeps}")
             B = ch.continuation(np.stack([L, U], axis=1)) + Rm[..., None]
             best = B.max(axis=0)
             L = np.where(region, np.maximum(L, best[:, 0]), 0.0)
@@ -499,7 +509,7 @@ def solve(ch: Choices, weights: Mapping[str, float], tol: float = 1e-8, max_swee
                 break
         V_lo, V_hi = L, U
         choice = _attractor(ch, Rm + ch.continuation(L), allowed, 1e-12 * max(1.0, float(np.abs(L).max())))
-    ev = evaluate(ch, choice, tol=1e-3 * tol, max_sweeps=max_sweeps)
+    ev = evaluate(ch, choice, tol=1e-3 * tol, max_sweeps=max_sweeps, progress=progress)
     lower = wP * ev.lo.get("P", 0.0) - sum(w * ev.hi.get(k, 0.0) for k, w in costs.items())
     upper = float(mu0 @ V_hi)
     upper = max(upper, lower)

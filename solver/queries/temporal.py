@@ -27,6 +27,7 @@ import numpy as np
 
 from ..attention.abstraction import SubPolicy
 from ..attention.options import OptionModel, option_model
+from ..backends.base import Progress, check_progress
 from ..backends.undiscounted import Choices, UndiscountedSolution, flat_choices, option_choices, solve
 from ..common.checks import check_int, check_tol
 from ..common.errors import InvalidOptionError
@@ -87,7 +88,8 @@ def _result(model: CompiledMDP, sol: UndiscountedSolution, where: str, T: int | 
                       sol.collapsed_end_components, sol.solve_time)
 
 
-def task_m0(model: CompiledMDP, objective: str = "probability", tol: float = 1e-6) -> TaskResult:
+def task_m0(model: CompiledMDP, objective: str = "probability", tol: float = 1e-6,
+            progress: Progress | None = None) -> TaskResult:
     """``M_0`` of a temporal product: ``"probability"`` = the largest probability of satisfying the task (ties:
     the policy moves towards termination), ``"time"`` = the smallest expected number of steps until the task
     ends (accepted or failed; every policy that ends with probability 1 counts, whatever its probability)."""
@@ -97,7 +99,7 @@ def task_m0(model: CompiledMDP, objective: str = "probability", tol: float = 1e-
     tol = check_tol(tol)
     ch = flat_choices(model)
     weights = {"P": 1.0} if objective == "probability" else {"steps": -1.0}
-    sol = solve(ch, weights, tol=tol)
+    sol = solve(ch, weights, tol=tol, progress=progress)
     return _result(model, sol, "M_0", None, ActionPolicy(model, np.where(sol.choice >= 0, sol.choice, 0)), "steps")
 
 
@@ -122,12 +124,12 @@ def _weights(weights: Sequence[float]) -> dict[str, float]:
 
 
 def task_weighted(model: CompiledMDP, om: OptionModel, weights: Sequence[float] = (0.9, 0.1), tol: float = 1e-6,
-                  choices: Choices | None = None) -> TaskResult:
+                  choices: Choices | None = None, progress: Progress | None = None) -> TaskResult:
     """Maximise ``w_P P(satisfy) - w_K K`` over deterministic ``M_T`` policies (``om`` built with gamma = 1,
     ``undiscounted_options``; ``model`` the temporal product it was built from)."""
     tol = check_tol(tol)
     ch = option_choices(om) if choices is None else choices
-    sol = solve(ch, _weights(weights), tol=tol)
+    sol = solve(ch, _weights(weights), tol=tol, progress=progress)
     policy = OptionPolicy(model, tuple(om.option_labels()), sol.choice)
     return _result(model, sol, "M_T", om.T, policy, "K")
 
@@ -150,7 +152,7 @@ class TaskSustain:
 
 
 def task_sustain(model: CompiledMDP, om: OptionModel, weights: Sequence[float] = (0.9, 0.1), T_max: int = 20,
-                 increment: float = 1e-6) -> TaskSustain:
+                 increment: float = 1e-6, progress: Progress | None = None) -> TaskSustain:
     """Solve ``M_T`` (gamma = 1) for ``T = 1, 2, ..`` (``om`` built at any ``T``, extended or truncated) until the
     weighted optimum at ``mu0`` stops growing by more than ``increment`` (absolute) or ``T_max``.  The optimum is
     non-decreasing in ``T`` (an ``M_T`` policy is an ``M_{T+1}`` policy)."""
@@ -161,7 +163,8 @@ def task_sustain(model: CompiledMDP, om: OptionModel, weights: Sequence[float] =
     curve: list[TaskResult] = []
     status = Status.OPTIMAL
     for T in range(1, T_max + 1):
-        r = task_weighted(model, om.with_T(T), weights, tol=min(1e-8, 1e-3 * tol))
+        check_progress(progress, (T - 1) / T_max, f"sustaining bound: T = {T}")
+        r = task_weighted(model, om.with_T(T), weights, tol=min(1e-8, 1e-3 * tol), progress=progress)
         curve.append(r)
         if not r.status.ok:
             status = r.status
@@ -199,7 +202,7 @@ class TaskFront:
 
 
 def task_pareto(model: CompiledMDP, om: OptionModel, tol: float = 1e-6,
-                max_solves: int = TASK_PARETO_MAX_SOLVES) -> TaskFront:
+                max_solves: int = TASK_PARETO_MAX_SOLVES, progress: Progress | None = None) -> TaskFront:
     """Dichotomic (Aneja–Nair) search: the two extremes (largest ``P``; smallest ``K``), then for each segment of
     the current front the weighted solve at its normal; a segment is final when that solve's *upper bound* is
     within the tolerance of the segment.  The certified error is the largest such gap (the extremes' own gaps
@@ -213,7 +216,8 @@ def task_pareto(model: CompiledMDP, om: OptionModel, tol: float = 1e-6,
     def run(wP: float, wK: float) -> TaskResult:
         nonlocal solves
         solves += 1
-        r = task_weighted(model, om, (wP, wK), tol=1e-3 * tol, choices=ch)
+        check_progress(progress, min(0.95, solves / max_solves), f"front of (P, K): solve {solves}")
+        r = task_weighted(model, om, (wP, wK), tol=1e-3 * tol, choices=ch, progress=progress)
         outer.append((r.weights.get("P", 0.0), -r.weights.get("K", 0.0), r.upper))  # weights sum to 1
         return r
 
@@ -285,11 +289,11 @@ class TaskBudget:
 
 
 def task_budget(model: CompiledMDP, om: OptionModel, budget: float, tol: float = 1e-6,
-                front: TaskFront | None = None) -> TaskBudget:
+                front: TaskFront | None = None, progress: Progress | None = None) -> TaskBudget:
     """Largest probability of satisfying the task if the information cost paid may be at most ``budget``."""
     if isinstance(budget, bool) or not isinstance(budget, (int, float)) or not math.isfinite(budget) or budget < 0:
         raise InvalidOptionError("/budget", f"must be a finite number >= 0, got {budget!r}")
-    f = task_pareto(model, om, tol=tol) if front is None else front
+    f = task_pareto(model, om, tol=tol, progress=progress) if front is None else front
     pts = [(v.brackets["P"][0], v.brackets["K"][1], v) for v in f.vertices]
     if not pts or budget < pts[0][1]:
         return TaskBudget(Status.INFEASIBLE, float(budget), float("nan"), float("nan"), (), f)
@@ -314,14 +318,15 @@ class TaskSimulation:
     steps: tuple[float, float, float]
     unfinished: int  # episodes still running at the horizon
     trace: tuple[dict[str, Any], ...]
+    horizon: int = 10_000  # steps simulated at most per episode
 
     def to_dict(self) -> dict[str, Any]:
         return jsonable({"episodes": self.episodes, "P": list(self.P), "K": list(self.K), "steps": list(self.steps),
-                         "unfinished": self.unfinished, "trace": list(self.trace)})
+                         "unfinished": self.unfinished, "horizon": self.horizon, "trace": list(self.trace)})
 
 
 def simulate_task(model: CompiledMDP, om: OptionModel, policy: OptionPolicy, episodes: int = 1000, seed: int = 0,
-                  horizon: int = 10_000) -> TaskSimulation:
+                  horizon: int = 10_000, progress: Progress | None = None) -> TaskSimulation:
     """Run the hierarchical controller (an option at each decision state, ``pi_k`` within it) until the task
     ends (or ``horizon`` steps), paying the sensing cost of SPEC §4 (``decision-full`` / ``paper-formula``)."""
     episodes = check_int(episodes, "/episodes")
@@ -340,6 +345,8 @@ def simulate_task(model: CompiledMDP, om: OptionModel, policy: OptionPolicy, epi
     trace: list[dict[str, Any]] = []
     qi = model.variables.index(TASK_VARIABLE)
     for step in range(horizon):
+        if step % 64 == 63:
+            check_progress(progress, min(0.95, step / horizon), f"simulating: step {step + 1}")
         run = ~term[x]
         if not run.any():
             break
@@ -372,4 +379,4 @@ def simulate_task(model: CompiledMDP, om: OptionModel, policy: OptionPolicy, epi
         sv = model.state_values(int(x[0]))
         trace.append({"step": int(steps[0]), "state": sv, "task": sv[model.variables[qi]], "option": None,
                       "action": None, "accepted": bool(acc[x[0]])})
-    return TaskSimulation(episodes, est(sat), est(K), est(steps), int((~done).sum()), tuple(trace))
+    return TaskSimulation(episodes, est(sat), est(K), est(steps), int((~done).sum()), tuple(trace), horizon)

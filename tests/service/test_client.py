@@ -31,7 +31,7 @@ from .support import PAPER_X0, ROOT, TINY, TINY_EXPLICIT, free_port, start_uvico
 SPEC_FILE = ROOT / "openapi" / "openapi.json"
 PACKAGE = "attnplan_generated_client"
 # Generated classes that are maps on purpose: a state keyed by the model's variable names.
-USER_KEYED = {"PolicyLookupState", "PolicyTableRowState", "TraceStepState"}
+USER_KEYED = {"PolicyLookupState", "PolicyTableRowState", "TraceStepState", "TaskTraceStepState"}
 
 
 @pytest.fixture(scope="module")
@@ -276,3 +276,25 @@ def test_job_result_is_typed_by_its_kind(generated, base_url, route, job_class, 
     assert_closed(job.result)
     raw = json.loads(resp.content)["result"]
     assert job.result.to_dict() == raw  # every field parsed, none added
+
+
+# A temporal task (SPEC §8): the 3x3 capture world, catch the agent before entering the corner (0,2).
+TASK = {"kind": "temporal", "formula": "!corner U caught", "model": {**TINY, "modes": [[0], [0, 1]]},
+        "props": {"caught": {"any_of": [{"agent1": "captured"}]}, "corner": {"any_of": [{"robot": "(0,2)"}]}}}
+TASK_CALLS = [
+    ("task_m0", "TaskM0Request", {"model": TASK}),
+    ("task_weighted", "TaskWeightedRequest", {"model": TASK, "T": 2, "table_limit": 2}),
+    ("task_pareto", "TaskParetoRequest", {"model": TASK, "T": 1}),
+    ("task_budget", "TaskBudgetRequest", {"model": TASK, "T": 1, "budget": 40.0}),
+    ("task_sustain", "TaskSustainRequest", {"model": TASK, "T_max": 2}),
+    ("task_simulate", "TaskSimulateRequest", {"model": TASK, "T": 2, "episodes": 50}),
+]
+
+
+@pytest.mark.parametrize(("op", "request_class", "body"), TASK_CALLS, ids=[c[0] for c in TASK_CALLS])
+def test_task_answers_are_typed(generated, base_url, op, request_class, body) -> None:
+    """Every temporal-task answer parses into its closed class, every field read (none added)."""
+    parsed, raw = call(generated, base_url, op, request_class, body)
+    assert type(parsed).__name__ == request_class.replace("Request", "Response")
+    assert_closed(parsed)
+    assert parsed.to_dict() == raw

@@ -38,7 +38,7 @@ def test_operation_ids_are_stable_names() -> None:
     assert {"solve", "constrained", "pareto", "sustaining_bound", "simulate", "create_model", "get_model",
             "list_presets", "get_preset", "get_job", "cancel_job", "healthz", "readyz",
             "metrics_endpoint", "create_controller", "get_controller", "step_controller", "start_episode",
-            "batch"} == ids
+            "batch", "task_m0", "task_weighted", "task_pareto", "task_budget", "task_sustain", "task_simulate"} == ids
     for path in doc["paths"].values():
         for op in path.values():
             for code, resp in op["responses"].items():
@@ -63,7 +63,10 @@ def test_job_status_types_the_result_of_every_kind() -> None:
              if "const" in v["properties"]["kind"]}
     assert typed == {"solve": {"SolveResponse"}, "constrained": {"ConstrainedResponse"},
                      "pareto": {"ParetoResponse"}, "sustaining_bound": {"SustainingBoundResponse"},
-                     "simulate": {"SimulateResponse"}}
+                     "simulate": {"SimulateResponse"}, "task_m0": {"TaskM0Response"},
+                     "task_weighted": {"TaskWeightedResponse"}, "task_pareto": {"TaskParetoResponse"},
+                     "task_budget": {"TaskBudgetResponse"}, "task_sustain": {"TaskSustainResponse"},
+                     "task_simulate": {"TaskSimulateResponse"}}
     for v in views:
         assert v["properties"]["result"]["anyOf"][-1] == {"type": "null"}  # null until it succeeds
     # what the planning routes answer synchronously is exactly what their jobs hold

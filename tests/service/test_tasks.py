@@ -14,6 +14,12 @@ from service.schemas import (
     SimulateRequest,
     SolveRequest,
     SustainingBoundRequest,
+    TaskBudgetRequest,
+    TaskM0Request,
+    TaskParetoRequest,
+    TaskSimulateRequest,
+    TaskSustainRequest,
+    TaskWeightedRequest,
 )
 from service.tasks import (
     PARAMS,
@@ -52,7 +58,9 @@ def test_the_stored_form_round_trips_and_an_older_row_reads() -> None:
 
 @pytest.mark.parametrize("op, request_model", [
     ("solve", SolveRequest), ("constrained", ConstrainedRequest), ("pareto", ParetoRequest),
-    ("sustaining_bound", SustainingBoundRequest), ("simulate", SimulateRequest)])
+    ("sustaining_bound", SustainingBoundRequest), ("simulate", SimulateRequest),
+    ("task_m0", TaskM0Request), ("task_weighted", TaskWeightedRequest), ("task_pareto", TaskParetoRequest),
+    ("task_budget", TaskBudgetRequest), ("task_sustain", TaskSustainRequest), ("task_simulate", TaskSimulateRequest)])
 def test_each_query_params_class_holds_its_request_fields(op: str, request_model: Any) -> None:
     """The route builds a task's params from its request's fields (``model_dump`` without the model source): the
     op's class declares exactly those."""

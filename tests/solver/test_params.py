@@ -33,7 +33,9 @@ LIBRARY: dict[str, list[Any]] = {
     "sustaining_bound": [sustaining_bound, Planner.sustaining_bound],
     "simulate": [simulate, Planner.simulate],
     "online": [OnlinePlanner.__init__, simulate_online],
-    "task": [tq.task_m0, tq.task_weighted, tq.task_pareto, tq.task_budget, tq.task_sustain, tq.simulate_task],
+    "task": [tq.task_m0, tq.task_weighted, tq.task_pareto, tq.task_budget, tq.task_sustain, tq.simulate_task,
+             Planner.task_m0, Planner.task_weighted, Planner.task_pareto, Planner.task_budget, Planner.task_sustain,
+             Planner.simulate_task],
 }
 # the service's solve has no subcommand: `solve` is the sweep
 CLI = {"solve": None, "constrained": "constrained", "pareto": "pareto", "sustaining_bound": "sustain",
@@ -61,17 +63,26 @@ def test_every_library_default_is_the_tables() -> None:
     assert seen >= 15
 
 
-def _request_models() -> dict[str, Any]:
+def _request_models() -> list[tuple[str, Any]]:
     from service.schemas import (
         ConstrainedRequest,
         ParetoRequest,
         SimulateRequest,
         SolveRequest,
         SustainingBoundRequest,
+        TaskBudgetRequest,
+        TaskM0Request,
+        TaskParetoRequest,
+        TaskSimulateRequest,
+        TaskSustainRequest,
+        TaskWeightedRequest,
     )
 
-    return {"solve": SolveRequest, "constrained": ConstrainedRequest, "pareto": ParetoRequest,
-            "sustaining_bound": SustainingBoundRequest, "simulate": SimulateRequest}
+    return [("solve", SolveRequest), ("constrained", ConstrainedRequest), ("pareto", ParetoRequest),
+            ("sustaining_bound", SustainingBoundRequest), ("simulate", SimulateRequest),
+            # the temporal task's routes, one per query of the table's "task" entry
+            *(("task", m) for m in (TaskM0Request, TaskWeightedRequest, TaskParetoRequest, TaskBudgetRequest,
+                                    TaskSustainRequest, TaskSimulateRequest))]
 
 
 def _field_bounds(field: Any) -> dict[str, float]:
@@ -86,12 +97,15 @@ def _field_bounds(field: Any) -> dict[str, float]:
 
 def test_every_request_field_is_the_tables() -> None:
     pytest.importorskip("pydantic")
-    for query, model in _request_models().items():
+    for query, model in _request_models():
         for name, p in QUERY_PARAMS[query].items():
             if name not in model.model_fields:
                 continue
             f = model.model_fields[name]
-            assert _same(f.default, p.default), (query, name)
+            if f.is_required():  # required in the request as in the library (the table's None: no default)
+                assert p.default is None, (query, name)
+            else:
+                assert _same(f.default, p.default), (query, name)
             assert _field_bounds(f) == p.bounds(service=True), (query, name, _field_bounds(f))
             assert f.description == p.meaning, (query, name)
             if p.choices is not None:
