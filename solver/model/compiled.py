@@ -14,6 +14,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..common.errors import InvalidModelError
+from .automaton import TaskAutomaton
 from .transitions import PROB_TOL, ChainOperator, TransitionOperator
 
 
@@ -54,6 +55,9 @@ class CompiledMDP:
         Non-null attention modes ``1..m``; the null mode (all variables) is implicit.
     kind
         Where the model came from: ``"explicit"``, ``"factored"`` or ``"capture"`` (informational).
+    automaton
+        A temporal product's task (SPEC §8: its DFA, the propositions' labels, the accepting states); ``None``
+        for any other model.
     """
 
     variables: tuple[str, ...]
@@ -70,6 +74,7 @@ class CompiledMDP:
     task: int = 0
     name: str = ""
     kind: str = ""
+    automaton: TaskAutomaton | None = None
 
     # ------------------------------------------------------------------ shape
     @property
@@ -175,6 +180,12 @@ class CompiledMDP:
             if not m.attended or any(not 0 <= i < len(self.variables) for i in m.attended) \
                     or list(m.attended) != sorted(set(m.attended)):
                 raise InvalidModelError(f"/modes/{k}", "attended variables must be known, distinct, in model order")
+        if self.automaton is not None:
+            a = self.automaton
+            if a.variable != len(self.variables) - 1 or len(self.domains[a.variable]) != a.dfa.n_states \
+                    or a.accepting.shape != (n,) or a.accepting.dtype != bool or (a.accepting & ~self.terminal).any():
+                raise InvalidModelError("/automaton", "the task's automaton must range over the last variable and "
+                                                      "mark accepting states among the terminal ones")
         if self.terminal.any():
             t = np.flatnonzero(self.terminal)
             if np.any(self.R[:, :, t] != 0):

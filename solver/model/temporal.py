@@ -22,19 +22,19 @@ import shutil
 import subprocess
 import tempfile
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 
 from ..common.errors import InvalidModelError
+from .automaton import DFA, Labels, TaskAutomaton
 from .compiled import AttentionMode, CompiledMDP
 from .dbn import DBN, DBNTransitions, Factor, dbn_transitions
 from .transitions import JointTransitions, TransitionOperator
 
-__all__ = ["DFA", "MONITORS", "TASK_VARIABLE", "accepting_states", "dfa_from_dict", "formula_dfa", "minimise",
-           "product_model", "task_dfa"]
+__all__ = ["DFA", "MONITORS", "TASK_VARIABLE", "Labels", "TaskAutomaton", "accepting_states", "dfa_from_dict",
+           "formula_dfa", "minimise", "product_model", "task_automaton", "task_dfa"]
 
 MONITORS = ("always", "variable")  # what the robot knows of the DFA state under attention (SPEC §8)
 TASK_VARIABLE = "task"  # the product's DFA-state variable
@@ -47,45 +47,6 @@ _OPERATOR_NAMES = {
     "LTLfAlways": "G (always)", "LTLfRelease": "R (release)", "LTLfWeakNext": "WX (weak next)",
     "LTLfLast": "last", "LTLfEnd": "end", "LTLfEventually": "F (eventually)", "LTLfUntil": "U (until)",
 }
-
-
-@dataclass(frozen=True, eq=False)
-class DFA:
-    """A complete deterministic automaton over the letters ``2^props``.
-
-    Letter ``l`` is the valuation in which proposition ``j`` holds iff bit ``j`` of ``l`` is set; ``delta[q, l]``
-    is the successor of state ``q``.  State 0 is the initial state (after ``minimise``, states are numbered in
-    breadth-first order from it).
-    """
-
-    props: tuple[str, ...]
-    states: tuple[str, ...]
-    initial: int
-    accepting: np.ndarray  # bool (n_states,)
-    delta: np.ndarray  # int64 (n_states, 2^n_props)
-
-    @property
-    def n_states(self) -> int:
-        return len(self.states)
-
-    def trap(self) -> np.ndarray:
-        """States from which no accepting state can be reached (rejecting sinks)."""
-        alive = self.accepting.copy()
-        while True:
-            nxt = alive | alive[self.delta].any(axis=1)
-            if (nxt == alive).all():
-                return ~alive
-            alive = nxt
-
-    def to_dict(self) -> dict[str, Any]:
-        """The DFA as the spec's ``"dfa"`` field would give it (one guard per letter, as a conjunction)."""
-        def guard(letter: int) -> str:
-            return " & ".join(p if letter >> j & 1 else f"!{p}" for j, p in enumerate(self.props)) or "true"
-        return {"states": list(self.states), "initial": self.states[self.initial],
-                "accepting": [s for s, a in zip(self.states, self.accepting, strict=True) if a],
-                "transitions": [{"from": self.states[q], "to": self.states[int(self.delta[q, letter])],
-                                 "guard": guard(letter)}
-                                for q in range(self.n_states) for letter in range(self.delta.shape[1])]}
 
 
 # ============================================================================ formulas
@@ -467,32 +428,33 @@ def product_model(base: CompiledMDP, dfa: DFA, labels: Sequence[tuple[tuple[int,
     qi = len(base.variables)
     modes = tuple(AttentionMode(m.name, m.attended + ((qi,) if monitor == "always" else ()))
                   for m in base.modes)
-    model = CompiledMDP(
+    # The accepting product states (terminal): what 'accept' rewards entering, and where mu0 may already be.
+    automaton = TaskAutomaton(dfa, tuple((tuple(v), np.asarray(m, dtype=bool)) for v, m in labels), accept, qi)
+    return CompiledMDP(
         variables=base.variables + (TASK_VARIABLE,), domains=base.domains + (dfa.states,), actions=base.actions,
         transitions=trans, R=R, objectives=(ACCEPT, STEPS) + base.objectives, mu0=mu0, terminal=terminal,
         gamma=base.gamma, sensing_costs=costs, modes=modes, task=0,
         name=name if name is not None else (base.name + " x task") if base.name else "task", kind="temporal",
+        automaton=automaton,
     ).validate()
-    # The accepting product states (terminal): what 'accept' rewards entering, and where mu0 may already be.
-    object.__setattr__(model, "_accepting", accept)
-    object.__setattr__(model, "_dfa", dfa)
-    return model
+
+
+def task_automaton(model: CompiledMDP) -> TaskAutomaton:
+    """The task of a temporal product (``CompiledMDP.automaton``), or an error at ``/kind`` for any other model."""
+    if model.automaton is None:
+        raise InvalidModelError("/kind", "not a temporal task: the model has no automaton (give a spec of kind "
+                                         "\"temporal\")")
+    return model.automaton
 
 
 def accepting_states(model: CompiledMDP) -> np.ndarray:
     """The accepting states of a temporal product (boolean over its states; all of them terminal)."""
-    acc = getattr(model, "_accepting", None)
-    if acc is None:
-        raise InvalidModelError("/kind", "not a temporal task: the model has no automaton (give a spec of kind "
-                                         "\"temporal\")")
-    return np.asarray(acc)
+    return task_automaton(model).accepting
 
 
 def task_dfa(model: CompiledMDP) -> DFA:
     """The automaton of a temporal product."""
-    accepting_states(model)
-    dfa: DFA = model._dfa  # type: ignore[attr-defined]
-    return dfa
+    return task_automaton(model).dfa
 
 
 def _eventually(dfa: DFA) -> np.ndarray:

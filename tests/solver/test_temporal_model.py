@@ -186,6 +186,31 @@ def test_product_by_hand() -> None:
     assert m.modes[0].attended == (0, 2) and m.sensing_costs.tolist() == [1, 2, 0]
 
 
+def test_the_automaton_has_a_declared_place() -> None:
+    """The task travels in ``CompiledMDP.automaton`` (a declared field: a copy made by ``dataclasses.replace``,
+    e.g. the gamma = 1 model of M_T, keeps it), its letters read the propositions' variables, and ``validate``
+    refuses an automaton that does not fit the model."""
+    from dataclasses import replace
+
+    from solver.model.temporal import accepting_states, task_automaton
+
+    m = compile_spec(_task())
+    a = task_automaton(m)
+    assert a.variable == 2 and a.dfa.props == ("goal", "lit") and a.read_vars() == (0, 1)
+    assert np.array_equal(accepting_states(replace(m, gamma=1.0)), a.accepting)
+    # by hand: cell 2 is "goal" (bit 0), lamp on is "lit" (bit 1); without the lamp the letter is unknown
+    assert a.letter({0: 2, 1: 0}) == 1 and a.letter({0: 0, 1: 1}) == 2 and a.letter({0: 2, 1: 1}) == 3
+    assert a.letter({0: 1}) is None
+    q = a.dfa.delta[a.dfa.initial, a.letter({0: 0, 1: 0})]  # the initial state x0 = (0, off): still waiting
+    assert m.mu0[m.state_index({"cell": "0", "lamp": "off", "task": a.dfa.states[q]})] == 1.0
+    with pytest.raises(InvalidModelError) as e:
+        replace(m, automaton=replace(a, accepting=a.accepting[:-1])).validate()
+    assert e.value.field == "/automaton"
+    with pytest.raises(InvalidModelError) as e:
+        task_automaton(compile_spec(_chain_spec()))
+    assert e.value.field == "/kind"
+
+
 def test_monitor_as_a_variable() -> None:
     m = compile_spec({**_task("variable"), "monitor_cost": 0.5})
     assert m.modes[0].attended == (0,) and m.sensing_costs.tolist() == [1, 2, 0.5]
