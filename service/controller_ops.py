@@ -22,15 +22,17 @@ ProgressFn = Callable[[float, str], Any]
 PER_PLANNER = 16  # controllers kept per planner (a controller holds references into cached results only)
 
 _CONTROLLERS: weakref.WeakKeyDictionary[Any, LRUCache[str, Any]] = weakref.WeakKeyDictionary()
-DEFINITION_KEYS = ("T", "weights", "budget", "randomization", "seed")
+DEFINITION_KEYS = ("T", "weights", "budget", "randomization", "seed", "task")
 
 
-def _build(planner: Any, params: ControllerParams, progress: ProgressFn) -> Any:
+def _build(planner: Any, params: ControllerParams, progress: ProgressFn) -> tuple[Any, dict[str, Any]]:
     from solver.common.errors import InvalidOptionError
     from solver.queries.controller import Controller
 
     T = params.T
     budget = params.budget
+    if params.task is not None:  # a temporal task's policy on M_T with gamma = 1 (SPEC §9)
+        return _build_task(planner, params, progress)
     if budget is None:
         w = params.weights
         if w is None:  # the definition always carries one of the two (controllers.create)
@@ -46,11 +48,34 @@ def _build(planner: Any, params: ControllerParams, progress: ProgressFn) -> Any:
             raise InvalidOptionError("/budget", f"the budget query has no policy: status {policy.status.value}"
                                                 f" (best achievable {policy.best_achievable})")
     ctl = Controller(planner.option_model(T), policy, randomization=params.randomization, seed=params.seed)
-    return ctl, {k: float(policy.objectives[k]) for k in ("G", "I", "K")}
+    return ctl, {"objectives": {k: float(policy.objectives[k]) for k in ("G", "I", "K")}}
 
 
-def controller_of(planner: Any, params: ControllerParams, progress: ProgressFn) -> tuple[Any, dict[str, float]]:
-    """The controller of a definition and its policy's exact ``G, I, K`` (built once per planner and definition)."""
+def _build_task(planner: Any, params: ControllerParams, progress: ProgressFn) -> tuple[Any, dict[str, Any]]:
+    from solver.common.errors import InvalidOptionError
+    from solver.queries.controller import Controller
+
+    task = params.task or {}
+    T = params.T
+    if task.get("budget") is not None:
+        policy: Any = planner.task_budget(T, task["budget"], tol=task["tol"], progress=progress)
+        if not policy.mixture:
+            raise InvalidOptionError("/task/budget", f"the task budget query has no policy: status "
+                                                     f"{policy.status.value}")
+        objectives = {"P": policy.P, "K": policy.K}
+    else:
+        w = task["weights"]
+        policy = planner.task_weighted(T, (float(w[0]), float(w[1])), tol=task["tol"], progress=progress)
+        if not policy.status.ok:
+            raise InvalidOptionError("/task/weights", f"the weighted solve ended {policy.status.value}")
+        objectives = {"P": policy.objectives["P"], "K": policy.objectives["K"]}
+    ctl = Controller(planner.task_options(T), policy, randomization=params.randomization, seed=params.seed)
+    return ctl, {"task_objectives": {k: float(v) for k, v in objectives.items()}}
+
+
+def controller_of(planner: Any, params: ControllerParams, progress: ProgressFn) -> tuple[Any, dict[str, Any]]:
+    """The controller of a definition and what its policy achieves (``{"objectives": G, I, K}``, or a task's
+    ``{"task_objectives": P, K}``), built once per planner and definition."""
     key = json.dumps({k: getattr(params, k) for k in DEFINITION_KEYS}, sort_keys=True)
     cache = _CONTROLLERS.setdefault(planner, LRUCache(PER_PLANNER))
     if key in cache:
@@ -67,7 +92,7 @@ def op_controller(planner: Any, params: ControllerParams, progress: ProgressFn) 
     action = params.action
     if action == "create":
         st = ctl.start(0)
-        return dict(jsonable({"controller": {**ctl.describe(), "objectives": objectives}, "state": st.to_dict(),
+        return dict(jsonable({"controller": {**ctl.describe(), **objectives}, "state": st.to_dict(),
                               "sense_now": list(ctl.expected_variables(st)), "needs_draw": ctl.needs_draw(st)}))
     if action == "start":
         st = ctl.start(params.episode, params.u)

@@ -29,6 +29,7 @@ from .planning import PlanningService
 from .problems import FieldError, ProblemError
 from .schemas import (
     BoundConstraint,
+    Finite,
     ModelSource,
     ObjectiveName,
     Objectives,
@@ -52,13 +53,26 @@ class BudgetQuery(_Request):
     tol: float = query_field("constrained", "tol")
 
 
+class TaskControllerQuery(_Request):
+    """A temporal task's policy (SPEC §9): the weighted optimum of M_T with gamma = 1 (``weights``), or the budget
+    answer (``budget``: a mixture of two deterministic policies, run with ``randomization: "mixture"``)."""
+
+    weights: list[Weight] = query_field("task", "weights", min_length=2, max_length=2)
+    budget: Omittable[Annotated[Finite, Field(ge=0)]] = Field(
+        default=None, description="Largest information cost K allowed: run the budget answer instead.")
+    tol: float = query_field("task", "tol")
+
+
 class ControllerCreateRequest(ModelSource):
-    """A controller of the weighted optimum (``weights``) or of a budget answer (``budget``) of ``M_T``."""
+    """A controller of the weighted optimum (``weights``) or of a budget answer (``budget``) of ``M_T``, or of a
+    temporal task's policy (``task``)."""
 
     T: int = query_field("solve", "T")
     weights: Omittable[Annotated[list[Weight], Field(min_length=2, max_length=2)]] = Field(
         default=None, description="(w_G, w_I); default (0.7, 0.3) when no budget.")
     budget: Omittable[BudgetQuery] = Field(default=None, description="Run a budget answer instead.")
+    task: Omittable[TaskControllerQuery] = Field(default=None, description="Run a temporal task's policy "
+                                                 "(a model of kind 'temporal'); excludes weights and budget.")
     randomization: Literal["stationary", "mixture"] = Field(
         default="stationary", description="Budget answers: sample the stationary randomized policy at every "
         "decision, or draw one deterministic policy of the mixture per episode.")
@@ -94,6 +108,7 @@ class ControllerState(_Closed):
     step: int
     component: int = Field(description="Mixture policy drawn for the episode (-1: not a mixture controller).")
     done: bool
+    task: int = Field(default=-1, description="A temporal task's DFA state index (-1: none, or not known).")
 
 
 class ControllerMode(_Closed):
@@ -104,6 +119,22 @@ class ControllerMode(_Closed):
 class ControllerOption(_Closed):
     mode: str
     t: int
+
+
+class ControllerTask(_Closed):
+    """The automaton of a temporal task's controller: the DFA states (values of ``variable``) and which accept."""
+
+    variable: str
+    states: list[str]
+    accepting: list[str]
+    props: list[str]
+
+
+class ControllerTaskObjectives(_Closed):
+    """P(satisfy) and the information cost K until the task ends, at mu0, of a task controller's policy."""
+
+    P: float | None
+    K: float | None
 
 
 class ControllerMixtureItem(_Closed):
@@ -130,7 +161,11 @@ class ControllerResponse(_Next):
     variables: list[str]
     modes: list[ControllerMode]
     mixture: list[ControllerMixtureItem] | None = None
-    objectives: Objectives = Field(description="Exact G, I, K at mu0 of the policy it runs.")
+    objectives: Objectives | None = Field(default=None, description="Exact G, I, K at mu0 of the policy it runs "
+                                          "(null for a task's controller: see task_objectives).")
+    task: ControllerTask | None = None
+    task_objectives: ControllerTaskObjectives | None = Field(
+        default=None, description="A task's controller: P(satisfy) and K of the policy it runs (certified midpoints).")
     created: float
 
 
@@ -149,6 +184,10 @@ class ControlStepResponse(_Next):
     attended: list[str]
     component: int | None
     draw: float | None
+    task: str | None = Field(default=None, description="A temporal task's DFA state after this observation "
+                             "(null: not a task, or not known at this step).")
+    accepted: bool | None = Field(default=None, description="The step a temporal task ends: whether it was "
+                                  "satisfied.")
 
 
 class EpisodeResponse(_Next):
@@ -273,8 +312,9 @@ def _view(planning: PlanningService, row: dict[str, Any]) -> dict[str, Any]:
                                       "needs_draw": info.pop("needs_draw")})
     return {"id": row["id"], "model_id": row["model_id"], "T": d["T"], "kind": info["kind"],
             "randomization": d["randomization"], "seed": d["seed"], "variables": info["variables"],
-            "modes": info["modes"], "mixture": info.get("mixture"), "objectives": info["objectives"],
-            "created": row["created"], **nxt}
+            "modes": info["modes"], "mixture": info.get("mixture"), "objectives": info.get("objectives"),
+            "task": info.get("task"), "task_objectives": info.get("task_objectives"), "created": row["created"],
+            **nxt}
 
 
 async def create(planning: PlanningService, tenant: str, req: ControllerCreateRequest) -> dict[str, Any]:
@@ -282,9 +322,17 @@ async def create(planning: PlanningService, tenant: str, req: ControllerCreateRe
     if req.budget is not None and req.weights is not None:
         raise ProblemError(422, "invalid-query", "Weights and a budget", "a controller runs one query",
                            [FieldError(pointer="/weights", detail="give weights or a budget, not both")])
-    definition = {"T": req.T, "weights": None if req.budget is not None else (req.weights or [0.7, 0.3]),
+    if req.task is not None and (req.weights is not None or req.budget is not None):
+        pointer = "/weights" if req.weights is not None else "/budget"
+        raise ProblemError(422, "invalid-query", "A task and another query", "a controller runs one query",
+                           [FieldError(pointer=pointer, detail="a task's controller takes its weights or budget "
+                                                               "in 'task'")])
+    definition = {"T": req.T, "weights": None if req.budget is not None or req.task is not None
+                  else (req.weights or [0.7, 0.3]),
                   "budget": None if req.budget is None else req.budget.model_dump(mode="json"),
                   "randomization": req.randomization, "seed": req.seed}
+    if req.task is not None:  # only then: a stored definition of any other controller is as before
+        definition["task"] = req.task.model_dump(mode="json", exclude_none=True)
     planning._check_limits({"T": req.T})
     source = planning.source_of(req, tenant)
     res = await _run(planning, source, definition, {"action": "create"})

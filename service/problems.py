@@ -98,7 +98,8 @@ def _without_null_branches(errors: Sequence[Any]) -> list[Any]:
     """Errors of a field ``X | SkipJsonSchema[None]`` (None only as the default of a field left out; an explicit
     null is refused by ``schemas._Request`` at the field) come as one error per union member: drop the ``none``
     member's and the member tag from the others' locations, so that pointers name the request's own fields
-    (``/budget/tol``, not ``/budget/BudgetQuery/tol``)."""
+    (``/budget/tol``, not ``/budget/BudgetQuery/tol``; ``/task/budget`` of an optional field inside an optional
+    model, not ``/task/TaskControllerQuery/budget``)."""
     unions = {tuple(e["loc"][:-1]) for e in errors if e.get("type") == "none_required" and e.get("loc")
               and e["loc"][-1] == "none"}
     out = []
@@ -106,10 +107,9 @@ def _without_null_branches(errors: Sequence[Any]) -> list[Any]:
         loc = tuple(e.get("loc", ()))
         if e.get("type") == "none_required" and loc[:-1] in unions:
             continue
-        for n in range(len(loc) - 1, 0, -1):
-            if loc[:n] in unions:
-                e = {**e, "loc": loc[:n] + loc[n + 1:]}
-                break
+        tags = [n for n in range(1, len(loc)) if loc[:n] in unions]  # every level (nested optional models)
+        if tags:
+            e = {**e, "loc": tuple(part for n, part in enumerate(loc) if n not in tags)}
         out.append(e)
     return out
 

@@ -167,6 +167,7 @@ class ControllerParams(Params):
     state: dict[str, Any] | None = None
     observation: dict[str, Any] | None = None
     u: float | None = None
+    task: dict[str, Any] | None = None  # a temporal task's query (controllers.TaskControllerQuery)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -11,6 +11,13 @@ option state is a small value the caller may keep (``Episode`` does), store, or 
 replica holding the same policy answers the same.  Draws the caller does not supply come from a generator seeded
 by ``(seed, episode, time)``: reproducible, and no generator state to carry.
 
+A temporal task (SPEC §8-9) is controlled by the same mechanism: ``om`` is the task's ``M_T`` with gamma = 1
+(``solver.queries.temporal.undiscounted_options``) and the policy a ``TaskResult`` (or a ``TaskBudget``'s mixture).
+The controller then keeps the DFA state (``ControllerState.task``) and reports it at every step: it reads
+``task' = delta(task, L(x'))`` off what was observed whenever the propositions' variables are among the sensed
+ones (then the observation may leave ``task`` out; given, it must agree), and asks for ``task`` (the monitor's
+reading) when it cannot; the episode ends as soon as the DFA accepts or is trapped, with ``accepted`` said.
+
 Budget (constrained) answers can be run two ways (``randomization``): ``"stationary"`` samples the randomized
 stationary policy at every decision (as the simulator does), ``"mixture"`` draws one deterministic policy of the
 mixture at the start of the episode ("flip a coin at t = 0") and follows it; both achieve the answer's objective
@@ -31,9 +38,10 @@ from ..common.checks import check_int
 from ..common.errors import InvalidModelError, InvalidOptionError
 from .constrained import ConstrainedResult
 from .policy import OptionPolicy, RandomizedOptionPolicy
+from .temporal import TaskBudget, TaskResult
 from .weighted import AttentionResult
 
-ControlledPolicy = OptionPolicy | RandomizedOptionPolicy | AttentionResult | ConstrainedResult
+ControlledPolicy = OptionPolicy | RandomizedOptionPolicy | AttentionResult | ConstrainedResult | TaskResult | TaskBudget
 RANDOMIZATIONS = ("stationary", "mixture")
 
 
@@ -43,7 +51,8 @@ class ControllerState:
 
     ``option`` is the running option's index (``k`` major, ``t`` minor; ``-1`` before the first decision),
     ``step`` how many of its steps were taken, ``component`` the mixture policy drawn for the episode (``-1``
-    when the policy is not run as a mixture), ``done`` whether a terminal state was observed.
+    when the policy is not run as a mixture), ``done`` whether a terminal state was observed; ``task`` the DFA
+    state after the last observation of a temporal task (``-1``: not a task, not started, or not known).
     """
 
     episode: int = 0
@@ -52,6 +61,7 @@ class ControllerState:
     step: int = 0
     component: int = -1
     done: bool = False
+    task: int = -1
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -100,6 +110,10 @@ class ControlStep:
         The mixture policy drawn for this episode (``"mixture"`` randomization), else None.
     draw
         The uniform draw used for this step's decision (a randomized decision or the mixture draw), else None.
+    task
+        A temporal task's DFA state after this observation (None: not a task, or not known this step).
+    accepted
+        At the step a temporal task ends (``terminal``): whether it was satisfied; else None.
     """
 
     time: int
@@ -114,6 +128,8 @@ class ControlStep:
     attended: tuple[str, ...]
     component: int | None
     draw: float | None
+    task: str | None = None
+    accepted: bool | None = None
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -183,7 +199,17 @@ class Controller:
         self.components: tuple[OptionPolicy, ...] = ()
         self.component_probs = np.zeros(0)
         labels = tuple(om.option_labels())
-        if isinstance(policy, ConstrainedResult):
+        if isinstance(policy, TaskBudget):  # a mixture of (at most) two deterministic policies, drawn at the start
+            if randomization != "mixture":
+                raise InvalidOptionError("/randomization", "a task budget answer is a mixture of deterministic "
+                                                           "policies drawn once per episode: use \"mixture\"")
+            if not policy.mixture:
+                raise InvalidOptionError("/policy", f"the task budget query has no policy (status "
+                                                    f"{policy.status.value})")
+            self.components = tuple(v.policy for _, v in policy.mixture)  # type: ignore[misc]
+            self.component_probs = np.array([p for p, _ in policy.mixture], dtype=float)
+            policy = self.components[0]
+        elif isinstance(policy, ConstrainedResult):
             if policy.policy is None:
                 raise InvalidOptionError("/policy", f"the constrained query has no policy (status "
                                                     f"{policy.status.value})")
@@ -195,8 +221,8 @@ class Controller:
                 policy = policy.policy  # type: ignore[assignment]  # not None: checked above
         elif randomization == "mixture":
             raise InvalidOptionError("/randomization", "\"mixture\" needs a budget (constrained) answer")
-        if isinstance(policy, AttentionResult):
-            policy = policy.policy
+        if isinstance(policy, (AttentionResult, TaskResult)):
+            policy = policy.policy  # type: ignore[assignment]
         if not isinstance(policy, (OptionPolicy, RandomizedOptionPolicy)):
             raise InvalidOptionError("/policy", f"cannot control with a {type(policy).__name__}")
         if tuple(policy.options) != labels:
@@ -213,6 +239,10 @@ class Controller:
         self._acts = [np.asarray(sub.action_of_y, dtype=np.int64) for sub in om.subpolicies]
         self._var_index = {v: i for i, v in enumerate(self.model.variables)}
         self._values = [{name: j for j, name in enumerate(dom)} for dom in self.model.domains]
+        # A temporal task: the DFA state is tracked from the propositions' variables when they are sensed.
+        self.automaton = self.model.automaton
+        if self.automaton is not None:
+            self._trap = self.automaton.dfa.trap()
 
     # ------------------------------------------------------------------ episodes
     def start(self, episode: int = 0, u: float | None = None) -> ControllerState:
@@ -243,12 +273,25 @@ class Controller:
         """Whether the next observation must be a full one (a new option starts)."""
         return state.option < 0 or state.step >= self.om.option(state.option)[1]
 
-    def expected_variables(self, state: ControllerState) -> tuple[str, ...]:
-        """The variables the next observation must contain (exactly these)."""
+    def _sensed(self, state: ControllerState) -> tuple[int, ...]:
+        """The variables sensed at the next step: all of them at a decision, else the running mode's."""
         if self.decision_due(state):
-            return tuple(self.model.variables)
-        k = self.om.option(state.option)[0]
-        return tuple(self.model.variables[i] for i in self._attended[k])
+            return tuple(range(len(self.model.variables)))
+        return self._attended[self.om.option(state.option)[0]]
+
+    def _tracks_task(self, state: ControllerState, sensed: tuple[int, ...]) -> bool:
+        """Whether the controller reads the next DFA state itself: it knows the current one (or the episode
+        starts) and the propositions' variables are sensed."""
+        a = self.automaton
+        return a is not None and (state.time == 0 or state.task >= 0) and set(a.read_vars()) <= set(sensed)
+
+    def expected_variables(self, state: ControllerState) -> tuple[str, ...]:
+        """The variables the next observation must contain (exactly these; a temporal task's ``task`` may be
+        added when the controller reads it itself, and must then agree)."""
+        sensed = self._sensed(state)
+        if self.automaton is not None and self._tracks_task(state, sensed):
+            sensed = tuple(i for i in sensed if i != self.automaton.variable)
+        return tuple(self.model.variables[i] for i in sensed)
 
     def _parse(self, observation: Mapping[str, Any], expected: tuple[str, ...], field: str) -> dict[int, int]:
         return parse_observation(observation, expected, self._var_index, self._values, field)
@@ -279,14 +322,32 @@ class Controller:
         if u is not None and not self.needs_draw(state):
             raise InvalidOptionError("/u", "no draw is made at this step")
         decision = self.decision_due(state)
-        values = self._parse(observation, self.expected_variables(state), field)
+        expected = self.expected_variables(state)
+        given_task = None
+        a = self.automaton
+        if a is not None and self.model.variables[a.variable] not in expected and isinstance(observation, Mapping) \
+                and self.model.variables[a.variable] in observation:
+            observation = dict(observation)
+            given_task = observation.pop(self.model.variables[a.variable])
+        values = self._parse(observation, expected, field)
         comp = state.component if self.components else None
         draw: float | None = None
+        q = -1
+        if a is not None:
+            q = self._task_state(state, values, given_task, f"{field}/{self.model.variables[a.variable]}")
+            if q >= 0:
+                values[a.variable] = q
+                if a.dfa.accepting[q] or self._trap[q]:  # the task has ended, whatever the option
+                    nxt = ControllerState(state.episode, state.time, -1, 0, state.component, True, q)
+                    return ControlStep(state.time, True, decision, None, None, None, None, None, (), (), comp, None,
+                                       a.dfa.states[q], bool(a.dfa.accepting[q])), nxt
         if decision:
             x = int(np.ravel_multi_index([values[i] for i in range(len(model.variables))], model.shape))
             if model.terminal[x]:
-                nxt = ControllerState(state.episode, state.time, -1, 0, state.component, True)
-                return ControlStep(state.time, True, True, None, None, None, None, None, (), (), comp, None), nxt
+                nxt = ControllerState(state.episode, state.time, -1, 0, state.component, True, q)
+                accepted = None if a is None else bool(a.accepting[x])
+                return ControlStep(state.time, True, True, None, None, None, None, None, (), (), comp, None,
+                                   None if a is None else a.dfa.states[q], accepted), nxt
             policy = self.components[state.component] if self.components else self.policy
             if isinstance(policy, RandomizedOptionPolicy):
                 draw = self._draw(state.episode, state.time) if u is None else _check_draw(u, "/u")
@@ -304,13 +365,39 @@ class Controller:
         k, t = om.option(o)
         att = self._attended[k]
         y = int(np.ravel_multi_index([values[i] for i in att], self._yshape[k]))
-        a = int(self._acts[k][y])
+        act = int(self._acts[k][y])
         steps += 1
         attended = tuple(model.variables[i] for i in att)
         sense = tuple(model.variables) if steps >= t else attended
-        out = ControlStep(state.time, False, decision, om.mode_names[k], t, steps, t - steps, model.actions[a], sense,
-                          attended, comp, draw)
-        return out, ControllerState(state.episode, state.time + 1, o, steps, state.component, False)
+        out = ControlStep(state.time, False, decision, om.mode_names[k], t, steps, t - steps, model.actions[act],
+                          sense, attended, comp, draw, None if q < 0 or self.automaton is None
+                          else self.automaton.dfa.states[q])
+        return out, ControllerState(state.episode, state.time + 1, o, steps, state.component, False, q)
+
+    def _task_state(self, state: ControllerState, values: dict[int, int], given: Any, field: str) -> int:
+        """The DFA state after this observation: read off the letter of the observed variables when the
+        controller knows the previous one, else the observation's ``task`` (the monitor's reading); -1 when
+        neither is known (a variable monitor not sensed now)."""
+        a = self.automaton
+        assert a is not None
+        q = -1
+        if self._tracks_task(state, tuple(values)):
+            letter = a.letter(values)
+            assert letter is not None
+            prev = a.dfa.initial if state.time == 0 else state.task
+            q = int(a.dfa.delta[prev, letter])
+        if given is not None:
+            names = self._values[a.variable]
+            g = names.get(given) if isinstance(given, str) else None
+            if g is None:
+                raise InvalidModelError(field, f"unknown value {given!r} of the DFA state")
+            if q >= 0 and g != q:
+                raise InvalidModelError(field, f"the DFA state {given!r} does not follow from the observations: the "
+                                               f"automaton is in {a.dfa.states[q]!r}")
+            q = g
+        elif a.variable in values:
+            q = values[a.variable]
+        return q
 
     def describe(self) -> dict[str, Any]:
         """What the controller runs (JSON-friendly)."""
@@ -322,6 +409,11 @@ class Controller:
         if self.components:
             d["mixture"] = [{"probability": float(p), "option_at_x0": c.at_initial()}
                             for p, c in zip(self.component_probs, self.components)]
+        if self.automaton is not None:
+            dfa = self.automaton.dfa
+            d["task"] = {"variable": self.model.variables[self.automaton.variable], "states": list(dfa.states),
+                         "accepting": [q for q, acc in zip(dfa.states, dfa.accepting, strict=True) if acc],
+                         "props": list(dfa.props)}
         return d
 
 

@@ -231,3 +231,91 @@ def test_a_configured_key_signs_and_another_key_does_not_verify() -> None:
         verify("j" * 32, "c1", token, 60)
     with pytest.raises(ProblemError, match="another controller"):
         verify("k" * 32, "c2", token, 60)
+
+
+# ------------------------------------------------------------------------------------------- temporal tasks
+TASK_MODEL = {"kind": "temporal", "formula": "!corner U caught", "monitor": "variable", "monitor_cost": 0.5,
+              "model": {**TINY, "modes": [[0], [0, 1]], "sensing_costs": [1, 2]},
+              "props": {"caught": {"any_of": [{"agent1": "captured"}]}, "corner": {"any_of": [{"robot": "(0,2)"}]}}}
+
+
+@cache
+def task_library():
+    from solver.model.spec import compile_spec
+    from solver.queries.controller import Controller
+
+    p = Planner(compile_spec(TASK_MODEL))
+    res = p.task_weighted(3, (0.9, 0.1), tol=1e-6)
+    return p, Controller(p.task_options(3), res), res
+
+
+@pytest.mark.parametrize("stateless", [False, True])
+def test_task_controller_steps_as_the_librarys_with_the_dfa_state(client, stateless: bool) -> None:
+    """A temporal task's controller over HTTP: every answer (the DFA state, the end of the task and whether it was
+    satisfied included) is the library controller's on the same observations, from a simulated episode of the
+    product; the observation leaves out the DFA state wherever the controller reads it itself."""
+    import numpy as np
+
+    r = client.post("/v1/controllers", json={"model": TASK_MODEL, "T": 3, "task": {"weights": [0.9, 0.1]}})
+    assert r.status_code == 201, r.text
+    c = r.json()
+    p, ctl, res = task_library()
+    assert c["task_objectives"]["P"] == pytest.approx(res.objectives["P"], abs=1e-9)
+    assert c["objectives"] is None and c["task"]["states"] == list(p.model.domains[-1])
+    assert c["sense_now"] == ["robot", "agent1"]  # a decision: the DFA state is read off the robot and the agent
+    step = _stateless(client, c["id"], c["token"]) if stateless else _stateful(client, c["id"])
+    m = p.model
+    seen_end = 0
+    for episode, seed in enumerate((13, 19, 2)):  # 13, 19: steps where the DFA state is not known
+        if episode:
+            r = client.post(f"/v1/controllers/{c['id']}/episodes", json={"episode": episode, "stateless": stateless})
+            assert r.status_code == 200, r.text
+            if stateless:
+                step = _stateless(client, c["id"], r.json()["token"])
+        rng = np.random.default_rng(seed)
+        x = rng.choice(m.n_states, size=1, p=m.mu0)
+        ep = ctl.episode(episode)
+        for _ in range(500):
+            state = m.state_values(int(x[0]))
+            obs = {v: state[v] for v in ep.sense_now}
+            want = ep.step(obs).to_dict()
+            got = step(obs, None)
+            assert {k: got[k] for k in want} == {k: (list(v) if isinstance(v, tuple) else v)
+                                                 for k, v in want.items()}
+            if got["task"] is not None:
+                assert got["task"] == state["task"]  # the true DFA state of the product
+            if got["terminal"]:
+                seen_end += got["accepted"] is not None
+                break
+            x = m.transitions.sample(x, np.array([m.actions.index(got["action"])]), rng)
+    assert seen_end >= 2
+
+
+def test_task_controller_definitions_and_observations_are_checked(client) -> None:
+    base = {"model": TASK_MODEL, "T": 3}
+    assert_problem(client.post("/v1/controllers", json={**base, "task": {}, "weights": [0.5, 0.5]}), 422, "/weights")
+    assert_problem(client.post("/v1/controllers", json={**base, "task": {"budget": 1000.0}}), 422, "/randomization")
+    assert_problem(client.post("/v1/controllers", json={**base, "task": {"budget": 1.0}, "randomization": "mixture"}),
+                   422, "/task/budget")  # below every policy's K: no policy
+    assert_problem(client.post("/v1/controllers", json={**base, "task": {"budget": -1.0}}), 422, "/task/budget")
+    assert_problem(client.post("/v1/controllers", json={"preset": "paper-4x4", "task": {}}), 422, "/preset/kind")
+    c = client.post("/v1/controllers", json={**base, "task": {}}).json()
+    x0 = {"robot": "(0,0)", "agent1": "(2,2)"}
+    r = client.post(f"/v1/controllers/{c['id']}/step", json={"observation": {**x0, "task": "q2"}})
+    assert_problem(r, 422, "/observation/task")
+    ok = client.post(f"/v1/controllers/{c['id']}/step", json={"observation": {**x0, "task": "q0"}})
+    assert ok.status_code == 200 and ok.json()["task"] == "q0"
+
+
+def test_task_budget_controller_runs_a_mixture(client) -> None:
+    p, _, _ = task_library()
+    ks = p.task_pareto(3).points()[:, 1]
+    budget = float(0.5 * (ks[0] + ks[1]))
+    r = client.post("/v1/controllers", json={"model": TASK_MODEL, "T": 3, "randomization": "mixture",
+                                             "task": {"budget": budget}})
+    assert r.status_code == 201, r.text
+    c = r.json()
+    ref = p.task_budget(3, budget)
+    assert c["kind"] == "mixture" and len(c["mixture"]) == 2
+    assert [m["probability"] for m in c["mixture"]] == pytest.approx([q for q, _ in ref.mixture])
+    assert c["task_objectives"] == {"P": pytest.approx(ref.P), "K": pytest.approx(ref.K)}

@@ -164,3 +164,121 @@ def test_options_are_checked() -> None:
     with pytest.raises(InvalidOptionError) as e:  # a T = 2 policy on M_3
         Controller(p.option_model(3), res)
     assert e.value.field == "/policy"
+
+
+# ------------------------------------------------------------------------------------------- temporal tasks
+TASK_SPEC = {"kind": "temporal", "formula": "!corner U caught", "monitor_cost": 0.5,
+             "model": {"kind": "capture", "rows": 3, "cols": 3, "walls": [[1, 1]], "robot": [0, 0],
+                       "agents": [[2, 2]], "modes": [[0], [0, 1]], "sensing_costs": [1, 2]},
+             "props": {"caught": {"any_of": [{"agent1": "captured"}]}, "corner": {"any_of": [{"robot": "(0,2)"}]}}}
+
+
+@cache
+def task_setup(monitor: str):
+    from solver.model.spec import compile_spec
+
+    p = Planner(compile_spec({**TASK_SPEC, "monitor": monitor}))
+    return p, p.task_options(3), p.task_weighted(3, (0.9, 0.1), tol=1e-9)
+
+
+def _drive_task(om, policy, ctl: Controller, seed: int, episode: int = 0, send_task: bool = False):
+    """One episode through the true product with ``simulate_task``'s draws (the initial state, then one
+    ``transitions.sample`` a step); observes what the controller asks (``sense_now``), plus the true DFA state
+    when ``send_task``.  Returns the controller's answers and the simulator's trace of the same episode."""
+    from solver.queries.temporal import simulate_task
+
+    m = om.model
+    rng = np.random.default_rng(seed)
+    x = rng.choice(m.n_states, size=1, p=m.mu0)
+    ep = ctl.episode(episode)
+    answers = []
+    for _ in range(2000):
+        state = m.state_values(int(x[0]))
+        obs = {v: state[v] for v in ep.sense_now}
+        if send_task:
+            obs["task"] = state["task"]
+        ans = ep.step(obs)
+        if m.terminal[x[0]]:  # the true episode has ended: the controller must say so unless it cannot see it
+            assert ans.terminal or not ans.decision, "a decision sees the full state"
+            answers.append((state, ans))
+            break
+        answers.append((state, ans))
+        if ans.terminal:
+            break
+        x = m.transitions.sample(x, np.array([m.actions.index(ans.action)]), rng)
+    ref = simulate_task(m, om, policy, episodes=1, seed=seed).trace
+    return answers, ref
+
+
+@pytest.mark.parametrize("monitor, seed", [
+    ("always", 0), ("always", 24),  # 24: the DFA accepts in the middle of an option
+    ("variable", 0), ("variable", 4), ("variable", 13), ("variable", 19)])  # 13, 19: steps where it is unknown
+def test_task_controller_follows_the_simulated_episode_and_reports_the_dfa_state(monitor: str, seed: int) -> None:
+    """The same mechanism as an offline controller: driven with the simulator's draws it takes the simulator's
+    actions; the DFA state it reports is the true state's ``task`` (the product's own transitions, not the
+    controller's reading) whenever it knows it, and it knows it at every decision and, under 'always', at every
+    step; the episode ends when the task does, with ``accepted`` as the simulator's."""
+    p, om, res = task_setup(monitor)
+    answers, ref = _drive_task(om, res.policy, Controller(om, res), seed)
+    steps = [s for s in ref if s.get("action") is not None]
+    running = [(st, a) for st, a in answers if not a.terminal and not p.model.terminal[p.model.state_index(st)]]
+    assert [a.action for _, a in running] == [s["action"] for s in steps[:len(running)]]
+    for (st, a), s in zip(running, steps):
+        assert st == s["state"]
+        if a.decision:
+            assert (a.mode, a.t) == tuple(s["option"]) and a.task == st["task"]
+    dfa = om.model.automaton.dfa
+    ended = dfa.accepting | dfa.trap()
+    for st, a in answers:  # the DFA state said is the true one, and a task it sees end is said to end
+        if a.task is not None:
+            assert a.task == st["task"]
+            assert a.terminal == bool(ended[dfa.states.index(st["task"])]) or om.model.terminal[
+                om.model.state_index(st)] and a.decision
+        elif monitor == "always":
+            raise AssertionError("under 'always' the DFA state is known at every step")
+    last_state, last = answers[-1]
+    if last.terminal:  # the controller saw the task end: the simulator's episode ends there, as it says
+        assert ref[-1]["state"] == last_state and last.accepted == ref[-1]["accepted"]
+    assert any(a.decision and not a.terminal for _, a in answers)
+    if (monitor, seed) in (("variable", 13), ("variable", 19)):  # the mode watching the robot alone, mid-option
+        assert any(a.task is None for _, a in running)
+    if (monitor, seed) == ("always", 24):
+        assert last.terminal and not last.decision and last.accepted
+
+
+def test_task_controller_tracks_the_dfa_state_itself_and_checks_a_given_one() -> None:
+    """Where the propositions' variables are sensed (every decision; the mode watching the robot and the agent)
+    the observation needs no ``task``; a given one must agree with the automaton, naming the field."""
+    p, om, res = task_setup("always")
+    ctl = Controller(om, res)
+    st = ctl.start(0)
+    assert "task" not in ctl.expected_variables(st)  # a decision: the robot and the agent are sensed
+    x0 = {"robot": "(0,0)", "agent1": "(2,2)"}
+    out, nxt = ctl.step(st, x0)
+    q0 = om.model.state_values(int(np.argmax(om.model.mu0)))["task"]
+    assert out.task == q0 and not out.terminal and nxt.task == om.model.domains[-1].index(q0)
+    wrong = next(q for q in om.model.domains[-1] if q != q0)
+    with pytest.raises(InvalidModelError) as e:
+        ctl.step(st, {**x0, "task": wrong})
+    assert e.value.field == "/observation/task"
+    assert ctl.step(st, {**x0, "task": q0})[0].to_dict() == out.to_dict()  # given and agreeing: the same answer
+    assert ctl.describe()["task"]["variable"] == "task" and ctl.describe()["task"]["props"] == ["caught", "corner"]
+
+
+def test_task_budget_controller_draws_one_vertex_per_episode() -> None:
+    p, om, _ = task_setup("always")
+    front = p.task_pareto(3)
+    ks = front.points()[:, 1]
+    b = p.task_budget(3, float(0.5 * (ks[0] + ks[1])))
+    assert len(b.mixture) == 2
+    with pytest.raises(InvalidOptionError) as e:
+        Controller(om, b)
+    assert e.value.field == "/randomization"
+    ctl = Controller(om, b, randomization="mixture", seed=2)
+    drawn = {ctl.start(episode).component for episode in range(40)}
+    assert drawn == {0, 1}  # both vertices are drawn (probabilities strictly between 0 and 1)
+    for episode in range(4):
+        st = ctl.start(episode)
+        comp = b.mixture[st.component][1].policy
+        out, _ = ctl.step(st, {"robot": "(0,0)", "agent1": "(2,2)"})
+        assert {"mode": out.mode, "t": out.t} == comp.at_initial()
