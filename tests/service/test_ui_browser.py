@@ -303,3 +303,70 @@ def test_docs_render_offline(page: Any, base: str, shots: Path) -> None:
     assert page.get_by_text("/v1/controllers/{controller_id}/step").count() >= 1
     page.screenshot(path=str(shots / "redoc.png"))
     assert page.outside == []
+
+
+# A temporal task (SPEC §8): the 3x3 capture world, catch the agent before entering the corner (0,2).
+TASK_MODEL = {"kind": "temporal", "formula": "!corner U caught", "monitor": "always", "monitor_cost": 0.5,
+              "model": {"kind": "capture", "rows": 3, "cols": 3, "walls": [[1, 1]], "robot": [0, 0],
+                        "agents": [[2, 2]], "modes": [[0], [0, 1]], "sensing_costs": [1, 2]},
+              "props": {"caught": {"any_of": [{"agent1": "captured"}]}, "corner": {"any_of": [{"robot": "(0,2)"}]}}}
+
+
+def test_task_queries_on_a_temporal_model(page: Any, base: str, shots: Path) -> None:
+    """A temporal model shows the task panel (hidden for any other model): M_0's and M_T's P(satisfy) and K as
+    the API answers them, the front and the budget, and a simulated episode's trace with its DFA state."""
+    import json
+
+    _fresh(page, base)
+    assert page.locator("#task").is_hidden()  # paper-4x4 has no task
+    page.click("#own summary")
+    page.fill("#own-text", json.dumps(TASK_MODEL))
+    page.click("#own-use")
+    _stored(page)
+    model_id = page.inner_text("#own-out").split()[2].rstrip(":")
+    assert page.locator("#task").is_visible()
+    assert "formula !corner U caught" in page.inner_text("#task-info")
+    src = {"model_id": model_id}
+
+    def run(query: str) -> str:
+        page.select_option("#task-query", query)
+        page.evaluate("document.getElementById('task-out').textContent = ''")
+        page.click("#task-run")
+        page.wait_for_function("(t => t && t !== 'solving...')(document.getElementById('task-out').textContent)")
+        return page.inner_text("#task-out")
+
+    m0 = httpx.post(base + "/v1/task-m0", json=src).json()
+    text = run("m0")
+    assert text.startswith("optimal: P(satisfy) = " + f"{m0['objectives']['P']:.6f}"), text
+    page.fill("#T", "2")
+    w = httpx.post(base + "/v1/task-weighted", json={**src, "T": 2, "weights": [0.9, 0.1]}).json()
+    text = run("weighted")
+    assert f"P(satisfy) = {w['objectives']['P']:.6f}" in text and f"K = {_fmt(w['objectives']['K'])}" in text
+    front = httpx.post(base + "/v1/task-pareto", json={**src, "T": 2}).json()
+    text = run("pareto")
+    assert f"{front['n_vertices']} vertices" in text
+    assert page.locator("#task-trace tr").count() == 1 + front["n_vertices"]
+    cells = page.locator("#task-trace tr").nth(1).locator("td").all_text_contents()
+    assert cells[1:3] == [f"{front['vertices'][0]['P']:.6f}", _fmt(front["vertices"][0]["K"])]
+    ks = [v["K"] for v in front["vertices"]]
+    page.fill("#task-budget", str(round(0.5 * (ks[0] + ks[1]), 4)))
+    b = httpx.post(base + "/v1/task-budget", json={**src, "T": 2, "budget": round(0.5 * (ks[0] + ks[1]), 4)}).json()
+    text = run("budget")
+    assert f"P(satisfy) = {b['P']:.6f}" in text and page.locator("#task-trace tr").count() == 1 + len(b["mixture"])
+    page.fill("#seed", "4")
+    sim = httpx.post(base + "/v1/task-simulate", json={**src, "T": 2, "weights": [0.9, 0.1], "episodes": 1000,
+                                                        "seed": 4}).json()
+    text = run("simulate")
+    assert f"P(satisfy) {_fmt(sim['estimates']['P']['mean'])}" in text and f"K {_fmt(sim['estimates']['K']['mean'])}" in text
+    rows = page.locator("#task-trace tr")
+    assert rows.count() == 1 + len(sim["trace"])
+    for i, t in enumerate(sim["trace"]):  # the DFA state of every step, and how the task ended
+        cells = rows.nth(i + 1).locator("td").all_text_contents()
+        assert cells[0] == str(t["step"]) and cells[2].startswith(t["task"]) and cells[4] == (t["action"] or "")
+    last = rows.nth(len(sim["trace"])).locator("td").all_text_contents()[2]
+    assert last.endswith("(accepted)" if sim["trace"][-1]["accepted"] else "(failed)")
+    page.screenshot(path=str(shots / "ui-task.png"), full_page=True)
+    # back to a model without a task: the panel hides again
+    page.select_option("#source", "preset:paper-4x4")
+    page.wait_for_function("document.getElementById('task').hidden")
+    assert page.outside == []

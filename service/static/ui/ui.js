@@ -69,6 +69,7 @@ async function pickModel() {  // the selected model's spec and summary (the grid
     state.spec = m.spec; state.summary = m.summary;
   }
   const s = state.summary;
+  showTask();
   $("model-info").textContent = `${s.n_states} states, ${s.n_actions} actions, modes ` +
     (s.modes.length ? s.modes.map((m) => `${m.name}=${m.attended.join("+")}`).join(", ") : "none (only M_0)");
 }
@@ -326,6 +327,73 @@ async function play() {
   } catch (e) { fail($("step-text"), e); }
 }
 
+// A temporal task (a model of kind "temporal", e.g. the preset paper-4x4-task): its undiscounted queries
+// (/v1/task-*), P(satisfy) and K with their certified brackets, and a simulated episode with the DFA state.
+function showTask() {
+  const s = state.summary, isTask = Boolean(s && s.kind === "temporal");
+  $("task").hidden = !isTask;
+  $("task-out").textContent = ""; $("task-trace").innerHTML = "";
+  if (!isTask) return;
+  const spec = state.spec || {};
+  const what = spec.formula ? `formula ${spec.formula}` : "a DFA given directly";
+  $("task-info").textContent = `${what}; the DFA state is the variable "task" ` +
+    `(${s.domain_sizes[s.domain_sizes.length - 1]} states), the task monitor ${spec.monitor || "always"}`;
+}
+
+function bracket(b) { return b ? `[${fmt(b[0], 6)}, ${fmt(b[1], 6)}]` : "-"; }
+
+async function taskRun() {
+  const out = $("task-out"), table = $("task-trace"), q = $("task-query").value;
+  out.textContent = "solving..."; table.innerHTML = "";
+  const wp = Number($("task-wp").value), weights = [wp, Number((1 - wp).toFixed(6))];
+  const T = Number($("T").value);
+  try {
+    if (q === "m0") {
+      const r = await api("POST", "/v1/task-m0", { ...source(), objective: "probability" });
+      out.textContent = `${r.status}: P(satisfy) = ${fmt(r.objectives.P, 6)} ${bracket(r.brackets.P)} with full ` +
+        `observation; expected steps ${fmt(r.objectives.steps, 3)}; action at x0 ${r.decision_at_x0.action}`;
+    } else if (q === "weighted") {
+      const r = await api("POST", "/v1/task-weighted", { ...source(), T, weights });
+      out.textContent = `${r.status}: P(satisfy) = ${fmt(r.objectives.P, 6)} ${bracket(r.brackets.P)}, ` +
+        `K = ${fmt(r.objectives.K)} ${bracket(r.brackets.K)}; option at x0 ${opt(r.option_at_x0)}; value ` +
+        `${fmt(r.value, 6)} (optimum <= ${fmt(r.upper, 6)})`;
+    } else if (q === "pareto") {
+      const r = await api("POST", "/v1/task-pareto?mode=async", { ...source(), T });
+      out.textContent = `${r.status}: ${r.n_vertices} vertices, certified error ` +
+        `${Number(r.error).toExponential(2)}`;
+      table.innerHTML = "<tr><th>vertex</th><th>P(satisfy)</th><th>K</th><th>option at x0</th></tr>";
+      r.vertices.forEach((v, i) => row(table, [i, fmt(v.P, 6), fmt(v.K), opt(v.option_at_x0)]));
+    } else if (q === "budget") {
+      const r = await api("POST", "/v1/task-budget?mode=async", { ...source(), T,
+                                                                  budget: Number($("task-budget").value) });
+      if (r.status === "infeasible") { out.textContent = "infeasible: every policy pays more than the budget"; return; }
+      out.textContent = `${r.status}: P(satisfy) = ${fmt(r.P, 6)} with K = ${fmt(r.K)} <= ${fmt(r.budget)}`;
+      table.innerHTML = "<tr><th>policy</th><th>probability</th><th>P(satisfy)</th><th>K</th><th>option at x0</th></tr>";
+      r.mixture.forEach((m, i) => row(table, [i, fmt(m.probability, 6), fmt(m.P, 6), fmt(m.K), opt(m.option_at_x0)]));
+    } else {
+      const r = await api("POST", "/v1/task-simulate", { ...source(), T, weights, episodes: 1000,
+                                                         seed: Number($("seed").value) });
+      const e = r.estimates;
+      out.textContent = `${r.episodes} episodes: P(satisfy) ${fmt(e.P.mean)} [${fmt(e.P.ci95[0])}, ` +
+        `${fmt(e.P.ci95[1])}] (certified ${fmt(r.computed.P, 6)}), K ${fmt(e.K.mean)} [${fmt(e.K.ci95[0])}, ` +
+        `${fmt(e.K.ci95[1])}] (certified ${fmt(r.computed.K)}), steps ${fmt(e.steps.mean, 2)}; the first episode:`;
+      table.innerHTML = "<tr><th>step</th><th>state</th><th>DFA state</th><th>option</th><th>action</th></tr>";
+      for (const t of r.trace) {
+        const st = Object.entries(t.state).filter(([k]) => k !== "task").map(([k, v]) => `${k}=${v}`).join(" ");
+        const end = t.accepted === undefined || t.accepted === null ? "" : (t.accepted ? " (accepted)" : " (failed)");
+        row(table, [t.step, st, t.task + end, t.option ? opt(t.option) : "", t.action || ""]);
+      }
+    }
+  } catch (e) { fail(out, e); }
+}
+
+function row(table, cells) {
+  const tr = document.createElement("tr");
+  cells.forEach((x) => { const td = document.createElement("td"); td.textContent = String(x); tr.appendChild(td); });
+  table.appendChild(tr);
+}
+
+$("task-run").addEventListener("click", taskRun);
 $("wg").addEventListener("input", () => { $("wg-out").textContent = Number($("wg").value).toFixed(2); });
 $("source").addEventListener("change", pickModel);
 $("solve").addEventListener("click", solve);
