@@ -25,7 +25,7 @@ from ..common.results import Status, jsonable
 from ..run.executor import Executor, LocalExecutor
 from .evaluation import OBJECTIVES
 from .policy import OptionPolicy
-from .pricing import SENSE, TIMING_KEYS, Pricer, objective_dict, price_block_size, price_weights, search_dp_tol
+from .pricing import TIMING_KEYS, Pricer, price_block_size, price_weights, search_dp_tol
 
 PARETO_METHODS: tuple[str, ...] = ("auto", "dichotomic", "ols")
 
@@ -125,15 +125,16 @@ def _parse_objectives(objectives: Any) -> tuple[str, ...]:
 
 
 class _Front:
-    """Shared state of the Pareto searches: points in the maximisation orientation, solved halfspaces."""
+    """Shared state of the Pareto searches: points in the maximisation orientation, solved halfspaces; over the
+    objectives of its pricer (``Pricer``'s ``G, I, K``, or a temporal task's ``P, K``)."""
 
-    def __init__(self, pricer: Pricer, objectives: tuple[str, ...], executor: Executor | None = None,
+    def __init__(self, pricer: Any, objectives: tuple[str, ...], executor: Executor | None = None,
                  om_handle: Any = None) -> None:
         self.pricer = pricer
         self.executor = executor
         self.om_handle = om_handle  # executor.share(M_T), once per search
-        self.idx = [OBJECTIVES.index(o) for o in objectives]
-        self.sign = np.array([SENSE[o] for o in objectives])
+        self.idx = [pricer.objectives.index(o) for o in objectives]
+        self.sign = np.array([pricer.sense[o] for o in objectives])
         self.d = len(objectives)
         self.points: list[int] = []  # column indices kept as points
         self.halfspaces: list[tuple[np.ndarray, float]] = []  # (w, UB): w . zz <= UB for all achievable zz
@@ -143,7 +144,7 @@ class _Front:
         return self.pricer.columns[col].z[self.idx] * self.sign
 
     def c_of(self, w: np.ndarray) -> np.ndarray:
-        c = np.zeros(3)
+        c = np.zeros(len(self.pricer.objectives))
         c[self.idx] = w * self.sign
         return c
 
@@ -172,7 +173,7 @@ class _Front:
         columns give a certified upper start may then be answered by a bound alone (column -1, ``price``).
         """
         pr = self.pricer
-        par = [k for k, w in enumerate(ws) if (w > 0.0).all()]
+        par = [k for k, w in enumerate(ws) if (w > 0.0).all()] if pr.parallel else []
         out: dict[int, tuple[int, float]] = {}
         if par:
             cs = [self.c_of(ws[k]) for k in par]
@@ -359,10 +360,22 @@ def pareto(om: OptionModel, objectives: Sequence[str] = ("G", "I"), tol: float =
     if method == "dichotomic" and len(objs) != 2:
         raise InvalidOptionError("/method", "dichotomic search is for two objectives; use 'ols'")
     pricer = Pricer(om, dp_tol=search_dp_tol(tol), progress=progress)
+    return front_search(pricer, objs, tol, method, max_solves, executor, t0)
+
+
+def front_search(pricer: Any, objectives: tuple[str, ...], tol: float, method: str, max_solves: int,
+                 executor: Executor | None = None, t0: float | None = None) -> ParetoResult:
+    """The one Pareto search (``pareto``'s, SPEC §5) over any pricer (``pricing.Pricer``'s interface): the
+    objectives' optima, then dichotomic search or OLS with the outer approximation, certified.  ``pareto`` runs it
+    on ``M_T``'s ``(G, I, K)``; ``solver.queries.temporal.task_pareto`` on a task's undiscounted ``(P, K)``.
+    A pricer that is not ``parallel`` solves every weight of a round in this process (no executor is made)."""
+    t0 = time.perf_counter() if t0 is None else t0
+    if not pricer.parallel:
+        return _pareto_search(_Front(pricer, objectives), objectives, tol, method, max_solves, t0)
     ex: Executor = LocalExecutor() if executor is None else executor
     try:
-        front = _Front(pricer, objs, ex, ex.share(om))
-        return _pareto_search(front, objs, tol, method, max_solves, t0)
+        front = _Front(pricer, objectives, ex, ex.share(pricer.om))
+        return _pareto_search(front, objectives, tol, method, max_solves, t0)
     finally:
         if executor is None:
             ex.close()
@@ -574,7 +587,7 @@ def _pareto_result(front: _Front, objs: tuple[str, ...], status: Status, tol: fl
         interval = None
         if d == 2:
             interval = (float(reg[:, 0].min()), float(reg[:, 0].max()))
-        vertices.append(ParetoVertex(objective_dict(col.z), tuple(float(col.z[j]) for j in front.idx),
+        vertices.append(ParetoVertex(pricer.objective_dict(col.z), tuple(float(col.z[j]) for j in front.idx),
                                      pricer.policy(cols[i]), tuple(tuple(float(x) for x in v) for v in reg),
                                      interval))
     # Faces: the corner weights of the final front with the vertices tied there; and the certified error.
@@ -600,10 +613,11 @@ def _pareto_result(front: _Front, objs: tuple[str, ...], status: Status, tol: fl
             "scale": scale, "tol_abs": tol_abs, "dp_inaccurate_solves": pricer.dp_inaccurate,
             "bounded_solves": pricer.bounded}
     outer = tuple((tuple(float(x) for x in w), float(u)) for w, u in front.halfspaces)
-    return ParetoResult(status, front.pricer.om.T, objs, tuple("min" if SENSE[o] < 0 else "max" for o in objs),
+    return ParetoResult(status, front.pricer.om.T, objs,
+                        tuple("min" if pricer.sense[o] < 0 else "max" for o in objs),
                         tuple(vertices), tuple(faces), outer, error, error / scale, tol, method, pricer.solves,
                         pricer.sweeps, elapsed, info)
 
 
 
-__all__ = ["ParetoFace", "ParetoResult", "ParetoVertex", "pareto"]
+__all__ = ["ParetoFace", "ParetoResult", "ParetoVertex", "front_search", "pareto"]

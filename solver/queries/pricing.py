@@ -227,7 +227,17 @@ class Column:
 
 
 class Pricer:
-    """Weighted DP solves of ``M_T`` for any linear functional of ``(G, I, K)``, with warm starts and a cache."""
+    """Weighted DP solves of ``M_T`` for any linear functional of ``(G, I, K)``, with warm starts and a cache.
+
+    What a Pareto search (``pareto.front_search``) asks of a pricer: ``objectives`` and their ``sense``, ``solve``,
+    ``lexicographic``, ``fit_evaluation``, ``columns`` (each with ``z``, ``eval_bound``, ``choice``), ``policy``,
+    ``objective_dict``, the counters, and ``parallel``: whether a round's weights may be priced on an executor
+    (``price_weights``) from the columns' starts.  ``solver.queries.temporal.TaskPricer`` is the undiscounted one.
+    """
+
+    objectives: tuple[str, ...] = OBJECTIVES
+    sense: dict[str, float] = SENSE
+    parallel = True
 
     def __init__(self, om: OptionModel, dp_tol: float, progress: Progress | None = None) -> None:
         self.om, self.dp_tol, self.progress = om, dp_tol, progress
@@ -352,6 +362,9 @@ class Pricer:
 
     def policy(self, i: int) -> OptionPolicy:
         return OptionPolicy(self.om.model, tuple(self.om.option_labels()), self.columns[i].choice)
+
+    def objective_dict(self, z: np.ndarray) -> dict[str, float]:
+        return objective_dict(z)
 
 
 def objective_dict(z: np.ndarray) -> dict[str, float]:

@@ -4,8 +4,9 @@
   smallest expected number of steps until the task ends (accepted or failed);
 - ``task_weighted``: on ``M_T`` built with gamma = 1, maximise ``w_P P(satisfy) - w_K K`` (``K`` the information
   cost paid until the task ends);
-- ``task_pareto``: the exact Pareto front of ``(P(satisfy), K)`` by dichotomic search over those weighted solves,
-  with the outer approximation (the upper bounds of the solves) certifying its error;
+- ``task_pareto``: the exact Pareto front of ``(P(satisfy), K)`` by the one Pareto search
+  (``solver.queries.pareto.front_search``) over those weighted solves (``TaskPricer``), with the outer
+  approximation (the upper bounds of the solves) certifying its error;
 - ``task_budget``: the largest ``P(satisfy)`` with ``K <= B``, read off the front (a mixture of the two
   deterministic policies of the face that meets the budget; exact because the achievable set is the convex hull
   of the deterministic policies' points);
@@ -30,10 +31,11 @@ from ..attention.options import OptionModel, option_model
 from ..backends.base import Progress, check_progress
 from ..backends.undiscounted import Choices, UndiscountedSolution, flat_choices, option_choices, solve
 from ..common.checks import check_int, check_tol
-from ..common.errors import InvalidOptionError
+from ..common.errors import InvalidOptionError, SolverError
 from ..common.results import Status, jsonable
 from ..model.compiled import CompiledMDP
 from ..model.temporal import TASK_VARIABLE, accepting_states
+from .pareto import front_search
 from .policy import ActionPolicy, OptionPolicy
 
 M0_OBJECTIVES = ("probability", "time")
@@ -201,73 +203,117 @@ class TaskFront:
                          "outer": [list(h) for h in self.outer]})
 
 
-def task_pareto(model: CompiledMDP, om: OptionModel, tol: float = 1e-6,
-                max_solves: int = TASK_PARETO_MAX_SOLVES, progress: Progress | None = None) -> TaskFront:
-    """Dichotomic (Aneja–Nair) search: the two extremes (largest ``P``; smallest ``K``), then for each segment of
-    the current front the weighted solve at its normal; a segment is final when that solve's *upper bound* is
-    within the tolerance of the segment.  The certified error is the largest such gap (the extremes' own gaps
-    included); ``optimal`` when it is at most ``tol * max(1, max |objective|)``."""
-    t0 = time.perf_counter()
-    tol = check_tol(tol)
-    ch = option_choices(om)
-    solves = 0
-    outer: list[tuple[float, float, float]] = []
+LEXICOGRAPHIC_WEIGHT = 1e-7  # the weight of the free objective in a lexicographic step (TaskPricer.lexicographic)
 
-    def run(wP: float, wK: float) -> TaskResult:
-        nonlocal solves
-        solves += 1
-        check_progress(progress, min(0.95, solves / max_solves), f"front of (P, K): solve {solves}")
-        r = task_weighted(model, om, (wP, wK), tol=1e-3 * tol, choices=ch, progress=progress)
-        outer.append((r.weights.get("P", 0.0), -r.weights.get("K", 0.0), r.upper))  # weights sum to 1
+
+@dataclass(frozen=True, eq=False)
+class TaskColumn:
+    """A deterministic ``M_T`` policy a front search found: ``z = (P, K)`` (midpoints of its certified brackets,
+    each known to ``eval_bound``), its choice and its solve."""
+
+    z: np.ndarray
+    eval_bound: float
+    choice: np.ndarray
+    result: TaskResult
+
+
+class TaskPricer:
+    """The best ``M_T`` policy (gamma = 1) for a weight on ``(P, K)`` (P maximised, K minimised), by interval
+    iteration (``task_weighted``): the pricer of ``pareto.front_search`` for a temporal task, so its front is found
+    by the one Pareto search.  Its solves are certified to ``dp_tol`` (relative) and run in this process."""
+
+    objectives: tuple[str, ...] = ("P", "K")
+    sense: dict[str, float] = {"P": 1.0, "K": -1.0}
+    parallel = False
+
+    def __init__(self, model: CompiledMDP, om: OptionModel, dp_tol: float, progress: Progress | None = None,
+                 max_solves: int | None = None) -> None:
+        self.model, self.om, self.dp_tol, self.progress = model, om, dp_tol, progress
+        self.choices = option_choices(om)
+        self.max_solves = max_solves
+        self.columns: list[TaskColumn] = []
+        self._index: dict[bytes, int] = {}
+        self.solves = self.sweeps = self.dp_inaccurate = self.bounded = 0
+        self.dp_time = self.eval_time = 0.0
+        self._last: TaskResult | None = None
+
+    def _run(self, wP: float, wK: float) -> TaskResult:
+        self.solves += 1
+        frac = min(0.95, self.solves / self.max_solves) if self.max_solves else 0.5
+        check_progress(self.progress, frac, f"front of (P, K): solve {self.solves}")
+        r = task_weighted(self.model, self.om, (wP, wK), tol=self.dp_tol, choices=self.choices,
+                          progress=self.progress)
+        self.sweeps += r.sweeps
+        self.dp_time += r.solve_time
+        if not r.status.ok:
+            raise SolverError(f"interval iteration failed ({r.status.value}) for weights (w_P, w_K) = "
+                              f"({wP}, {wK})")
+        if r.status is Status.INACCURATE:
+            self.dp_inaccurate += 1
         return r
 
-    def pk(r: TaskResult) -> tuple[float, float]:
-        return r.brackets["P"][0], r.brackets["K"][1]  # the pessimistic corner of each objective
+    def _record(self, r: TaskResult) -> int:
+        assert isinstance(r.policy, OptionPolicy)
+        key = np.asarray(r.policy.choice).tobytes()
+        if key not in self._index:
+            (p_lo, p_hi), (k_lo, k_hi) = r.brackets["P"], r.brackets["K"]
+            z = np.array([0.5 * (p_lo + p_hi), 0.5 * (k_lo + k_hi)])
+            self.columns.append(TaskColumn(z, 0.5 * max(p_hi - p_lo, k_hi - k_lo), r.policy.choice, r))
+            self._index[key] = len(self.columns) - 1
+        return self._index[key]
 
-    # extremes: P first (with a cost weight small enough not to trade probability), then K alone
-    top = run(1.0, 0.0)
-    hi_p = run(1.0 - 1e-7, 1e-7)
-    lo_k = run(0.0, 1.0)
-    pts = [r for r in (hi_p, lo_k) if r.status.ok]
-    scale = max(1.0, max((abs(x) for r in pts for x in pk(r) if math.isfinite(x)), default=1.0))
-    gap_tol = tol * scale
-    front = sorted(pts, key=lambda r: pk(r)[1])
-    todo = [(front[0], front[1])] if len(front) == 2 else []  # segments (smaller K end, larger K end)
-    gaps = [max(0.0, top.upper - pk(hi_p)[0])]
-    status = Status.OPTIMAL
-    while todo:
-        if solves >= max_solves:
-            status = Status.MAX_ITERATIONS
-            break
-        a, b = todo.pop()
-        (pa, ka), (pb, kb) = pk(a), pk(b)
-        if not (pb - pa > 0 and kb - ka > 0):
-            continue
-        wP, wK = kb - ka, pb - pa  # normal of the segment: w_P P - w_K K is equal at both ends
-        r = run(wP, wK)
-        s = wP + wK
-        seg = (wP * pa - wK * ka) / s
-        if not r.status.ok or r.upper - seg <= gap_tol or _same(r, a) or _same(r, b):
-            gaps.append(max(0.0, r.upper - seg))
-            continue
-        front.append(r)
-        todo += [(a, r), (r, b)]
-    # dominated points (the same P for a larger K, or the reverse) are dropped
-    verts: list[TaskResult] = []
-    for r in sorted(front, key=lambda r: (pk(r)[1], -pk(r)[0])):
-        if verts and pk(r)[0] <= pk(verts[-1])[0] + 1e-12:
-            continue
-        verts.append(r)
-    err = max(gaps, default=0.0)
-    if status is Status.OPTIMAL and not err <= gap_tol:
-        status = Status.INACCURATE
-    if any(not v.status.ok for v in (hi_p, lo_k)):
-        status = Status.INACCURATE
-    return TaskFront(status, tuple(verts), tuple(outer), err, solves, time.perf_counter() - t0)
+    def solve(self, c: np.ndarray, warm: Sequence[int] = ()) -> tuple[int, float, bool]:
+        """Maximise ``c . (P, K)`` (``c = (w_P, -w_K)``, ``w`` on the simplex): (column, certified upper bound on
+        ``max c . z``, new column?)."""
+        n = len(self.columns)
+        r = self._last = self._run(float(c[0]), float(-c[1]))
+        i = self._record(r)
+        return i, max(r.upper, float(c @ self.columns[i].z)), i == n
+
+    def lexicographic(self, c2: np.ndarray, col: int) -> tuple[int, bool]:
+        """Among the policies optimal for the last solve's weight, one best for ``c2`` (the objective that weight
+        leaves free): the weighted solve with ``LEXICOGRAPHIC_WEIGHT`` on it.  Its point can lose at most that
+        weight times the free objective's range on the first one; the search's outer approximation (the first
+        solve's bound) counts whatever it loses in the front's certified error."""
+        assert self._last is not None
+        w = np.array([self._last.weights.get("P", 0.0), -self._last.weights.get("K", 0.0)])
+        free = np.abs(np.asarray(c2, dtype=float)) > 0
+        w = (1.0 - LEXICOGRAPHIC_WEIGHT) * w + LEXICOGRAPHIC_WEIGHT * free / max(1, int(free.sum()))
+        n = len(self.columns)
+        i = self._record(self._run(float(w[0]), float(w[1])))
+        return i, i == n
+
+    def fit_evaluation(self, tol_abs: float) -> float:
+        """The gap tolerance left of ``tol_abs`` after twice the largest evaluation error of a column."""
+        worst = max((c.eval_bound for c in self.columns), default=0.0)
+        return max(0.5 * tol_abs, tol_abs - 2.0 * worst)
+
+    def policy(self, i: int) -> OptionPolicy:
+        p = self.columns[i].result.policy
+        assert isinstance(p, OptionPolicy)
+        return p
+
+    def objective_dict(self, z: np.ndarray) -> dict[str, float]:
+        return {"P": float(z[0]), "K": float(z[1])}
 
 
-def _same(r: TaskResult, other: TaskResult) -> bool:
-    return bool(np.array_equal(r.policy.choice, other.policy.choice))  # type: ignore[union-attr]
+def task_pareto(model: CompiledMDP, om: OptionModel, tol: float = 1e-6,
+                max_solves: int = TASK_PARETO_MAX_SOLVES, progress: Progress | None = None) -> TaskFront:
+    """The exact front of ``(P(satisfy), K)`` by the one Pareto search (``pareto.front_search``, dichotomic for two
+    objectives) over ``TaskPricer``'s weighted solves: the two extremes (the largest ``P``, ties to the smallest
+    ``K``; the smallest ``K``, ties to the largest ``P``), then each segment of the front at its normal until the
+    outer approximation (the solves' certified upper bounds) is within the tolerance of it.  ``optimal`` when the
+    certified error (plus twice the vertices' evaluation error) is at most ``tol * max(1, max |objective|)``."""
+    t0 = time.perf_counter()
+    tol = check_tol(tol)
+    max_solves = check_int(max_solves, "/max_solves")
+    pricer = TaskPricer(model, om, 1e-3 * tol, progress, max_solves)
+    front = front_search(pricer, ("P", "K"), tol, "dichotomic", max_solves, t0=t0)
+    by_policy = {id(c.result.policy): c.result for c in pricer.columns}
+    verts = tuple(by_policy[id(v.policy)] for v in reversed(front.vertices))  # K increasing
+    outer = tuple((float(w[0]), float(w[1]), float(ub)) for w, ub in front.outer)
+    return TaskFront(front.status, verts, outer, front.error, pricer.solves, time.perf_counter() - t0,
+                     {"relative_error": front.relative_error, "dp_sweeps": float(pricer.sweeps)})
 
 
 @dataclass(frozen=True, eq=False)
