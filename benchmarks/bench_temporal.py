@@ -56,7 +56,7 @@ def storm_pmax(m) -> tuple[float, float, float]:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--T", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--T", type=int, nargs="*", default=[1, 2], help="T of the preset's fronts (none: skip them)")
     ap.add_argument("--large", nargs="*", default=["capture-8x8"])
     ap.add_argument("--out", default="benchmarks/results-temporal.md")
     ap.add_argument("--large-sweeps", type=int, default=3000, help="sweep cap of the large product's P(satisfy)")
@@ -94,7 +94,7 @@ def main() -> None:
     write(False)
     pl = Planner(m)
     subs = pl.subpolicies()
-    lines += ["## paper-4x4-task: the Pareto front of (P(satisfy), K) on M_T (gamma = 1)", "",
+    lines += [] if not args.T else ["## paper-4x4-task: the Pareto front of (P(satisfy), K) on M_T (gamma = 1)", "",
               "| T | vertices | weighted solves | status | certified error | time s | P range | K range |",
               "|---|---|---|---|---|---|---|---|"]
     for T in args.T:
@@ -137,7 +137,8 @@ def main() -> None:
         lines.append(f"| M_0 largest P(satisfy) (`undiscounted.solve(flat_choices(..), {{'P': 1}})`, at most "
                      f"{args.large_sweeps} sweeps) | {tp:.1f} | {sol.sweeps} | policy {a0 + sol.lower:.9f}, "
                      f"optimum <= {a0 + sol.upper:.9f} (joint matrices: "
-                     f"{'collapsed end components' if ch.joint is not None else 'too large, no collapse'}) | "
+                     f"{'collapsed end components' if ch.joint is not None else 'too large, no collapse'}; "
+                     f"optimistic upper bounds found inductive: {int(sol.info.get('optimistic_upper_bounds', 0))}) | "
                      f"{sol.status.value} |")
         print(lines[-1], flush=True)
         write(False)

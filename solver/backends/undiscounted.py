@@ -47,6 +47,9 @@ __all__ = ["Choices", "Evaluation", "UndiscountedSolution", "evaluate", "flat_ch
 
 MAX_SWEEPS = 100_000  # interval-iteration sweeps before giving up (the status then says max_iterations)
 PROGRESS_SWEEPS = 256  # sweeps between two progress reports (a report may cancel the solve)
+OVI_EVERY = 256  # sweeps between two guesses of an upper bound (optimistic value iteration, no cost weighing)
+OVI_VERIFY = 8  # Bellman sweeps from a guess to find it inductive
+OVI_SHARE = 0.25  # a guess lies this share of the tolerance (times the scale) above the lower iterate
 TERMINATION_SWEEPS = 1 << 14  # most steps looked ahead for a policy's termination bound
 
 
@@ -498,6 +501,7 @@ def solve(ch: Choices, weights: Mapping[str, float], tol: float = 1e-8, max_swee
         U = np.where(live, U0, 0.0)
         sweeps = 0
         region = allowed.any(axis=0)
+        eps = OVI_SHARE * tol * scale0  # the width of a guessed upper bound (optimistic value iteration)
         for sweeps in range(1, max_sweeps + 1):  # noqa: B007 (the count is read after the loop)
             if sweeps % PROGRESS_SWEEPS == 0:
                 check_progress(progress, 0.5, f"interval iteration: sweep {sweeps}")
@@ -507,6 +511,13 @@ def solve(ch: Choices, weights: Mapping[str, float], tol: float = 1e-8, max_swee
             U = np.where(region, np.minimum(U, best[:, 1]), 0.0)
             if float((U - L).max(initial=0.0)) <= tol_abs:
                 break
+            if not costs and (sweeps % OVI_EVERY == 0 or sweeps == max_sweeps) \
+                    and float(mu0 @ (U - L)) > eps:
+                guess = _inductive_upper(ch, Rm, region, L, U, eps)
+                if guess is not None:  # a certified upper bound within eps of L: the bracket is closed enough
+                    U = guess
+                    info["optimistic_upper_bounds"] = info.get("optimistic_upper_bounds", 0.0) + 1.0
+                    break
         V_lo, V_hi = L, U
         choice = _attractor(ch, Rm + ch.continuation(L), allowed, 1e-12 * max(1.0, float(np.abs(L).max())))
     ev = evaluate(ch, choice, tol=1e-3 * tol, max_sweeps=max_sweeps, progress=progress)
@@ -520,6 +531,25 @@ def solve(ch: Choices, weights: Mapping[str, float], tol: float = 1e-8, max_swee
     info.update({"value_error": bound})
     return UndiscountedSolution(status, dict(weights), lower, upper, choice, ev, V_lo, V_hi, sweeps, collapsed,
                                 time.perf_counter() - t0, info)
+
+
+def _inductive_upper(ch: Choices, Rm: np.ndarray, region: np.ndarray, L: np.ndarray, U: np.ndarray, eps: float,
+                     verify: int = OVI_VERIFY) -> np.ndarray | None:
+    """Optimistic value iteration's step (Hartmanns & Kaminski, CAV 2020): a guess ``G = min(U, L + eps)`` and up
+    to ``verify`` Bellman sweeps from it; the first ``G`` with ``B G <= G`` everywhere is returned, else None.
+
+    Sound for a probability to maximise (no cost weighs): ``B`` is monotone on the lattice ``[0, w_P]^S`` and the
+    optimum is its *least* fixed point (value iteration from 0 converges to it), which is the infimum of every
+    ``G`` with ``B G <= G`` (Knaster-Tarski), so such a ``G`` bounds the optimum from above whatever the end
+    components, which keep the upper iterate from falling (a choice that stays in one repeats ``G`` itself).
+    (Computed in floating point, as every Bellman check here is.)"""
+    G = np.where(region, np.minimum(U, L + eps), 0.0)
+    for _ in range(verify):
+        BG = np.where(region, (ch.continuation(G) + Rm).max(axis=0), 0.0)
+        if bool((BG <= G).all()):
+            return G
+        G = np.where(region, np.minimum(U, BG), 0.0)
+    return None
 
 
 def _attractor(ch: Choices, Q: np.ndarray, allowed: np.ndarray, eps: float) -> np.ndarray:

@@ -142,3 +142,51 @@ def test_sustaining_bound_is_monotone_and_stops() -> None:
     with pytest.raises(InvalidOptionError) as e:
         tq.task_sustain(m, om, increment=0.0)
     assert e.value.field == "/increment"
+
+
+# A cell chain 0 -> 1 -> 2 (goal) where 'go' from 0 falls into a pit w.p. 0.2 (0.5 on, 0.3 back) and 'stay'
+# keeps the cell: {cell 0} under 'stay' is an end component of reward 0.  By hand the largest probability of
+# "!inpit U goal" from cell 0 is 0.5 / (0.5 + 0.2) = 5/7 (always go); the upper iterate cannot fall below 1 in
+# cell 0 while 'stay' repeats it.
+EC_TASK = {"kind": "temporal", "formula": "!inpit U goal",
+           "props": {"goal": {"any_of": [{"cell": "2"}]}, "inpit": {"any_of": [{"cell": "pit"}]}},
+           "model": {"kind": "factored", "gamma": 0.9,
+                     "variables": [{"name": "cell", "values": ["0", "1", "2", "pit"]},
+                                   {"name": "lamp", "values": ["off", "on"]}],
+                     "actions": ["go", "stay"],
+                     "transitions": {"cell": {"parents": ["cell"], "cpt": {
+                         "go": [[0.3, 0.5, 0, 0.2], [0, 0, 1, 0], [0, 0, 1, 0], [0, 0, 0, 1]],
+                         "stay": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}},
+                         "lamp": {"parents": ["lamp"], "cpt": {"default": [[1, 0], [0, 1]]}}},
+                     "objectives": {"r": {"terms": [{"vars": ["cell"], "table": [0, 0, 1, 0]}]}},
+                     "sensing_costs": {"cell": 1, "lamp": 2}, "x0": {"cell": "0", "lamp": "off"},
+                     "modes": [{"name": "m", "attended": ["cell"]}]}}
+
+
+def test_an_end_component_without_joint_matrices_is_closed_by_an_inductive_upper_bound() -> None:
+    """Without the joint matrices (a model too large for them) no end component is collapsed; optimistic value
+    iteration's guess, checked inductive (B G <= G), certifies the bracket anyway: the same optimum as the
+    collapsed solve, within the tolerance of the hand value."""
+    from solver.backends.undiscounted import flat_choices, solve
+
+    m = compile_spec(EC_TASK)
+    collapsed = solve(flat_choices(m, joint=True), {"P": 1.0}, tol=1e-6)
+    assert collapsed.collapsed_end_components >= 1 and collapsed.status.value == "optimal"
+    flat = solve(flat_choices(m, joint=False), {"P": 1.0}, tol=1e-6, max_sweeps=5000)
+    assert flat.collapsed_end_components == 0 and flat.info.get("optimistic_upper_bounds", 0) >= 1
+    assert flat.status.value == "optimal", (flat.status, flat.lower, flat.upper)
+    assert flat.lower <= 5 / 7 <= flat.upper and flat.upper - flat.lower <= 1e-6
+    assert abs(flat.lower - collapsed.lower) <= 1e-9
+    # the guess is a true upper bound in every state, not only at x0 (5/7 from cell 0, 1 from cell 1)
+    for cell, exact in (("0", 5 / 7), ("1", 1.0)):
+        s = m.state_index({"cell": cell, "lamp": "off", "task": "q0"})
+        assert flat.V_lower[s] - 1e-12 <= exact <= flat.V_upper[s] + 1e-12
+    # a guess below the optimum is never accepted: from the lower iterate at 0, every guess fails its check
+    import numpy as np
+
+    from solver.backends.undiscounted import _inductive_upper
+
+    ch = flat_choices(m, joint=False)
+    R = np.where(ch.live[None, :], ch.rewards["P"], -np.inf)
+    zero = np.zeros(m.n_states)
+    assert _inductive_upper(ch, R, ch.live, zero, np.where(ch.live, 1.0, 0.0), 0.5) is None
