@@ -19,6 +19,12 @@ from service.schemas import (
     SimulateResponse,
     SolveResponse,
     SustainingBoundResponse,
+    TaskBudgetResponse,
+    TaskM0Response,
+    TaskParetoResponse,
+    TaskSimulateResponse,
+    TaskSustainResponse,
+    TaskWeightedResponse,
 )
 
 from .support import (
@@ -147,6 +153,14 @@ JOB_QUERIES: list[tuple[str, str, type[BaseModel], dict[str, Any]]] = [
      {"preset": "paper-4x4", "T": 2, "objectives": ["G", "I"], "tol": 1e-3, "lookups": [PAPER_X0]}),
     ("sustaining-bound", "sustaining_bound", SustainingBoundResponse, {"model": TINY, "T_max": 3}),
     ("simulate", "simulate", SimulateResponse, {"model": TINY, "T": 2, "episodes": 50, "seed": 3}),
+    # a temporal task's queries (SPEC §9) on the 3x3 world: catch the agent before entering the corner (0,2)
+    *((f"task-{q}", f"task_{q}", model, {"model": {
+        "kind": "temporal", "formula": "!corner U caught", "model": {**TINY, "modes": [[0], [0, 1]]},
+        "props": {"caught": {"any_of": [{"agent1": "captured"}]}, "corner": {"any_of": [{"robot": "(0,2)"}]}}},
+        **extra}) for q, model, extra in (
+        ("m0", TaskM0Response, {}), ("weighted", TaskWeightedResponse, {"T": 2, "lookups": [LOOKUP | {"task": "q0"}]}),
+        ("pareto", TaskParetoResponse, {"T": 1}), ("budget", TaskBudgetResponse, {"T": 1, "budget": 40.0}),
+        ("sustain", TaskSustainResponse, {"T_max": 2}), ("simulate", TaskSimulateResponse, {"T": 2, "episodes": 50}))),
 ]
 # Keys whose values legitimately differ between the job's run and the synchronous one: the planner-cache flag and
 # the timings (assert_same also skips its VOLATILE keys: solve times, warm-start iterations, bounds).
