@@ -500,7 +500,7 @@ def solve(ch: Choices, weights: Mapping[str, float], tol: float = 1e-8, max_swee
         L = np.where(live, L0, 0.0)
         U = np.where(live, U0, 0.0)
         sweeps = 0
-        region = allowed.any(axis=0)
+        region: np.ndarray = np.asarray(allowed.any(axis=0))
         eps = OVI_SHARE * tol * scale0  # the width of a guessed upper bound (optimistic value iteration)
         for sweeps in range(1, max_sweeps + 1):  # noqa: B007 (the count is read after the loop)
             if sweeps % PROGRESS_SWEEPS == 0:

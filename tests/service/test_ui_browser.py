@@ -357,7 +357,8 @@ def test_task_queries_on_a_temporal_model(page: Any, base: str, shots: Path) -> 
     sim = httpx.post(base + "/v1/task-simulate", json={**src, "T": 2, "weights": [0.9, 0.1], "episodes": 1000,
                                                         "seed": 4}).json()
     text = run("simulate")
-    assert f"P(satisfy) {_fmt(sim['estimates']['P']['mean'])}" in text and f"K {_fmt(sim['estimates']['K']['mean'])}" in text
+    est = sim["estimates"]
+    assert f"P(satisfy) {_fmt(est['P']['mean'])}" in text and f"K {_fmt(est['K']['mean'])}" in text
     rows = page.locator("#task-trace tr")
     assert rows.count() == 1 + len(sim["trace"])
     for i, t in enumerate(sim["trace"]):  # the DFA state of every step, and how the task ended
