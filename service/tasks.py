@@ -100,14 +100,63 @@ class SimulateParams(Params):
 
 
 @dataclass(frozen=True, kw_only=True)
+class TaskM0Params(Params):
+    op: ClassVar[str] = "task_m0"
+    objective: str
+    tol: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class TaskWeightedParams(PolicyParams):
+    op: ClassVar[str] = "task_weighted"
+    T: int
+    weights: list[float]
+    tol: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class TaskParetoParams(PolicyParams):
+    op: ClassVar[str] = "task_pareto"
+    T: int
+    tol: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class TaskBudgetParams(PolicyParams):
+    op: ClassVar[str] = "task_budget"
+    T: int
+    budget: float
+    tol: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class TaskSustainParams(Params):
+    op: ClassVar[str] = "task_sustain"
+    weights: list[float]
+    T_max: int
+    increment: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class TaskSimulateParams(Params):
+    op: ClassVar[str] = "task_simulate"
+    T: int
+    weights: list[float]
+    tol: float
+    episodes: int
+    seed: int
+
+
+@dataclass(frozen=True, kw_only=True)
 class DescribeParams(Params):
     op: ClassVar[str] = "describe"
 
 
 @dataclass(frozen=True, kw_only=True)
 class ControllerParams(Params):
-    """A controller's definition (``T``, ``weights`` or ``budget``, ``randomization``, ``seed``, ``online``) and one
-    call (``action`` ``create`` / ``start`` / ``step`` with ``episode``, ``state``, ``observation``, ``u``)."""
+    """A controller's definition (``T``, ``weights`` or ``budget``, ``randomization``, ``seed``, ``online``,
+    ``task``) and one call (``action`` ``create`` / ``start`` / ``step`` with ``episode``, ``state``,
+    ``observation``, ``u``)."""
 
     op: ClassVar[str] = "controller"
     T: int
@@ -121,6 +170,7 @@ class ControllerParams(Params):
     state: dict[str, Any] | None = None
     observation: dict[str, Any] | None = None
     u: float | None = None
+    task: dict[str, Any] | None = None  # a temporal task's query (controllers.TaskControllerQuery)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -146,7 +196,8 @@ class SleepParams(Params):
 
 PARAMS: dict[str, type[Params]] = {cls.op: cls for cls in (
     SolveParams, ConstrainedParams, ParetoParams, SustainParams, SimulateParams, DescribeParams, ControllerParams,
-    BatchParams, SleepParams)}
+    BatchParams, SleepParams, TaskM0Params, TaskWeightedParams, TaskParetoParams, TaskBudgetParams, TaskSustainParams,
+    TaskSimulateParams)}
 
 
 def params_of(op: str, data: Mapping[str, Any] | Params) -> Params:
@@ -166,12 +217,12 @@ def params_of(op: str, data: Mapping[str, Any] | Params) -> Params:
 class Task:
     """One unit of solver work.
 
-    ``op``: the solver op (``solve``, ``constrained``, ``pareto``, ``sustaining_bound``, ``simulate``,
-    ``describe``, ``controller``, ``batch``; ``sleep`` is the test hook).  ``source``: the model, ``{"preset"}``
-    or ``{"spec", "id"?}``, with ``where`` (the request field it came from, the prefix of its errors' pointers)
-    and ``tenant`` (whose caches it warms); ``None`` for a task without a model.  ``params``: the query's
-    parameters, validated at the boundary, as the op's class (``PARAMS``).  ``job``: run as a job (it may go to a
-    cluster).
+    ``op``: the solver op (``solve``, ``constrained``, ``pareto``, ``sustaining_bound``, ``simulate``, the
+    temporal task's ``task_*``, ``describe``, ``controller``, ``batch``; ``sleep`` is the test hook).
+    ``source``: the model, ``{"preset"}`` or ``{"spec", "id"?}``, with ``where`` (the request field it came from,
+    the prefix of its errors' pointers) and ``tenant`` (whose caches it warms); ``None`` for a task without a
+    model.  ``params``: the query's parameters, validated at the boundary, as the op's class (``PARAMS``).
+    ``job``: run as a job (it may go to a cluster).
     ``async_threshold``: a synchronous request's work estimate above which the solver process answers
     ``deferred`` (the route then makes it a job)."""
 
@@ -246,4 +297,5 @@ def coalesce_key(task: Task) -> str | None:
 
 __all__ = ["PARAMS", "SHARED_SOLVE_PARAMS", "BatchParams", "ConstrainedParams", "ControllerParams", "DescribeParams",
            "ParetoParams", "Params", "PolicyParams", "SimulateParams", "SleepParams", "SolveParams", "SustainParams",
-           "Task", "cache_scope", "coalesce_key", "model_key"]
+           "Task", "TaskBudgetParams", "TaskM0Params", "TaskParetoParams", "TaskSimulateParams", "TaskSustainParams",
+           "TaskWeightedParams", "cache_scope", "coalesce_key", "model_key"]
