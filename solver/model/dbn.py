@@ -246,10 +246,10 @@ def _plan(acc: Sequence[Label], ops: Sequence[_Operand], out: Sequence[Label], s
                             decide_size=decide)
 
 
-def _bind(plan: ContractionPlan, tables: Sequence[np.ndarray], width: int | Sequence[Label]) -> Contraction:
+def _bind(plan: ContractionPlan, tables: Sequence[np.ndarray], width: int) -> Contraction:
     """A plan executed whole (``_contract``, the tree's, prefixes' and shared chains' own contractions) bound to its
-    tables: in slices for vectors (``ContractionPlan.bind_sliced``), whole for a block (``width`` > 0, or a
-    non-empty column label list), whose column label is planned at size 1 (``_plan``)."""
+    tables: in slices for vectors (``ContractionPlan.bind_sliced``), whole for a block (``width`` > 0), whose
+    column label is planned at size 1 (``_plan``)."""
     return plan.bind(tables) if width else plan.bind_sliced(tables)
 
 
@@ -728,6 +728,7 @@ class _Tree:
         size[_COLUMN] = max(1, width)
         self.size = size
         self.col = col
+        self.width = width
         self.flops = 0.0
         self.cost = 0.0
         self.steps = 0
@@ -755,7 +756,7 @@ class _Tree:
             self.flops += plan.flops
             self.cost += plan.cost
             self.steps += plan.n_steps
-        return _bind(plan, [o.table for o in ops], self.col)
+        return _bind(plan, [o.table for o in ops], self.width)
 
     def _apply(self, zlabels: list[Label], factors: Sequence[int], pending: Sequence[int], final: set[Label]
                ) -> tuple[Contraction, list[Label]]:
