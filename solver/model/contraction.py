@@ -298,8 +298,8 @@ class ContractionPlan:
 
     def slice_labels(self) -> tuple[Label, ...]:
         """The labels a sliced execution fixes (``SLICE_MIN_ELEMENTS``): labels of the result, not of ``X``, that
-        every step on ``X`` carries (fixing one then divides every step's work: the flops stay the same, and the slices write
-        disjoint parts of the result), the largest first, until a slice's largest intermediate is at most
+        every step on ``X`` carries (fixing one then divides every step's work: the flops stay the same, and the
+        slices write disjoint parts of the result), the largest first, until a slice's largest intermediate is at most
         ``SLICE_ELEMENTS``; none for a plan with a sparse step or a broadcast result.  (Labels summed over were
         tried too: each slice then adds a whole result, and the SysAdmin 3 chains ran slower, 1.36x.)"""
         if self.largest <= SLICE_MIN_ELEMENTS or self.run_steps_sparse or self.broadcast is not None:
