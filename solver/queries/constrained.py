@@ -499,7 +499,12 @@ def _constrained_lp(pricer: Pricer, maximize: str, bounds: Sequence[tuple[str, s
          "K": (om.RF - om.RI).reshape(n_opt, S)[:, active]}
     sense = SENSE[maximize]
     A, b = _rows(bounds)
-    extra = [(sum(A[j, k] * R[name] for k, name in enumerate(OBJECTIVES)), float(b[j])) for j in range(len(bounds))]
+    extra: list[tuple[np.ndarray, float]] = []
+    for j in range(len(bounds)):
+        row = np.zeros_like(R[maximize])
+        for k, name in enumerate(OBJECTIVES):
+            row = row + A[j, k] * R[name]
+        extra.append((row, float(b[j])))
     check_progress(pricer.progress, 0.1, "solving the occupancy LP (Clarabel)")
     sol = solve_occupancy_lp(D, sense * R[maximize], om.model.mu0[active], extra=extra, tol=tol)
     if sol.status is Status.INFEASIBLE:
