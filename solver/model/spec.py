@@ -943,20 +943,9 @@ def _objective(v: Any, where: str, space: _Space, actions: tuple[str, ...],
     _fields(d, where, ("terms",))
     terms: list[_Term] = []
     for t, item in enumerate(_list(d["terms"], _at(where, "terms"))):
-        w = _at(where, "terms", t)
-        e = _obj(item, w, "an object {\"vars\": [...], \"action\": ..., \"table\": ...}")
-        _fields(e, w, ("vars", "table"), ("action",))
-        tv: list[int] = []
-        for j, x in enumerate(_list(e["vars"], _at(w, "vars"))):
-            i = space.var(x, _at(w, "vars", j))
-            if i in tv:
-                _fail(_at(w, "vars", j), f"variable {x!r} is listed twice")
-            tv.append(i)
-        acts = (_action(e["action"], _at(w, "action"), actions),) if "action" in e else tuple(range(na))
-        shape = tuple(space.shape[i] for i in tv)
-        axes = ", ".join(space.variables[i] for i in tv) or "a scalar"
-        tab = _table(e["table"], _at(w, "table"), shape, axes)
-        terms.append(_Term(vars=tuple(tv), actions=acts, table=tab))
+        term = _term_entry(item, _at(where, "terms", t), space, actions)
+        terms.append(term)
+        tv, acts, tab = list(term.vars), term.actions, term.table
         # Broadcast the table over the whole state grid: its axes to model order, size-1 axes elsewhere.
         order = np.argsort(tv)
         full = [1] * len(space.shape)
@@ -1333,6 +1322,27 @@ def _initial_states(d: Mapping[str, Any], space: _Space) -> tuple[np.ndarray, np
     return np.array(rows, dtype=np.int64), np.array(ps) / total
 
 
+def _term_entry(item: Any, w: str, space: _Space, actions: tuple[str, ...], limits: Limits | None = None
+                ) -> _Term:
+    """One entry ``{"vars": [...], "action": ..., "table": ...}`` of an objective's ``terms`` (the one parser of
+    both model forms); ``limits``: the table's size is checked against them before it is read (the joint-free
+    form, whose states are never listed)."""
+    e = _obj(item, w, "an object {\"vars\": [...], \"action\": ..., \"table\": ...}")
+    _fields(e, w, ("vars", "table"), ("action",))
+    tv: list[int] = []
+    for j, x in enumerate(_list(e["vars"], _at(w, "vars"))):
+        i = space.var(x, _at(w, "vars", j))
+        if i in tv:
+            _fail(_at(w, "vars", j), f"variable {x!r} is listed twice")
+        tv.append(i)
+    acts = (_action(e["action"], _at(w, "action"), actions),) if "action" in e else tuple(range(len(actions)))
+    shape = tuple(space.shape[i] for i in tv)
+    if limits is not None:
+        check_table(_at(w, "table"), "a reward term", (len(actions),) + shape, limits)
+    tab = _table(e["table"], _at(w, "table"), shape, ", ".join(space.variables[i] for i in tv) or "a scalar")
+    return _Term(vars=tuple(tv), actions=acts, table=tab)
+
+
 def _reward_terms(v: Any, where: str, space: _Space, actions: tuple[str, ...], limits: Limits,
                   tvars: tuple[int, ...], ttable: np.ndarray) -> tuple[RewardTerm, ...]:
     """An objective's terms, merged by variable set: ``table[a, x_vars]`` with ``vars`` in model order."""
@@ -1345,24 +1355,13 @@ def _reward_terms(v: Any, where: str, space: _Space, actions: tuple[str, ...], l
     merged: dict[tuple[int, ...], np.ndarray] = {}
     raw: list[_Term] = []
     for t, item in enumerate(_list(e0["terms"], _at(where, "terms"))):
-        w = _at(where, "terms", t)
-        e = _obj(item, w, "an object {\"vars\": [...], \"action\": ..., \"table\": ...}")
-        _fields(e, w, ("vars", "table"), ("action",))
-        tv: list[int] = []
-        for j, x in enumerate(_list(e["vars"], _at(w, "vars"))):
-            i = space.var(x, _at(w, "vars", j))
-            if i in tv:
-                _fail(_at(w, "vars", j), f"variable {x!r} is listed twice")
-            tv.append(i)
-        acts = [_action(e["action"], _at(w, "action"), actions)] if "action" in e else list(range(na))
-        shape = tuple(space.shape[i] for i in tv)
-        check_table(_at(w, "table"), "a reward term", (na,) + shape, limits)
-        tab = _table(e["table"], _at(w, "table"), shape, ", ".join(space.variables[i] for i in tv) or "a scalar")
+        term = _term_entry(item, _at(where, "terms", t), space, actions, limits)
+        tv, tab = term.vars, term.table
         order = tuple(int(k) for k in np.argsort(tv))
         key = tuple(tv[k] for k in order)
         acc = merged.setdefault(key, np.zeros((na,) + tuple(space.shape[i] for i in key)))
-        acc[acts] += np.transpose(tab, order)[None]
-        raw.append(_Term(vars=tuple(tv), actions=tuple(acts), table=tab))
+        acc[list(term.actions)] += np.transpose(tab, order)[None]
+        raw.append(term)
     # SPEC §1's zero reward in terminal states, on as many points as compile_spec may list (never the joint)
     _terminal_rewards(raw, tvars, ttable, space, actions, where, Limits().max_states)
     return tuple(RewardTerm(k, tab) for k, tab in merged.items())
