@@ -26,6 +26,32 @@ class AttentionMode:
     attended: tuple[int, ...]
 
 
+def value_indices(variables: Sequence[str], domains: Sequence[Sequence[str]],
+                  values: Mapping[str, Any] | Sequence[Any]) -> list[int]:
+    """Value indices of a state given by its values' names (a mapping over ``variables``, or a sequence in their
+    order): the one reading of a user's state, of flat and factored models alike; errors name ``/state/...``."""
+    if isinstance(values, Mapping):
+        missing = [v for v in variables if v not in values]
+        if missing:
+            raise InvalidModelError("/state", f"missing variable(s) {missing}")
+        unknown = [k for k in values if k not in variables]
+        if unknown:
+            raise InvalidModelError("/state", f"unknown variable(s) {unknown}")
+        seq = [values[v] for v in variables]
+    else:
+        seq = list(values)
+        if len(seq) != len(variables):
+            raise InvalidModelError("/state", f"expected {len(variables)} values, got {len(seq)}")
+    out = []
+    for i, v in enumerate(seq):
+        try:
+            out.append(list(domains[i]).index(str(v)))
+        except ValueError:
+            raise InvalidModelError(f"/state/{variables[i]}",
+                                    f"unknown value {v!r} of variable {variables[i]!r}") from None
+    return out
+
+
 @dataclass(frozen=True, eq=False)
 class CompiledMDP:
     """A factored MDP in sparse tabular form.
@@ -110,28 +136,7 @@ class CompiledMDP:
     # ------------------------------------------------------------ state names
     def state_index(self, values: Mapping[str, Any] | Sequence[Any]) -> int:
         """Flat index of a state given by value names (or value indices), as a mapping or in model order."""
-        if isinstance(values, Mapping):
-            missing = [v for v in self.variables if v not in values]
-            if missing:
-                raise InvalidModelError("/state", f"missing variable(s) {missing}")
-            unknown = [k for k in values if k not in self.variables]
-            if unknown:
-                raise InvalidModelError("/state", f"unknown variable(s) {unknown}")
-            seq = [values[v] for v in self.variables]
-        else:
-            seq = list(values)
-            if len(seq) != len(self.variables):
-                raise InvalidModelError("/state", f"expected {len(self.variables)} values, got {len(seq)}")
-        idx = [self.value_index(i, v) for i, v in enumerate(seq)]
-        return int(np.ravel_multi_index(idx, self.shape))
-
-    def value_index(self, var: int, value: Any) -> int:
-        dom = self.domains[var]
-        try:
-            return dom.index(str(value))
-        except ValueError:
-            raise InvalidModelError(f"/state/{self.variables[var]}",
-                                    f"unknown value {value!r} of variable {self.variables[var]!r}") from None
+        return int(np.ravel_multi_index(value_indices(self.variables, self.domains, values), self.shape))
 
     def state_values(self, s: int) -> dict[str, str]:
         """The user's variable values of flat state ``s``."""

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from ..common.errors import InvalidModelError
-from .compiled import AttentionMode
+from .compiled import AttentionMode, value_indices
 from .dbn import DBN
 
 __all__ = ["FactoredMDP", "RewardTerm"]
@@ -126,26 +126,7 @@ class FactoredMDP:
     # ------------------------------------------------------------------ states
     def state_of(self, values: Mapping[str, Any] | Sequence[Any]) -> np.ndarray:
         """Value indices of a state given by value names (a mapping, or a sequence in model order)."""
-        if isinstance(values, Mapping):
-            missing = [v for v in self.variables if v not in values]
-            if missing:
-                raise InvalidModelError("/state", f"missing variable(s) {missing}")
-            unknown = [k for k in values if k not in self.variables]
-            if unknown:
-                raise InvalidModelError("/state", f"unknown variable(s) {unknown}")
-            seq = [values[v] for v in self.variables]
-        else:
-            seq = list(values)
-            if len(seq) != self.n_vars:
-                raise InvalidModelError("/state", f"expected {self.n_vars} values, got {len(seq)}")
-        out = np.empty(self.n_vars, dtype=np.int64)
-        for i, v in enumerate(seq):
-            try:
-                out[i] = self.domains[i].index(str(v))
-            except ValueError:
-                raise InvalidModelError(f"/state/{self.variables[i]}",
-                                        f"unknown value {v!r} of variable {self.variables[i]!r}") from None
-        return out
+        return np.array(value_indices(self.variables, self.domains, values), dtype=np.int64)
 
     def state_values(self, x: np.ndarray) -> dict[str, str]:
         return {v: self.domains[i][int(x[i])] for i, v in enumerate(self.variables)}
