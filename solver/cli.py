@@ -887,9 +887,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--host", default="127.0.0.1")
     v.add_argument("--port", type=int, default=8000)
     v.set_defaults(func=cmd_serve)
-    r = sub.add_parser("reproduce", help="the paper's figures and tables on a preset")
+    r = sub.add_parser("reproduce", help="the paper's figures and tables on a preset (a task preset: the task's)")
     r.add_argument("preset", nargs="?", default="paper-4x4")
-    r.add_argument("--out", default="out/paper-4x4")
+    r.add_argument("--out", help="output directory (default out/PRESET)")
     r.add_argument("--progress", choices=["auto", "always", "never"], default="auto",
                    help="progress bar on stderr (auto: only on a terminal)")
     r.set_defaults(func=cmd_reproduce)

@@ -3,7 +3,10 @@
 Figures (PNG and SVG, matplotlib's Agg backend): task reward vs ``T`` with the ``M_0`` line; sensor-deactivating
 reward vs ``T``; the Pareto front at the largest ``T`` (our exact vertices, and the paper's weight-grid points
 labelled ``w_G``); the attention-shift trace of one episode at ``T = 1`` and at the largest ``T`` on the same
-seed.  Numbers go to ``results.md`` and ``results.csv``; progress goes to the caller's callback.
+seed.  A temporal task preset (SPEC §8-9) gets its own three (``TASK_FIGURES``): the exact Pareto front of
+``(P(satisfy), K)`` with ``M_0``'s largest ``P(satisfy)`` and a budgeted answer; ``P(satisfy)`` and ``K`` of the
+weighted optimum against the sustaining bound ``T``; one simulated episode's attention modes and DFA state.
+Numbers go to ``results.md`` and ``results.csv``; progress goes to the caller's callback.
 """
 
 from __future__ import annotations
@@ -16,13 +19,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from .backends.base import Progress
 from .common.errors import PlannerError
 from .common.results import jsonable
 from .model.presets import preset_model, preset_query
+from .model.temporal import TASK_VARIABLE, task_dfa
 from .planner import Planner
+from .queries.temporal import task_budget
 
 FIGURES = ("task_reward_vs_T", "sensor_reward_vs_T", "pareto_front", "attention_trace")
+TASK_FIGURES = ("task_pareto_front", "task_probability_vs_T", "task_trace")  # a temporal task preset's (SPEC §9)
+TASK_CSV_COLUMNS = ("section", "T", "P", "P_lo", "P_hi", "K", "K_lo", "K_hi", "budget", "decision_at_x0")
 
 
 class _Stages:
@@ -62,17 +71,23 @@ def _stage(bar: _Stages, lo: float, hi: float) -> Any:
     return cb
 
 
-def reproduce(preset: str = "paper-4x4", out_dir: str | Path = "out/paper-4x4", seed: int = 0,
+def reproduce(preset: str = "paper-4x4", out_dir: str | Path | None = None, seed: int = 0,
               pareto_tol: float = 1e-6, episodes: int = 2000, progress: Progress | None = None,
               w_G: Sequence[float] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)) -> ReproduceResult:
     """Recompute the paper's experiment on a preset and write its figures, ``results.md`` and ``results.csv``.
 
+    A plain preset gets the paper's experiment (``FIGURES``); a temporal task preset (``kind: temporal``, SPEC §8)
+    gets the task's (``TASK_FIGURES``, SPEC §9): the exact Pareto front of ``(P(satisfy), K)`` with ``M_0``'s largest
+    ``P(satisfy)`` and a budgeted answer, ``P(satisfy)`` and ``K`` of the weighted optimum against the sustaining
+    bound ``T`` (the sustain query's curve), and one simulated episode's trace with the DFA state.
+
     Parameters
     ----------
     preset
-        Name of a built-in model (``solver.model.presets``); its query gives the ``T`` values and the weights.
+        Name of a built-in model (``solver.model.presets``); its query gives the ``T`` values and the weights
+        (of a task preset: ``T``, ``(w_P, w_K)`` and the sustain query's ``T_max``).
     out_dir
-        Output directory (created).
+        Output directory (created); default ``out/<preset>``.
     seed
         Seed of the simulated episodes (the same seed for every ``T``, so the traces are comparable).
     pareto_tol
@@ -83,7 +98,7 @@ def reproduce(preset: str = "paper-4x4", out_dir: str | Path = "out/paper-4x4", 
         ``progress(fraction, message)`` as the work goes (fractions never decrease); the command line passes its
         progress bar, drawn only on a terminal.
     w_G
-        The paper's weight grid (``w_I = 1 - w_G``).
+        The paper's weight grid (``w_I = 1 - w_G``; not used by a task preset).
 
     Returns
     -------
@@ -94,20 +109,51 @@ def reproduce(preset: str = "paper-4x4", out_dir: str | Path = "out/paper-4x4", 
 
     t_start = time.perf_counter()
     bar = _Stages(progress)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    timings: dict[str, float] = {}
-
+    out = Path(f"out/{preset}" if out_dir is None else out_dir)
     bar(0.0, f"building {preset}")
     t0 = time.perf_counter()
     model = preset_model(preset)
-    planner = Planner(model)
-    query = preset_query(preset)
+    out.mkdir(parents=True, exist_ok=True)
+    run = _Run(preset, Planner(model), preset_query(preset), out, bar, plt, seed, pareto_tol, episodes,
+               {"build": time.perf_counter() - t0})
+    experiment = _task_experiment if model.kind == "temporal" else _paper_experiment
+    files, numbers = experiment(run, w_G)
+    bar(1.0, f"done: {len(files)} files in {out}")
+    return ReproduceResult(preset, str(out), tuple(files), numbers, time.perf_counter() - t_start, run.timings)
+
+
+@dataclass
+class _Run:
+    """What every experiment of ``reproduce`` works with: the preset, its planner and query, where the files go,
+    the progress bar, pyplot, the shared settings and the stages' timings."""
+
+    preset: str
+    planner: Planner
+    query: dict[str, Any]
+    out: Path
+    bar: _Stages
+    plt: Any
+    seed: int
+    pareto_tol: float
+    episodes: int
+    timings: dict[str, float]
+
+    def timed(self, stage: str, t0: float) -> None:
+        self.timings[stage] = time.perf_counter() - t0
+
+
+def _paper_experiment(run: _Run, w_G: Sequence[float]) -> tuple[list[str], dict[str, Any]]:
+    """The paper's four figures (SPEC §6) and their tables on a plain preset."""
+    planner, bar, plt, out, preset, seed, episodes = (run.planner, run.bar, run.plt, run.out, run.preset, run.seed,
+                                                      run.episodes)
+    pareto_tol = run.pareto_tol
+    t0 = time.perf_counter()
+    query = run.query
     Ts = [int(T) for T in query.get("T", [1, 2, 3, 4])]
     weights = tuple(float(w) for w in query.get("weights", [0.7, 0.3]))
     T_top = max(Ts)
     m0 = planner.m0()
-    timings["build_and_m0"] = time.perf_counter() - t0
+    run.timed("m0", t0)
 
     # ---- weighted solves per T (figures 1 and 2) and Monte-Carlo checks
     t0 = time.perf_counter()
@@ -127,25 +173,25 @@ def reproduce(preset: str = "paper-4x4", out_dir: str | Path = "out/paper-4x4", 
                         for k in ("G", "I", "K")}})
     if T_top != 1 and 1 not in sims:
         sims[1] = planner.simulate(1, weights=weights, episodes=episodes, seed=seed)
-    timings["weighted"] = time.perf_counter() - t0
+    run.timed("weighted", t0)
 
     # ---- weight grid and exact front at the largest T (figure 3)
     t0 = time.perf_counter()
     grid = planner.weight_grid(T_top, w_G=w_G, progress=_stage(bar, 0.2, 0.3))
-    timings["weight_grid"] = time.perf_counter() - t0
+    run.timed("weight_grid", t0)
     t0 = time.perf_counter()
     front = planner.pareto(T_top, objectives=("G", "I"), tol=pareto_tol, progress=_stage(bar, 0.3, 0.8))
-    timings["pareto"] = time.perf_counter() - t0
+    run.timed("pareto", t0)
 
     # ---- a budgeted query and the sustaining bound, for the tables
     t0 = time.perf_counter()
     top = rows[-1]
     budget = 0.5 * (top["K"] + min(v.objectives["K"] for v in front.vertices))
     con = planner.constrained(T_top, maximize="G", bounds=[("K", "<=", budget)], progress=_stage(bar, 0.8, 0.85))
-    timings["constrained"] = time.perf_counter() - t0
+    run.timed("constrained", t0)
     t0 = time.perf_counter()
     sus = planner.sustaining_bound(T_max=max(8, T_top), tol=1e-6, weights=weights, progress=_stage(bar, 0.85, 0.93))
-    timings["sustaining_bound"] = time.perf_counter() - t0
+    run.timed("sustaining_bound", t0)
 
     # ---- figures
     bar(0.93, "drawing figures")
@@ -225,11 +271,141 @@ def reproduce(preset: str = "paper-4x4", out_dir: str | Path = "out/paper-4x4", 
         "sustaining_bound": sus.to_dict(),
         "simulation": {T: s.to_dict() for T, s in sims.items()},
     }
-    files.append(_write_csv(out / "results.csv", rows, grid, front))
+    files.append(_write_csv(out / "results.csv", PAPER_CSV_COLUMNS, _paper_csv_rows(rows, grid, front)))
     files.append(_write_md(out / "results.md", preset, weights, m0.objectives["G"], rows, grid, front, con, sus,
-                           episodes, seed, timings))
-    bar(1.0, f"done: {len(files)} files in {out}")
-    return ReproduceResult(preset, str(out), tuple(files), numbers, time.perf_counter() - t_start, timings)
+                           episodes, seed, run.timings))
+    return files, numbers
+
+
+def _task_experiment(run: _Run, w_G: Sequence[float]) -> tuple[list[str], dict[str, Any]]:
+    """A temporal task preset's figures (SPEC §9) and their tables: the exact front of ``(P(satisfy), K)`` at the
+    preset's ``T`` (with ``M_0``'s largest ``P(satisfy)`` and the budgeted answer halfway along the front's ``K``),
+    the sustain query's curve of the weighted optimum for ``T = 1 .. T_max``, and one simulated episode of that
+    optimum at ``T`` with the DFA state.  ``w_G`` (the paper's grid) has no meaning here."""
+    planner, bar, plt, out, preset = run.planner, run.bar, run.plt, run.out, run.preset
+    model = planner.model
+    T = int(run.query.get("T", 4))
+    weights = tuple(float(w) for w in run.query.get("weights", (0.9, 0.1)))
+    T_max = max(T, int(run.query.get("T_max", 8)))
+
+    t0 = time.perf_counter()
+    bar(0.01, "M_0: the largest P(satisfy)")
+    m0 = planner.task_m0("probability", tol=1e-9)
+    run.timed("m0", t0)
+    t0 = time.perf_counter()
+    front = planner.task_pareto(T, tol=run.pareto_tol, progress=_stage(bar, 0.05, 0.6))
+    run.timed("pareto", t0)
+    t0 = time.perf_counter()
+    Ks = [v.objectives["K"] for v in front.vertices]
+    budget = 0.5 * (min(Ks) + max(Ks))
+    bud = task_budget(model, planner.task_options(T), budget, front=front)
+    run.timed("budget", t0)
+    t0 = time.perf_counter()
+    sus = planner.task_sustain(weights, T_max=T_max, increment=1e-6, progress=_stage(bar, 0.6, 0.85))
+    run.timed("sustain", t0)
+    t0 = time.perf_counter()
+    bar(0.85, f"simulating T = {T}")
+    res, sim = planner.simulate_task(T, weights, episodes=run.episodes, seed=run.seed, tol=1e-9,
+                                     progress=_stage(bar, 0.85, 0.92))
+    run.timed("simulate", t0)
+
+    bar(0.93, "drawing figures")
+    files: list[str] = []
+    P0 = m0.objectives["P"]
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    pts = front.points()
+    ax.plot(pts[:, 1], pts[:, 0], "-", color="tab:blue", lw=1, label=f"exact front ({len(front.vertices)} vertices)")
+    ax.plot(pts[:, 1], pts[:, 0], ".", color="tab:blue", ms=4)
+    ax.axhline(P0, color="k", ls="--", label=rf"$M_0$ (full observation): P = {P0:.4f}")
+    if bud.status.ok:
+        ax.plot([bud.K], [bud.P], "D", color="tab:red", ms=7, label=f"budget K <= {budget:.1f}: P = {bud.P:.4f}")
+    ax.set_xlabel("information cost K paid until the task ends")
+    ax.set_ylabel("P(satisfy)")
+    ax.set_title(f"{preset}: Pareto front of (P, K) at T = {T}")
+    ax.legend(loc="lower right", fontsize=8)
+    files += _save(fig, out, TASK_FIGURES[0])
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    cT = [int(c.T or 0) for c in sus.curve]
+    cP = np.array([c.brackets["P"] for c in sus.curve])
+    ax.errorbar(cT, cP.mean(axis=1), yerr=0.5 * (cP[:, 1] - cP[:, 0]), fmt="o-", color="tab:blue", capsize=2,
+                label="P(satisfy) of the weighted optimum")
+    ax.axhline(P0, color="k", ls="--", label=r"$M_0$: the largest P(satisfy)")
+    ax.set_xlabel("T (sustaining bound)")
+    ax.set_ylabel("P(satisfy)")
+    ax.set_xticks(cT)
+    ax2 = ax.twinx()
+    ax2.plot(cT, [c.objectives["K"] for c in sus.curve], "s:", color="tab:green", label="K (information cost)")
+    ax2.set_ylabel("K", color="tab:green")
+    ax.set_title(f"{preset}: P(satisfy) vs T, (w_P, w_K) = {weights}", fontsize=9)
+    h1, l1 = ax.get_legend_handles_labels()
+    h2, l2 = ax2.get_legend_handles_labels()
+    ax.legend(h1 + h2, l1 + l2, loc="upper left", bbox_to_anchor=(0.01, 0.92), fontsize=7)
+    files += _save(fig, out, TASK_FIGURES[1])
+
+    files += _task_trace_figure(run, sim, T)
+    plt.close("all")
+
+    bar(0.97, "writing results.md and results.csv")
+    numbers: dict[str, Any] = {
+        "preset": preset, "T": T, "weights": list(weights), "T_max": T_max, "M0": m0.to_dict(),
+        "pareto": front.to_dict(), "budget": bud.to_dict(), "sustain": sus.to_dict(), "weighted": res.to_dict(),
+        "simulation": sim.to_dict(),
+    }
+    numbers["budget"].pop("front", None)
+    rows = [{"section": "m0", "P": P0, "P_lo": m0.brackets["P"][0], "P_hi": m0.brackets["P"][1]}]
+    rows += [{"section": "pareto_vertex", "T": T, "P": v.objectives["P"], "K": v.objectives["K"],
+              "P_lo": v.brackets["P"][0], "P_hi": v.brackets["P"][1], "K_lo": v.brackets["K"][0],
+              "K_hi": v.brackets["K"][1], "decision_at_x0": _option_text(v.policy.at_initial())}
+             for v in front.vertices]
+    rows += [{"section": "sustain", "T": c.T, "P": c.objectives["P"], "K": c.objectives["K"],
+              "P_lo": c.brackets["P"][0], "P_hi": c.brackets["P"][1], "K_lo": c.brackets["K"][0],
+              "K_hi": c.brackets["K"][1], "decision_at_x0": _option_text(c.policy.at_initial())} for c in sus.curve]
+    rows.append({"section": "budget", "T": T, "budget": budget, "P": bud.P, "K": bud.K})
+    rows.append({"section": "simulation", "T": T, "P": sim.P[0], "P_lo": sim.P[1], "P_hi": sim.P[2], "K": sim.K[0],
+                 "K_lo": sim.K[1], "K_hi": sim.K[2]})
+    files.append(_write_csv(out / "results.csv", TASK_CSV_COLUMNS, rows))
+    files.append(_write_task_md(out / "results.md", run, T, weights, m0, front, bud, sus, res, sim))
+    return files, numbers
+
+
+def _task_trace_figure(run: _Run, sim: Any, T: int) -> list[str]:
+    """One simulated episode: the attention mode (carried from each decision's option) and the DFA state."""
+    model, plt = run.planner.model, run.plt
+    tr = list(sim.trace)
+    mode_names = list(run.planner.task_options(T).mode_names)
+    q_names = list(model.domains[model.variables.index(TASK_VARIABLE)])
+    dfa = task_dfa(model)
+    modes, mode = [], None
+    for s in tr:
+        if s["option"] is not None:
+            mode = s["option"][0]
+        modes.append(mode_names.index(mode) if mode is not None else math.nan)
+    xs = [s["step"] for s in tr]
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 4.2), sharex=True)
+    ax1.step(xs, modes, where="post", color="0.5", lw=1)
+    dec = [(s["step"], m) for s, m in zip(tr, modes, strict=True) if s["option"] is not None]
+    sus_ = [(s["step"], m) for s, m in zip(tr, modes, strict=True) if s["option"] is None and s["action"] is not None]
+    if dec:
+        ax1.plot(*zip(*dec), "o", color="tab:red", ms=6, label="decision (full sensing)")
+    if sus_:
+        ax1.plot(*zip(*sus_), "o", mfc="none", color="tab:blue", ms=6, label="sustained (attended only)")
+    ax1.set_yticks(range(len(mode_names)))
+    ax1.set_yticklabels(mode_names)
+    ax1.legend(loc="upper right", fontsize=7)
+    qs = [q_names.index(s["task"]) for s in tr]
+    ax2.step(xs, qs, where="post", color="tab:purple", lw=1.5)
+    ax2.plot(xs, qs, ".", color="tab:purple", ms=4)
+    trap = dfa.trap()
+    ax2.set_yticks(range(len(q_names)))
+    ax2.set_yticklabels([f"{q} (accept)" if dfa.accepting[i] else f"{q} (fail)" if trap[i] else q
+                         for i, q in enumerate(q_names)], fontsize=8)
+    ax2.set_ylabel("DFA state")
+    ax2.set_xlabel("time step")
+    last = tr[-1] if tr else {}
+    end = ("accepted" if last.get("accepted") else "failed") if "accepted" in last else "horizon"
+    ax1.set_title(f"{run.preset}: one episode at T = {T} (seed {run.seed}, {len(xs)} steps, {end})", fontsize=9)
+    return _save(fig, run.out, TASK_FIGURES[2])
 
 
 def _pyplot() -> Any:
@@ -263,20 +439,26 @@ def _save(fig: Any, out: Path, stem: str) -> list[str]:
     return paths
 
 
-def _write_csv(path: Path, rows: list[dict[str, Any]], grid: Any, front: Any) -> str:
-    cols = ["section", "T", "w_G", "G", "I", "K", "weighted", "G_over_M0", "option_at_x0", "w_lo", "w_hi"]
+PAPER_CSV_COLUMNS = ("section", "T", "w_G", "G", "I", "K", "weighted", "G_over_M0", "option_at_x0", "w_lo", "w_hi")
+
+
+def _paper_csv_rows(rows: list[dict[str, Any]], grid: Any, front: Any) -> list[dict[str, Any]]:
+    out = [{"section": "weighted_vs_T", **r} for r in rows]
+    out += [{"section": "weight_grid", "T": grid.T, "w_G": p.w_G, **p.objectives,
+             "option_at_x0": _option_text(p.option_at_x0)} for p in grid.points]
+    for v in front.vertices:
+        lo, hi = v.weight_interval or (math.nan, math.nan)
+        out.append({"section": "pareto_vertex", "T": front.T, **v.objectives,
+                    "option_at_x0": _option_text(v.option_at_x0), "w_lo": lo, "w_hi": hi})
+    return out
+
+
+def _write_csv(path: Path, columns: Sequence[str], rows: list[dict[str, Any]]) -> str:
+    """One CSV of an experiment's rows, each naming its ``section`` (columns a row lacks stay empty)."""
     with open(path, "w", newline="", encoding="utf-8") as fh:
-        wr = csv.DictWriter(fh, fieldnames=cols, extrasaction="ignore")
+        wr = csv.DictWriter(fh, fieldnames=list(columns), extrasaction="ignore")
         wr.writeheader()
-        for r in rows:
-            wr.writerow({"section": "weighted_vs_T", **r})
-        for p in grid.points:
-            wr.writerow({"section": "weight_grid", "T": grid.T, "w_G": p.w_G, **p.objectives,
-                         "option_at_x0": _option_text(p.option_at_x0)})
-        for v in front.vertices:
-            lo, hi = v.weight_interval or (math.nan, math.nan)
-            wr.writerow({"section": "pareto_vertex", "T": front.T, **v.objectives,
-                         "option_at_x0": _option_text(v.option_at_x0), "w_lo": lo, "w_hi": hi})
+        wr.writerows(rows)
     return str(path)
 
 
@@ -336,4 +518,45 @@ def _write_md(path: Path, preset: str, weights: tuple[float, ...], m0G: float, r
     return str(path)
 
 
-__all__ = ["FIGURES", "ReproduceResult", "reproduce"]
+def _write_task_md(path: Path, run: _Run, T: int, weights: tuple[float, ...], m0: Any, front: Any, bud: Any,
+                   sus: Any, res: Any, sim: Any) -> str:
+    model = run.planner.model
+    dfa = task_dfa(model)
+    L: list[str] = [f"# {run.preset}: a temporal task on our model", ""]
+    L += [f"Product: {model.n_states} states, DFA of {dfa.n_states} states over ({', '.join(dfa.props)}); "
+          f"M_T with gamma = 1 at T = {T}, weights (w_P, w_K) = {weights}.", "",
+          f"M_0 (full observation): the largest P(satisfy) = {m0.objectives['P']:.9f} "
+          f"(certified in [{m0.brackets['P'][0]:.9f}, {m0.brackets['P'][1]:.9f}]).", "",
+          f"## Exact Pareto front of (P(satisfy), K) at T = {T} (figure {TASK_FIGURES[0]})", "",
+          f"{len(front.vertices)} vertices from {front.solves} weighted solves in {front.solve_time:.2f} s; certified "
+          f"error {front.error:.2e} (relative {front.info.get('relative_error', math.nan):.1e}, tolerance "
+          f"{run.pareto_tol:g}); status {front.status.value}.", "",
+          "| # | P(satisfy) | K | decision at x0 |", "|---|---|---|---|"]
+    for i, v in enumerate(front.vertices):
+        L.append(f"| {i} | {v.objectives['P']:.9f} | {v.objectives['K']:.6f} | "
+                 f"{_option_text(v.policy.at_initial())} |")
+    L += ["", f"## Budgeted query at T = {T}: max P(satisfy) s.t. K <= {bud.budget:.6f}", "",
+          f"Status {bud.status.value}; P = {bud.P:.9f}, K = {bud.K:.6f}; a mixture of "
+          f"{len(bud.mixture)} deterministic policies (drawn once at the start):", "",
+          "| probability | P(satisfy) | K |", "|---|---|---|"]
+    L += [f"| {p:.6f} | {v.objectives['P']:.9f} | {v.objectives['K']:.6f} |" for p, v in bud.mixture]
+    L += ["", f"## P(satisfy) vs T: the sustain query (increment 1e-6, T_max {len(sus.curve) and sus.curve[-1].T}; "
+              f"figure {TASK_FIGURES[1]})", "",
+          f"Sustaining bound T = {sus.T} ({'converged' if sus.converged else 'not converged by T_max'}).", "",
+          "| T | weighted value | upper bound | P(satisfy) | K | decision at x0 |", "|---|---|---|---|---|---|"]
+    for c in sus.curve:
+        L.append(f"| {c.T} | {c.value:.9f} | {c.upper:.9f} | {c.objectives['P']:.9f} | {c.objectives['K']:.6f} | "
+                 f"{_option_text(c.policy.at_initial())} |")
+    L += ["", f"## Simulation at T = {T} (figure {TASK_FIGURES[2]}: the trace of episode 0)", "",
+          f"{sim.episodes} episodes, seed {run.seed}, horizon {sim.horizon} ({sim.unfinished} unfinished): "
+          f"P(satisfy) = {sim.P[0]:.4f} [{sim.P[1]:.4f}, {sim.P[2]:.4f}], K = {sim.K[0]:.3f} "
+          f"[{sim.K[1]:.3f}, {sim.K[2]:.3f}], steps = {sim.steps[0]:.2f} (95% intervals); the simulated policy's "
+          f"exact P = {res.objectives['P']:.6f}, K = {res.objectives['K']:.6f}.", ""]
+    L += ["## Timings (s)", "", "| stage | seconds |", "|---|---|"]
+    L += [f"| {k} | {v:.2f} |" for k, v in run.timings.items()]
+    L += ["", "Figures: " + ", ".join(f"`{f}.png`/`.svg`" for f in TASK_FIGURES), ""]
+    path.write_text("\n".join(L), encoding="utf-8")
+    return str(path)
+
+
+__all__ = ["FIGURES", "TASK_FIGURES", "ReproduceResult", "reproduce"]

@@ -17,6 +17,9 @@ TASK_PRESETS: dict[str, dict[str, Any]] = {
         "props": {"one": {"any_of": [{"agent1": "captured"}]}, "two": {"any_of": [{"agent2": "captured"}]},
                   "bad": {"any_of": [{"robot": "(2,3)"}]}},
         "formula": "(!bad & !two) U (one & (!bad U two))",
+        # the task queries ``attnplan reproduce`` runs (SPEC §9): the front and simulation at T, the sustain curve
+        # up to T_max, weights (w_P, w_K)
+        "query": {"T": 4, "weights": [0.9, 0.1], "T_max": 8},
     },
 }
 
@@ -40,7 +43,10 @@ def preset_spec(name: str) -> dict[str, Any]:
 
 
 def preset_query(name: str) -> dict[str, Any]:
-    """The query the paper ran on a preset (``T`` values and weights)."""
+    """The query the paper ran on a preset (``T`` values and weights); of a temporal task preset, the task
+    queries' ``T``, weights ``(w_P, w_K)`` and the sustain query's ``T_max``."""
+    if name in TASK_PRESETS:
+        return dict(TASK_PRESETS[name]["query"])
     return dict(PRESET_QUERIES.get(name, {"T": [1, 2, 3, 4], "weights": [0.7, 0.3]}))
 
 
