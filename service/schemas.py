@@ -745,6 +745,7 @@ class TaskSimulateRequest(ModelSource):
     tol: float = query_field("task", "tol")
     episodes: int = query_field("task", "episodes")
     seed: int = query_field("task", "seed")
+    horizon: int = query_field("task", "horizon")
 
 
 class TaskWeights(_Closed):

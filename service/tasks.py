@@ -18,6 +18,8 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any, ClassVar
 
+from solver.common.params import param
+
 
 # ------------------------------------------------------------------------------------------ parameters
 @dataclass(frozen=True, kw_only=True)
@@ -145,6 +147,7 @@ class TaskSimulateParams(Params):
     tol: float
     episodes: int
     seed: int
+    horizon: int = param("task", "horizon").default  # a job stored before the field had the table's default
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -363,7 +363,7 @@ def op_task_sustain(planner: Any, params: TaskSustainParams, progress: ProgressF
 
 def op_task_simulate(planner: Any, params: TaskSimulateParams, progress: ProgressFn) -> dict[str, Any]:
     res, sim = planner.simulate_task(params.T, _weights(params), episodes=params.episodes, seed=params.seed,
-                                     tol=params.tol, progress=progress)
+                                     tol=params.tol, horizon=params.horizon, progress=progress)
     d = _dict(sim)
     trace = [{**step, "option": None if step["option"] is None else {"mode": step["option"][0],
                                                                        "t": step["option"][1]}}

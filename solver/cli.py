@@ -763,6 +763,7 @@ def _add_task(sub: Any) -> None:
     _param(t, "task", "tol", type=float)
     _param(t, "task", "episodes", type=int)
     _param(t, "task", "seed", type=int)
+    _param(t, "task", "horizon", type=int)
     t.add_argument("--convention", default="decision-full", choices=["decision-full", "paper-formula"])
     t.set_defaults(func=cmd_task)
 
@@ -793,7 +794,7 @@ def cmd_task(args: argparse.Namespace) -> int:
         else:
             policy = tq.task_weighted(model, om, args.weights, tol=args.tol).policy
             assert isinstance(policy, tq.OptionPolicy)  # an M_T answer's policy
-            res = tq.simulate_task(model, om, policy, episodes=args.episodes, seed=args.seed)
+            res = tq.simulate_task(model, om, policy, episodes=args.episodes, seed=args.seed, horizon=args.horizon)
     d = res.to_dict()
     if args.json:
         print(json.dumps(d, indent=2))

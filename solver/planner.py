@@ -289,14 +289,16 @@ class Planner:
                             progress=progress)
 
     def simulate_task(self, T: int, weights: Sequence[float] = (0.9, 0.1), episodes: int = 1000, seed: int = 0,
-                      tol: float = 1e-6, progress: Progress | None = None) -> tuple[TaskResult, TaskSimulation]:
+                      tol: float = 1e-6, horizon: int = 10_000, progress: Progress | None = None
+                      ) -> tuple[TaskResult, TaskSimulation]:
         """Monte-Carlo episodes of the weighted optimum of ``M_T`` (returned beside the estimates); see
         ``solver.queries.temporal.simulate_task``."""
         om = self.task_options(T, progress)
         res = task_weighted(self.model, om, weights, tol=tol, progress=progress)
         if not isinstance(res.policy, OptionPolicy) or not res.status.ok:
             raise InvalidOptionError("/weights", f"the weighted solve ended {res.status.value}: no policy to simulate")
-        return res, simulate_task(self.model, om, res.policy, episodes=episodes, seed=seed, progress=progress)
+        return res, simulate_task(self.model, om, res.policy, episodes=episodes, seed=seed, horizon=horizon,
+                                  progress=progress)
 
 
 __all__ = ["AttentionResult", "FlatResult", "Planner"]

@@ -137,6 +137,8 @@ QUERY_PARAMS: dict[str, dict[str, Param]] = {
         "tol": _rel_tol(1e-6, "the optimum (interval iteration's certified gap), or the front"),
         "episodes": Param(1000, "Monte-Carlo episodes.", ge=1, service_le=10_000_000),
         "seed": Param(0, "Seed of the random generator (a query is deterministic).", ge=0, service_le=2**32 - 1),
+        "horizon": Param(10_000, "Of the simulate query: steps simulated at most per episode; an episode still "
+                         "running then counts as unfinished (and not satisfied).", ge=1, service_le=1_000_000),
     },
     # the CLI's `attnplan solve`: the paper's table, a weighted solve for each of several T
     "sweep": {

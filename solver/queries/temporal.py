@@ -364,7 +364,7 @@ class TaskSimulation:
     steps: tuple[float, float, float]
     unfinished: int  # episodes still running at the horizon
     trace: tuple[dict[str, Any], ...]
-    horizon: int = 10_000  # steps simulated at most per episode
+    horizon: int  # steps simulated at most per episode
 
     def to_dict(self) -> dict[str, Any]:
         return jsonable({"episodes": self.episodes, "P": list(self.P), "K": list(self.K), "steps": list(self.steps),

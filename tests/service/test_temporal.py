@@ -130,6 +130,16 @@ def test_sustain_and_simulate(client, library) -> None:
     assert "accepted" in trace[-1] and trace[-1]["action"] is None
 
 
+def test_the_simulation_horizon_is_the_requests(client, library) -> None:
+    """``horizon`` reaches the library: the service's estimates are the library's at the same horizon (a short
+    one leaves episodes unfinished, every step of the trace within it)."""
+    sim = _post(client, "task-simulate", T=2, episodes=300, seed=4, horizon=3)
+    _, ref = library.simulate_task(2, (0.9, 0.1), episodes=300, seed=4, horizon=3)
+    assert sim["horizon"] == 3 and sim["unfinished"] == ref.unfinished > 0
+    assert [sim["estimates"][k]["mean"] for k in ("P", "K", "steps")] == [ref.P[0], ref.K[0], ref.steps[0]]
+    assert sim["estimates"]["steps"]["mean"] <= 3 and all(s["step"] <= 3 for s in sim["trace"])
+
+
 def test_a_task_query_as_a_job_is_typed_and_equal(client) -> None:
     from .support import wait_job
 
@@ -163,7 +173,8 @@ def test_a_bad_task_is_a_422_naming_the_field(client, route: str, change: dict, 
     ("task-budget", {}, "/budget"), ("task-budget", {"budget": -1.0}, "/budget"),
     ("task-weighted", {"weights": [0, 0]}, "/weights"), ("task-m0", {"objective": "fastest"}, "/objective"),
     ("task-pareto", {"T": 0}, "/T"), ("task-sustain", {"increment": 0}, "/increment"),
-    ("task-simulate", {"episodes": 0}, "/episodes"),
+    ("task-simulate", {"episodes": 0}, "/episodes"), ("task-simulate", {"horizon": 0}, "/horizon"),
+    ("task-simulate", {"horizon": 1_000_001}, "/horizon"), ("task-simulate", {"horizon": 2.5}, "/horizon"),
 ])
 def test_bad_task_queries_are_422s(client, route: str, query: dict, pointer: str) -> None:
     assert_problem(client.post(f"/v1/{route}", json={"model": TASK_MODEL, **query}), 422, pointer)

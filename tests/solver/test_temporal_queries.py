@@ -49,6 +49,34 @@ def test_simulation_estimates_cover_the_certified_values() -> None:
     assert "accepted" in sim.trace[-1]
 
 
+def test_the_simulation_horizon_is_a_parameter(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    """``horizon`` (the table's ``task`` entry) bounds every episode's steps.  By hand on TASK: from the robot's
+    (0, 0) no agent can be caught and no bad cell entered within one step except agent 2 stepping onto the robot
+    (which fails the task), so with a horizon of one step nothing is accepted and every episode runs exactly one
+    step; the episodes still running are the unfinished ones."""
+    m, om = setup()
+    r = tq.task_weighted(m, om, (0.8, 0.2), tol=1e-9)
+    sim = tq.simulate_task(m, om, r.policy, episodes=500, seed=3, horizon=1)
+    assert sim.horizon == 1 and sim.P[0] == 0.0 and sim.steps[0] == 1.0 and 0 < sim.unfinished <= 500
+    assert all(step["step"] <= 1 for step in sim.trace)
+    for bad in (0, -3, 2.5, True):
+        with pytest.raises(InvalidOptionError) as e:
+            tq.simulate_task(m, om, r.policy, episodes=2, horizon=bad)
+        assert e.value.field == "/horizon"
+    planner = Planner(m)
+    _, via = planner.simulate_task(2, (0.8, 0.2), episodes=500, seed=3, horizon=1)
+    assert via.horizon == 1 and via.steps[0] == 1.0 and via.P[0] == 0.0
+    f = tmp_path / "task.json"
+    f.write_text(json.dumps(TASK))
+    assert main(["task", "--model", str(f), "--query", "simulate", "--T", "2", "--episodes", "50",
+                 "--horizon", "1", "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["horizon"] == 1 and d["steps"][0] == 1.0 and d["P"][0] == 0.0
+    assert main(["task", "--model", str(f), "--query", "simulate", "--horizon", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--horizon" in err[0], err
+
+
 def test_the_two_readings_of_the_dfa_state() -> None:
     """'always': every mode watches 'task' and pays its cost; 'variable': a mode does not watch it, so a
     sustaining step saves its cost too (C_k larger by monitor_cost), and the modes are the base model's."""
