@@ -23,8 +23,10 @@ _ray_executor: Any = None  # one connection to the cluster per solver process (r
 _config: dict[str, Any] = {"executor": "local", "ray_address": None}
 _in_cluster: dict[str, Any] = {"executor": None}  # inside a planner actor: the executor a Pareto search prices on
 
-# The planning jobs that run on the cluster with ATTNPLAN_EXECUTOR=ray (the batch runs there item by item).
-CLUSTER_OPS = ("solve", "constrained", "pareto", "sustaining_bound", "simulate")
+# The planning jobs that run on the cluster with ATTNPLAN_EXECUTOR=ray (the batch runs there item by item): the
+# discounted queries and the temporal task's (SPEC §9).
+CLUSTER_OPS = ("solve", "constrained", "pareto", "sustaining_bound", "simulate", "task_m0", "task_weighted",
+               "task_pareto", "task_budget", "task_sustain", "task_simulate")
 POLL_S = 0.2
 BOX_TIMEOUT_S = 10.0  # a progress box's answer (a tiny actor call on the cluster)
 
