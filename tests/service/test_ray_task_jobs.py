@@ -42,7 +42,7 @@ def task_jobs(tmp: Path, executor: str, address: str | None) -> list[dict[str, A
     from service.settings import Settings
     from tests.solver.test_ray_cluster import _wait_job
 
-    extra = {"executor": "ray", "ray_address": address} if executor == "ray" else {}
+    extra: dict[str, Any] = {"executor": "ray", "ray_address": address} if executor == "ray" else {}
     settings = Settings(data_dir=tmp / f"service-{executor}", solver_workers=1, warm_presets=[], **extra)
     with TestClient(create_app(settings)) as c:
         deadline = time.monotonic() + 300
