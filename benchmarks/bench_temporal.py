@@ -3,14 +3,21 @@ engine, and Storm's reachability check on the same product where it fits (the ra
 
     .venv/bin/python benchmarks/bench_temporal.py [--large capture-8x8] [--T 1 2] [--out benchmarks/results-temporal.md]
 
+``--storm-beside capture-8x8`` (with ``--T --large`` to skip the rest): Storm's ``Pmax=? [F "accept"]`` on the
+~1e6-state product itself, the model streamed into Storm's matrix builder (``solver.export.to_stormpy``: no joint
+matrices kept), in Storm's sound environment, beside the library's certified ``task_m0``; Storm runs in a forked
+child with a time limit; the process's address space is capped (``--mem-gib``).
+
 Wall-clock times on a shared machine (the load average is written down): compare ratios within one run.
 """
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import os
 import platform
+import resource
 import sys
 import time
 from pathlib import Path
@@ -21,7 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from solver.backends.undiscounted import flat_choices, solve  # noqa: E402
-from solver.export import flat_mdp  # noqa: E402
+from solver.export import flat_mdp, to_stormpy  # noqa: E402
 from solver.model.presets import preset_model, preset_spec  # noqa: E402
 from solver.model.spec import compile_spec  # noqa: E402
 from solver.model.temporal import accepting_states  # noqa: E402
@@ -54,13 +61,98 @@ def storm_pmax(m) -> tuple[float, float, float]:
     return t1 - t0, t2 - t1, float(m.mu0 @ v)
 
 
+STORM_PRECISION = 1e-6  # Storm's min-max precision (relative, its default criterion) in the sound environment
+
+
+def _storm_child(big, queue) -> None:  # type: ignore[no-untyped-def]
+    """In a forked child: stream the product into Storm, check ``Pmax=? [F "accept"]`` soundly, report."""
+    try:
+        import stormpy
+        from stormpy import environments
+
+        t0 = time.perf_counter()
+        model = to_stormpy(big, labels={"accept": accepting_states(big)})
+        t1 = time.perf_counter()
+        env = environments.sound()
+        mm = env.solver().min_max()
+        mm.precision = stormpy.Rational(repr(STORM_PRECISION))
+        prop = stormpy.parse_properties('Pmax=? [ F "accept" ]')[0]
+        res = stormpy.model_checking(model, prop, environment=env)
+        t2 = time.perf_counter()
+        v = np.asarray(res.get_value_vector(), dtype=float)
+        queue.put({"build": t1 - t0, "check": t2 - t1, "value": float(big.mu0 @ v), "states": model.nr_states,
+                   "choices": model.nr_choices, "transitions": model.nr_transitions,
+                   "method": f"{mm.method} (sound), relative={mm.relative_termination_criterion}",
+                   "rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20})
+    except BaseException as exc:  # noqa: BLE001 - reported in the results
+        queue.put({"error": f"{type(exc).__name__}: {str(exc)[:300]}"})
+
+
+def storm_beside(name: str, timeout: float) -> list[str]:
+    """Storm's sound Pmax on the ~1e6-state product against the matrix-free engine's certified P(satisfy)."""
+    base = {**LARGE[name], "name": name}
+    r0, c0 = base["penalty_cells"][0]
+    t0 = time.perf_counter()
+    big = compile_spec(task_of(base, f"({r0},{c0})"))
+    tb = time.perf_counter() - t0
+    nnz = big.nnz
+    t0 = time.perf_counter()
+    r = tq.task_m0(big, "probability", tol=1e-6)
+    tp = time.perf_counter() - t0
+    ours_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    lo, hi = r.brackets["P"]
+    out = [f"## {name}-task: Storm's Pmax=? [F \"accept\"] beside the matrix-free engine, same product", "",
+           f"{big.n_states:,} product states, {big.n_actions} actions, {nnz:,} transitions (counted, not built), "
+           f"operator {type(big.transitions).__name__}; built in {tb:.1f} s.", "",
+           "| | time s | P(satisfy) at x0 | certified / guaranteed | peak RSS GiB |", "|---|---|---|---|---|",
+           f"| attnplan `task_m0(.., 'probability', tol=1e-6)` (interval iteration, matrix-free; optimistic upper "
+           f"bounds; policy evaluated) | {tp:.1f} | {r.objectives['P']:.9f} | [{lo:.9f}, {hi:.9f}], "
+           f"{r.status.value}, {r.sweeps} sweeps | {ours_rss:.2f} |"]
+    print(out[-1], flush=True)
+    ctx = multiprocessing.get_context("fork")
+    queue = ctx.Queue()
+    child = ctx.Process(target=_storm_child, args=(big, queue))
+    t0 = time.perf_counter()
+    child.start()
+    got: dict = {}
+    try:
+        got = queue.get(timeout=timeout)
+    except Exception:  # noqa: BLE001 - the time limit
+        got = {"error": f"no answer within {timeout:.0f} s"}
+    child.join(30)
+    if child.is_alive():
+        child.kill()
+        child.join()
+    wall = time.perf_counter() - t0
+    if "error" in got:
+        out += [f"| Storm | – | – | not finished: {got['error']} (after {wall:.0f} s) | – |", ""]
+        return out
+    sv = got["value"]
+    agree = lo - STORM_PRECISION * sv <= sv <= hi + STORM_PRECISION * sv
+    out += [f"| Storm 'Pmax=? [ F \"accept\" ]', sound environment ({got['method']}, precision "
+            f"{STORM_PRECISION:g}): check | {got['check']:.1f} | {sv:.9f} | within {STORM_PRECISION:g} (relative) "
+            f"of the optimum | {got['rss_gib']:.2f} |",
+            f"| Storm: the model streamed in (`solver.export.to_stormpy`, {got['transitions']:,} transitions, "
+            f"{got['choices']:,} choices) | {got['build']:.1f} | | | |", "",
+            f"Ratio ours / Storm's check: {tp / got['check']:.2f}; ours / (Storm's build + check): "
+            f"{tp / (got['build'] + got['check']):.2f}. Storm's value {'lies' if agree else 'does NOT lie'} in "
+            f"our certified bracket widened by Storm's guarantee ({STORM_PRECISION:g} relative); "
+            f"difference to our midpoint {sv - r.objectives['P']:+.2e}.", ""]
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--T", type=int, nargs="*", default=[1, 2], help="T of the preset's fronts (none: skip them)")
     ap.add_argument("--large", nargs="*", default=["capture-8x8"])
     ap.add_argument("--out", default="benchmarks/results-temporal.md")
     ap.add_argument("--large-sweeps", type=int, default=3000, help="sweep cap of the large product's P(satisfy)")
+    ap.add_argument("--storm-beside", nargs="*", default=[], help="products for Storm's Pmax beside task_m0")
+    ap.add_argument("--storm-timeout", type=float, default=3600.0, help="seconds for Storm's build and check")
+    ap.add_argument("--mem-gib", type=float, default=20.0, help="cap of the process's address space (GiB)")
     args = ap.parse_args()
+    cap = int(args.mem_gib * 2**30)
+    resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
     t_start = time.time()
     load0 = os.getloadavg()
     lines: list[str] = []
@@ -75,6 +167,15 @@ def main() -> None:
                 f"started: {' / '.join(f'{x:.1f}' for x in load0)}; at the end: "
                 f"{' / '.join(f'{x:.1f}' for x in os.getloadavg())}.", ""]
         Path(args.out).write_text("\n".join(head + lines) + "\n", encoding="utf-8")
+
+    lines += [f"Address space capped at {args.mem_gib:g} GiB (RLIMIT_AS).", ""]
+    for name in args.storm_beside:
+        lines += storm_beside(name, args.storm_timeout)
+        write(False)
+    if not args.T and not args.large:
+        write(True)
+        print(Path(args.out).read_text(encoding="utf-8"))
+        return
 
     # ---------------------------------------------------------------- the preset: M_0, Storm, the front
     m = preset_model("paper-4x4-task")

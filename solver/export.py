@@ -17,7 +17,7 @@ at module import: only ``to_stormpy`` needs it (STYLE.md: the oracle stays out o
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -354,32 +354,106 @@ def _write_labels(path: Path, labels: Mapping[str, np.ndarray], dialect: str) ->
 
 
 # ------------------------------------------------------------------------------------------ stormpy
-def to_stormpy(mdp_or_model: Any, gamma: float | None = None) -> Any:
+STREAM_ENTRIES = 1 << 20  # entries per action in one streamed block of a matrix-free model's rows
+
+
+def _entry_blocks(obj: Any, gamma: float | None) -> tuple[dict[str, Any], Iterator[tuple[np.ndarray, ...]]]:
+    """MDP data of ``obj`` without its ``P`` (``n_rows`` instead), and ``P``'s entries as blocks
+    ``(row, column, value)``, rows ascending and columns ascending within a row, with the sink trick of
+    ``with_sink`` when ``gamma`` is given.
+
+    One rule for every model: a ``CompiledMDP`` whose operator is matrix-free (``DBNTransitions``: its joint
+    matrices were too large to keep, or not worth it) is streamed from the DBN a block of states at a time
+    (``DBNTransitions.row_blocks``: never more than one block's entries in memory), every action of a state in
+    turn (row ``s * |A| + a``, as ``flat_mdp`` numbers them); anything else is its MDP data in one block."""
+    from .model.dbn import DBNTransitions
+
+    if isinstance(obj, CompiledMDP) and isinstance(obj.transitions, DBNTransitions):
+        A, n = obj.n_actions, obj.n_states
+        rewards = {name: obj.R[j] for j, name in enumerate(obj.objectives)}
+        rewards.setdefault("G", obj.R[obj.task])
+        meta: dict[str, Any] = {
+            "n": n, "n_rows": n * A, "row_state": np.repeat(np.arange(n), A),
+            "rewards": {k: np.asarray(R, dtype=float).T.ravel().copy() for k, R in rewards.items()},
+            "s0": int(np.argmax(obj.mu0)), "gamma": float(obj.gamma), "mu0": np.asarray(obj.mu0, dtype=float),
+            "terminal": np.asarray(obj.terminal, dtype=bool)}
+        ops = obj.transitions
+
+        def blocks() -> Iterator[tuple[np.ndarray, ...]]:
+            for lo, _hi, per_action in ops.row_blocks(STREAM_ENTRIES):
+                rows = np.concatenate([st * A + a for a, (st, _, _) in enumerate(per_action)])
+                cols = np.concatenate([c for _, c, _ in per_action])
+                vals = np.concatenate([v for _, _, v in per_action])
+                order = np.argsort(rows, kind="stable")  # each action's entries keep their column order
+                yield rows[order], cols[order], vals[order]
+    else:
+        mdp = as_mdp_data(obj)
+        P = sp.csr_matrix(mdp["P"])
+        P.sort_indices()
+        meta = {k: v for k, v in mdp.items() if k != "P"}
+        meta["n_rows"] = P.shape[0]
+
+        def blocks() -> Iterator[tuple[np.ndarray, ...]]:
+            coo = P.tocoo()
+            yield coo.row.astype(np.int64), coo.col.astype(np.int64), coo.data
+
+    if gamma is None:
+        return meta, blocks()
+    if not 0.0 < gamma < 1.0:
+        raise InvalidOptionError("/gamma", f"must be in (0, 1), got {gamma}")
+    n, n_rows = int(meta["n"]), int(meta["n_rows"])
+    sunk = dict(meta)
+    sunk.update(n=n + 1, n_rows=n_rows + 1, row_state=np.append(np.asarray(meta["row_state"]), n),
+                rewards={k: np.append(np.asarray(v, dtype=float), 0.0) for k, v in meta["rewards"].items()},
+                mu0=np.append(_mu0(meta), 0.0), sink=n)
+    if "terminal" in meta:
+        sunk["terminal"] = np.append(np.asarray(meta["terminal"], dtype=bool), False)
+
+    def sink_blocks() -> Iterator[tuple[np.ndarray, ...]]:
+        for rows, cols, vals in blocks():  # every row keeps gamma of its mass and sends 1 - gamma to the sink
+            own = np.unique(rows)
+            r = np.concatenate([rows, own])
+            order = np.argsort(r, kind="stable")  # the sink's column n comes last in each row
+            yield (r[order], np.concatenate([cols, np.full(own.size, n)])[order],
+                   np.concatenate([gamma * vals, np.full(own.size, 1.0 - gamma)])[order])
+        yield np.array([n_rows]), np.array([n]), np.array([1.0])
+
+    return sunk, sink_blocks()
+
+
+def to_stormpy(mdp_or_model: Any, gamma: float | None = None, labels: Mapping[str, np.ndarray] | None = None
+               ) -> Any:
     """An in-memory ``stormpy`` ``SparseMdp[float]`` of MDP data (or of anything ``as_mdp_data`` takes).
 
     ``gamma=None``: the MDP as is (use ``Cdiscount``); a discount: the sink trick (``with_sink``), for the
     undiscounted ``[ C ]`` queries of Storm's multi-objective engine.  Labels ``init``, ``terminal``, ``sink``
-    as in the files; one state-action reward model per objective.  Needs ``stormpy`` (imported here only).
+    as in the files, and each of ``labels`` (a boolean mask over the model's states) under its name (e.g.
+    ``accept``, a temporal product's accepting states); one state-action reward model per objective.  A
+    matrix-free ``CompiledMDP`` is streamed into Storm's matrix builder a block of states at a time
+    (``_entry_blocks``), so a product too large for ``joint()`` is exported without its joint matrices (Storm's
+    own matrix, 16 bytes an entry, is then the memory it takes).  Needs ``stormpy`` (imported here only).
     """
     import stormpy  # noqa: F401  (registers the bindings)
     from stormpy import datastructures as ds
     from stormpy import models
 
-    mdp = as_mdp_data(mdp_or_model)
-    if gamma is not None:
-        mdp = with_sink(mdp, gamma)
+    mdp, blocks = _entry_blocks(mdp_or_model, gamma)
     n = int(mdp["n"])
-    P = sp.csr_matrix(mdp["P"])
-    P.sort_indices()
     row_state = np.asarray(mdp["row_state"], dtype=np.int64)
-    group_starts = np.searchsorted(row_state, np.arange(n)).tolist()
-    coo = P.tocoo()
-    builder = ds.SparseMatrixBuilder[float](rows=P.shape[0], columns=n, entries=P.nnz, force_dimensions=True,
+    group_starts = np.searchsorted(row_state, np.arange(n))
+    builder = ds.SparseMatrixBuilder[float](rows=int(mdp["n_rows"]), columns=n, entries=0, force_dimensions=True,
                                              has_custom_row_grouping=True, row_groups=n)
-    builder.add_next_values(coo.row.tolist(), coo.col.tolist(), coo.data.tolist(), group_starts)
+    for rows, cols, vals in blocks:
+        # the row groups that start among this block's rows (a block holds whole states)
+        starts = group_starts[np.searchsorted(group_starts, rows[0]):np.searchsorted(group_starts, rows[-1], "right")]
+        builder.add_next_values(rows.tolist(), cols.tolist(), vals.tolist(), starts.tolist())
     matrix = builder.build()
     labeling = models.StateLabeling(n)
-    for label, mask in _labels(mdp).items():
+    extra = {name: np.append(np.asarray(mask, dtype=bool), False) if "sink" in mdp else np.asarray(mask, dtype=bool)
+             for name, mask in (labels or {}).items()}
+    for label, mask in {**_labels(mdp), **extra}.items():
+        if mask.shape != (n,):
+            raise InvalidOptionError(f"/labels/{label}", f"a mask over the {n - ('sink' in mdp)} states")
         labeling.add_label(label)
         for s in np.flatnonzero(mask):
             labeling.add_label_to_state(label, int(s))

@@ -30,7 +30,7 @@ Terminal states (absorbing, zero reward; SPEC §1) are part of the operator: the
 
 from __future__ import annotations
 
-from collections.abc import Callable, Hashable, Sequence
+from collections.abc import Callable, Hashable, Iterator, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -500,6 +500,12 @@ class DBNTransitions:
             for f in self.dbn.factors), self.dbn.names)
         counts = DBNTransitions(support, self.terminal).apply_actions(np.ones(self.n_states))
         return int(round(float(counts.sum())))
+
+    def row_blocks(self, max_entries: int = _CHUNK_ENTRIES
+                   ) -> Iterator[tuple[int, int, list[tuple[np.ndarray, np.ndarray, np.ndarray]]]]:
+        """The joint matrices' entries a block of states at a time, none kept (``row_blocks``): what an exporter
+        streams when the model is too large for ``joint()``."""
+        return row_blocks(self.dbn, self.terminal, max_entries)
 
     def joint(self, max_entries: int | None = None) -> tuple[sp.csr_matrix, ...]:
         """The joint CSR matrices, expanded chunk by chunk in topological order (no loop over states; kept).
@@ -1265,11 +1271,61 @@ class DBNChain:
         return out
 
 
+def _expand(dbn: DBN, terminal: np.ndarray, a: int, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The entries ``(state, successor, probability)`` of action ``a`` from the non-terminal states ``lo..hi-1``,
+    expanded variable by variable in topological order: states ascending, each state's successors in expansion
+    order (ascending when the topological order is the model's)."""
+    shape = dbn.shape
+    strides = [int(np.prod(shape[i + 1:], dtype=np.int64)) for i in range(dbn.n_vars)]
+    states = np.arange(lo, hi, dtype=np.int64)
+    states = states[~terminal[lo:hi]]
+    digits = np.unravel_index(states, shape)
+    row = np.arange(states.size)
+    col = np.zeros(states.size, dtype=np.int64)
+    prob = np.ones(states.size)
+    nxt: dict[int, np.ndarray] = {}
+    for i in dbn.order:
+        f = dbn.factors[i]
+        idx = tuple(digits[p][row] for p in f.cur_parents) + tuple(nxt[p] for p in f.next_parents)
+        probs = f.tables[a][idx] if idx else np.broadcast_to(f.tables[a], (row.size, shape[i]))
+        r, v = np.nonzero(probs)
+        prob = prob[r] * probs[r, v]
+        col = col[r] + v * strides[i]
+        row = row[r]
+        nxt = {p: arr[r] for p, arr in nxt.items()}
+        nxt[i] = v
+    keep = prob > 0  # a product of tiny probabilities can underflow
+    return states[row[keep]], col[keep], prob[keep]
+
+
+def row_blocks(dbn: DBN, terminal: np.ndarray, max_entries: int = _CHUNK_ENTRIES
+               ) -> Iterator[tuple[int, int, list[tuple[np.ndarray, np.ndarray, np.ndarray]]]]:
+    """The joint matrices' rows, a block of states at a time, without keeping them: ``(lo, hi, per_action)``
+    where ``per_action[a] = (state, successor, probability)`` are action ``a``'s entries from the states
+    ``lo..hi-1`` (a terminal state's self-loop included), sorted by state then successor.  A block holds about
+    ``max_entries`` entries per action; an exporter streams a model too large for ``joint()`` through it."""
+    n = dbn.n_states
+    width = max(dbn.max_row_support(a) for a in range(dbn.n_actions))
+    chunk = max(1, min(n, max_entries // max(1, width)))
+    unsorted = list(dbn.order) != sorted(dbn.order)
+    for lo in range(0, n, chunk):
+        hi = min(n, lo + chunk)
+        t = lo + np.flatnonzero(terminal[lo:hi])
+        out = []
+        for a in range(dbn.n_actions):
+            rows, cols, vals = _expand(dbn, terminal, a, lo, hi)
+            if t.size or unsorted:
+                rows, cols, vals = (np.concatenate([rows, t]), np.concatenate([cols, t]),
+                                    np.concatenate([vals, np.ones(t.size)]))
+                order = np.lexsort((cols, rows))
+                rows, cols, vals = rows[order], cols[order], vals[order]
+            out.append((rows, cols, vals))
+        yield lo, hi, out
+
+
 def _joint(dbn: DBN, terminal: np.ndarray, a: int, max_entries: int | None, before: int = 0) -> sp.csr_matrix:
     """Joint CSR matrix of action ``a``: each chunk's rows expanded variable by variable in topological order."""
     n = dbn.n_states
-    shape = dbn.shape
-    strides = [int(np.prod(shape[i + 1:], dtype=np.int64)) for i in range(dbn.n_vars)]
     width = dbn.max_row_support(a)
     chunk = max(1, min(n, _CHUNK_ENTRIES // width))
     rows_p: list[np.ndarray] = []
@@ -1278,28 +1334,11 @@ def _joint(dbn: DBN, terminal: np.ndarray, a: int, max_entries: int | None, befo
     total = 0
     for lo in range(0, n, chunk):
         hi = min(n, lo + chunk)
-        states = np.arange(lo, hi, dtype=np.int64)
-        states = states[~terminal[lo:hi]]
-        digits = np.unravel_index(states, shape)
-        row = np.arange(states.size)
-        col = np.zeros(states.size, dtype=np.int64)
-        prob = np.ones(states.size)
-        nxt: dict[int, np.ndarray] = {}
-        for i in dbn.order:
-            f = dbn.factors[i]
-            idx = tuple(digits[p][row] for p in f.cur_parents) + tuple(nxt[p] for p in f.next_parents)
-            probs = f.tables[a][idx] if idx else np.broadcast_to(f.tables[a], (row.size, shape[i]))
-            r, v = np.nonzero(probs)
-            prob = prob[r] * probs[r, v]
-            col = col[r] + v * strides[i]
-            row = row[r]
-            nxt = {p: arr[r] for p, arr in nxt.items()}
-            nxt[i] = v
-        keep = prob > 0  # a product of tiny probabilities can underflow
-        rows_p.append(states[row[keep]])
-        cols_p.append(col[keep])
-        vals_p.append(prob[keep])
-        total += int(keep.sum())
+        rows, cols, vals = _expand(dbn, terminal, a, lo, hi)
+        rows_p.append(rows)
+        cols_p.append(cols)
+        vals_p.append(vals)
+        total += int(rows.size)
         if max_entries is not None and total + int(terminal.sum()) > max_entries:
             raise ModelTooLargeError("/transitions", f"the DBN gives more than {before + max_entries} "
                                                      f"transitions ({before + total} after {hi} of {n} states "

@@ -235,3 +235,41 @@ def test_brute_force_models_have_end_components() -> None:
         label, _ = _end_components([sp.csr_matrix(p) for p in m.joint()], ~m.terminal, m.R[0] == 0)
         found += int((label >= 0).any())
     assert found >= 3
+
+
+def test_a_matrix_free_product_streams_into_storm(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``solver.export.to_stormpy`` streams a matrix-free product (``DBNTransitions``) into Storm's builder a block
+    of states at a time (here many small blocks) and builds the model the tests' own builder makes of the joint
+    matrices: the same states, choices and transitions, and Storm's ``Pmax=? [F "accept"]`` and discounted task
+    value equal to the last digits; the sink trick (``gamma``) streams too."""
+    storm.require_stormpy()
+    from solver import export
+    from solver.model.dbn import DBNTransitions
+    from solver.model.presets import preset_model
+
+    m = preset_model("paper-4x4-task")
+    assert isinstance(m.transitions, DBNTransitions)  # matrix-free: the streamed path
+    monkeypatch.setattr(export, "STREAM_ENTRIES", 20_000)
+    blocks = sum(1 for _ in m.transitions.row_blocks(export.STREAM_ENTRIES))
+    assert blocks >= 5
+    acc = {"accept": accepting_states(m)}
+    ours = export.to_stormpy(m, labels=acc)
+    ref = storm.build(flat_mdp(m), labels=acc)
+    assert (ours.nr_states, ours.nr_choices, ours.nr_transitions) == (ref.nr_states, ref.nr_choices,
+                                                                        ref.nr_transitions)
+    for formula in ('Pmax=? [ F "accept" ]', f'R{{"G"}}max=? [ Cdiscount={m.gamma!r} ]'):
+        a, b = storm.values(ours, formula), storm.values(ref, formula)
+        assert np.allclose(a, b, rtol=1e-12, atol=1e-12), formula
+    res = tq.task_m0(m, "probability", tol=1e-9)
+    assert res.brackets["P"][0] - 1e-8 <= float(m.mu0 @ storm.values(ours, 'Pmax=? [ F "accept" ]')) \
+        <= res.brackets["P"][1] + 1e-8
+    # the sink trick on the stream: the undiscounted total of the sunk model is the discounted value
+    sunk = export.to_stormpy(m, gamma=m.gamma, labels=acc)
+    sunk_ref = export.to_stormpy(flat_mdp(m), gamma=m.gamma)  # the one-block path of the same data
+    assert sunk.nr_transitions == sunk_ref.nr_transitions == ref.nr_transitions + ref.nr_choices + 1
+    a = storm.values(sunk, 'R{"G"}max=? [ C ]')[: m.n_states]
+    b = storm.values(sunk_ref, 'R{"G"}max=? [ C ]')[: m.n_states]
+    assert np.allclose(a, b, rtol=1e-12, atol=1e-12)
+    assert np.allclose(a, storm.values(ref, f'R{{"G"}}max=? [ Cdiscount={m.gamma!r} ]'), rtol=1e-6, atol=1e-6)
+    with pytest.raises(Exception, match="/labels/accept"):
+        export.to_stormpy(m, labels={"accept": acc["accept"][:-1]})
