@@ -380,7 +380,7 @@ def _entry_blocks(obj: Any, gamma: float | None) -> tuple[dict[str, Any], Iterat
         ops = obj.transitions
 
         def blocks() -> Iterator[tuple[np.ndarray, ...]]:
-            for lo, _hi, per_action in ops.row_blocks(STREAM_ENTRIES):
+            for _lo, _hi, per_action in ops.row_blocks(STREAM_ENTRIES):
                 rows = np.concatenate([st * A + a for a, (st, _, _) in enumerate(per_action)])
                 cols = np.concatenate([c for _, c, _ in per_action])
                 vals = np.concatenate([v for _, _, v in per_action])
