@@ -105,8 +105,8 @@ def storm_beside(name: str, timeout: float) -> list[str]:
            f"{big.n_states:,} product states, {big.n_actions} actions, {nnz:,} transitions (counted, not built), "
            f"operator {type(big.transitions).__name__}; built in {tb:.1f} s.", "",
            "| | time s | P(satisfy) at x0 | certified / guaranteed | peak RSS GiB |", "|---|---|---|---|---|",
-           f"| attnplan `task_m0(.., 'probability', tol=1e-6)` (interval iteration, matrix-free; optimistic upper "
-           f"bounds; policy evaluated) | {tp:.1f} | {r.objectives['P']:.9f} | [{lo:.9f}, {hi:.9f}], "
+           f"| attnplan `task_m0(.., 'probability', tol=1e-6)` (interval iteration, matrix-free, no end component "
+           f"collapsed; policy evaluated) | {tp:.1f} | {r.objectives['P']:.9f} | [{lo:.9f}, {hi:.9f}], "
            f"{r.status.value}, {r.sweeps} sweeps | {ours_rss:.2f} |"]
     print(out[-1], flush=True)
     ctx = multiprocessing.get_context("fork")
