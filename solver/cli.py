@@ -763,6 +763,7 @@ def _add_task(sub: Any) -> None:
     _param(t, "task", "tol", type=float)
     _param(t, "task", "episodes", type=int)
     _param(t, "task", "seed", type=int)
+    _param(t, "task", "horizon", type=int)
     t.add_argument("--convention", default="decision-full", choices=["decision-full", "paper-formula"])
     t.set_defaults(func=cmd_task)
 
@@ -793,7 +794,7 @@ def cmd_task(args: argparse.Namespace) -> int:
         else:
             policy = tq.task_weighted(model, om, args.weights, tol=args.tol).policy
             assert isinstance(policy, tq.OptionPolicy)  # an M_T answer's policy
-            res = tq.simulate_task(model, om, policy, episodes=args.episodes, seed=args.seed)
+            res = tq.simulate_task(model, om, policy, episodes=args.episodes, seed=args.seed, horizon=args.horizon)
     d = res.to_dict()
     if args.json:
         print(json.dumps(d, indent=2))
@@ -887,9 +888,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--host", default="127.0.0.1")
     v.add_argument("--port", type=int, default=8000)
     v.set_defaults(func=cmd_serve)
-    r = sub.add_parser("reproduce", help="the paper's figures and tables on a preset")
+    r = sub.add_parser("reproduce", help="the paper's figures and tables on a preset (a task preset: the task's)")
     r.add_argument("preset", nargs="?", default="paper-4x4")
-    r.add_argument("--out", default="out/paper-4x4")
+    r.add_argument("--out", help="output directory (default out/PRESET)")
     r.add_argument("--progress", choices=["auto", "always", "never"], default="auto",
                    help="progress bar on stderr (auto: only on a terminal)")
     r.set_defaults(func=cmd_reproduce)
