@@ -768,17 +768,40 @@ def _add_task(sub: Any) -> None:
     t.set_defaults(func=cmd_task)
 
 
+# The options each task query reads (the REST routes have one request model per query; here one subcommand):
+# any other task option set away from its default is an error naming it, never silently ignored.
+TASK_READS: dict[str, tuple[str, ...]] = {
+    "m0": ("objective", "tol"),
+    "weighted": ("T", "weights", "tol", "convention"),
+    "pareto": ("T", "tol", "convention"),
+    "budget": ("T", "budget", "tol", "convention"),
+    "sustain": ("T", "weights", "T_max", "increment", "convention"),
+    "simulate": ("T", "weights", "tol", "episodes", "seed", "horizon", "convention"),
+}
+
+
+def _task_options_read(args: argparse.Namespace) -> None:
+    reads = TASK_READS[args.query]
+    for name in ("objective", "T", "weights", "budget", "T_max", "increment", "tol", "episodes", "seed", "horizon",
+                 "convention"):
+        default: Any = "decision-full" if name == "convention" else param("task", name).default
+        value = getattr(args, name)
+        if name not in reads and (tuple(value) if name == "weights" else value) != (
+                tuple(default) if name == "weights" else default):
+            raise InvalidOptionError(f"/{name}", f"not read by the {args.query} query, which reads "
+                                                 + ", ".join("--T-max" if r == "T_max" else f"--{r}" for r in reads))
+
+
 def cmd_task(args: argparse.Namespace) -> int:
     """The undiscounted queries of ``solver.queries.temporal`` on a temporal model, locally."""
     from .queries import temporal as tq
 
+    _task_options_read(args)
     model = compile_spec(_read_json(args.model)) if args.model else preset_model(args.preset)
     tq.accepting_states(model)  # a temporal product, or an error at /kind
     if args.query == "m0":
         res: Any = tq.task_m0(model, args.objective, tol=args.tol)
     else:
-        if args.budget is not None and args.query != "budget":
-            raise InvalidOptionError("/budget", "only the budget query takes a budget")
         om = tq.undiscounted_options(model, Planner(model, convention=args.convention).subpolicies(), args.T,
                                      args.convention)
         if args.query == "weighted":

@@ -146,7 +146,15 @@ def test_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert "M_T optimal" in capsys.readouterr().out
     for argv, what in ((["task", "--model", str(f), "--query", "budget"], "--budget: "),
                        (["task", "--preset", "paper-4x4"], "not a temporal task"),
-                       (["task", "--model", str(f), "--tol", "2"], "--tol: ")):
+                       (["task", "--model", str(f), "--tol", "2"], "--tol: "),
+                       # an option the query does not read is an error, never silently ignored
+                       (["task", "--model", str(f), "--T", "2"], "--T: not read by the m0 query"),
+                       (["task", "--model", str(f), "--query", "weighted", "--episodes", "5"],
+                        "--episodes: not read by the weighted query"),
+                       (["task", "--model", str(f), "--query", "pareto", "--budget", "1"],
+                        "--budget: not read by the pareto query"),
+                       (["task", "--model", str(f), "--query", "simulate", "--T-max", "3"],
+                        "--T-max: not read by the simulate query")):
         assert main(argv) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and what in err[0], err
