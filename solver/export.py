@@ -212,18 +212,29 @@ def with_sink(mdp: Mapping[str, Any], gamma: float) -> dict[str, Any]:
     """The sink trick: scale every transition by ``gamma`` and send ``1 - gamma`` to a new absorbing
     zero-reward state (index ``n``, labelled ``sink``); the undiscounted total reward then equals the
     discounted one."""
-    if not 0.0 < gamma < 1.0:
-        raise InvalidOptionError("/gamma", f"must be in (0, 1), got {gamma}")
     n = int(mdp["n"])
     P = sp.csr_matrix(mdp["P"])
     n_rows = P.shape[0]
+    out = _sink_data(mdp, gamma)
     Q = sp.vstack([sp.hstack([gamma * P, sp.csr_matrix(np.full((n_rows, 1), 1.0 - gamma))]),
                    sp.csr_matrix(([1.0], ([0], [n])), shape=(1, n + 1))], format="csr")
     Q.sort_indices()
+    out["P"] = Q
+    return out
+
+
+def _sink_data(mdp: Mapping[str, Any], gamma: float) -> dict[str, Any]:
+    """Everything of the sink trick but ``P``: the sink state ``n``, its row (the last), its zero rewards, its
+    label; ``n_rows`` grows by the sink's row where the data carry it (a streamed export)."""
+    if not 0.0 < gamma < 1.0:
+        raise InvalidOptionError("/gamma", f"must be in (0, 1), got {gamma}")
+    n = int(mdp["n"])
     out = dict(mdp)
-    out.update(n=n + 1, P=Q, row_state=np.append(np.asarray(mdp["row_state"]), n),
+    out.update(n=n + 1, row_state=np.append(np.asarray(mdp["row_state"]), n),
                rewards={k: np.append(np.asarray(v, dtype=float), 0.0) for k, v in mdp["rewards"].items()},
                mu0=np.append(_mu0(mdp), 0.0), sink=n)
+    if "n_rows" in mdp:
+        out["n_rows"] = int(mdp["n_rows"]) + 1
     if "terminal" in mdp:
         out["terminal"] = np.append(np.asarray(mdp["terminal"], dtype=bool), False)
     return out
@@ -399,15 +410,8 @@ def _entry_blocks(obj: Any, gamma: float | None) -> tuple[dict[str, Any], Iterat
 
     if gamma is None:
         return meta, blocks()
-    if not 0.0 < gamma < 1.0:
-        raise InvalidOptionError("/gamma", f"must be in (0, 1), got {gamma}")
     n, n_rows = int(meta["n"]), int(meta["n_rows"])
-    sunk = dict(meta)
-    sunk.update(n=n + 1, n_rows=n_rows + 1, row_state=np.append(np.asarray(meta["row_state"]), n),
-                rewards={k: np.append(np.asarray(v, dtype=float), 0.0) for k, v in meta["rewards"].items()},
-                mu0=np.append(_mu0(meta), 0.0), sink=n)
-    if "terminal" in meta:
-        sunk["terminal"] = np.append(np.asarray(meta["terminal"], dtype=bool), False)
+    sunk = _sink_data(meta, gamma)
 
     def sink_blocks() -> Iterator[tuple[np.ndarray, ...]]:
         for rows, cols, vals in blocks():  # every row keeps gamma of its mass and sends 1 - gamma to the sink
