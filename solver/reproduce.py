@@ -240,15 +240,7 @@ def _paper_experiment(run: _Run, w_G: Sequence[float]) -> tuple[list[str], dict[
         tr = sims[T].trace
         xs = [s.time for s in tr]
         ys = [mode_names.index(s.mode) for s in tr]
-        ax.step(xs, ys, where="post", color="0.5", lw=1)
-        full = [(s.time, mode_names.index(s.mode)) for s in tr if s.full_sensing]
-        sus_ = [(s.time, mode_names.index(s.mode)) for s in tr if not s.full_sensing]
-        if full:
-            ax.plot(*zip(*full), "o", color="tab:red", ms=6, label="decision (full sensing)")
-        if sus_:
-            ax.plot(*zip(*sus_), "o", mfc="none", color="tab:blue", ms=6, label="sustained (attended only)")
-        ax.set_yticks(range(len(mode_names)))
-        ax.set_yticklabels(mode_names)
+        _mode_trace(ax, xs, ys, [s.full_sensing for s in tr], [not s.full_sensing for s in tr], mode_names)
         end = "captured all" if sims[T].trace_terminal else "horizon"
         ax.set_title(f"T = {T}: attention trace (seed {seed}, {len(tr)} steps, {end})", fontsize=9)
         ax.legend(loc="upper right", fontsize=7)
@@ -383,15 +375,8 @@ def _task_trace_figure(run: _Run, sim: Any, T: int) -> list[str]:
         modes.append(mode_names.index(mode) if mode is not None else math.nan)
     xs = [s["step"] for s in tr]
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 4.2), sharex=True)
-    ax1.step(xs, modes, where="post", color="0.5", lw=1)
-    dec = [(s["step"], m) for s, m in zip(tr, modes, strict=True) if s["option"] is not None]
-    sus_ = [(s["step"], m) for s, m in zip(tr, modes, strict=True) if s["option"] is None and s["action"] is not None]
-    if dec:
-        ax1.plot(*zip(*dec), "o", color="tab:red", ms=6, label="decision (full sensing)")
-    if sus_:
-        ax1.plot(*zip(*sus_), "o", mfc="none", color="tab:blue", ms=6, label="sustained (attended only)")
-    ax1.set_yticks(range(len(mode_names)))
-    ax1.set_yticklabels(mode_names)
+    _mode_trace(ax1, xs, modes, [s["option"] is not None for s in tr],
+                [s["option"] is None and s["action"] is not None for s in tr], mode_names)
     ax1.legend(loc="upper right", fontsize=7)
     qs = [q_names.index(s["task"]) for s in tr]
     ax2.step(xs, qs, where="post", color="tab:purple", lw=1.5)
@@ -427,6 +412,21 @@ def _option_text(o: dict[str, Any] | None) -> str:
     if o.get("terminal"):
         return "terminal"
     return f"({o['mode']}, {o['t']})"
+
+
+def _mode_trace(ax: Any, xs: Sequence[float], modes: Sequence[float], decision: Sequence[bool],
+                sustained: Sequence[bool], mode_names: Sequence[str]) -> None:
+    """An episode's attention mode against time: the step line, decision steps (full sensing) filled, sustained
+    steps (attended variables only) open; the one drawing of both experiments' traces."""
+    ax.step(xs, modes, where="post", color="0.5", lw=1)
+    full = [(x, m) for x, m, d in zip(xs, modes, decision, strict=True) if d]
+    sus_ = [(x, m) for x, m, k in zip(xs, modes, sustained, strict=True) if k]
+    if full:
+        ax.plot(*zip(*full), "o", color="tab:red", ms=6, label="decision (full sensing)")
+    if sus_:
+        ax.plot(*zip(*sus_), "o", mfc="none", color="tab:blue", ms=6, label="sustained (attended only)")
+    ax.set_yticks(range(len(mode_names)))
+    ax.set_yticklabels(mode_names)
 
 
 def _save(fig: Any, out: Path, stem: str) -> list[str]:
