@@ -8,7 +8,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -166,3 +166,29 @@ def usage_items(policy: Any) -> list[dict[str, Any]]:
             counts[int(c)] = counts.get(int(c), 0) + 1
     return [{"mode": policy.options[c][0], "t": policy.options[c][1], "decision_states": n}
             for c, n in sorted(counts.items())]
+
+
+Step = Callable[[dict[str, str], float | None], dict[str, Any]]  # a controller driver's step(observation, u)
+
+
+def stateful_step(client: TestClient | httpx.Client, cid: str) -> Step:
+    """A driver's ``step`` on ``POST /v1/controllers/{cid}/step`` (the server keeps the state; ``u`` sent when
+    given)."""
+    def step(obs: dict[str, str], u: float | None) -> dict[str, Any]:
+        r = client.post(f"/v1/controllers/{cid}/step", json={"observation": obs, **({} if u is None else {"u": u})})
+        assert r.status_code == 200, r.text
+        return r.json()
+    return step
+
+
+def stateless_step(client: TestClient | httpx.Client, cid: str, token: str) -> Step:
+    """``stateful_step`` of a stateless controller: each step sends the last answer's token."""
+    holder = {"token": token}
+
+    def step(obs: dict[str, str], u: float | None) -> dict[str, Any]:
+        body = {"observation": obs, "token": holder["token"], **({} if u is None else {"u": u})}
+        r = client.post(f"/v1/controllers/{cid}/step", json=body)
+        assert r.status_code == 200, r.text
+        holder["token"] = r.json()["token"]
+        return r.json()
+    return step

@@ -14,7 +14,7 @@ from solver.model.gridworld import PRESETS, build_capture
 from solver.queries.simulate import simulate
 from tests.controller_driver import drive
 
-from .support import PAPER_X0, TINY, assert_problem
+from .support import PAPER_X0, TINY, assert_problem, stateful_step, stateless_step
 
 BUDGET = {"maximize": "G", "bounds": [{"objective": "K", "op": "<=", "value": 80.0}]}
 
@@ -30,26 +30,6 @@ def _create(client, **body: Any) -> dict[str, Any]:
     return r.json()
 
 
-def _stateful(client, cid: str):
-    def step(obs: dict[str, str], u: float | None) -> dict[str, Any]:
-        r = client.post(f"/v1/controllers/{cid}/step", json={"observation": obs, **({} if u is None else {"u": u})})
-        assert r.status_code == 200, r.text
-        return r.json()
-    return step
-
-
-def _stateless(client, cid: str, token: str):
-    holder = {"token": token}
-
-    def step(obs: dict[str, str], u: float | None) -> dict[str, Any]:
-        body = {"observation": obs, "token": holder["token"], **({} if u is None else {"u": u})}
-        r = client.post(f"/v1/controllers/{cid}/step", json=body)
-        assert r.status_code == 200, r.text
-        holder["token"] = r.json()["token"]
-        return r.json()
-    return step
-
-
 @pytest.mark.parametrize("T", [1, 4])
 def test_weighted_controller_reproduces_the_simulator_trace(client, T: int) -> None:
     seed = 3
@@ -60,7 +40,7 @@ def test_weighted_controller_reproduces_the_simulator_trace(client, T: int) -> N
     for k in ("G", "I", "K"):
         assert c["objectives"][k] == pytest.approx(res.objectives[k], rel=1e-9)
     ref = simulate(om, res, episodes=1, seed=seed)
-    trace, terminal = drive(om, _stateful(client, c["id"]), seed, randomized=False)
+    trace, terminal = drive(om, stateful_step(client, c["id"]), seed, randomized=False)
     assert tuple(trace) == ref.trace and terminal == ref.trace_terminal
     assert (T == 1) == all(s.full_sensing for s in trace)
     # the store kept the state of the stateful episode
@@ -79,7 +59,7 @@ def test_randomized_budget_controller_stateless_reproduces_the_simulator_trace(c
     before = client.get(f"/v1/controllers/{c['id']}").json()["state"]
     for seed in (0, 5):
         ref = simulate(om, lib, episodes=1, seed=seed)
-        trace, terminal = drive(om, _stateless(client, c["id"], c["token"]), seed, randomized=True)
+        trace, terminal = drive(om, stateless_step(client, c["id"], c["token"]), seed, randomized=True)
         assert tuple(trace) == ref.trace and terminal == ref.trace_terminal
     # stateless steps neither read nor wrote the stored state
     assert client.get(f"/v1/controllers/{c['id']}").json()["state"] == before
@@ -99,7 +79,7 @@ def test_mixture_controller_draws_a_policy_per_episode(client) -> None:
         assert r.json()["state"]["component"] == j
         om = planner().option_model(4)
         ref = simulate(om, lib.mixture[j].policy, episodes=1, seed=4)
-        trace, _ = drive(om, _stateless(client, c["id"], r.json()["token"]), 4, randomized=False)
+        trace, _ = drive(om, stateless_step(client, c["id"], r.json()["token"]), 4, randomized=False)
         assert tuple(trace) == ref.trace
     # seeded draws are reproducible: the same episode number gives the same component
     a = client.post(f"/v1/controllers/{c['id']}/episodes", json={"episode": 7, "stateless": True}).json()
@@ -263,7 +243,7 @@ def test_task_controller_steps_as_the_librarys_with_the_dfa_state(client, statel
     assert c["task_objectives"]["P"] == pytest.approx(res.objectives["P"], abs=1e-9)
     assert c["objectives"] is None and c["task"]["states"] == list(p.model.domains[-1])
     assert c["sense_now"] == ["robot", "agent1"]  # a decision: the DFA state is read off the robot and the agent
-    step = _stateless(client, c["id"], c["token"]) if stateless else _stateful(client, c["id"])
+    step = stateless_step(client, c["id"], c["token"]) if stateless else stateful_step(client, c["id"])
     m = p.model
     seen_end = 0
     for episode, seed in enumerate((13, 19, 2)):  # 13, 19: steps where the DFA state is not known
@@ -271,7 +251,7 @@ def test_task_controller_steps_as_the_librarys_with_the_dfa_state(client, statel
             r = client.post(f"/v1/controllers/{c['id']}/episodes", json={"episode": episode, "stateless": stateless})
             assert r.status_code == 200, r.text
             if stateless:
-                step = _stateless(client, c["id"], r.json()["token"])
+                step = stateless_step(client, c["id"], r.json()["token"])
         rng = np.random.default_rng(seed)
         x = rng.choice(m.n_states, size=1, p=m.mu0)
         ep = ctl.episode(episode)

@@ -17,7 +17,7 @@ from solver.queries.online import OnlinePlanner
 from solver.queries.simulate import simulate
 from tests.controller_driver import drive_factored
 
-from .support import PAPER_X0, assert_problem, service_client
+from .support import PAPER_X0, assert_problem, service_client, stateful_step, stateless_step
 
 ONLINE = {"simulations": 256, "batch": 16}
 SEED, WORLD, H = 4, 11, 12
@@ -36,38 +36,19 @@ def _create(client, **body: Any) -> dict[str, Any]:
     return r.json()
 
 
-def _stateful(client, cid: str):
-    def step(obs: dict[str, str], u: float | None) -> dict[str, Any]:
-        r = client.post(f"/v1/controllers/{cid}/step", json={"observation": obs})
-        assert r.status_code == 200, r.text
-        return r.json()
-    return step
-
-
-def _stateless(client, cid: str, token: str):
-    holder = {"token": token}
-
-    def step(obs: dict[str, str], u: float | None) -> dict[str, Any]:
-        r = client.post(f"/v1/controllers/{cid}/step", json={"observation": obs, "token": holder["token"]})
-        assert r.status_code == 200, r.text
-        holder["token"] = r.json()["token"]
-        return r.json()
-    return step
-
-
 def test_an_online_controller_reproduces_the_library_trace(client) -> None:
     fm, ref = _reference()
     c = _create(client)
     assert c["kind"] == "online" and c["objectives"] is None and c["T"] == 3
     assert c["online"]["simulations"] == 256 and c["online"]["weights"] == pytest.approx([0.6, 0.4])
     assert c["sense_now"] == list(fm.variables) and not c["needs_draw"]
-    trace, terminal = drive_factored(fm, _stateful(client, c["id"]), WORLD, H)
+    trace, terminal = drive_factored(fm, stateful_step(client, c["id"]), WORLD, H)
     assert len(trace) >= 5 and tuple(trace) == ref.trace and terminal == ref.trace_terminal
     assert any(not s.full_sensing for s in trace)  # options longer than one step ran: attention was used
     assert client.get(f"/v1/controllers/{c['id']}").json()["state"]["time"] == len(trace)
     # stateless: the same episode again on tokens, the stored state untouched
     e = client.post(f"/v1/controllers/{c['id']}/episodes", json={"episode": 0, "stateless": True}).json()
-    trace2, _ = drive_factored(fm, _stateless(client, c["id"], e["token"]), WORLD, H)
+    trace2, _ = drive_factored(fm, stateless_step(client, c["id"], e["token"]), WORLD, H)
     assert tuple(trace2) == ref.trace
     assert client.get(f"/v1/controllers/{c['id']}").json()["state"]["time"] == len(trace)
 
@@ -76,7 +57,7 @@ def test_the_full_observation_baseline_over_http(client) -> None:
     fm, ref = _reference(full_observation=True)
     c = _create(client, online={**ONLINE, "full_observation": True})
     assert c["modes"] == [{"name": "full-observation", "attended": list(fm.variables)}]
-    trace, _ = drive_factored(fm, _stateful(client, c["id"]), WORLD, H)
+    trace, _ = drive_factored(fm, stateful_step(client, c["id"]), WORLD, H)
     assert tuple(trace) == ref.trace and all(s.full_sensing and s.t == 1 for s in trace)
 
 
@@ -114,7 +95,7 @@ def test_an_online_controller_is_durable(tmp_path) -> None:
 
     with service_client(tmp_path, solver_workers=1) as client:
         c = _create(client)
-        step = _stateful(client, c["id"])
+        step = stateful_step(client, c["id"])
 
         def first_half(obs: dict[str, str], u: float | None) -> dict[str, Any]:
             if len(steps) == 4:
@@ -126,7 +107,7 @@ def test_an_online_controller_is_durable(tmp_path) -> None:
             drive_factored(fm, first_half, WORLD, H)
     with service_client(tmp_path, solver_workers=1) as client:
         assert client.get(f"/v1/controllers/{c['id']}").json()["state"]["time"] == 4
-        step = _stateful(client, c["id"])
+        step = stateful_step(client, c["id"])
         recorded = iter(steps)  # the driver replays the first four answers, the new server answers the rest
         trace, terminal = drive_factored(fm, lambda obs, u: next(recorded, None) or step(obs, u), WORLD, H)
     assert len(trace) > 4 and tuple(trace) == ref.trace and terminal == ref.trace_terminal
@@ -146,7 +127,7 @@ def test_an_online_controller_of_a_model_beyond_enumeration(tmp_path) -> None:
         assert r.status_code == 201, r.text
         c = r.json()
         assert len(c["sense_now"]) == 50 and c["kind"] == "online"
-        trace, _ = drive_factored(fm, _stateful(client, c["id"]), 0, 3)
+        trace, _ = drive_factored(fm, stateful_step(client, c["id"]), 0, 3)
     assert len(trace) == 3 and all(s.action in fm.actions for s in trace)
 
 
