@@ -257,6 +257,8 @@ class ContractionPlan:
     writes: float
     largest: int
     n_steps: int
+    const_density: tuple[float, ...]
+    const_sparse: tuple[bool, ...]
 
     @property
     def cost(self) -> float:
@@ -268,6 +270,27 @@ class ContractionPlan:
         steps = self.run_steps[:k]
         return (sum(rs.step.flops for rs in steps),  # (a sparse step's count: its dense one, an upper bound)
                 sum(_step_cost(rs.step) for rs in steps))
+
+    @functools.cached_property
+    def transposed(self) -> ContractionPlan:
+        """The transposed contraction -- an operand with the labels of this plan's result contracted with the same
+        constants to this plan's operand labels -- meeting the same constant nodes in the reverse order.
+
+        After the nodes ``C_n .. C_k`` it holds exactly the labels this plan holds before ``C_k`` (a label is kept
+        when some node met and some node not yet met, or the operand and the result, carry it: the same test read
+        from either end), so each step has the flops and sizes of its forward step: the order the optimiser chose
+        for one direction serves both (planned on its own, the transposed network got orders of equal flops whose
+        steps were batches of 1,000 tiny products, 1.8x slower on the ring DBN of 1e6 states).  Its layouts are
+        chosen for its own direction; its result comes in the operand's label order."""
+        n = 1 + len(self.const_labels)
+        labels: dict[int, list[Label]] = {k: list(t) for k, t in enumerate([self.out_labels, *self.const_labels])}
+        holds: dict[int, frozenset[int]] = {k: frozenset([k]) for k in range(n)}
+        for cs in self.const_steps:
+            holds[cs.new] = holds[cs.a] | holds[cs.b]
+            labels[cs.new] = list(cs.step.out_labels)
+        chain = [rs.const for rs in reversed(self.run_steps)]
+        return _assemble(self.out_labels, self.const_labels, self.var_labels, self.size, self.const_density,
+                         self.const_sparse, False, labels, holds, list(self.const_steps), chain)
 
     def bind(self, consts: Sequence[np.ndarray]) -> BoundContraction:
         """The plan with its constant arrays (``consts`` in the order of ``const_labels``)."""
@@ -497,6 +520,26 @@ def _plan_path(var_labels: tuple[Label, ...], const_labels: tuple[tuple[Label, .
         labels[new] = list(st.out_labels)
         const_steps.append(_ConstStep(c1, c2, new, st))
         chain[best_k: best_k + 2] = [new]
+    return _assemble(var_labels, const_labels, out_labels, size, density, sparse_const, any_order, labels, holds,
+                     const_steps, chain)
+
+
+def _assemble(var_labels: tuple[Label, ...], const_labels: tuple[tuple[Label, ...], ...],
+              out_labels: tuple[Label, ...], size: dict[Label, int], density: tuple[float, ...],
+              sparse_const: tuple[bool, ...], any_order: bool, labels: dict[int, list[Label]],
+              holds: dict[int, frozenset[int]], const_steps: list[_ConstStep], chain: list[int]) -> ContractionPlan:
+    """The plan that meets the constant nodes of ``chain`` in that order (the nodes built by ``const_steps``: their
+    ``labels`` and the original terms each ``holds``, term 0 being ``X``): its steps on ``X``, its counts, its final
+    sums and order."""
+    terms = [var_labels] + list(const_labels)
+    n = len(terms)
+    carried = set(var_labels).union(*(set(c) for c in const_labels))
+    out_present = tuple(lab for lab in out_labels if lab in carried)
+    out_set = set(out_present)
+
+    def keep_outside(inside: frozenset[int]) -> set[Label]:
+        return out_set.union(*(set(terms[t]) for t in range(n) if t not in inside))
+
     run_steps, result = _replay(chain, labels, holds, var_labels, keep_outside, size, sparse_const, density, n)
     flops = writes = 0.0
     largest = _numel(var_labels, size)
@@ -526,7 +569,7 @@ def _plan_path(var_labels: tuple[Label, ...], const_labels: tuple[tuple[Label, .
             broadcast = tuple(size[lab] if lab in carried else 1 for lab in out_labels)
     return ContractionPlan(var_labels, const_labels, out_labels, result_labels, dict(size), tuple(const_steps),
                            tuple(run_steps), final_sum, final_perm, broadcast, flops, writes, largest,
-                           len(run_steps))
+                           len(run_steps), density, sparse_const)
 
 
 def _sparse_node(c: int, sparse_const: tuple[bool, ...], n: int) -> bool:

@@ -234,10 +234,16 @@ class _Operand:
 
 
 def _plan(acc: Sequence[Label], ops: Sequence[_Operand], out: Sequence[Label], size: dict[Label, int],
-          any_order: bool = False) -> ContractionPlan:
+          any_order: bool = False, transposed: bool = False) -> ContractionPlan:
     """The contraction of ``acc`` with every operand, planned by ``solver.model.contraction`` on the actual sizes; a
     block's column label is planned at size 1, so that a block is computed column by column exactly as a vector
-    block of one column (the bit-for-bit column independence the Pareto pricing relies on)."""
+    block of one column (the bit-for-bit column independence the Pareto pricing relies on).
+
+    ``transposed``: the contraction is the adjoint of a forward one (``out`` to ``acc``: ``P^T mu`` of a ``P V``),
+    and runs the forward plan's order backwards (``ContractionPlan.transposed``): every transposed product of the
+    operator is planned this one way."""
+    if transposed:
+        return _plan(out, ops, acc, size).transposed
     decide = size
     if size.get(_COLUMN, 1) != 1:
         decide = dict(size)
@@ -308,10 +314,11 @@ class DBNTransitions:
         return size
 
     def _contract(self, key: Hashable, acc: np.ndarray, acc_labels: list[Label], out: list[Label],
-                  ops: Sequence[_Operand] | None = None, bound: dict[Hashable, Contraction] | None = None
-                  ) -> np.ndarray:
+                  ops: Sequence[_Operand] | None = None, bound: dict[Hashable, Contraction] | None = None,
+                  transposed: bool = False) -> np.ndarray:
         """``acc`` contracted with ``ops`` (default: the model's factors): planned once per ``key`` and block
-        width, bound to the operands' arrays once (``bound``: the cache of the operands' owner)."""
+        width, bound to the operands' arrays once (``bound``: the cache of the operands' owner).  ``transposed``:
+        an adjoint, planned as ``_plan`` says."""
         if ops is None:
             ops, bound = self._ops, self._bound
         assert bound is not None
@@ -320,7 +327,8 @@ class DBNTransitions:
         if b is None:
             plan = self._plans.get((key, width))
             if plan is None:
-                plan = _plan(acc_labels, ops, out, self._sizes(acc, acc_labels))
+                size = self._sizes(acc, acc_labels)
+                plan = _plan(acc_labels, ops, out, size, transposed=transposed)
                 self._plans[(key, width)] = plan
             b = bound[(key, width)] = _bind(plan, [o.table for o in ops], width)
         return b(acc)
@@ -439,7 +447,7 @@ class DBNTransitions:
             out = tree.adjoint(acc).reshape(mu.shape)
         else:
             out = self._contract("bwd", acc, [_ACTION] + self._cur_labels + col,
-                                 self._next_labels + col).reshape(mu.shape)
+                                 self._next_labels + col, transposed=True).reshape(mu.shape)
         if self._has_terminal:
             out[self.terminal] += mu[self.terminal]
         return out
@@ -757,7 +765,7 @@ class _Tree:
 
     def _bind(self, var: Sequence[Label], ops: Sequence[_Operand], out: Sequence[Label], adjoint: bool = False,
               any_order: bool = False) -> Contraction:
-        plan = _plan(var, ops, out, self.size, any_order)
+        plan = _plan(var, ops, out, self.size, any_order, transposed=adjoint)
         if not adjoint:  # ``flops``/``cost``/``steps``: the forward products (the adjoint's are about the same)
             self.flops += plan.flops
             self.cost += plan.cost
@@ -976,12 +984,14 @@ class _SharedChains:
             width = self.width
             fins: list[Contraction | None] = []
             for k, ops in zip(self.first, finish_ops, strict=True):
-                fins.append(_bind(_plan(out, ops, labels_before[k], size), [o.table for o in ops], width)
+                fins.append(_bind(_plan(out, ops, labels_before[k], size, transposed=True), [o.table for o in ops],
+                                  width)
                             if ops else None)
             steps = []
             for s in range(self.steps if not self.full_result else len(met)):
                 ops = [sh.default[j] for j in sorted(met[s])]
-                steps.append(_bind(_plan(labels_before[s + 1], ops, labels_before[s], size), [o.table for o in ops],
+                steps.append(_bind(_plan(labels_before[s + 1], ops, labels_before[s], size, transposed=True),
+                                   [o.table for o in ops],
                                    width))
             whole = None
             if self.full_result:  # from the result back to the last intermediate: the default plan's final step
@@ -1114,7 +1124,7 @@ class _PolicyGather:
         size[_COLUMN] = 1
         col = [_COLUMN] if block else []
         if transpose:
-            plan = _plan(self.w_labels + col, self.others, op._next_labels + col, size)
+            plan = _plan(self.w_labels + col, self.others, op._next_labels + col, size, transposed=True)
         else:
             plan = _plan(op._next_labels + col, self.others, self.w_labels + col, size)
         return plan.flops + 2.0 * float(self.entries)
@@ -1160,7 +1170,7 @@ class _PolicyGather:
         Z = self.matrix(action_of_state, True) @ V.reshape(op.n_states, c)  # terminal rows of M are empty
         wshape = [op._size[lab] for lab in self.w_labels] + ([c] if block else [])
         out = op._contract(("gather-bwd", self.r), Z.reshape(wshape), self.w_labels + col,
-                           op._next_labels + col, self.others, self._bound).reshape(V.shape)
+                           op._next_labels + col, self.others, self._bound, transposed=True).reshape(V.shape)
         if op._has_terminal:
             out[op.terminal] += V[op.terminal]
         return out
@@ -1219,9 +1229,10 @@ class DBNChain:
             col = [_COLUMN] if block else []
             if self.transpose:
                 costs = {"select": _plan([_ACTION] + op._cur_labels + col, op._ops, op._next_labels + col,
-                                         size).flops}
+                                         size, transposed=True).flops}
                 if f.fits:
-                    costs["fold"] = _plan(op._cur_labels + col, f.estimate(), op._next_labels + col, size).flops
+                    costs["fold"] = _plan(op._cur_labels + col, f.estimate(), op._next_labels + col, size,
+                                          transposed=True).flops
             else:  # every action's product as apply_actions computes it, then the policy's rows
                 fwd = op._forward(1 if block else 0)
                 costs = {"select": fwd.flops if fwd is not None else _plan(
@@ -1260,7 +1271,7 @@ class DBNChain:
         if self.transpose:
             acc = np.where(term, 0.0, V).reshape(X.shape) if op._has_terminal else X
             out = op._contract(("fold-bwd", f.reads), acc, op._cur_labels + col, op._next_labels + col,
-                               f.ops(), f.bound).reshape(V.shape)
+                               f.ops(), f.bound, transposed=True).reshape(V.shape)
             if op._has_terminal:
                 out[op.terminal] += V[op.terminal]
             return out

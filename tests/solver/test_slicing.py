@@ -1,13 +1,16 @@
-"""Sliced execution of planned contractions (``solver.model.contraction.SlicedContraction``).
+"""Sliced execution of planned contractions (``solver.model.contraction.SlicedContraction``) and transposed plans
+(``ContractionPlan.transposed``).
 
-A contraction whose intermediates outgrow a core's cache runs one value of some result labels at a time.  Checked
-here against ``numpy.einsum`` on the same network (an independent contraction), on rings, grids and random
-networks, with one and two engine threads; the DBN operator's products under forced slicing are checked against
-the brute-force joint in ``test_dbn_contractions.py`` (the "sliced" factor form).
+A contraction whose intermediates outgrow a core's cache runs one value of some result labels at a time; an
+adjoint contraction runs a forward plan's order backwards.  Checked here against ``numpy.einsum`` on the same
+network (an independent contraction), on rings, grids and random networks, with one and two engine threads; the
+DBN operator's products under forced slicing are checked against the brute-force joint in
+``test_dbn_contractions.py`` (the "sliced" factor form), as are all its transposed products.
 """
 
 from __future__ import annotations
 
+import contextlib
 import string
 from unittest import mock
 
@@ -132,3 +135,31 @@ def test_random_networks_sliced_equal_einsum(net: tuple, seed: int, threads: int
     finally:
         set_threads(before)
     np.testing.assert_allclose(got, _einsum(var, consts, out, X, tables), rtol=1e-11, atol=1e-13)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(net=networks(), seed=st.integers(0, 2**32 - 1), sliced=st.booleans())
+def test_transposed_plans_equal_einsum_with_the_forward_steps_reversed(net: tuple, seed: int, sliced: bool) -> None:
+    """The adjoint of a forward plan: ``numpy.einsum`` of the network read the other way (the result's labels in,
+    the operand's out), and step for step the forward plan's flops and sizes in reverse order."""
+    var, consts, out, size = net
+    rng = np.random.default_rng(seed)
+    tables = [rng.random(tuple(size[lab] for lab in c)) for c in consts]
+    fwd = C.plan_contraction(var, consts, out, size)
+    plan = fwd.transposed
+    assert (plan.var_labels, plan.out_labels, plan.result_labels) == (fwd.out_labels, fwd.var_labels, fwd.var_labels)
+    assert [rs.const for rs in plan.run_steps] == [rs.const for rs in reversed(fwd.run_steps)]
+    assert [rs.step.flops for rs in plan.run_steps] == [rs.step.flops for rs in reversed(fwd.run_steps)]
+    assert plan.flops == pytest.approx(fwd.flops, rel=1e-12)
+    # each intermediate holds the labels the forward one holds at the same place (any order)
+    before = [fwd.var_labels] + [rs.step.out_labels for rs in fwd.run_steps]
+    after = [plan.var_labels] + [rs.step.out_labels for rs in plan.run_steps]
+    for k in range(1, len(after) - 1):
+        assert set(after[k]) == set(before[len(before) - 1 - k]), k
+    Y = rng.random(tuple(size[lab] for lab in out))
+    with mock.patch.multiple(C, **FORCE) if sliced else contextlib.nullcontext():
+        got = plan.bind_sliced(tables)(Y)
+    np.testing.assert_allclose(got, _einsum(out, consts, var, Y, tables), rtol=1e-11, atol=1e-13)
+    # the adjoint identity <P^T y, x> = <y, P x>
+    X = rng.random(tuple(size[lab] for lab in var))
+    assert float(np.vdot(got, X)) == pytest.approx(float(np.vdot(Y, fwd.bind(tables)(X))), rel=1e-11)
