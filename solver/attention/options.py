@@ -181,7 +181,10 @@ class OptionModel:
             return None
         g = self.gamma
         if V.ndim == 1:
-            return [g * x for x in shared(V)]
+            outs = shared(V)
+            for x in outs:  # (new arrays: scaled in place, the same numbers as g * x)
+                x *= g
+            return outs
         cols = [shared(np.ascontiguousarray(V[:, j])) for j in range(V.shape[1])]
         return [g * np.stack([cols[j][k] for j in range(V.shape[1])], axis=-1) for k in range(self.n_modes)]
 

@@ -97,7 +97,10 @@ def solve_flat(trans: TransitionOperator, R: np.ndarray, gamma: float, tol: floa
         R = np.where(terminal[None, :], 0.0, R)  # absorbing and zero-reward: the backups then keep V = 0 there
 
     def q_of(V: np.ndarray) -> np.ndarray:
-        return R + gamma * trans.apply_actions(V)
+        Q = trans.apply_actions(V)  # R + gamma P V, in place (the same numbers; no (A, S) temporaries)
+        Q *= gamma
+        Q += R
+        return Q
 
     def evaluate(choice: np.ndarray, V0: np.ndarray | None, rtol: float = 1e-14) -> np.ndarray:
         return evaluate_chain(trans.chain(choice), R[choice, np.arange(S)], gamma, V0, rtol=rtol)
@@ -360,8 +363,9 @@ def weighted_block(om: OptionModel, weights: Sequence[Sequence[float]]) -> np.nd
 
 def _option_values(om: OptionModel, Rw: np.ndarray, V: np.ndarray, cols: np.ndarray) -> np.ndarray:
     """Option values ``Rw + gamma^t P_k^t V`` of the columns ``cols`` of a block (``V`` holds those columns)."""
-    return om.continuations(V).reshape((om.n_options,) + V.shape) + (Rw if cols.size == Rw.shape[-1]
-                                                                     else Rw[:, :, cols])
+    Q = om.continuations(V).reshape((om.n_options,) + V.shape)
+    Q += Rw if cols.size == Rw.shape[-1] else Rw[:, :, cols]  # (in place: the same numbers)
+    return Q
 
 
 def solve_options(om: OptionModel, weights: Sequence[float], tol: float = 1e-9, V0: np.ndarray | None = None,

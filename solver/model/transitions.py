@@ -62,7 +62,7 @@ class TransitionOperator(Protocol):
         ...
 
     def apply_actions(self, V: np.ndarray) -> np.ndarray:
-        """``P_a @ V`` for every action, shape ``(A,) + V.shape``."""
+        """``P_a @ V`` for every action, shape ``(A,) + V.shape``: a new array, which the caller may overwrite."""
         ...
 
     def chain(self, action_of_state: np.ndarray) -> ChainOperator:
