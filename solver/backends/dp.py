@@ -32,7 +32,7 @@ PI_MAX_STEPS = 49  # policy-iteration steps on M_T (each an evaluation and an im
 EVAL_SHARE = 1e-2  # a returned policy's exact evaluation: this share of the query's tolerance ... (evaluation_tol)
 EVAL_FLOOR = 1e-14  # ... never finer than this (relative), where double precision ends
 EVAL_TOL = 1e-11  # relative accuracy of an evaluation asked for without a query's tolerance (evaluation.py)
-FLAT_EVAL_RTOL = 1e-14  # flat MDPs: the 2-norm relative residual of the exact evaluation of the returned policy
+FLAT_EVAL_RTOL = 1e-14  # flat MDPs: the floor of the 2-norm relative residual of a returned policy's evaluation
 KRYLOV_MAX_ITER = 40  # BiCGSTAB iterations (2 products each) before the start falls back to the fixed point
 CEILING_SWEEPS = 8  # Bellman sweeps spent proving a weight's optimum below its ceiling (below_ceilings)
 KRYLOV_START = True  # M_T policy evaluations start from a BiCGSTAB solve (benchmarks/bench_interactive.py toggles it)
@@ -127,32 +127,51 @@ def solve_flat(trans: TransitionOperator, R: np.ndarray, gamma: float, tol: floa
     it = 0
     status = Status.MAX_ITERATIONS
     # Inexact policy iteration: a policy that still changes is evaluated to a share (FORCING) of its Bellman gap,
-    # a stable one exactly (FLAT_EVAL_RTOL) to confirm it.
-    loose = max(FLAT_EVAL_RTOL, FORCING * gap)
+    # a stable one as exactly as the query needs (``exact``) to confirm it.
+    exact = flat_evaluation_rtol(tol, gamma)
+    loose = max(exact, FORCING * gap)
     for it in range(1, max_iter + 1):
         V = evaluate(choice, V, rtol=loose)
         Q = q_of(V)
         new, best = greedy(Q, prefer=choice)
         same = np.array_equal(new, choice)
-        if same and loose <= FLAT_EVAL_RTOL:
+        if same and loose <= exact:
             status = Status.OPTIMAL
             break
         check_progress(progress, min(0.99, it / 20), f"policy iteration {it}")
         gap = float(np.abs(best - V).max()) / max(1.0, float(np.abs(V).max())) if S else 0.0
-        loose = FLAT_EVAL_RTOL if same else max(FLAT_EVAL_RTOL, FORCING * gap)
+        loose = exact if same else max(exact, FORCING * gap)
         choice = new
     final, best = greedy(Q)
     if not np.array_equal(final, choice):
         choice = final
-        V = evaluate(choice, V)
+        V = evaluate(choice, V, rtol=exact)
         best = q_of(V).max(axis=0)
     residual = float(np.abs(best - V).max()) if S else 0.0
+    if evaluate_again(exact, residual, gamma, tol, V):
+        V = evaluate(choice, V, rtol=FLAT_EVAL_RTOL)
+        best = q_of(V).max(axis=0)
+        residual = float(np.abs(best - V).max()) if S else 0.0
     bound = residual / (1.0 - gamma)
     if terminal is not None:
         choice = np.where(terminal, 0, choice)
     status = certify(status, bound, tol, value_scale(V))
     return BackendSolution(status, V, choice, bound, it + sweeps, time.perf_counter() - t0,
                            {"bellman_residual": residual, "value_iteration_sweeps": float(sweeps)})
+
+
+def flat_evaluation_rtol(tol: float, gamma: float) -> float:
+    """The relative residual (2-norm, ``evaluate_chain``'s ``rtol``) to which a flat MDP's returned policy is
+    evaluated for a query asked at ``tol``: ``evaluation_tol``'s accuracy, never below ``FLAT_EVAL_RTOL``.  The
+    answer is certified afterwards by its Bellman residual; where that misses ``tol``, the caller evaluates the
+    policy again at ``FLAT_EVAL_RTOL``."""
+    return max(FLAT_EVAL_RTOL, evaluation_tol(tol, gamma))
+
+
+def evaluate_again(rtol: float, residual: float, gamma: float, tol: float, V: np.ndarray) -> bool:
+    """Whether a flat policy evaluated to ``rtol`` must be evaluated again at ``FLAT_EVAL_RTOL``: its Bellman
+    ``residual`` does not certify ``tol`` (a 2-norm test does not bound the sup-norm error by itself)."""
+    return rtol > FLAT_EVAL_RTOL and residual / (1.0 - gamma) > tol * value_scale(V)
 
 
 # ------------------------------------------------------------------------------------------------ M_T

@@ -15,11 +15,14 @@ from __future__ import annotations
 
 from .dp import (
     EVAL_TOL,
+    FLAT_EVAL_RTOL,
     below_ceilings,
+    evaluate_again,
     evaluate_chain,
     evaluate_columns,
     evaluate_options,
     evaluation_tol,
+    flat_evaluation_rtol,
     greedy,
     occupancy_columns,
     occupancy_options,
@@ -32,8 +35,11 @@ from .dp import (
 __all__ = [
     # the SPEC §7 tie rule (best choice per column, ties to the first) -- shared by both backends
     "greedy",
-    # flat MDPs: the exact value of a fixed policy's chain
+    # flat MDPs: the exact value of a fixed policy's chain, to the accuracy a query needs (or again to the floor)
     "evaluate_chain",
+    "FLAT_EVAL_RTOL",
+    "flat_evaluation_rtol",
+    "evaluate_again",
     # M_T: exact values and occupancies of given deterministic policies, each with its certified bound
     "EVAL_TOL",
     "evaluation_tol",

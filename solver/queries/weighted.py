@@ -21,7 +21,15 @@ from scipy.optimize import nnls
 from ..attention.options import OptionModel
 from ..backends import choose_backend, get_backend
 from ..backends.base import BackendSolution, Progress, check_progress
-from ..backends.kernel import evaluate_chain, evaluate_columns, evaluation_tol, weighted_block
+from ..backends.kernel import (
+    FLAT_EVAL_RTOL,
+    evaluate_again,
+    evaluate_chain,
+    evaluate_columns,
+    evaluation_tol,
+    flat_evaluation_rtol,
+    weighted_block,
+)
 from ..common.checks import certify, check_tol, normalise_weights, value_scale
 from ..common.errors import InvalidOptionError
 from ..common.results import Bound, Status, jsonable
@@ -88,10 +96,18 @@ def solve_flat_model(model: CompiledMDP, backend: str = "dp", tol: float = 1e-9)
     r = model.R[:, sol.choice, np.arange(S)].T  # (S, objectives)
     X0 = np.zeros_like(r)
     X0[:, model.task] = sol.V  # the backend's value is a warm start for the task column
-    X = evaluate_chain(model.chain(sol.choice), r, model.gamma, V0=X0).reshape(S, -1)
-    V = X[:, model.task]
-    Q = model.r_task + model.gamma * model.transitions.apply_actions(V)
-    residual = float(np.abs(np.where(model.terminal, 0.0, Q.max(axis=0)) - V).max())
+    chain = model.chain(sol.choice)
+    rtol = flat_evaluation_rtol(tol, model.gamma)
+    while True:  # to the accuracy the query needs, again to the floor where the residual does not certify it
+        X = evaluate_chain(chain, r, model.gamma, V0=X0, rtol=rtol).reshape(S, -1)
+        V = X[:, model.task]
+        Q = model.transitions.apply_actions(V)
+        Q *= model.gamma
+        Q += model.r_task
+        residual = float(np.abs(np.where(model.terminal, 0.0, Q.max(axis=0)) - V).max())
+        if not evaluate_again(rtol, residual, model.gamma, tol, V):
+            break
+        X0, rtol = X, FLAT_EVAL_RTOL
     objectives = {name_j: float(model.mu0 @ X[:, j]) for j, name_j in enumerate(model.objectives)}
     objectives["G"] = objectives[model.objectives[model.task]]
     bound = Bound("bellman-residual", residual / (1 - model.gamma), {"bellman_residual_of_policy": residual})
