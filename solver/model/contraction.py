@@ -31,6 +31,7 @@ import opt_einsum as oe
 import scipy.sparse as sp
 
 from ..common.threads import engine_threads, ensure_blas, parallel_map
+from .permute import permuted
 
 __all__ = ["BoundContraction", "ContractionPlan", "SlicedContraction", "plan_contraction"]
 
@@ -74,10 +75,9 @@ class _Arrange:
     def __call__(self, A: np.ndarray) -> np.ndarray:
         if self.pre_sum:
             A = A.sum(axis=self.pre_sum)
-        view = A.reshape(self.pre).transpose(self.perm)
-        if self.copy and view.size >= SPLIT_MIN_ELEMENTS and engine_threads() > 1:
-            return _parallel_copy(view).reshape(self.post)
-        return view.reshape(self.post)
+        if self.copy:  # (a transposing copy at memory speed, solver.model.permute)
+            return permuted(A.reshape(self.pre), self.perm).reshape(self.post)
+        return A.reshape(self.pre).transpose(self.perm).reshape(self.post)
 
 
 def _arrange(labels: list[Label], drop: set[Label], groups: Sequence[list[Label]], size: dict[Label, int],
@@ -670,7 +670,7 @@ class BoundContraction:
         if plan.final_sum:
             A = A.sum(axis=plan.final_sum)
         if plan.final_perm is not None:
-            A = A.transpose(plan.final_perm)
+            A = permuted(A, plan.final_perm) if plan.broadcast is None else A.transpose(plan.final_perm)
         if plan.broadcast is None:
             return A if A.flags.c_contiguous else A.copy()  # (ascontiguousarray would make a 0-d result 1-d)
         A = A.reshape(plan.broadcast)
@@ -714,24 +714,6 @@ class SlicedContraction:
         else:
             run((0, len(self._slices)))
         return out
-
-
-def _parallel_copy(view: np.ndarray) -> np.ndarray:
-    """A C-contiguous copy of a (transposed) view, its pieces along the first axis longer than one copied at
-    once on the engine's threads: a transposing copy is bound by memory, which one core does not saturate."""
-    out = np.empty(view.shape)
-    n = engine_threads()
-    axis = next((k for k, d in enumerate(view.shape) if d >= n), None)
-    if axis is None:
-        out[...] = view
-        return out
-    lead = (slice(None),) * axis
-
-    def one(cut: tuple[int, int]) -> None:
-        piece = lead + (slice(*cut),)
-        out[piece] = view[piece]
-    parallel_map(one, _cuts(view.shape[axis], n))
-    return out
 
 
 def _cuts(n: int, parts: int) -> list[tuple[int, int]]:
