@@ -11,9 +11,10 @@ Here the copy is planned once per (shape, permutation): the destination's axes a
 contiguous along them too, then the innermost destination axes and the innermost source axes (each run at
 least ``BLOCK`` elements long) form a *block* whose offsets in both arrays are tabulated; a compiled loop
 (numba) walks the remaining axes in the destination's order and moves one block at each position, so reads and
-writes both come in runs.  The outer positions are split over the engine's threads (the loop releases the GIL).  Where the destination's
-last coalesced axis is ``BLOCK`` elements or longer, numpy's own loop is as fast or faster, and does the copy.
-The result is the same array ``np.ascontiguousarray(A.transpose(perm))`` gives, element for element.
+writes both come in runs.  The outer positions are split over the engine's threads (the loop releases the GIL).
+Where the destination's last coalesced axis is ``BLOCK`` elements or longer, numpy's own loop is as fast or
+faster, and does the copy (split over the threads when large).  The result is the array
+``np.ascontiguousarray(A.transpose(perm))`` gives, element for element.
 """
 
 from __future__ import annotations
@@ -73,9 +74,9 @@ def _kernel() -> Callable[..., None]:
                 k -= 1
 
     try:
-        return numba.njit(nogil=True, cache=True)(blocks)  # type: ignore[no-any-return]
+        return numba.njit(nogil=True, cache=True)(blocks)
     except RuntimeError:  # numba finds no writable cache directory: compile in every process instead
-        return numba.njit(nogil=True)(blocks)  # type: ignore[no-any-return]
+        return numba.njit(nogil=True)(blocks)
 
 
 class _Plan:

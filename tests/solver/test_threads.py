@@ -19,7 +19,7 @@ import scipy.sparse as sp
 
 from solver.common import threads
 from solver.common.errors import InvalidOptionError
-from solver.model import contraction
+from solver.model import contraction, permute
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -142,12 +142,15 @@ def test_split_matmul_is_numpys_matmul(two_threads, a_shape, b_shape):
 
 
 def test_parallel_copy_is_the_transposed_array(two_threads):
+    """numpy's copy split over the threads (a long last axis) and the compiled block copy split over them (short
+    axes), both the transposed array."""
     rng = np.random.default_rng(1)
-    X = rng.random((7, 80, 500))
-    view = X.transpose(2, 0, 1)
-    got = contraction._parallel_copy(view)
-    assert got.flags.c_contiguous
-    np.testing.assert_array_equal(got, np.ascontiguousarray(view))
+    for X, perm in ((rng.random((7, 80, 500)), (2, 0, 1)), (rng.random((2,) * 19), tuple(range(18, -1, -1)))):
+        plan = permute._plan(X.shape, perm)
+        assert plan.by_numpy == (X.ndim == 3)
+        got = permute.permuted(X, perm)
+        assert got.flags.c_contiguous
+        np.testing.assert_array_equal(got, np.ascontiguousarray(X.transpose(perm)))
 
 
 def test_sparse_row_blocks_product_is_the_whole_product(two_threads):
