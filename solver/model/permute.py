@@ -33,8 +33,10 @@ __all__ = ["BLOCK", "MIN_ELEMENTS", "permuted"]
 # (measured on random permutations of a (2,) * 20 array: 8 -> 1.5-2.3 ms, 16 -> 2.2-3.1 ms, 64 -> 1.4-3.2 ms a
 # copy, numpy 5.5-20 ms).
 BLOCK = 8
-# Below this many elements numpy's own copy is used (the compiled loop's call costs more than it saves).
-MIN_ELEMENTS = 1 << 12
+# Below this many elements numpy's own copy is used: what the compiled loop saves there does not pay for starting
+# numba in a process (about 0.5 s: its import and the cached loop's loading), which the ring DBN of 1e5 states would
+# pay for two copies of 20,000 elements a product.
+MIN_ELEMENTS = 1 << 16
 # Elements a thread copies at least (smaller copies run in the calling thread).
 SPLIT_MIN_ELEMENTS = 1 << 18
 
