@@ -15,13 +15,18 @@ from hypothesis import strategies as st
 import solver.model.permute as P
 from solver.common.threads import engine_threads, set_threads
 
+MAX_ELEMENTS = 1 << 16  # arrays of at most 512 KB, whatever the draw
+
 
 @st.composite
 def _case(draw: st.DrawFn) -> tuple[tuple[int, ...], tuple[int, ...]]:
-    n = draw(st.integers(1, 14))
-    shape = tuple(draw(st.lists(st.sampled_from([1, 2, 2, 2, 3, 4, 5, 10]), min_size=n, max_size=n)))
+    n = draw(st.integers(1, 16))
+    shape: list[int] = []
+    for _ in range(n):  # each length drawn among those that keep the array within MAX_ELEMENTS
+        room = MAX_ELEMENTS // max(1, int(np.prod(shape, dtype=np.int64)))
+        shape.append(draw(st.sampled_from([d for d in (1, 2, 2, 2, 3, 4, 5, 10) if d <= room])))
     perm = tuple(draw(st.permutations(range(n))))
-    return shape, perm
+    return tuple(shape), perm
 
 
 @pytest.mark.parametrize("threads", [1, 2])
