@@ -33,7 +33,7 @@ from typing import Any, TypeVar
 
 from .errors import InvalidOptionError
 
-__all__ = ["BLAS_THREADS", "blas_limited", "blas_threads", "ensure_blas", "engine_threads", "parallel_map",
+__all__ = ["BLAS_THREADS", "blas_limited", "blas_threads", "cuts", "ensure_blas", "engine_threads", "parallel_map",
            "set_blas_threads", "set_threads"]
 
 BLAS_THREADS = 1  # BLAS threads while the engine computes (``set_blas_threads``; 0: leave the library's own setting)
@@ -83,6 +83,11 @@ def set_threads(n: int) -> None:
 def engine_threads() -> int:
     """How many threads the engine computes with (``set_threads``)."""
     return _POOL.n
+
+
+def cuts(n: int, parts: int) -> list[tuple[int, int]]:
+    """``range(n)`` in ``parts`` consecutive pieces ``(lo, hi)`` of near-equal length (one per thread)."""
+    return [(n * i // parts, n * (i + 1) // parts) for i in range(parts)]
 
 
 def parallel_map(fn: Callable[[_A], _R], items: Iterable[_A]) -> list[_R]:

@@ -30,7 +30,7 @@ import numpy as np
 import opt_einsum as oe
 import scipy.sparse as sp
 
-from ..common.threads import engine_threads, ensure_blas, parallel_map
+from ..common.threads import cuts, engine_threads, ensure_blas, parallel_map
 from .permute import permuted
 
 __all__ = ["BoundContraction", "ContractionPlan", "SlicedContraction", "plan_contraction"]
@@ -710,14 +710,10 @@ class SlicedContraction:
             for oi, b in self._slices[cut[0]:cut[1]]:
                 out[oi] = b.run_arranged(A0)
         if n > 1:
-            parallel_map(run, _cuts(len(self._slices), n))
+            parallel_map(run, cuts(len(self._slices), n))
         else:
             run((0, len(self._slices)))
         return out
-
-
-def _cuts(n: int, parts: int) -> list[tuple[int, int]]:
-    return [(n * i // parts, n * (i + 1) // parts) for i in range(parts)]
 
 
 def _matmul(A: np.ndarray, B: np.ndarray) -> np.ndarray:
@@ -733,17 +729,17 @@ def _matmul(A: np.ndarray, B: np.ndarray) -> np.ndarray:
         def one(cut: tuple[int, int]) -> None:
             lo, hi = cut
             np.matmul(A[lo:hi] if A.shape[0] > 1 else A, B[lo:hi] if B.shape[0] > 1 else B, out=out[lo:hi])
-        parallel_map(one, _cuts(shape[0], n))
+        parallel_map(one, cuts(shape[0], n))
     elif shape[1] >= n:
         def one(cut: tuple[int, int]) -> None:
             lo, hi = cut
             np.matmul(A[:, lo:hi], B, out=out[:, lo:hi])
-        parallel_map(one, _cuts(shape[1], n))
+        parallel_map(one, cuts(shape[1], n))
     else:
         def one(cut: tuple[int, int]) -> None:
             lo, hi = cut
             out[:, :, lo:hi] = np.matmul(A, B[:, :, lo:hi])
-        parallel_map(one, _cuts(shape[2], n))
+        parallel_map(one, cuts(shape[2], n))
     return out
 
 
@@ -752,7 +748,7 @@ def _row_blocks(M: sp.csr_matrix, out_elements: float) -> sp.csr_matrix | list[t
     n = engine_threads()
     if n == 1 or out_elements < SPLIT_MIN_ELEMENTS or M.shape[0] < n:
         return M
-    return [(lo, hi, M[lo:hi]) for lo, hi in _cuts(M.shape[0], n)]
+    return [(lo, hi, M[lo:hi]) for lo, hi in cuts(M.shape[0], n)]
 
 
 def _sparse_product(M: sp.csr_matrix | list[tuple[int, int, sp.csr_matrix]], X: np.ndarray) -> np.ndarray:

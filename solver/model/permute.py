@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from ..common.threads import engine_threads, parallel_map
+from ..common.threads import cuts, engine_threads, parallel_map
 
 __all__ = ["BLOCK", "MIN_ELEMENTS", "permuted"]
 
@@ -138,8 +138,7 @@ class _Plan:
         if n == 1 or A.size < SPLIT_MIN_ELEMENTS or self.n_outer < n:
             kernel(*args, 0, self.n_outer)
         else:
-            parallel_map(lambda cut: kernel(*args, *cut),
-                         [(self.n_outer * i // n, self.n_outer * (i + 1) // n) for i in range(n)])
+            parallel_map(lambda cut: kernel(*args, *cut), cuts(self.n_outer, n))
         return out
 
 
@@ -170,4 +169,4 @@ def _numpy_copy(view: np.ndarray, out: np.ndarray, n: int) -> None:
     def one(cut: tuple[int, int]) -> None:
         piece = lead + (slice(*cut),)
         out[piece] = view[piece]
-    parallel_map(one, [(view.shape[axis] * i // n, view.shape[axis] * (i + 1) // n) for i in range(n)])
+    parallel_map(one, cuts(view.shape[axis], n))
