@@ -49,6 +49,7 @@ from .queries.weighted import (
     AttentionResult,
     FlatResult,
     extrapolated_start,
+    m0_start,
     option_backend,
     solve_flat_model,
     solve_weighted_many,
@@ -183,8 +184,8 @@ class Planner:
         solved: Sequence[AttentionResult] = ()
         if missing:
             takes_start = warm_start and get_backend(name).capabilities.warm_start
-            starts = [self._warm_start(om.T, k[1]) if takes_start else None for k in missing]
             m0 = self.m0()
+            starts = [self._warm_start(om, k[1], m0) if takes_start else None for k in missing]
             solved = solve_weighted_many(om, [k[1] for k in missing], backend=name, tol=tol, V0=starts,
                                          m0=m0.objectives if m0.status.ok else None, progress=progress,
                                          objectives=self._objectives)
@@ -196,13 +197,15 @@ class Planner:
         # results are deterministic and frozen: a repeated query is answered from memory
         return tuple(found[k] for k in keys)
 
-    def _warm_start(self, T: int, w: tuple[float, float]) -> np.ndarray | None:
-        """A start for value iteration: ``Vhat`` of the same weights at a ``T' <= T`` (a lower bound, SPEC §4),
-        else from the solved weights at the same ``T`` nearest to ``w``: ``weighted.sublinear_start`` of the
-        nearest on either side (an upper start), or with solved weights on one side only
-        ``weighted.extrapolated_start`` of the two nearest there (a lower start; a lone one is scaled by
-        ``sublinear_start``).  Any start converges and the bound is checked after the solve, so a start only
-        changes the sweep count."""
+    def _warm_start(self, om: OptionModel, w: tuple[float, float], m0: FlatResult) -> np.ndarray | None:
+        """A start for value iteration on ``om`` (``M_T``): ``Vhat`` of the same weights at a ``T' <= T`` (a lower
+        bound, SPEC §4), else from the solved weights at the same ``T`` nearest to ``w``:
+        ``weighted.sublinear_start`` of the nearest on either side (an upper start), or with solved weights on one
+        side only ``weighted.extrapolated_start`` of the two nearest there (a lower start; a lone one is scaled by
+        ``sublinear_start``), else ``weighted.m0_start`` from ``M_0``'s values (an upper start; measured worse than
+        ``Vhat_{T-1}`` where both exist: SysAdmin 1, ``T = 2..4``, 26-27 sweeps against 8-19).  Any start converges
+        and the bound is checked after the solve, so a start only changes the sweep count."""
+        T = om.T
         last = self._last_value.get(w)
         if last is not None and last[0] <= T:
             return last[1]
@@ -210,8 +213,12 @@ class Planner:
         below = sorted((p for p in same_T if p[0][0] < w[0]), key=lambda p: float(p[0][0]))
         above = sorted((p for p in same_T if p[0][0] > w[0]), key=lambda p: float(p[0][0]))
         near = [below[-1], above[0]] if below and above else below[-2:] or above[:2]
-        start = extrapolated_start if len(near) == 2 and not (below and above) else sublinear_start
-        return start([v for v, _ in near], [vals for _, vals in near], np.array(w))
+        if near:
+            start = extrapolated_start if len(near) == 2 and not (below and above) else sublinear_start
+            found = start([v for v, _ in near], [vals for _, vals in near], np.array(w))
+            if found is not None:
+                return found
+        return m0_start(om, w, m0.V) if m0.status.ok else None
 
     # ------------------------------------------------------------------ multi-objective (SPEC §5)
     def constrained(self, T: int, maximize: str = "G", bounds: Sequence[Any] = (), method: str = "auto",

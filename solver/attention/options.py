@@ -6,6 +6,7 @@ Nothing here forms ``P_k^t``: option rewards are accumulated by the backward rec
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from functools import cached_property
@@ -119,6 +120,23 @@ class OptionModel:
         operator's ``DBNChain``).  The one rule a caller that gathers requests into blocks and promises each its
         lone answer reads."""
         return all(sp.issparse(c) or getattr(c, "columns_exact", False) for c in self.chains)
+
+    def saving_bound(self) -> float:
+        """An upper bound on ``I`` from any state, over every policy of ``M_T``: the largest one-step saving (never
+        below 0) times the discount of the steps that can save.  Every step may save under ``paper-formula``
+        (``1 / (1 - gamma)``); under ``decision-full`` a decision step never does, and a decision comes at least
+        every ``T`` steps, so the decision steps take at least ``sum_n gamma^(nT) = 1 / (1 - gamma^T)`` of it (0 at
+        ``T = 1``).  Steps after a terminal state count for nothing, which only lowers ``I``; ``inf`` when
+        undiscounted."""
+        c = max(0.0, float(self.saving.max(initial=0.0)))
+        g = self.gamma
+        if c == 0.0:
+            return 0.0
+        if g >= 1.0:  # (undiscounted: no bound without the expected time to termination)
+            return math.inf
+        if self.convention == "decision-full":
+            return c * (1.0 / (1.0 - g) - 1.0 / (1.0 - g ** self.T))
+        return c / (1.0 - g)
 
     def option(self, o: int) -> tuple[int, int]:
         """Option index -> (mode index, t), ``k`` major and ``t`` minor (SPEC §4)."""

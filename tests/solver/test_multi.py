@@ -423,10 +423,10 @@ def tiny_model(seed: int) -> CompiledMDP:
                        modes=(AttentionMode("f1", (0,)), AttentionMode("f2", (1,)))).validate()
 
 
-def brute_force_values(model: CompiledMDP, T: int) -> np.ndarray:
+def brute_force_values(model: CompiledMDP, T: int, convention: str = "decision-full") -> np.ndarray:
     """Per-state ``(G, I, K)`` of every deterministic policy of the reference ``M_T`` (``(policies, S, 3)``), by
     exact linear solves."""
-    sm = reference_semi_mdp(model, T)
+    sm = reference_semi_mdp(model, T, convention)
     active = np.flatnonzero(sm.active)
     out = []
     for opts in itertools.product(range(len(sm.D)), repeat=active.size):

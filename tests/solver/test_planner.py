@@ -176,7 +176,7 @@ def test_start_between_two_solved_weights_is_an_upper_bound_and_changes_only_the
     start = sublinear_start([np.array([0.3, 0.7]), np.array([0.8, 0.2])], [lo.weighted_values, hi.weighted_values],
                             np.array([0.6, 0.4]))
     np.testing.assert_allclose(start, 0.4 * lo.weighted_values + 0.6 * hi.weighted_values, rtol=1e-12, atol=1e-12)
-    assert start is not None and np.array_equal(start, p._warm_start(3, (0.6, 0.4)))
+    assert start is not None and np.array_equal(start, p._warm_start(p.option_model(3), (0.6, 0.4), p.m0()))
     cold = Planner(model).solve(3, weights=(0.6, 0.4), warm_start=False)
     assert (start >= cold.weighted_values - 1e-7).all()
     warm = p.solve(3, weights=(0.6, 0.4))
@@ -315,10 +315,11 @@ def test_start_beyond_two_solved_weights_is_a_lower_bound(seed: int) -> None:
         scale = max(1.0, float(np.abs(best).max()))
         assert (start[act] <= best[act] + 1e-8 * scale).all(), (target, start - best)
     p.solve(T, weights=(0.45, 0.55), tol=1e-10)
-    start = p._warm_start(T, (0.7, 0.3))
+    start = p._warm_start(p.option_model(T), (0.7, 0.3), p.m0())
     assert start is not None and np.allclose(
         start, extrapolated_start([np.array(w) for w in ws], [r.weighted_values for r in solved], np.array((0.7, 0.3))))
-    below = p._warm_start(T, (0.1, 0.9))  # solved weights above only: the two nearest, nearest first
+    # solved weights above only: the two nearest, nearest first
+    below = p._warm_start(p.option_model(T), (0.1, 0.9), p.m0())
     assert below is not None and np.allclose(
         below, extrapolated_start([np.array(w) for w in ws], [r.weighted_values for r in solved], np.array((0.1, 0.9))))
     for w_G in (0.7, 0.1):
@@ -326,3 +327,57 @@ def test_start_beyond_two_solved_weights_is_a_lower_bound(seed: int) -> None:
         best = (X[:, :, 0] * w_G + X[:, :, 1] * (1.0 - w_G)).max(axis=0)
         np.testing.assert_allclose(res.weighted_values[act], best[act], rtol=0,
                                    atol=1e-8 * max(1.0, np.abs(best).max()))
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("convention", ["decision-full", "paper-formula"])
+def test_with_nothing_solved_the_start_is_m0s_upper_bound(seed: int, convention: str) -> None:
+    """With no value solved at these weights (at any ``T' <= T``) or at this ``T``, the start is
+    ``w_G V_0 + w_I Ibar`` from ``M_0``'s task values: every ``M_T`` policy's ``G`` is at most ``V_0`` and its ``I``
+    at most ``OptionModel.saving_bound`` in every state, checked by brute force over every deterministic policy of
+    the reference ``M_T``; the bound on ``I`` is met exactly (the policy that always takes the largest saving for
+    ``T`` steps) where no state is terminal, and is 0 at ``T = 1`` under ``decision-full``.  The answer from the
+    start is the brute-force optimum."""
+    from solver.queries.weighted import m0_start
+    from tests.solver.test_fronts import tied_model
+    from tests.solver.test_multi import brute_force_values
+
+    model = tied_model(seed)
+    act = np.flatnonzero(~model.terminal)
+    for T in (1, 2):
+        X = brute_force_values(model, T, convention)  # (policies, S, (G, I, K))
+        p = Planner(model, convention=convention)
+        om = p.option_model(T)
+        V0 = p.m0(tol=1e-12).V
+        ibar = om.saving_bound()
+        scale = max(1.0, float(np.abs(X).max()))
+        assert (X[:, act, 0].max(axis=0) <= V0[act] + 1e-9 * scale).all()
+        assert (X[:, act, 1].max(axis=0) <= ibar + 1e-9 * scale).all()
+        if T == 1 and convention == "decision-full":
+            assert ibar == 0.0
+        if not model.terminal.any():
+            g, c = model.gamma, float(om.saving.max())
+            want = c / (1 - g) if convention == "paper-formula" else c * (1 / (1 - g) - 1 / (1 - g ** T))
+            assert ibar == pytest.approx(want, rel=1e-12)
+            np.testing.assert_allclose(X[:, act, 1].max(axis=0), ibar, rtol=1e-9)
+        for w in ((0.7, 0.3), (1.0, 0.0), (0.2, 0.8)):
+            best = (X[:, :, 0] * w[0] + X[:, :, 1] * w[1]).max(axis=0)  # V* per state, brute force
+            start = p._warm_start(om, w, p.m0())
+            assert start is not None
+            np.testing.assert_array_equal(start, m0_start(om, w, p.m0().V))
+            assert (start[act] >= best[act] - 1e-8 * scale).all(), (w, start - best)
+            assert (start[model.terminal] == 0.0).all()
+            warm = Planner(model, convention=convention).solve(T, weights=w, tol=1e-10, backend="dp")
+            np.testing.assert_allclose(warm.weighted_values[act], best[act], rtol=0, atol=1e-8 * scale)
+
+
+@pytest.mark.parametrize("convention", ["decision-full", "paper-formula"])
+def test_the_m0_start_saves_sweeps_at_T1(convention: str) -> None:
+    """On the 3x3 capture world the first weighted solve (``T = 1``, nothing solved before) starts from ``M_0``'s
+    values and takes fewer sweeps than from 0 (measured 5 and 12 against 20), with the same answer."""
+    model = capture_model("3x3")
+    warm = Planner(model, convention=convention).solve(1, backend="dp", tol=1e-9)
+    cold = Planner(model, convention=convention).solve(1, backend="dp", tol=1e-9, warm_start=False)
+    assert warm.iterations < cold.iterations
+    assert np.array_equal(warm.policy.choice, cold.policy.choice)
+    np.testing.assert_allclose(warm.values, cold.values, rtol=1e-8, atol=1e-8)
