@@ -424,6 +424,28 @@ def _plan_cached(var_labels: tuple[Label, ...], const_labels: tuple[tuple[Label,
     return _plan_path(*args, size, dsize, chosen)  # the same decisions, executed at the real sizes
 
 
+def _search_path(terms: Sequence[Sequence[Label]], out: Sequence[Label], size: dict[Label, int], optimize: object,
+                 memory_limit: int | None) -> list[tuple[int, ...]]:
+    """opt_einsum's pairwise order (its linear path format) for the network ``terms -> out``, by the optimiser
+    ``optimize`` (a name or a ``PathOptimizer``), on integer index names numbered in order of appearance.
+
+    Its searches break ties between equal-cost pairs by the iteration order of sets of indices; for its usual
+    one-character string names that order follows the process's hash seed, so the same network was planned
+    differently from one process to the next (8 of the 16 distinct plans of the ring DBN of 1e6 states, some
+    SysAdmin 3 plans 18% apart in flops).  Small integers hash to themselves: the same plan in every process."""
+    if len(terms) <= 2:
+        return [tuple(range(len(terms)))]
+    index: dict[Label, int] = {}
+    for t in terms:
+        for lab in t:
+            index.setdefault(lab, len(index))
+    inputs = [frozenset(index[lab] for lab in t) for t in terms]
+    output = frozenset(index[lab] for lab in out)
+    sizes = {i: int(size[lab]) for lab, i in index.items()}
+    search = optimize if isinstance(optimize, oe.paths.PathOptimizer) else oe.paths.get_path_fn(str(optimize))
+    return list(search(inputs, output, sizes, memory_limit))
+
+
 def _ssa(path: Sequence[tuple[int, ...]], n: int) -> list[tuple[int, int]]:
     """opt_einsum's path (positions in a list that loses the pair and gains the result at its end) as pairs of
     node ids (``0..n-1`` the terms, ``n, n+1, ...`` the results in order); a lone operand keeps its id."""
@@ -452,18 +474,7 @@ def _plan_path(var_labels: tuple[Label, ...], const_labels: tuple[tuple[Label, .
     out_present = tuple(lab for lab in out_labels if lab in carried)
     terms = [var_labels] + list(const_labels)
     n = len(terms)
-    if n == 1:
-        pairs: list[tuple[int, int]] = []
-    else:
-        symbol: dict[Label, str] = {}  # opt_einsum plans on single-character symbols
-        for t in terms:
-            for lab in t:
-                symbol.setdefault(lab, oe.get_symbol(len(symbol)))
-        eq = ",".join("".join(symbol[lab] for lab in t) for t in terms) + "->" + "".join(
-            symbol[lab] for lab in out_present)
-        shapes = [tuple(dsize[lab] for lab in t) for t in terms]
-        path, _ = oe.contract_path(eq, *shapes, shapes=True, optimize=optimize, memory_limit=memory_limit)
-        pairs = _ssa(path, n)
+    pairs = _ssa(_search_path(terms, out_present, dsize, optimize, memory_limit), n) if n > 1 else []
     # Which original terms each node holds; the constant tree (every pair not involving X's side) and the chain
     # of constants X meets, in order.
     holds: dict[int, frozenset[int]] = {k: frozenset([k]) for k in range(n)}
@@ -480,9 +491,13 @@ def _plan_path(var_labels: tuple[Label, ...], const_labels: tuple[tuple[Label, .
             const_pairs.append((a, b, new))
     out_set = set(out_present)
 
+    kept_by: dict[frozenset[int], set[Label]] = {}
+
     def keep_outside(inside: frozenset[int]) -> set[Label]:
         """Labels that must survive a product of the terms ``inside``: in the output or in any other term."""
-        return out_set.union(*(set(terms[t]) for t in range(n) if t not in inside))
+        if inside not in kept_by:
+            kept_by[inside] = out_set.union(*(set(terms[t]) for t in range(n) if t not in inside))
+        return kept_by[inside]
 
     labels: dict[int, list[Label]] = {k: list(t) for k, t in enumerate(terms)}
     const_steps: list[_ConstStep] = []
@@ -492,8 +507,9 @@ def _plan_path(var_labels: tuple[Label, ...], const_labels: tuple[tuple[Label, .
         const_steps.append(_ConstStep(a, b, new, st))
     # Fuse consecutive steps on X while the time model says so (their constants multiplied at bind time).
     nxt_id = n + len(pairs)
+    memo: dict[tuple[Any, ...], _Step] = {}  # every round replays the chain: most of its steps are the last round's
     while len(chain) >= 2:
-        steps, _ = _replay(chain, labels, holds, var_labels, keep_outside, dsize, sparse_const, density, n)
+        steps, _ = _replay(chain, labels, holds, var_labels, keep_outside, dsize, sparse_const, density, n, memo)
         best_gain, best_k = 0.0, -1
         for k in range(len(chain) - 1):
             c1, c2 = chain[k], chain[k + 1]
@@ -585,9 +601,11 @@ def _step_cost(st: _Step) -> float:
 def _replay(chain: list[int], labels: dict[int, list[Label]], holds: dict[int, frozenset[int]],
             var_labels: tuple[Label, ...], keep_outside: Callable[[frozenset[int]], set[Label]],
             size: dict[Label, int],
-            sparse_const: tuple[bool, ...], density: tuple[float, ...], n: int
-            ) -> tuple[list[_RunStep], list[Label]]:
-    """The steps on X's intermediate for a chain of constant nodes, and the labels of the result."""
+            sparse_const: tuple[bool, ...], density: tuple[float, ...], n: int,
+            memo: dict[tuple[Any, ...], _Step] | None = None) -> tuple[list[_RunStep], list[Label]]:
+    """The steps on X's intermediate for a chain of constant nodes, and the labels of the result; ``memo`` (one
+    per ``size``) keeps the steps worked out before (a step is a function of its operands' labels, the labels
+    kept, whether the constant is sparse and the hint)."""
     la = list(var_labels)
     inside = holds[0]
     out: list[_RunStep] = []
@@ -602,7 +620,12 @@ def _replay(chain: list[int], labels: dict[int, list[Label]], holds: dict[int, f
             result = [lab for lab in dict.fromkeys(la + labels[c]) if lab in keep]
             hint = {lab: (0 if lab in keep_next else 1) if lab in nxt else (2 if lab in keep_next else None)
                     for lab in result}
-        st = _pair_step(la, labels[c], keep, size, True, False, sparse, hint)
+        key = (tuple(la), tuple(labels[c]), frozenset(keep), sparse, None if hint is None else tuple(hint.items()))
+        st = None if memo is None else memo.get(key)
+        if st is None:
+            st = _pair_step(la, labels[c], keep, size, True, False, sparse, hint)
+            if memo is not None:
+                memo[key] = st
         out.append(_RunStep(c, st, c if st.sparse_groups is not None else -1))
         la = list(st.out_labels)
     return out, la

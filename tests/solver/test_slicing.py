@@ -163,3 +163,33 @@ def test_transposed_plans_equal_einsum_with_the_forward_steps_reversed(net: tupl
     # the adjoint identity <P^T y, x> = <y, P x>
     X = rng.random(tuple(size[lab] for lab in var))
     assert float(np.vdot(got, X)) == pytest.approx(float(np.vdot(Y, fwd.bind(tables)(X))), rel=1e-11)
+
+
+PLAN_SCRIPT = """
+from solver.model.contraction import plan_contraction
+# a ring DBN's product (6 variables of 10 values, parents itself and its ring neighbour) and a chain of binary
+# variables with shared parents: networks with many equal-cost pairs
+ring = [[("x", i), ("x", (i + 1) % 6), ("y", i)] for i in range(6)]
+size = {("x", i): 10 for i in range(6)} | {("y", i): 10 for i in range(6)}
+print(repr(plan_contraction([("y", i) for i in range(6)], ring, [("x", i) for i in range(6)], size).run_steps))
+binary = [[("x", i), ("x", (i + 3) % 14), ("x", (i + 7) % 14), ("y", i)] for i in range(14)]
+size = {("x", i): 2 for i in range(14)} | {("y", i): 2 for i in range(14)}
+print(repr(plan_contraction([("y", i) for i in range(14)], binary, [("x", i) for i in range(14)], size).run_steps))
+"""
+
+
+def test_a_network_is_planned_the_same_in_every_process() -> None:
+    """opt_einsum breaks ties by the iteration order of sets of index names, which for strings follows the
+    process's hash seed: the planner names indices by integers, so one network gets one plan whatever the seed
+    (before, half the ring DBN's plans changed from one process to the next)."""
+    import os
+    import subprocess
+    import sys
+
+    outs = set()
+    for seed in ("1", "2", "3", "4"):
+        env = dict(os.environ, PYTHONHASHSEED=seed)
+        run = subprocess.run([sys.executable, "-c", PLAN_SCRIPT], env=env, capture_output=True, text=True, timeout=300,
+                             check=True)
+        outs.add(run.stdout)
+    assert len(outs) == 1
