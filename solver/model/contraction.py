@@ -507,7 +507,8 @@ def _plan_path(var_labels: tuple[Label, ...], const_labels: tuple[tuple[Label, .
         const_steps.append(_ConstStep(a, b, new, st))
     # Fuse consecutive steps on X while the time model says so (their constants multiplied at bind time).
     nxt_id = n + len(pairs)
-    memo: dict[tuple[Any, ...], _Step] = {}  # every round replays the chain: most of its steps are the last round's
+    # every round replays the chain and tries each fusion: most of those steps are the last round's
+    memo: dict[tuple[Any, ...], _Step] = {}
     while len(chain) >= 2:
         steps, _ = _replay(chain, labels, holds, var_labels, keep_outside, dsize, sparse_const, density, n, memo)
         best_gain, best_k = 0.0, -1
@@ -522,7 +523,11 @@ def _plan_path(var_labels: tuple[Label, ...], const_labels: tuple[tuple[Label, .
                 continue
             la = list(var_labels) if k == 0 else list(steps[k - 1].step.out_labels)
             inside = holds[0].union(*(holds[c] for c in chain[: k + 2]))
-            fused = _pair_step(la, mlabels, keep_outside(inside), dsize, True, False, False)
+            keep_f = keep_outside(inside)
+            key = (tuple(la), tuple(mlabels), frozenset(keep_f), False, None)
+            fused = memo.get(key)
+            if fused is None:
+                fused = memo[key] = _pair_step(la, mlabels, keep_f, dsize, True, False, False)
             gain = _step_cost(steps[k].step) + _step_cost(steps[k + 1].step) - _step_cost(fused)
             if gain > best_gain:
                 best_gain, best_k = gain, k
