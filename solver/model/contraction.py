@@ -491,14 +491,7 @@ def _plan_path(var_labels: tuple[Label, ...], const_labels: tuple[tuple[Label, .
             const_pairs.append((a, b, new))
     out_set = set(out_present)
 
-    kept_by: dict[frozenset[int], set[Label]] = {}
-
-    def keep_outside(inside: frozenset[int]) -> set[Label]:
-        """Labels that must survive a product of the terms ``inside``: in the output or in any other term."""
-        if inside not in kept_by:
-            kept_by[inside] = out_set.union(*(set(terms[t]) for t in range(n) if t not in inside))
-        return kept_by[inside]
-
+    keep_outside = _keep_outside(terms, out_set)
     labels: dict[int, list[Label]] = {k: list(t) for k, t in enumerate(terms)}
     const_steps: list[_ConstStep] = []
     for a, b, new in const_pairs:
@@ -523,11 +516,7 @@ def _plan_path(var_labels: tuple[Label, ...], const_labels: tuple[tuple[Label, .
                 continue
             la = list(var_labels) if k == 0 else list(steps[k - 1].step.out_labels)
             inside = holds[0].union(*(holds[c] for c in chain[: k + 2]))
-            keep_f = keep_outside(inside)
-            key = (tuple(la), tuple(mlabels), frozenset(keep_f), False, None)
-            fused = memo.get(key)
-            if fused is None:
-                fused = memo[key] = _pair_step(la, mlabels, keep_f, dsize, True, False, False)
+            fused = _step_on_x(memo, la, mlabels, keep_outside(inside), dsize, False, None)
             gain = _step_cost(steps[k].step) + _step_cost(steps[k + 1].step) - _step_cost(fused)
             if gain > best_gain:
                 best_gain, best_k = gain, k
@@ -558,9 +547,7 @@ def _assemble(var_labels: tuple[Label, ...], const_labels: tuple[tuple[Label, ..
     out_present = tuple(lab for lab in out_labels if lab in carried)
     out_set = set(out_present)
 
-    def keep_outside(inside: frozenset[int]) -> set[Label]:
-        return out_set.union(*(set(terms[t]) for t in range(n) if t not in inside))
-
+    keep_outside = _keep_outside(terms, out_set)
     run_steps, result = _replay(chain, labels, holds, var_labels, keep_outside, size, sparse_const, density, n)
     flops = writes = 0.0
     largest = _numel(var_labels, size)
@@ -603,14 +590,38 @@ def _step_cost(st: _Step) -> float:
     return st.flops + WRITE_FLOPS * (out_n + copy) + STEP_OVERHEAD_FLOPS
 
 
+def _keep_outside(terms: Sequence[Sequence[Label]], out_set: set[Label]) -> Callable[[frozenset[int]], set[Label]]:
+    """``keep_outside(inside)``: the labels that must survive a product of the terms ``inside`` (in the output or in
+    any other term), remembered per ``inside`` (a plan's search asks again for the same sets)."""
+    kept_by: dict[frozenset[int], set[Label]] = {}
+
+    def keep_outside(inside: frozenset[int]) -> set[Label]:
+        if inside not in kept_by:
+            kept_by[inside] = out_set.union(*(set(t) for k, t in enumerate(terms) if k not in inside))
+        return kept_by[inside]
+    return keep_outside
+
+
+def _step_on_x(memo: dict[tuple[Any, ...], _Step] | None, la: list[Label], lb: list[Label], keep: set[Label],
+               size: dict[Label, int], sparse: bool, hint: dict[Label, int | None] | None) -> _Step:
+    """``_pair_step`` of ``X``'s intermediate (labels ``la``) with a constant node (``lb``), through ``memo`` (one per
+    ``size``; ``None``: not remembered): a step is a function of these arguments alone."""
+    key = (tuple(la), tuple(lb), frozenset(keep), sparse, None if hint is None else tuple(hint.items()))
+    st = None if memo is None else memo.get(key)
+    if st is None:
+        st = _pair_step(la, lb, keep, size, True, False, sparse, hint)
+        if memo is not None:
+            memo[key] = st
+    return st
+
+
 def _replay(chain: list[int], labels: dict[int, list[Label]], holds: dict[int, frozenset[int]],
             var_labels: tuple[Label, ...], keep_outside: Callable[[frozenset[int]], set[Label]],
             size: dict[Label, int],
             sparse_const: tuple[bool, ...], density: tuple[float, ...], n: int,
             memo: dict[tuple[Any, ...], _Step] | None = None) -> tuple[list[_RunStep], list[Label]]:
     """The steps on X's intermediate for a chain of constant nodes, and the labels of the result; ``memo`` (one
-    per ``size``) keeps the steps worked out before (a step is a function of its operands' labels, the labels
-    kept, whether the constant is sparse and the hint)."""
+    per ``size``) keeps the steps worked out before (``_step_on_x``)."""
     la = list(var_labels)
     inside = holds[0]
     out: list[_RunStep] = []
@@ -625,12 +636,7 @@ def _replay(chain: list[int], labels: dict[int, list[Label]], holds: dict[int, f
             result = [lab for lab in dict.fromkeys(la + labels[c]) if lab in keep]
             hint = {lab: (0 if lab in keep_next else 1) if lab in nxt else (2 if lab in keep_next else None)
                     for lab in result}
-        key = (tuple(la), tuple(labels[c]), frozenset(keep), sparse, None if hint is None else tuple(hint.items()))
-        st = None if memo is None else memo.get(key)
-        if st is None:
-            st = _pair_step(la, labels[c], keep, size, True, False, sparse, hint)
-            if memo is not None:
-                memo[key] = st
+        st = _step_on_x(memo, la, labels[c], keep, size, sparse, hint)
         out.append(_RunStep(c, st, c if st.sparse_groups is not None else -1))
         la = list(st.out_labels)
     return out, la
