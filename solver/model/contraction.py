@@ -292,6 +292,24 @@ class ContractionPlan:
         return _assemble(self.out_labels, self.const_labels, self.var_labels, self.size, self.const_density,
                          self.const_sparse, False, labels, holds, list(self.const_steps), chain)
 
+    def at_sizes(self, size: dict[Label, int]) -> ContractionPlan:
+        """This plan's decisions (the order it meets the constant nodes, their products and fusions) executed at
+        other label sizes (``size``: every label of the plan): its steps' layouts and counts at those sizes."""
+        terms = [self.var_labels, *self.const_labels]
+        carried = set(self.var_labels).union(*(set(c) for c in self.const_labels))
+        keep_outside = _keep_outside(terms, {lab for lab in self.out_labels if lab in carried})
+        labels: dict[int, list[Label]] = {k: list(t) for k, t in enumerate(terms)}
+        holds: dict[int, frozenset[int]] = {k: frozenset([k]) for k in range(len(terms))}
+        const_steps: list[_ConstStep] = []
+        for cs in self.const_steps:
+            holds[cs.new] = holds[cs.a] | holds[cs.b]
+            st = _pair_step(labels[cs.a], labels[cs.b], keep_outside(holds[cs.new]), size, False, False, False)
+            labels[cs.new] = list(st.out_labels)
+            const_steps.append(_ConstStep(cs.a, cs.b, cs.new, st))
+        return _assemble(self.var_labels, self.const_labels, self.out_labels, dict(size), self.const_density,
+                         self.const_sparse, self.result_labels != self.out_labels, labels, holds, const_steps,
+                         [rs.const for rs in self.run_steps])
+
     def bind(self, consts: Sequence[np.ndarray]) -> BoundContraction:
         """The plan with its constant arrays (``consts`` in the order of ``const_labels``)."""
         return BoundContraction(self, consts)
@@ -306,13 +324,53 @@ class ContractionPlan:
             cut = labels[:k]
             if _numel(cut, self.size) < 2:
                 break
-            inner = plan_contraction([lab for lab in self.var_labels if lab not in cut],
-                                     [[lab for lab in c if lab not in cut] for c in self.const_labels],
-                                     [lab for lab in self.out_labels if lab not in cut], self.size)
-            if (inner.flops * _numel(cut, self.size) <= SLICE_FLOPS_SLACK * self.flops and inner.run_steps
-                    and not inner.run_steps_sparse):
+            inner = self._inner(cut)
+            if inner is not None:
                 return SlicedContraction(self, inner, cut, consts)
+        if self.result_labels == self.out_labels and self._sliceable():
+            found = self._replanned_cut()
+            if found is not None:
+                return SlicedContraction(self, found[1], found[0], consts)
         return BoundContraction(self, consts)
+
+    def _inner(self, cut: Sequence[Label]) -> ContractionPlan | None:
+        """The plan of one slice with the labels ``cut`` fixed, if all the slices together do no more work than the
+        whole plan (``SLICE_FLOPS_SLACK``) and it has no sparse step: the cheaper (time model) of the network
+        without them planned afresh and of this plan's own order and fusions with them at size 1 (``decide_size``:
+        a slice then does exactly its share of every step that carries them; planned afresh, a slice's smaller
+        network may fall below ``SEARCH_MIN_FLOPS`` and get only the greedy order, up to 4x the work)."""
+        n = _numel(cut, self.size)
+        fresh = plan_contraction([lab for lab in self.var_labels if lab not in cut],
+                                 [[lab for lab in c if lab not in cut] for c in self.const_labels],
+                                 [lab for lab in self.out_labels if lab not in cut], self.size)
+        same = self.at_sizes({**self.size, **{lab: 1 for lab in cut}})
+        ok = [p for p in (fresh, same) if p.flops * n <= SLICE_FLOPS_SLACK * self.flops and p.run_steps
+              and not p.run_steps_sparse and p.result_labels == p.out_labels]
+        return min(ok, key=lambda p: p.cost) if ok else None
+
+    def _sliceable(self) -> bool:
+        """Whether the plan is large enough to run in slices and has nothing that forbids it."""
+        return self.largest > SLICE_MIN_ELEMENTS and not self.run_steps_sparse and self.broadcast is None
+
+    def _replanned_cut(self) -> tuple[tuple[Label, ...], ContractionPlan] | None:
+        """Result labels to fix when no label runs through every step of this plan (``slice_labels`` finds none:
+        a product whose result labels enter one factor at a time, as the transposed chains' next-state labels
+        do), with the plan of one slice made for them.  Labels of the result not on ``X`` are added the largest
+        first while a slice's plan keeps the whole plan's work (its own order may bring the fixed factor in
+        first), until a slice's largest intermediate is at most ``SLICE_ELEMENTS``."""
+        cut: tuple[Label, ...] = ()
+        best: ContractionPlan | None = None
+        per = self.largest
+        for lab in sorted(set(self.out_labels) - set(self.var_labels), key=lambda lab: (-self.size[lab], repr(lab))):
+            if per <= SLICE_ELEMENTS:
+                break
+            if self.size[lab] < 2:
+                continue
+            inner = self._inner(cut + (lab,))
+            if inner is None or inner.largest < SLICE_MIN_PER_SLICE:
+                continue
+            cut, best, per = cut + (lab,), inner, inner.largest
+        return None if best is None else (cut, best)
 
     @property
     def run_steps_sparse(self) -> bool:
@@ -421,6 +479,8 @@ def _plan_cached(var_labels: tuple[Label, ...], const_labels: tuple[tuple[Label,
                 best, chosen = plan, optimize
     if dsize == size:
         return best
+    if isinstance(chosen, oe.paths.PathOptimizer):  # its best path (searched again, it would try new seeds)
+        chosen = tuple(tuple(pair) for pair in chosen.path)
     return _plan_path(*args, size, dsize, chosen)  # the same decisions, executed at the real sizes
 
 
@@ -433,6 +493,8 @@ def _search_path(terms: Sequence[Sequence[Label]], out: Sequence[Label], size: d
     one-character string names that order follows the process's hash seed, so the same network was planned
     differently from one process to the next (8 of the 16 distinct plans of the ring DBN of 1e6 states, some
     SysAdmin 3 plans 18% apart in flops).  Small integers hash to themselves: the same plan in every process."""
+    if isinstance(optimize, tuple):  # a path found before (``_plan_cached``)
+        return list(optimize)
     if len(terms) <= 2:
         return [tuple(range(len(terms)))]
     index: dict[Label, int] = {}
@@ -512,7 +574,7 @@ def _plan_path(var_labels: tuple[Label, ...], const_labels: tuple[tuple[Label, .
             merged_holds = holds[c1] | holds[c2]
             keep_m = keep_outside(merged_holds)
             mlabels = [lab for lab in dict.fromkeys(labels[c1] + labels[c2]) if lab in keep_m]
-            if _numel(mlabels, size) > FUSE_MAX_ENTRIES:
+            if _numel(mlabels, dsize) > FUSE_MAX_ENTRIES:
                 continue
             la = list(var_labels) if k == 0 else list(steps[k - 1].step.out_labels)
             inside = holds[0].union(*(holds[c] for c in chain[: k + 2]))
@@ -713,8 +775,9 @@ class BoundContraction:
 
 class SlicedContraction:
     """A contraction run one slice at a time (``ContractionPlan.bind(sliced=True)``): for each value of the ``cut``
-    labels (labels of the result), the plan without them (``inner``) on ``X`` and the constants' slices, its result
-    written to the result's slice.  ``X`` is arranged for the first step once a call (it is the same in every
+    labels (labels of the result), the plan of a slice (``inner``: the network without them, or the whole plan with
+    them at size 1, ``ContractionPlan._inner``) on ``X`` and the constants' slices, its result written to the
+    result's slice.  ``X`` is arranged for the first step once a call (it is the same in every
     slice); the slices run on the engine's threads (they write disjoint parts of the result), each one's sums in
     the same order whatever the thread count."""
 
@@ -726,8 +789,9 @@ class SlicedContraction:
         size = plan.size
         self._shape = tuple(size[lab] for lab in plan.out_labels)
         self._slices: list[tuple[tuple[Any, ...], BoundContraction]] = []
+        kept = set(cut) <= set(inner.out_labels)  # the cut labels kept at size 1 (``ContractionPlan._inner``)
         for values in itertools.product(*(range(size[lab]) for lab in cut)):
-            at = dict(zip(cut, values, strict=True))
+            at: dict[Label, Any] = {lab: slice(v, v + 1) if kept else v for lab, v in zip(cut, values, strict=True)}
             sub = [np.ascontiguousarray(np.asarray(c, dtype=np.float64)[tuple(at.get(lab, slice(None))
                                                                               for lab in labels)])
                    for c, labels in zip(consts, plan.const_labels, strict=True)]

@@ -21,6 +21,7 @@ from hypothesis import strategies as st
 
 import solver.model.contraction as C
 from solver.common.threads import engine_threads, set_threads
+from solver.model.dbn import DBNChain
 
 FORCE = {"SLICE_MIN_ELEMENTS": 0, "SLICE_ELEMENTS": 1, "SLICE_MIN_PER_SLICE": 1}
 
@@ -163,6 +164,84 @@ def test_transposed_plans_equal_einsum_with_the_forward_steps_reversed(net: tupl
     # the adjoint identity <P^T y, x> = <y, P x>
     X = rng.random(tuple(size[lab] for lab in var))
     assert float(np.vdot(got, X)) == pytest.approx(float(np.vdot(Y, fwd.bind(tables)(X))), rel=1e-11)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(net=networks(), seed=st.integers(0, 2**32 - 1), transposed=st.booleans())
+def test_a_plan_at_other_sizes_keeps_its_decisions(net: tuple, seed: int, transposed: bool) -> None:
+    """``at_sizes``: at the plan's own sizes the same plan; with a result label at size 1, the same constant nodes
+    in the same order, and the slice of the whole contraction at that label's value (against ``numpy.einsum``)."""
+    var, consts, out, size = net
+    plan = C.plan_contraction(var, consts, out, size)
+    if transposed:
+        plan = plan.transposed
+    var, out = list(plan.var_labels), list(plan.out_labels)
+    assert plan.at_sizes(plan.size) == plan
+    rng = np.random.default_rng(seed)
+    lab = out[int(rng.integers(len(out)))]
+    if lab in var:
+        return
+    v = int(rng.integers(size[lab]))
+    one = plan.at_sizes({**plan.size, lab: 1})
+    assert [rs.const for rs in one.run_steps] == [rs.const for rs in plan.run_steps]
+    tables = [rng.random(tuple(size[x] for x in c)) for c in consts]
+    X = rng.random(tuple(size[x] for x in var))
+    sub = [t[tuple(slice(v, v + 1) if x == lab else slice(None) for x in c)] for t, c in zip(tables, consts)]
+    got = one.bind(sub)(X)
+    want = _einsum(var, consts, out, X, tables)[tuple(slice(v, v + 1) if x == lab else slice(None) for x in out)]
+    np.testing.assert_allclose(got, want, rtol=1e-11, atol=1e-13)
+
+
+def _mixed_dbn_spec() -> dict:
+    """A DBN of 8 variables of 2..9 values (362,880 states), each on itself, its predecessor and the variable two
+    ahead (a ring), next values +-1 (mod) with seeded Dirichlet probabilities per parents and action."""
+    rng = np.random.default_rng(0)
+    sizes = list(range(2, 10))
+    names = [f"X{i}" for i in range(8)]
+    trans = {}
+    for i in range(8):
+        ps = sorted({i, (i - 1) % 8, (i + 2) % 8})
+        shp = tuple(sizes[p] for p in ps)
+        cpt = {}
+        for act in ("a", "b"):
+            t = np.zeros(shp + (sizes[i],))
+            pr = rng.dirichlet(np.ones(3), size=shp)
+            own = np.indices(shp)[ps.index(i)]
+            for k, step in enumerate((-1, 0, 1)):
+                np.add.at(t, tuple(np.indices(shp)) + ((own + step) % sizes[i],), pr[..., k])
+            cpt[act] = t
+        trans[names[i]] = {"parents": [names[p] for p in ps], "cpt": cpt}
+    return {"kind": "factored", "name": "mixed", "gamma": 0.85,
+            "variables": [{"name": v, "values": list(range(d))} for v, d in zip(names, sizes)],
+            "actions": ["a", "b"], "transitions": trans,
+            "objectives": {"task": {"terms": [{"vars": ["X0"], "table": [0.0, 1.0]}]}},
+            "x0": [0] * 8, "sensing_costs": [1.0] * 8,
+            "modes": [{"name": "f1", "attended": ["X0", "X1"]}, {"name": "f2", "attended": ["X2", "X3"]}]}
+
+
+def test_a_held_out_transposed_chain_runs_in_slices_of_its_own_order() -> None:
+    """Found on a held-out DBN shape: its transposed sub-policy chain (``P_pi^T mu``, the occupancies' product) has one
+    label in every step, but that label's slice planned afresh fell below the search threshold and got a greedy
+    order of 4.9x the work, so the product ran whole (2.3x the forward product's time).  A slice now may keep the
+    plan's own order (``at_sizes``): exactly its share of the work."""
+    from solver.model.spec import compile_spec
+
+    model = compile_spec(_mixed_dbn_spec())
+    op = model.transitions
+    rng = np.random.default_rng(4)
+    policy = rng.integers(2, size=(2, 3))[:, :, None, None, None, None, None, None]  # on X0 and X1
+    chain = model.chain(np.broadcast_to(policy, model.shape).reshape(-1).astype(np.int64)).T
+    assert isinstance(chain, DBNChain)
+    mu = rng.random(model.n_states)
+    got = chain @ mu
+    assert chain.method(False) == "fold"
+    (sliced,) = [b for (key, _), b in chain.folded.bound.items() if key[0] == "fold-bwd"]
+    assert isinstance(sliced, C.SlicedContraction)
+    assert sliced.inner.flops * C._numel(sliced.cut, sliced.plan.size) == pytest.approx(sliced.plan.flops, rel=1e-12)
+    whole = sliced.plan.bind([o.table for o in chain.folded.ops()])(mu.reshape(model.shape)).reshape(-1)
+    np.testing.assert_allclose(got, whole, rtol=1e-12, atol=1e-15)
+    # and against every action's transposed product with the policy's one-hot selection (the "select" way)
+    np.testing.assert_allclose(got, op.apply_policy_transpose(chain.action_of_state, mu), rtol=1e-11, atol=1e-14)
 
 
 PLAN_SCRIPT = """
