@@ -327,18 +327,14 @@ class ContractionPlan:
             inner = self._inner(cut)
             if inner is not None:
                 return SlicedContraction(self, inner, cut, consts)
-        if self.result_labels == self.out_labels and self._sliceable():
-            found = self._replanned_cut()
-            if found is not None:
-                return SlicedContraction(self, found[1], found[0], consts)
         return BoundContraction(self, consts)
 
     def _inner(self, cut: Sequence[Label]) -> ContractionPlan | None:
         """The plan of one slice with the labels ``cut`` fixed, if all the slices together do no more work than the
         whole plan (``SLICE_FLOPS_SLACK``) and it has no sparse step: the cheaper (time model) of the network
-        without them planned afresh and of this plan's own order and fusions with them at size 1 (``decide_size``:
+        without them planned afresh and of this plan's own order and fusions with them at size 1 (``at_sizes``:
         a slice then does exactly its share of every step that carries them; planned afresh, a slice's smaller
-        network may fall below ``SEARCH_MIN_FLOPS`` and get only the greedy order, up to 4x the work)."""
+        network may fall below ``SEARCH_MIN_FLOPS`` and get only the greedy order: 4.1x the work on one DBN)."""
         n = _numel(cut, self.size)
         fresh = plan_contraction([lab for lab in self.var_labels if lab not in cut],
                                  [[lab for lab in c if lab not in cut] for c in self.const_labels],
@@ -347,30 +343,6 @@ class ContractionPlan:
         ok = [p for p in (fresh, same) if p.flops * n <= SLICE_FLOPS_SLACK * self.flops and p.run_steps
               and not p.run_steps_sparse and p.result_labels == p.out_labels]
         return min(ok, key=lambda p: p.cost) if ok else None
-
-    def _sliceable(self) -> bool:
-        """Whether the plan is large enough to run in slices and has nothing that forbids it."""
-        return self.largest > SLICE_MIN_ELEMENTS and not self.run_steps_sparse and self.broadcast is None
-
-    def _replanned_cut(self) -> tuple[tuple[Label, ...], ContractionPlan] | None:
-        """Result labels to fix when no label runs through every step of this plan (``slice_labels`` finds none:
-        a product whose result labels enter one factor at a time, as the transposed chains' next-state labels
-        do), with the plan of one slice made for them.  Labels of the result not on ``X`` are added the largest
-        first while a slice's plan keeps the whole plan's work (its own order may bring the fixed factor in
-        first), until a slice's largest intermediate is at most ``SLICE_ELEMENTS``."""
-        cut: tuple[Label, ...] = ()
-        best: ContractionPlan | None = None
-        per = self.largest
-        for lab in sorted(set(self.out_labels) - set(self.var_labels), key=lambda lab: (-self.size[lab], repr(lab))):
-            if per <= SLICE_ELEMENTS:
-                break
-            if self.size[lab] < 2:
-                continue
-            inner = self._inner(cut + (lab,))
-            if inner is None or inner.largest < SLICE_MIN_PER_SLICE:
-                continue
-            cut, best, per = cut + (lab,), inner, inner.largest
-        return None if best is None else (cut, best)
 
     @property
     def run_steps_sparse(self) -> bool:

@@ -222,7 +222,7 @@ def _mixed_dbn_spec() -> dict:
 def test_a_held_out_transposed_chain_runs_in_slices_of_its_own_order() -> None:
     """Found on a held-out DBN shape: its transposed sub-policy chain (``P_pi^T mu``, the occupancies' product) has one
     label in every step, but that label's slice planned afresh fell below the search threshold and got a greedy
-    order of 4.9x the work, so the product ran whole (2.3x the forward product's time).  A slice now may keep the
+    order of 4.1x the work, so the product ran whole (2.3x the forward product's time).  A slice now may keep the
     plan's own order (``at_sizes``): exactly its share of the work."""
     from solver.model.spec import compile_spec
 
