@@ -25,7 +25,7 @@ sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE))
 
 
-def random_dbn(name: str, sizes: list[int], parents: list[list[int]], seed: int = 0,
+def random_dbn(name: str, sizes: list[int], parents: list[list[Any]], seed: int = 0,
                dense: bool = True) -> dict[str, Any]:
     """A random DBN: variable ``i`` of ``sizes[i]`` values on ``parents[i]``; dense Dirichlet(0.5) CPTs, or moves of
     -1, 0, +1 (mod) with Dirichlet probabilities (``dense=False``); 2 actions; reward ``x_0 / (d_0 - 1)`` plus 0.1
@@ -35,7 +35,7 @@ def random_dbn(name: str, sizes: list[int], parents: list[list[int]], seed: int 
     names = [f"X{i}" for i in range(n)]
     trans: dict[str, Any] = {}
     for i in range(n):
-        ps = parents[i]
+        ps = [p if isinstance(p, int) else int(p[:-1]) for p in parents[i]]  # "3'": the next value of X3
         shp = tuple(sizes[p] for p in ps)
         cpt = {}
         for act in ("a", "b"):
@@ -48,7 +48,8 @@ def random_dbn(name: str, sizes: list[int], parents: list[list[int]], seed: int 
                 for k, step in enumerate((-1, 0, 1)):
                     np.add.at(t, tuple(np.indices(shp)) + ((own + step) % sizes[i],), pr[..., k])
             cpt[act] = t
-        trans[names[i]] = {"parents": [names[p] for p in ps], "cpt": cpt}
+        trans[names[i]] = {"parents": [names[p] if isinstance(p, int) else names[int(p[:-1])] + "'"
+                                       for p in parents[i]], "cpt": cpt}
     d0, d1 = sizes[0], sizes[1]
     task = [{"vars": ["X0"], "table": np.arange(d0) / (d0 - 1)},
             {"vars": ["X1"], "action": "b", "table": np.where(np.arange(d1) >= d1 / 2, 0.1, 0.0)}]
@@ -60,13 +61,16 @@ def random_dbn(name: str, sizes: list[int], parents: list[list[int]], seed: int 
 
 
 # name -> (sizes, parents, dense CPTs)
-SHAPES: dict[str, tuple[list[int], list[list[int]], bool]] = {
+SHAPES: dict[str, tuple[list[int], list[list[Any]], bool]] = {
     "star6x10": ([10] * 6, [[i, 0] if i else [0, 1] for i in range(6)], False),
     "densering5x10": ([10] * 5, [[i, (i + 1) % 5] for i in range(5)], True),
     "mixed2-9": ([2, 3, 4, 5, 6, 7, 8, 9], [sorted({i, (i - 1) % 8, (i + 2) % 8}) for i in range(8)], False),
     "allparents4x8": ([8] * 4, [[0, 1, 2, 3]] * 4, True),
     "binring17": ([2] * 17, [sorted({i, (i - 1) % 17, (i + 1) % 17}) for i in range(17)], True),
     "back2_7x7": ([7] * 7, [sorted({i, (i - 1) % 7, (i - 2) % 7}) for i in range(7)], False),
+    # synchronic arcs: X_i' also on X_{i-1}' (a chain through the next slice)
+    "sync6x10": ([10] * 6, [[i, (i + 1) % 6] + ([f"{i - 1}'"] if i else []) for i in range(6)], False),
+    "syncbin18": ([2] * 18, [[i, (i + 5) % 18] + ([f"{i - 1}'"] if i else []) for i in range(18)], True),
 }
 IPPC: dict[str, tuple[str, str]] = {
     "gol2": ("GameOfLife_MDP_ippc2011", "2"), "gol3": ("GameOfLife_MDP_ippc2011", "3"),
