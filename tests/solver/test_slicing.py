@@ -244,6 +244,31 @@ def test_a_held_out_transposed_chain_runs_in_slices_of_its_own_order() -> None:
     np.testing.assert_allclose(got, op.apply_policy_transpose(chain.action_of_state, mu), rtol=1e-11, atol=1e-14)
 
 
+def test_a_block_executes_the_order_its_search_chose() -> None:
+    """A plan decided at other sizes (a block's column label at size 1) runs the path that decision found, not a
+    second search: opt_einsum's ``RandomGreedy`` tries new seeds on every call, so a second search may return
+    another order (simulated here by a search that answers the greedy order after its first call)."""
+    class Forgetful(C.oe.RandomGreedy):
+        calls = 0
+
+        def __call__(self, inputs, output, size_dict, memory_limit=None):  # type: ignore[no-untyped-def]
+            self.calls += 1
+            if self.calls > 1:
+                return C.oe.paths.greedy(inputs, output, size_dict, memory_limit)
+            return super().__call__(inputs, output, size_dict, memory_limit)
+
+    d = 9
+    consts = [[("c", i), ("c", (i + 1) % 6), ("c", (i + 3) % 6), ("n", i)] for i in range(6)]
+    size = {lab: d for c in consts for lab in c} | {"col": 3}
+    var, out = [("n", i) for i in range(6)] + ["col"], [("c", i) for i in range(6)] + ["col"]
+    with mock.patch.object(C.oe, "RandomGreedy", Forgetful), mock.patch.object(C, "BRANCH_MAX_OPERANDS", 0):
+        C._plan_cached.cache_clear()
+        decide = dict(size, col=1)
+        alone = C.plan_contraction(var, consts, out, decide)
+        block = C.plan_contraction(var, consts, out, size, decide_size=decide)
+    C._plan_cached.cache_clear()
+    assert [rs.const for rs in block.run_steps] == [rs.const for rs in alone.run_steps]
+
 PLAN_SCRIPT = """
 from solver.model.contraction import plan_contraction
 # a ring DBN's product (6 variables of 10 values, parents itself and its ring neighbour) and a chain of binary
