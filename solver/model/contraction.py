@@ -759,7 +759,7 @@ class SlicedContraction:
             raise ValueError("a sliced contraction fixes labels of the result that X does not carry")
         self.plan, self.inner, self.cut = plan, inner, cut
         size = plan.size
-        self.shape = tuple(size[lab] for lab in plan.out_labels)  # the result's
+        self._shape = tuple(size[lab] for lab in plan.out_labels)
         self._slices: list[tuple[tuple[Any, ...], BoundContraction]] = []
         kept = set(cut) <= set(inner.out_labels)  # the cut labels kept at size 1 (``ContractionPlan._inner``)
         for values in itertools.product(*(range(size[lab]) for lab in cut)):
@@ -770,14 +770,9 @@ class SlicedContraction:
             self._slices.append((tuple(at.get(lab, slice(None)) for lab in plan.out_labels),
                                  BoundContraction(inner, sub)))
 
-    def __call__(self, X: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """The result, written into ``out`` when given (an array of the result's shape: a caller's view of a part
-        of a larger result, which then needs no copy) and returned."""
+    def __call__(self, X: np.ndarray) -> np.ndarray:
         ensure_blas()
-        if out is None:
-            out = np.empty(self.shape)
-        elif out.shape != self.shape:
-            raise ValueError(f"out has shape {out.shape}, the result {self.shape}")
+        out = np.empty(self._shape)
         A0 = self.inner.run_steps[0].step.arr_i(X)
         n = engine_threads()
 

@@ -892,12 +892,7 @@ class _Prefix:
         Z = X
         for k in range(self.steps + 1):
             for u, fin in self.finish.get(k, ()):
-                acts = self.sh.actions[u]
-                lo, hi = acts[0], acts[-1] + 1
-                if isinstance(fin, SlicedContraction) and hi - lo == len(acts):  # consecutive: written in place
-                    fin(Z, out=out[lo:hi].reshape(fin.shape))
-                else:
-                    out[list(acts)] = fin(Z).reshape((-1,) + out.shape[1:])
+                out[list(self.sh.actions[u])] = fin(Z).reshape((-1,) + out.shape[1:])
             if k < self.steps:
                 Z = self.default.step(k, Z)
 

@@ -67,23 +67,6 @@ def test_ring_sliced_equals_einsum(threads: int, direction: str) -> None:
     np.testing.assert_allclose(got, whole, rtol=1e-12, atol=0)
 
 
-def test_a_sliced_contraction_writes_into_the_array_it_is_given() -> None:
-    """``SlicedContraction(X, out=view)``: the result in a caller's view of a larger array (every action's product
-    written in place by ``_Prefix.forward``), the rest of that array untouched; a view of another shape refused."""
-    rng = np.random.default_rng(7)
-    var, consts, out, size, X, tables = _ring(4, 4, rng)
-    with mock.patch.multiple(C, FUSE_MAX_ENTRIES=0, **FORCE):
-        bound = C.plan_contraction(var, consts, out, size).bind_sliced(tables)
-    assert isinstance(bound, C.SlicedContraction)
-    big = np.full((3,) + bound.shape, -1.0)
-    got = bound(X, out=big[1])
-    assert got is not None and np.shares_memory(got, big)
-    np.testing.assert_allclose(big[1], _einsum(var, consts, out, X, tables), rtol=1e-12, atol=0)
-    assert (big[0] == -1.0).all() and (big[2] == -1.0).all()
-    with pytest.raises(ValueError, match="shape"):
-        bound(X, out=big[:2])
-
-
 def test_default_thresholds_leave_small_contractions_whole() -> None:
     rng = np.random.default_rng(1)
     var, consts, out, size, X, tables = _ring(4, 4, rng)
