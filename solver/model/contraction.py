@@ -282,30 +282,35 @@ class ContractionPlan:
         for one direction serves both (planned on its own, the transposed network got orders of equal flops whose
         steps were batches of 1,000 tiny products, 1.8x slower on the ring DBN of 1e6 states).  Its layouts are
         chosen for its own direction; its result comes in the operand's label order."""
-        n = 1 + len(self.const_labels)
-        labels: dict[int, list[Label]] = {k: list(t) for k, t in enumerate([self.out_labels, *self.const_labels])}
-        holds: dict[int, frozenset[int]] = {k: frozenset([k]) for k in range(n)}
-        for cs in self.const_steps:
-            holds[cs.new] = holds[cs.a] | holds[cs.b]
-            labels[cs.new] = list(cs.step.out_labels)
+        labels, holds, const_steps = self._const_nodes(self.out_labels)
         chain = [rs.const for rs in reversed(self.run_steps)]
         return _assemble(self.out_labels, self.const_labels, self.var_labels, self.size, self.const_density,
-                         self.const_sparse, False, labels, holds, list(self.const_steps), chain)
+                         self.const_sparse, False, labels, holds, const_steps, chain)
+
+    def _const_nodes(self, first: Sequence[Label], size: dict[Label, int] | None = None
+                     ) -> tuple[dict[int, list[Label]], dict[int, frozenset[int]], list[_ConstStep]]:
+        """The nodes of this plan's constant tree: each node's labels (node 0, the operand, labelled ``first``), the
+        original terms each holds, and the products that build them -- as planned, or worked out again at other
+        label sizes (``size``)."""
+        terms = [list(first), *self.const_labels]
+        labels: dict[int, list[Label]] = {k: list(t) for k, t in enumerate(terms)}
+        holds: dict[int, frozenset[int]] = {k: frozenset([k]) for k in range(len(terms))}
+        carried = set(self.var_labels).union(*(set(c) for c in self.const_labels))
+        keep_outside = _keep_outside(terms, {lab for lab in self.out_labels if lab in carried})
+        const_steps: list[_ConstStep] = []
+        for cs in self.const_steps:
+            holds[cs.new] = holds[cs.a] | holds[cs.b]
+            if size is not None:
+                st = _pair_step(labels[cs.a], labels[cs.b], keep_outside(holds[cs.new]), size, False, False, False)
+                cs = _ConstStep(cs.a, cs.b, cs.new, st)
+            labels[cs.new] = list(cs.step.out_labels)
+            const_steps.append(cs)
+        return labels, holds, const_steps
 
     def at_sizes(self, size: dict[Label, int]) -> ContractionPlan:
         """This plan's decisions (the order it meets the constant nodes, their products and fusions) executed at
         other label sizes (``size``: every label of the plan): its steps' layouts and counts at those sizes."""
-        terms = [self.var_labels, *self.const_labels]
-        carried = set(self.var_labels).union(*(set(c) for c in self.const_labels))
-        keep_outside = _keep_outside(terms, {lab for lab in self.out_labels if lab in carried})
-        labels: dict[int, list[Label]] = {k: list(t) for k, t in enumerate(terms)}
-        holds: dict[int, frozenset[int]] = {k: frozenset([k]) for k in range(len(terms))}
-        const_steps: list[_ConstStep] = []
-        for cs in self.const_steps:
-            holds[cs.new] = holds[cs.a] | holds[cs.b]
-            st = _pair_step(labels[cs.a], labels[cs.b], keep_outside(holds[cs.new]), size, False, False, False)
-            labels[cs.new] = list(st.out_labels)
-            const_steps.append(_ConstStep(cs.a, cs.b, cs.new, st))
+        labels, holds, const_steps = self._const_nodes(self.var_labels, size)
         return _assemble(self.var_labels, self.const_labels, self.out_labels, dict(size), self.const_density,
                          self.const_sparse, self.result_labels != self.out_labels, labels, holds, const_steps,
                          [rs.const for rs in self.run_steps])
@@ -749,9 +754,9 @@ class SlicedContraction:
     """A contraction run one slice at a time (``ContractionPlan.bind(sliced=True)``): for each value of the ``cut``
     labels (labels of the result), the plan of a slice (``inner``: the network without them, or the whole plan with
     them at size 1, ``ContractionPlan._inner``) on ``X`` and the constants' slices, its result written to the
-    result's slice.  ``X`` is arranged for the first step once a call (it is the same in every
-    slice); the slices run on the engine's threads (they write disjoint parts of the result), each one's sums in
-    the same order whatever the thread count."""
+    result's slice.  ``X`` is arranged for the first step once a call (it is the same in every slice); the slices
+    run on the engine's threads (they write disjoint parts of the result), each one's sums in the same order
+    whatever the thread count."""
 
     def __init__(self, plan: ContractionPlan, inner: ContractionPlan, cut: tuple[Label, ...],
                  consts: Sequence[np.ndarray]) -> None:

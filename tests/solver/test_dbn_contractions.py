@@ -606,7 +606,7 @@ FACTOR_FORMS = {
     "no-tree": {},
     # every contraction with a label to fix run in slices, each slice as small as the labels allow
     "sliced": {"SLICE_MIN_ELEMENTS": 0, "SLICE_ELEMENTS": 1, "SLICE_MIN_PER_SLICE": 1},
-    # the prefix sharing with every unit's finishing run in slices (written into every action's product in place)
+    # the prefix sharing with every unit's finishing run in slices
     "prefix-sliced": {"SLICE_MIN_ELEMENTS": 0, "SLICE_ELEMENTS": 1, "SLICE_MIN_PER_SLICE": 1},
 }
 TREE_FORMS = {"tree": ("tree", True), "prefix": ("prefix", False), "prefix-sliced": ("prefix", False),
